@@ -1,0 +1,295 @@
+"""The `pwapv-controller/1` artifact: the one data boundary between synthesis and simulation.
+
+This module uses only the standard library and numpy, so that `synthesis` (cvxpy, never JAX)
+and `pwapv_jax` (JAX, never cvxpy) can both read and write the same file. The format is
+documented in `docs/artifact.md`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+FORMAT = "pwapv-controller/1"
+
+
+class ArtifactError(ValueError):
+    """An artifact that does not follow `pwapv-controller/1`; the message names the key."""
+
+
+def _fail(key: str, found: Any, expected: str) -> None:
+    text = repr(found)
+    if len(text) > 80:
+        text = text[:77] + "..."
+    raise ArtifactError(f"artifact key '{key}': expected {expected}, found {text}")
+
+
+def _get(obj: dict, key: str, path: str) -> Any:
+    if not isinstance(obj, dict):
+        _fail(path, obj, "an object")
+    if key not in obj:
+        raise ArtifactError(f"artifact key '{path}.{key}' is missing" if path else
+                            f"artifact key '{key}' is missing")
+    return obj[key]
+
+
+def _array(obj: dict, key: str, path: str, shape: tuple[int, ...], *, finite: bool = True,
+           dtype=float) -> np.ndarray:
+    full = f"{path}.{key}" if path else key
+    value = _get(obj, key, path)
+    try:
+        arr = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError):
+        _fail(full, value, f"a numeric array of shape {shape}")
+    if arr.shape != shape:
+        _fail(full, f"shape {arr.shape}", f"shape {shape}")
+    if finite and dtype is float and not np.all(np.isfinite(arr)):
+        _fail(full, "non-finite entries", "finite numbers")
+    return arr
+
+
+def _scalar(obj: dict, key: str, path: str, *, finite: bool = True) -> float:
+    full = f"{path}.{key}" if path else key
+    value = _get(obj, key, path)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(full, value, "a number")
+    if finite and not math.isfinite(value):
+        _fail(full, value, "a finite number")
+    return float(value)
+
+
+def _affine(obj: dict, key: str, path: str, shape: tuple[int, ...],
+            finite: bool = True) -> dict[str, np.ndarray]:
+    full = f"{path}.{key}"
+    value = _get(obj, key, path)
+    return {c: _array(value, c, full, shape, finite=finite) for c in ("c0", "c1")}
+
+
+def validate_artifact(obj: Any) -> dict:
+    """Check an artifact already parsed from JSON and return it with arrays as numpy.
+
+    **Arguments:**
+
+    - `obj`: the parsed JSON object.
+
+    **Returns:** a new dict of the same layout, in which every array field is an `np.ndarray`
+    of float64 (int for index fields) with the documented shape.
+
+    **Raises:** `ArtifactError` (a `ValueError`) naming the first offending key, the value
+    found and what is allowed.
+    """
+    if not isinstance(obj, dict):
+        _fail("<root>", type(obj).__name__, "a JSON object")
+    fmt = _get(obj, "format", "")
+    if fmt != FORMAT:
+        _fail("format", fmt, f"'{FORMAT}'")
+    out: dict[str, Any] = {"format": FORMAT}
+    for key in ("n", "m", "M"):
+        value = _get(obj, key, "")
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            _fail(key, value, "a positive integer")
+        out[key] = value
+    n, m, M = out["n"], out["m"], out["M"]
+    for key, length in (("state_names", n), ("input_names", m)):
+        names = _get(obj, key, "")
+        if not (isinstance(names, list) and len(names) == length
+                and all(isinstance(s, str) for s in names)):
+            _fail(key, names, f"a list of {length} strings")
+        out[key] = list(names)
+
+    reg = _get(obj, "regions", "")
+    edges = _array(reg, "edges", "regions", (M + 1,))
+    if not np.all(np.diff(edges) > 0):
+        _fail("regions.edges", edges.tolist(), "strictly increasing values")
+    state_index = _get(reg, "state_index", "regions")
+    if (isinstance(state_index, bool) or not isinstance(state_index, int)
+            or not 0 <= state_index < n):
+        _fail("regions.state_index", state_index, f"an integer in [0, {n - 1}]")
+    istar = _get(reg, "istar", "regions")
+    if isinstance(istar, bool) or not isinstance(istar, int) or not 0 <= istar < M:
+        _fail("regions.istar", istar, f"an integer in [0, {M - 1}]")
+    if not edges[istar] < 0.0 < edges[istar + 1]:
+        _fail("regions.istar", istar, "the index of the region holding 0 strictly inside")
+    out["regions"] = {
+        "edges": edges,
+        "state_index": state_index,
+        "istar": istar,
+        "L": _array(reg, "L", "regions", (M, n)),
+        "l": _array(reg, "l", "regions", (M,)),
+    }
+
+    rho = _get(obj, "rho", "")
+    rmin, rmax = _scalar(rho, "min", "rho"), _scalar(rho, "max", "rho")
+    if not rmin < rmax:
+        _fail("rho.max", rmax, f"a value greater than rho.min = {rmin}")
+    rate = _scalar(rho, "rate_max", "rho")
+    if rate < 0:
+        _fail("rho.rate_max", rate, "a value >= 0")
+    grid = np.asarray(_get(rho, "grid", "rho"), dtype=float)
+    if grid.ndim != 1 or grid.size < 1:
+        _fail("rho.grid", grid.tolist(), "a non-empty list of numbers")
+    out["rho"] = {"min": rmin, "max": rmax, "rate_max": rate, "grid": grid}
+
+    sys_ = _get(obj, "system", "")
+    out["system"] = {
+        "A": _affine(sys_, "A", "system", (M, n, n)),
+        "a": _affine(sys_, "a", "system", (M, n)),
+        "B": _affine(sys_, "B", "system", (M, n, m)),
+    }
+
+    approx = _get(obj, "approximation", "")
+    method = _get(approx, "method", "approximation")
+    if method not in ("fit", "thesis-table"):
+        _fail("approximation.method", method, "'fit' or 'thesis-table'")
+    out["approximation"] = dict(approx)
+
+    unc = _get(obj, "uncertainty", "")
+    out["uncertainty"] = dict(unc)
+    out["uncertainty"]["W_A"] = _array(unc, "W_A", "uncertainty", (M, n, n))
+    out["uncertainty"]["W_a"] = _array(unc, "W_a", "uncertainty", (M, n, n))
+
+    par = _get(obj, "parameters", "")
+    out["parameters"] = dict(par)
+    out["parameters"]["alpha"] = _scalar(par, "alpha", "parameters")
+    out["parameters"]["mu"] = _array(par, "mu", "parameters", (M,))
+    out["parameters"]["eps"] = _array(par, "eps", "parameters", (6,))
+    out["parameters"]["k_lim"] = _scalar(par, "k_lim", "parameters")
+    out["parameters"]["lambda_max"] = _scalar(par, "lambda_max", "parameters")
+    out["parameters"]["Y_lim"] = _array(par, "Y_lim", "parameters", (n,))
+    if not isinstance(_get(par, "formulation", "parameters"), str):
+        _fail("parameters.formulation", par["formulation"], "a string")
+
+    cert = _get(obj, "certificate", "")
+    certified = _get(cert, "certified", "certificate")
+    if not isinstance(certified, bool):
+        _fail("certificate.certified", certified, "true or false")
+    solved = cert.get("solved", True)
+    if not isinstance(solved, bool):
+        _fail("certificate.solved", solved, "true or false")
+    out["certificate"] = dict(cert)
+
+    # A failed synthesis is still a valid record of the outcome; its decision values are NaN.
+    dec = _get(obj, "decision", "")
+    out["decision"] = {
+        "Q": _affine(dec, "Q", "decision", (n, n), finite=solved),
+        "Y": _affine(dec, "Y", "decision", (M, m, n), finite=solved),
+        "k": _affine(dec, "k", "decision", (M, m), finite=solved),
+    }
+    if solved:
+        for c in ("c0", "c1"):
+            Qc = out["decision"]["Q"][c]
+            if not np.allclose(Qc, Qc.T, rtol=0, atol=1e-9 * max(1.0, np.abs(Qc).max())):
+                _fail(f"decision.Q.{c}", "a non-symmetric matrix", "a symmetric matrix")
+    if "multipliers" in dec:
+        mult = _get(dec, "multipliers", "decision")
+        out["decision"]["multipliers"] = {}
+        for name in ("sigma", "nu"):
+            arr = _get(mult, name, "decision.multipliers")
+            c0 = np.asarray(_get(arr, "c0", f"decision.multipliers.{name}"), dtype=float)
+            if c0.ndim != 2 or c0.shape[0] != M:
+                _fail(f"decision.multipliers.{name}.c0", f"shape {c0.shape}", f"shape ({M}, V)")
+            out["decision"]["multipliers"][name] = _affine(
+                mult, name, "decision.multipliers", c0.shape, finite=solved)
+
+    for section, keys in (
+        ("vehicle", ("mass", "inertia", "half_track", "wheel_radius")),
+        ("motor", ("K_b", "K_m", "R_a", "L_a")),
+        ("path", ("speed", "curvature_min", "curvature_max", "curvature_rate_max")),
+    ):
+        sec = _get(obj, section, "")
+        out[section] = {k: _scalar(sec, k, section) for k in keys}
+    for section, key, lower, strict in (
+        ("vehicle", "mass", 0.0, True), ("vehicle", "inertia", 0.0, True),
+        ("vehicle", "half_track", 0.0, True), ("vehicle", "wheel_radius", 0.0, True),
+        ("motor", "K_b", 0.0, False), ("motor", "K_m", 0.0, True),
+        ("motor", "R_a", 0.0, False), ("motor", "L_a", 0.0, True),
+        ("path", "speed", 0.0, True), ("path", "curvature_rate_max", 0.0, False),
+    ):
+        value = out[section][key]
+        if value < lower or (strict and value == lower):
+            _fail(f"{section}.{key}", value, "a positive number" if strict else "a number >= 0")
+    if not out["path"]["curvature_min"] < out["path"]["curvature_max"]:
+        _fail("path.curvature_max", out["path"]["curvature_max"],
+              f"a value greater than path.curvature_min = {out['path']['curvature_min']}")
+    for key in obj:
+        if key not in out:
+            out[key] = obj[key]
+    return out
+
+
+def _to_jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, dict):
+        return {k: _to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        # JSON has no inf/nan; store them as strings so the file stays standard JSON.
+        return str(value)
+    return value
+
+
+def dumps_artifact(artifact: dict) -> str:
+    """Serialise an artifact (validated first) to JSON text."""
+    validate_artifact(_from_json(json.loads(json.dumps(_to_jsonable(artifact)))))
+    return json.dumps(_to_jsonable(artifact), indent=1)
+
+
+def save_artifact(artifact: dict, path: str | Path) -> Path:
+    """Validate and write an artifact to `path` atomically (a partial file is never left)."""
+    path = Path(path)
+    text = dumps_artifact(artifact)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
+def _from_json(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _from_json(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_from_json(v) for v in obj]
+    if obj in ("inf", "-inf", "nan"):
+        return float(obj)
+    return obj
+
+
+def load_artifact(path: str | Path) -> dict:
+    """Read and validate a `pwapv-controller/1` file.
+
+    **Arguments:**
+
+    - `path`: the JSON file written by `pwapv synthesize`.
+
+    **Raises:** `ArtifactError` with the file name and the offending key.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ArtifactError(f"cannot read controller artifact '{path}': {err}") from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ArtifactError(f"controller artifact '{path}' is not valid JSON: {err}") from None
+    try:
+        return validate_artifact(_from_json(obj))
+    except ArtifactError as err:
+        raise ArtifactError(f"{path}: {err}") from None
+
+
+def artifact_hash(path: str | Path) -> str:
+    """SHA-256 of the artifact file's bytes, for provenance in results files."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -1,0 +1,43 @@
+"""Offline synthesis (cvxpy + Clarabel): PWA fit, uncertainty bounds, PWAPV LMIs, re-check.
+
+This half never imports JAX. Its output is the `pwapv-controller/1` artifact (see `pwapv`).
+"""
+
+from ._approximation import (
+    build_pwa_model as build_pwa_model,
+    fit_pwa as fit_pwa,
+    PWAModel as PWAModel,
+    sample_thetas as sample_thetas,
+    slab_ellipsoids as slab_ellipsoids,
+)
+from ._bounds import (
+    Bounds as Bounds,
+    build_bounds as build_bounds,
+    containment_check as containment_check,
+    containment_gauge as containment_gauge,
+    solve_bounds as solve_bounds,
+)
+from ._certificate import (
+    controllability_rank as controllability_rank,
+    dense_grid as dense_grid,
+    lmi_lhs as lmi_lhs,
+    recheck as recheck,
+)
+from ._config import (
+    Config as Config,
+    config_from_dict as config_from_dict,
+    ConfigError as ConfigError,
+    FORMULATIONS as FORMULATIONS,
+    load_config as load_config,
+    preset as preset,
+    RECOMMENDED as RECOMMENDED,
+    recommended as recommended,
+    RECOMMENDED_LMI as RECOMMENDED_LMI,
+)
+from ._lmi import (
+    coefficients as coefficients,
+    LMIProblem as LMIProblem,
+    LMISolution as LMISolution,
+    synthesis_grid as synthesis_grid,
+)
+from ._synthesize import synthesize as synthesize, Synthesizer as Synthesizer

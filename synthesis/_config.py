@@ -1,0 +1,355 @@
+"""Synthesis configuration: a TOML file, validated on load, and the built-in `thesis` preset."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+FORMULATIONS = ("thesis", "two-sided", "robust")
+RECOMMENDED = "robust"
+APPROXIMATION_METHODS = ("fit", "thesis-table")
+THESIS_EDGES = (-math.pi, -math.pi / 2, -math.pi / 4, math.pi / 4, math.pi / 2, math.pi)
+
+
+class ConfigError(ValueError):
+    """A configuration value that is not allowed; the message names key, value and rule."""
+
+
+def _fail(key: str, value: Any, allowed: str) -> None:
+    raise ConfigError(f"config key '{key}' = {value!r}: {allowed}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Vehicle:
+    """Vehicle constants of (2.13).
+
+    mass [kg], inertia [kg m^2], half_track c [m] (the track is 2c), wheel_radius [m].
+    """
+
+    mass: float = 6.0
+    inertia: float = 8.0
+    half_track: float = 0.10
+    wheel_radius: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class Motor:
+    """DC-motor constants of (2.14)-(2.16): K_b [V s/rad], K_m [N m/A], R_a [ohm], L_a [H]."""
+
+    K_b: float = 0.0001
+    K_m: float = 1.0
+    R_a: float = 10.0
+    L_a: float = 0.001
+
+
+@dataclasses.dataclass(frozen=True)
+class PathSpec:
+    """Path: forward speed u = s_dot [m/s], curvature range [1/m] and rate bound [1/(m s)]."""
+
+    speed: float = 0.10
+    curvature_min: float = -1.0
+    curvature_max: float = 1.0
+    curvature_rate_max: float = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Partition:
+    """Slabs of the heading error theta: `edges` cover [-pi, pi]; one slab holds 0 inside."""
+
+    edges: tuple[float, ...] = THESIS_EDGES
+
+    @property
+    def M(self) -> int:
+        return len(self.edges) - 1
+
+    @property
+    def istar(self) -> int:
+        """Index of the slab that holds theta = 0 strictly inside."""
+        return next(i for i in range(self.M) if self.edges[i] < 0.0 < self.edges[i + 1])
+
+
+@dataclasses.dataclass(frozen=True)
+class Approximation:
+    """Problem 3.1/3.2 settings: `fit` (least squares) or the printed `thesis-table`.
+
+    `inflate = true` scales each region's W_A, W_a by the square of its worst dense-grid
+    gauge, so that the bounds are contained on the check grid and not only at the samples.
+    """
+
+    method: str = "fit"
+    samples: int = 200
+    poly_order: int = 2
+    check_factor: int = 20
+    inflate: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class LMI:
+    """Problem 5.1 settings; `mu` has one value per region (a scalar is broadcast on load).
+
+    `cond_max` and `gain_max` are used by the `robust` formulation only: they bound the
+    condition number of Q(rho) (through I <= Q <= cond_max I) and the spectral norm of K_i(rho).
+    """
+
+    formulation: str = "thesis"
+    alpha: float = 0.01
+    mu: tuple[float, ...] = (-100.0,) * 5
+    eps: tuple[float, ...] = (7.2e6, 50.0, 100.0, 500.0, 50.0, 0.5)
+    k_lim: float = 1.0
+    lambda_max: float = 1e-6
+    Y_lim: tuple[float, ...] = (20.0, 20.0, 20.0)
+    grid_points: int = 20
+    dense_factor: int = 10
+    cond_max: float = 100.0
+    gain_max: float = 1.0
+    solver: str = "CLARABEL"
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A complete, validated synthesis configuration."""
+
+    vehicle: Vehicle = Vehicle()
+    motor: Motor = Motor()
+    path: PathSpec = PathSpec()
+    partition: Partition = Partition()
+    approximation: Approximation = Approximation()
+    lmi: LMI = LMI()
+
+    def __post_init__(self):
+        _validate(self)
+
+    def replace(self, **changes: Any) -> Config:
+        """A validated copy with keys of any section changed, e.g. `replace(formulation="robust")`.
+
+        Key names are unique across sections. Unknown names raise `ConfigError`.
+        """
+        data: dict[str, dict[str, Any]] = {}
+        for key, value in changes.items():
+            for name, cls in _SECTIONS.items():
+                if key in {f.name for f in dataclasses.fields(cls)}:
+                    data.setdefault(name, {})[key] = value
+                    break
+            else:
+                raise ConfigError(f"config key '{key}' is unknown")
+        return config_from_dict(data, base=self)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The configuration as plain TOML-able data."""
+        out = dataclasses.asdict(self)
+        for sec in out.values():
+            for k, v in sec.items():
+                if isinstance(v, tuple):
+                    sec[k] = list(v)
+        return out
+
+
+def _broadcast_mu(mu: Any, M: int) -> tuple[float, ...]:
+    if isinstance(mu, (int, float)) and not isinstance(mu, bool):
+        return (float(mu),) * M
+    if isinstance(mu, (list, tuple)):
+        return tuple(mu)
+    return mu  # left for _validate to reject with the value as given
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _validate(cfg: Config) -> None:
+    for sec_name in ("vehicle", "motor"):
+        sec = getattr(cfg, sec_name)
+        for f in dataclasses.fields(sec):
+            v = getattr(sec, f.name)
+            if not _is_number(v):
+                _fail(f"{sec_name}.{f.name}", v, "must be a finite number")
+            positive = not (sec_name == "motor" and f.name in ("K_b", "R_a"))
+            if positive and v <= 0:
+                _fail(f"{sec_name}.{f.name}", v, "must be > 0")
+            if v < 0:
+                _fail(f"{sec_name}.{f.name}", v, "must be >= 0")
+
+    p = cfg.path
+    for f in dataclasses.fields(p):
+        if not _is_number(getattr(p, f.name)):
+            _fail(f"path.{f.name}", getattr(p, f.name), "must be a finite number")
+    if p.speed <= 0:
+        _fail("path.speed", p.speed, "must be > 0")
+    if p.curvature_min >= p.curvature_max:
+        _fail("path.curvature_min", p.curvature_min,
+              f"must be < path.curvature_max = {p.curvature_max!r}")
+    if p.curvature_rate_max < 0:
+        _fail("path.curvature_rate_max", p.curvature_rate_max, "must be >= 0")
+
+    edges = cfg.partition.edges
+    if not isinstance(edges, tuple) or len(edges) < 3 or not all(_is_number(e) for e in edges):
+        _fail("partition.edges", edges, "must be a list of at least 3 finite numbers")
+    if any(b <= a for a, b in zip(edges, edges[1:])):
+        _fail("partition.edges", list(edges), "must be strictly increasing")
+    if abs(edges[0] + math.pi) > 1e-9 or abs(edges[-1] - math.pi) > 1e-9:
+        _fail("partition.edges", list(edges),
+              "must cover [-pi, pi]: first edge -3.141592653589793, last 3.141592653589793")
+    if any(abs(e) <= 1e-12 for e in edges):
+        _fail("partition.edges", list(edges),
+              "0 must lie strictly inside one slab, not on an edge")
+
+    a = cfg.approximation
+    if a.method not in APPROXIMATION_METHODS:
+        _fail("approximation.method", a.method, f"allowed: {', '.join(APPROXIMATION_METHODS)}")
+    for key, low in (("samples", 10), ("poly_order", 0), ("check_factor", 20)):
+        v = getattr(a, key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            _fail(f"approximation.{key}", v, f"must be an integer >= {low}")
+    if not isinstance(a.inflate, bool):
+        _fail("approximation.inflate", a.inflate, "must be true or false")
+    if a.method == "thesis-table":
+        if len(edges) != len(THESIS_EDGES) or any(
+            abs(x - y) > 1e-9 for x, y in zip(edges, THESIS_EDGES)
+        ):
+            _fail("approximation.method", a.method,
+                  "the printed table (6.6)/(6.8)/(6.9) is only valid for the thesis partition "
+                  f"{[round(e, 6) for e in THESIS_EDGES]}; use method = 'fit'")
+        if abs(p.speed - 0.10) > 1e-12:
+            _fail("approximation.method", a.method,
+                  "the printed table (6.6) is only valid for path.speed = 0.1")
+
+    m = cfg.lmi
+    M = cfg.partition.M
+    if m.formulation not in FORMULATIONS:
+        _fail("lmi.formulation", m.formulation, f"allowed: {', '.join(FORMULATIONS)}")
+    if not _is_number(m.alpha) or m.alpha < 0:
+        _fail("lmi.alpha", m.alpha, "must be a number >= 0")
+    if not isinstance(m.mu, tuple) or len(m.mu) != M:
+        _fail("lmi.mu", m.mu, f"must be one number or a list of {M} (one per region)")
+    for i, v in enumerate(m.mu):
+        if not _is_number(v) or v >= 0:
+            _fail(f"lmi.mu[{i}]", v, "must be < 0")
+    if not isinstance(m.eps, tuple) or len(m.eps) != 6:
+        _fail("lmi.eps", m.eps, "must be a list of 6 numbers (eps_1 ... eps_6)")
+    for j, v in enumerate(m.eps):
+        if not _is_number(v) or v <= 0:
+            _fail(f"lmi.eps[{j}]", v, "must be > 0")
+    for key in ("k_lim", "lambda_max", "cond_max", "gain_max"):
+        v = getattr(m, key)
+        if not _is_number(v) or v <= 0:
+            _fail(f"lmi.{key}", v, "must be > 0")
+    if m.cond_max < 1:
+        _fail("lmi.cond_max", m.cond_max, "must be >= 1")
+    if not isinstance(m.Y_lim, tuple) or len(m.Y_lim) != 3:
+        _fail("lmi.Y_lim", m.Y_lim, "must be a list of 3 numbers (one per state)")
+    for j, v in enumerate(m.Y_lim):
+        if not _is_number(v) or v <= 0:
+            _fail(f"lmi.Y_lim[{j}]", v, "must be > 0")
+    for key, low in (("grid_points", 2), ("dense_factor", 10)):
+        v = getattr(m, key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            _fail(f"lmi.{key}", v, f"must be an integer >= {low}")
+    if m.solver not in ("CLARABEL", "SCS"):
+        _fail("lmi.solver", m.solver, "allowed: CLARABEL, SCS")
+
+
+_SECTIONS = {
+    "vehicle": Vehicle,
+    "motor": Motor,
+    "path": PathSpec,
+    "partition": Partition,
+    "approximation": Approximation,
+    "lmi": LMI,
+}
+
+
+def config_from_dict(data: dict[str, Any], base: Config | None = None) -> Config:
+    """Build a validated `Config` from parsed TOML; missing keys keep `base`'s values.
+
+    **Arguments:**
+
+    - `data`: a mapping of section name to a mapping of key to value.
+    - `base`: the configuration whose values fill missing keys (default: the thesis preset).
+
+    **Raises:** `ConfigError` naming the key, the value and what is allowed.
+    """
+    base = base or Config()
+    if not isinstance(data, dict):
+        raise ConfigError(f"config must be a table of sections, found {type(data).__name__}")
+    kwargs: dict[str, Any] = {}
+    for name, table in data.items():
+        if name not in _SECTIONS:
+            raise ConfigError(f"config section '[{name}]' is unknown; allowed: "
+                              f"{', '.join('[' + s + ']' for s in _SECTIONS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"config section '[{name}]' must be a table, found {table!r}")
+        cls = _SECTIONS[name]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        values = {}
+        for key, value in table.items():
+            if key not in fields:
+                raise ConfigError(f"config key '{name}.{key}' is unknown; allowed: "
+                                  f"{', '.join(fields)}")
+            if isinstance(value, list):
+                value = tuple(value)
+            values[key] = value
+        kwargs[name] = dataclasses.replace(getattr(base, name), **values)
+    M = len(kwargs.get("partition", base.partition).edges) - 1
+    lmi = kwargs.get("lmi", base.lmi)
+    if "mu" in data.get("lmi", {}):
+        lmi = dataclasses.replace(lmi, mu=_broadcast_mu(data["lmi"]["mu"], M))
+    elif len(set(lmi.mu)) == 1:
+        # "One value for all regions" carries over to a partition with another region count.
+        lmi = dataclasses.replace(lmi, mu=(lmi.mu[0],) * M)
+    kwargs["lmi"] = lmi
+    return dataclasses.replace(base, **kwargs)
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a synthesis TOML file (see `experiments/thesis.toml`)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError(f"cannot read config '{path}': {err}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config '{path}' is not valid TOML: {err}") from None
+    try:
+        return config_from_dict(data)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
+# The recommended sound formulation's LMI settings. mu enters `robust` as the S-procedure
+# multiplier tau = -1/mu; the thesis's mu = -100 (tau = 0.01) leaves the margin at 0.19 and
+# the central gains badly placed, mu = -3 was the best of a scan over {-1, ..., -100}
+# (see README, "Choosing the recommended formulation").
+RECOMMENDED_LMI = {"formulation": RECOMMENDED, "mu": -3.0}
+
+
+def recommended(cfg: Config) -> Config:
+    """The same data (model, bounds, limits) with the recommended formulation's LMI settings."""
+    return cfg.replace(**RECOMMENDED_LMI)
+
+
+PRESETS = {"thesis": Config, "thesis-robust": lambda: recommended(Config())}
+
+
+def preset(name: str) -> Config:
+    """A built-in configuration. `thesis` holds the chapter 6 values, with c = 0.10 m.
+
+    `thesis-robust` is the same data with the recommended formulation (`recommended`).
+
+    The chapter's text says c = 0.20 m, but its equations (6.19), (6.20) and (6.28) use
+    c = 0.10 m (track 2c = 0.20 m); see `shared/design/findings.md`.
+    """
+    if name not in PRESETS:
+        raise ConfigError(f"preset '{name}' is unknown; allowed: {', '.join(PRESETS)}")
+    return PRESETS[name]()
