@@ -57,7 +57,7 @@ def resolves(formulation: str, n: int) -> tuple[list[float], list[float], float]
         p = synthesis.LMIProblem(cfg.lmi.formulation, s.model, s.bounds.W_A, s.bounds.W_a,
                                  s.grid, cfg.path.curvature_rate_max, cfg.lmi.Y_lim,
                                  cfg.lmi.k_lim, cfg.lmi.lambda_max, cfg.lmi.cond_max,
-                                 cfg.lmi.gain_max)
+                                 cfg.lmi.gain_max, cfg.lmi.q_min)
         p.solve(cfg.lmi.alpha, base_mu, np.asarray(cfg.lmi.eps), cfg.lmi.solver)
         rebuilt.append(time.perf_counter() - t0)
     return re, rebuilt, statistics.median(solve_only)

@@ -1,9 +1,13 @@
 """Compare the LMI formulations on the thesis data: certificate outcome, conditioning, gains.
 
-Run: python experiments/compare_formulations.py [--mu-scan]
+Run: python experiments/compare_formulations.py [--mu-scan] [--closed-loop]
 
 Prints a markdown table (the one in the README). With --mu-scan it also scans the robust
-formulation's mu, the measurement behind the recommended mu = -3.
+formulation's mu, the measurement behind the recommended mu = -3. With --closed-loop it
+measures each formulation's closed loop on a seeded batch (64 initial conditions x 4 random
+profiles, 200 s, RK4 at dt = 0.01, backstepping gains 1 1/s) at the kinematic and actuator
+levels: converged fraction (|theta| <= 0.05 rad, |y1| <= 0.02 m over the last 20 s) with its
+95 % Wilson interval, failed (non-finite) trajectories and the peak voltage.
 """
 
 from __future__ import annotations
@@ -23,9 +27,47 @@ def row(name: str, art: dict) -> str:
             f"{c['margin']:+.3e} | {worst} | {c['cond_Q']:.3g} | {c['max_abs_K']:.3g} |")
 
 
+def closed_loop_rows(cases, n_ic: int = 64, n_profiles: int = 4) -> list[str]:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import pwapv
+    from pwapv._tune import eval_set, EvalSet, TuneConfig, wilson
+    from pwapv_jax._closed_loop import ClosedLoop
+    from pwapv_jax._controller import PWAPVController
+    from pwapv_jax._evaluate import EvalSettings, evaluate, stack_profiles
+    from pwapv_jax._model import Plant
+
+    base = synthesis.preset("thesis").path
+    tc = TuneConfig()
+    x0s, pidx, profiles = eval_set(tc, EvalSet(n_ic, n_profiles, seed=7), base.curvature_min,
+                                   base.curvature_max, base.curvature_rate_max)
+    batch = stack_profiles(profiles)
+    settings = EvalSettings.make(200.0, 0.01, 1.0, include_s1=False)
+    rows = ["| formulation | level | converged (95 % CI) | failed | median peak V | max peak V |",
+            "|---|---|---|---|---|---|"]
+    for name, cfg in cases:
+        art = pwapv.validate_artifact(synthesis.synthesize(cfg))
+        for level in ("kinematic", "actuator"):
+            # Backstepping error gains of 1 1/s (findings): the thesis's alpha/2 = 0.005 1/s
+            # leaves the velocity errors a 200 s time constant.
+            loop = ClosedLoop.build(PWAPVController.from_artifact(art), Plant.from_artifact(art),
+                                    level, k_vel=1.0, k_torque=1.0)
+            m = evaluate(loop, batch, x0s, pidx, settings, chunk_size=256)
+            k, n = int(m["converged"].sum()), m["converged"].size
+            lo, hi = wilson(k, n)
+            v = m["peak_V"][np.isfinite(m["peak_V"])]
+            med = f"{np.median(v):.3g}" if v.size else "-"
+            mx = f"{v.max():.3g}" if v.size else "-"
+            rows.append(f"| {name} | {level} | {k / n:.3f} [{lo:.3f}, {hi:.3f}] | "
+                        f"{int(m['failed'].sum())} | {med} | {mx} |")
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mu-scan", action="store_true")
+    ap.add_argument("--closed-loop", action="store_true")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     base = synthesis.preset("thesis")
@@ -33,8 +75,9 @@ def main() -> None:
         ("thesis, printed table (6.6)/(6.8)/(6.9)", base.replace(method="thesis-table")),
         ("thesis", base),
         ("two-sided", base.replace(formulation="two-sided")),
-        ("robust, mu = -100 (thesis value)", base.replace(formulation="robust")),
-        ("robust, mu = -3 (recommended)", synthesis.recommended(base)),
+        ("robust, q_min = 1", base.replace(formulation="robust")),
+        ("robust, q_min = 1, mu = -3", base.replace(formulation="robust", mu=-3.0)),
+        ("robust, q_min = 30 (recommended)", synthesis.recommended(base)),
     ]
     print("| formulation | status | certified | margin (dense) | worst eigenvalue per region |"
           " max cond Q(rho) | max abs K |")
@@ -43,15 +86,20 @@ def main() -> None:
         print(row(name, synthesis.synthesize(cfg)))
     if args.mu_scan:
         print()
-        print("| robust mu | margin | mean of t | max cond Q | max abs K |")
-        print("|---|---|---|---|---|")
-        s = synthesis.Synthesizer(synthesis.recommended(base))
-        for mu in (-1.0, -2.0, -3.0, -5.0, -10.0, -30.0, -100.0):
-            art = s.run(mu=np.full(5, mu))
-            c = art["certificate"]
-            t = np.asarray(c["max_eig_grid"])
-            print(f"| {mu:g} | {c['margin']:+.3e} | {t.mean():+.3e} | {c['cond_Q']:.3g} | "
-                  f"{c['max_abs_K']:.3g} |")
+        print("| robust q_min | mu | margin | margin / q_min | mean of t / q_min | max cond Q |"
+              " max abs K |")
+        print("|---|---|---|---|---|---|---|")
+        for q in (1.0, 3.0, 10.0, 30.0, 100.0):
+            s = synthesis.Synthesizer(base.replace(formulation="robust", q_min=q))
+            for mu in (-1.0, -3.0, -10.0, -30.0, -100.0):
+                c = s.run(mu=np.full(5, mu))["certificate"]
+                t = np.asarray(c["max_eig_grid"])
+                print(f"| {q:g} | {mu:g} | {c['margin']:+.3e} | {c['margin'] / q:+.3e} | "
+                      f"{t.mean() / q:+.3e} | {c['cond_Q']:.3g} | {c['max_abs_K']:.3g} |")
+    if args.closed_loop:
+        print()
+        for line in closed_loop_rows([cases[1], cases[2], cases[4], cases[5]]):
+            print(line)
 
 
 if __name__ == "__main__":

@@ -49,6 +49,11 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dt", type=float, default=0.01, help="RK4 step [s] (default 0.01)")
     p.add_argument("--dt-save", type=float, default=0.1,
                    help="sampling interval of the output [s] (default 0.1)")
+    p.add_argument("--k-vel", type=float, default=None, metavar="GAIN",
+                   help="backstepping gain [1/s] on the velocity errors u-u_des, r-r_des "
+                        "(default: the thesis's alpha/2)")
+    p.add_argument("--k-torque", type=float, default=None, metavar="GAIN",
+                   help="backstepping gain [1/s] on the torque errors (default: alpha/2)")
     p.set_defaults(handler=_run_simulate)
 
 
@@ -70,11 +75,43 @@ def _run_reproduce(args: argparse.Namespace) -> int:
     return run_reproduce(args)
 
 
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sweep", help="batched closed-loop evaluation over initial conditions x "
+                                     "profiles, written chunk by chunk to netCDF")
+    p.add_argument("config", help="sweep TOML file (see experiments/sweep.toml)")
+    p.add_argument("--controller", required=True, help="pwapv-controller/1 JSON")
+    p.add_argument("--out", required=True, help="results netCDF file")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    p.set_defaults(handler=_run_sweep)
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    from pwapv_jax._sweep import run_sweep
+
+    return run_sweep(args)
+
+
+def _add_tune(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tune", help="search alpha, mu, eps against the measured converged "
+                                    "fraction (Optuna, resumable)")
+    p.add_argument("config", help="tune TOML file (see experiments/tune.toml)")
+    p.add_argument("--trials", type=int, default=100, help="number of finished trials wanted")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--out", required=True, help="study folder (journal, results, plots)")
+    p.set_defaults(handler=_run_tune)
+
+
+def _run_tune(args: argparse.Namespace) -> int:
+    from pwapv._tune import run_tune
+
+    return run_tune(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `pwapv` with every subcommand."""
     parser = argparse.ArgumentParser(prog="pwapv", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synthesize, _add_simulate, _add_reproduce):
+    for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_tune):
         add(sub)
     return parser
 

@@ -97,8 +97,10 @@ class Approximation:
 class LMI:
     """Problem 5.1 settings; `mu` has one value per region (a scalar is broadcast on load).
 
-    `cond_max` and `gain_max` are used by the `robust` formulation only: they bound the
-    condition number of Q(rho) (through I <= Q <= cond_max I) and the spectral norm of K_i(rho).
+    `cond_max`, `gain_max` and `q_min` are used by the `robust` formulation only: they bound
+    the condition number of Q(rho) (through q_min I <= Q <= cond_max q_min I) and the spectral
+    norm of K_i(rho). `q_min` sets the scale of V1 = x1^T Q^{-1} x1, which the backstepping
+    torques see through dV1/dx1; the LMIs are (nearly) invariant under Q -> s Q, mu -> s mu.
     """
 
     formulation: str = "thesis"
@@ -112,6 +114,7 @@ class LMI:
     dense_factor: int = 10
     cond_max: float = 100.0
     gain_max: float = 1.0
+    q_min: float = 1.0
     solver: str = "CLARABEL"
 
 
@@ -239,7 +242,7 @@ def _validate(cfg: Config) -> None:
     for j, v in enumerate(m.eps):
         if not _is_number(v) or v <= 0:
             _fail(f"lmi.eps[{j}]", v, "must be > 0")
-    for key in ("k_lim", "lambda_max", "cond_max", "gain_max"):
+    for key in ("k_lim", "lambda_max", "cond_max", "gain_max", "q_min"):
         v = getattr(m, key)
         if not _is_number(v) or v <= 0:
             _fail(f"lmi.{key}", v, "must be > 0")
@@ -327,11 +330,12 @@ def load_config(path: str | Path) -> Config:
         raise ConfigError(f"{path}: {err}") from None
 
 
-# The recommended sound formulation's LMI settings. mu enters `robust` as the S-procedure
-# multiplier tau = -1/mu; the thesis's mu = -100 (tau = 0.01) leaves the margin at 0.19 and
-# the central gains badly placed, mu = -3 was the best of a scan over {-1, ..., -100}
-# (see README, "Choosing the recommended formulation").
-RECOMMENDED_LMI = {"formulation": RECOMMENDED, "mu": -3.0}
+# The recommended sound formulation's LMI settings, on the thesis's own mu = -100. The robust
+# LMIs are nearly invariant under Q -> s Q, mu -> s mu, so the pair (q_min, mu) sets the scale
+# of V1 = x1^T Q^-1 x1, which the backstepping torques see through dV1/dx1. With q_min = 1 the
+# best mu is about -3 and the actuator-level peak voltage is 86 V; with q_min = 30 at mu = -100
+# it is 12.9 V, with cond Q <= 2 and |K| <= 0.33 (README, "The formulations on the thesis data").
+RECOMMENDED_LMI = {"formulation": RECOMMENDED, "q_min": 30.0}
 
 
 def recommended(cfg: Config) -> Config:

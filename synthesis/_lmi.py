@@ -121,7 +121,7 @@ class LMIProblem:
 
     def __init__(self, formulation: str, model: PWAModel, W_A: np.ndarray, W_a: np.ndarray,
                  grid: np.ndarray, rate_max: float, Y_lim, k_lim: float, lambda_max: float,
-                 cond_max: float = 100.0, gain_max: float = 1.0):
+                 cond_max: float = 100.0, gain_max: float = 1.0, q_min: float = 1.0):
         self.formulation = formulation
         self.model = model
         self.grid = np.asarray(grid, dtype=float)
@@ -166,7 +166,7 @@ class LMIProblem:
             Q = Q0 + rho * Q1
             cons.append(Q >> 0)
             if formulation == "robust":
-                cons += [Q >> I_n, Q << cond_max * I_n]
+                cons += [Q >> q_min * I_n, Q << cond_max * q_min * I_n]
             for i in range(M):
                 A = model.A0[i] + rho * model.A1[i]
                 a = model.a0[i] + rho * model.a1[i]
@@ -178,8 +178,8 @@ class LMIProblem:
                 cons.append(cp.bmat([[np.full((1, 1), self.k_lim ** 2), krow],
                                      [krow.T, np.eye(m)]]) >> 0)
                 if formulation == "robust":
-                    cons.append(cp.bmat([[gain_max * np.eye(m), Y],
-                                         [Y.T, gain_max * I_n]]) >> 0)
+                    g = gain_max * q_min  # ||Y|| <= g and Q >= q_min I give ||K|| <= gain_max
+                    cons.append(cp.bmat([[g * np.eye(m), Y], [Y.T, g * I_n]]) >> 0)
                 AQ = A @ Q + B @ Y
                 base = AQ + AQ.T + p["alpha"] * Q
                 for v, rdot in enumerate(self.vertices):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 
 import cvxpy as cp
 
@@ -53,7 +54,10 @@ def solve(prob: cp.Problem, first: str = "CLARABEL") -> SolveRecord:
     for name in order:
         t0 = time.perf_counter()
         try:
-            prob.solve(solver=name, **_OPTIONS[name])
+            with warnings.catch_warnings():
+                # "Solution may be inaccurate" is recorded as the status optimal_inaccurate.
+                warnings.simplefilter("ignore", UserWarning)
+                prob.solve(solver=name, **_OPTIONS[name])
             status = str(prob.status)
         except (cp.SolverError, ArithmeticError, ValueError) as err:
             status = f"solver_error: {type(err).__name__}: {err}".strip()

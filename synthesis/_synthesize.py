@@ -43,7 +43,7 @@ class Synthesizer:
             self.problem = LMIProblem(
                 lmi.formulation, self.model, self.bounds.W_A, self.bounds.W_a, self.grid,
                 p.curvature_rate_max, lmi.Y_lim, lmi.k_lim, lmi.lambda_max, lmi.cond_max,
-                lmi.gain_max)
+                lmi.gain_max, lmi.q_min)
             self.timings["lmi_build_s"] = time.perf_counter() - t0
 
     def run(self, alpha: float | None = None, mu=None, eps=None) -> dict:
@@ -122,6 +122,7 @@ class Synthesizer:
             "parameters": {"formulation": lmi.formulation, "alpha": alpha, "mu": mu, "eps": eps,
                            "k_lim": lmi.k_lim, "lambda_max": lmi.lambda_max, "Y_lim": lmi.Y_lim,
                            "cond_max": lmi.cond_max, "gain_max": lmi.gain_max,
+                           "q_min": lmi.q_min,
                            "grid_points": lmi.grid_points, "dense_factor": lmi.dense_factor},
             "decision": decision,
             "certificate": cert,

@@ -1,0 +1,555 @@
+"""Batched closed-loop evaluation: per-trajectory metrics, vmapped in fixed-size chunks.
+
+One trajectory is simulated by fixed-step RK4 in `lax.scan` (the fast path of
+`../shared/design/findings.md`); its metrics are accumulated while it runs, so nothing of the
+size of the trajectory is kept. `trajectory_metrics` handles ONE (initial condition, profile)
+pair; `evaluate` vmaps it over fixed-size chunks, padding the last chunk by repeating a valid
+member, so that one compiled executable serves every chunk.
+
+**Metrics** (sampled every `dt_save` seconds, at t_k = k·dt_save, k = 0..n):
+
+- `failed`: a state or input was NaN or inf at some sample. A failed trajectory is never
+  `converged`, and it is kept (never dropped) with its other metrics as computed (often NaN).
+- `converged`: not failed, and |θ| ≤ `theta_tol`, |y1| ≤ `pos_tol` (and |s1| ≤ `pos_tol` if
+  `include_s1`) at every sample with t_k ≥ t_final − `window`. θ is wrapped into (−π, π].
+- `settling_time` [s]: the first sample time after which the tolerance holds until t_final;
+  NaN if it does not hold at t_final.
+- `final_error`: ‖[θ (wrapped), s1, y1]‖₂ at t_final (mixed rad and m, as the thesis's plots).
+- `peak_r` [rad/s]: max |r| (r_des at the kinematic level, the state r otherwise);
+  `peak_T` [N·m]: max over wheels of |T| (NaN at the kinematic level); `peak_V` [V]: max over
+  wheels of the applied |V| (actuator level only, NaN otherwise).
+- `energy`: ∫ ‖input‖² dt over the level's inputs (r_des², T_R² + T_L² or V_R² + V_L²),
+  trapezoid rule on the samples; units rad²/s, N²·m²·s or V²·s.
+- `switches`: number of samples whose PWAPV region differs from the previous sample's.
+- `saturation_time` [s]: dt_save × number of samples k < n at which the voltage clip is
+  active (0 unless saturation is on).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._closed_loop import ClosedLoop
+from ._controller import PWAPVController, wrap_angle
+from ._custom_types import Scalar, State
+from ._paths import CurvatureProfile
+
+
+# Shape aliases of this module (B = batch size, d = width of the given initial conditions).
+BatchInit = Float[Array, "B d"]
+BatchIndex = Int[Array, " B"]
+BatchFloat = Float[Array, " B"]
+BatchFlag = Bool[Array, " B"]
+
+METRICS = ("failed", "converged", "settling_time", "final_error", "peak_r", "peak_T",
+           "peak_V", "energy", "switches", "saturation_time")
+DTYPES = ("float64", "float32")
+
+# Default convergence definition: the settling tolerance of `_metrics` (|θ| ≤ 0.05 rad,
+# |s1|, |y1| ≤ 0.02 m), held over the last 20 s of the horizon.
+THETA_TOL = 0.05
+POS_TOL = 0.02
+WINDOW = 20.0
+
+
+class EvalSettings(eqx.Module):
+    """Horizon, RK4 step and the convergence definition of a batch evaluation.
+
+    **Fields:**
+
+    - `dt`: () RK4 step [s].
+    - `theta_tol`: () heading tolerance [rad]; `pos_tol`: () position tolerance [m].
+    - `window`: () the tolerance must hold over [t_final − window, t_final] [s].
+    - `n_save` (static): number of metric samples after t = 0.
+    - `save_every` (static): RK4 steps between samples (dt_save = save_every·dt).
+    - `include_s1` (static): whether s1 must settle too (it cannot grow on straight segments
+      when behind the target; see findings, so a strict definition is a choice).
+    """
+
+    dt: Scalar
+    theta_tol: Scalar
+    pos_tol: Scalar
+    window: Scalar
+    n_save: int = eqx.field(static=True)
+    save_every: int = eqx.field(static=True)
+    include_s1: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        for name in ("dt", "theta_tol", "pos_tol", "window"):
+            if jnp.shape(getattr(self, name)) != ():
+                raise ValueError(f"EvalSettings.{name}: expected a scalar, found shape "
+                                 f"{jnp.shape(getattr(self, name))}")
+        if self.n_save < 1 or self.save_every < 1:
+            raise ValueError(f"EvalSettings: expected n_save >= 1 and save_every >= 1, found "
+                             f"{self.n_save} and {self.save_every}")
+
+    @classmethod
+    def make(cls, t_final: float, dt: float = 0.05, dt_save: float = 0.5,
+             theta_tol: float = THETA_TOL, pos_tol: float = POS_TOL,
+             window: float | None = None, include_s1: bool = True) -> EvalSettings:
+        """Build from seconds, checking that `dt` divides `dt_save` and `dt_save` divides
+        `t_final`.
+
+        **Arguments:** `t_final` horizon [s]; `dt` RK4 step [s]; `dt_save` metric sampling
+        interval [s]; `theta_tol` [rad], `pos_tol` [m], `window` [s], `include_s1`: the
+        convergence definition (module docstring); `window` None means min(20 s, t_final).
+
+        **Raises:** `ValueError` naming the offending value.
+        """
+        for name, value in (("t_final", t_final), ("dt", dt), ("dt_save", dt_save),
+                            ("theta_tol", theta_tol), ("pos_tol", pos_tol)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive number, found {value}")
+        if window is None:
+            window = min(WINDOW, t_final)
+        if not (math.isfinite(window) and 0 <= window <= t_final):
+            raise ValueError(f"window: expected 0 <= window <= t_final = {t_final}, found "
+                             f"{window}")
+        save_every = int(round(dt_save / dt))
+        if save_every < 1 or abs(save_every * dt - dt_save) > 1e-9 * dt_save:
+            raise ValueError(f"dt: expected a step that divides dt_save = {dt_save}, found "
+                             f"{dt}")
+        n_save = int(round(t_final / dt_save))
+        if n_save < 1 or abs(n_save * dt_save - t_final) > 1e-9 * t_final:
+            raise ValueError(f"dt_save: expected an interval that divides t_final = "
+                             f"{t_final}, found {dt_save}")
+        return cls(dt=jnp.asarray(float(dt)), theta_tol=jnp.asarray(float(theta_tol)),
+                   pos_tol=jnp.asarray(float(pos_tol)), window=jnp.asarray(float(window)),
+                   n_save=n_save, save_every=save_every, include_s1=bool(include_s1))
+
+    @property
+    def dt_save(self) -> Scalar:
+        """Sampling interval of the metrics [s]."""
+        return self.save_every * self.dt
+
+    @property
+    def t_final(self) -> Scalar:
+        """End of the horizon [s] (the start is 0)."""
+        return self.n_save * self.save_every * self.dt
+
+
+class Metrics(eqx.Module):
+    """Metrics of one trajectory (scalars) or of a batch (arrays of shape (B,)).
+
+    Field meanings and units are in the module docstring; every field is named in `METRICS`.
+    """
+
+    failed: jax.Array
+    converged: jax.Array
+    settling_time: jax.Array
+    final_error: jax.Array
+    peak_r: jax.Array
+    peak_T: jax.Array
+    peak_V: jax.Array
+    energy: jax.Array
+    switches: jax.Array
+    saturation_time: jax.Array
+
+    def to_numpy(self) -> dict[str, np.ndarray]:
+        """The metrics as a dict of numpy arrays, keyed as `METRICS`."""
+        return {k: np.asarray(getattr(self, k)) for k in METRICS}
+
+
+def _inv3(A: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    """Inverse of a 3×3 matrix by cofactors: elementwise arithmetic, no LAPACK call.
+
+    Under `vmap` on CPU a batched `jnp.linalg.solve` of 3×3 systems dominates the cost of the
+    closed loop; Q(c) is symmetric positive definite and, for usable designs, well
+    conditioned (`_metrics.gain_usability`), so the cofactor formula loses nothing that
+    matters. `fast_loop` documents the agreement.
+    """
+    a, b, c = A[0, 0], A[0, 1], A[0, 2]
+    d, e, f = A[1, 0], A[1, 1], A[1, 2]
+    g, h, i = A[2, 0], A[2, 1], A[2, 2]
+    C = jnp.stack([jnp.stack([e * i - f * h, c * h - b * i, b * f - c * e]),
+                   jnp.stack([f * g - d * i, a * i - c * g, c * d - a * f]),
+                   jnp.stack([d * h - e * g, b * g - a * h, a * e - b * d])])
+    det = a * C[0, 0] + b * C[1, 0] + c * C[2, 0]
+    return C / det
+
+
+class FastController(PWAPVController):
+    """`PWAPVController` with Q(c)⁻¹ by cofactors and the region by counting facets.
+
+    The same law, computed with elementwise operations only (no LAPACK call, no binary
+    search), which is what makes large batches fast on CPU. Agreement with the original is at
+    rounding level for well-conditioned Q (checked in `tests/test_evaluate.py`).
+    """
+
+    def region(self, x1):
+        z = self.wrap_state(x1)[self.state_index]
+        # Number of interior facets strictly below z = searchsorted(side="left") − 1.
+        return jnp.clip(jnp.sum(self.edges[1:-1] < z), 0, self.M - 1)
+
+    def P1(self, c):
+        return _inv3(self.Q(c))
+
+    def gains(self, c, i):
+        Y = self.Y0[i] + c * self.Y1[i]
+        return Y @ self.P1(c), self.k0[i] + c * self.k1[i]
+
+    def lyapunov(self, x1, c):
+        xw = self.wrap_state(x1)
+        return xw @ self.P1(c) @ xw
+
+
+class FastClosedLoop(ClosedLoop):
+    """`ClosedLoop` whose ∂V1/∂x1 uses the controller's P1 (cofactors) instead of a solve."""
+
+    def _grad_V1(self, x1, c):
+        xw = self.controller.wrap_state(x1)
+        return 2.0 * self.controller.P1(c) @ xw
+
+
+class FastProfile(CurvatureProfile):
+    """`CurvatureProfile` with the piece found by counting knots instead of a binary search.
+
+    The same c(t) and ċ(t) (right-continuous at knots, constant outside), with elementwise
+    operations only; profiles have few knots, so the count is cheaper under `vmap`.
+    """
+
+    def _piece(self, t):
+        # j = number of knots ≤ t, minus 1 = searchsorted(side="right") − 1
+        return jnp.sum(self.t <= t) - 1
+
+    def __call__(self, t):
+        K = self.t.shape[0]
+        j = jnp.clip(self._piece(t), 0, K - 2)
+        t0, t1, c0, c1 = self.t[j], self.t[j + 1], self.c[j], self.c[j + 1]
+        w = jnp.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+        return c0 + w * (c1 - c0)
+
+    def rate(self, t):
+        j = self._piece(t)
+        K = self.t.shape[0]
+        jc = jnp.clip(j, 0, K - 2)
+        slope = (self.c[jc + 1] - self.c[jc]) / (self.t[jc + 1] - self.t[jc])
+        return jnp.where((j >= 0) & (j < K - 1), slope, 0.0)
+
+
+def fast_loop(loop: ClosedLoop) -> ClosedLoop:
+    """The same closed loop with `FastController` / `FastClosedLoop` (3-state designs only).
+
+    Returns `loop` unchanged if its controller is not 3×3.
+    """
+    if isinstance(loop, FastClosedLoop) or loop.controller.n != 3:
+        return loop
+    ctl = loop.controller
+    fast = FastController(Q0=ctl.Q0, Q1=ctl.Q1, Y0=ctl.Y0, Y1=ctl.Y1, k0=ctl.k0, k1=ctl.k1,
+                          edges=ctl.edges, alpha=ctl.alpha, istar=ctl.istar,
+                          state_index=ctl.state_index, wrap=ctl.wrap)
+    return FastClosedLoop(controller=fast, plant=loop.plant, k_vel=loop.k_vel,
+                          k_torque=loop.k_torque, v_max=loop.v_max, level=loop.level,
+                          derivatives=loop.derivatives, saturate=loop.saturate)
+
+
+def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -> State:
+    """The level's full initial state from a (3,), (5,) or full-size `x0`.
+
+    (3,) is [θ, s1, y1] (higher states at their desired values, `ClosedLoop.initial_state`);
+    at the actuator level (5,) is [u, r, θ, s1, y1] with the torques started at T_des, so that
+    the ROC can also range over the velocity states.
+    """
+    if loop.level == "actuator" and x0.shape == (5,):
+        c, c_dot = profile(0.0), profile.rate(0.0)
+        return jnp.concatenate([loop.torque_law(x0, c, c_dot), x0]).astype(x0.dtype)
+    return loop.initial_state(x0, profile).astype(x0.dtype)
+
+
+def _rk4_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt):
+    f = loop.vector_field
+    k1 = f(t, x, profile)
+    k2 = f(t + dt / 2, x + dt / 2 * k1, profile)
+    k3 = f(t + dt / 2, x + dt / 2 * k2, profile)
+    k4 = f(t + dt, x + dt * k3, profile)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _sample(loop: ClosedLoop, settings: EvalSettings, profile: CurvatureProfile, t, x):
+    """What the metrics need at one sample: (ok, finite, r, T, V, power, region, clipped)."""
+    inputs, rd, region, clipped = loop.outputs(t, x, profile)
+    x1 = loop.kinematic_state(x)
+    theta = wrap_angle(x1[0])
+    ok = (jnp.abs(theta) <= settings.theta_tol) & (jnp.abs(x1[2]) <= settings.pos_tol)
+    if settings.include_s1:
+        ok = ok & (jnp.abs(x1[1]) <= settings.pos_tol)
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(inputs))
+    nan = jnp.full((), jnp.nan, x.dtype)
+    n = loop.n_state
+    r = rd if loop.level == "kinematic" else x[n - 4]
+    if loop.level == "kinematic":
+        T = nan
+    elif loop.level == "dynamic":
+        T = jnp.max(jnp.abs(inputs))
+    else:
+        T = jnp.max(jnp.abs(x[:2]))
+    V = jnp.max(jnp.abs(inputs)) if loop.level == "actuator" else nan
+    power = jnp.sum(inputs ** 2)
+    return ok, finite, jnp.abs(r), T, V, power, region, clipped
+
+
+def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
+                       settings: EvalSettings) -> Metrics:
+    """Simulate ONE trajectory by RK4 from t = 0 and return its `Metrics` (scalars).
+
+    **Arguments:**
+
+    - `loop`: the closed loop (its level sets the state layout).
+    - `profile`: the curvature profile c(t).
+    - `x0`: (3,) [θ, s1, y1], (5,) [u, r, θ, s1, y1] at the actuator level, or the full state
+      (see `full_initial_state`); its dtype is the dtype of the computation.
+    - `settings`: horizon, step and convergence definition.
+
+    Batch with `jax.vmap` at the call site (or use `evaluate`).
+    """
+    x0 = full_initial_state(loop, x0, profile)
+    dtype = x0.dtype
+    dt = settings.dt.astype(dtype)
+    dt_s = settings.save_every * dt
+    n = settings.n_save
+    t_end = n * dt_s
+    window_start = t_end - settings.window.astype(dtype)
+
+    ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, profile,
+                                                          jnp.zeros((), dtype), x0)
+    never = jnp.asarray(-1)
+    carry0 = dict(
+        x=x0, region=region, power=power, finite=finite,
+        last_bad=jnp.where(ok, never, 0),
+        # sample 0 is in the window only if the window is the whole horizon
+        window_ok=jnp.where(window_start <= 0, ok, True),
+        peak_r=r, peak_T=T, peak_V=V, energy=jnp.zeros((), dtype),
+        switches=jnp.asarray(0, jnp.int32), sat=clipped.astype(jnp.int32),
+    )
+
+    def inner(state, j):
+        x, k = state
+        t = (k * settings.save_every + j) * dt  # from the index, so time does not drift
+        return (_rk4_step(loop, profile, t, x, dt), k), None
+
+    def outer(c, k):
+        (x, _), _ = jax.lax.scan(inner, (c["x"], k), jnp.arange(settings.save_every))
+        t = (k + 1) * dt_s
+        ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, profile, t, x)
+        last = k + 1 == n
+        return dict(
+            x=x, region=region, power=power, finite=c["finite"] & finite,
+            last_bad=jnp.where(ok, c["last_bad"], k + 1),
+            window_ok=c["window_ok"] & jnp.where(t >= window_start, ok, True),
+            peak_r=jnp.maximum(c["peak_r"], r), peak_T=jnp.maximum(c["peak_T"], T),
+            peak_V=jnp.maximum(c["peak_V"], V),
+            energy=c["energy"] + dt_s / 2 * (c["power"] + power),
+            switches=c["switches"] + (region != c["region"]).astype(jnp.int32),
+            # left Riemann sum: sample n (t_final) opens no interval
+            sat=c["sat"] + jnp.where(last, 0, clipped.astype(jnp.int32)),
+        ), None
+
+    c, _ = jax.lax.scan(outer, carry0, jnp.arange(n))
+    x1 = loop.kinematic_state(c["x"])
+    final = jnp.sqrt(wrap_angle(x1[0]) ** 2 + x1[1] ** 2 + x1[2] ** 2)
+    failed = ~c["finite"]
+    settled_at_end = c["last_bad"] < n
+    settling = jnp.where(settled_at_end & ~failed, (c["last_bad"] + 1) * dt_s,
+                         jnp.nan).astype(dtype)
+    return Metrics(
+        failed=failed, converged=~failed & c["window_ok"] & settled_at_end,
+        settling_time=settling, final_error=final, peak_r=c["peak_r"], peak_T=c["peak_T"],
+        peak_V=c["peak_V"], energy=c["energy"], switches=c["switches"],
+        saturation_time=c["sat"] * dt_s,
+    )
+
+
+# ---- batches ----------------------------------------------------------------------------
+_TRACES = [0]  # number of times the chunk function was traced (tests check it stays at 1)
+
+
+class ProfileBatch(eqx.Module):
+    """P curvature profiles with the same number of knots, stacked for `vmap`.
+
+    (`CurvatureProfile` itself accepts only 1-D knots.)
+
+    **Fields:** `t`: (P, K) knot times [s]; `c`: (P, K) curvatures [1/m].
+    """
+
+    t: Float[Array, "P K"]
+    c: Float[Array, "P K"]
+
+    def __check_init__(self):
+        if jnp.ndim(self.t) != 2 or jnp.shape(self.t) != jnp.shape(self.c):
+            raise ValueError(f"ProfileBatch: expected 't' and 'c' of the same shape (P, K), "
+                             f"found {jnp.shape(self.t)} and {jnp.shape(self.c)}")
+
+    @property
+    def size(self) -> int:
+        """Number of profiles P."""
+        return int(jnp.shape(self.t)[0])
+
+    def __getitem__(self, i) -> CurvatureProfile:
+        """Profile `i` (an integer or a traced integer) as a `FastProfile`."""
+        return FastProfile(self.t[i], self.c[i])
+
+
+def stack_profiles(profiles: list[CurvatureProfile]) -> ProfileBatch:
+    """Stack profiles with the same number of knots into a `ProfileBatch`.
+
+    **Raises:** `ValueError` if the knot counts differ (they could not be vmapped together).
+    """
+    sizes = sorted({int(np.shape(p.t)[0]) for p in profiles})
+    if len(sizes) != 1:
+        raise ValueError(f"stack_profiles: expected profiles with the same number of knots, "
+                         f"found knot counts {sizes}")
+    return ProfileBatch(jnp.stack([jnp.asarray(p.t) for p in profiles]),
+                        jnp.stack([jnp.asarray(p.c) for p in profiles]))
+
+
+def _chunk_fn(loop, profiles, x0s, pidx, settings):
+    _TRACES[0] += 1
+
+    def one(x0, i):
+        return trajectory_metrics(loop, profiles[i], x0, settings)
+
+    return jax.vmap(one)(x0s, pidx)
+
+
+_chunk_jit = eqx.filter_jit(_chunk_fn)
+_SHARDED: dict = {}
+
+
+def _sharded_chunk(mesh):
+    """The chunk function under `shard_map` over the mesh's one axis (cached per mesh)."""
+    if mesh not in _SHARDED:
+        from ._sharding import shard_batch_fn
+
+        _SHARDED[mesh] = shard_batch_fn(_chunk_fn, mesh, n_replicated=3, n_batched=2,
+                                        replicated_after=True)
+    return _SHARDED[mesh]
+
+
+def cast_tree(tree, dtype):
+    """Cast every floating-point array leaf of `tree` to `dtype` (integers are kept)."""
+    def cast(a):
+        if eqx.is_array(a) and jnp.issubdtype(a.dtype, jnp.floating):
+            return a.astype(dtype)
+        return a
+
+    return jax.tree.map(cast, tree)
+
+
+def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
+             settings: EvalSettings, *, chunk_size: int = 1024, dtype: str = "float64",
+             mesh=None, on_chunk: Callable[[int, int, dict], None] | None = None,
+             chunks: list[int] | None = None, fast: bool = True) -> dict[str, np.ndarray]:
+    """Evaluate a batch of (initial condition, profile) pairs in fixed-size chunks.
+
+    **Arguments:**
+
+    - `loop`: the closed loop; `profiles`: a `ProfileBatch` of P profiles (`stack_profiles`).
+    - `x0s`: (B, d) initial conditions (d = 3, 5 at the actuator level, or the full state).
+    - `profile_index`: (B,) integers in [0, P): the profile of each pair.
+    - `settings`: `EvalSettings`.
+    - `chunk_size`: trajectories per compiled call; the last chunk is padded by repeating the
+      batch's first pair, so every chunk has the same shape and one executable serves all.
+      With a `mesh` each call is padded up to a multiple of the number of devices (the chunk
+      boundaries, hence the results file's chunks, do not depend on the device count).
+    - `dtype`: "float64" (default) or "float32" (validate it with `validate_dtype`).
+    - `mesh`: an optional `jax.sharding.Mesh` with one axis (`_sharding.make_mesh`); each chunk
+      is split over its devices.
+    - `on_chunk`: optional callback `(chunk_number, start, metrics_of_chunk)` after each chunk
+      (metrics as numpy, already unpadded); the sweep writes the file there.
+    - `chunks`: optional list of chunk numbers to compute (resume); the others are left at
+      fill values (NaN; False for the flags; 0 switches) in the returned arrays.
+    - `fast`: evaluate with `fast_loop(loop)` (cofactor inverse, facet counting; default).
+
+    **Returns:** dict of numpy arrays of shape (B,), keyed as `METRICS`.
+
+    **Raises:** `ValueError` for inconsistent shapes, a bad dtype or chunk size.
+    """
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype: expected one of {DTYPES}, found {dtype!r}")
+    if int(chunk_size) != chunk_size or chunk_size < 1:
+        raise ValueError(f"chunk_size: expected a positive integer, found {chunk_size}")
+    x0s = np.asarray(x0s, dtype=float)
+    pidx = np.asarray(profile_index)
+    if x0s.ndim != 2 or pidx.shape != (x0s.shape[0],):
+        raise ValueError(f"evaluate: expected x0s of shape (B, d) and profile_index of shape "
+                         f"(B,), found {x0s.shape} and {pidx.shape}")
+    if not isinstance(profiles, ProfileBatch):
+        raise ValueError(f"evaluate: expected a ProfileBatch (see stack_profiles), found "
+                         f"{type(profiles).__name__}")
+    n_prof = profiles.size
+    if pidx.size and (pidx.min() < 0 or pidx.max() >= n_prof):
+        raise ValueError(f"profile_index: expected integers in [0, {n_prof - 1}], found "
+                         f"range [{pidx.min()}, {pidx.max()}]")
+    B = x0s.shape[0]
+    chunk_size = int(chunk_size)
+    call_size = chunk_size
+    if mesh is not None:  # each call must split evenly; chunk boundaries stay where they are
+        n_dev = mesh.devices.size
+        call_size = -(-chunk_size // n_dev) * n_dev
+    jdt = jnp.float64 if dtype == "float64" else jnp.float32
+    if fast:
+        loop = fast_loop(loop)
+    loop_c, prof_c, set_c = cast_tree((loop, profiles, settings), jdt)
+    fn = _chunk_jit if mesh is None else _sharded_chunk(mesh)
+    n_chunks = -(-B // chunk_size)
+    todo = range(n_chunks) if chunks is None else chunks
+    out = {k: np.full(B, np.nan) for k in METRICS}
+    for k in ("failed", "converged"):
+        out[k] = np.zeros(B, dtype=bool)
+    out["switches"] = np.zeros(B, dtype=np.int64)
+    for j in todo:
+        start = j * chunk_size
+        stop = min(start + chunk_size, B)
+        sel = np.arange(start, start + call_size)
+        sel = np.where(sel < stop, sel, 0)  # pad with the first pair (a valid member)
+        xs = jnp.asarray(x0s[sel], dtype=jdt)
+        ps = jnp.asarray(pidx[sel], dtype=jnp.int32)
+        if mesh is None:
+            m = fn(loop_c, prof_c, xs, ps, set_c)
+        else:
+            m = fn(loop_c, prof_c, set_c, xs, ps)
+        res = {k: np.asarray(getattr(m, k))[: stop - start] for k in METRICS}
+        for k in METRICS:
+            out[k][start:stop] = res[k]
+        if on_chunk is not None:
+            on_chunk(j, start, res)
+    return out
+
+
+def validate_dtype(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
+                   settings: EvalSettings, *, subset: int = 64, chunk_size: int = 64
+                   ) -> dict[str, float]:
+    """Run the first `subset` pairs in float32 and float64 and compare the metrics.
+
+    **Returns:** dict with `n` (pairs compared), `converged_agreement` (fraction of pairs whose
+    `converged` flags agree), `failed_agreement`, `max_final_error_diff` (absolute),
+    `max_settling_time_diff` [s] over pairs converged in both, and `max_peak_r_rel_diff`.
+    """
+    n = min(int(subset), len(x0s))
+    xs, ps = np.asarray(x0s)[:n], np.asarray(profile_index)[:n]
+    a = evaluate(loop, profiles, xs, ps, settings, chunk_size=chunk_size, dtype="float64")
+    b = evaluate(loop, profiles, xs, ps, settings, chunk_size=chunk_size, dtype="float32")
+    both = a["converged"] & b["converged"]
+    ok = ~a["failed"] & ~b["failed"]
+
+    def max_or_zero(v):
+        v = v[np.isfinite(v)]
+        return float(v.max()) if v.size else 0.0
+
+    return {
+        "n": n,
+        "converged_agreement": float(np.mean(a["converged"] == b["converged"])),
+        "failed_agreement": float(np.mean(a["failed"] == b["failed"])),
+        "max_final_error_diff": max_or_zero(np.abs(a["final_error"] - b["final_error"])[ok]),
+        "max_settling_time_diff": max_or_zero(
+            np.abs(a["settling_time"] - b["settling_time"])[both]),
+        "max_peak_r_rel_diff": max_or_zero(
+            (np.abs(a["peak_r"] - b["peak_r"]) / np.maximum(np.abs(a["peak_r"]), 1e-12))[ok]),
+    }

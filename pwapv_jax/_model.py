@@ -1,0 +1,119 @@
+"""The true nonlinear plant: kinematics (2.12), dynamics (2.13), DC motors (2.16).
+
+The PWA model in the artifact is only what the controller was designed on; what is simulated
+here is the nonlinear robot.
+"""
+
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._custom_types import KinState, Pair, Scalar, ScalarLike
+
+
+class Plant(eqx.Module):
+    """Physical parameters of the wheeled mobile robot, its motors and the path speed.
+
+    **Fields** (scalar arrays, SI units):
+
+    - `mass` M [kg], `inertia` I [kg·m²], `half_track` c [m] (half the wheel distance),
+      `wheel_radius` r_w [m];
+    - `K_b` back-emf constant [V·s/rad], `K_m` motor constant [N·m/A], `R_a` resistance [Ω],
+      `L_a` inductance [H];
+    - `speed` ṡ = u_des [m/s], the speed of the Serret–Frenet frame along the path.
+    """
+
+    mass: Scalar
+    inertia: Scalar
+    half_track: Scalar
+    wheel_radius: Scalar
+    K_b: Scalar
+    K_m: Scalar
+    R_a: Scalar
+    L_a: Scalar
+    speed: Scalar
+
+    def __check_init__(self):
+        for name in ("mass", "inertia", "half_track", "wheel_radius", "K_b", "K_m", "R_a",
+                     "L_a", "speed"):
+            shape = jnp.shape(getattr(self, name))
+            if shape != ():
+                raise ValueError(f"Plant.{name}: expected a scalar (shape ()), found {shape}")
+
+    @classmethod
+    def from_artifact(cls, artifact: dict[str, Any]) -> "Plant":
+        """Read the `vehicle`, `motor` and `path.speed` fields of a validated artifact."""
+        v, mo = artifact["vehicle"], artifact["motor"]
+        return cls(
+            mass=jnp.asarray(float(v["mass"])),
+            inertia=jnp.asarray(float(v["inertia"])),
+            half_track=jnp.asarray(float(v["half_track"])),
+            wheel_radius=jnp.asarray(float(v["wheel_radius"])),
+            K_b=jnp.asarray(float(mo["K_b"])),
+            K_m=jnp.asarray(float(mo["K_m"])),
+            R_a=jnp.asarray(float(mo["R_a"])),
+            L_a=jnp.asarray(float(mo["L_a"])),
+            speed=jnp.asarray(float(artifact["path"]["speed"])),
+        )
+
+    @classmethod
+    def thesis(cls) -> "Plant":
+        """Chapter 6's robot, with c = 0.10 m (see findings: the equations use 0.1, not 0.2)."""
+        return cls(*(jnp.asarray(x) for x in (6.0, 8.0, 0.10, 0.05, 1e-4, 1.0, 10.0, 1e-3, 0.10)))
+
+
+def kinematics(x1: KinState, u: ScalarLike, r: ScalarLike, c: ScalarLike,
+               s_dot: ScalarLike) -> KinState:
+    """Path-error kinematics (2.12).
+
+    **Arguments:**
+
+    - `x1`: (3,) [θ rad, s1 m, y1 m], heading and position error in the Serret–Frenet frame.
+    - `u`: forward speed [m/s]; `r`: yaw rate [rad/s].
+    - `c`: path curvature at the frame point [1/m]; `s_dot`: speed of the frame [m/s].
+
+    **Returns:** (3,) dx1/dt.
+    """
+    theta, s1, y1 = x1[0], x1[1], x1[2]
+    return jnp.stack([
+        r - c * s_dot,
+        u * jnp.cos(theta) + c * s_dot * y1 - s_dot,
+        u * jnp.sin(theta) - c * s_dot * s1,
+    ])
+
+
+def wheel_rates(plant: Plant, u: ScalarLike, r: ScalarLike) -> Pair:
+    """Wheel angular speeds [φ̇_R, φ̇_L] [rad/s] from (2.2), rolling without slip."""
+    return jnp.stack([u + plant.half_track * r, u - plant.half_track * r]) / plant.wheel_radius
+
+
+def body_accelerations(plant: Plant, T: Pair) -> Pair:
+    """[u̇ m/s², ṙ rad/s²] from the wheel torques T = [T_R, T_L] [N·m], (2.13)."""
+    u_dot = (T[0] + T[1]) / (plant.mass * plant.wheel_radius)
+    r_dot = plant.half_track * (T[0] - T[1]) / (plant.inertia * plant.wheel_radius)
+    return jnp.stack([u_dot, r_dot])
+
+
+def torques_for(plant: Plant, accel: Pair) -> Pair:
+    """Inverse of `body_accelerations`: the torques [T_R, T_L] that give [u̇, ṙ]."""
+    common = 0.5 * plant.mass * plant.wheel_radius * accel[0]
+    diff = 0.5 * plant.inertia * plant.wheel_radius / plant.half_track * accel[1]
+    return jnp.stack([common + diff, common - diff])
+
+
+def motor_torque_rates(plant: Plant, T: Pair, V: Pair,
+                       phi_dot: Pair) -> Pair:
+    """dT/dt of both DC motors (2.16), with the current i = T/K_m (2.15).
+
+    **Arguments:** `T` torques [N·m], `V` applied voltages [V], `phi_dot` wheel speeds [rad/s].
+    """
+    i = T / plant.K_m
+    return plant.K_m / plant.L_a * (V - plant.R_a * i - plant.K_b * phi_dot)
+
+
+def voltage_for(plant: Plant, T: Pair, T_dot: Pair,
+                phi_dot: Pair) -> Pair:
+    """Inverse of `motor_torque_rates`: V = (L_a/K_m)·Ṫ + K_b·φ̇ + R_a·i, the form of (5.31)."""
+    return plant.L_a / plant.K_m * T_dot + plant.K_b * phi_dot + plant.R_a * T / plant.K_m
+

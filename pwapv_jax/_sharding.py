@@ -1,0 +1,116 @@
+"""Sharding a batch over devices: a one-axis `Mesh` with Auto axis types, and `shard_map`.
+
+With jax 0.10 `jax.make_mesh` defaults to Explicit axes, under which diffrax fails; the mesh
+here is built with `axis_types=(AxisType.Auto,)`. `shard_map` around code that may contain
+diffrax needs `check_vma=False` (diffrax #735). On CPU,
+`XLA_FLAGS=--xla_force_host_platform_device_count=2` (set before JAX starts) gives two
+devices to test with.
+
+Several hosts: call `initialize_distributed()` first on every process (it wraps
+`jax.distributed.initialize`); the mesh then spans every process's devices, each process
+feeds the whole (replicated) chunk and gathers the whole result, and only process 0 should
+write files.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec as P
+
+
+AXIS = "batch"
+
+
+def initialize_distributed(coordinator_address: str | None = None,
+                           num_processes: int | None = None,
+                           process_id: int | None = None) -> bool:
+    """Start `jax.distributed` for a multi-host run, if asked to.
+
+    **Arguments:** as `jax.distributed.initialize`; each defaults to the environment variables
+    `PWAPV_COORDINATOR` ("host:port"), `PWAPV_NUM_PROCESSES` and `PWAPV_PROCESS_ID`. With no
+    coordinator given anywhere nothing is done (single host).
+
+    **Returns:** whether `jax.distributed.initialize` was called.
+    """
+    address = coordinator_address or os.environ.get("PWAPV_COORDINATOR")
+    if not address:
+        return False
+    n = num_processes if num_processes is not None else os.environ.get("PWAPV_NUM_PROCESSES")
+    i = process_id if process_id is not None else os.environ.get("PWAPV_PROCESS_ID")
+    if n is None or i is None:
+        raise ValueError("PWAPV_COORDINATOR is set; expected PWAPV_NUM_PROCESSES and "
+                         "PWAPV_PROCESS_ID too (integers)")
+    jax.distributed.initialize(coordinator_address=address, num_processes=int(n),
+                               process_id=int(i))
+    return True
+
+
+def make_mesh(devices=None) -> Mesh:
+    """A one-axis mesh named "batch" over `devices` (default: all devices of all processes).
+
+    Its axis type is `AxisType.Auto` (not jax 0.10's Explicit default, which diffrax rejects).
+    """
+    devices = jax.devices() if devices is None else list(devices)
+    if not devices:
+        raise ValueError("make_mesh: expected at least one device, found none")
+    return Mesh(np.asarray(devices), (AXIS,), axis_types=(AxisType.Auto,))
+
+
+def shard_batch_fn(fn, mesh: Mesh, n_replicated: int, n_batched: int,
+                   replicated_after: bool = False):
+    """Wrap `fn(*replicated, *batched)` so that the batched arguments are split over `mesh`.
+
+    **Arguments:**
+
+    - `fn`: a function of `n_replicated` pytrees (same on every device: the loop, profiles,
+      settings), then `n_batched` arrays with a leading batch axis, returning a pytree of
+      arrays with the same leading batch axis (vmapped inside).
+    - `mesh`: a one-axis mesh (`make_mesh`); the batch size must divide by its size.
+    - `replicated_after`: if true, the wrapped function takes `(r0, r1, r2, b0, b1)` and
+      calls `fn(r0, r1, b0, b1, r2)` — the order of `_evaluate._chunk_fn`, whose last
+      argument (settings) is replicated.
+
+    **Returns:** a jitted function of the same arguments; its outputs are gathered to every
+    process (plain arrays usable with `np.asarray`).
+    """
+    import equinox as eqx
+
+    bat = NamedSharding(mesh, P(AXIS))
+
+    def call(*args):
+        r, b = args[:n_replicated], args[n_replicated:]
+        if replicated_after:
+            return fn(*r[:-1], *b, r[-1])
+        return fn(*r, *b)
+
+    def inner(dynamic_rep, static_rep, *batched):
+        return call(*eqx.combine(dynamic_rep, static_rep), *batched)
+
+    @eqx.filter_jit
+    def wrapped(*args):
+        r, b = args[:n_replicated], args[n_replicated:]
+        dyn, static = eqx.partition(r, eqx.is_array)
+        smap = jax.shard_map(
+            lambda d, *bb: inner(d, static, *bb), mesh=mesh,
+            in_specs=(P(),) + (P(AXIS),) * len(b), out_specs=P(AXIS), check_vma=False)
+        return smap(dyn, *b)
+
+    def run(*args):
+        r, b = args[:n_replicated], args[n_replicated:]
+        size = mesh.devices.size
+        for a in b:
+            if a.shape[0] % size:
+                raise ValueError(f"shard_batch_fn: batch of {a.shape[0]} does not divide over "
+                                 f"{size} devices")
+        b = tuple(jax.device_put(a, bat) for a in b)
+        out = wrapped(*r, *b)
+        if jax.process_count() > 1:  # pragma: no cover - needs several hosts
+            from jax.experimental import multihost_utils
+
+            out = multihost_utils.process_allgather(out, tiled=True)
+        return out
+
+    return run

@@ -1,0 +1,192 @@
+"""Batched evaluation against per-trajectory runs, chunking, padding, failures, float32."""
+
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pwapv
+import pwapv_jax as pj
+from pwapv_jax import _evaluate as ev
+from pwapv_jax._metrics import settling_time
+
+
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="module")
+def parts():
+    art = pwapv.load_artifact(DATA / "jax_demo_controller.json")
+    return pj.PWAPVController.from_artifact(art), pj.Plant.from_artifact(art)
+
+
+@pytest.fixture(scope="module")
+def profiles():
+    return [pj.random_profile(s, 40.0, -1.0, 1.0, 2.0, n_pieces=3) for s in range(3)]
+
+
+def reference_metrics(loop, traj, settings):
+    """The metrics of one solve_rk4 trajectory, computed in numpy from its samples."""
+    t, x = np.asarray(traj.t), np.asarray(traj.x)
+    inputs, region = np.asarray(traj.inputs), np.asarray(traj.region)
+    x1 = x[:, -3:].copy()
+    x1[:, 0] = np.pi - np.mod(np.pi - x1[:, 0], 2 * np.pi)
+    th, pos = float(settings.theta_tol), float(settings.pos_tol)
+    ok = (np.abs(x1[:, 0]) <= th) & (np.abs(x1[:, 2]) <= pos) & (np.abs(x1[:, 1]) <= pos)
+    failed = not (np.all(np.isfinite(x)) and np.all(np.isfinite(inputs)))
+    in_window = t >= t[-1] - float(settings.window)
+    dts = t[1] - t[0]
+    level = loop.level
+    r = np.asarray(traj.r_des) if level == "kinematic" else x[:, -4]
+    power = (inputs ** 2).sum(axis=1)
+    return {
+        "failed": failed,
+        "converged": (not failed) and bool(ok[in_window].all()),
+        "settling_time": settling_time(t, x1, th, pos),
+        "final_error": float(np.linalg.norm(x1[-1])),
+        "peak_r": float(np.abs(r).max()),
+        "peak_T": (np.nan if level == "kinematic" else
+                   float(np.abs(inputs if level == "dynamic" else x[:, :2]).max())),
+        "peak_V": float(np.abs(inputs).max()) if level == "actuator" else np.nan,
+        "energy": float(np.sum(dts / 2 * (power[1:] + power[:-1]))),
+        "switches": int(np.sum(region[1:] != region[:-1])),
+        "saturation_time": float(np.asarray(traj.saturated)[:-1].sum() * dts),
+    }
+
+
+def _pairs(n, seed=0, n_prof=3):
+    rng = np.random.default_rng(seed)
+    x0s = rng.uniform([-np.pi, -0.5, -0.8], [np.pi, 0.5, 0.8], (n, 3))
+    return x0s, rng.integers(0, n_prof, n)
+
+
+@pytest.mark.parametrize("level,v_max,t_final,dt,dt_save", [
+    ("kinematic", None, 40.0, 0.05, 0.5),
+    # clipping un-cancels the motor's electrical pole (R_a/L_a = 1e4 1/s): tiny steps
+    ("actuator", 0.3, 0.5, 1e-4, 0.01),
+])
+def test_batched_equals_per_trajectory(parts, profiles, level, v_max, t_final, dt, dt_save):
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, level, "thesis", v_max=v_max)
+    settings = ev.EvalSettings.make(t_final, dt, dt_save, window=0.2 * t_final)
+    x0s, pidx = _pairs(5)
+    got = ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, settings, chunk_size=4)
+    for b in range(len(x0s)):
+        prof = profiles[pidx[b]]
+        traj = pj.simulate(loop, prof, jnp.asarray(x0s[b]), t_final, dt_save=dt_save,
+                           method="rk4", dt=dt)
+        ref = reference_metrics(loop, traj, settings)
+        for key, want in ref.items():
+            np.testing.assert_allclose(got[key][b], want, rtol=1e-8, atol=1e-10,
+                                       err_msg=f"{level} pair {b} metric {key}")
+    if level == "kinematic":  # the set is not trivial: switches and both outcomes occur
+        assert got["switches"].max() >= 1
+    if v_max is not None:
+        assert got["saturation_time"].max() > 0
+        assert np.all(got["peak_V"] <= v_max + 1e-12)
+
+
+def test_chunking_and_padding_change_nothing(parts, profiles):
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
+    settings = ev.EvalSettings.make(40.0, 0.05, 0.5)
+    x0s, pidx = _pairs(23, seed=1)
+    batch = ev.stack_profiles(profiles)
+    base = ev.evaluate(loop, batch, x0s, pidx, settings, chunk_size=23)
+    for size in (5, 16):  # padded last chunks of 3 and 7 members
+        other = ev.evaluate(loop, batch, x0s, pidx, settings, chunk_size=size)
+        for key in ev.METRICS:
+            np.testing.assert_array_equal(other[key], base[key], err_msg=f"{key}, {size}")
+
+
+def test_one_executable_serves_every_chunk(parts, profiles):
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
+    settings = ev.EvalSettings.make(10.0, 0.05, 0.5, window=5.0)
+    x0s, pidx = _pairs(25, seed=2)
+    before = ev._TRACES[0]
+    ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, settings, chunk_size=11)
+    assert ev._TRACES[0] == before + 1  # 3 chunks (the last padded), traced once
+    # a new tunable value (array field) does not retrace either
+    tighter = ev.EvalSettings.make(10.0, 0.05, 0.5, theta_tol=0.01, window=5.0)
+    ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, tighter, chunk_size=11)
+    assert ev._TRACES[0] == before + 1
+
+
+def test_nan_trajectories_are_failed_not_dropped(parts, profiles):
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
+    settings = ev.EvalSettings.make(10.0, 0.05, 0.5, window=10.0)
+    x0s, pidx = _pairs(6, seed=3)
+    pidx[1] = 1
+    x0s[0] = 0.0  # at rest on the path: converged at once
+    bad = x0s.copy()
+    bad[2, 1] = np.nan
+    bad[4, 0] = np.inf
+    batch = ev.stack_profiles(profiles)
+    good = ev.evaluate(loop, batch, x0s, pidx, settings, chunk_size=4)
+    got = ev.evaluate(loop, batch, bad, pidx, settings, chunk_size=4)
+    assert got["failed"].tolist() == [False, False, True, False, True, False]
+    assert not got["converged"][[2, 4]].any()
+    assert got["converged"][0] and got["settling_time"][0] == 0.0
+    assert np.isnan(got["settling_time"][[2, 4]]).all()
+    for key in ev.METRICS:  # the others are untouched
+        np.testing.assert_array_equal(got[key][[0, 1, 3, 5]], good[key][[0, 1, 3, 5]])
+    # a trajectory that turns NaN during the run (profile 1's curvature is NaN after 2 s) is
+    # failed too, and only the pairs on that profile are
+    poisoned = ev.ProfileBatch(
+        batch.t.at[1].set(jnp.array([0.0, 2.0, 4.0, 6.0, 8.0, 40.0])),
+        batch.c.at[1].set(jnp.array([0.0, 0.0, jnp.nan, 0.0, 0.0, 0.0])))
+    late = ev.evaluate(loop, poisoned, x0s, pidx, settings, chunk_size=4)
+    assert late["failed"].tolist() == (pidx == 1).tolist() and (pidx == 1).any()
+    assert not late["converged"][pidx == 1].any()
+
+
+def test_float32_is_validated_against_float64(parts, profiles):
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
+    settings = ev.EvalSettings.make(40.0, 0.05, 0.5)
+    x0s, pidx = _pairs(16, seed=4)
+    batch = ev.stack_profiles(profiles)
+    a = ev.evaluate(loop, batch, x0s, pidx, settings, chunk_size=16)
+    b = ev.evaluate(loop, batch, x0s, pidx, settings, chunk_size=16, dtype="float32")
+    diff = np.abs(a["final_error"] - b["final_error"])
+    assert 0 < diff.max() < 1e-3  # really float32, and close
+    report = ev.validate_dtype(loop, batch, x0s, pidx, settings, subset=8, chunk_size=8)
+    assert report["n"] == 8 and report["converged_agreement"] == 1.0
+    assert report["max_final_error_diff"] < 1e-3
+
+
+def test_fast_loop_matches_the_original(parts):
+    ctl, plant = parts
+    prof = pj.thesis_profile()
+    for level in ("kinematic", "dynamic", "actuator"):
+        loop = pj.ClosedLoop.build(ctl, plant, level, "exact")
+        fast = ev.fast_loop(loop)
+        rng = np.random.default_rng(5)
+        for _ in range(5):
+            x = loop.initial_state(jnp.asarray(rng.uniform(-2, 2, 3)), prof)
+            t = float(rng.uniform(0, 100))
+            fp = ev.ProfileBatch(prof.t[None], prof.c[None])[0]
+            np.testing.assert_allclose(fast.vector_field(t, x, fp), loop.vector_field(t, x, prof),
+                                       rtol=1e-10, atol=1e-12)
+
+
+def test_bad_settings_have_clear_errors(parts, profiles):
+    with pytest.raises(ValueError, match="dt: expected a step that divides dt_save = 0.5"):
+        ev.EvalSettings.make(10.0, 0.3, 0.5)
+    with pytest.raises(ValueError, match="dt_save: expected an interval that divides"):
+        ev.EvalSettings.make(10.0, 0.05, 0.3)
+    with pytest.raises(ValueError, match="window: expected 0 <= window <= t_final"):
+        ev.EvalSettings.make(10.0, 0.05, 0.5, window=20.0)
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
+    s = ev.EvalSettings.make(10.0, 0.05, 0.5, window=5.0)
+    batch = ev.stack_profiles(profiles)
+    with pytest.raises(ValueError, match="dtype: expected one of"):
+        ev.evaluate(loop, batch, np.zeros((2, 3)), np.zeros(2, int), s, dtype="float16")
+    with pytest.raises(ValueError, match=r"profile_index: expected integers in \[0, 2\]"):
+        ev.evaluate(loop, batch, np.zeros((2, 3)), np.array([0, 3]), s)
+    with pytest.raises(ValueError, match="same number of knots"):
+        ev.stack_profiles([profiles[0], pj.thesis_profile()])

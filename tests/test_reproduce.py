@@ -1,0 +1,98 @@
+"""`pwapv reproduce` end to end (needs the synthesis side), and its summary numbers."""
+
+import math
+import re
+import time
+
+import numpy as np
+import pytest
+
+import pwapv
+from pwapv_jax._metrics import gain_usability, settling_time
+
+
+def test_settling_time():
+    t = np.linspace(0, 10, 11)
+    x1 = np.zeros((11, 3))
+    x1[:4, 0] = 1.0  # θ out of tolerance up to t = 3
+    x1[6, 2] = 0.05  # y1 out at t = 6
+    assert settling_time(t, x1) == pytest.approx(7.0)
+    x1[-1, 1] = 0.1  # s1 out at the end: never settled, unless s1 is ignored
+    assert math.isnan(settling_time(t, x1))
+    assert settling_time(t, x1, include_s1=False) == pytest.approx(7.0)
+
+
+def test_gain_usability_rejects_huge_gains():
+    import jax.numpy as jnp
+
+    import pwapv_jax as pj
+
+    ctl = pj.PWAPVController.from_artifact(pj.demo_artifact())
+    ok, why, kmax = gain_usability(ctl, -1.0, 1.0)
+    assert ok and kmax < 10
+    big = pj.PWAPVController(ctl.Q0 * 1e-6, ctl.Q1 * 1e-6, ctl.Y0, ctl.Y1, ctl.k0, ctl.k1,
+                             ctl.edges, ctl.alpha, istar=ctl.istar)
+    ok, why, kmax = gain_usability(big, -1.0, 1.0)
+    assert not ok and "exceeds" in why and kmax > 1e3
+    bad = pj.PWAPVController(-ctl.Q0, ctl.Q1, ctl.Y0, ctl.Y1, ctl.k0, ctl.k1, ctl.edges,
+                             ctl.alpha, istar=ctl.istar)
+    assert not gain_usability(bad, -1.0, 1.0)[0]
+    assert jnp.isfinite(ctl.max_abs_gain(jnp.linspace(-1, 1, 5)))
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    pytest.importorskip("cvxpy")
+    synthesis = pytest.importorskip("synthesis")
+    if not hasattr(synthesis, "synthesize"):
+        pytest.skip("the synthesis side has no synthesize() yet")
+    from pwapv.cli import main
+
+    out = tmp_path_factory.mktemp("reproduce")
+    t0 = time.perf_counter()
+    rc = main(["reproduce", "--out", str(out)])
+    return rc, out, time.perf_counter() - t0
+
+
+def test_reproduce_runs_and_writes_everything(reproduced):
+    rc, out, elapsed = reproduced
+    assert rc == 0
+    assert elapsed < 300, f"pwapv reproduce took {elapsed:.0f} s"
+    report = (out / "report.md").read_text()
+    figures = re.findall(r"`(fig6_\d\d_[a-z_]+\.png)`", report)
+    expected = {f"fig6_{k:02d}" for k in (2, 3, 4, 6, 7, 8, 9, 10, 11, 12)}
+    if "Soeanto" in report:
+        expected |= {f"fig6_{k}" for k in (13, 14, 15, 16)}
+    assert expected <= {f[:7] for f in figures}
+    for f in figures:
+        assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "## Comparison with Soeanto et al." in report
+
+
+def test_reproduce_certificate_is_reported_honestly(reproduced):
+    _, out, _ = reproduced
+    report = (out / "report.md").read_text()
+    for label in ("thesis", "recommended"):
+        path = out / f"controller-{label}.json"
+        if not path.exists():
+            assert f"| {label} | synthesis failed" in report
+            continue
+        art = pwapv.load_artifact(path)
+        row = next(line for line in report.splitlines() if line.startswith(f"| {label} ("))
+        if art["certificate"]["certified"] is True:
+            assert "| certified |" in row
+        else:
+            assert "**not certified**" in row and "| certified |" not in row
+        margin = art["certificate"].get("margin")
+        if isinstance(margin, float) and math.isfinite(margin):
+            assert f"{margin:.3g}" in row
+
+
+def test_reproduce_states_the_voltage_claim(reproduced):
+    _, out, _ = reproduced
+    report = (out / "report.md").read_text()
+    claims = re.findall(r"Thesis claim \|V\| < 20 V: (holds|does \*\*not\*\* hold) for '([^']+)'"
+                        r" — the largest \|V\| over the 5 cases is ([0-9.e+]+) V", report)
+    assert claims, "the report must say whether |V| < 20 V holds, with the number"
+    for verdict, _, value in claims:
+        assert (verdict == "holds") == (float(value) < 20.0)

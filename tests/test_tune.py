@@ -1,0 +1,181 @@
+"""`pwapv tune`: a small study, resume after a kill, failures recorded, gradient check."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pwapv._tune import (
+    FAILURE_SCORE,
+    load_tune_config,
+    run_study,
+    tune_config_from_dict,
+    TuneConfigError,
+    wilson,
+    write_outputs,
+)
+
+
+SMALL = """
+[objective]
+n_ic = 4
+n_profiles = 1
+t_final = 10.0
+dt = 0.1
+dt_save = 1.0
+window = 5.0
+[heldout]
+n_ic = 4
+n_profiles = 1
+"""
+
+
+def _config(tmp_path, extra="", name="tune.toml"):
+    p = tmp_path / name
+    p.write_text(extra + SMALL)
+    return p
+
+
+def _study(folder):
+    import optuna
+
+    from pwapv._tune import _storage, STUDY_NAME
+
+    return optuna.load_study(study_name=STUDY_NAME, storage=_storage(folder))
+
+
+def test_small_study_completes_with_outputs(tmp_path):
+    cfg_path = _config(tmp_path, "[refine]\nsteps = 2\nn_ic = 2\nt_final = 5.0\n")
+    study = run_study(cfg_path, tmp_path / "study", 5)
+    done = [t for t in study.trials if t.state.name == "COMPLETE"]
+    assert len(done) == 5
+    for t in done:
+        assert "certified" in t.user_attrs and "fraction" in t.user_attrs
+        assert 0.0 <= t.user_attrs["ci_low"] <= t.user_attrs["fraction"] <= t.user_attrs["ci_high"]
+    summary = write_outputs(study, load_tune_config(cfg_path), tmp_path / "study")
+    for f in ("report.md", "trials.csv", "history.png", "importance.png",
+              "best_controller.json", "refined_controller.json"):
+        assert (tmp_path / "study" / f).exists(), f
+    assert "verdict" in summary and "thesis parameters" in summary["heldout"]
+    refined = summary["heldout"]["best trial, refined (optax)"]
+    assert isinstance(refined["certified"], bool) and len(refined["surrogate_history"]) == 3
+
+
+def test_infeasible_trials_are_recorded_as_failures(tmp_path):
+    base = tmp_path / "base.toml"
+    # |k_i*(c)| = u |c| = 0.1 cannot be below k_lim = 0.05: every SDP is infeasible.
+    base.write_text('[lmi]\nformulation = "robust"\nk_lim = 0.05\n')
+    cfg_path = _config(tmp_path, f'[base]\nconfig = "{base}"\n')
+    study = run_study(cfg_path, tmp_path / "study", 3)
+    assert len(study.trials) == 3
+    for t in study.trials:
+        assert t.value == FAILURE_SCORE
+        assert "SDP not solved" in t.user_attrs["failure"]
+        assert t.user_attrs["solved"] is False
+
+
+def test_kill_and_resume_keeps_every_finished_trial(tmp_path):
+    cfg_path = _config(tmp_path)
+    folder = tmp_path / "study"
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    proc = subprocess.Popen([sys.executable, "-m", "pwapv.cli", "tune", str(cfg_path),
+                             "--trials", "50", "--out", str(folder)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            time.sleep(1.0)
+            if (folder / "journal.log").exists():
+                done = [t for t in _study(folder).trials if t.state.name == "COMPLETE"]
+                if len(done) >= 3:
+                    break
+        else:
+            pytest.fail("the study did not finish 3 trials in time")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    before = {t.number: (t.value, t.params) for t in _study(folder).trials
+              if t.state.name == "COMPLETE"}
+    assert len(before) >= 3
+    study = run_study(cfg_path, folder, len(before) + 2)
+    after = {t.number: (t.value, t.params) for t in study.trials if t.state.name == "COMPLETE"}
+    for number, record in before.items():
+        assert after[number] == record
+    assert len(after) >= len(before) + 1
+    assert all(t.state.name in ("COMPLETE", "FAIL") for t in study.trials)
+
+
+BAD = [
+    ({"search": {"alpha": [0.1, 0.01]}}, r"search\.alpha.*low < high"),
+    ({"search": {"alpha": [-0.1, 0.01]}}, r"search\.alpha.*alpha >= 0"),
+    ({"search": {"mu_abs": [0.0, 10.0]}}, r"search\.mu_abs.*low > 0"),
+    ({"search": {"mu_mode": "each"}}, r"search\.mu_mode' = 'each'.*shared, per-region"),
+    ({"search": {"eps": [[1, 2]] * 5}}, r"search\.eps.*6 intervals"),
+    ({"objective": {"level": "wheel"}}, r"objective\.level' = 'wheel'"),
+    ({"objective": {"n_ic": 0}}, r"objective\.n_ic' = 0"),
+    ({"objective": {"dt": -1.0}}, r"dt' = -1\.0: must be a number > 0"),
+    ({"objective": {"colour": 1}}, r"'objective\.colour' is unknown"),
+    ({"base": {"preset": "thesis", "config": "x.toml"}}, r"exactly one of"),
+    ({"tuning": {}}, r"section '\[tuning\]' is unknown"),
+]
+
+
+@pytest.mark.parametrize("data,match", BAD, ids=[m for _, m in BAD])
+def test_bad_tune_config(data, match):
+    with pytest.raises(TuneConfigError, match=match):
+        tune_config_from_dict(data)
+
+
+def test_bad_cli_values(tmp_path, capsys):
+    from pwapv.cli import main
+
+    assert main(["tune", str(_config(tmp_path)), "--trials", "0", "--out",
+                 str(tmp_path / "s")]) == 2
+    assert "--trials = 0" in capsys.readouterr().err
+
+
+def test_wilson_against_closed_form():
+    # k = 0: the upper end is z^2 / (n + z^2).
+    z = 1.959963984540054
+    lo, hi = wilson(0, 50)
+    assert abs(lo) < 1e-15 and abs(hi - z * z / (50 + z * z)) < 1e-12
+    lo, hi = wilson(25, 50)
+    assert abs((lo + hi) / 2 - 0.5) < 1e-12 and hi - lo < 0.3
+
+
+def test_refine_gradient_matches_finite_differences(synthesized):
+    import pwapv
+    from pwapv_jax._closed_loop import ClosedLoop
+    from pwapv_jax._controller import PWAPVController
+    from pwapv_jax._model import Plant
+    from pwapv_jax._refine import _trainable, batch_surrogate
+
+    art = pwapv.validate_artifact(synthesized("robust")[0])
+    loop = ClosedLoop.build(PWAPVController.from_artifact(art), Plant.from_artifact(art))
+    t_knots = jnp.array([[0.0, 100.0]])
+    c_knots = jnp.array([[0.5, 0.5]])
+    # Inside the central region the whole time, so no facet is crossed.
+    x0s = jnp.array([[0.3, 0.1, 0.2], [-0.2, -0.1, 0.1]])
+    pidx = jnp.array([0, 0])
+    args = (loop, t_knots, c_knots, x0s, pidx, jnp.asarray(0.05), 20, 5, jnp.asarray(0.05))
+    gains = _trainable(loop)
+    f = jax.jit(lambda g: batch_surrogate(g, *args))
+    grad = jax.grad(lambda g: batch_surrogate(g, *args))(gains)
+    rng = np.random.default_rng(0)
+    direction = {k: jnp.asarray(rng.normal(size=v.shape)) for k, v in gains.items()}
+    h = 1e-6
+    plus = f({k: v + h * direction[k] for k, v in gains.items()})
+    minus = f({k: v - h * direction[k] for k, v in gains.items()})
+    fd = (plus - minus) / (2 * h)
+    istar = loop.controller.istar
+    # The central region's k is not refined (equilibrium), so its gradient must be zero.
+    assert float(jnp.abs(grad["k0"][istar]).max()) == 0.0
+    ad = sum(float(jnp.sum(grad[k] * direction[k])) for k in gains)
+    assert abs(ad) > 1e-6
+    np.testing.assert_allclose(ad, float(fd), rtol=1e-5)
