@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from ._io import read_file
+
 
 FORMAT = "pwapv-controller/1"
 
@@ -276,14 +278,7 @@ def load_artifact(path: str | Path) -> dict:
     **Raises:** `ArtifactError` with the file name and the offending key.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise ArtifactError(f"cannot read controller artifact '{path}': {err}") from None
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ArtifactError(f"controller artifact '{path}' is not valid JSON: {err}") from None
+    obj = read_file(path, "controller artifact", ArtifactError)
     try:
         return validate_artifact(_from_json(obj))
     except ArtifactError as err:

@@ -16,18 +16,13 @@ import dataclasses
 import json
 import math
 import multiprocessing
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from ._io import read_file
 
 
 STUDY_NAME = "pwapv-tune"
@@ -88,6 +83,7 @@ class TuneConfig:
     refine_learning_rate: float = 1e-2
     refine_n_ic: int = 16
     refine_t_final: float = 60.0
+    refine_lyapunov_samples: int = 1_000_000
 
 
 _KEYS = {
@@ -104,7 +100,8 @@ _KEYS = {
     "heldout": {"n_ic": "heldout.n_ic", "n_profiles": "heldout.n_profiles",
                 "seed": "heldout.seed"},
     "refine": {"steps": "refine_steps", "learning_rate": "refine_learning_rate",
-               "n_ic": "refine_n_ic", "t_final": "refine_t_final"},
+               "n_ic": "refine_n_ic", "t_final": "refine_t_final",
+               "lyapunov_samples": "refine_lyapunov_samples"},
 }
 
 
@@ -181,7 +178,7 @@ def _validate(cfg: TuneConfig) -> TuneConfig:
         v = getattr(cfg, key)
         if not _num(v) or v < 0:
             _fail(key, v, "must be a number >= 0")
-    for key in ("chunk_size", "refine_n_ic"):
+    for key in ("chunk_size", "refine_n_ic", "refine_lyapunov_samples"):
         v = getattr(cfg, key)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             _fail(key.replace("refine_", "refine."), v, "must be an integer >= 1")
@@ -198,12 +195,7 @@ def _validate(cfg: TuneConfig) -> TuneConfig:
 def load_tune_config(path: str | Path) -> TuneConfig:
     """Read and validate a tuning TOML file."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as err:
-        raise TuneConfigError(f"cannot read tune config '{path}': {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise TuneConfigError(f"tune config '{path}' is not valid TOML: {err}") from None
+    data = read_file(path, "tune config", TuneConfigError, fmt="toml")
     try:
         return tune_config_from_dict(data)
     except TuneConfigError as err:
@@ -371,7 +363,8 @@ def refine_best(objective: Objective, art: dict) -> tuple[dict, dict]:
     The refinement set is the first `refine.n_ic` initial conditions of the search set on
     its first profile, over `refine.t_final` seconds at the objective's level. The refined
     gains are re-checked with the numpy LMI re-check (`synthesis.recheck`), which decides
-    `certified` exactly as for a synthesized artifact.
+    `certified` exactly as for a synthesized artifact, and with the sampled Lyapunov check
+    (`refine.lyapunov_samples` samples of (x, rho), each at rho_dot = +-rho_bar).
 
     **Returns:** `(refined artifact, record)` with the surrogate history.
     """
@@ -381,6 +374,7 @@ def refine_best(objective: Objective, art: dict) -> tuple[dict, dict]:
     import synthesis
     from pwapv_jax._closed_loop import ClosedLoop
     from pwapv_jax._controller import PWAPVController
+    from pwapv_jax._lyapunov import check_artifact
     from pwapv_jax._model import Plant
     from pwapv_jax._refine import refine_gains
 
@@ -404,9 +398,15 @@ def refine_best(objective: Objective, art: dict) -> tuple[dict, dict]:
     cert = synthesis.recheck(pwapv.validate_artifact(new))
     new["certificate"].update(cert)
     new["certificate"]["solver_margin"] = None  # the solver never saw these gains
-    return pwapv.validate_artifact(new), {"surrogate_history": history,
-                                          "certified": cert["certified"],
-                                          "margin": cert["margin"]}
+    new = pwapv.validate_artifact(new)
+    # The measured side of the certificate: V_dot <= -alpha V sampled on the true loop.
+    sampled = check_artifact(new, n_samples=cfg.refine_lyapunov_samples)
+    new["certificate"]["sampled_lyapunov"] = {
+        "n_checks": sampled.n_checks, "violations": sampled.violations,
+        "fraction": sampled.fraction, "worst_ratio": sampled.worst_ratio}
+    return new, {"surrogate_history": history, "certified": cert["certified"],
+                 "margin": cert["margin"], "sampled_violation_fraction": sampled.fraction,
+                 "sampled_worst_ratio": sampled.worst_ratio}
 
 
 def _storage(folder: Path):
@@ -639,6 +639,14 @@ def write_outputs(study, cfg: TuneConfig, folder: Path, objective: Objective | N
                        f"[{t['ci_low']:.3f}, {t['ci_high']:.3f}]): {why}.")
         summary["verdict"] = verdict
         report += ["", verdict, ""]
+        if "refine" in summary:
+            r = summary["refine"]
+            report += [f"Refined gains (optax, {cfg.refine_steps} steps): surrogate "
+                       f"{r['surrogate_history'][0]:.4g} -> {r['surrogate_history'][-1]:.4g}; "
+                       f"numpy LMI re-check: {'certified' if r['certified'] else 'NOT certified'}"
+                       f" (margin {_fmt(r['margin'])}); sampled Lyapunov check: "
+                       f"{r['sampled_violation_fraction']:.4f} of the checks violate "
+                       f"V_dot <= -alpha V (worst ratio {r['sampled_worst_ratio']:+.3g} 1/s).", ""]
     report += ["![history](history.png)", "", "![importance](importance.png)", ""]
     (folder / "report.md").write_text("\n".join(report))
     (folder / "summary.json").write_text(json.dumps(

@@ -1,5 +1,6 @@
 """pwapv-jax, the JAX side: PWAPV steering, backstepping to torques and voltages, paths,
-integrators, the Soeanto baseline and the `pwapv simulate` command.
+integrators, the Soeanto baseline, batched evaluation (region of convergence, sampled
+Lyapunov check, sweeps, sharding) and gradient refinement of the gains.
 
 JAX should run in float64 (`jax.config.update("jax_enable_x64", True)`), as the reference
 integrator is meant to; `pwapv simulate` and `pwapv reproduce` switch it on themselves.
@@ -9,11 +10,27 @@ from ._baseline import SoeantoLoop as SoeantoLoop
 from ._closed_loop import ClosedLoop as ClosedLoop, DERIVATIVES as DERIVATIVES, LEVELS as LEVELS
 from ._controller import PWAPVController as PWAPVController, wrap_angle as wrap_angle
 from ._demo import demo_artifact as demo_artifact
+from ._evaluate import (
+    EvalSettings as EvalSettings,
+    evaluate as evaluate,
+    METRICS as METRICS,
+    Metrics as Metrics,
+    ProfileBatch as ProfileBatch,
+    stack_profiles as stack_profiles,
+    trajectory_metrics as trajectory_metrics,
+    validate_dtype as validate_dtype,
+)
 from ._integrate import (
     simulate as simulate,
     solve_reference as solve_reference,
     solve_rk4 as solve_rk4,
     Trajectory as Trajectory,
+)
+from ._lyapunov import (
+    check_artifact as check_artifact,
+    lyapunov_rate as lyapunov_rate,
+    LyapunovReport as LyapunovReport,
+    sampled_check as sampled_check,
 )
 from ._model import (
     body_accelerations as body_accelerations,
@@ -35,8 +52,21 @@ from ._paths import (
     save_profile as save_profile,
     vehicle_pose as vehicle_pose,
 )
+from ._refine import refine_gains as refine_gains, surrogate as surrogate
+from ._roc import (
+    ic_grid as ic_grid,
+    ic_sobol as ic_sobol,
+    measure as measure,
+    plot_maps as plot_maps,
+    random_profiles as random_profiles,
+    report_section as report_section,
+    summary as summary,
+    wilson_interval as wilson_interval,
+)
 from ._scenario import (
     thesis_profile as thesis_profile,
     THESIS_T_FINAL as THESIS_T_FINAL,
     THESIS_X0S as THESIS_X0S,
 )
+from ._sharding import initialize_distributed as initialize_distributed, make_mesh as make_mesh
+from ._sweep import sweep as sweep, SweepConfig as SweepConfig

@@ -171,10 +171,10 @@ class PWAPVController(eqx.Module):
     def region(self, x1: KinState) -> RegionIndex:
         """Index (0-based) of the region holding x1; x1 is wrapped first."""
         z = self.wrap_state(x1)[self.state_index]
-        # side="left": a point exactly on a facet belongs to the region on its left, so
-        # θ = π (the wrap's image of ±π) is in the last region.
-        i = jnp.searchsorted(self.edges, z, side="left") - 1
-        return jnp.clip(i, 0, self.M - 1)
+        # The number of interior facets strictly below z: a point exactly on a facet belongs
+        # to the region on its left, so θ = π (the wrap's image of ±π) is in the last region.
+        # Counting is elementwise, far cheaper under vmap than a binary search.
+        return jnp.clip(jnp.sum(self.edges[1:-1] < z), 0, self.M - 1)
 
     def Q(self, c: ScalarLike) -> Matrix:
         """Q(c) = Q0 + c·Q1 (n, n)."""
@@ -211,7 +211,7 @@ class PWAPVController(eqx.Module):
     def lyapunov(self, x1: KinState, c: ScalarLike) -> Scalar:
         """V1 = x1ᵀ·P1(c)·x1 with x1 wrapped."""
         xw = self.wrap_state(x1)
-        return xw @ (_inv(self.Q(c)) @ xw)
+        return xw @ (self.P1(c) @ xw)
 
     def max_abs_gain(self, c_grid: Grid) -> Scalar:
         """max |K_i(c)| over all regions and the given curvatures (a usability measure)."""

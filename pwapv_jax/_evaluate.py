@@ -37,8 +37,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._closed_loop import ClosedLoop
-from ._controller import PWAPVController, wrap_angle
+from ._controller import wrap_angle
 from ._custom_types import Scalar, State
+from ._integrate import _rk4_step
 from ._paths import CurvatureProfile
 
 
@@ -157,99 +158,6 @@ class Metrics(eqx.Module):
         return {k: np.asarray(getattr(self, k)) for k in METRICS}
 
 
-def _inv3(A: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """Inverse of a 3×3 matrix by cofactors: elementwise arithmetic, no LAPACK call.
-
-    Under `vmap` on CPU a batched `jnp.linalg.solve` of 3×3 systems dominates the cost of the
-    closed loop; Q(c) is symmetric positive definite and, for usable designs, well
-    conditioned (`_metrics.gain_usability`), so the cofactor formula loses nothing that
-    matters. `fast_loop` documents the agreement.
-    """
-    a, b, c = A[0, 0], A[0, 1], A[0, 2]
-    d, e, f = A[1, 0], A[1, 1], A[1, 2]
-    g, h, i = A[2, 0], A[2, 1], A[2, 2]
-    C = jnp.stack([jnp.stack([e * i - f * h, c * h - b * i, b * f - c * e]),
-                   jnp.stack([f * g - d * i, a * i - c * g, c * d - a * f]),
-                   jnp.stack([d * h - e * g, b * g - a * h, a * e - b * d])])
-    det = a * C[0, 0] + b * C[1, 0] + c * C[2, 0]
-    return C / det
-
-
-class FastController(PWAPVController):
-    """`PWAPVController` with Q(c)⁻¹ by cofactors and the region by counting facets.
-
-    The same law, computed with elementwise operations only (no LAPACK call, no binary
-    search), which is what makes large batches fast on CPU. Agreement with the original is at
-    rounding level for well-conditioned Q (checked in `tests/test_evaluate.py`).
-    """
-
-    def region(self, x1):
-        z = self.wrap_state(x1)[self.state_index]
-        # Number of interior facets strictly below z = searchsorted(side="left") − 1.
-        return jnp.clip(jnp.sum(self.edges[1:-1] < z), 0, self.M - 1)
-
-    def P1(self, c):
-        return _inv3(self.Q(c))
-
-    def gains(self, c, i):
-        Y = self.Y0[i] + c * self.Y1[i]
-        return Y @ self.P1(c), self.k0[i] + c * self.k1[i]
-
-    def lyapunov(self, x1, c):
-        xw = self.wrap_state(x1)
-        return xw @ self.P1(c) @ xw
-
-
-class FastClosedLoop(ClosedLoop):
-    """`ClosedLoop` whose ∂V1/∂x1 uses the controller's P1 (cofactors) instead of a solve."""
-
-    def _grad_V1(self, x1, c):
-        xw = self.controller.wrap_state(x1)
-        return 2.0 * self.controller.P1(c) @ xw
-
-
-class FastProfile(CurvatureProfile):
-    """`CurvatureProfile` with the piece found by counting knots instead of a binary search.
-
-    The same c(t) and ċ(t) (right-continuous at knots, constant outside), with elementwise
-    operations only; profiles have few knots, so the count is cheaper under `vmap`.
-    """
-
-    def _piece(self, t):
-        # j = number of knots ≤ t, minus 1 = searchsorted(side="right") − 1
-        return jnp.sum(self.t <= t) - 1
-
-    def __call__(self, t):
-        K = self.t.shape[0]
-        j = jnp.clip(self._piece(t), 0, K - 2)
-        t0, t1, c0, c1 = self.t[j], self.t[j + 1], self.c[j], self.c[j + 1]
-        w = jnp.clip((t - t0) / (t1 - t0), 0.0, 1.0)
-        return c0 + w * (c1 - c0)
-
-    def rate(self, t):
-        j = self._piece(t)
-        K = self.t.shape[0]
-        jc = jnp.clip(j, 0, K - 2)
-        slope = (self.c[jc + 1] - self.c[jc]) / (self.t[jc + 1] - self.t[jc])
-        return jnp.where((j >= 0) & (j < K - 1), slope, 0.0)
-
-
-def fast_loop(loop: ClosedLoop) -> ClosedLoop:
-    """The same closed loop with `FastController` / `FastClosedLoop` (3-state designs only).
-
-    Returns `loop` unchanged if its controller is not 3×3.
-    """
-    if isinstance(loop, FastClosedLoop) or loop.controller.n != 3:
-        return loop
-    ctl = loop.controller
-    fast = FastController(Q0=ctl.Q0, Q1=ctl.Q1, Y0=ctl.Y0, Y1=ctl.Y1, k0=ctl.k0, k1=ctl.k1,
-                          edges=ctl.edges, alpha=ctl.alpha, istar=ctl.istar,
-                          state_index=ctl.state_index, wrap=ctl.wrap)
-    return FastClosedLoop(controller=fast, plant=loop.plant, k_vel=loop.k_vel,
-                          k_torque=loop.k_torque, v_max=loop.v_max, level=loop.level,
-                          derivatives=loop.derivatives, saturate=loop.saturate)
-
-
 def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -> State:
     """The level's full initial state from a (3,), (5,) or full-size `x0`.
 
@@ -261,15 +169,6 @@ def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -
         c, c_dot = profile(0.0), profile.rate(0.0)
         return jnp.concatenate([loop.torque_law(x0, c, c_dot), x0]).astype(x0.dtype)
     return loop.initial_state(x0, profile).astype(x0.dtype)
-
-
-def _rk4_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt):
-    f = loop.vector_field
-    k1 = f(t, x, profile)
-    k2 = f(t + dt / 2, x + dt / 2 * k1, profile)
-    k3 = f(t + dt / 2, x + dt / 2 * k2, profile)
-    k4 = f(t + dt, x + dt * k3, profile)
-    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def _sample(loop: ClosedLoop, settings: EvalSettings, profile: CurvatureProfile, t, x):
@@ -392,8 +291,8 @@ class ProfileBatch(eqx.Module):
         return int(jnp.shape(self.t)[0])
 
     def __getitem__(self, i) -> CurvatureProfile:
-        """Profile `i` (an integer or a traced integer) as a `FastProfile`."""
-        return FastProfile(self.t[i], self.c[i])
+        """Profile `i` (an integer or a traced integer) as a `CurvatureProfile`."""
+        return CurvatureProfile(self.t[i], self.c[i])
 
 
 def stack_profiles(profiles: list[CurvatureProfile]) -> ProfileBatch:
@@ -445,7 +344,7 @@ def cast_tree(tree, dtype):
 def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
              settings: EvalSettings, *, chunk_size: int = 1024, dtype: str = "float64",
              mesh=None, on_chunk: Callable[[int, int, dict], None] | None = None,
-             chunks: list[int] | None = None, fast: bool = True) -> dict[str, np.ndarray]:
+             chunks: list[int] | None = None) -> dict[str, np.ndarray]:
     """Evaluate a batch of (initial condition, profile) pairs in fixed-size chunks.
 
     **Arguments:**
@@ -465,7 +364,6 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
       (metrics as numpy, already unpadded); the sweep writes the file there.
     - `chunks`: optional list of chunk numbers to compute (resume); the others are left at
       fill values (NaN; False for the flags; 0 switches) in the returned arrays.
-    - `fast`: evaluate with `fast_loop(loop)` (cofactor inverse, facet counting; default).
 
     **Returns:** dict of numpy arrays of shape (B,), keyed as `METRICS`.
 
@@ -494,8 +392,6 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
         n_dev = mesh.devices.size
         call_size = -(-chunk_size // n_dev) * n_dev
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
-    if fast:
-        loop = fast_loop(loop)
     loop_c, prof_c, set_c = cast_tree((loop, profiles, settings), jdt)
     fn = _chunk_jit if mesh is None else _sharded_chunk(mesh)
     n_chunks = -(-B // chunk_size)

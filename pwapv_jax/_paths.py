@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pwapv._io import read_file
+
 from ._custom_types import Knots, Scalar, ScalarLike
 
 
@@ -74,19 +76,27 @@ class CurvatureProfile(eqx.Module):
         if not isinstance(self.t, jax.core.Tracer) and not isinstance(self.c, jax.core.Tracer):
             _check_knots(self.t, self.c, "CurvatureProfile")
 
+    def _piece(self, t: ScalarLike):
+        # The number of knots <= t, minus one: the piece holding t. Counting is elementwise,
+        # cheaper under vmap than a binary search for the few knots a profile has.
+        return jnp.sum(self.t <= t) - 1
+
     def __call__(self, t: ScalarLike) -> Scalar:
-        """Curvature c(t) [1/m] at time `t` [s]."""
-        return jnp.interp(t, self.t, self.c)
+        """Curvature c(t) [1/m] at time `t` [s]; constant outside the knots."""
+        j = jnp.clip(self._piece(t), 0, self.t.shape[0] - 2)
+        t0, t1, c0, c1 = self.t[j], self.t[j + 1], self.c[j], self.c[j + 1]
+        w = jnp.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+        return c0 + w * (c1 - c0)
 
     def rate(self, t: ScalarLike) -> Scalar:
         """ċ(t) [1/(m·s)], the slope of the piece holding `t`; 0 outside the knots.
 
         At a knot the slope of the piece starting there is returned (right-continuous).
         """
-        slopes = jnp.diff(self.c) / jnp.diff(self.t)
-        j = jnp.searchsorted(self.t, t, side="right") - 1
-        inside = (j >= 0) & (j < slopes.shape[0])
-        return jnp.where(inside, slopes[jnp.clip(j, 0, slopes.shape[0] - 1)], 0.0)
+        j = self._piece(t)
+        jc = jnp.clip(j, 0, self.t.shape[0] - 2)
+        slope = (self.c[jc + 1] - self.c[jc]) / (self.t[jc + 1] - self.t[jc])
+        return jnp.where((j >= 0) & (j < self.t.shape[0] - 1), slope, 0.0)
 
     def interior_knots(self, t0: float, t1: float) -> np.ndarray:
         """Knot times strictly inside (t0, t1), as numpy (for diffrax's `jump_ts`)."""
@@ -118,15 +128,7 @@ def profile_from_dict(obj: Any, source: str = "profile") -> CurvatureProfile:
 def load_profile(path: str | Path) -> CurvatureProfile:
     """Read a curvature profile JSON file `{"t": [...], "c": [...]}` (seconds, 1/m)."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise ValueError(f"cannot read profile '{path}': {err}") from None
-    try:
-        # NaN is not JSON, but Python's parser accepts it; it is rejected by the check.
-        obj = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"profile '{path}' is not valid JSON: {err}") from None
+    obj = read_file(path, "profile")
     return profile_from_dict(obj, source=f"profile '{path}'")
 
 

@@ -4,15 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from pwapv._io import read_file
 
 
 FORMULATIONS = ("thesis", "two-sided", "robust")
@@ -316,14 +311,7 @@ def config_from_dict(data: dict[str, Any], base: Config | None = None) -> Config
 def load_config(path: str | Path) -> Config:
     """Read and validate a synthesis TOML file (see `experiments/thesis.toml`)."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise ConfigError(f"cannot read config '{path}': {err}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"config '{path}' is not valid TOML: {err}") from None
+    data = read_file(path, "config", ConfigError, fmt="toml")
     try:
         return config_from_dict(data)
     except ConfigError as err:

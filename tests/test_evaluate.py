@@ -158,21 +158,6 @@ def test_float32_is_validated_against_float64(parts, profiles):
     assert report["max_final_error_diff"] < 1e-3
 
 
-def test_fast_loop_matches_the_original(parts):
-    ctl, plant = parts
-    prof = pj.thesis_profile()
-    for level in ("kinematic", "dynamic", "actuator"):
-        loop = pj.ClosedLoop.build(ctl, plant, level, "exact")
-        fast = ev.fast_loop(loop)
-        rng = np.random.default_rng(5)
-        for _ in range(5):
-            x = loop.initial_state(jnp.asarray(rng.uniform(-2, 2, 3)), prof)
-            t = float(rng.uniform(0, 100))
-            fp = ev.ProfileBatch(prof.t[None], prof.c[None])[0]
-            np.testing.assert_allclose(fast.vector_field(t, x, fp), loop.vector_field(t, x, prof),
-                                       rtol=1e-10, atol=1e-12)
-
-
 def test_bad_settings_have_clear_errors(parts, profiles):
     with pytest.raises(ValueError, match="dt: expected a step that divides dt_save = 0.5"):
         ev.EvalSettings.make(10.0, 0.3, 0.5)

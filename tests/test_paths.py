@@ -115,3 +115,23 @@ def test_path_geometry_circle_and_line():
     Xv, Yv, thv = pj.vehicle_pose(line, speed, np.array([1.0]), np.array([0.1]),
                                   np.array([0.2]), np.array([0.3]))
     np.testing.assert_allclose([Xv[0], Yv[0], thv[0]], [1.2, 0.3, 0.1], atol=1e-12)
+
+
+def test_profile_matches_numpy_interp_and_slopes():
+    # The profile is evaluated by counting knots (cheap under vmap); numpy's interp and the
+    # piece slopes are the independent reference, including knots and the outside.
+    import numpy as np
+
+    from pwapv_jax import CurvatureProfile
+
+    t = np.array([0.0, 1.0, 2.5, 4.0, 7.0])
+    c = np.array([0.0, 0.5, 0.5, -1.0, -1.0])
+    prof = CurvatureProfile(jnp.asarray(t), jnp.asarray(c))
+    ts = np.concatenate([np.linspace(-1.0, 8.0, 181), t])
+    got = np.array([float(prof(s)) for s in ts])
+    np.testing.assert_allclose(got, np.interp(ts, t, c), atol=1e-15)
+    slopes = np.diff(c) / np.diff(t)
+    for s in ts:
+        j = np.searchsorted(t, s, side="right") - 1
+        ref = slopes[j] if 0 <= j < len(slopes) else 0.0
+        assert float(prof.rate(s)) == pytest.approx(ref, abs=1e-15)

@@ -51,7 +51,8 @@ def _study(folder):
 
 
 def test_small_study_completes_with_outputs(tmp_path):
-    cfg_path = _config(tmp_path, "[refine]\nsteps = 2\nn_ic = 2\nt_final = 5.0\n")
+    cfg_path = _config(tmp_path, "[refine]\nsteps = 2\nn_ic = 2\nt_final = 5.0\n"
+                                 "lyapunov_samples = 20000\n")
     study = run_study(cfg_path, tmp_path / "study", 5)
     done = [t for t in study.trials if t.state.name == "COMPLETE"]
     assert len(done) == 5
@@ -65,6 +66,7 @@ def test_small_study_completes_with_outputs(tmp_path):
     assert "verdict" in summary and "thesis parameters" in summary["heldout"]
     refined = summary["heldout"]["best trial, refined (optax)"]
     assert isinstance(refined["certified"], bool) and len(refined["surrogate_history"]) == 3
+    assert 0.0 <= refined["sampled_violation_fraction"] <= 1.0
 
 
 def test_infeasible_trials_are_recorded_as_failures(tmp_path):

@@ -1,0 +1,317 @@
+"""Benchmark of the batched evaluator (issue 4); prints a markdown table.
+
+    python benchmarks/bench_evaluate.py            # full: N = 4096 actuator, 1e5 kinematic
+    python benchmarks/bench_evaluate.py --quick    # small sizes, a smoke run
+
+1. **Against scipy.** Trajectories/s of the batched actuator-level simulation (JAX, RK4 in
+   `lax.scan`, vmapped, chunks of `--chunk`) against a loop of
+   `scipy.integrate.solve_ivp(method="LSODA")` over the same closed loop, written here in
+   numpy (and checked against the JAX vector field). N = 4096 initial conditions, 200 s.
+   scipy is timed on a subset (`--scipy-n`) and its per-trajectory rate is reported.
+   *Matched accuracy*: both are compared with a tight diffrax Tsit5 reference (rtol 1e-10) on
+   that subset; the error is the max over the subset and over t = 0, 1, ..., 200 s of the
+   kinematic error |x1_method(t) − x1_ref(t)|∞ [rad or m]. LSODA gets the loosest tolerance
+   (from a ladder 1e-3 ... 1e-9, atol = rtol/100) whose error is no larger than RK4's.
+   Initial errors are drawn near the path (|θ0| ≤ 0.5, |s1_0|, |y1_0| ≤ 0.2), where the loop
+   converges and the comparison means something.
+2. **Against the machine.** FLOP/s of the compiled chunk from XLA's cost analysis
+   (`lower(...).compile().cost_analysis()["flops"]`) over its measured time, against a
+   measured fused-elementwise ceiling (one jitted Horner polynomial of degree 64 over 2²²
+   doubles: 128 flops per element, one fused loop).
+3. **A large run.** 10⁵ kinematic trajectories over 200 s (dt = 0.05 s).
+"""
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.integrate import solve_ivp  # noqa: E402
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import pwapv  # noqa: E402
+import pwapv_jax as pj  # noqa: E402
+from pwapv_jax import _evaluate as ev  # noqa: E402
+
+
+T_FINAL = 200.0
+K_BS = 1.0
+
+
+# ---- the actuator-level closed loop in numpy (thesis derivatives, no saturation) --------
+class NumpyLoop:
+    """(5.31) with (5.17), (5.20), (5.35)–(5.37) as in `pwapv_jax._closed_loop`, in numpy."""
+
+    def __init__(self, art, profile):
+        d = art["decision"]
+        self.Q0, self.Q1 = np.asarray(d["Q"]["c0"]), np.asarray(d["Q"]["c1"])
+        self.Y0, self.Y1 = np.asarray(d["Y"]["c0"]), np.asarray(d["Y"]["c1"])
+        self.k0, self.k1 = np.asarray(d["k"]["c0"]), np.asarray(d["k"]["c1"])
+        self.edges = np.asarray(art["regions"]["edges"], float)
+        self.kv = self.kt = K_BS
+        v, mo = art["vehicle"], art["motor"]
+        self.M, self.I, self.c, self.rw = v["mass"], v["inertia"], v["half_track"], \
+            v["wheel_radius"]
+        self.Kb, self.Km, self.Ra, self.La = mo["K_b"], mo["K_m"], mo["R_a"], mo["L_a"]
+        self.sd = float(art["path"]["speed"])
+        self.pt, self.pc = np.asarray(profile.t), np.asarray(profile.c)
+        self.slopes = np.diff(self.pc) / np.diff(self.pt)
+
+    def curv(self, t):
+        j = np.searchsorted(self.pt, t, side="right") - 1
+        rate = self.slopes[min(max(j, 0), len(self.slopes) - 1)] if 0 <= j < len(
+            self.slopes) else 0.0
+        return np.interp(t, self.pt, self.pc), rate
+
+    def kin(self, x1, u, r, c):
+        th, s1, y1 = x1
+        sd = self.sd
+        return np.array([r - c * sd, u * math.cos(th) + c * sd * y1 - sd,
+                         u * math.sin(th) - c * sd * s1])
+
+    def wrap(self, x1):
+        x = x1.copy()
+        x[0] = math.pi - (math.pi - x[0]) % (2 * math.pi)
+        return x
+
+    def law(self, x1, c):
+        xw = self.wrap(x1)
+        i = int(np.clip(np.searchsorted(self.edges, xw[0], side="left") - 1, 0,
+                        len(self.k0) - 1))
+        Q = self.Q0 + c * self.Q1
+        P = np.linalg.inv(Q)
+        K = ((self.Y0[i] + c * self.Y1[i]) @ P)[0]
+        k = (self.k0[i] + c * self.k1[i])[0]
+        return K, k, xw, P
+
+    def torques_for(self, au, ar):
+        common = 0.5 * self.M * self.rw * au
+        diff = 0.5 * self.I * self.rw / self.c * ar
+        return np.array([common + diff, common - diff])
+
+    def body_acc(self, T):
+        return np.array([(T[0] + T[1]) / (self.M * self.rw),
+                         self.c * (T[0] - T[1]) / (self.I * self.rw)])
+
+    def f(self, t, x):
+        c, cd = self.curv(t)
+        T, u, r, x1 = x[:2], x[2], x[3], x[4:]
+        th = x1[0]
+        sd = self.sd
+        x1d = self.kin(x1, u, r, c)
+        K, k, xw, P = self.law(x1, c)
+        rd = K @ xw + k
+        grad = 2.0 * P @ xw
+        gu = np.array([0.0, math.cos(th), math.sin(th)])
+        # (5.17) with ṙ_des of (5.20)
+        rd_dot = K @ x1d
+        Tdes = self.torques_for(-self.kv * (u - sd) - grad @ gu,
+                                rd_dot - self.kv * (r - rd) - grad[0])
+        # (5.35)-(5.37) in the form of (6.29), K held constant
+        ud, rdot = self.body_acc(T)
+        thd, s1d, y1d = x1d
+        s1, y1 = x1[1], x1[2]
+        x1dd = np.array([rdot - cd * sd,
+                         ud * math.cos(th) - u * math.sin(th) * thd + cd * sd * y1
+                         + c * sd * y1d,
+                         ud * math.sin(th) + u * math.cos(th) * thd - cd * sd * s1
+                         - c * sd * s1d])
+        rd_dd = K @ x1dd
+        xi_r_dot = rdot - K @ x1d
+        dP = -P @ self.Q1 @ P
+        grad_dot = 2.0 * cd * (dP @ xw) + 2.0 * P @ x1d
+        gu_dot = np.array([0.0, -thd * math.sin(th), thd * math.cos(th)])
+        Tdes_dot = self.torques_for(-self.kv * ud - grad_dot @ gu - grad @ gu_dot,
+                                    rd_dd - self.kv * xi_r_dot - grad_dot[0])
+        a = (u - sd) / (self.M * self.rw)
+        b = (r - rd) * self.c / (self.I * self.rw)
+        Tdot_cmd = Tdes_dot - self.kt * (T - Tdes) - np.array([a + b, a - b])
+        phid = np.array([u + self.c * r, u - self.c * r]) / self.rw
+        V = self.La / self.Km * Tdot_cmd + self.Kb * phid + self.Ra * T / self.Km
+        Tdot = self.Km / self.La * (V - self.Ra * T / self.Km - self.Kb * phid)
+        return np.concatenate([Tdot, self.body_acc(T), x1d])
+
+
+def timed(fn, *args):
+    t = time.perf_counter()
+    out = fn(*args)
+    jax.block_until_ready(out)
+    return out, time.perf_counter() - t
+
+
+def elementwise_ceiling(n=1 << 22, degree=64):
+    """GFLOP/s of one fused elementwise loop (Horner, `degree` FMAs = 2·degree flops)."""
+    coeffs = [1.0 / (k + 1) for k in range(degree)]
+
+    @jax.jit
+    def horner(x):
+        y = jnp.zeros_like(x)
+        for a in coeffs:
+            y = y * x + a
+        return y
+
+    x = jnp.linspace(0.0, 1.0, n)
+    horner(x).block_until_ready()
+    best = math.inf
+    for _ in range(5):
+        _, dt = timed(horner, x)
+        best = min(best, dt)
+    return 2 * degree * n / best / 1e9
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
+    ap.add_argument("--n", type=int, default=4096, help="actuator-level batch size")
+    ap.add_argument("--n-large", type=int, default=100_000, help="kinematic large run")
+    ap.add_argument("--scipy-n", type=int, default=8, help="scipy LSODA subset size")
+    ap.add_argument("--chunk", type=int, default=1024)
+    ap.add_argument("--dt", type=float, default=0.02, help="RK4 step at the actuator level")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.n, args.n_large, args.scipy_n = 256, 2048, 2
+    args.chunk = min(args.chunk, args.n)
+
+    art = pwapv.load_artifact(Path(__file__).resolve().parent.parent / "tests" / "data"
+                              / "jax_demo_controller.json")
+    ctl, plant = pj.PWAPVController.from_artifact(art), pj.Plant.from_artifact(art)
+    # Backstepping gains of 1/s instead of the thesis's α/2 = 0.005 1/s (findings: with α/2
+    # the error states drift for minutes and the trajectories are not comparable).
+    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "thesis", k_vel=K_BS, k_torque=K_BS)
+    prof = pj.thesis_profile()
+    rng = np.random.default_rng(0)
+    # Initial errors near the path, where the loop converges: far from it the demo design
+    # does not (s1 drifts), and then no two integrators agree over 200 s.
+    x0s = rng.uniform([-0.5, -0.2, -0.2], [0.5, 0.2, 0.2], (args.n, 3))
+    rows = []
+    dev = jax.devices()[0]
+    machine = f"{dev.platform} ({dev.device_kind}), {os.cpu_count()} CPU cores visible"
+
+    # -- numpy loop = JAX loop
+    nl = NumpyLoop(art, prof)
+    for b in range(4):
+        x = np.asarray(loop.initial_state(jnp.asarray(x0s[b]), prof))
+        t = float(rng.uniform(0, 150))
+        want = np.asarray(loop.vector_field(t, jnp.asarray(x), prof))
+        np.testing.assert_allclose(nl.f(t, x), want, rtol=1e-9, atol=1e-12)
+
+    # -- accuracy on the subset, against diffrax Tsit5 at rtol 1e-10
+    sub = args.scipy_n
+    refs, rk4_err = [], 0.0
+    t_eval = np.linspace(0.0, T_FINAL, 201)
+    for b in range(sub):
+        ref = pj.simulate(loop, prof, jnp.asarray(x0s[b]), T_FINAL, dt_save=1.0,
+                          rtol=1e-10, atol=1e-12, max_steps=2_000_000)
+        fast = pj.simulate(loop, prof, jnp.asarray(x0s[b]), T_FINAL, dt_save=1.0,
+                           method="rk4", dt=args.dt)
+        refs.append(np.asarray(ref.x))
+        rk4_err = max(rk4_err, float(np.abs(np.asarray(fast.x) - refs[-1])[:, -3:].max()))
+    chosen = None
+    for tol in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9):
+        err, spent = 0.0, 0.0
+        for b in range(sub):
+            x = np.asarray(loop.initial_state(jnp.asarray(x0s[b]), prof))
+            t0 = time.perf_counter()
+            sol = solve_ivp(nl.f, (0.0, T_FINAL), x, method="LSODA", rtol=tol, atol=tol * 1e-2,
+                            t_eval=t_eval)
+            spent += time.perf_counter() - t0
+            err = max(err, float(np.abs(sol.y.T - refs[b])[:, -3:].max()))
+        chosen = (tol, err, spent)
+        if err <= rk4_err:
+            break
+    tol, lsoda_err, lsoda_time = chosen
+    scipy_rate = sub / lsoda_time
+
+    # -- JAX batched, actuator level
+    settings = ev.EvalSettings.make(T_FINAL, args.dt, 0.5)
+    batch = ev.stack_profiles([prof])
+    pidx = np.zeros(args.n, int)
+    ev.evaluate(loop, batch, x0s[: args.chunk], pidx[: args.chunk], settings,
+                chunk_size=args.chunk)  # compile
+    _, jax_time = timed(lambda: ev.evaluate(loop, batch, x0s, pidx, settings,
+                                            chunk_size=args.chunk))
+    jax_rate = args.n / jax_time
+    rows.append(("actuator level, JAX RK4 dt = %g s, vmapped chunks of %d, N = %d, 200 s"
+                 % (args.dt, args.chunk, args.n), f"{jax_rate:,.1f} traj/s",
+                 f"{jax_time:.1f} s; max kinematic error {rk4_err:.2e}"))
+    rows.append((f"actuator level, scipy LSODA (rtol {tol:g}, atol {tol * 1e-2:g}), loop over "
+                 f"{sub} of the N", f"{scipy_rate:,.2f} traj/s",
+                 f"{lsoda_time / sub:.2f} s per trajectory; max kinematic error "
+                 f"{lsoda_err:.2e}"))
+    rows.append(("speed-up at matched accuracy", f"{jax_rate / scipy_rate:,.0f}x",
+                 "target >= 100x"))
+
+    # -- FLOP/s of the compiled chunk
+    fl = loop
+    xs = jnp.asarray(x0s[: args.chunk])
+    ps = jnp.zeros(args.chunk, jnp.int32)
+    dyn, static = eqx.partition((fl, batch, settings), eqx.is_array)
+
+    def chunk(dyn, xs, ps):
+        lp, pb, st = eqx.combine(dyn, static)
+        return ev._chunk_fn(lp, pb, xs, ps, st)
+
+    compiled = jax.jit(chunk).lower(dyn, xs, ps).compile()
+    compiled(dyn, xs, ps)
+
+    # XLA's cost analysis counts a while loop's body once, so the count is taken on one
+    # vmapped RK4 step and multiplied by the number of steps (the metric sampling, once
+    # every dt_save/dt steps, is left out: a lower bound).
+    def one_step(dyn, xs, ps):
+        lp, pb, st = eqx.combine(dyn, static)
+
+        def f(x0, i):
+            x = ev.full_initial_state(lp, x0, pb[i])
+            return ev._rk4_step(lp, pb[i], 1.0, x, st.dt)
+
+        return jax.vmap(f)(xs, ps)
+
+    cost = jax.jit(one_step).lower(dyn, xs, ps).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    n_steps = settings.n_save * settings.save_every
+    flops = float(cost.get("flops", float("nan"))) * n_steps
+    _, t_chunk = timed(compiled, dyn, xs, ps)
+    ceiling = elementwise_ceiling()
+    achieved = flops / t_chunk / 1e9
+    rows.append(("achieved FLOP/s (XLA cost analysis of one chunk / its time)",
+                 f"{achieved:.2f} GFLOP/s",
+                 f"{flops:.3g} flops ({n_steps} RK4 steps x {args.chunk} trajectories) "
+                 f"in {t_chunk:.2f} s"))
+    rows.append(("fused-elementwise ceiling (Horner deg 64, 2^22 f64)",
+                 f"{ceiling:.2f} GFLOP/s", f"achieved = {100 * achieved / ceiling:.1f} % of it"))
+
+    # -- large kinematic run
+    kin = pj.ClosedLoop.build(ctl, plant, "kinematic")
+    ks = ev.EvalSettings.make(T_FINAL, 0.05, 0.5)
+    profs = ev.stack_profiles([pj.random_profile(s, T_FINAL, -1, 1, 2) for s in range(16)])
+    X = rng.uniform([-math.pi, -1, -1], [math.pi, 1, 1], (args.n_large, 3))
+    P = rng.integers(0, 16, args.n_large)
+    for dtype in ("float64", "float32"):
+        ev.evaluate(kin, profs, X[:4096], P[:4096], ks, chunk_size=4096, dtype=dtype)
+        res, t_large = timed(lambda: ev.evaluate(kin, profs, X, P, ks, chunk_size=4096,
+                                                 dtype=dtype))
+        rows.append((f"kinematic level, {args.n_large:,} trajectories x 200 s, dt 0.05, "
+                     f"{dtype}, 16 random profiles", f"{t_large:.1f} s",
+                     f"{args.n_large / t_large:,.0f} traj/s; target <= 120 s; converged "
+                     f"{100 * res['converged'].mean():.1f} %"))
+
+    print(f"\nMachine: {machine}; jax {jax.__version__}; load average "
+          f"{os.getloadavg()[0]:.1f} at the end (shared machine: timings are noisy)\n")
+    print("| measurement | result | notes |")
+    print("|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,135 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Region of convergence from a `pwapv sweep` file
+#
+# Loads the netCDF written by
+# `pwapv sweep experiments/sweep.toml --controller controller.json --out results.nc`
+# and plots the measured region of convergence and the distributions of the metrics.
+# The file is taken from the environment variable `PWAPV_SWEEP_FILE` (default
+# `results.nc`); figures go to `PWAPV_FIGURES` (default `roc-figures/`).
+
+# %%
+import json
+import os
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import xarray as xr
+
+from pwapv_jax._roc import plot_maps, summary, wilson_interval
+
+
+SWEEP_FILE = Path(os.environ.get("PWAPV_SWEEP_FILE", "results.nc"))
+FIGURES = Path(os.environ.get("PWAPV_FIGURES", "roc-figures"))
+FIGURES.mkdir(parents=True, exist_ok=True)
+ds = xr.load_dataset(SWEEP_FILE, engine="h5netcdf")
+config = json.loads(ds.attrs["config"])
+print(f"{SWEEP_FILE}: {ds.sizes['profile']} profiles x {ds.sizes['ic']} initial conditions, "
+      f"level {config['simulation']['level']}, controller sha256 "
+      f"{ds.attrs['artifact_sha256'][:12]}...")
+print("converged =", ds.attrs["convergence_definition"])
+if not ds["chunk_done"].values.all():
+    print(f"note: {int((ds['chunk_done'] == 0).sum())} chunks are not finished "
+          f"(an interrupted sweep; resume it with --resume); their pairs are left out")
+
+# %% [markdown]
+# ## Converged fraction, with a 95 % Wilson interval
+# Failed pairs (NaN/inf) count as not converged; they are reported, never dropped.
+
+# %%
+done_pairs = np.isfinite(ds["final_error"].values) | ds["failed"].values
+conv = ds["converged"].values & done_pairs
+s = summary(conv[done_pairs], ds["failed"].values[done_pairs])
+print(f"all pairs: {s['converged']} of {s['trials']} converged = {100 * s['fraction']:.1f} % "
+      f"(95 % CI {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f} %), {s['failed']} failed")
+per_profile = []
+for p in range(ds.sizes["profile"]):
+    k, n = int(conv[p].sum()), int(done_pairs[p].sum())
+    lo, hi = wilson_interval(k, n)
+    per_profile.append((k / max(n, 1), lo, hi))
+per_profile = np.array(per_profile)
+fig, ax = plt.subplots(figsize=(6, 3.2), constrained_layout=True)
+ax.errorbar(ds["profile"].values, per_profile[:, 0],
+            yerr=[per_profile[:, 0] - per_profile[:, 1], per_profile[:, 2] - per_profile[:, 0]],
+            fmt="o", capsize=3)
+ax.set_xlabel("profile id")
+ax.set_ylabel("converged fraction")
+ax.set_ylim(-0.05, 1.05)
+fig.savefig(FIGURES / "converged_by_profile.png", dpi=110)
+
+# %% [markdown]
+# ## Maps: θ0 × y1_0 and s1_0 × y1_0
+# Coloured by the fraction of profiles on which the pair converged, and by the median
+# settling time of the converged ones. Sobol samples are shown within a slab around the slice.
+
+# %%
+ic = {a: ds[c].values for a, c in (("theta", "theta0"), ("s1", "s1_0"), ("y1", "y1_0"))}
+sobol = config["initial_conditions"]["sampling"] == "sobol"
+slab = None
+if sobol:
+    slab = {"theta": 0.15 * np.ptp(ic["theta"]), "s1": 0.15 * np.ptp(ic["s1"])}
+paths = plot_maps(ic, conv, ds["settling_time"].values, FIGURES, slab=slab,
+                  title=config["simulation"]["level"])
+print("wrote", ", ".join(str(p) for p in paths))
+
+# %% [markdown]
+# ## Metric distributions
+
+# %%
+names = [("settling_time", "settling time [s]"), ("final_error", "final error norm"),
+         ("peak_r", "peak |r| [rad/s]"), ("peak_T", "peak |T| [N m]"),
+         ("peak_V", "peak |V| [V]"), ("energy", "control energy"),
+         ("switches", "region switches"), ("saturation_time", "saturation time [s]")]
+fig, axes = plt.subplots(2, 4, figsize=(14, 6), constrained_layout=True)
+for ax, (k, label) in zip(axes.ravel(), names, strict=True):
+    v = ds[k].values[done_pairs].astype(float)
+    v = v[np.isfinite(v)]
+    if v.size:
+        ax.hist(v, bins=30, color="tab:blue", alpha=0.8)
+    else:
+        ax.text(0.5, 0.5, "not measured at this level", ha="center", transform=ax.transAxes)
+    ax.set_xlabel(label)
+fig.savefig(FIGURES / "metric_distributions.png", dpi=110)
+print({k: float(np.nanmedian(ds[k].values.astype(float))) if np.isfinite(
+    ds[k].values.astype(float)).any() else None for k, _ in names})
+
+# %% [markdown]
+# ## Certificate against measurement
+# The certified claim (the artifact's own certificate), the sampled check of V̇ ≤ −αV on the
+# true nonlinear kinematic loop and the measured ROC, side by side. Set `PWAPV_CONTROLLER` to
+# the controller JSON the sweep used (its SHA-256 is checked); `PWAPV_LYAPUNOV_SAMPLES` sets
+# the number of (x, ρ) samples (default 10⁶).
+
+# %%
+controller = os.environ.get("PWAPV_CONTROLLER")
+if controller:
+    import pwapv
+    from pwapv_jax._lyapunov import check_artifact
+    from pwapv_jax._roc import report_section
+
+    if pwapv.artifact_hash(controller) != ds.attrs["artifact_sha256"]:
+        raise ValueError(f"{controller} is not the controller of {SWEEP_FILE}")
+    artifact = pwapv.load_artifact(controller)
+    lyap = check_artifact(artifact,
+                          n_samples=int(os.environ.get("PWAPV_LYAPUNOV_SAMPLES", 1_000_000)))
+    ic_box = {a: config["initial_conditions"][a] for a in ("theta", "s1", "y1")}
+    section = report_section(artifact, lyap, s, level=config["simulation"]["level"],
+                             ic_box=ic_box, n_profiles=ds.sizes["profile"],
+                             definition=ds.attrs["convergence_definition"])
+    (FIGURES / "report.md").write_text(section + "\n")
+    print(section)
+else:
+    print("set PWAPV_CONTROLLER to add the certificate-against-measurement section")

@@ -1,0 +1,115 @@
+"""A run sharded over 2 (fake CPU) devices equals the single-device run (the sweep file bit for
+bit)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import pwapv
+import pwapv_jax as pj
+from pwapv_jax import _evaluate as ev, _sweep as sw
+from pwapv_jax._sharding import make_mesh
+
+
+ROOT = Path(__file__).parent.parent
+CONTROLLER = ROOT / "tests" / "data" / "jax_demo_controller.json"
+CONFIG = textwrap.dedent("""
+    [simulation]
+    level = "kinematic"
+    t_final = 20.0
+    dt = 0.05
+    dt_save = 0.5
+    chunk_size = 7
+    [convergence]
+    window = 5.0
+    [initial_conditions]
+    sampling = "sobol"
+    theta = [-3.0, 3.0]
+    s1 = [-0.5, 0.5]
+    y1 = [-0.5, 0.5]
+    n = 16
+    [profiles]
+    count = 2
+    n_pieces = 2
+""")
+
+SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import pwapv
+    from pwapv_jax import _sweep as sw
+    from pwapv_jax._sharding import make_mesh
+    from jax.sharding import AxisType
+    cfg_path, out, npz = sys.argv[1:4]
+    mesh = make_mesh()
+    assert len(jax.devices()) == 2 and mesh.devices.size == 2, jax.devices()
+    assert mesh.axis_types == (AxisType.Auto,)
+    cfg = sw.load_config(cfg_path)
+    art = pwapv.load_artifact(sys.argv[4])
+    # sharding = "auto" picks up both devices
+    sw.sweep(cfg, art, pwapv.artifact_hash(sys.argv[4]), out, progress=False)
+    p = sw.build_problem(cfg, art)
+    import pwapv_jax as pj
+    from pwapv_jax._evaluate import evaluate
+    loop = pj.ClosedLoop.build(p.loop.controller, p.loop.plant, "dynamic")
+    P, I = p.profiles.size, len(p.x0s)
+    got = evaluate(loop, p.profiles, np.tile(p.x0s, (P, 1)), np.repeat(np.arange(P), I),
+                   p.settings, chunk_size=5, mesh=mesh)
+    np.savez(npz, **got)
+    print(json.dumps([str(d) for d in mesh.devices.ravel()]))
+""")
+
+
+def test_sharded_run_equals_single_device_run(tmp_path):
+    cfg_path = tmp_path / "shard.toml"
+    cfg_path.write_text(CONFIG)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}
+    res = subprocess.run([sys.executable, "-c", SCRIPT, str(cfg_path), str(tmp_path / "two.nc"),
+                          str(tmp_path / "two.npz"), str(CONTROLLER)], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert len(json.loads(res.stdout.strip().splitlines()[-1])) == 2
+
+    assert len(jax.devices()) == 1  # this process: one device
+    cfg = sw.load_config(cfg_path)
+    art = pwapv.load_artifact(CONTROLLER)
+    sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "one.nc", progress=False)
+    assert (tmp_path / "one.nc").read_bytes() == (tmp_path / "two.nc").read_bytes()
+
+    p = sw.build_problem(cfg, art)
+    P, I = p.profiles.size, len(p.x0s)
+    loop = pj.ClosedLoop.build(p.loop.controller, p.loop.plant, "dynamic")
+    one = ev.evaluate(loop, p.profiles, np.tile(p.x0s, (P, 1)), np.repeat(np.arange(P), I),
+                      p.settings, chunk_size=5)
+    two = np.load(tmp_path / "two.npz")
+    # At the dynamic level XLA's CPU code for a vmap of width 3 (per device) and of width 6
+    # may round the last bit differently (fused multiply-adds in vectorised vs remainder
+    # loops), so the comparison there is to 1e-13, and the flags must agree exactly.
+    for k in ev.METRICS:
+        np.testing.assert_allclose(two[k], one[k], rtol=1e-13, atol=1e-15, err_msg=k)
+    for k in ("failed", "converged", "switches"):
+        np.testing.assert_array_equal(two[k], one[k], err_msg=k)
+    assert one["switches"].max() >= 1 and np.isfinite(one["peak_T"]).all()
+
+
+def test_mesh_over_one_device_runs_the_same_code_path():
+    mesh = make_mesh()
+    art = pwapv.load_artifact(CONTROLLER)
+    loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
+                               pj.Plant.from_artifact(art), "kinematic")
+    prof = ev.stack_profiles([pj.random_profile(0, 10.0, -1, 1, 2, n_pieces=2)])
+    s = ev.EvalSettings.make(10.0, 0.05, 0.5, window=5.0)
+    x0s = np.random.default_rng(0).uniform(-1, 1, (9, 3))
+    a = ev.evaluate(loop, prof, x0s, np.zeros(9, int), s, chunk_size=4, mesh=mesh)
+    b = ev.evaluate(loop, prof, x0s, np.zeros(9, int), s, chunk_size=4)
+    for k in ev.METRICS:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
