@@ -32,11 +32,12 @@ def closed_loop_rows(cases, n_ic: int = 64, n_profiles: int = 4) -> list[str]:
 
     jax.config.update("jax_enable_x64", True)
     import pwapv
-    from pwapv._tune import eval_set, EvalSet, TuneConfig, wilson
+    from pwapv._tune import eval_set, EvalSet, TuneConfig
     from pwapv_jax._closed_loop import ClosedLoop
     from pwapv_jax._controller import PWAPVController
     from pwapv_jax._evaluate import EvalSettings, evaluate, stack_profiles
     from pwapv_jax._model import Plant
+    from pwapv_jax._roc import wilson_interval
 
     base = synthesis.preset("thesis").path
     tc = TuneConfig()
@@ -55,7 +56,7 @@ def closed_loop_rows(cases, n_ic: int = 64, n_profiles: int = 4) -> list[str]:
                                     level, k_vel=1.0, k_torque=1.0)
             m = evaluate(loop, batch, x0s, pidx, settings, chunk_size=256)
             k, n = int(m["converged"].sum()), m["converged"].size
-            lo, hi = wilson(k, n)
+            lo, hi = wilson_interval(k, n)
             v = m["peak_V"][np.isfinite(m["peak_V"])]
             med = f"{np.median(v):.3g}" if v.size else "-"
             mx = f"{v.max():.3g}" if v.size else "-"

@@ -213,17 +213,6 @@ def base_synthesis_config(cfg: TuneConfig):
     return base
 
 
-def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """Wilson score interval for k successes in n trials (95 % by default)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, mid - half), min(1.0, mid + half)
-
-
 def eval_set(cfg: TuneConfig, which: EvalSet, c_min: float, c_max: float, rate: float):
     """Seeded initial conditions (uniform in the configured box) and random profiles.
 
@@ -309,6 +298,7 @@ class Objective:
         from pwapv_jax._controller import PWAPVController
         from pwapv_jax._evaluate import evaluate
         from pwapv_jax._model import Plant
+        from pwapv_jax._roc import wilson_interval
 
         c = art["certificate"]
         rec = {"certified": bool(c.get("certified")), "margin": c.get("margin"),
@@ -328,7 +318,7 @@ class Objective:
             return rec
         n = int(m["converged"].size)
         k = int(np.sum(m["converged"]))
-        lo, hi = wilson(k, n)
+        lo, hi = wilson_interval(k, n)
         peak_v = m["peak_V"]
         rec.update(converged=k, n=n, fraction=k / n, ci_low=lo, ci_high=hi,
                    failed=int(np.sum(m["failed"])),

@@ -40,6 +40,7 @@ from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
 from ._integrate import _rk4_step
+from ._metrics import SETTLE_POS, SETTLE_THETA
 from ._paths import CurvatureProfile
 
 
@@ -55,8 +56,8 @@ DTYPES = ("float64", "float32")
 
 # Default convergence definition: the settling tolerance of `_metrics` (|θ| ≤ 0.05 rad,
 # |s1|, |y1| ≤ 0.02 m), held over the last 20 s of the horizon.
-THETA_TOL = 0.05
-POS_TOL = 0.02
+THETA_TOL = SETTLE_THETA
+POS_TOL = SETTLE_POS
 WINDOW = 20.0
 
 

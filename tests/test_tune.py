@@ -17,7 +17,6 @@ from pwapv._tune import (
     run_study,
     tune_config_from_dict,
     TuneConfigError,
-    wilson,
     write_outputs,
 )
 
@@ -143,6 +142,8 @@ def test_bad_cli_values(tmp_path, capsys):
 
 
 def test_wilson_against_closed_form():
+    from pwapv_jax._roc import wilson_interval as wilson
+
     # k = 0: the upper end is z^2 / (n + z^2).
     z = 1.959963984540054
     lo, hi = wilson(0, 50)
