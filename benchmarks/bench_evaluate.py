@@ -11,7 +11,7 @@
    *Matched accuracy*: both are compared with a tight diffrax Tsit5 reference (rtol 1e-10) on
    that subset; the error is the max over the subset and over t = 0, 1, ..., 200 s of the
    kinematic error |x1_method(t) − x1_ref(t)|∞ [rad or m]. LSODA gets the loosest tolerance
-   (from a ladder 1e-3 ... 1e-9, atol = rtol/100) whose error is no larger than RK4's.
+   (from a ladder 1e-3, 3e-4, 1e-4, ... 1e-9, atol = rtol/100) whose error is no larger than RK4's.
    Initial errors are drawn near the path (|θ0| ≤ 0.5, |s1_0|, |y1_0| ≤ 0.2), where the loop
    converges and the comparison means something.
 2. **Against the machine.** FLOP/s of the compiled chunk from XLA's cost analysis
@@ -28,7 +28,6 @@ import sys
 import time
 from pathlib import Path
 
-import equinox as eqx
 import jax
 
 
@@ -42,6 +41,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import pwapv  # noqa: E402
 import pwapv_jax as pj  # noqa: E402
 from pwapv_jax import _evaluate as ev  # noqa: E402
+
+
+# One JAX CPU device per core, before JAX starts (`pwapv sweep` does the same by default):
+# XLA runs each batched kernel on about one core, so the batch is sharded over the cores.
+N_CPU_DEVICES = pj.split_host_cpu()
 
 
 T_FINAL = 200.0
@@ -149,7 +153,7 @@ def timed(fn, *args):
     return out, time.perf_counter() - t
 
 
-def elementwise_ceiling(n=1 << 22, degree=64):
+def elementwise_ceiling(mesh, n=1 << 22, degree=64):
     """GFLOP/s of one fused elementwise loop (Horner, `degree` FMAs = 2·degree flops)."""
     coeffs = [1.0 / (k + 1) for k in range(degree)]
 
@@ -161,6 +165,9 @@ def elementwise_ceiling(n=1 << 22, degree=64):
         return y
 
     x = jnp.linspace(0.0, 1.0, n)
+    if mesh is not None:  # the machine's ceiling: every device runs its share
+        x = jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(
+            mesh.axis_names[0])))
     horner(x).block_until_ready()
     best = math.inf
     for _ in range(5):
@@ -175,8 +182,8 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=4096, help="actuator-level batch size")
     ap.add_argument("--n-large", type=int, default=100_000, help="kinematic large run")
     ap.add_argument("--scipy-n", type=int, default=8, help="scipy LSODA subset size")
-    ap.add_argument("--chunk", type=int, default=1024)
-    ap.add_argument("--dt", type=float, default=0.02, help="RK4 step at the actuator level")
+    ap.add_argument("--chunk", type=int, default=1024, help="actuator-level chunk size")
+    ap.add_argument("--dt", type=float, default=0.05, help="RK4 step at the actuator level")
     args = ap.parse_args(argv)
     if args.quick:
         args.n, args.n_large, args.scipy_n = 256, 2048, 2
@@ -195,7 +202,9 @@ def main(argv=None):
     x0s = rng.uniform([-0.5, -0.2, -0.2], [0.5, 0.2, 0.2], (args.n, 3))
     rows = []
     dev = jax.devices()[0]
-    machine = f"{dev.platform} ({dev.device_kind}), {os.cpu_count()} CPU cores visible"
+    mesh = pj.make_mesh() if len(jax.devices()) > 1 else None
+    machine = (f"{dev.platform} ({dev.device_kind}), {os.cpu_count()} CPU cores visible, "
+               f"{len(jax.devices())} JAX devices")
 
     # -- numpy loop = JAX loop
     nl = NumpyLoop(art, prof)
@@ -217,7 +226,7 @@ def main(argv=None):
         refs.append(np.asarray(ref.x))
         rk4_err = max(rk4_err, float(np.abs(np.asarray(fast.x) - refs[-1])[:, -3:].max()))
     chosen = None
-    for tol in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9):
+    for tol in (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 1e-8, 1e-9):
         err, spent = 0.0, 0.0
         for b in range(sub):
             x = np.asarray(loop.initial_state(jnp.asarray(x0s[b]), prof))
@@ -236,58 +245,64 @@ def main(argv=None):
     settings = ev.EvalSettings.make(T_FINAL, args.dt, 0.5)
     batch = ev.stack_profiles([prof])
     pidx = np.zeros(args.n, int)
-    ev.evaluate(loop, batch, x0s[: args.chunk], pidx[: args.chunk], settings,
-                chunk_size=args.chunk)  # compile
-    _, jax_time = timed(lambda: ev.evaluate(loop, batch, x0s, pidx, settings,
-                                            chunk_size=args.chunk))
-    jax_rate = args.n / jax_time
-    rows.append(("actuator level, JAX RK4 dt = %g s, vmapped chunks of %d, N = %d, 200 s"
-                 % (args.dt, args.chunk, args.n), f"{jax_rate:,.1f} traj/s",
+    def run_jax(m):
+        ev.evaluate(loop, batch, x0s[: args.chunk], pidx[: args.chunk], settings,
+                    chunk_size=args.chunk, mesh=m)  # compile
+        return timed(lambda: ev.evaluate(loop, batch, x0s, pidx, settings,
+                                         chunk_size=args.chunk, mesh=m))[1]
+
+    jax_time = run_jax(mesh)
+    one_time = run_jax(None) if mesh is not None else jax_time
+    jax_rate, one_rate = args.n / jax_time, args.n / one_time
+    n_dev = len(jax.devices())
+    rows.append((f"actuator level, JAX RK4 dt = {args.dt:g} s, chunks of {args.chunk} sharded "
+                 f"over {n_dev} CPU devices, N = {args.n}, 200 s", f"{jax_rate:,.1f} traj/s",
                  f"{jax_time:.1f} s; max kinematic error {rk4_err:.2e}"))
+    if mesh is not None:
+        rows.append(("actuator level, the same on 1 device (about one core)",
+                     f"{one_rate:,.1f} traj/s", f"{one_time:.1f} s"))
     rows.append((f"actuator level, scipy LSODA (rtol {tol:g}, atol {tol * 1e-2:g}), loop over "
-                 f"{sub} of the N", f"{scipy_rate:,.2f} traj/s",
+                 f"{sub} of the N (one process)", f"{scipy_rate:,.2f} traj/s",
                  f"{lsoda_time / sub:.2f} s per trajectory; max kinematic error "
                  f"{lsoda_err:.2e}"))
-    rows.append(("speed-up at matched accuracy", f"{jax_rate / scipy_rate:,.0f}x",
-                 "target >= 100x"))
+    rows.append(("speed-up at matched accuracy (JAX on all devices / the scipy loop)",
+                 f"{jax_rate / scipy_rate:,.0f}x", "target >= 100x"))
+    if mesh is not None:
+        rows.append((f"speed-up per core (JAX on 1 device / the scipy loop; a scipy loop "
+                     f"spread over {n_dev} processes would be at most {n_dev}x faster)",
+                     f"{one_rate / scipy_rate:,.0f}x", ""))
 
-    # -- FLOP/s of the compiled chunk
-    fl = loop
-    xs = jnp.asarray(x0s[: args.chunk])
-    ps = jnp.zeros(args.chunk, jnp.int32)
-    dyn, static = eqx.partition((fl, batch, settings), eqx.is_array)
+    # -- FLOP/s of the batched run above, against the machine
+    # XLA's cost analysis counts a while loop's body once, so the count is taken on the
+    # pieces that the chunk repeats: one vmapped RK4 step (times the number of steps), one
+    # vmapped metric sample (times the number of samples) and one block's stage curvatures
+    # (times the number of blocks and chunks). Inputs are built outside the counted code.
+    def cost_of(fn, *a):
+        c = jax.jit(fn).lower(*a).compile().cost_analysis()
+        c = c[0] if isinstance(c, list) else c
+        return float(c.get("flops", float("nan")))
 
-    def chunk(dyn, xs, ps):
-        lp, pb, st = eqx.combine(dyn, static)
-        return ev._chunk_fn(lp, pb, xs, ps, st)
-
-    compiled = jax.jit(chunk).lower(dyn, xs, ps).compile()
-    compiled(dyn, xs, ps)
-
-    # XLA's cost analysis counts a while loop's body once, so the count is taken on one
-    # vmapped RK4 step and multiplied by the number of steps (the metric sampling, once
-    # every dt_save/dt steps, is left out: a lower bound).
-    def one_step(dyn, xs, ps):
-        lp, pb, st = eqx.combine(dyn, static)
-
-        def f(x0, i):
-            x = ev.full_initial_state(lp, x0, pb[i])
-            return ev._rk4_step(lp, pb[i], 1.0, x, st.dt)
-
-        return jax.vmap(f)(xs, ps)
-
-    cost = jax.jit(one_step).lower(dyn, xs, ps).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, list) else cost
+    m = args.chunk
+    xs = jax.vmap(lambda x0: ev.full_initial_state(loop, x0, prof))(jnp.asarray(x0s[:m]))
+    stages = jnp.broadcast_to(ev._block_stages(prof, 0, settings, jnp.float64),
+                              (m, 2 * settings.save_every + 1, 2))
+    step = cost_of(jax.vmap(lambda x, st: ev._rk4_step_at(loop, x, settings.dt, st[:3])),
+                   xs, stages) / m
+    sample = cost_of(jax.vmap(lambda x, st: ev._sample(loop, settings, x, st[0, 0],
+                                                       st[0, 1])), xs, stages) / m
+    table = cost_of(lambda pb: jax.vmap(lambda t, c: ev._block_stages(
+        pj.CurvatureProfile(t, c), 1, settings, jnp.float64))(pb.t, pb.c), batch)
     n_steps = settings.n_save * settings.save_every
-    flops = float(cost.get("flops", float("nan"))) * n_steps
-    _, t_chunk = timed(compiled, dyn, xs, ps)
-    ceiling = elementwise_ceiling()
-    achieved = flops / t_chunk / 1e9
-    rows.append(("achieved FLOP/s (XLA cost analysis of one chunk / its time)",
+    n_chunks = -(-args.n // args.chunk)
+    flops = (args.n * (step * n_steps + sample * settings.n_save)
+             + n_chunks * table * settings.n_save)
+    ceiling = elementwise_ceiling(mesh)
+    achieved = flops / jax_time / 1e9
+    rows.append((f"achieved FLOP/s of that run on {n_dev} devices (XLA cost analysis / time)",
                  f"{achieved:.2f} GFLOP/s",
-                 f"{flops:.3g} flops ({n_steps} RK4 steps x {args.chunk} trajectories) "
-                 f"in {t_chunk:.2f} s"))
-    rows.append(("fused-elementwise ceiling (Horner deg 64, 2^22 f64)",
+                 f"{flops:.3g} flops: {step:.0f} per RK4 step and trajectory x {n_steps} "
+                 f"steps x {args.n} trajectories, plus samples"))
+    rows.append((f"fused-elementwise ceiling (Horner deg 64, 2^22 f64, over {n_dev} devices)",
                  f"{ceiling:.2f} GFLOP/s", f"achieved = {100 * achieved / ceiling:.1f} % of it"))
 
     # -- large kinematic run
@@ -296,10 +311,11 @@ def main(argv=None):
     profs = ev.stack_profiles([pj.random_profile(s, T_FINAL, -1, 1, 2) for s in range(16)])
     X = rng.uniform([-math.pi, -1, -1], [math.pi, 1, 1], (args.n_large, 3))
     P = rng.integers(0, 16, args.n_large)
+    kc = min(4096, args.n_large)
     for dtype in ("float64", "float32"):
-        ev.evaluate(kin, profs, X[:4096], P[:4096], ks, chunk_size=4096, dtype=dtype)
-        res, t_large = timed(lambda: ev.evaluate(kin, profs, X, P, ks, chunk_size=4096,
-                                                 dtype=dtype))
+        ev.evaluate(kin, profs, X[:kc], P[:kc], ks, chunk_size=kc, dtype=dtype, mesh=mesh)
+        res, t_large = timed(lambda: ev.evaluate(kin, profs, X, P, ks, chunk_size=kc,
+                                                 dtype=dtype, mesh=mesh))
         rows.append((f"kinematic level, {args.n_large:,} trajectories x 200 s, dt 0.05, "
                      f"{dtype}, 16 random profiles", f"{t_large:.1f} s",
                      f"{args.n_large / t_large:,.0f} traj/s; target <= 120 s; converged "

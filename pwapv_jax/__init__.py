@@ -68,5 +68,9 @@ from ._scenario import (
     THESIS_T_FINAL as THESIS_T_FINAL,
     THESIS_X0S as THESIS_X0S,
 )
-from ._sharding import initialize_distributed as initialize_distributed, make_mesh as make_mesh
+from ._sharding import (
+    initialize_distributed as initialize_distributed,
+    make_mesh as make_mesh,
+    split_host_cpu as split_host_cpu,
+)
 from ._sweep import sweep as sweep, SweepConfig as SweepConfig

@@ -17,7 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._controller import PWAPVController
+from ._controller import _mm, PWAPVController
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
 from ._model import (
     body_accelerations,
@@ -134,7 +134,7 @@ class ClosedLoop(eqx.Module):
         """ṙ_des along the loop: (5.20) in `thesis` mode, the exact derivative in `exact`."""
         if self.derivatives == "thesis":
             K, _ = self.controller.gains(c, self.controller.region(x1))
-            return (K @ x1_dot)[0]
+            return _mm(K, x1_dot)[0]
         c = jnp.asarray(c, dtype=x1.dtype)
         _, rd_dot = jax.jvp(self.r_des, (x1, c), (x1_dot, jnp.asarray(c_dot, dtype=x1.dtype)))
         return rd_dot
@@ -142,7 +142,7 @@ class ClosedLoop(eqx.Module):
     def _grad_V1(self, x1: KinState, c: ScalarLike) -> KinState:
         """(∂V1/∂x1)ᵀ = 2·P1(c)·x1 (x1 wrapped)."""
         xw = self.controller.wrap_state(x1)
-        return 2.0 * self.controller.P1(c) @ xw
+        return 2.0 * _mm(self.controller.P1(c), xw)
 
     # ---- layer 2: torques -------------------------------------------------------------
     def torque_law(self, x2: State, c: ScalarLike, c_dot: ScalarLike) -> Pair:
@@ -155,7 +155,7 @@ class ClosedLoop(eqx.Module):
         grad = self._grad_V1(x1, c)
         theta = x1[0]
         g_u = jnp.stack([0.0 * theta, jnp.cos(theta), jnp.sin(theta)])
-        a_u = -self.k_vel[0] * (u - self.plant.speed) - grad @ g_u  # u̇_des = 0
+        a_u = -self.k_vel[0] * (u - self.plant.speed) - _mm(grad, g_u)  # u̇_des = 0
         a_r = rd_dot - self.k_vel[1] * (r - rd) - grad[0]  # g_r = [1, 0, 0]
         return torques_for(self.plant, jnp.stack([a_u, a_r]))
 
@@ -178,16 +178,17 @@ class ClosedLoop(eqx.Module):
             u_dot * jnp.sin(theta) + u * jnp.cos(theta) * th_d - c_dot * s_dot * s1
             - c * s_dot * s1_d,
         ])
-        rd_ddot = K @ x1_ddot
+        rd_ddot = _mm(K, x1_ddot)
         xi_u_dot = u_dot  # u̇_des = 0
-        xi_r_dot = r_dot - K @ x1_dot  # ṙ_des of (5.20)
+        xi_r_dot = r_dot - _mm(K, x1_dot)  # ṙ_des of (5.20)
         xw = ctl.wrap_state(x1)
         P = ctl.P1(c)
-        grad = 2.0 * P @ xw
-        grad_dot = 2.0 * c_dot * (ctl.dP1_dc(c) @ xw) + 2.0 * P @ x1_dot  # (5.36)
+        grad = 2.0 * _mm(P, xw)
+        # (5.36); dP1/dc·xw = −P1·Q1·(P1·xw) by matrix-vector products
+        grad_dot = -c_dot * _mm(P, _mm(ctl.Q1, grad)) + 2.0 * _mm(P, x1_dot)
         g_u = jnp.stack([0.0 * theta, jnp.cos(theta), jnp.sin(theta)])
         g_u_dot = jnp.stack([0.0 * theta, -th_d * jnp.sin(theta), th_d * jnp.cos(theta)])
-        d_u = -self.k_vel[0] * xi_u_dot - grad_dot @ g_u - grad @ g_u_dot  # ü_des = 0
+        d_u = -self.k_vel[0] * xi_u_dot - _mm(grad_dot, g_u) - _mm(grad, g_u_dot)  # ü_des = 0
         d_r = rd_ddot - self.k_vel[1] * xi_r_dot - grad_dot[0]  # d/dt g_r = 0
         return torques_for(self.plant, jnp.stack([d_u, d_r]))
 
@@ -231,7 +232,15 @@ class ClosedLoop(eqx.Module):
     # ---- the loop ---------------------------------------------------------------------
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
         """dx/dt of the closed loop at time `t` [s], state `x` (level layout), on `profile`."""
-        c, c_dot = profile(t), profile.rate(t)
+        return self.field(x, profile(t), profile.rate(t))
+
+    def field(self, x: State, c: ScalarLike, c_dot: ScalarLike) -> State:
+        """dx/dt at state `x` (level layout) on a path of curvature `c` [1/m] changing at
+        `c_dot` [1/(m·s)].
+
+        The loop depends on time only through c(t) and ċ(t), so a batch that shares profiles
+        can evaluate them once per profile (`pwapv_jax._evaluate`).
+        """
         p = self.plant
         if self.level == "kinematic":
             return kinematics(x, p.speed, self.r_des(x, c), c, p.speed)
@@ -252,7 +261,11 @@ class ClosedLoop(eqx.Module):
     def outputs(self, t: ScalarLike, x: State, profile: CurvatureProfile
                 ) -> tuple[Input, Scalar, RegionIndex, Flag]:
         """(inputs at this level, r_des, region index, voltage-clip flag) at one instant."""
-        c, c_dot = profile(t), profile.rate(t)
+        return self.outputs_at(x, profile(t), profile.rate(t))
+
+    def outputs_at(self, x: State, c: ScalarLike, c_dot: ScalarLike
+                   ) -> tuple[Input, Scalar, RegionIndex, Flag]:
+        """`outputs` at curvature `c` [1/m] and rate `c_dot` [1/(m·s)] instead of a time."""
         x1 = self.kinematic_state(x)
         rd = self.r_des(x1, c)
         region = self.controller.region(x1)

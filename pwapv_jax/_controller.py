@@ -55,6 +55,42 @@ def _inv(Q: Matrix) -> Matrix:
     return co / det
 
 
+def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
+    """`a @ b` for the law's small static shapes (vectors, matrices up to a few rows).
+
+    Written as unrolled multiply-adds: under `vmap` on a CPU, XLA fuses these with the
+    surrounding elementwise work, while a batched `dot_general` is a separate call per
+    evaluation of the vector field (measured: about 2x slower batched RK4).
+    """
+    a2 = a[None, :] if a.ndim == 1 else a
+    b2 = b[:, None] if b.ndim == 1 else b
+    if a2.shape[1] != b2.shape[0]:
+        raise ValueError(f"_mm: expected matching inner dimensions, found {a.shape} and "
+                         f"{b.shape}")
+    out = a2[:, :1] * b2[:1, :]
+    for j in range(1, a2.shape[1]):
+        out = out + a2[:, j:j + 1] * b2[j:j + 1, :]
+    if a.ndim == 1:
+        out = out[0]
+    if b.ndim == 1:
+        out = out[..., 0]
+    return out
+
+
+def _select(table: jax.Array, i) -> jax.Array:
+    """`table[i]` along the leading (region) axis, by a chain of `jnp.where`.
+
+    Branch-free like indexing, but a gather per evaluation does not fuse under `vmap` on a
+    CPU, and the region count is small.
+    """
+    if isinstance(i, (int, np.integer)):
+        return table[i]
+    out = table[0]
+    for m in range(1, table.shape[0]):
+        out = jnp.where(i == m, table[m], out)
+    return out
+
+
 def _shape_error(name: str, expected: tuple, found: tuple) -> ValueError:
     return ValueError(f"PWAPVController.{name}: expected shape {expected}, found {found}")
 
@@ -187,13 +223,13 @@ class PWAPVController(eqx.Module):
     def dP1_dc(self, c: ScalarLike) -> Matrix:
         """dP1/dc = −P1·Q1·P1 (n, n), as in (6.30)."""
         P = self.P1(c)
-        return -P @ self.Q1 @ P
+        return -_mm(_mm(P, self.Q1), P)
 
     def gains(self, c: ScalarLike, i: RegionIndex) -> tuple[Gain, KinInput]:
         """K_i(c) = Y_i(c)·Q(c)⁻¹ (m, n) and k_i(c) (m,) of region `i` at curvature `c` [1/m]."""
-        Y = self.Y0[i] + c * self.Y1[i]
-        K = Y @ _inv(self.Q(c))
-        k = self.k0[i] + c * self.k1[i]
+        Y = _select(self.Y0, i) + c * _select(self.Y1, i)
+        K = _mm(Y, _inv(self.Q(c)))
+        k = _select(self.k0, i) + c * _select(self.k1, i)
         return K, k
 
     def __call__(self, x1: KinState, c: ScalarLike) -> KinInput:
@@ -205,13 +241,13 @@ class PWAPVController(eqx.Module):
         - `c`: path curvature [1/m].
         """
         xw = self.wrap_state(x1)
-        K, k = self.gains(c, self.region(xw))
-        return K @ xw + k
+        K, k = self.gains(c, self.region(x1))
+        return _mm(K, xw) + k
 
     def lyapunov(self, x1: KinState, c: ScalarLike) -> Scalar:
         """V1 = x1ᵀ·P1(c)·x1 with x1 wrapped."""
         xw = self.wrap_state(x1)
-        return xw @ (self.P1(c) @ xw)
+        return _mm(xw, _mm(self.P1(c), xw))
 
     def max_abs_gain(self, c_grid: Grid) -> Scalar:
         """max |K_i(c)| over all regions and the given curvatures (a usability measure)."""

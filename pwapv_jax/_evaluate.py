@@ -6,6 +6,12 @@ size of the trajectory is kept. `trajectory_metrics` handles ONE (initial condit
 pair; `evaluate` vmaps it over fixed-size chunks, padding the last chunk by repeating a valid
 member, so that one compiled executable serves every chunk.
 
+Speed (measured, see README): the loop depends on time only through the curvature, so a chunk
+evaluates [c, ċ] at each block's RK4 stage times once per profile it uses and shares them
+(`ClosedLoop.field`); the law avoids batched `dot_general` and gathers (`_controller._mm`,
+`_select`), which XLA cannot fuse on a CPU; and on a CPU each kernel runs on about one core,
+so a chunk is best split over one device per core (`split_host_cpu` and a `mesh`).
+
 **Metrics** (sampled every `dt_save` seconds, at t_k = k·dt_save, k = 0..n):
 
 - `failed`: a state or input was NaN or inf at some sample. A failed trajectory is never
@@ -39,7 +45,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
-from ._integrate import _rk4_step
+from ._integrate import _rk4_step_at, curvature_at
 from ._metrics import SETTLE_POS, SETTLE_THETA
 from ._paths import CurvatureProfile
 
@@ -172,9 +178,9 @@ def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -
     return loop.initial_state(x0, profile).astype(x0.dtype)
 
 
-def _sample(loop: ClosedLoop, settings: EvalSettings, profile: CurvatureProfile, t, x):
+def _sample(loop: ClosedLoop, settings: EvalSettings, x, c, c_dot):
     """What the metrics need at one sample: (ok, finite, r, T, V, power, region, clipped)."""
-    inputs, rd, region, clipped = loop.outputs(t, x, profile)
+    inputs, rd, region, clipped = loop.outputs_at(x, c, c_dot)
     x1 = loop.kinematic_state(x)
     theta = wrap_angle(x1[0])
     ok = (jnp.abs(theta) <= settings.theta_tol) & (jnp.abs(x1[2]) <= settings.pos_tol)
@@ -195,6 +201,79 @@ def _sample(loop: ClosedLoop, settings: EvalSettings, profile: CurvatureProfile,
     return ok, finite, jnp.abs(r), T, V, power, region, clipped
 
 
+# One trajectory runs as n_save blocks of save_every RK4 steps, with the metrics updated at
+# each block's end. The curvature is exogenous, so [c, ċ] at a block's 2·save_every + 1 stage
+# times (`_block_stages`) is computed apart from the state: per profile, not per trajectory,
+# in a batch (`_chunk_fn`). `_start`, `_advance` and `_finish` are the per-trajectory parts.
+def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype
+                  ) -> Float[Array, "S 2"]:
+    """[c, ċ] at the stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k."""
+    half = settings.dt.astype(dtype) / 2
+    s = jnp.arange(2 * settings.save_every + 1)
+    return curvature_at(profile, (2 * k * settings.save_every + s).astype(dtype) * half)
+
+
+def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, c0, c_dot0) -> dict:
+    """The metrics carry at t = 0 from the full initial state `x0`."""
+    dtype = x0.dtype
+    window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
+    ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x0, c0, c_dot0)
+    return dict(
+        x=x0, region=region, power=power, finite=finite,
+        last_bad=jnp.where(ok, jnp.asarray(-1), 0),
+        # sample 0 is in the window only if the window is the whole horizon
+        window_ok=jnp.where(window_start <= 0, ok, True),
+        peak_r=r, peak_T=T, peak_V=V, energy=jnp.zeros((), dtype),
+        switches=jnp.asarray(0, jnp.int32), sat=clipped.astype(jnp.int32),
+    )
+
+
+def _advance(loop: ClosedLoop, settings: EvalSettings, c: dict, stages, k) -> dict:
+    """Block k: save_every RK4 steps on the block's `stages` (S, 2), then sample k + 1."""
+    x = c["x"]
+    dtype = x.dtype
+    dt = settings.dt.astype(dtype)
+    se = settings.save_every
+    # (save_every, 3, 2): the rows t, t + dt/2, t + dt of each step
+    steps = jnp.stack([stages[2 * j:2 * j + 3] for j in range(se)])
+    x, _ = jax.lax.scan(lambda y, st: (_rk4_step_at(loop, y, dt, st), None), x, steps)
+    t = (k + 1) * (se * dt)
+    window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
+    ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x, stages[-1, 0],
+                                                          stages[-1, 1])
+    last = k + 1 == settings.n_save
+    return dict(
+        x=x, region=region, power=power, finite=c["finite"] & finite,
+        last_bad=jnp.where(ok, c["last_bad"], k + 1),
+        window_ok=c["window_ok"] & jnp.where(t >= window_start, ok, True),
+        peak_r=jnp.maximum(c["peak_r"], r), peak_T=jnp.maximum(c["peak_T"], T),
+        peak_V=jnp.maximum(c["peak_V"], V),
+        energy=c["energy"] + se * dt / 2 * (c["power"] + power),
+        switches=c["switches"] + (region != c["region"]).astype(jnp.int32),
+        # left Riemann sum: sample n (t_final) opens no interval
+        sat=c["sat"] + jnp.where(last, 0, clipped.astype(jnp.int32)),
+    )
+
+
+def _finish(loop: ClosedLoop, settings: EvalSettings, c: dict) -> Metrics:
+    """The `Metrics` of a finished carry."""
+    dtype = c["x"].dtype
+    n = settings.n_save
+    x1 = loop.kinematic_state(c["x"])
+    final = jnp.sqrt(wrap_angle(x1[0]) ** 2 + x1[1] ** 2 + x1[2] ** 2)
+    failed = ~c["finite"]
+    settled_at_end = c["last_bad"] < n
+    dt_s = settings.save_every * settings.dt.astype(dtype)
+    settling = jnp.where(settled_at_end & ~failed, (c["last_bad"] + 1) * dt_s,
+                         jnp.nan).astype(dtype)
+    return Metrics(
+        failed=failed, converged=~failed & c["window_ok"] & settled_at_end,
+        settling_time=settling, final_error=final, peak_r=c["peak_r"], peak_T=c["peak_T"],
+        peak_V=c["peak_V"], energy=c["energy"], switches=c["switches"],
+        saturation_time=c["sat"] * dt_s,
+    )
+
+
 def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
                        settings: EvalSettings) -> Metrics:
     """Simulate ONE trajectory by RK4 from t = 0 and return its `Metrics` (scalars).
@@ -207,63 +286,19 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
       (see `full_initial_state`); its dtype is the dtype of the computation.
     - `settings`: horizon, step and convergence definition.
 
-    Batch with `jax.vmap` at the call site (or use `evaluate`).
+    Batch with `jax.vmap` at the call site, or use `evaluate`, which computes the same
+    numbers with the curvature evaluated once per profile of the batch.
     """
     x0 = full_initial_state(loop, x0, profile)
     dtype = x0.dtype
-    dt = settings.dt.astype(dtype)
-    dt_s = settings.save_every * dt
-    n = settings.n_save
-    t_end = n * dt_s
-    window_start = t_end - settings.window.astype(dtype)
+    zero = jnp.zeros((), dtype)
+    carry = _start(loop, settings, x0, profile(zero), profile.rate(zero))
 
-    ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, profile,
-                                                          jnp.zeros((), dtype), x0)
-    never = jnp.asarray(-1)
-    carry0 = dict(
-        x=x0, region=region, power=power, finite=finite,
-        last_bad=jnp.where(ok, never, 0),
-        # sample 0 is in the window only if the window is the whole horizon
-        window_ok=jnp.where(window_start <= 0, ok, True),
-        peak_r=r, peak_T=T, peak_V=V, energy=jnp.zeros((), dtype),
-        switches=jnp.asarray(0, jnp.int32), sat=clipped.astype(jnp.int32),
-    )
+    def block(c, k):
+        return _advance(loop, settings, c, _block_stages(profile, k, settings, dtype), k), None
 
-    def inner(state, j):
-        x, k = state
-        t = (k * settings.save_every + j) * dt  # from the index, so time does not drift
-        return (_rk4_step(loop, profile, t, x, dt), k), None
-
-    def outer(c, k):
-        (x, _), _ = jax.lax.scan(inner, (c["x"], k), jnp.arange(settings.save_every))
-        t = (k + 1) * dt_s
-        ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, profile, t, x)
-        last = k + 1 == n
-        return dict(
-            x=x, region=region, power=power, finite=c["finite"] & finite,
-            last_bad=jnp.where(ok, c["last_bad"], k + 1),
-            window_ok=c["window_ok"] & jnp.where(t >= window_start, ok, True),
-            peak_r=jnp.maximum(c["peak_r"], r), peak_T=jnp.maximum(c["peak_T"], T),
-            peak_V=jnp.maximum(c["peak_V"], V),
-            energy=c["energy"] + dt_s / 2 * (c["power"] + power),
-            switches=c["switches"] + (region != c["region"]).astype(jnp.int32),
-            # left Riemann sum: sample n (t_final) opens no interval
-            sat=c["sat"] + jnp.where(last, 0, clipped.astype(jnp.int32)),
-        ), None
-
-    c, _ = jax.lax.scan(outer, carry0, jnp.arange(n))
-    x1 = loop.kinematic_state(c["x"])
-    final = jnp.sqrt(wrap_angle(x1[0]) ** 2 + x1[1] ** 2 + x1[2] ** 2)
-    failed = ~c["finite"]
-    settled_at_end = c["last_bad"] < n
-    settling = jnp.where(settled_at_end & ~failed, (c["last_bad"] + 1) * dt_s,
-                         jnp.nan).astype(dtype)
-    return Metrics(
-        failed=failed, converged=~failed & c["window_ok"] & settled_at_end,
-        settling_time=settling, final_error=final, peak_r=c["peak_r"], peak_T=c["peak_T"],
-        peak_V=c["peak_V"], energy=c["energy"], switches=c["switches"],
-        saturation_time=c["sat"] * dt_s,
-    )
+    carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
+    return _finish(loop, settings, carry)
 
 
 # ---- batches ----------------------------------------------------------------------------
@@ -310,12 +345,25 @@ def stack_profiles(profiles: list[CurvatureProfile]) -> ProfileBatch:
 
 
 def _chunk_fn(loop, profiles, x0s, pidx, settings):
+    """`trajectory_metrics` of every pair of a chunk, with the stage curvatures of each block
+    evaluated once per profile of `profiles` (those the chunk uses) and shared."""
     _TRACES[0] += 1
+    dtype = x0s.dtype
+    zero = jnp.zeros((), dtype)
 
-    def one(x0, i):
-        return trajectory_metrics(loop, profiles[i], x0, settings)
+    def start(x0, i):
+        prof = profiles[i]
+        x = full_initial_state(loop, x0, prof)
+        return _start(loop, settings, x, prof(zero), prof.rate(zero))
 
-    return jax.vmap(one)(x0s, pidx)
+    def block(carry, k):
+        stages = jax.vmap(lambda t, c: _block_stages(CurvatureProfile(t, c), k, settings,
+                                                     dtype))(profiles.t, profiles.c)
+        carry = jax.vmap(lambda ci, i: _advance(loop, settings, ci, stages[i], k))(carry, pidx)
+        return carry, None
+
+    carry, _ = jax.lax.scan(block, jax.vmap(start)(x0s, pidx), jnp.arange(settings.n_save))
+    return jax.vmap(lambda ci: _finish(loop, settings, ci))(carry)
 
 
 _chunk_jit = eqx.filter_jit(_chunk_fn)
@@ -397,6 +445,15 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     fn = _chunk_jit if mesh is None else _sharded_chunk(mesh)
     n_chunks = -(-B // chunk_size)
     todo = range(n_chunks) if chunks is None else chunks
+    # Each call carries only the profiles its pairs use, padded to the largest count over ALL
+    # chunks (so that one executable serves every chunk, and a resumed run is the same
+    # computation as an uninterrupted one).
+    sels = [np.where(np.arange(j * chunk_size, j * chunk_size + call_size)
+                     < min((j + 1) * chunk_size, B),
+                     np.arange(j * chunk_size, j * chunk_size + call_size), 0)
+            for j in range(n_chunks)]  # pad with the first pair (a valid member)
+    used = [np.unique(pidx[sel]) for sel in sels]
+    n_used = max((u.size for u in used), default=1)
     out = {k: np.full(B, np.nan) for k in METRICS}
     for k in ("failed", "converged"):
         out[k] = np.zeros(B, dtype=bool)
@@ -404,14 +461,15 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     for j in todo:
         start = j * chunk_size
         stop = min(start + chunk_size, B)
-        sel = np.arange(start, start + call_size)
-        sel = np.where(sel < stop, sel, 0)  # pad with the first pair (a valid member)
+        sel, ids = sels[j], used[j]
         xs = jnp.asarray(x0s[sel], dtype=jdt)
-        ps = jnp.asarray(pidx[sel], dtype=jnp.int32)
+        ps = jnp.asarray(np.searchsorted(ids, pidx[sel]), dtype=jnp.int32)
+        ids = jnp.asarray(np.concatenate([ids, np.full(n_used - ids.size, ids[0])]))
+        sub = ProfileBatch(prof_c.t[ids], prof_c.c[ids])
         if mesh is None:
-            m = fn(loop_c, prof_c, xs, ps, set_c)
+            m = fn(loop_c, sub, xs, ps, set_c)
         else:
-            m = fn(loop_c, prof_c, set_c, xs, ps)
+            m = fn(loop_c, sub, set_c, xs, ps)
         res = {k: np.asarray(getattr(m, k))[: stop - start] for k in METRICS}
         for k in METRICS:
             out[k][start:stop] = res[k]

@@ -9,6 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from ._closed_loop import ClosedLoop
 from ._custom_types import FlagPath, InputPath, RegionPath, State, StatePath, Times
@@ -81,13 +82,31 @@ def solve_reference(loop: ClosedLoop, profile: CurvatureProfile, x0: State, ts: 
     return _with_outputs(loop, profile, ts, sol.ys, sol.stats["num_accepted_steps"], ok)
 
 
-def _rk4_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt):
-    f = loop.vector_field
-    k1 = f(t, x, profile)
-    k2 = f(t + dt / 2, x + dt / 2 * k1, profile)
-    k3 = f(t + dt / 2, x + dt / 2 * k2, profile)
-    k4 = f(t + dt, x + dt * k3, profile)
+def curvature_at(profile: CurvatureProfile, ts: Times) -> Float[Array, "T 2"]:
+    """(T, 2): the curvature c [1/m] and its rate ċ [1/(m·s)] of `profile` at times `ts`."""
+    return jnp.stack([jax.vmap(profile)(ts), jax.vmap(profile.rate)(ts)], axis=-1)
+
+
+def _rk4(f, x: State, dt, stages) -> State:
+    """One classical RK4 step of `f(x, stage)` from `x`; `stages[0]`, `stages[1]`,
+    `stages[2]` describe the stage times t, t + dt/2 and t + dt."""
+    k1 = f(x, stages[0])
+    k2 = f(x + dt / 2 * k1, stages[1])
+    k3 = f(x + dt / 2 * k2, stages[1])
+    k4 = f(x + dt * k3, stages[2])
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) -> State:
+    """One RK4 step of `loop.field`, given [c, ċ] at the three stage times (rows): the
+    PWAPV loop depends on time only through them."""
+    return _rk4(lambda y, row: loop.field(y, row[0], row[1]), x, dt, stages)
+
+
+def _rk4_step(loop, profile: CurvatureProfile, t, x, dt) -> State:
+    """One RK4 step of `loop.vector_field(t, x, profile)` (any loop, e.g. the baseline's,
+    whose curvature depends on its state)."""
+    return _rk4(lambda y, s: loop.vector_field(s, y, profile), x, dt, (t, t + dt / 2, t + dt))
 
 
 def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float, dt: float,

@@ -2,9 +2,9 @@
 
 With jax 0.10 `jax.make_mesh` defaults to Explicit axes, under which diffrax fails; the mesh
 here is built with `axis_types=(AxisType.Auto,)`. `shard_map` around code that may contain
-diffrax needs `check_vma=False` (diffrax #735). On CPU,
-`XLA_FLAGS=--xla_force_host_platform_device_count=2` (set before JAX starts) gives two
-devices to test with.
+diffrax needs `check_vma=False` (diffrax #735). On CPU, `split_host_cpu` (or
+`XLA_FLAGS=--xla_force_host_platform_device_count=2`, set before JAX starts) gives one
+device per core.
 
 Several hosts: call `initialize_distributed()` first on every process (it wraps
 `jax.distributed.initialize`); the mesh then spans every process's devices, each process
@@ -46,6 +46,33 @@ def initialize_distributed(coordinator_address: str | None = None,
     jax.distributed.initialize(coordinator_address=address, num_processes=int(n),
                                process_id=int(i))
     return True
+
+
+def split_host_cpu(n: int | None = None) -> int:
+    """Expose the host's CPU as `n` JAX devices, so that a sharded batch uses every core.
+
+    XLA runs each kernel of a batched RK4 step on about one core, so on a CPU-only machine a
+    chunk split over one device per core runs that much faster (measured on 2 cores: 1.6x at
+    the kinematic level, 2.4x at the actuator level; see README). This sets
+    `jax_num_cpu_devices`, which only takes effect before JAX has started its backends; it
+    does not change which platform is the default (a GPU stays the default device).
+
+    **Arguments:** `n`: number of CPU devices; None means the cores this process may run on.
+
+    **Returns:** the number set, or 0 if JAX had already started (nothing was changed).
+
+    **Raises:** `ValueError` if `n` is not a positive integer.
+    """
+    if n is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"split_host_cpu: expected a positive integer, found {n!r}")
+    try:
+        jax.config.update("jax_num_cpu_devices", int(n))
+    except RuntimeError:  # backends already initialised: the device count is fixed
+        return 0
+    return int(n)
 
 
 def make_mesh(devices=None) -> Mesh:

@@ -47,7 +47,8 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
         "t_final": ((int, float), 200.0), "dt": ((int, float), 0.05),
         "dt_save": ((int, float), 0.5), "saturation": ((int, float), None),
         "dtype": (str, "float64"), "chunk_size": (int, 1024), "seed": (int, 0),
-        "sharding": (str, "auto"), "k_vel": ((int, float), None),
+        "sharding": (str, "auto"), "cpu_devices": ((str, int), "auto"),
+        "k_vel": ((int, float), None),
         "k_torque": ((int, float), None),
     },
     "convergence": {
@@ -133,6 +134,10 @@ class SweepConfig:
                              ("dtype", DTYPES), ("sharding", SHARDING)):
             if s[key] not in allowed:
                 raise _err("simulation", key, s[key], f"one of {', '.join(allowed)}")
+        cpu = s["cpu_devices"]
+        if not (cpu == "auto" or (isinstance(cpu, int) and not isinstance(cpu, bool)
+                                  and cpu >= 1)):
+            raise _err("simulation", "cpu_devices", cpu, '"auto" or a positive integer')
         for key in ("t_final", "dt", "dt_save"):
             if not (math.isfinite(s[key]) and s[key] > 0):
                 raise _err("simulation", key, s[key], "a positive number of seconds")
@@ -378,9 +383,6 @@ class SweepFile:
         self.chunk_size = chunk_size
         self.f = h5netcdf.File(path, "r+")
 
-    def done(self) -> np.ndarray:
-        return np.asarray(self.f.variables["chunk_done"][:]).astype(bool)
-
     def write_chunk(self, j: int, start: int, values: dict[str, np.ndarray]) -> None:
         n = len(next(iter(values.values())))
         flat = np.arange(start, start + n)
@@ -399,6 +401,18 @@ class SweepFile:
 
     def close(self) -> None:
         self.f.close()
+
+
+def _read_done(path: Path, n_chunks: int) -> np.ndarray:
+    """The `chunk_done` flags of an existing results file, read-only."""
+    import h5netcdf
+
+    with h5netcdf.File(path, "r") as f:
+        done = np.asarray(f.variables["chunk_done"][:]).astype(bool)
+    if done.shape != (n_chunks,):
+        raise ValueError(f"--resume: '{path}' has {done.size} chunks, expected {n_chunks} for "
+                         f"this config")
+    return done
 
 
 def _check_resume(path: Path, cfg: SweepConfig, sha: str) -> None:
@@ -474,8 +488,11 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
     if mesh is None and s["sharding"] == "auto" and len(jax.devices()) > 1:
         mesh = make_mesh()
     writer = jax.process_index() == 0
-    if resume:
+    n_chunks = -(-P * I // s["chunk_size"])
+    done = np.zeros(n_chunks, bool)
+    if resume:  # every process reads the flags (the file must be on a shared filesystem)
         _check_resume(out, cfg, artifact_sha)
+        done = _read_done(out, n_chunks)
     else:
         f32 = None
         if s["dtype"] == "float32":
@@ -489,9 +506,13 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
         if writer:
             ds = empty_dataset(cfg, problem, artifact_sha, f32)
             ds.to_netcdf(out, engine="h5netcdf")
+    if jax.process_count() > 1:  # pragma: no cover - tested in a subprocess pair
+        from jax.experimental import multihost_utils
+
+        # nobody reads the file once process 0 opens it for writing (HDF5 locks it)
+        multihost_utils.sync_global_devices("pwapv sweep: file ready")
     f = SweepFile(out, I, s["chunk_size"]) if writer else None
     try:
-        done = f.done() if f is not None else np.zeros(-(-P * I // s["chunk_size"]), bool)
         todo = [j for j in range(len(done)) if not done[j]]
         from rich.progress import (
             BarColumn,
@@ -538,9 +559,12 @@ def run_sweep(args) -> int:
     from pwapv import artifact_hash, load_artifact
 
     from ._roc import summary
-    from ._sharding import initialize_distributed
+    from ._sharding import initialize_distributed, split_host_cpu
 
     cfg = load_config(args.config)  # before anything slow, so a typo fails fast
+    cpu = cfg.simulation["cpu_devices"]
+    if cfg.simulation["sharding"] == "auto":  # before JAX starts: one CPU device per core
+        split_host_cpu(None if cpu == "auto" else cpu)
     initialize_distributed()
     artifact = load_artifact(args.controller)
     sha = artifact_hash(args.controller)

@@ -132,3 +132,32 @@ def test_non_finite_artifact_rejected(artifact):
     bad["decision"]["Y"]["c0"] = Y
     with pytest.raises(ValueError, match="non-finite"):
         pj.PWAPVController.from_artifact(bad)
+
+
+@pytest.mark.parametrize("shapes", [((3,), (3,)), ((3, 3), (3,)), ((3,), (3, 3)),
+                                    ((1, 3), (3, 3)), ((3, 3), (3, 3)), ((2, 4), (4, 5))])
+def test_unrolled_products_match_numpy(shapes):
+    from pwapv_jax._controller import _mm
+
+    rng = np.random.default_rng(len(shapes[0]) + 7 * shapes[1][-1])
+    a, b = rng.normal(size=shapes[0]), rng.normal(size=shapes[1])
+    want = a @ b
+    got = _mm(jnp.asarray(a), jnp.asarray(b))
+    assert got.shape == want.shape
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-14, atol=1e-14)
+    batched = jax.jit(jax.vmap(_mm, (0, None)))(jnp.stack([a, 2 * a]), jnp.asarray(b))
+    np.testing.assert_allclose(np.asarray(batched[1]), 2 * want, rtol=1e-14, atol=1e-14)
+    with pytest.raises(ValueError, match="_mm: expected matching inner dimensions"):
+        _mm(jnp.ones((2, 3)), jnp.ones(4))
+
+
+def test_region_selection_by_where_matches_indexing(ctl):
+    from pwapv_jax._controller import _select
+
+    for i in range(ctl.M):
+        for table in (ctl.Y0, ctl.k1):
+            np.testing.assert_array_equal(np.asarray(_select(table, jnp.asarray(i))),
+                                          np.asarray(table)[i])
+    idx = jnp.asarray([4, 0, 2, 2, 1])
+    got = jax.jit(jax.vmap(_select, (None, 0)))(ctl.Y1, idx)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(ctl.Y1)[np.asarray(idx)])

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 import pwapv
 import pwapv_jax as pj
@@ -113,3 +114,78 @@ def test_mesh_over_one_device_runs_the_same_code_path():
     b = ev.evaluate(loop, prof, x0s, np.zeros(9, int), s, chunk_size=4)
     for k in ev.METRICS:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_split_host_cpu_before_and_after_jax_starts():
+    # before JAX starts (a fresh process): the CPU becomes 3 devices, and the mesh spans them
+    script = ("import pwapv_jax as pj, jax; n = pj.split_host_cpu(3); "
+              "print(n, len(jax.devices()), pj.make_mesh().devices.size)")
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    res = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.split() == ["3", "3", "3"]
+    # after (this process has run JAX): nothing changes, and that is reported
+    assert pj.split_host_cpu(4) == 0 and len(jax.devices()) == 1
+    for bad in (0, -2, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="split_host_cpu: expected a positive integer"):
+            pj.split_host_cpu(bad)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _sweep_on_two_processes(cfg_path, out, *extra):
+    """`pwapv sweep` as two processes joined by jax.distributed (one CPU device each)."""
+    port = _free_port()
+    procs = []
+    for i in range(2):
+        env = {**os.environ, "JAX_PLATFORMS": "cpu", "PWAPV_COORDINATOR": f"127.0.0.1:{port}",
+               "PWAPV_NUM_PROCESSES": "2", "PWAPV_PROCESS_ID": str(i)}
+        env.pop("XLA_FLAGS", None)
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "pwapv.cli", "sweep", str(cfg_path), "--controller",
+             str(CONTROLLER), "--out", str(out), *extra], cwd=ROOT, env=env,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    results = []
+    for p in procs:
+        try:
+            results.append(p.communicate(timeout=600))
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            raise
+    for p, (_, err) in zip(procs, results):
+        assert p.returncode == 0, err[-3000:]
+    return results
+
+
+def test_two_hosts_over_jax_distributed_equal_one_process(tmp_path):
+    """Several hosts, simulated by two local processes: a fresh sweep and a resumed one each
+    give the single-process file bit for bit (kinematic level)."""
+    cfg_path = tmp_path / "hosts.toml"
+    cfg_path.write_text(CONFIG.replace("chunk_size = 7", "chunk_size = 7\ncpu_devices = 1"))
+    cfg = sw.load_config(cfg_path)
+    art = pwapv.load_artifact(CONTROLLER)
+    sha = pwapv.artifact_hash(CONTROLLER)
+    sw.sweep(cfg, art, sha, tmp_path / "one.nc", progress=False)
+    reference = (tmp_path / "one.nc").read_bytes()
+
+    results = _sweep_on_two_processes(cfg_path, tmp_path / "two.nc")
+    assert "wrote" in results[0][0] and "wrote" not in results[1][0]  # process 0 reports
+    assert (tmp_path / "two.nc").read_bytes() == reference
+
+    def stop(j):
+        if j == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sw.sweep(cfg, art, sha, tmp_path / "part.nc", progress=False, on_chunk=stop)
+    _sweep_on_two_processes(cfg_path, tmp_path / "part.nc", "--resume")
+    assert (tmp_path / "part.nc").read_bytes() == reference
