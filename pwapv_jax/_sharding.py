@@ -57,13 +57,18 @@ def split_host_cpu(n: int | None = None) -> int:
     `jax_num_cpu_devices`, which only takes effect before JAX has started its backends; it
     does not change which platform is the default (a GPU stays the default device).
 
-    **Arguments:** `n`: number of CPU devices; None means the cores this process may run on.
+    **Arguments:** `n`: number of CPU devices; None means the cores this process may run on,
+    unless `XLA_FLAGS` already holds `--xla_force_host_platform_device_count` (then that
+    stands).
 
-    **Returns:** the number set, or 0 if JAX had already started (nothing was changed).
+    **Returns:** the number set, or 0 if nothing was changed (JAX had already started, or
+    `n` is None and `XLA_FLAGS` sets the count).
 
     **Raises:** `ValueError` if `n` is not a positive integer.
     """
     if n is None:
+        if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+            return 0
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
             os.cpu_count() or 1)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:

@@ -126,7 +126,15 @@ def test_split_host_cpu_before_and_after_jax_starts():
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.split() == ["3", "3", "3"]
+    # "auto" leaves a device count given in XLA_FLAGS alone
+    script = "import pwapv_jax as pj, jax; print(pj.split_host_cpu(), len(jax.devices()))"
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=3"
+    res = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.split() == ["0", "3"]
     # after (this process has run JAX): nothing changes, and that is reported
+    assert len(jax.devices()) == 1  # starts JAX here if no earlier test has
     assert pj.split_host_cpu(4) == 0 and len(jax.devices()) == 1
     for bad in (0, -2, 1.5, True, "2"):
         with pytest.raises(ValueError, match="split_host_cpu: expected a positive integer"):
