@@ -235,7 +235,7 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: dict, stages, k) -> di
     dt = settings.dt.astype(dtype)
     se = settings.save_every
     # (save_every, 3, 2): the rows t, t + dt/2, t + dt of each step
-    steps = jnp.stack([stages[2 * j:2 * j + 3] for j in range(se)])
+    steps = stages[2 * np.arange(se)[:, None] + np.arange(3)]
     x, _ = jax.lax.scan(lambda y, st: (_rk4_step_at(loop, y, dt, st), None), x, steps)
     t = (k + 1) * (se * dt)
     window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
