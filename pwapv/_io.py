@@ -5,8 +5,12 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+
+T = TypeVar("T")
 
 
 if sys.version_info >= (3, 11):
@@ -42,3 +46,17 @@ def read_file(path: str | Path, what: str, error: type[ValueError] = ValueError,
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise error(f"{what} '{path}' is not valid JSON: {err}") from None
+
+
+def read_config(path: str | Path, what: str, parse: Callable[[Any], T],
+                error: type[ValueError] = ValueError) -> T:
+    """Read a TOML config with `read_file` and build it with `parse(data)`.
+
+    **Raises:** `error` from `read_file`, or `parse`'s `error` with the file's path in front.
+    """
+    path = Path(path)
+    data = read_file(path, what, error, fmt="toml")
+    try:
+        return parse(data)
+    except error as err:
+        raise error(f"{path}: {err}") from None

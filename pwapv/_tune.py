@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import read_file
+from ._io import read_config
 
 
 STUDY_NAME = "pwapv-tune"
@@ -194,12 +194,7 @@ def _validate(cfg: TuneConfig) -> TuneConfig:
 
 def load_tune_config(path: str | Path) -> TuneConfig:
     """Read and validate a tuning TOML file."""
-    path = Path(path)
-    data = read_file(path, "tune config", TuneConfigError, fmt="toml")
-    try:
-        return tune_config_from_dict(data)
-    except TuneConfigError as err:
-        raise TuneConfigError(f"{path}: {err}") from None
+    return read_config(path, "tune config", tune_config_from_dict, TuneConfigError)
 
 
 def base_synthesis_config(cfg: TuneConfig):

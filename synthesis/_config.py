@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from pwapv._io import read_file
+from pwapv._io import read_config
 
 
 FORMULATIONS = ("thesis", "two-sided", "robust")
@@ -310,12 +310,7 @@ def config_from_dict(data: dict[str, Any], base: Config | None = None) -> Config
 
 def load_config(path: str | Path) -> Config:
     """Read and validate a synthesis TOML file (see `experiments/thesis.toml`)."""
-    path = Path(path)
-    data = read_file(path, "config", ConfigError, fmt="toml")
-    try:
-        return config_from_dict(data)
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
+    return read_config(path, "config", config_from_dict, ConfigError)
 
 
 # The recommended sound formulation's LMI settings, on the thesis's own mu = -100. The robust
