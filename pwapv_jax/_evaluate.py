@@ -213,9 +213,13 @@ def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype
     return curvature_at(profile, (2 * k * settings.save_every + s).astype(dtype) * half)
 
 
-def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, c0, c_dot0) -> dict:
-    """The metrics carry at t = 0 from the full initial state `x0`."""
+def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: CurvatureProfile
+           ) -> dict:
+    """The metrics carry at t = 0 from `x0` as `trajectory_metrics` takes it."""
+    x0 = full_initial_state(loop, x0, profile)
     dtype = x0.dtype
+    zero = jnp.zeros((), dtype)
+    c0, c_dot0 = profile(zero), profile.rate(zero)
     window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
     ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x0, c0, c_dot0)
     return dict(
@@ -289,10 +293,8 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
     Batch with `jax.vmap` at the call site, or use `evaluate`, which computes the same
     numbers with the curvature evaluated once per profile of the batch.
     """
-    x0 = full_initial_state(loop, x0, profile)
-    dtype = x0.dtype
-    zero = jnp.zeros((), dtype)
-    carry = _start(loop, settings, x0, profile(zero), profile.rate(zero))
+    carry = _start(loop, settings, x0, profile)
+    dtype = carry["x"].dtype
 
     def block(c, k):
         return _advance(loop, settings, c, _block_stages(profile, k, settings, dtype), k), None
@@ -349,12 +351,6 @@ def _chunk_fn(loop, profiles, x0s, pidx, settings):
     evaluated once per profile of `profiles` (those the chunk uses) and shared."""
     _TRACES[0] += 1
     dtype = x0s.dtype
-    zero = jnp.zeros((), dtype)
-
-    def start(x0, i):
-        prof = profiles[i]
-        x = full_initial_state(loop, x0, prof)
-        return _start(loop, settings, x, prof(zero), prof.rate(zero))
 
     def block(carry, k):
         stages = jax.vmap(lambda t, c: _block_stages(CurvatureProfile(t, c), k, settings,
@@ -362,7 +358,8 @@ def _chunk_fn(loop, profiles, x0s, pidx, settings):
         carry = jax.vmap(lambda ci, i: _advance(loop, settings, ci, stages[i], k))(carry, pidx)
         return carry, None
 
-    carry, _ = jax.lax.scan(block, jax.vmap(start)(x0s, pidx), jnp.arange(settings.n_save))
+    carry = jax.vmap(lambda x0, i: _start(loop, settings, x0, profiles[i]))(x0s, pidx)
+    carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
     return jax.vmap(lambda ci: _finish(loop, settings, ci))(carry)
 
 
