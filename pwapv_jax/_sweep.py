@@ -403,25 +403,15 @@ class SweepFile:
         self.f.close()
 
 
-def _read_done(path: Path, n_chunks: int) -> np.ndarray:
-    """The `chunk_done` flags of an existing results file, read-only."""
-    import h5netcdf
-
-    with h5netcdf.File(path, "r") as f:
-        done = np.asarray(f.variables["chunk_done"][:]).astype(bool)
-    if done.shape != (n_chunks,):
-        raise ValueError(f"--resume: '{path}' has {done.size} chunks, expected {n_chunks} for "
-                         f"this config")
-    return done
-
-
-def _check_resume(path: Path, cfg: SweepConfig, sha: str) -> None:
+def _check_resume(path: Path, cfg: SweepConfig, sha: str, n_chunks: int) -> np.ndarray:
+    """Check that `path` continues this sweep; return its `chunk_done` flags (read-only)."""
     import h5netcdf
 
     try:
         with h5netcdf.File(path, "r") as f:
             attrs = dict(f.attrs)
-    except OSError as err:
+            done = np.asarray(f.variables["chunk_done"][:]).astype(bool)
+    except (OSError, KeyError) as err:
         raise ValueError(f"--resume: cannot read '{path}' as a sweep file: {err}") from None
     if attrs.get("artifact_sha256") != sha:
         raise ValueError(f"--resume: '{path}' was made with controller sha256 "
@@ -435,6 +425,10 @@ def _check_resume(path: Path, cfg: SweepConfig, sha: str) -> None:
                  if old.get(s, {}).get(k) != new[s].get(k)]
         raise ValueError(f"--resume: the config differs from the one '{path}' was started "
                          f"with: {'; '.join(diffs)}")
+    if done.shape != (n_chunks,):
+        raise ValueError(f"--resume: '{path}' has {done.size} chunks, expected {n_chunks} for "
+                         f"this config")
+    return done
 
 
 def _traj_rate_column():
@@ -491,8 +485,7 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
     n_chunks = -(-P * I // s["chunk_size"])
     done = np.zeros(n_chunks, bool)
     if resume:  # every process reads the flags (the file must be on a shared filesystem)
-        _check_resume(out, cfg, artifact_sha)
-        done = _read_done(out, n_chunks)
+        done = _check_resume(out, cfg, artifact_sha, n_chunks)
     else:
         f32 = None
         if s["dtype"] == "float32":
