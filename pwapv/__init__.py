@@ -1,9 +1,12 @@
-"""Shared boundary of pwapv-jax: the `pwapv-controller/1` artifact and the `pwapv` command line.
+"""The application layer of pwapv-jax: the `pwapv` command line and the jobs that use both
+halves (`pwapv reproduce`, `pwapv tune`).
 
-Nothing here imports cvxpy or JAX; each half imports this package, never the other half.
+It sits on top: it imports `synthesis`, `pwapv_jax` and the contract `pwapv_contract`, and
+nothing imports it. The artifact's functions are re-exported here for convenience; they are
+defined once, in `pwapv_contract`.
 """
 
-from ._artifact import (
+from pwapv_contract import (
     artifact_hash as artifact_hash,
     ArtifactError as ArtifactError,
     dumps_artifact as dumps_artifact,
@@ -12,6 +15,6 @@ from ._artifact import (
     save_artifact as save_artifact,
     validate_artifact as validate_artifact,
 )
+from pwapv_contract._version import __version__ as __version__
 
-
-__version__ = "0.1.0"
+from ._startup import enable_x64 as enable_x64

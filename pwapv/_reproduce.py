@@ -295,8 +295,6 @@ def run_reproduce(args: argparse.Namespace) -> int:
     """Run the whole chapter-6 reproduction into `args.out` (default "reproduce-out")."""
     start = time.perf_counter()
     import jax
-
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
     import pwapv_jax as pj

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import read_config
+from pwapv_contract import read_config
 
 
 STUDY_NAME = "pwapv-tune"
@@ -236,9 +236,6 @@ class Objective:
     """
 
     def __init__(self, cfg: TuneConfig):
-        import jax
-
-        jax.config.update("jax_enable_x64", True)
         import synthesis
         from pwapv_jax._evaluate import EvalSettings, stack_profiles
 
@@ -412,6 +409,9 @@ def _worker(config_path: str, folder: str, n_trials: int, worker_seed: int) -> N
     """One worker process: build the objective once, then run trials until n_trials finish."""
     import optuna
 
+    from ._startup import enable_x64
+
+    enable_x64()  # a spawned worker is a process start-up of its own
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     cfg = load_tune_config(config_path)
     objective = Objective(cfg)

@@ -1,7 +1,7 @@
 """The `pwapv` command line.
 
-Each subcommand imports its half (`synthesis` or `pwapv_jax`) only when it runs, so that
-`pwapv --help` is fast and neither half imports the other.
+Each subcommand's module is imported only when it runs, so that `pwapv --help` imports
+neither cvxpy nor JAX. Commands that run JAX get float64 here, once (`enable_x64`).
 """
 
 from __future__ import annotations
@@ -9,6 +9,11 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+
+from ._startup import enable_x64
+
+
+JAX_COMMANDS = ("simulate", "reproduce", "sweep", "tune")
 
 
 def _add_synthesize(sub: argparse._SubParsersAction) -> None:
@@ -27,7 +32,7 @@ def _add_synthesize(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_synthesize(args: argparse.Namespace) -> int:
-    from synthesis._commands import run_synthesize
+    from ._synthesize import run_synthesize
 
     return run_synthesize(args)
 
@@ -58,7 +63,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
-    from pwapv_jax._commands import run_simulate
+    from ._simulate import run_simulate
 
     return run_simulate(args)
 
@@ -70,7 +75,7 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_reproduce(args: argparse.Namespace) -> int:
-    from pwapv._reproduce import run_reproduce
+    from ._reproduce import run_reproduce
 
     return run_reproduce(args)
 
@@ -86,7 +91,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_sweep(args: argparse.Namespace) -> int:
-    from pwapv_jax._sweep import run_sweep
+    from ._sweep import run_sweep
 
     return run_sweep(args)
 
@@ -102,7 +107,7 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_tune(args: argparse.Namespace) -> int:
-    from pwapv._tune import run_tune
+    from ._tune import run_tune
 
     return run_tune(args)
 
@@ -120,6 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `pwapv` console script; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in JAX_COMMANDS:
+        enable_x64()
     try:
         return int(args.handler(args) or 0)
     except ValueError as err:

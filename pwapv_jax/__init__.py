@@ -73,4 +73,9 @@ from ._sharding import (
     make_mesh as make_mesh,
     split_host_cpu as split_host_cpu,
 )
-from ._sweep import sweep as sweep, SweepConfig as SweepConfig
+from ._sweep import (
+    load_sweep_config as load_sweep_config,
+    sweep as sweep,
+    sweep_definition_text as sweep_definition_text,
+    SweepConfig as SweepConfig,
+)

@@ -172,7 +172,8 @@ class PWAPVController(eqx.Module):
 
         **Arguments:**
 
-        - `artifact`: the dict returned by `pwapv.load_artifact` / `pwapv.validate_artifact`.
+        - `artifact`: the dict returned by `pwapv_contract.load_artifact` or
+          `pwapv_contract.validate_artifact`.
 
         **Raises:** `ValueError` if the decision variables are not finite.
         """

@@ -39,7 +39,7 @@ def demo_artifact(k_theta: float = 1.0, k_y: float = 5.0, outer_scale: float = 0
 
     **Returns:** a validated `pwapv-controller/1` dict (numpy arrays).
     """
-    from pwapv import validate_artifact
+    from pwapv_contract import validate_artifact
 
     u = 0.10
     M, n, m = 5, 3, 1

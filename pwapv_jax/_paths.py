@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pwapv._io import read_file
+from pwapv_contract import read_file
 
 from ._custom_types import Knots, Scalar, ScalarLike
 

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from pwapv._io import read_file
+from pwapv_contract import read_file
 
 from ._evaluate import DTYPES, METRICS
 
@@ -77,7 +77,7 @@ def _err(section: str, key: str, value: Any, allowed: str) -> ValueError:
 class SweepConfig:
     """A validated sweep configuration (sections of the TOML file as dicts).
 
-    Build it with `SweepConfig.from_dict` or `load_config`; every check raises `ValueError`
+    Build it with `SweepConfig.from_dict` or `load_sweep_config`; every check raises `ValueError`
     naming the section, key, value found and what is allowed.
     """
 
@@ -227,7 +227,7 @@ class SweepConfig:
         return json.dumps(asdict(self), sort_keys=True)
 
 
-def load_config(path: str | Path) -> SweepConfig:
+def load_sweep_config(path: str | Path) -> SweepConfig:
     """Read and validate a sweep TOML file. **Raises:** `ValueError` with the problem."""
     return SweepConfig.from_dict(read_file(path, "sweep config", fmt="toml"))
 
@@ -318,7 +318,7 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def definition_text(cfg: SweepConfig) -> str:
+def sweep_definition_text(cfg: SweepConfig) -> str:
     """The convergence definition in words (stored in the file and printed)."""
     c = cfg.convergence
     pos = "|s1|, |y1|" if c["include_s1"] else "|y1|"
@@ -362,7 +362,7 @@ def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
         "config": cfg.to_json(),
         "artifact_sha256": artifact_sha,
         "versions": json.dumps(_versions(), sort_keys=True),
-        "convergence_definition": definition_text(cfg),
+        "convergence_definition": sweep_definition_text(cfg),
         "pair_order": "profile-major: flat pair index = profile * n_ic + ic; chunk j holds "
                       "flat pairs [j*chunk_size, (j+1)*chunk_size)",
         "chunk_size": int(chunk),
@@ -538,42 +538,3 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
         if f is not None:
             f.close()
     return out
-
-
-def run_sweep(args) -> int:
-    """`pwapv sweep CONFIG --controller C --out OUT [--resume]`; returns the exit code.
-
-    Prints the converged fraction with its 95 % Wilson interval at the end. Bad configs,
-    files or controllers raise `ValueError` (the dispatcher prints it and exits with 2).
-    """
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    from pwapv import artifact_hash, load_artifact
-
-    from ._roc import summary
-    from ._sharding import initialize_distributed, split_host_cpu
-
-    cfg = load_config(args.config)  # before anything slow, so a typo fails fast
-    cpu = cfg.simulation["cpu_devices"]
-    if cfg.simulation["sharding"] == "auto":  # before JAX starts: one CPU device per core
-        split_host_cpu(None if cpu == "auto" else cpu)
-    initialize_distributed()
-    artifact = load_artifact(args.controller)
-    sha = artifact_hash(args.controller)
-    if not artifact["certificate"]["certified"]:
-        print("pwapv sweep: note: the controller artifact is not certified "
-              "(certificate.certified = false)", file=sys.stderr)
-    out = sweep(cfg, artifact, sha, args.out, resume=bool(args.resume),
-                progress=sys.stderr.isatty())
-    if jax.process_index() != 0:
-        return 0
-    import xarray as xr
-
-    with xr.open_dataset(out, engine="h5netcdf") as ds:
-        s = summary(ds["converged"].values, ds["failed"].values)
-    print(f"pwapv sweep: wrote {out}: {s['trials']:,} pairs, converged {s['converged']:,} "
-          f"({100 * s['fraction']:.1f} %, 95 % Wilson CI {100 * s['ci_low']:.1f}-"
-          f"{100 * s['ci_high']:.1f} %), failed {s['failed']}")
-    print(f"  converged = {definition_text(cfg)}")
-    return 0

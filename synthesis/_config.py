@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from pwapv._io import read_config
+from pwapv_contract import read_config
 
 
 FORMULATIONS = ("thesis", "two-sided", "robust")

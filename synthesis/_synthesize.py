@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-import pwapv
+import pwapv_contract
 
 from . import _model
 from ._approximation import build_pwa_model, PWAModel
@@ -64,7 +64,7 @@ class Synthesizer:
         art = self._artifact(alpha, mu, eps, sol)
         if sol is not None and sol.solved:
             t0 = time.perf_counter()
-            check = recheck(pwapv.validate_artifact(art), lmi.dense_factor)
+            check = recheck(pwapv_contract.validate_artifact(art), lmi.dense_factor)
             art["certificate"].update(check)
             art["certificate"]["recheck_time_s"] = time.perf_counter() - t0
         return art
@@ -100,8 +100,8 @@ class Synthesizer:
                     "margin": sol.margin if sol.solved else float("inf")}
         lmi = cfg.lmi
         return {
-            "format": pwapv.FORMAT,
-            "pwapv_version": pwapv.__version__,
+            "format": pwapv_contract.FORMAT,
+            "pwapv_version": pwapv_contract.__version__,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "n": n, "m": m, "M": M,
             "state_names": list(_model.STATE_NAMES),

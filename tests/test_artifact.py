@@ -8,6 +8,7 @@ import pytest
 
 import pwapv
 from pwapv.cli import main
+from pwapv_contract._artifact import _to_jsonable
 
 
 def _equal(a, b, path=""):
@@ -33,7 +34,7 @@ def test_round_trip(synthesized, tmp_path, formulation):
     art, _ = synthesized(formulation)
     path = pwapv.save_artifact(art, tmp_path / "c.json")
     back = pwapv.load_artifact(path)
-    _equal(pwapv.validate_artifact(json.loads(json.dumps(pwapv._artifact._to_jsonable(art)))),
+    _equal(pwapv.validate_artifact(json.loads(json.dumps(_to_jsonable(art)))),
            back)
     np.testing.assert_array_equal(back["decision"]["Q"]["c0"], art["decision"]["Q"]["c0"])
     assert back["format"] == "pwapv-controller/1"

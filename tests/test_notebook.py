@@ -33,7 +33,7 @@ def test_roc_notebook_runs_on_a_small_sweep(tmp_path):
     cfg = tmp_path / "nb.toml"
     cfg.write_text(CONFIG)
     results = tmp_path / "small.nc"
-    sw.sweep(sw.load_config(cfg), pwapv.load_artifact(CONTROLLER),
+    sw.sweep(sw.load_sweep_config(cfg), pwapv.load_artifact(CONTROLLER),
              pwapv.artifact_hash(CONTROLLER), results, progress=False)
     notebook = tmp_path / "roc_analysis.ipynb"
     conv = subprocess.run([sys.executable, "-m", "jupytext", "--to", "ipynb", "-o",

@@ -53,7 +53,7 @@ SCRIPT = textwrap.dedent("""
     mesh = make_mesh()
     assert len(jax.devices()) == 2 and mesh.devices.size == 2, jax.devices()
     assert mesh.axis_types == (AxisType.Auto,)
-    cfg = sw.load_config(cfg_path)
+    cfg = sw.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(sys.argv[4])
     # sharding = "auto" picks up both devices
     sw.sweep(cfg, art, pwapv.artifact_hash(sys.argv[4]), out, progress=False)
@@ -81,7 +81,7 @@ def test_sharded_run_equals_single_device_run(tmp_path):
     assert len(json.loads(res.stdout.strip().splitlines()[-1])) == 2
 
     assert len(jax.devices()) == 1  # this process: one device
-    cfg = sw.load_config(cfg_path)
+    cfg = sw.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(CONTROLLER)
     sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "one.nc", progress=False)
     assert (tmp_path / "one.nc").read_bytes() == (tmp_path / "two.nc").read_bytes()
@@ -179,7 +179,7 @@ def test_two_hosts_over_jax_distributed_equal_one_process(tmp_path):
     give the single-process file bit for bit (kinematic level)."""
     cfg_path = tmp_path / "hosts.toml"
     cfg_path.write_text(CONFIG.replace("chunk_size = 7", "chunk_size = 7\ncpu_devices = 1"))
-    cfg = sw.load_config(cfg_path)
+    cfg = sw.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(CONTROLLER)
     sha = pwapv.artifact_hash(CONTROLLER)
     sw.sweep(cfg, art, sha, tmp_path / "one.nc", progress=False)

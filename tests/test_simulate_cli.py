@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pwapv._simulate import parse_x0
 from pwapv.cli import main
-from pwapv_jax._commands import parse_x0
 
 
 DATA = Path(__file__).parent / "data"

@@ -48,7 +48,7 @@ def setup(tmp_path_factory):
     cfg_path = d / "small.toml"
     cfg_path.write_text(SMALL)
     art = pwapv.load_artifact(CONTROLLER)
-    return d, cfg_path, sw.load_config(cfg_path), art, pwapv.artifact_hash(CONTROLLER)
+    return d, cfg_path, sw.load_sweep_config(cfg_path), art, pwapv.artifact_hash(CONTROLLER)
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +109,7 @@ def test_resume_after_a_hard_kill_gives_an_identical_file(setup, reference_file)
         jax.config.update("jax_enable_x64", True)
         import pwapv
         from pwapv_jax import _sweep as sw
-        cfg = sw.load_config({str(cfg_path)!r})
+        cfg = sw.load_sweep_config({str(cfg_path)!r})
         art = pwapv.load_artifact({str(CONTROLLER)!r})
         def die(j):
             if j == 4:
@@ -185,7 +185,7 @@ def test_bad_configs_have_clear_errors(tmp_path, change, message):
     path = tmp_path / "bad.toml"
     path.write_text(SMALL.replace(*change))
     with pytest.raises(ValueError, match=message):
-        sw.load_config(path)
+        sw.load_sweep_config(path)
 
 
 def test_saturation_step_limit_and_bad_toml(tmp_path, setup):
@@ -194,15 +194,15 @@ def test_saturation_step_limit_and_bad_toml(tmp_path, setup):
             .replace("dt = 0.05", "dt = 0.05\nsaturation = 5.0"))
     path = tmp_path / "sat.toml"
     path.write_text(text)
-    cfg = sw.load_config(path)
+    cfg = sw.load_sweep_config(path)
     with pytest.raises(ValueError, match=r"dt = 0.05: expected dt <= 0.000278 s with "
                                          r"saturation on"):
         sw.build_problem(cfg, art)
     path.write_text("[simulation\nlevel = 1")
     with pytest.raises(ValueError, match="is not valid TOML"):
-        sw.load_config(path)
+        sw.load_sweep_config(path)
 
 
 def test_example_config_is_valid():
-    cfg = sw.load_config(ROOT / "experiments" / "sweep.toml")
+    cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep.toml")
     assert cfg.simulation["level"] in sw.LEVELS

@@ -1,4 +1,4 @@
-"""Handlers of the `pwapv` subcommands that belong to the JAX side (`pwapv simulate`)."""
+"""`pwapv simulate`: one closed-loop trajectory of a controller artifact, written as npz."""
 
 import argparse
 import math
@@ -6,7 +6,11 @@ import re
 import sys
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
+
+import pwapv_jax as pj
+from pwapv_contract import artifact_hash, load_artifact
 
 
 _PI_TERM = re.compile(r"^([+-]?)(\d+(?:\.\d*)?|\.\d+)?\*?pi(?:/(\d+(?:\.\d*)?))?$")
@@ -61,21 +65,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     **Returns:** 0 on success. **Raises:** `ValueError` (the CLI prints it) on bad input or if
     the integrator fails.
     """
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-
-    from pwapv import artifact_hash, load_artifact
-
-    from ._closed_loop import ClosedLoop, LEVELS
-    from ._controller import PWAPVController
-    from ._integrate import simulate
-    from ._model import Plant
-    from ._paths import check_limits, load_profile
-
     level = args.level
-    state_names, input_names = LEVELS[level]
+    state_names, input_names = pj.LEVELS[level]
     x0 = parse_x0(args.x0, state_names)  # before the slow parts, so a typo fails fast
     t_final = float(args.t_final)
     if not (math.isfinite(t_final) and t_final > 0):
@@ -87,10 +78,10 @@ def run_simulate(args: argparse.Namespace) -> int:
         print(f"pwapv simulate: note: --saturation only acts at the actuator level; level "
               f"'{level}' ignores it", file=sys.stderr)
         saturation = None
-    profile = load_profile(args.profile)
+    profile = pj.load_profile(args.profile)
     artifact = load_artifact(args.controller)
     path = artifact["path"]
-    for problem in check_limits(profile, path["curvature_min"], path["curvature_max"],
+    for problem in pj.check_limits(profile, path["curvature_min"], path["curvature_max"],
                                 path["curvature_rate_max"]):
         print(f"pwapv simulate: warning: the profile {problem}; the controller's design does "
               f"not cover it", file=sys.stderr)
@@ -98,8 +89,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         print("pwapv simulate: note: the controller artifact is not certified "
               "(certificate.certified = false)", file=sys.stderr)
 
-    controller = PWAPVController.from_artifact(artifact)
-    plant = Plant.from_artifact(artifact)
+    controller = pj.PWAPVController.from_artifact(artifact)
+    plant = pj.Plant.from_artifact(artifact)
     gains = {}
     for key in ("k_vel", "k_torque"):
         value = getattr(args, key, None)
@@ -107,7 +98,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             raise ValueError(f"--{key.replace('_', '-')}: expected a positive gain [1/s], "
                              f"found {value}")
         gains[key] = value
-    loop = ClosedLoop.build(controller, plant, level=level, derivatives=args.derivatives,
+    loop = pj.ClosedLoop.build(controller, plant, level=level, derivatives=args.derivatives,
                             v_max=saturation, **gains)
     integrator = getattr(args, "integrator", None) or "tsit5"
     dt = getattr(args, "dt", None) or 0.01
@@ -121,7 +112,7 @@ def run_simulate(args: argparse.Namespace) -> int:
                   f"{-pole:.3g} 1/s is not cancelled while clipping; RK4 needs dt < "
                   f"{2.5 / pole:.2g} s (dt = {dt:g}); consider --integrator tsit5",
                   file=sys.stderr)
-    traj = simulate(loop, profile, jnp.asarray(x0), t_final, dt_save=dt_save,
+    traj = pj.simulate(loop, profile, jnp.asarray(x0), t_final, dt_save=dt_save,
                     method=integrator, dt=dt)
     if not bool(traj.success):
         why = ("non-finite state" if integrator == "rk4" else

@@ -8,9 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-import pwapv
-
-from ._config import load_config, preset
+import synthesis
+from pwapv_contract import save_artifact
 
 
 def summarize(art: dict) -> list[str]:
@@ -54,20 +53,18 @@ def summarize(art: dict) -> list[str]:
 
 def run_synthesize(args: argparse.Namespace) -> int:
     """Handler of `pwapv synthesize`; returns 0 when gains were produced, 1 otherwise."""
-    from ._synthesize import synthesize
-
     if args.config:
-        cfg = load_config(args.config)
+        cfg = synthesis.load_config(args.config)
     else:
-        cfg = preset(args.preset or "thesis")
+        cfg = synthesis.preset(args.preset or "thesis")
     if args.formulation:
         cfg = cfg.replace(formulation=args.formulation)
     out = Path(args.out)
     if not out.parent.exists():
         raise ValueError(f"--out '{out}': folder '{out.parent}' does not exist")
     t0 = time.perf_counter()
-    art = synthesize(cfg)
-    pwapv.save_artifact(art, out)
+    art = synthesis.synthesize(cfg)
+    save_artifact(art, out)
     lines = summarize(art)
     if args.quiet:
         lines = lines[2:3]

@@ -1,0 +1,19 @@
+"""The contract layer of pwapv-jax: what both halves agree on, and nothing else.
+
+The `pwapv-controller/1` artifact (reading, writing, validation, hashing), reading the
+project's input files, and the thesis's numbers. It imports numpy and the standard library
+only: never cvxpy, never JAX, and never `synthesis`, `pwapv_jax` or `pwapv` (the layers above
+it; `tests/test_layers.py` checks this).
+"""
+
+from ._artifact import (
+    artifact_hash as artifact_hash,
+    ArtifactError as ArtifactError,
+    dumps_artifact as dumps_artifact,
+    FORMAT as FORMAT,
+    load_artifact as load_artifact,
+    save_artifact as save_artifact,
+    validate_artifact as validate_artifact,
+)
+from ._io import read_config as read_config, read_file as read_file
+from ._version import __version__ as __version__
