@@ -6,6 +6,7 @@ only: never cvxpy, never JAX, and never `synthesis`, `pwapv_jax` or `pwapv` (the
 it; `tests/test_layers.py` checks this).
 """
 
+from . import thesis as thesis
 from ._artifact import (
     artifact_hash as artifact_hash,
     ArtifactError as ArtifactError,
@@ -14,6 +15,12 @@ from ._artifact import (
     load_artifact as load_artifact,
     save_artifact as save_artifact,
     validate_artifact as validate_artifact,
+)
+from ._checks import (
+    DERIVATIVES as DERIVATIVES,
+    LEVELS as LEVELS,
+    RK4_REAL_STABILITY as RK4_REAL_STABILITY,
+    save_every as save_every,
 )
 from ._io import read_config as read_config, read_file as read_file
 from ._version import __version__ as __version__

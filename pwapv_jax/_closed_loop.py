@@ -17,6 +17,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+import pwapv_contract as contract
+
 from ._controller import _mm, PWAPVController
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
 from ._model import (
@@ -31,12 +33,13 @@ from ._model import (
 from ._paths import CurvatureProfile
 
 
-LEVELS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "kinematic": (("theta", "s1", "y1"), ("r_des",)),
-    "dynamic": (("u", "r", "theta", "s1", "y1"), ("T_R", "T_L")),
-    "actuator": (("T_R", "T_L", "u", "r", "theta", "s1", "y1"), ("V_R", "V_L")),
-}
-DERIVATIVES = ("thesis", "exact")
+# The state and input names of each level (the level names are `pwapv_contract.LEVELS`).
+LEVELS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = dict(zip(contract.LEVELS, (
+    (("theta", "s1", "y1"), ("r_des",)),
+    (("u", "r", "theta", "s1", "y1"), ("T_R", "T_L")),
+    (("T_R", "T_L", "u", "r", "theta", "s1", "y1"), ("V_R", "V_L")),
+), strict=True))
+DERIVATIVES = contract.DERIVATIVES
 
 
 class ClosedLoop(eqx.Module):

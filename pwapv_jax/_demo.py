@@ -6,22 +6,12 @@ certificate says so. The central region's law is r = −k_θ·θ − k_y·y1 + u
 closed loop at rest at x1 = 0 (a_i* + B·k_i* = 0 with k_i*(c) = u·c).
 """
 
-import math
-
 import numpy as np
 
+from pwapv_contract import FORMAT, thesis, validate_artifact
 
-# Chapter 6: (6.3) facets, (6.6) PWA table, (6.8)/(6.9) bounds, (6.10) ellipsoids.
-_EDGES = [-math.pi, -math.pi / 2, -math.pi / 4, math.pi / 4, math.pi / 2, math.pi]
-_A_THETA = [(0.0836, -0.0795), (0.1273, 0.0591), (0.0, 0.1000), (-0.1273, 0.0591),
-            (-0.0836, -0.0795)]
-_A_OFFSET = [(0.0314, -0.2499), (0.1000, -0.0321), (0.0, 0.0), (0.1000, 0.0321),
-             (0.0314, 0.2499)]
-_WA = [(2.390e-4, 2.273e-4), (3.036e-4, 1.657e-4), (2.702e-4, 2.262e-4), (3.036e-4, 1.657e-4),
-       (2.390e-4, 2.273e-4)]
-_Wa = [(2.273e-4, 2.281e-4, 2.295e-4), (1.657e-4, 3.099e-4, 1.855e-4),
-       (2.262e-4, 2.965e-4, 2.305e-4), (1.657e-4, 3.099e-4, 1.855e-4),
-       (2.273e-4, 2.281e-4, 2.295e-4)]
+
+# (6.10): the slab ellipsoids of the thesis partition, |L_i·x + l_i| ≤ 1.
 _L = [1.2732, 2.5465, 1.2732, 2.5465, 1.2732]
 _l = [3.0, 3.0, 0.0, -3.0, -3.0]
 
@@ -39,15 +29,12 @@ def demo_artifact(k_theta: float = 1.0, k_y: float = 5.0, outer_scale: float = 0
 
     **Returns:** a validated `pwapv-controller/1` dict (numpy arrays).
     """
-    from pwapv_contract import validate_artifact
-
-    u = 0.10
+    u = thesis.SPEED
     M, n, m = 5, 3, 1
     A0 = np.zeros((M, n, n))
     a0 = np.zeros((M, n))
-    for i in range(M):
-        A0[i, 1, 0], A0[i, 2, 0] = _A_THETA[i]
-        a0[i, 1], a0[i, 2] = _A_OFFSET[i]
+    A0[:, :, 0] = thesis.TABLE_SLOPE
+    a0[:] = thesis.TABLE_OFFSET
     A1 = np.zeros((M, n, n))
     A1[:, 1, 2], A1[:, 2, 1] = u, -u
     a1 = np.zeros((M, n))
@@ -70,29 +57,30 @@ def demo_artifact(k_theta: float = 1.0, k_y: float = 5.0, outer_scale: float = 0
         Y1[i] = K @ Q1 + q_scale * np.array([[0.02, 0.0, 0.05]])
 
     obj = {
-        "format": "pwapv-controller/1",
+        "format": FORMAT,
         "n": n, "m": m, "M": M,
         "state_names": ["theta", "s1", "y1"], "input_names": ["r"],
-        "regions": {"edges": _EDGES, "state_index": 0, "istar": 2,
+        "regions": {"edges": list(thesis.EDGES), "state_index": 0, "istar": 2,
                     "L": [[x, 0.0, 0.0] for x in _L], "l": _l},
-        "rho": {"min": -1.0, "max": 1.0, "rate_max": 2.0,
-                "grid": np.linspace(-1, 1, 20).tolist()},
+        "rho": {"min": thesis.CURVATURE_MIN, "max": thesis.CURVATURE_MAX,
+                "rate_max": thesis.CURVATURE_RATE_MAX,
+                "grid": np.linspace(thesis.CURVATURE_MIN, thesis.CURVATURE_MAX, 20).tolist()},
         "system": {"A": {"c0": A0, "c1": A1}, "a": {"c0": a0, "c1": a1},
                    "B": {"c0": B, "c1": np.zeros_like(B)}},
         "approximation": {"method": "thesis-table"},
-        "uncertainty": {"W_A": np.array([np.diag([w[0], w[1], w[1]]) for w in _WA]),
-                        "W_a": np.array([np.diag(w) for w in _Wa])},
-        "parameters": {"alpha": 0.01, "mu": [-100.0] * M,
-                       "eps": [7.2e6, 50.0, 100.0, 500.0, 50.0, 0.5], "k_lim": 1.0,
-                       "lambda_max": 1e-6, "Y_lim": [20.0, 20.0, 20.0],
-                       "formulation": "hand-written"},
+        "uncertainty": {"W_A": np.array([np.diag(w) for w in thesis.TABLE_W_A_DIAG]),
+                        "W_a": np.array([np.diag(w) for w in thesis.TABLE_W_a_DIAG])},
+        "parameters": {"alpha": thesis.ALPHA, "mu": [thesis.MU] * M, "eps": list(thesis.EPS),
+                       "k_lim": thesis.K_LIM, "lambda_max": thesis.LAMBDA_MAX,
+                       "Y_lim": list(thesis.Y_LIM), "formulation": "hand-written"},
         "decision": {"Q": {"c0": Q0, "c1": Q1}, "Y": {"c0": Y0, "c1": Y1},
                      "k": {"c0": k0, "c1": k1}},
         "certificate": {"certified": False, "margin": float("nan"),
                         "note": "hand-written demo gains; no LMI was solved"},
-        "vehicle": {"mass": 6.0, "inertia": 8.0, "half_track": 0.10, "wheel_radius": 0.05},
-        "motor": {"K_b": 1e-4, "K_m": 1.0, "R_a": 10.0, "L_a": 1e-3},
-        "path": {"speed": u, "curvature_min": -1.0, "curvature_max": 1.0,
-                 "curvature_rate_max": 2.0},
+        "vehicle": dict(thesis.VEHICLE),
+        "motor": dict(thesis.MOTOR),
+        "path": {"speed": u, "curvature_min": thesis.CURVATURE_MIN,
+                 "curvature_max": thesis.CURVATURE_MAX,
+                 "curvature_rate_max": thesis.CURVATURE_RATE_MAX},
     }
     return validate_artifact(obj)

@@ -11,6 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+import pwapv_contract as contract
+
 from ._closed_loop import ClosedLoop
 from ._custom_types import FlagPath, InputPath, RegionPath, State, StatePath, Times
 from ._paths import CurvatureProfile
@@ -161,11 +163,7 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
         return _reference_jit(loop, profile, x0, ts, rtol=rtol, atol=atol,
                               max_steps=max_steps)
     if method == "rk4":
-        save_every = int(round(dt_save / dt))
-        if save_every < 1 or abs(save_every * dt - dt_save) > 1e-9 * dt_save:
-            raise ValueError(f"simulate: with method 'rk4', dt = {dt} must divide dt_save = "
-                             f"{dt_save}")
-        return _rk4_jit(loop, profile, x0, t0, dt, n_save, save_every)
+        return _rk4_jit(loop, profile, x0, t0, dt, n_save, contract.save_every(dt, dt_save))
     raise ValueError(f"simulate: expected method 'tsit5' or 'rk4', found {method!r}")
 
 

@@ -9,6 +9,8 @@ from typing import Any
 import equinox as eqx
 import jax.numpy as jnp
 
+from pwapv_contract import thesis
+
 from ._custom_types import KinState, Pair, Scalar, ScalarLike
 
 
@@ -60,7 +62,9 @@ class Plant(eqx.Module):
     @classmethod
     def thesis(cls) -> "Plant":
         """Chapter 6's robot, with c = 0.10 m (see findings: the equations use 0.1, not 0.2)."""
-        return cls(*(jnp.asarray(x) for x in (6.0, 8.0, 0.10, 0.05, 1e-4, 1.0, 10.0, 1e-3, 0.10)))
+        return cls(**{k: jnp.asarray(v) for k, v in (*thesis.VEHICLE.items(),
+                                                     *thesis.MOTOR.items())},
+                   speed=jnp.asarray(thesis.SPEED))
 
 
 def kinematics(x1: KinState, u: ScalarLike, r: ScalarLike, c: ScalarLike,

@@ -98,11 +98,6 @@ class CurvatureProfile(eqx.Module):
         slope = (self.c[jc + 1] - self.c[jc]) / (self.t[jc + 1] - self.t[jc])
         return jnp.where((j >= 0) & (j < self.t.shape[0] - 1), slope, 0.0)
 
-    def interior_knots(self, t0: float, t1: float) -> np.ndarray:
-        """Knot times strictly inside (t0, t1), as numpy (for diffrax's `jump_ts`)."""
-        t = np.asarray(self.t)
-        return t[(t > t0) & (t < t1)]
-
     def to_dict(self) -> dict[str, list[float]]:
         """The JSON form `{"t": [...], "c": [...]}`."""
         return {"t": np.asarray(self.t).tolist(), "c": np.asarray(self.c).tolist()}
@@ -133,7 +128,10 @@ def load_profile(path: str | Path) -> CurvatureProfile:
 
 
 def save_profile(profile: CurvatureProfile, path: str | Path) -> Path:
-    """Write a profile as JSON."""
+    """Write a profile as the JSON that `load_profile` and `pwapv simulate --profile` read.
+
+    **Arguments:** `profile`; `path`: the file to write. **Returns:** the path.
+    """
     path = Path(path)
     path.write_text(json.dumps(profile.to_dict()))
     return path

@@ -9,11 +9,11 @@ import math
 
 import numpy as np
 
+from pwapv_contract import thesis
+
 from ._paths import CurvatureProfile, profile_from_segments
 
 
-THESIS_SPEED = 0.10
-THESIS_RATE_MAX = 2.0
 THESIS_T_FINAL = 250.0
 THESIS_SEGMENTS = (
     ("straight", 2.0),
@@ -34,7 +34,7 @@ THESIS_X0S = np.array([
 ])
 
 
-def thesis_profile(speed: float = THESIS_SPEED, rate_max: float = THESIS_RATE_MAX
+def thesis_profile(speed: float = thesis.SPEED, rate_max: float = thesis.CURVATURE_RATE_MAX
                    ) -> CurvatureProfile:
     """The scenario's curvature profile c(t) (knots in s, 1/m)."""
     return profile_from_segments(THESIS_SEGMENTS, speed, rate_max)

@@ -11,6 +11,8 @@ import dataclasses
 import numpy as np
 import scipy.linalg
 
+from pwapv_contract import thesis
+
 from . import _model
 from ._config import Config
 
@@ -142,38 +144,6 @@ def fit_pwa(edges: np.ndarray, istar: int, thetas: np.ndarray,
     return slope, offset
 
 
-# The printed table (6.6) for u = 0.1 and the thesis partition: theta column of A_i and a~_i.
-_TABLE_SLOPE = np.array([
-    [0.0, 0.0836, -0.0795],
-    [0.0, 0.1273, 0.0591],
-    [0.0, 0.0, 0.1000],
-    [0.0, -0.1273, 0.0591],
-    [0.0, -0.0836, -0.0795],
-])
-_TABLE_OFFSET = np.array([
-    [0.0, 0.0314, -0.2499],
-    [0.0, 0.1000, -0.0321],
-    [0.0, 0.0, 0.0],
-    [0.0, 0.1000, 0.0321],
-    [0.0, 0.0314, 0.2499],
-])
-# The printed bounds (6.8) and (6.9): diagonals of W_A_i and W_a_i.
-TABLE_W_A_DIAG = np.array([
-    [0.0002390, 0.0002273, 0.0002273],
-    [0.0003036, 0.0001657, 0.0001657],
-    [0.0002702, 0.0002262, 0.0002262],
-    [0.0003036, 0.0001657, 0.0001657],
-    [0.0002390, 0.0002273, 0.0002273],
-])
-TABLE_W_a_DIAG = np.array([
-    [0.0002273, 0.0002281, 0.0002295],
-    [0.0001657, 0.0003099, 0.0001855],
-    [0.0002262, 0.0002965, 0.0002305],
-    [0.0001657, 0.0003099, 0.0001855],
-    [0.0002273, 0.0002281, 0.0002295],
-])
-
-
 def build_pwa_model(cfg: Config) -> PWAModel:
     """The nominal PWAPV system of a configuration: problem 3.1 or the printed table (6.6)."""
     edges = np.asarray(cfg.partition.edges, dtype=float)
@@ -181,7 +151,7 @@ def build_pwa_model(cfg: Config) -> PWAModel:
     u = cfg.path.speed
     thetas = sample_thetas(cfg.approximation.samples)
     if cfg.approximation.method == "thesis-table":
-        slope, offset = _TABLE_SLOPE.copy(), _TABLE_OFFSET.copy()
+        slope, offset = thesis.TABLE_SLOPE.copy(), thesis.TABLE_OFFSET.copy()
     else:
         slope, offset = fit_pwa(edges, istar, thetas, u)
     M = len(edges) - 1

@@ -17,8 +17,10 @@ import dataclasses
 import cvxpy as cp
 import numpy as np
 
+from pwapv_contract import thesis
+
 from . import _model
-from ._approximation import PWAModel, TABLE_W_A_DIAG, TABLE_W_a_DIAG
+from ._approximation import PWAModel
 from ._config import Config
 from ._solve import solve, SolveRecord
 
@@ -29,7 +31,8 @@ class Bounds:
 
     **Fields:** `W_A`, `W_a`: (M, n, n) PSD. `poly`: (M, poly_order+1, n) coefficients of
     d_i(theta) = sum_p poly[i, p] theta^p (zero for the central region and the printed table).
-    `containment`: the dense-grid check, see `containment_check`. `solve`: solver record or None.
+    `containment`: the dense-grid check, see `containment_check`. `record`: the solver's
+    record (`SolveRecord`), or None for the printed table.
     """
 
     W_A: np.ndarray
@@ -205,8 +208,8 @@ def build_bounds(cfg: Config, model: PWAModel) -> Bounds:
     """Problem 3.2 (or the printed (6.8)/(6.9)) followed by the dense containment check."""
     n, M = _model.N_STATES, model.M
     if cfg.approximation.method == "thesis-table":
-        W_A = np.array([np.diag(d) for d in TABLE_W_A_DIAG])
-        W_a = np.array([np.diag(d) for d in TABLE_W_a_DIAG])
+        W_A = np.array([np.diag(d) for d in thesis.TABLE_W_A_DIAG])
+        W_a = np.array([np.diag(d) for d in thesis.TABLE_W_a_DIAG])
         poly = np.zeros((M, cfg.approximation.poly_order + 1, n))
         record = None
     else:

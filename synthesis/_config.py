@@ -7,13 +7,12 @@ import math
 from pathlib import Path
 from typing import Any
 
-from pwapv_contract import read_config
+from pwapv_contract import read_config, thesis
 
 
 FORMULATIONS = ("thesis", "two-sided", "robust")
 RECOMMENDED = "robust"
 APPROXIMATION_METHODS = ("fit", "thesis-table")
-THESIS_EDGES = (-math.pi, -math.pi / 2, -math.pi / 4, math.pi / 4, math.pi / 2, math.pi)
 
 
 class ConfigError(ValueError):
@@ -31,37 +30,37 @@ class Vehicle:
     mass [kg], inertia [kg m^2], half_track c [m] (the track is 2c), wheel_radius [m].
     """
 
-    mass: float = 6.0
-    inertia: float = 8.0
-    half_track: float = 0.10
-    wheel_radius: float = 0.05
+    mass: float = thesis.VEHICLE["mass"]
+    inertia: float = thesis.VEHICLE["inertia"]
+    half_track: float = thesis.VEHICLE["half_track"]
+    wheel_radius: float = thesis.VEHICLE["wheel_radius"]
 
 
 @dataclasses.dataclass(frozen=True)
 class Motor:
     """DC-motor constants of (2.14)-(2.16): K_b [V s/rad], K_m [N m/A], R_a [ohm], L_a [H]."""
 
-    K_b: float = 0.0001
-    K_m: float = 1.0
-    R_a: float = 10.0
-    L_a: float = 0.001
+    K_b: float = thesis.MOTOR["K_b"]
+    K_m: float = thesis.MOTOR["K_m"]
+    R_a: float = thesis.MOTOR["R_a"]
+    L_a: float = thesis.MOTOR["L_a"]
 
 
 @dataclasses.dataclass(frozen=True)
 class PathSpec:
     """Path: forward speed u = s_dot [m/s], curvature range [1/m] and rate bound [1/(m s)]."""
 
-    speed: float = 0.10
-    curvature_min: float = -1.0
-    curvature_max: float = 1.0
-    curvature_rate_max: float = 2.0
+    speed: float = thesis.SPEED
+    curvature_min: float = thesis.CURVATURE_MIN
+    curvature_max: float = thesis.CURVATURE_MAX
+    curvature_rate_max: float = thesis.CURVATURE_RATE_MAX
 
 
 @dataclasses.dataclass(frozen=True)
 class Partition:
     """Slabs of the heading error theta: `edges` cover [-pi, pi]; one slab holds 0 inside."""
 
-    edges: tuple[float, ...] = THESIS_EDGES
+    edges: tuple[float, ...] = thesis.EDGES
 
     @property
     def M(self) -> int:
@@ -99,12 +98,12 @@ class LMI:
     """
 
     formulation: str = "thesis"
-    alpha: float = 0.01
-    mu: tuple[float, ...] = (-100.0,) * 5
-    eps: tuple[float, ...] = (7.2e6, 50.0, 100.0, 500.0, 50.0, 0.5)
-    k_lim: float = 1.0
-    lambda_max: float = 1e-6
-    Y_lim: tuple[float, ...] = (20.0, 20.0, 20.0)
+    alpha: float = thesis.ALPHA
+    mu: tuple[float, ...] = (thesis.MU,) * (len(thesis.EDGES) - 1)
+    eps: tuple[float, ...] = thesis.EPS
+    k_lim: float = thesis.K_LIM
+    lambda_max: float = thesis.LAMBDA_MAX
+    Y_lim: tuple[float, ...] = thesis.Y_LIM
     grid_points: int = 20
     dense_factor: int = 10
     cond_max: float = 100.0
@@ -211,13 +210,13 @@ def _validate(cfg: Config) -> None:
     if not isinstance(a.inflate, bool):
         _fail("approximation.inflate", a.inflate, "must be true or false")
     if a.method == "thesis-table":
-        if len(edges) != len(THESIS_EDGES) or any(
-            abs(x - y) > 1e-9 for x, y in zip(edges, THESIS_EDGES)
+        if len(edges) != len(thesis.EDGES) or any(
+            abs(x - y) > 1e-9 for x, y in zip(edges, thesis.EDGES)
         ):
             _fail("approximation.method", a.method,
                   "the printed table (6.6)/(6.8)/(6.9) is only valid for the thesis partition "
-                  f"{[round(e, 6) for e in THESIS_EDGES]}; use method = 'fit'")
-        if abs(p.speed - 0.10) > 1e-12:
+                  f"{[round(e, 6) for e in thesis.EDGES]}; use method = 'fit'")
+        if abs(p.speed - thesis.SPEED) > 1e-12:
             _fail("approximation.method", a.method,
                   "the printed table (6.6) is only valid for path.speed = 0.1")
 

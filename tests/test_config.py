@@ -1,11 +1,15 @@
 """Configuration: every bad value gets an error naming the key, the value and the rule."""
 
 import math
+from pathlib import Path
 
 import pytest
 
 import synthesis
 from pwapv.cli import main
+
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 PI = math.pi
@@ -19,13 +23,14 @@ def write(tmp_path, text):
 
 
 def test_thesis_file_equals_preset():
-    cfg = synthesis.load_config("experiments/thesis.toml")
+    cfg = synthesis.load_config(ROOT / "experiments" / "thesis.toml")
     assert cfg == synthesis.preset("thesis")
     assert cfg.vehicle.half_track == 0.10
 
 
 def test_robust_file_equals_recommended_preset():
-    assert synthesis.load_config("experiments/robust.toml") == synthesis.preset("thesis-robust")
+    cfg = synthesis.load_config(ROOT / "experiments" / "robust.toml")
+    assert cfg == synthesis.preset("thesis-robust")
 
 
 def test_scalar_mu_is_broadcast_to_regions():

@@ -75,7 +75,7 @@ def test_simulate_argument_errors(parts):
     prof = pj.thesis_profile()
     with pytest.raises(ValueError, match="t_final > t0"):
         pj.simulate(loop, prof, jnp.zeros(3), 0.0)
-    with pytest.raises(ValueError, match="must divide dt_save"):
+    with pytest.raises(ValueError, match="dt: expected a step that divides dt_save"):
         pj.simulate(loop, prof, jnp.zeros(3), 1.0, method="rk4", dt=0.03, dt_save=0.1)
     with pytest.raises(ValueError, match="expected method"):
         pj.simulate(loop, prof, jnp.zeros(3), 1.0, method="euler")

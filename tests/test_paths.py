@@ -135,3 +135,15 @@ def test_profile_matches_numpy_interp_and_slopes():
         j = np.searchsorted(t, s, side="right") - 1
         ref = slopes[j] if 0 <= j < len(slopes) else 0.0
         assert float(prof.rate(s)) == pytest.approx(ref, abs=1e-15)
+
+
+def test_save_profile_round_trips_through_load_profile(tmp_path):
+    # the file is what `pwapv simulate --profile` reads: check it as plain JSON too
+    profile = pj.random_profile(3, 50.0, -1.0, 1.0, 2.0)
+    path = pj.save_profile(profile, tmp_path / "p.json")
+    raw = json.loads(path.read_text())
+    np.testing.assert_array_equal(raw["t"], np.asarray(profile.t))
+    back = pj.load_profile(path)
+    np.testing.assert_array_equal(np.asarray(back.c), np.asarray(profile.c))
+    ts = jnp.linspace(0.0, 50.0, 101)
+    np.testing.assert_array_equal(jax.vmap(back)(ts), jax.vmap(profile)(ts))

@@ -42,10 +42,6 @@ def test_gain_usability_rejects_huge_gains():
 
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
-    pytest.importorskip("cvxpy")
-    synthesis = pytest.importorskip("synthesis")
-    if not hasattr(synthesis, "synthesize"):
-        pytest.skip("the synthesis side has no synthesize() yet")
     from pwapv.cli import main
 
     out = tmp_path_factory.mktemp("reproduce")
@@ -60,9 +56,7 @@ def test_reproduce_runs_and_writes_everything(reproduced):
     assert elapsed < 300, f"pwapv reproduce took {elapsed:.0f} s"
     report = (out / "report.md").read_text()
     figures = re.findall(r"`(fig6_\d\d_[a-z_]+\.png)`", report)
-    expected = {f"fig6_{k:02d}" for k in (2, 3, 4, 6, 7, 8, 9, 10, 11, 12)}
-    if "Soeanto" in report:
-        expected |= {f"fig6_{k}" for k in (13, 14, 15, 16)}
+    expected = {f"fig6_{k:02d}" for k in (2, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16)}
     assert expected <= {f[:7] for f in figures}
     for f in figures:
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -73,19 +67,16 @@ def test_reproduce_certificate_is_reported_honestly(reproduced):
     _, out, _ = reproduced
     report = (out / "report.md").read_text()
     for label in ("thesis", "recommended"):
-        path = out / f"controller-{label}.json"
-        if not path.exists():
-            assert f"| {label} | synthesis failed" in report
-            continue
-        art = pwapv.load_artifact(path)
+        # both syntheses produce gains on the thesis data, so both artifacts must be there
+        art = pwapv.load_artifact(out / f"controller-{label}.json")
         row = next(line for line in report.splitlines() if line.startswith(f"| {label} ("))
-        if art["certificate"]["certified"] is True:
-            assert "| certified |" in row
-        else:
-            assert "**not certified**" in row and "| certified |" not in row
-        margin = art["certificate"].get("margin")
-        if isinstance(margin, float) and math.isfinite(margin):
-            assert f"{margin:.3g}" in row
+        claimed, other = (("| certified |", "**not certified**")
+                          if art["certificate"]["certified"] is True
+                          else ("**not certified**", "| certified |"))
+        assert claimed in row and other not in row
+        margin = art["certificate"]["margin"]
+        assert math.isfinite(margin)
+        assert f"{margin:.3g}" in row
 
 
 def test_reproduce_states_the_voltage_claim(reproduced):
