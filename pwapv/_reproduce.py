@@ -5,60 +5,103 @@ one), simulate the chapter-6-like scenario at the actuator level from 5 initial 
 (one on the path with θ = π), run the Soeanto baseline on the particular case, write PNG
 figures analogous to 6.1–6.4 and 6.6–6.16, and `report.md` with the measured numbers.
 
-This module orchestrates both halves, so it imports `synthesis` and `pwapv_jax` lazily.
+`reproduce` computes everything into a `Reproduction`; `write_figures` and `render_report`
+turn it into files, and `run_reproduce` is the command around the three.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import math
 import time
 from pathlib import Path
+from typing import Any
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+from matplotlib.figure import Figure
+
+import pwapv_jax as pj
+import synthesis
+from pwapv_contract import save_artifact, save_every, thesis
 
 
-T_FINAL = 250.0
+T_FINAL = pj.THESIS_T_FINAL
 DT = 0.01  # RK4 step [s]; the fast path, because sliding on facets stalls adaptive steps
 DT_SAVE = 0.1
-V_CLAIM = 20.0  # the thesis: "the input voltages ... less than 20 V"
 # Backstepping error gains: the thesis reuses α/2 (= 0.005 1/s, a 200 s time constant); the
 # findings recommend separate gains. The figures use the separate gains when both are run.
 GAINS = {"separate 1/s": 1.0, "thesis α/2": None}
+LABELS = ("thesis", "recommended")
 
 
-def _synthesize(formulation_label: str, out: Path, log: list[str]):
-    """Run synthesis; return (artifact or None, path or None, error text or None)."""
-    import synthesis
+@dataclasses.dataclass(frozen=True)
+class Synthesized:
+    """One synthesis outcome: the artifact (None if it raised), its file, the error text."""
 
-    from ._artifact import save_artifact
+    label: str
+    artifact: dict | None
+    path: Path | None
+    error: str | None
+    usable: bool = False
+    why: str = ""
 
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One batch of closed-loop trajectories: the loop and its `Trajectory` (batched)."""
+
+    name: str
+    loop: Any
+    traj: Any
+    artifact: dict | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Reproduction:
+    """Everything `pwapv reproduce` measured, before any of it is written."""
+
+    synthesized: dict[str, Synthesized]
+    runs: list[Run]
+    exact: Run | None
+    reference: Any
+    baseline: Run
+    profile: Any
+    log: list[str]
+    elapsed_s: float
+
+
+def _synthesize(label: str, out: Path, log: list[str]) -> Synthesized:
+    """Synthesize `label` ("thesis" or "recommended") on the thesis preset and save it."""
     cfg = synthesis.preset("thesis")
-    form = synthesis.RECOMMENDED if formulation_label == "recommended" else "thesis"
+    form = synthesis.RECOMMENDED if label == "recommended" else "thesis"
     t0 = time.perf_counter()
     try:
         # The recommended formulation comes with its own LMI settings (synthesis.recommended).
         art = synthesis.synthesize(synthesis.recommended(cfg) if form == synthesis.RECOMMENDED
                                    else cfg.replace(formulation=form))
     except Exception as err:  # report, do not crash: the other half may still run
-        log.append(f"synthesis '{formulation_label}' raised: {err!r}")
-        return None, None, f"{type(err).__name__}: {err}"
-    path = out / f"controller-{formulation_label}.json"
-    save_artifact(art, path)
-    log.append(f"synthesis '{formulation_label}' ({form}): {time.perf_counter() - t0:.1f} s")
-    return art, path, None
+        log.append(f"synthesis '{label}' raised: {err!r}")
+        return Synthesized(label, None, None, f"{type(err).__name__}: {err}", False,
+                           "synthesis failed")
+    path = save_artifact(art, out / f"controller-{label}.json")
+    log.append(f"synthesis '{label}' ({form}): {time.perf_counter() - t0:.1f} s")
+    if not np.all(np.isfinite(art["decision"]["Q"]["c0"])):
+        return Synthesized(label, art, path, None, False, "non-finite decision variables")
+    usable, why, _ = pj.gain_usability(pj.PWAPVController.from_artifact(art),
+                                       art["path"]["curvature_min"],
+                                       art["path"]["curvature_max"])
+    return Synthesized(label, art, path, None, usable, why)
 
 
 @functools.cache
 def _batch_rk4():
     """RK4 over a batch of initial states, jitted once per loop structure (gains are arrays,
-    so the gain variants share one compilation). Built lazily: `pwapv` itself never imports
-    JAX."""
-    import equinox as eqx
-    import jax
-
-    import pwapv_jax as pj
+    so the gain variants share one compilation)."""
 
     @eqx.filter_jit
     def run(loop, profile, x0s, n_save, every):
@@ -67,413 +110,497 @@ def _batch_rk4():
     return run
 
 
-def _simulate_cases(art, x0s, profile, derivatives="thesis", level="actuator", gain=None):
-    import jax.numpy as jnp
-
-    import pwapv_jax as pj
-
-    ctl = pj.PWAPVController.from_artifact(art)
-    plant = pj.Plant.from_artifact(art)
-    loop = pj.ClosedLoop.build(ctl, plant, level=level, derivatives=derivatives, k_vel=gain,
-                               k_torque=gain)
+def _simulate(loop, x0s, profile):
     n_save = int(round(T_FINAL / DT_SAVE))
-    every = int(round(DT_SAVE / DT))
     x0f = jnp.stack([loop.initial_state(jnp.asarray(x), profile) for x in x0s])
-    return loop, _batch_rk4()(loop, profile, x0f, n_save, every)
+    return _batch_rk4()(loop, profile, x0f, n_save, save_every(DT, DT_SAVE))
 
 
-def _reference_check(art, x0, profile, gain):
-    """The particular case once more with the adaptive reference (may stall on facets)."""
-    import jax.numpy as jnp
-
-    import pwapv_jax as pj
-
-    ctl = pj.PWAPVController.from_artifact(art)
-    loop = pj.ClosedLoop.build(ctl, pj.Plant.from_artifact(art), "actuator", "thesis",
-                               k_vel=gain, k_torque=gain)
-    tr = pj.simulate(loop, profile, jnp.asarray(x0), T_FINAL, dt_save=1.0, max_steps=100_000)
-    return tr
+def _loop(art, derivatives="thesis", gain=None):
+    return pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art), pj.Plant.from_artifact(art),
+                               level="actuator", derivatives=derivatives, k_vel=gain,
+                               k_torque=gain)
 
 
-def _summaries(traj, loop, k):
-    from pwapv_jax._metrics import peaks, settling_time
+def _timed(log: list[str], text: str, fn, *args):
+    t0 = time.perf_counter()
+    value = fn(*args)
+    jax.block_until_ready(jax.tree_util.tree_leaves(value))
+    log.append(f"{text} in {time.perf_counter() - t0:.1f} s")
+    return value
 
-    t = np.asarray(traj.t[k])
-    x = np.asarray(traj.x[k])
-    names = loop.state_names
-    x1 = x[:, [names.index("theta"), names.index("s1"), names.index("y1")]]
+
+def reproduce(out: Path, echo=print) -> Reproduction:
+    """Synthesize, simulate and run the baseline; writes only the two artifacts into `out`.
+
+    **Arguments:** `out`: an existing folder; `echo`: called with one progress line per stage.
+    """
+    start = time.perf_counter()
+    log: list[str] = []
+    synthesized = {}
+    for label in LABELS:
+        synthesized[label] = _synthesize(label, out, log)
+        err = synthesized[label].error
+        echo(f"pwapv reproduce: synthesis '{label}': {'failed: ' + err if err else 'done'}")
+
+    profile = pj.thesis_profile()
+    x0s = pj.THESIS_X0S
+    runs = []
+    for label in ("recommended", "thesis"):
+        s = synthesized[label]
+        if not s.usable:
+            log.append(f"'{label}' controller not simulated: {s.why}")
+            continue
+        for gname, gain in GAINS.items():
+            loop = _loop(s.artifact, gain=gain)
+            name = f"{label}, gains {gname}"
+            traj = _timed(log, f"'{name}': 5 actuator-level trajectories (RK4, dt = {DT} s, "
+                               f"{T_FINAL:g} s)", _simulate, loop, x0s, profile)
+            runs.append(Run(name, loop, traj, s.artifact))
+            echo(f"pwapv reproduce: simulated '{name}'")
+
+    exact = reference = None
+    if runs:
+        art, gain = runs[0].artifact, next(iter(GAINS.values()))
+        loop = _loop(art, "exact", gain)
+        exact = Run(runs[0].name, loop, _timed(
+            log, f"'{runs[0].name}' particular case with exact derivatives", _simulate, loop,
+            x0s[:1], profile), art)
+        try:
+            t0 = time.perf_counter()
+            # the particular case once more with the adaptive reference (may stall on facets)
+            reference = pj.simulate(_loop(art, gain=gain), profile, jnp.asarray(x0s[0]),
+                                    T_FINAL, dt_save=1.0, max_steps=100_000)
+            log.append(f"Tsit5 reference of the particular case: success = "
+                       f"{bool(reference.success)}, {int(reference.num_steps)} steps, "
+                       f"{time.perf_counter() - t0:.1f} s")
+        except Exception as err:  # pragma: no cover - diagnostic only
+            log.append(f"Tsit5 reference failed: {err!r}")
+
+    base_loop = pj.SoeantoLoop.build(pj.Plant.thesis())
+    baseline = Run("Soeanto et al.", base_loop, _timed(
+        log, "Soeanto baseline, particular case", _simulate, base_loop, x0s[:1], profile))
+    echo("pwapv reproduce: simulated the Soeanto baseline")
+    return Reproduction(synthesized, runs, exact, reference, baseline, profile, log,
+                        time.perf_counter() - start)
+
+
+# --------------------------------------------------------------------------- the numbers
+
+
+def case_summary(run: Run, k: int) -> dict:
+    """Final errors (θ wrapped to (−π, π]), settling times [s] and peak inputs of case `k`."""
+    t = np.asarray(run.traj.t[k])
+    x = np.asarray(run.traj.x[k])
+    names = run.loop.state_names
+    x1 = x[:, [names.index("theta"), names.index("s1"), names.index("y1")]].copy()
+    x1[:, 0] = np.asarray(pj.wrap_angle(jnp.asarray(x1[:, 0])))
     out = {
         "final": dict(zip(("theta", "s1", "y1"), x1[-1].tolist(), strict=True)),
-        "settle": settling_time(t, x1),
-        "settle_theta_y1": settling_time(t, x1, include_s1=False),
-        "peak_r": float(np.abs(x[:, names.index("r")]).max()) if "r" in names
-        else float(np.abs(np.asarray(traj.inputs[k])).max()),
-        "peaks": peaks(np.asarray(traj.inputs[k]), loop.input_names),
+        "settle": pj.settling_time(t, x1),
+        "settle_theta_y1": pj.settling_time(t, x1, include_s1=False),
+        "peak_r": float(np.abs(x[:, names.index("r")]).max()),
+        "peaks": pj.peaks(np.asarray(run.traj.inputs[k]), run.loop.input_names),
         "finite": bool(np.all(np.isfinite(x))),
     }
     if "T_R" in names:
-        out["peaks"].update(peaks(x[:, :2], ("T_R", "T_L")))
+        out["peaks"].update(pj.peaks(x[:, :2], ("T_R", "T_L")))
     return out
 
 
+def peak_voltage(run: Run) -> float:
+    """The largest |V_R|, |V_L| [V] over every case of a run."""
+    return float(np.abs(np.asarray(run.traj.inputs)).max())
+
+
+# --------------------------------------------------------------------------- the report
+
+
 def _fmt(v, spec=".3g"):
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "—" if v is None else ("not settled" if v != v else f"{v}")
+    if v is None:
+        return "—"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "not settled" if v != v else f"{v}"
     return format(v, spec)
 
 
-def _plots(out: Path, profile, runs, base, speed):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    import pwapv_jax as pj
-
-    figs = []
-
-    def save(fig, name):
-        fig.tight_layout()
-        fig.savefig(out / name, dpi=110)
-        plt.close(fig)
-        figs.append(name)
-
-    tk = np.linspace(0, T_FINAL, 2501)
-    c = np.interp(tk, np.asarray(profile.t), np.asarray(profile.c))
-    cdot = np.array([float(profile.rate(t)) for t in tk])
-    Xp, Yp, _ = pj.path_geometry(profile, speed, speed * tk)
-
-    label, loop, traj, art = runs[0]
-    fig, ax = plt.subplots(2, 1, figsize=(7, 9))
-    ax[0].plot(Xp, Yp, "k")
-    ax[0].set_title("desired path")
-    ax[1].plot(Xp, Yp, "k", lw=2, label="desired")
-    for k in range(traj.x.shape[0]):
-        x = np.asarray(traj.x[k])
-        t = np.asarray(traj.t[k])
-        X, Y, _ = pj.vehicle_pose(profile, speed, speed * t, x[:, -3], x[:, -2], x[:, -1])
-        ax[1].plot(X, Y, lw=1, label=f"case {k + 1}")
-    ax[1].set_title(f"actual trajectories, 5 initial conditions ({label})")
-    for a in ax:
-        a.set_aspect("equal")
-        a.set_xlabel("X [m]")
-        a.set_ylabel("Y [m]")
-    ax[1].legend(fontsize=7)
-    save(fig, "fig6_02_trajectories.png")
-
-    fig, ax = plt.subplots(figsize=(7, 3))
-    ax.plot(tk, c)
-    ax.axhline(1, ls=":", c="gray")
-    ax.axhline(-1, ls=":", c="gray")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("c [1/m]")
-    ax.set_title("curvature c(t)")
-    save(fig, "fig6_03_curvature.png")
-
-    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    ax[0].plot(tk, cdot)
-    ax[0].axhline(2, ls=":", c="gray")
-    ax[0].axhline(-2, ls=":", c="gray")
-    ax[0].set_ylabel("dc/dt [1/(m s)]")
-    ax[1].plot(tk, c)
-    ax[1].set_ylabel("c [1/m]")
-    ax[1].set_xlabel("t [s]")
-    save(fig, "fig6_04_curvature_rate.png")
-
-    def particular(prefix, loop, traj, k, title):
-        t = np.asarray(traj.t[k])
-        x = np.asarray(traj.x[k])
-        names = loop.state_names
-        s = speed * t if "s" not in names else x[:, names.index("s")]
-        x1 = x[:, [names.index("theta"), names.index("s1"), names.index("y1")]]
-        X, Y, _ = pj.vehicle_pose(profile, speed, s, x1[:, 0], x1[:, 1], x1[:, 2])
-        fig, ax = plt.subplots(figsize=(7, 6))
-        ax.plot(Xp, Yp, "k", label="desired")
-        ax.plot(X, Y, "r", label="actual")
-        ax.set_aspect("equal")
-        ax.legend()
-        ax.set_title(f"actual trajectory, θ0 = π ({title})")
-        save(fig, f"{prefix[0]}_trajectory.png")
-        fig, ax = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-        for j, n in enumerate(("θ [rad]", "s1 [m]", "y1 [m]")):
-            ax[j].plot(t, x1[:, j])
-            ax[j].set_ylabel(n)
-        ax[-1].set_xlabel("t [s]")
-        ax[0].set_title(f"kinematic errors ({title})")
-        save(fig, f"{prefix[1]}_kinematic_errors.png")
-        fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-        ax[0].plot(t, x[:, names.index("u")])
-        ax[0].set_ylabel("u [m/s]")
-        ax[1].plot(t, x[:, names.index("r")])
-        ax[1].set_ylabel("r [rad/s]")
-        ax[1].set_xlabel("t [s]")
-        ax[0].set_title(f"dynamic states ({title})")
-        save(fig, f"{prefix[2]}_dynamic_states.png")
-        return t, x
-
-    t, x = particular(("fig6_06", "fig6_07", "fig6_08"), loop, traj, 0, label)
-    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    ax[0].plot(t, x[:, 0])
-    ax[0].set_ylabel("T_R [N m]")
-    ax[1].plot(t, x[:, 1])
-    ax[1].set_ylabel("T_L [N m]")
-    ax[1].set_xlabel("t [s]")
-    save(fig, "fig6_09_torques.png")
-    V = np.asarray(traj.inputs[0])
-    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    for j, n in enumerate(("V_R [V]", "V_L [V]")):
-        ax[j].plot(t, V[:, j])
-        ax[j].axhline(V_CLAIM, ls=":", c="gray")
-        ax[j].axhline(-V_CLAIM, ls=":", c="gray")
-        ax[j].set_ylabel(n)
-    ax[1].set_xlabel("t [s]")
-    save(fig, "fig6_10_voltages.png")
-    fig, ax = plt.subplots(figsize=(7, 3))
-    ax.plot(t, np.asarray(traj.r_des[0]))
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("r_des [rad/s]")
-    save(fig, "fig6_11_r_des.png")
-    fig, ax = plt.subplots(figsize=(7, 3))
-    ax.step(t, np.asarray(traj.region[0]) + 1, where="post")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("region R_i")
-    ax.set_yticks(range(1, 6))
-    save(fig, "fig6_12_regions.png")
-
-    # side-by-side of further usable controllers (e.g. the thesis formulation)
-    for j, (label2, loop2, traj2, _) in enumerate(runs[1:]):
-        particular((f"side{j + 1}_06", f"side{j + 1}_07", f"side{j + 1}_08"), loop2,
-                   traj2, 0, label2)
-
-    if base is not None:
-        bloop, btraj = base
-        t, x = particular(("fig6_13", "fig6_14", "fig6_15"), bloop, btraj, 0, "Soeanto et al.")
-        T = np.asarray(btraj.inputs[0])
-        fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-        ax[0].plot(t, T[:, 0], label="Soeanto")
-        ax[1].plot(t, T[:, 1], label="Soeanto")
-        tp, xp = np.asarray(traj.t[0]), np.asarray(traj.x[0])
-        ax[0].plot(tp, xp[:, 0], "--", label=f"PWAPV ({label})")
-        ax[1].plot(tp, xp[:, 1], "--", label=f"PWAPV ({label})")
-        ax[0].set_ylabel("T_R [N m]")
-        ax[1].set_ylabel("T_L [N m]")
-        ax[1].set_xlabel("t [s]")
-        ax[0].legend(fontsize=8)
-        save(fig, "fig6_16_torques_soeanto.png")
-    return figs
+def _cell(text: str) -> str:
+    # a bare '|' inside a cell ends it and breaks the table
+    return str(text).replace("|", "\\|")
 
 
-def _pwa_figure(out: Path, art) -> str | None:
+def _table(header: list[str], rows: list[list]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        assert len(r) == len(header), (header, r)
+        lines.append("| " + " | ".join(_cell(c) for c in r) + " |")
+    return lines
+
+
+def _certificate_rows(rep: Reproduction) -> list[list]:
+    rows = []
+    for label in LABELS:
+        s = rep.synthesized[label]
+        if s.artifact is None:
+            rows.append([label, f"synthesis failed: {s.error}", "—", "—", "—", "—", "no"])
+            continue
+        c = s.artifact["certificate"]
+        cert = "certified" if c.get("certified") is True else "**not certified**"
+        rows.append([f"{label} ({s.artifact['parameters']['formulation']})",
+                     c.get("status", "—"), cert, _fmt(c.get("margin")), _fmt(c.get("cond_Q")),
+                     _fmt(c.get("max_abs_K")), f"{'yes' if s.usable else 'no'}: {s.why}"])
+    return rows
+
+
+def _summary_lines(rep: Reproduction) -> list[str]:
+    certified = [lb for lb in LABELS if rep.synthesized[lb].artifact is not None
+                 and rep.synthesized[lb].artifact["certificate"].get("certified") is True]
+    lines = ["## Summary", ""]
+    lines.append("- **Certificates:** " + (
+        f"certified by the numpy re-check: {', '.join(certified)}." if certified else
+        "neither controller is certified: the numpy re-check finds a positive LMI margin "
+        "(table below). On straight segments s1 is uncontrollable with the fixed-speed "
+        "target ṡ = u, so no α > 0 certificate can hold there."))
+    unusable = [lb for lb in LABELS if not rep.synthesized[lb].usable]
+    if unusable:
+        lines.append(f"- **Not simulated:** {', '.join(unusable)} "
+                     f"({'; '.join(_cell(rep.synthesized[lb].why) for lb in unusable)}).")
+    for run in rep.runs:
+        n = run.traj.x.shape[0]
+        settled = sum(math.isfinite(case_summary(run, k)["settle_theta_y1"]) for k in range(n))
+        vmax = peak_voltage(run)
+        lines.append(f"- **{run.name}:** {settled} of {n} cases settle in θ and y1 within "
+                     f"{T_FINAL:g} s; peak |V| = {vmax:.3g} V "
+                     f"({'within' if vmax < thesis.V_CLAIM else 'above'} the thesis's "
+                     f"{thesis.V_CLAIM:g} V).")
+    b = case_summary(rep.baseline, 0)
+    lines += [f"- **Soeanto et al.** (particular case): settles, s1 included, in "
+              f"{_fmt(b['settle'], '.1f')} s, with peak torques "
+              f"{max(b['peaks']['T_R'], b['peaks']['T_L']):.3g} N m.", ""]
+    return lines
+
+
+def _run_lines(run: Run) -> list[str]:
+    rows = []
+    for k in range(run.traj.x.shape[0]):
+        s = case_summary(run, k)
+        p = s["peaks"]
+        rows.append([k + 1, ", ".join(f"{v:.3g}" for v in pj.THESIS_X0S[k]),
+                     f"{s['final']['theta']:+.3g}", f"{s['final']['s1']:+.3g}",
+                     f"{s['final']['y1']:+.3g}", _fmt(s["settle"], ".1f"),
+                     _fmt(s["settle_theta_y1"], ".1f"), f"{s['peak_r']:.3g}",
+                     f"{p['T_R']:.3g}", f"{p['T_L']:.3g}", f"{p['V_R']:.3g}", f"{p['V_L']:.3g}"])
+    vmax = peak_voltage(run)
+    verdict = "holds" if vmax < thesis.V_CLAIM else "does **not** hold"
+    header = ["case", "x0 (θ [rad], s1 [m], y1 [m])", "final θ [rad]", "final s1 [m]",
+              "final y1 [m]", "settling (θ, s1, y1) [s]", "settling (θ, y1) [s]",
+              "peak abs r [rad/s]", "peak abs T_R [N m]", "peak abs T_L [N m]",
+              "peak abs V_R [V]", "peak abs V_L [V]"]
+    return ([f"### controller '{run.name}'", ""] + _table(header, rows) + [
+        "", f"Thesis claim |V| < {thesis.V_CLAIM:g} V: {verdict} for '{run.name}' — the "
+            f"largest |V| over the 5 cases is {vmax:.3g} V.", ""])
+
+
+def _extra_lines(rep: Reproduction) -> list[str]:
+    lines = []
+    if rep.exact is not None:
+        s = case_summary(rep.exact, 0)
+        p = s["peaks"]
+        lines += [f"Particular case with `exact` derivatives ('{rep.exact.name}'): final θ = "
+                  f"{s['final']['theta']:+.3g} rad, s1 = {s['final']['s1']:+.3g} m, y1 = "
+                  f"{s['final']['y1']:+.3g} m; settling {_fmt(s['settle'], '.1f')} s; peak "
+                  f"|V| = {max(p['V_R'], p['V_L']):.3g} V.", ""]
+    ref = rep.reference
+    if ref is not None:
+        xr = np.asarray(ref.x)
+        th = float(pj.wrap_angle(jnp.asarray(xr[-1, -3])))
+        lines += [f"Tsit5 reference of the particular case: success = {bool(ref.success)}"
+                  + (f", final (θ, s1, y1) = ({th:+.3g} rad, {xr[-1, -2]:+.3g} m, "
+                     f"{xr[-1, -1]:+.3g} m)" if bool(ref.success) else
+                     " (an adaptive step size stalls when the state slides along a region "
+                     "facet; the RK4 results above do not depend on it)") + ".", ""]
+    return lines
+
+
+def _baseline_lines(rep: Reproduction) -> list[str]:
+    if not rep.runs:
+        return []
+    header = ["", "peak abs T_R [N m]", "peak abs T_L [N m]", "settling (θ, s1, y1) [s]",
+              "final θ [rad]", "final s1 [m]", "final y1 [m]"]
+    rows = []
+    for name, run in ((f"PWAPV ('{rep.runs[0].name}')", rep.runs[0]),
+                      ("Soeanto et al.", rep.baseline)):
+        s = case_summary(run, 0)
+        rows.append([name, f"{s['peaks']['T_R']:.3g}", f"{s['peaks']['T_L']:.3g}",
+                     _fmt(s["settle"], ".1f"), f"{s['final']['theta']:+.3g}",
+                     f"{s['final']['s1']:+.3g}", f"{s['final']['y1']:+.3g}"])
+    return ["## Comparison with Soeanto et al. (section 6.5)", "",
+            "Same scenario, initial condition (on the path, θ = π). Soeanto's law with "
+            "k1 = k2 = γ = k_δ = 1, θ_a = π/4 and a torque-level backstepping law "
+            "(k_u = k_r = 1 1/s); torques are its inputs, as in the thesis.", ""
+            ] + _table(header, rows) + [
+            "", "Note: Soeanto's s1 is measured to a virtual target that it steers itself, "
+                f"the PWAPV s1 to a target moving at the fixed speed ṡ = {thesis.SPEED:g} m/s.",
+            ""]
+
+
+def render_report(rep: Reproduction, figures: list[str]) -> str:
+    """The Markdown text of `report.md`: a summary first, then the tables, figures and log."""
+    lines = ["# Chapter 6 reproduced", "",
+             f"Scenario: straight lines and circles (c ∈ [−1, 1] 1/m, |ċ| ≤ 2 1/(m·s)), ending "
+             f"on a straight line, ṡ = {thesis.SPEED:g} m/s, {T_FINAL:g} s, actuator level, 5 "
+             f"initial conditions; case 1 is the thesis's particular case (on the path, θ = π). "
+             f"Integrator: RK4, dt = {DT} s, samples every {DT_SAVE} s. Derivatives in "
+             f"`thesis` mode unless stated. Each usable controller runs with two choices of "
+             f"backstepping error gains (k_u = k_r = k_TR = k_TL): the thesis's α/2 and "
+             f"separate gains of 1 1/s; figures 6.2–6.12 show the first run listed. Angles are "
+             f"wrapped to (−π, π]; regions are numbered 0–4 from θ = −π, as in the artifact.",
+             ""]
+    lines += _summary_lines(rep)
+    lines += ["## Certificates", ""] + _table(
+        ["formulation", "solver status", "certified", "margin", "cond Q", "max abs K",
+         "simulated?"], _certificate_rows(rep))
+    lines += ["", "The margin is the certificate's own number from the artifact (its largest "
+              "LMI eigenvalue over the dense grid, as reported by the synthesis side: < 0 is "
+              "needed). A controller is simulated when its decision variables are finite, "
+              "Q(c) is positive definite on [c_min, c_max] and max abs K_i(c) ≤ 100.", ""]
+    if rep.runs:
+        lines += ["## PWAPV closed loop (actuator level)", ""]
+        for run in rep.runs:
+            lines += _run_lines(run)
+        lines += _extra_lines(rep)
+    lines += _baseline_lines(rep)
+    lines += ["## Settling criterion", "",
+              "Settled once |θ| ≤ 0.05 rad, |s1| ≤ 0.02 m and |y1| ≤ 0.02 m hold until the end "
+              "(the second column drops s1: with u = ṡ on a straight line ṡ1 = u(cos θ − 1) ≤ 0, "
+              "so a robot behind its target cannot catch up at the kinematic level).", "",
+              "## Figures", ""] + [f"- `{f}`" for f in figures] + [
+              "", "## Log", ""] + [f"- {m}" for m in rep.log] + [
+              f"- total run time {rep.elapsed_s:.0f} s", ""]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- the figures
+
+
+def _save(fig: Figure, out: Path, name: str, figures: list[str]) -> None:
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=110)
+    figures.append(name)
+
+
+def _fig_pwa(out: Path, art: dict, figures: list[str]) -> None:
     """Figure 6.1 analogue: u(cos θ − 1) and u·sin θ with the artifact's PWA model at c = 0."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     u = art["path"]["speed"]
     edges = art["regions"]["edges"]
     A0, a0 = art["system"]["A"]["c0"], art["system"]["a"]["c0"]
     th = np.linspace(-math.pi, math.pi, 721)
     i = np.clip(np.searchsorted(edges, th, side="left") - 1, 0, art["M"] - 1)
-    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    fig = Figure(figsize=(7, 5))
+    ax = fig.subplots(2, 1, sharex=True)
     # rows 1 and 2 of A_i·x + a_i at s1 = y1 = 0, c = 0, against the true f(θ) − the c-part
     true = (u * np.cos(th) - u, u * np.sin(th))
-    for j, name in enumerate(("u(cos θ − 1)", "u sin θ")):
-        approx = A0[i, j + 1, 0] * th + a0[i, j + 1]
+    for j, name in enumerate(("ṡ1 part: u(cos θ − 1) [m/s]", "ẏ1 part: u sin θ [m/s]")):
         ax[j].plot(th, true[j], "k", label="nonlinear")
-        ax[j].plot(th, approx, "r--", label="PWA")
+        ax[j].plot(th, A0[i, j + 1, 0] * th + a0[i, j + 1], "r--", label="PWA")
+        for e in edges[1:-1]:
+            ax[j].axvline(e, ls=":", c="gray", lw=0.8)
         ax[j].set_ylabel(name)
         ax[j].legend(fontsize=8)
     ax[1].set_xlabel("θ [rad]")
-    fig.tight_layout()
-    fig.savefig(out / "fig6_01_pwa_fit.png", dpi=110)
-    plt.close(fig)
-    return "fig6_01_pwa_fit.png"
+    _save(fig, out, "fig6_01_pwa_fit.png", figures)
+
+
+def _fig_path(out: Path, rep: Reproduction, geometry, figures: list[str]) -> None:
+    """Figures 6.2–6.4: the path with every case's trajectory, c(t) and ċ(t)."""
+    tk, c, cdot, Xp, Yp = geometry
+    run, speed = rep.runs[0], thesis.SPEED
+    fig = Figure(figsize=(7, 9))
+    ax = fig.subplots(2, 1)
+    ax[0].plot(Xp, Yp, "k")
+    ax[0].set_title("desired path")
+    ax[1].plot(Xp, Yp, "k", lw=2, label="desired")
+    for k in range(run.traj.x.shape[0]):
+        x, t = np.asarray(run.traj.x[k]), np.asarray(run.traj.t[k])
+        X, Y, _ = pj.vehicle_pose(rep.profile, speed, speed * t, x[:, -3], x[:, -2], x[:, -1])
+        ax[1].plot(X, Y, lw=1, label=f"case {k + 1}")
+    ax[1].set_title(f"actual trajectories, 5 initial conditions ({run.name})")
+    for a in ax:
+        a.set_aspect("equal")
+        a.set_xlabel("X [m]")
+        a.set_ylabel("Y [m]")
+    ax[1].legend(fontsize=7)
+    _save(fig, out, "fig6_02_trajectories.png", figures)
+
+    fig = Figure(figsize=(7, 3))
+    ax = fig.subplots()
+    ax.plot(tk, c)
+    for v in (thesis.CURVATURE_MIN, thesis.CURVATURE_MAX):
+        ax.axhline(v, ls=":", c="gray")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("c [1/m]")
+    ax.set_title("curvature c(t)")
+    _save(fig, out, "fig6_03_curvature.png", figures)
+
+    fig = Figure(figsize=(7, 5))
+    ax = fig.subplots(2, 1, sharex=True)
+    ax[0].plot(tk, cdot)
+    for v in (-thesis.CURVATURE_RATE_MAX, thesis.CURVATURE_RATE_MAX):
+        ax[0].axhline(v, ls=":", c="gray")
+    ax[0].set_ylabel("dc/dt [1/(m s)]")
+    ax[1].plot(tk, c)
+    ax[1].set_ylabel("c [1/m]")
+    ax[1].set_xlabel("t [s]")
+    _save(fig, out, "fig6_04_curvature_rate.png", figures)
+
+
+def _kinematic(run: Run, k: int = 0):
+    """(t, wrapped [θ, s1, y1], full state, arc length s of the frame point) of case k."""
+    t, x = np.asarray(run.traj.t[k]), np.asarray(run.traj.x[k])
+    names = run.loop.state_names
+    x1 = x[:, [names.index("theta"), names.index("s1"), names.index("y1")]].copy()
+    x1[:, 0] = np.asarray(pj.wrap_angle(jnp.asarray(x1[:, 0])))
+    s = x[:, names.index("s")] if "s" in names else thesis.SPEED * t
+    return t, x1, x, s
+
+
+def _fig_case(out: Path, prefix: tuple[str, str, str], runs: list[Run], rep: Reproduction,
+              geometry, figures: list[str]) -> None:
+    """The particular case (θ0 = π) of each run on shared axes: the trajectory in the plane,
+    the kinematic errors and the dynamic states u, r (figures 6.6–6.8 or 6.13–6.15)."""
+    _, _, _, Xp, Yp = geometry
+    title = " vs ".join(r.name for r in runs)
+    fig = Figure(figsize=(7, 6))
+    ax = fig.subplots()
+    ax.plot(Xp, Yp, "k", label="desired")
+    for r in runs:
+        _, x1, _, s = _kinematic(r)
+        X, Y, _ = pj.vehicle_pose(rep.profile, thesis.SPEED, s, x1[:, 0], x1[:, 1], x1[:, 2])
+        ax.plot(X, Y, label=r.name)
+    ax.set_aspect("equal")
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    ax.legend(fontsize=8)
+    ax.set_title(f"actual trajectory, θ0 = π ({title})", fontsize=9)
+    _save(fig, out, f"{prefix[0]}_trajectory.png", figures)
+
+    fig = Figure(figsize=(7, 7))
+    ax = fig.subplots(3, 1, sharex=True)
+    for r in runs:
+        t, x1, _, _ = _kinematic(r)
+        for j in range(3):
+            ax[j].plot(t, x1[:, j], label=r.name)
+    for j, n in enumerate(("θ [rad]", "s1 [m]", "y1 [m]")):
+        ax[j].set_ylabel(n)
+    ax[-1].set_xlabel("t [s]")
+    ax[0].legend(fontsize=8)
+    ax[0].set_title(f"kinematic errors ({title})", fontsize=9)
+    _save(fig, out, f"{prefix[1]}_kinematic_errors.png", figures)
+
+    fig = Figure(figsize=(7, 5))
+    ax = fig.subplots(2, 1, sharex=True)
+    for r in runs:
+        t, _, x, _ = _kinematic(r)
+        names = r.loop.state_names
+        ax[0].plot(t, x[:, names.index("u")], label=r.name)
+        ax[1].plot(t, x[:, names.index("r")], label=r.name)
+    ax[0].set_ylabel("u [m/s]")
+    ax[1].set_ylabel("r [rad/s]")
+    ax[1].set_xlabel("t [s]")
+    ax[0].legend(fontsize=8)
+    ax[0].set_title(f"dynamic states ({title})", fontsize=9)
+    _save(fig, out, f"{prefix[2]}_dynamic_states.png", figures)
+
+
+def _fig_actuation(out: Path, rep: Reproduction, figures: list[str]) -> None:
+    """Figures 6.9–6.12 for the first run's particular case: torques, voltages, r_des, region."""
+    run = rep.runs[0]
+    t, _, x, _ = _kinematic(run)
+    fig = Figure(figsize=(7, 5))
+    ax = fig.subplots(2, 1, sharex=True)
+    for j, n in enumerate(("T_R [N m]", "T_L [N m]")):
+        ax[j].plot(t, x[:, j])
+        ax[j].set_ylabel(n)
+    ax[1].set_xlabel("t [s]")
+    _save(fig, out, "fig6_09_torques.png", figures)
+
+    V = np.asarray(run.traj.inputs[0])
+    fig = Figure(figsize=(7, 5))
+    ax = fig.subplots(2, 1, sharex=True)
+    for j, n in enumerate(("V_R [V]", "V_L [V]")):
+        ax[j].plot(t, V[:, j], label=n.split()[0])
+        ax[j].axhline(thesis.V_CLAIM, ls=":", c="gray", label=f"±{thesis.V_CLAIM:g} V (thesis)")
+        ax[j].axhline(-thesis.V_CLAIM, ls=":", c="gray")
+        ax[j].set_ylabel(n)
+        ax[j].legend(fontsize=8)
+    ax[1].set_xlabel("t [s]")
+    _save(fig, out, "fig6_10_voltages.png", figures)
+
+    fig = Figure(figsize=(7, 3))
+    ax = fig.subplots()
+    ax.plot(t, np.asarray(run.traj.r_des[0]))
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("r_des [rad/s]")
+    _save(fig, out, "fig6_11_r_des.png", figures)
+
+    M = len(run.loop.controller.edges) - 1
+    fig = Figure(figsize=(7, 3))
+    ax = fig.subplots()
+    ax.step(t, np.asarray(run.traj.region[0]), where="post")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("region i (0 = θ near −π)")
+    ax.set_yticks(range(M))
+    _save(fig, out, "fig6_12_regions.png", figures)
+
+
+def _fig_baseline_torques(out: Path, rep: Reproduction, figures: list[str]) -> None:
+    """Figure 6.16: Soeanto's torques and the first PWAPV run's on shared axes."""
+    run = rep.runs[0]
+    fig = Figure(figsize=(7, 5))
+    ax = fig.subplots(2, 1, sharex=True)
+    tb, Tb = np.asarray(rep.baseline.traj.t[0]), np.asarray(rep.baseline.traj.inputs[0])
+    tp, xp = np.asarray(run.traj.t[0]), np.asarray(run.traj.x[0])
+    for j, n in enumerate(("T_R [N m]", "T_L [N m]")):
+        ax[j].plot(tb, Tb[:, j], label="Soeanto et al.")
+        ax[j].plot(tp, xp[:, j], "--", label=f"PWAPV ({run.name})")
+        ax[j].set_ylabel(n)
+    ax[1].set_xlabel("t [s]")
+    ax[0].legend(fontsize=8)
+    _save(fig, out, "fig6_16_torques_soeanto.png", figures)
+
+
+def write_figures(out: Path, rep: Reproduction) -> list[str]:
+    """Write every figure of `rep` into `out`; returns the file names in report order."""
+    figures: list[str] = []
+    art = rep.synthesized["recommended"].artifact
+    if art is not None:
+        _fig_pwa(out, art, figures)
+    if not rep.runs:
+        return figures
+    tk = np.linspace(0, T_FINAL, 2501)
+    c = np.interp(tk, np.asarray(rep.profile.t), np.asarray(rep.profile.c))
+    cdot = np.asarray(jax.vmap(rep.profile.rate)(jnp.asarray(tk)))
+    Xp, Yp, _ = pj.path_geometry(rep.profile, thesis.SPEED, thesis.SPEED * tk)
+    geometry = (tk, c, cdot, Xp, Yp)
+    _fig_path(out, rep, geometry, figures)
+    _fig_case(out, ("fig6_06", "fig6_07", "fig6_08"), rep.runs[:1], rep, geometry, figures)
+    _fig_actuation(out, rep, figures)
+    for j, run in enumerate(rep.runs[1:]):  # further usable controllers, side by side
+        _fig_case(out, (f"side{j + 1}_06", f"side{j + 1}_07", f"side{j + 1}_08"), [run], rep,
+                  geometry, figures)
+    _fig_case(out, ("fig6_13", "fig6_14", "fig6_15"), [rep.baseline, rep.runs[0]], rep,
+              geometry, figures)
+    _fig_baseline_torques(out, rep, figures)
+    return figures
 
 
 def run_reproduce(args: argparse.Namespace) -> int:
-    """Run the whole chapter-6 reproduction into `args.out` (default "reproduce-out")."""
-    start = time.perf_counter()
-    import jax
-    import jax.numpy as jnp
-
-    import pwapv_jax as pj
-    from pwapv_jax._metrics import gain_usability
-
+    """`pwapv reproduce`: the whole chapter-6 reproduction into `args.out`."""
     out = Path(getattr(args, "out", None) or "reproduce-out")
     out.mkdir(parents=True, exist_ok=True)
-    log: list[str] = []
-
-    arts = {}
-    for label in ("thesis", "recommended"):
-        art, path, err = _synthesize(label, out, log)
-        arts[label] = (art, path, err)
-        print(f"pwapv reproduce: synthesis '{label}': "
-              f"{'failed: ' + err if err else 'done'}", flush=True)
-
-    profile = pj.thesis_profile()
-    x0s = pj.THESIS_X0S
-    speed = 0.10
-    runs, status = [], {}
-    for label in ("recommended", "thesis"):
-        art, path, err = arts[label]
-        if art is None:
-            status[label] = (False, f"synthesis failed: {err}", float("nan"))
-            continue
-        ctl = pj.PWAPVController.from_artifact(art) if np.all(
-            np.isfinite(art["decision"]["Q"]["c0"])) else None
-        if ctl is None:
-            status[label] = (False, "non-finite decision variables", float("nan"))
-            continue
-        usable, why, kmax = gain_usability(ctl, art["path"]["curvature_min"],
-                                           art["path"]["curvature_max"])
-        status[label] = (usable, why, kmax)
-        if not usable:
-            log.append(f"'{label}' controller not simulated: {why}")
-            continue
-        for gname, gain in GAINS.items():
-            t0 = time.perf_counter()
-            loop, traj = _simulate_cases(art, x0s, profile, gain=gain)
-            jax.block_until_ready(traj.x)
-            name = f"{label}, gains {gname}"
-            log.append(f"'{name}': 5 actuator-level trajectories (RK4, dt = {DT} s, "
-                       f"{T_FINAL:g} s) in {time.perf_counter() - t0:.1f} s")
-            runs.append((name, loop, traj, art))
-            print(f"pwapv reproduce: simulated '{name}'", flush=True)
-
-    exact = None
-    ref = None
-    if runs:
-        label, _, _, art = runs[0]
-        gain = next(iter(GAINS.values()))
-        t0 = time.perf_counter()
-        exact = _simulate_cases(art, x0s[:1], profile, derivatives="exact", gain=gain)
-        log.append(f"'{label}' particular case with exact derivatives in "
-                   f"{time.perf_counter() - t0:.1f} s")
-        t0 = time.perf_counter()
-        try:
-            ref = _reference_check(art, x0s[0], profile, gain)
-            log.append(f"Tsit5 reference of the particular case: success = "
-                       f"{bool(ref.success)}, {int(ref.num_steps)} steps, "
-                       f"{time.perf_counter() - t0:.1f} s")
-        except Exception as err:  # pragma: no cover - diagnostic only
-            log.append(f"Tsit5 reference failed: {err!r}")
-
-    plant = pj.Plant.thesis()
-    base_loop = pj.SoeantoLoop.build(plant)
-    n_save = int(round(T_FINAL / DT_SAVE))
-    every = int(round(DT_SAVE / DT))
-    bx0 = base_loop.initial_state(jnp.asarray(x0s[0]), profile)
-    btraj = jax.jit(jax.vmap(lambda x0: pj.solve_rk4(base_loop, profile, x0, 0.0, DT, n_save,
-                                                     every)))(bx0[None])
-    base = (base_loop, btraj)
-
-    figs = []
-    if arts["recommended"][0] is not None:
-        figs.append(_pwa_figure(out, arts["recommended"][0]))
-    if runs:
-        figs += _plots(out, profile, runs, base, speed)
-
-    _write_report(out, arts, status, runs, exact, ref, base, figs, log,
-                  time.perf_counter() - start)
-    print(f"pwapv reproduce: wrote {out / 'report.md'} and {len(figs)} figures in "
-          f"{time.perf_counter() - start:.0f} s")
+    rep = reproduce(out, echo=lambda line: print(line, flush=True))
+    figures = write_figures(out, rep)
+    (out / "report.md").write_text(render_report(rep, figures))
+    print(f"pwapv reproduce: wrote {out / 'report.md'} and {len(figures)} figures in "
+          f"{rep.elapsed_s:.0f} s")
     return 0
-
-
-def _write_report(out, arts, status, runs, exact, ref, base, figs, log, elapsed):
-    lines = ["# Chapter 6 reproduced", "",
-             f"Scenario: straight lines and circles (c ∈ [−1, 1] 1/m, |ċ| ≤ 2 1/(m·s)), ending "
-             f"on a straight line, ṡ = 0.10 m/s, {T_FINAL:g} s, actuator level, 5 initial "
-             f"conditions; case 1 is the thesis's particular case (on the path, θ = π). "
-             f"Integrator: RK4, dt = {DT} s, samples every {DT_SAVE} s. Derivatives in "
-             f"`thesis` mode unless stated. Each usable controller runs with two choices of "
-             f"backstepping error gains (k_u = k_r = k_TR = k_TL): the thesis's α/2 and "
-             f"separate gains of 1 1/s; figures 6.2–6.12 show the first run listed.", "",
-             "## Certificates", "",
-             "| formulation | solver status | certified | margin | cond Q | max abs K | "
-             "simulated? |", "|---|---|---|---|---|---|---|"]
-    for label in ("thesis", "recommended"):
-        art, path, err = arts[label]
-        usable, why, _ = status.get(label, (False, err or "—", float("nan")))
-        if art is None:
-            lines.append(f"| {label} | synthesis failed: {err} | — | — | — | — | no |")
-            continue
-        c = art["certificate"]
-        cert = "certified" if c.get("certified") is True else "**not certified**"
-        lines.append(f"| {label} ({art['parameters']['formulation']}) | {c.get('status', '—')} "
-                     f"| {cert} | {_fmt(c.get('margin'))} | {_fmt(c.get('cond_Q'))} | "
-                     f"{_fmt(c.get('max_abs_K'))} | {'yes' if usable else 'no'}: {why} |")
-    lines += ["", "The margin is the certificate's own number from the artifact (its largest "
-              "LMI eigenvalue over the dense grid, as reported by the synthesis side: ≤ 0 is "
-              "needed). A controller is simulated when its decision variables are finite, "
-              "Q(c) is positive definite on [c_min, c_max] and max |K_i(c)| ≤ 100.", ""]
-
-    if runs:
-        lines += ["## PWAPV closed loop (actuator level)", ""]
-        for label, loop, traj, _ in runs:
-            lines += [f"### controller '{label}'", "",
-                      "| case | x0 (θ, s1, y1) | final θ | final s1 | final y1 | settling "
-                      "(θ,s1,y1) [s] | settling (θ,y1) [s] | peak abs r | peak abs T_R | "
-                      "peak abs T_L | peak abs V_R | peak abs V_L |",
-                      "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-            vmax = 0.0
-            from pwapv_jax import THESIS_X0S
-            for k in range(traj.x.shape[0]):
-                s = _summaries(traj, loop, k)
-                p = s["peaks"]
-                vmax = max(vmax, p["V_R"], p["V_L"])
-                x0 = ", ".join(f"{v:.3g}" for v in THESIS_X0S[k])
-                lines.append(
-                    f"| {k + 1} | {x0} | {s['final']['theta']:+.3g} | {s['final']['s1']:+.3g} "
-                    f"| {s['final']['y1']:+.3g} | {_fmt(s['settle'], '.1f')} | "
-                    f"{_fmt(s['settle_theta_y1'], '.1f')} | {s['peak_r']:.3g} | "
-                    f"{p['T_R']:.3g} | {p['T_L']:.3g} | {p['V_R']:.3g} | {p['V_L']:.3g} |")
-            verdict = "holds" if vmax < V_CLAIM else "does **not** hold"
-            lines += ["", f"Thesis claim |V| < {V_CLAIM:g} V: {verdict} for '{label}' — the "
-                      f"largest |V| over the 5 cases is {vmax:.3g} V.", ""]
-        if exact is not None:
-            eloop, etraj = exact
-            s = _summaries(etraj, eloop, 0)
-            p = s["peaks"]
-            lines += [f"Particular case with `exact` derivatives ('{runs[0][0]}'): final θ = "
-                      f"{s['final']['theta']:+.3g}, s1 = {s['final']['s1']:+.3g}, y1 = "
-                      f"{s['final']['y1']:+.3g}; settling {_fmt(s['settle'], '.1f')} s; peak "
-                      f"|V| = {max(p['V_R'], p['V_L']):.3g} V.", ""]
-        if ref is not None:
-            xr = np.asarray(ref.x)
-            lines += [f"Tsit5 reference of the particular case: success = {bool(ref.success)}"
-                      + (f", final (θ, s1, y1) = ({xr[-1, -3]:+.3g}, {xr[-1, -2]:+.3g}, "
-                         f"{xr[-1, -1]:+.3g})" if bool(ref.success) else
-                         " (an adaptive step size stalls when the state slides along a "
-                         "region facet; the RK4 results above do not depend on it)") + ".", ""]
-
-    if base is not None and runs:
-        bloop, btraj = base
-        bs = _summaries(btraj, bloop, 0)
-        label, loop, traj, _ = runs[0]
-        ps = _summaries(traj, loop, 0)
-        lines += ["## Comparison with Soeanto et al. (section 6.5)", "",
-                  "Same scenario, initial condition (on the path, θ = π). Soeanto's law with "
-                  "k1 = k2 = γ = k_δ = 1, θ_a = π/4 and a torque-level backstepping law "
-                  "(k_u = k_r = 1 1/s); torques are its inputs, as in the thesis.", "",
-                  "| | peak abs T_R [N m] | peak abs T_L [N m] | settling (θ,s1,y1) [s] | "
-                  "final θ | final s1 | final y1 |", "|---|---|---|---|---|---|---|",
-                  f"| PWAPV ('{label}') | {ps['peaks']['T_R']:.3g} | {ps['peaks']['T_L']:.3g} "
-                  f"| {_fmt(ps['settle'], '.1f')} | {ps['final']['theta']:+.3g} | "
-                  f"{ps['final']['s1']:+.3g} | {ps['final']['y1']:+.3g} |",
-                  f"| Soeanto et al. | {bs['peaks']['T_R']:.3g} | {bs['peaks']['T_L']:.3g} | "
-                  f"{_fmt(bs['settle'], '.1f')} | {bs['final']['theta']:+.3g} | "
-                  f"{bs['final']['s1']:+.3g} | {bs['final']['y1']:+.3g} |", "",
-                  "Note: Soeanto's s1 is measured to a virtual target that it steers itself, "
-                  "the PWAPV s1 to a target moving at the fixed speed ṡ = 0.10 m/s.", ""]
-
-    lines += ["## Settling criterion", "",
-              "Settled once |θ| ≤ 0.05 rad, |s1| ≤ 0.02 m and |y1| ≤ 0.02 m hold until the end "
-              "(the second column drops s1: with u = ṡ on a straight line ṡ1 = u(cos θ − 1) ≤ 0, "
-              "so a robot behind its target cannot catch up at the kinematic level).", "",
-              "## Figures", ""] + [f"- `{f}`" for f in figs if f] + [
-              "", "## Log", ""] + [f"- {m}" for m in log] + [
-              f"- total run time {elapsed:.0f} s", ""]
-    (out / "report.md").write_text("\n".join(lines))
-

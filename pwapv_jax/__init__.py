@@ -32,6 +32,11 @@ from ._lyapunov import (
     LyapunovReport as LyapunovReport,
     sampled_check as sampled_check,
 )
+from ._metrics import (
+    gain_usability as gain_usability,
+    peaks as peaks,
+    settling_time as settling_time,
+)
 from ._model import (
     body_accelerations as body_accelerations,
     kinematics as kinematics,

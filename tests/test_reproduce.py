@@ -87,3 +87,31 @@ def test_reproduce_states_the_voltage_claim(reproduced):
     assert claims, "the report must say whether |V| < 20 V holds, with the number"
     for verdict, _, value in claims:
         assert (verdict == "holds") == (float(value) < 20.0)
+
+
+def _cells(line: str) -> list[str]:
+    # split a Markdown table row on the pipes that are not escaped
+    return [c.strip() for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
+
+
+def test_report_reads_like_a_table(reproduced):
+    _, out, _ = reproduced
+    lines = (out / "report.md").read_text().splitlines()
+    assert lines[0].startswith("# ") and "## Summary" in lines[:8], "the summary comes first"
+    tables, k = 0, 0
+    while k < len(lines):
+        if lines[k].startswith("|") and k + 1 < len(lines) and lines[k + 1].startswith("|---"):
+            header = _cells(lines[k])
+            tables += 1
+            k += 2
+            while k < len(lines) and lines[k].startswith("|"):
+                row = _cells(lines[k])
+                assert len(row) == len(header), f"row {lines[k]!r} has {len(row)} cells, " \
+                                                f"header {len(header)}"
+                for name, value in zip(header, row, strict=True):
+                    if name.startswith("final θ"):
+                        assert abs(float(value)) <= math.pi + 1e-9, f"θ not wrapped: {value}"
+                k += 1
+        else:
+            k += 1
+    assert tables >= 4
