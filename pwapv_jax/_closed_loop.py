@@ -4,13 +4,23 @@ State layouts:
 
 - `kinematic`: [θ, s1, y1], input r = r_des (5.5);
 - `dynamic`: [u, r, θ, s1, y1], inputs the torques [T_R, T_L] of (5.17);
-- `actuator`: [T_R, T_L, u, r, θ, s1, y1], inputs the voltages [V_R, V_L] of (5.31).
+- `actuator`: [T_R, T_L, u, r, θ, s1, y1], inputs the voltages [V_R, V_L] of (5.31);
+- with a designed target speed (`Target`, modes `soeanto` and `lmi`) the arc length s of the
+  target is appended at every level, and the path is read as c(s).
+
+With a designed target ṡ = σ(x1, u), the stabilising function is r_des = c·σ(x1, u_des) +
+K_i(c)·x1 + k_i(c), and the backstepping splits the kinematics exactly (they are affine in u
+and r) as f(x1, u, r) = f(x1, u_des, r_des) + g_u·(u − u_des) + g_r·(r − r_des) with
+g_r = [1, 0, 0] and g_u = [−c·σ_u, cos θ + (c·y1 − 1)·σ_u, sin θ − c·s1·σ_u], σ_u = ∂σ/∂u
+(for the fixed target σ_u = 0 and g_u = [0, cos θ, sin θ], as in (5.17)).
 
 The backstepping layers need ṙ_des and Ṫ_des. In `thesis` mode they are (5.20) and
 (5.35)–(5.37) as printed (in the bracket placement of (6.29)): K_i(c) is held constant, so the
 ċ·dK_i/dc and ċ·dk_i/dc terms are dropped. In `exact` mode they are the true time
 derivatives along the closed loop, by `jax.jvp` of the stabilising functions, with ċ from the
-profile (c̈ = 0 between knots because the profile is piecewise linear).
+profile (c̈ = 0 between knots because the profile is piecewise linear). With a designed target
+ċ = c′(s)·ṡ, c′ is piecewise constant in s, and `thesis` mode is the same approximation made
+generic: `jax.jvp` with the gains K_i, k_i (and K_v) held at the current c.
 """
 
 import equinox as eqx
@@ -31,6 +41,7 @@ from ._model import (
     wheel_rates,
 )
 from ._paths import CurvatureProfile
+from ._target import Target
 
 
 # The state and input names of each level (the level names are `pwapv_contract.LEVELS`).
@@ -53,6 +64,7 @@ class ClosedLoop(eqx.Module):
       α/2 for both.
     - `k_torque`: (2,) gains [1/s] of the torque errors ξ_TR, ξ_TL in (5.31); thesis α/2.
     - `v_max`: () voltage limit [V], applied only when `saturate` is true.
+    - `target`: the target's speed law (`Target`; `fixed` is the thesis's ṡ = u_des).
     - `level` (static): "kinematic", "dynamic" or "actuator".
     - `derivatives` (static): "thesis" or "exact".
     - `saturate` (static): clip the voltages to ±`v_max` before they reach the motors.
@@ -63,6 +75,7 @@ class ClosedLoop(eqx.Module):
     k_vel: Pair
     k_torque: Pair
     v_max: Scalar
+    target: Target = eqx.field(default_factory=Target.make)
     level: str = eqx.field(static=True, default="kinematic")
     derivatives: str = eqx.field(static=True, default="thesis")
     saturate: bool = eqx.field(static=True, default=False)
@@ -85,11 +98,15 @@ class ClosedLoop(eqx.Module):
         if jnp.shape(self.v_max) != ():
             raise ValueError(f"ClosedLoop.v_max: expected a scalar, found shape "
                              f"{jnp.shape(self.v_max)}")
+        if self.target.mode == "lmi" and jnp.shape(self.target.Yv0)[:1] != (self.controller.M,):
+            raise ValueError(f"ClosedLoop.target: expected Y_v gains for "
+                             f"{self.controller.M} regions, found shape "
+                             f"{jnp.shape(self.target.Yv0)}")
 
     @classmethod
     def build(cls, controller: PWAPVController, plant: Plant, level: str = "kinematic",
               derivatives: str = "thesis", k_vel=None, k_torque=None,
-              v_max: float | None = None) -> "ClosedLoop":
+              v_max: float | None = None, target: Target | None = None) -> "ClosedLoop":
         """Convenience constructor; gains default to the thesis's α/2.
 
         **Arguments:**
@@ -98,6 +115,7 @@ class ClosedLoop(eqx.Module):
         - `level`, `derivatives`: as the fields.
         - `k_vel`, `k_torque`: scalar or (2,) gains [1/s], or None for α/2.
         - `v_max`: voltage limit [V]; None (default) means no saturation.
+        - `target`: the target's speed law; None means the thesis's fixed speed.
         """
         half_alpha = controller.alpha / 2
 
@@ -108,14 +126,16 @@ class ClosedLoop(eqx.Module):
         return cls(
             controller=controller, plant=plant, k_vel=gain(k_vel), k_torque=gain(k_torque),
             v_max=jnp.asarray(jnp.inf if v_max is None else float(v_max)),
+            target=Target.make(M=controller.M, n=controller.n) if target is None else target,
             level=level, derivatives=derivatives, saturate=v_max is not None,
         )
 
     # ---- layout -----------------------------------------------------------------------
     @property
     def state_names(self) -> tuple[str, ...]:
-        """Names of the state components at this level."""
-        return LEVELS[self.level][0]
+        """Names of the state components at this level (with "s" last for a designed
+        target)."""
+        return LEVELS[self.level][0] + (("s",) if self.target.designed else ())
 
     @property
     def input_names(self) -> tuple[str, ...]:
@@ -124,22 +144,69 @@ class ClosedLoop(eqx.Module):
 
     @property
     def n_state(self) -> int:
-        """Size of the state at this level (3, 5 or 7)."""
+        """Size of the state at this level (3, 5 or 7; one more for a designed target)."""
         return len(self.state_names)
 
+    @property
+    def _kin(self) -> int:
+        # where [θ, s1, y1] starts in the state
+        return len(LEVELS[self.level][0]) - 3
+
+    # ---- the target and the path ------------------------------------------------------
+    def s_dot(self, x1: KinState, u: ScalarLike, c: ScalarLike) -> Scalar:
+        """The target's speed ṡ [m/s] at error x1, robot speed `u` [m/s], curvature `c`."""
+        return self.target.speed(self.controller, x1, u, c, self.plant.speed)
+
+    def curvature(self, s: ScalarLike, profile: CurvatureProfile) -> tuple[Scalar, Scalar]:
+        """c(s) [1/m] and c′(s) [1/m²] at arc length `s` [m]: the profile's time axis scaled
+        by the nominal speed."""
+        tau = s / self.plant.speed
+        return profile(tau), profile.rate(tau) / self.plant.speed
+
+    def curvature_at(self, t: ScalarLike, x: State, profile: CurvatureProfile
+                     ) -> tuple[Scalar, Scalar]:
+        """(c, its rate) that `field` takes: (c(t), ċ(t)) for the fixed target, (c(s), c′(s))
+        with s from the state for a designed one."""
+        if self.target.designed:
+            return self.curvature(x[-1], profile)
+        return profile(t), profile.rate(t)
+
+    def _c_dot(self, rate: ScalarLike, s_dot: ScalarLike) -> Scalar:
+        """ċ [1/(m·s)] from `curvature_at`'s rate: ċ itself, or c′(s)·ṡ."""
+        return rate * s_dot if self.target.designed else rate
+
+    def _g_u(self, x1: KinState, c: ScalarLike) -> KinState:
+        """∂ẋ1/∂u, the direction in which a speed error moves the kinematic errors."""
+        theta, s1, y1 = x1[0], x1[1], x1[2]
+        su = self.target.speed_du(x1)
+        return jnp.stack([-c * su, jnp.cos(theta) + (c * y1 - 1.0) * su,
+                          jnp.sin(theta) - c * s1 * su])
+
     # ---- layer 1: steering ------------------------------------------------------------
-    def r_des(self, x1: KinState, c: ScalarLike) -> Scalar:
-        """The stabilising function r_des(x1, c) [rad/s], (5.5)."""
-        return self.controller(x1, c)[0]
+    def r_des(self, x1: KinState, c: ScalarLike, frozen: bool = False) -> Scalar:
+        """The stabilising function r_des(x1, c) [rad/s], (5.5), plus the curvature
+        feed-forward c·σ(x1, u_des) for a designed target.
+
+        `frozen`: hold the gains at the current c under differentiation (the thesis's
+        approximation, used for a designed target in `thesis` mode).
+        """
+        cg = jax.lax.stop_gradient(c) if frozen else c
+        r = self.controller(x1, cg)[0]
+        if not self.target.designed:
+            return r
+        return r + c * self.target.speed(self.controller, x1, self.plant.speed, cg,
+                                         self.plant.speed)
 
     def r_des_dot(self, x1: KinState, x1_dot: KinState, c: ScalarLike,
                   c_dot: ScalarLike) -> Scalar:
         """ṙ_des along the loop: (5.20) in `thesis` mode, the exact derivative in `exact`."""
-        if self.derivatives == "thesis":
+        if self.derivatives == "thesis" and not self.target.designed:
             K, _ = self.controller.gains(c, self.controller.region(x1))
             return _mm(K, x1_dot)[0]
+        frozen = self.derivatives == "thesis"
         c = jnp.asarray(c, dtype=x1.dtype)
-        _, rd_dot = jax.jvp(self.r_des, (x1, c), (x1_dot, jnp.asarray(c_dot, dtype=x1.dtype)))
+        _, rd_dot = jax.jvp(lambda x, cc: self.r_des(x, cc, frozen), (x1, c),
+                            (x1_dot, jnp.asarray(c_dot, dtype=x1.dtype)))
         return rd_dot
 
     def _grad_V1(self, x1: KinState, c: ScalarLike) -> KinState:
@@ -148,17 +215,21 @@ class ClosedLoop(eqx.Module):
         return 2.0 * _mm(self.controller.P1(c), xw)
 
     # ---- layer 2: torques -------------------------------------------------------------
-    def torque_law(self, x2: State, c: ScalarLike, c_dot: ScalarLike) -> Pair:
-        """Desired torques [T_R, T_L] [N·m] of (5.17) at x2 = [u, r, θ, s1, y1]."""
-        u, r, x1 = x2[0], x2[1], x2[2:]
-        s_dot = self.plant.speed
+    def torque_law(self, x2: State, c: ScalarLike, c_dot: ScalarLike,
+                   frozen: bool = False) -> Pair:
+        """Desired torques [T_R, T_L] [N·m] of (5.17) at x2 = [u, r, θ, s1, y1 (, s)].
+
+        `c_dot` is `curvature_at`'s rate (ċ, or c′(s) for a designed target); `frozen` holds
+        the gains at the current c under differentiation (`torque_law_and_dot`).
+        """
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        cg = jax.lax.stop_gradient(c) if frozen else c
+        s_dot = self.s_dot(x1, u, cg)
         x1_dot = kinematics(x1, u, r, c, s_dot)
-        rd = self.r_des(x1, c)
-        rd_dot = self.r_des_dot(x1, x1_dot, c, c_dot)
+        rd = self.r_des(x1, c, frozen)
+        rd_dot = self.r_des_dot(x1, x1_dot, c, self._c_dot(c_dot, s_dot))
         grad = self._grad_V1(x1, c)
-        theta = x1[0]
-        g_u = jnp.stack([0.0 * theta, jnp.cos(theta), jnp.sin(theta)])
-        a_u = -self.k_vel[0] * (u - self.plant.speed) - _mm(grad, g_u)  # u̇_des = 0
+        a_u = -self.k_vel[0] * (u - self.plant.speed) - _mm(grad, self._g_u(x1, c))  # u̇_des = 0
         a_r = rd_dot - self.k_vel[1] * (r - rd) - grad[0]  # g_r = [1, 0, 0]
         return torques_for(self.plant, jnp.stack([a_u, a_r]))
 
@@ -198,22 +269,26 @@ class ClosedLoop(eqx.Module):
     def torque_law_and_dot(self, x2: State, x2_dot: State, c: ScalarLike,
                            c_dot: ScalarLike) -> tuple[Pair, Pair]:
         """T_des and its time derivative Ṫ_des along the loop (thesis or exact)."""
-        if self.derivatives == "thesis":
+        if self.derivatives == "thesis" and not self.target.designed:
             return (self.torque_law(x2, c, c_dot),
                     self._torque_law_dot_thesis(x2, x2_dot, c, c_dot))
         dtype = x2.dtype
         c = jnp.asarray(c, dtype=dtype)
-        c_dot = jnp.asarray(c_dot, dtype=dtype)
-        # c̈ = 0 on a piecewise-linear profile, so ċ is held while differentiating.
-        return jax.jvp(lambda x, cc: self.torque_law(x, cc, c_dot), (x2, c), (x2_dot, c_dot))
+        rate = jnp.asarray(c_dot, dtype=dtype)
+        # c̈ = 0 on a piecewise-linear profile, so ċ is held while differentiating; with a
+        # designed target c′(s) is held instead (piecewise constant in s) and ċ = c′·ṡ.
+        tangent = (self._c_dot(rate, self.s_dot(x2[2:5], x2[0], c))
+                   if self.target.designed else rate)
+        frozen = self.derivatives == "thesis"
+        return jax.jvp(lambda x, cc: self.torque_law(x, cc, rate, frozen), (x2, c),
+                       (x2_dot, tangent))
 
     # ---- layer 3: voltages ------------------------------------------------------------
     def voltage_law(self, x3: State, c: ScalarLike, c_dot: ScalarLike) -> Pair:
         """Voltages [V_R, V_L] [V] of (5.31) at x3 = [T_R, T_L, u, r, θ, s1, y1], unclipped."""
         T, x2 = x3[:2], x3[2:]
-        u, r, x1 = x2[0], x2[1], x2[2:]
-        x1_dot = kinematics(x1, u, r, c, self.plant.speed)
-        x2_dot = jnp.concatenate([body_accelerations(self.plant, T), x1_dot])
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        x2_dot = self._x2_dot(T, x2, c)
         T_des, T_des_dot = self.torque_law_and_dot(x2, x2_dot, c, c_dot)
         # (∂V2/∂x2)ᵀ·g_T with ∂V2/∂x2 = 2·P2·(x2 − x2_des) as printed in (5.31)–(5.32).
         xi_u = u - self.plant.speed
@@ -225,6 +300,15 @@ class ClosedLoop(eqx.Module):
         T_dot_cmd = T_des_dot - self.k_torque * (T - T_des) - coupling
         return voltage_for(p, T, T_dot_cmd, wheel_rates(p, u, r))
 
+    def _x2_dot(self, T: Pair, x2: State, c: ScalarLike) -> State:
+        """d/dt of x2 = [u, r, θ, s1, y1 (, s)] under the torques `T`."""
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        s_dot = self.s_dot(x1, u, c)
+        parts = [body_accelerations(self.plant, T), kinematics(x1, u, r, c, s_dot)]
+        if self.target.designed:
+            parts.append(s_dot[None])
+        return jnp.concatenate(parts)
+
     def applied_voltage(self, V: Pair) -> tuple[Pair, Flag]:
         """The voltage the motors see (clipped if `saturate`) and whether a clip is active."""
         if not self.saturate:
@@ -235,36 +319,37 @@ class ClosedLoop(eqx.Module):
     # ---- the loop ---------------------------------------------------------------------
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
         """dx/dt of the closed loop at time `t` [s], state `x` (level layout), on `profile`."""
-        return self.field(x, profile(t), profile.rate(t))
+        return self.field(x, *self.curvature_at(t, x, profile))
 
     def field(self, x: State, c: ScalarLike, c_dot: ScalarLike) -> State:
         """dx/dt at state `x` (level layout) on a path of curvature `c` [1/m] changing at
-        `c_dot` [1/(m·s)].
+        `c_dot` (as `curvature_at` gives them: ċ [1/(m·s)], or c′(s) [1/m²] for a designed
+        target).
 
-        The loop depends on time only through c(t) and ċ(t), so a batch that shares profiles
-        can evaluate them once per profile (`pwapv_jax._evaluate`).
+        With the fixed target the loop depends on time only through c(t) and ċ(t), so a batch
+        that shares profiles can evaluate them once per profile (`pwapv_jax._evaluate`).
         """
         p = self.plant
         if self.level == "kinematic":
-            return kinematics(x, p.speed, self.r_des(x, c), c, p.speed)
+            x1 = x[:3]
+            s_dot = self.s_dot(x1, p.speed, c)
+            x1_dot = kinematics(x1, p.speed, self.r_des(x1, c), c, s_dot)
+            return jnp.concatenate([x1_dot, s_dot[None]]) if self.target.designed else x1_dot
         if self.level == "dynamic":
-            T = self.torque_law(x, c, c_dot)
-            x1_dot = kinematics(x[2:], x[0], x[1], c, p.speed)
-            return jnp.concatenate([body_accelerations(p, T), x1_dot])
+            return self._x2_dot(self.torque_law(x, c, c_dot), x, c)
         T, u, r = x[:2], x[2], x[3]
         V, _ = self.applied_voltage(self.voltage_law(x, c, c_dot))
         T_dot = motor_torque_rates(p, T, V, wheel_rates(p, u, r))
-        x1_dot = kinematics(x[4:], u, r, c, p.speed)
-        return jnp.concatenate([T_dot, body_accelerations(p, T), x1_dot])
+        return jnp.concatenate([T_dot, self._x2_dot(T, x[2:], c)])
 
     def kinematic_state(self, x: State) -> KinState:
         """[θ, s1, y1] out of a state of this level."""
-        return x[self.n_state - 3:]
+        return x[self._kin:self._kin + 3]
 
     def outputs(self, t: ScalarLike, x: State, profile: CurvatureProfile
                 ) -> tuple[Input, Scalar, RegionIndex, Flag]:
         """(inputs at this level, r_des, region index, voltage-clip flag) at one instant."""
-        return self.outputs_at(x, profile(t), profile.rate(t))
+        return self.outputs_at(x, *self.curvature_at(t, x, profile))
 
     def outputs_at(self, x: State, c: ScalarLike, c_dot: ScalarLike
                    ) -> tuple[Input, Scalar, RegionIndex, Flag]:
@@ -295,10 +380,13 @@ class ClosedLoop(eqx.Module):
             raise ValueError(f"initial state for level '{self.level}': expected 3 values "
                              f"(theta,s1,y1) or {self.n_state} values "
                              f"({','.join(self.state_names)}), found {x0.size}")
+        # a designed target starts where the fixed one would be at t0
+        s0 = (jnp.stack([self.plant.speed * t0]).astype(x0.dtype) if self.target.designed
+              else x0[:0])
         if self.level == "kinematic":
-            return x0
-        c, c_dot = profile(t0), profile.rate(t0)
-        x2 = jnp.concatenate([jnp.stack([self.plant.speed, self.r_des(x0, c)]), x0])
+            return jnp.concatenate([x0, s0])
+        c, c_dot = self.curvature_at(t0, jnp.concatenate([x0, s0]), profile)
+        x2 = jnp.concatenate([jnp.stack([self.plant.speed, self.r_des(x0, c)]), x0, s0])
         if self.level == "dynamic":
             return x2
         return jnp.concatenate([self.torque_law(x2, c, c_dot), x2])
