@@ -3,7 +3,8 @@ integrators, the Soeanto baseline, batched evaluation (region of convergence, sa
 Lyapunov check, sweeps, sharding) and gradient refinement of the gains.
 
 JAX should run in float64 (`jax.config.update("jax_enable_x64", True)`), as the reference
-integrator is meant to; `pwapv simulate` and `pwapv reproduce` switch it on themselves.
+integrator is meant to; the `pwapv` command switches it on at start-up, the library never
+does, and `evaluate(dtype="float64")` raises while it is off.
 """
 
 from ._baseline import SoeantoLoop as SoeantoLoop
@@ -32,6 +33,7 @@ from ._lyapunov import (
     LyapunovReport as LyapunovReport,
     sampled_check as sampled_check,
 )
+from ._metrics import INCLUDE_S1 as INCLUDE_S1
 from ._model import (
     body_accelerations as body_accelerations,
     kinematics as kinematics,
@@ -75,6 +77,7 @@ from ._sharding import (
 )
 from ._sweep import (
     load_sweep_config as load_sweep_config,
+    open_sweep as open_sweep,
     sweep as sweep,
     sweep_definition_text as sweep_definition_text,
     SweepConfig as SweepConfig,

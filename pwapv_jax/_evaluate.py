@@ -17,18 +17,24 @@ so a chunk is best split over one device per core (`split_host_cpu` and a `mesh`
 - `failed`: a state or input was NaN or inf at some sample. A failed trajectory is never
   `converged`, and it is kept (never dropped) with its other metrics as computed (often NaN).
 - `converged`: not failed, and |θ| ≤ `theta_tol`, |y1| ≤ `pos_tol` (and |s1| ≤ `pos_tol` if
-  `include_s1`) at every sample with t_k ≥ t_final − `window`. θ is wrapped into (−π, π].
+  `include_s1`, default `_metrics.INCLUDE_S1`) at every sample with t_k ≥ t_final − `window`.
+  θ is wrapped into (−π, π].
 - `settling_time` [s]: the first sample time after which the tolerance holds until t_final;
   NaN if it does not hold at t_final.
-- `final_error`: ‖[θ (wrapped), s1, y1]‖₂ at t_final (mixed rad and m, as the thesis's plots).
+- `theta_final` [rad]: θ(t_final) wrapped into (−π, π]; `s1_final` [m], `y1_final` [m]:
+  s1(t_final), y1(t_final) (signed; one unit each, instead of a norm mixing rad and m).
 - `peak_r` [rad/s]: max |r| (r_des at the kinematic level, the state r otherwise);
   `peak_T` [N·m]: max over wheels of |T| (NaN at the kinematic level); `peak_V` [V]: max over
   wheels of the applied |V| (actuator level only, NaN otherwise).
 - `energy`: ∫ ‖input‖² dt over the level's inputs (r_des², T_R² + T_L² or V_R² + V_L²),
-  trapezoid rule on the samples; units rad²/s, N²·m²·s or V²·s.
+  trapezoid rule on the samples; units rad²/s, N²·m²·s or V²·s (`ENERGY_UNITS`).
 - `switches`: number of samples whose PWAPV region differs from the previous sample's.
 - `saturation_time` [s]: dt_save × number of samples k < n at which the voltage clip is
   active (0 unless saturation is on).
+
+**Precision:** `dtype="float64"` needs JAX's x64 mode; without it `evaluate` and
+`validate_dtype` raise `ValueError` (JAX would silently compute in float32). The library never
+switches x64 on: the application does, once, at start-up (`pwapv._startup.enable_x64`).
 """
 
 from __future__ import annotations
@@ -46,7 +52,7 @@ from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
 from ._integrate import _rk4_step_at, curvature_at
-from ._metrics import SETTLE_POS, SETTLE_THETA
+from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA
 from ._paths import CurvatureProfile
 
 
@@ -56,9 +62,11 @@ BatchIndex = Int[Array, " B"]
 BatchFloat = Float[Array, " B"]
 BatchFlag = Bool[Array, " B"]
 
-METRICS = ("failed", "converged", "settling_time", "final_error", "peak_r", "peak_T",
-           "peak_V", "energy", "switches", "saturation_time")
+METRICS = ("failed", "converged", "settling_time", "theta_final", "s1_final", "y1_final",
+           "peak_r", "peak_T", "peak_V", "energy", "switches", "saturation_time")
 DTYPES = ("float64", "float32")
+# units of `energy` (∫ ‖input‖² dt) per level, in UDUNITS syntax
+ENERGY_UNITS = {"kinematic": "rad2 s-1", "dynamic": "N2 m2 s", "actuator": "V2 s"}
 
 # Default convergence definition: the settling tolerance of `_metrics` (|θ| ≤ 0.05 rad,
 # |s1|, |y1| ≤ 0.02 m), held over the last 20 s of the horizon.
@@ -77,8 +85,9 @@ class EvalSettings(eqx.Module):
     - `window`: () the tolerance must hold over [t_final − window, t_final] [s].
     - `n_save` (static): number of metric samples after t = 0.
     - `save_every` (static): RK4 steps between samples (dt_save = save_every·dt).
-    - `include_s1` (static): whether s1 must settle too (it cannot grow on straight segments
-      when behind the target; see findings, so a strict definition is a choice).
+    - `include_s1` (static): whether s1 must settle too (it cannot shrink on straight segments
+      when behind the target; see findings, so the strict definition is a choice); default
+      `_metrics.INCLUDE_S1`.
     """
 
     dt: Scalar
@@ -87,7 +96,7 @@ class EvalSettings(eqx.Module):
     window: Scalar
     n_save: int = eqx.field(static=True)
     save_every: int = eqx.field(static=True)
-    include_s1: bool = eqx.field(static=True, default=True)
+    include_s1: bool = eqx.field(static=True, default=INCLUDE_S1)
 
     def __check_init__(self):
         for name in ("dt", "theta_tol", "pos_tol", "window"):
@@ -101,7 +110,7 @@ class EvalSettings(eqx.Module):
     @classmethod
     def make(cls, t_final: float, dt: float = 0.05, dt_save: float = 0.5,
              theta_tol: float = THETA_TOL, pos_tol: float = POS_TOL,
-             window: float | None = None, include_s1: bool = True) -> EvalSettings:
+             window: float | None = None, include_s1: bool = INCLUDE_S1) -> EvalSettings:
         """Build from seconds, checking that `dt` divides `dt_save` and `dt_save` divides
         `t_final`.
 
@@ -152,7 +161,9 @@ class Metrics(eqx.Module):
     failed: jax.Array
     converged: jax.Array
     settling_time: jax.Array
-    final_error: jax.Array
+    theta_final: jax.Array
+    s1_final: jax.Array
+    y1_final: jax.Array
     peak_r: jax.Array
     peak_T: jax.Array
     peak_V: jax.Array
@@ -264,7 +275,6 @@ def _finish(loop: ClosedLoop, settings: EvalSettings, c: dict) -> Metrics:
     dtype = c["x"].dtype
     n = settings.n_save
     x1 = loop.kinematic_state(c["x"])
-    final = jnp.sqrt(wrap_angle(x1[0]) ** 2 + x1[1] ** 2 + x1[2] ** 2)
     failed = ~c["finite"]
     settled_at_end = c["last_bad"] < n
     dt_s = settings.save_every * settings.dt.astype(dtype)
@@ -272,7 +282,8 @@ def _finish(loop: ClosedLoop, settings: EvalSettings, c: dict) -> Metrics:
                          jnp.nan).astype(dtype)
     return Metrics(
         failed=failed, converged=~failed & c["window_ok"] & settled_at_end,
-        settling_time=settling, final_error=final, peak_r=c["peak_r"], peak_T=c["peak_T"],
+        settling_time=settling, theta_final=wrap_angle(x1[0]), s1_final=x1[1],
+        y1_final=x1[2], peak_r=c["peak_r"], peak_T=c["peak_T"],
         peak_V=c["peak_V"], energy=c["energy"], switches=c["switches"],
         saturation_time=c["sat"] * dt_s,
     )
@@ -377,6 +388,21 @@ def _sharded_chunk(mesh):
     return _SHARDED[mesh]
 
 
+def check_dtype(dtype: str) -> None:
+    """Check that computations in `dtype` ("float64" or "float32") are possible as asked.
+
+    **Raises:** `ValueError` for an unknown dtype, or for "float64" while JAX's x64 mode is
+    off (JAX would silently compute in float32 instead).
+    """
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype: expected one of {DTYPES}, found {dtype!r}")
+    if dtype == "float64" and jax.dtypes.canonicalize_dtype(jnp.float64) != np.float64:
+        raise ValueError(
+            "dtype = 'float64' needs JAX's 64-bit mode, which is off: enable it before any JAX "
+            "computation (jax.config.update(\"jax_enable_x64\", True) or JAX_ENABLE_X64=1; "
+            "the pwapv command does it at start-up), or ask for dtype = 'float32'")
+
+
 def cast_tree(tree, dtype):
     """Cast every floating-point array leaf of `tree` to `dtype` (integers are kept)."""
     def cast(a):
@@ -409,14 +435,15 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     - `on_chunk`: optional callback `(chunk_number, start, metrics_of_chunk)` after each chunk
       (metrics as numpy, already unpadded); the sweep writes the file there.
     - `chunks`: optional list of chunk numbers to compute (resume); the others are left at
-      fill values (NaN; False for the flags; 0 switches) in the returned arrays.
+      placeholders (NaN; False for the flags; 0 switches) in the returned arrays: only the
+      sweep uses it, and it takes the values of the computed chunks through `on_chunk`.
 
     **Returns:** dict of numpy arrays of shape (B,), keyed as `METRICS`.
 
-    **Raises:** `ValueError` for inconsistent shapes, a bad dtype or chunk size.
+    **Raises:** `ValueError` for inconsistent shapes, a bad chunk size, a bad dtype, or
+    "float64" while JAX's x64 mode is off (`check_dtype`).
     """
-    if dtype not in DTYPES:
-        raise ValueError(f"dtype: expected one of {DTYPES}, found {dtype!r}")
+    check_dtype(dtype)
     if int(chunk_size) != chunk_size or chunk_size < 1:
         raise ValueError(f"chunk_size: expected a positive integer, found {chunk_size}")
     x0s = np.asarray(x0s, dtype=float)
@@ -480,10 +507,19 @@ def validate_dtype(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
                    ) -> dict[str, float]:
     """Run the first `subset` pairs in float32 and float64 and compare the metrics.
 
+    **Arguments:** as `evaluate`; `subset`: number of leading pairs compared; `chunk_size`:
+    trajectories per compiled call.
+
     **Returns:** dict with `n` (pairs compared), `converged_agreement` (fraction of pairs whose
-    `converged` flags agree), `failed_agreement`, `max_final_error_diff` (absolute),
-    `max_settling_time_diff` [s] over pairs converged in both, and `max_peak_r_rel_diff`.
+    `converged` flags agree), `failed_agreement`, `max_theta_final_diff` [rad],
+    `max_pos_final_diff` [m] (over s1_final and y1_final), both absolute over pairs failed in
+    neither, `max_settling_time_diff` [s] over pairs converged in both, and
+    `max_peak_r_rel_diff`.
+
+    **Raises:** `ValueError` when JAX's x64 mode is off (the float64 side would be float32,
+    and the comparison meaningless).
     """
+    check_dtype("float64")
     n = min(int(subset), len(x0s))
     xs, ps = np.asarray(x0s)[:n], np.asarray(profile_index)[:n]
     a = evaluate(loop, profiles, xs, ps, settings, chunk_size=chunk_size, dtype="float64")
@@ -499,7 +535,11 @@ def validate_dtype(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
         "n": n,
         "converged_agreement": float(np.mean(a["converged"] == b["converged"])),
         "failed_agreement": float(np.mean(a["failed"] == b["failed"])),
-        "max_final_error_diff": max_or_zero(np.abs(a["final_error"] - b["final_error"])[ok]),
+        # angles near ±π may wrap to opposite ends in the two precisions
+        "max_theta_final_diff": max_or_zero(np.abs(
+            np.mod(a["theta_final"] - b["theta_final"] + np.pi, 2 * np.pi) - np.pi)[ok]),
+        "max_pos_final_diff": max_or_zero(np.maximum(
+            np.abs(a["s1_final"] - b["s1_final"]), np.abs(a["y1_final"] - b["y1_final"]))[ok]),
         "max_settling_time_diff": max_or_zero(
             np.abs(a["settling_time"] - b["settling_time"])[both]),
         "max_peak_r_rel_diff": max_or_zero(

@@ -7,17 +7,23 @@ import numpy as np
 # the end of the horizon.
 SETTLE_THETA = 0.05
 SETTLE_POS = 0.02
+# The one default of "does s1 count" for every convergence and settling test
+# (`settling_time`, `EvalSettings`, the sweep's `[convergence] include_s1`): the strict,
+# full-state definition. With the fixed-speed target s1 cannot be reduced on straight
+# segments when the robot is behind, so False (heading and cross-track only) is the
+# informative alternative; it is always an explicit choice.
+INCLUDE_S1 = True
 # Gains larger than this (rad/s of steering per rad or m of error) are "absurd": at 0.1 m/s
 # a robot cannot use them, and they make the loop stiff.
 GAIN_LIMIT = 100.0
 
 
 def settling_time(t: np.ndarray, x1: np.ndarray, theta_tol: float = SETTLE_THETA,
-                  pos_tol: float = SETTLE_POS, include_s1: bool = True) -> float:
+                  pos_tol: float = SETTLE_POS, include_s1: bool = INCLUDE_S1) -> float:
     """First time after which the kinematic errors stay within tolerance; nan if never.
 
     **Arguments:** `t` (T,) [s]; `x1` (T, 3) [θ, s1, y1]; tolerances [rad], [m];
-    `include_s1`: whether s1 must settle too.
+    `include_s1`: whether s1 must settle too (default `INCLUDE_S1`).
     """
     t, x1 = np.asarray(t), np.asarray(x1)
     ok = (np.abs(x1[:, 0]) <= theta_tol) & (np.abs(x1[:, 2]) <= pos_tol)

@@ -1,14 +1,19 @@
 """`pwapv sweep`: batched evaluation over initial conditions × profiles, into one netCDF file.
 
-The results are an xarray Dataset with dims `profile` and `ic` (one value per pair and
-metric, see `_evaluate`), coordinates for the initial values and the profile ids, the
-profiles' knots, and attributes holding the config, the artifact's SHA-256 and package
-versions. The file is created whole at the start (every variable written with its fill
-value, so HDF5 allocates all storage at once), then each finished chunk's values are
-written in place, its `chunk_done` flag set, and the file flushed. No metadata changes after
-creation, so an interruption (Ctrl-C, a kill) loses at most the chunk being computed, and
-`--resume` recomputes exactly the chunks not marked done: the final file is byte-for-byte
-the file of an uninterrupted run (tests/test_sweep.py checks it).
+The results are a CF-conventions netCDF file (read it with `open_sweep`): dims `profile` and
+`ic` (one value per pair and metric, see `_evaluate`), coordinates for the initial values and
+the profile ids, the profiles' knots, and attributes holding the config, the convergence
+definition, the artifact's SHA-256 and package versions; every variable and attribute is
+described, with units, in `docs/sweep-file.md`.
+
+The file is created whole at the start (every variable written with its fill value, so HDF5
+allocates all storage at once and a pair not computed yet reads as NaN), then each finished
+chunk's values are written in place, its `chunk_done` flag set, and the file flushed. The
+only metadata change after creation is the `complete` attribute, written in place (same
+type and size) from 0 to 1 once every chunk is done. So an interruption (Ctrl-C, a kill)
+loses at most the chunk being computed, and `--resume` recomputes exactly the chunks not
+marked done: the final file is byte-for-byte the file of an uninterrupted run
+(tests/test_sweep.py checks it).
 
 The TOML config is documented in `experiments/sweep.toml`.
 """
@@ -18,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +32,8 @@ import numpy as np
 
 from pwapv_contract import read_file
 
-from ._evaluate import DTYPES, METRICS
+from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
+from ._metrics import INCLUDE_S1
 
 
 LEVELS = ("kinematic", "dynamic", "actuator")
@@ -34,8 +41,9 @@ DERIVATIVES = ("thesis", "exact")
 SAMPLINGS = ("grid", "sobol")
 PROFILE_KINDS = ("random", "thesis", "constant")
 SHARDING = ("auto", "none")
-# coordinate name of each initial-condition axis in the results file
-IC_COORDS = {"theta": "theta0", "s1": "s1_0", "y1": "y1_0", "u": "u0", "r": "r0"}
+# One name per quantity: the config's axis names (`[initial_conditions]` keys, `_roc.IC_AXES`),
+# "_0" for the initial value (the file's coordinates), "_final" for the value at t_final.
+IC_COORDS = {"theta": "theta_0", "s1": "s1_0", "y1": "y1_0", "u": "u_0", "r": "r_0"}
 # RK4's real stability interval is |λ·dt| ≤ 2.785; while the voltage clip is active the
 # motor's electrical pole λ = −R_a/L_a is no longer cancelled.
 RK4_REAL_STABILITY = 2.785
@@ -53,7 +61,7 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
     },
     "convergence": {
         "theta_tol": ((int, float), 0.05), "pos_tol": ((int, float), 0.02),
-        "window": ((int, float), 20.0), "include_s1": (bool, True),
+        "window": ((int, float), 20.0), "include_s1": (bool, INCLUDE_S1),
     },
     "initial_conditions": {
         "sampling": (str, "grid"), "theta": (list, ...), "s1": (list, ...),
@@ -322,27 +330,71 @@ def sweep_definition_text(cfg: SweepConfig) -> str:
     """The convergence definition in words (stored in the file and printed)."""
     c = cfg.convergence
     pos = "|s1|, |y1|" if c["include_s1"] else "|y1|"
-    return (f"|θ| ≤ {c['theta_tol']:g} rad and {pos} ≤ {c['pos_tol']:g} m at every sample of "
-            f"the last {c['window']:g} s, and no NaN/inf")
+    return (f"|θ| ≤ {c['theta_tol']:g} rad and {pos} ≤ {c['pos_tol']:g} m at every sample "
+            f"(every {cfg.simulation['dt_save']:g} s) of the last {c['window']:g} s, and no "
+            f"NaN/inf; s1 {'counts' if c['include_s1'] else 'does not count'} "
+            f"(include_s1 = {'true' if c['include_s1'] else 'false'})")
+
+
+FLAG = {"flag_values": np.array([0, 1], dtype=np.int8), "flag_meanings": "false true"}
+# (long_name, units, extra attributes) of every metric; `energy`'s units depend on the level
+_METRIC_ATTRS = {
+    "failed": ("trajectory failed: a state or input was NaN or inf at some sample", "1",
+               FLAG),
+    "converged": ("trajectory converged (see the global attribute convergence_definition)",
+                  "1", FLAG),
+    "settling_time": ("first sample time after which the convergence tolerance holds until "
+                      "t_final", "s",
+                      {"comment": "NaN if the tolerance does not hold at t_final or the "
+                                  "trajectory failed"}),
+    "theta_final": ("heading error theta at t_final, wrapped into (-pi, pi]", "rad", {}),
+    "s1_final": ("along-path error s1 at t_final", "m", {}),
+    "y1_final": ("cross-track error y1 at t_final", "m", {}),
+    "peak_r": ("maximum over the samples of |r| (r_des at the kinematic level, the yaw-rate "
+               "state otherwise)", "rad/s", {}),
+    "peak_T": ("maximum over the samples and wheels of |T|", "N m",
+               {"comment": "NaN at the kinematic level (no torques)"}),
+    "peak_V": ("maximum over the samples and wheels of the applied |V|", "V",
+               {"comment": "NaN unless level = actuator"}),
+    "energy": ("control energy: integral of the squared input norm over [0, t_final], "
+               "trapezoid rule on the samples", None, {}),
+    "switches": ("number of samples whose PWAPV region differs from the previous sample's",
+                 "1", {}),
+    "saturation_time": ("time the voltage clip is active: dt_save times the samples before "
+                        "t_final at which it is", "s", {}),
+}
+_ENERGY_INPUT = {"kinematic": "r_des", "dynamic": "(T_R, T_L)", "actuator": "(V_R, V_L)"}
+_IC_LONG_NAMES = {"theta": "initial heading error theta(0)",
+                  "s1": "initial along-path error s1(0)",
+                  "y1": "initial cross-track error y1(0)",
+                  "u": "initial forward speed u(0)", "r": "initial yaw rate r(0)"}
+# On-disk encoding of each metric: pairs not computed yet hold the fill value, which xarray
+# decodes as NaN (the int8 flags and the integer switch count become floats with NaN).
+_ENCODING = {"failed": ("int8", -1), "converged": ("int8", -1), "switches": ("int32", -1)}
+# bookkeeping of the writer and `--resume`, left out of `open_sweep`'s Dataset
+_PRIVATE_VARS = ("chunk_done",)
+_PRIVATE_ATTRS = ("pair_order", "chunk_size")
 
 
 def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
                   f32_report: dict | None):
-    """The Dataset of the sweep with every metric at its fill value (NaN, False, −1)."""
+    """The Dataset of the sweep with every metric at its fill value (decoded: NaN).
+
+    **Arguments:** `cfg`: the config; `problem`: `build_problem(cfg, artifact)`;
+    `artifact_sha`: the controller's SHA-256; `f32_report`: `validate_dtype`'s dict or None.
+
+    **Returns:** an `xarray.Dataset` whose variables carry their netCDF encoding (dtype,
+    `_FillValue`), ready for `to_netcdf`.
+    """
     import xarray as xr
 
+    from ._roc import UNITS
+
     P, I = problem.profiles.size, len(problem.x0s)
+    level = cfg.simulation["level"]
     chunk = cfg.simulation["chunk_size"]
     n_chunks = -(-P * I // chunk)
-    data = {}
-    for k in METRICS:
-        if k in ("failed", "converged"):
-            arr = np.zeros((P, I), dtype=bool)
-        elif k == "switches":
-            arr = np.full((P, I), -1, dtype=np.int64)
-        else:
-            arr = np.full((P, I), np.nan)
-        data[k] = (("profile", "ic"), arr)
+    data = {k: (("profile", "ic"), np.full((P, I), np.nan)) for k in METRICS}
     data["profile_t"] = (("profile", "knot"), np.asarray(problem.profiles.t))
     data["profile_c"] = (("profile", "knot"), np.asarray(problem.profiles.c))
     data["chunk_done"] = (("chunk",), np.zeros(n_chunks, dtype=np.int8))
@@ -351,18 +403,47 @@ def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
     for k, a in enumerate(problem.ic_names):
         coords[IC_COORDS[a]] = ("ic", problem.ic_points[:, k])
     ds = xr.Dataset(data, coords=coords)
-    units = {"settling_time": "s", "saturation_time": "s", "peak_r": "rad/s",
-             "peak_T": "N m", "peak_V": "V", "theta0": "rad", "s1_0": "m", "y1_0": "m",
-             "u0": "m/s", "r0": "rad/s", "profile_t": "s", "profile_c": "1/m"}
-    for k, u in units.items():
-        if k in ds.variables:
-            ds[k].attrs["units"] = u
+    for k in METRICS:
+        long_name, units, extra = _METRIC_ATTRS[k]
+        if k == "energy":
+            units = ENERGY_UNITS[level]
+            long_name = f"{long_name}, of the input {_ENERGY_INPUT[level]} (level {level})"
+        ds[k].attrs.update({"long_name": long_name, "units": units, **extra})
+        dtype, fill = _ENCODING.get(k, ("float64", np.nan))
+        ds[k].encoding.update({"dtype": dtype, "_FillValue": fill})
+    for a in problem.ic_names:
+        ds[IC_COORDS[a]].attrs.update({"long_name": _IC_LONG_NAMES[a], "units": UNITS[a]})
+    fixed = {
+        "profile": ("profile id (the index along the profile dimension)", "1"),
+        "ic": ("initial-condition id (the index along the ic dimension)", "1"),
+        "profile_seed": ("seed of the random profile; -1 for a thesis or constant profile",
+                         "1"),
+        "profile_t": ("knot times of the piecewise-linear curvature profile", "s"),
+        "profile_c": ("curvature of the profile at its knots", "1/m"),
+        "chunk_done": ("chunk written flag (bookkeeping of pwapv sweep --resume)", "1"),
+    }
+    for k, (long_name, units) in fixed.items():
+        ds[k].attrs.update({"long_name": long_name, "units": units})
+        ds[k].encoding["_FillValue"] = None  # never missing
+    for k in ds.coords:
+        ds[k].encoding["_FillValue"] = None
+    c = cfg.convergence
     ds.attrs.update({
+        "Conventions": "CF-1.10",
         "title": "pwapv sweep: closed-loop metrics over initial conditions x profiles",
+        "source": "pwapv sweep (pwapv-jax); pwapv_jax.open_sweep reads it",
+        "complete": np.int8(0),
+        "level": level,
         "config": cfg.to_json(),
         "artifact_sha256": artifact_sha,
         "versions": json.dumps(_versions(), sort_keys=True),
         "convergence_definition": sweep_definition_text(cfg),
+        "convergence_theta_tol": float(c["theta_tol"]),
+        "convergence_pos_tol": float(c["pos_tol"]),
+        "convergence_window": float(c["window"]),
+        "convergence_include_s1": np.int8(c["include_s1"]),
+        "metric_sample_interval": float(cfg.simulation["dt_save"]),
+        "t_final": float(cfg.simulation["t_final"]),
         "pair_order": "profile-major: flat pair index = profile * n_ic + ic; chunk j holds "
                       "flat pairs [j*chunk_size, (j+1)*chunk_size)",
         "chunk_size": int(chunk),
@@ -392,8 +473,8 @@ class SweepFile:
             lo, hi = int(ic[sel][0]), int(ic[sel][-1]) + 1
             for k in METRICS:
                 v = values[k][sel]
-                if k in ("failed", "converged"):
-                    v = v.astype(np.int8)
+                if k in _ENCODING:  # raw writes: the on-disk integer type, never the fill
+                    v = v.astype(_ENCODING[k][0])
                 self.f.variables[k][int(p), lo:hi] = v
         self.f.flush()  # data first, then the flag: a flag never claims unwritten data
         self.f.variables["chunk_done"][j] = 1
@@ -401,6 +482,21 @@ class SweepFile:
 
     def close(self) -> None:
         self.f.close()
+
+
+def _mark_complete(path: Path) -> bool:
+    """Set the `complete` attribute to 1 if every chunk is done; return whether it is.
+
+    The attribute is overwritten in place (`h5py` `modify`: same type and shape), so the file
+    layout is the same whether the sweep ran at once or was resumed.
+    """
+    import h5py
+
+    with h5py.File(path, "r+") as f:
+        done = bool(np.all(f["chunk_done"][:] == 1))
+        if done:
+            f.attrs.modify("complete", np.array([1], dtype=np.int8))
+    return done
 
 
 def _check_resume(path: Path, cfg: SweepConfig, sha: str, n_chunks: int) -> np.ndarray:
@@ -413,6 +509,10 @@ def _check_resume(path: Path, cfg: SweepConfig, sha: str, n_chunks: int) -> np.n
             done = np.asarray(f.variables["chunk_done"][:]).astype(bool)
     except (OSError, KeyError) as err:
         raise ValueError(f"--resume: cannot read '{path}' as a sweep file: {err}") from None
+    if "complete" not in attrs:
+        raise ValueError(f"--resume: '{path}' is a sweep file of an older format (no "
+                         f"'complete' attribute; unfinished pairs would read as False); "
+                         f"start a new file with another --out")
     if attrs.get("artifact_sha256") != sha:
         raise ValueError(f"--resume: '{path}' was made with controller sha256 "
                          f"{attrs.get('artifact_sha256')}, not {sha}; use the same --controller "
@@ -429,6 +529,56 @@ def _check_resume(path: Path, cfg: SweepConfig, sha: str, n_chunks: int) -> np.n
         raise ValueError(f"--resume: '{path}' has {done.size} chunks, expected {n_chunks} for "
                          f"this config")
     return done
+
+
+def open_sweep(path: str | Path, complete: bool = False):
+    """Read a `pwapv sweep` results file into memory as an `xarray.Dataset`.
+
+    Pairs not computed yet (an interrupted sweep) are NaN in every metric, `failed` and
+    `converged` included (decoded from the file's fill values: the flags read as 0.0 / 1.0 /
+    NaN, `switches` as a float count or NaN). The bookkeeping of the writer is left out: the
+    `chunk_done` variable (and its `chunk` dimension) and the `pair_order` and `chunk_size`
+    attributes; open the file with xarray or h5netcdf directly to see them. The variables and
+    attributes are described in `docs/sweep-file.md`.
+
+    **Arguments:**
+
+    - `path`: the netCDF file written by `pwapv sweep` (or `pwapv_jax.sweep`).
+    - `complete`: if True, refuse an incomplete file instead of warning.
+
+    **Returns:** the Dataset (dims `profile`, `ic`, `knot`), loaded, with the file closed.
+
+    **Raises:** `ValueError` if the file is not a sweep file of this format, or if it is
+    incomplete and `complete` is True. **Warns:** `UserWarning` on an incomplete file, with
+    the number of finished pairs.
+    """
+    import xarray as xr
+
+    path = Path(path)
+    try:
+        ds = xr.load_dataset(path, engine="h5netcdf")
+    except (OSError, ValueError) as err:
+        raise ValueError(f"open_sweep: cannot read '{path}' as netCDF: {err}") from None
+    if "chunk_done" not in ds or "complete" not in ds.attrs or "failed" not in ds:
+        raise ValueError(f"open_sweep: '{path}' is not a pwapv sweep file of this format "
+                         f"(expected a 'complete' attribute and 'chunk_done', 'failed' "
+                         f"variables)")
+    n_pairs = int(ds.sizes["profile"] * ds.sizes["ic"])
+    chunk = int(ds.attrs["chunk_size"])
+    done = ds["chunk_done"].values == 1
+    finished = int(sum(min(chunk, n_pairs - j * chunk) for j in np.flatnonzero(done)))
+    is_complete = bool(ds.attrs["complete"]) and bool(done.all())
+    ds = ds.drop_vars(list(_PRIVATE_VARS))
+    for key in _PRIVATE_ATTRS:
+        ds.attrs.pop(key, None)
+    if not is_complete:
+        message = (f"'{path}' is an incomplete sweep: {finished:,} of {n_pairs:,} pairs "
+                   f"finished ({int(done.sum())} of {done.size} chunks); the other pairs are "
+                   f"NaN. Continue it with `pwapv sweep ... --out {path} --resume`")
+        if complete:
+            raise ValueError(f"open_sweep: {message}")
+        warnings.warn(message, UserWarning, stacklevel=2)
+    return ds
 
 
 def _traj_rate_column():
@@ -459,11 +609,15 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
     - `mesh`: a device mesh; default from `[simulation] sharding` ("auto": all devices when
       there are several).
 
-    **Returns:** the path written. **Raises:** `ValueError` for a bad setup.
+    The file's `complete` attribute becomes 1 once every chunk is written; read the file with
+    `open_sweep`.
+
+    **Returns:** the path written. **Raises:** `ValueError` for a bad setup, including
+    float64 (the default, and needed to validate float32) while JAX's x64 mode is off.
     """
     import jax
 
-    from ._evaluate import evaluate, validate_dtype
+    from ._evaluate import check_dtype, evaluate, validate_dtype
     from ._sharding import make_mesh
 
     out = Path(out)
@@ -474,8 +628,9 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
                          f"another file")
     if resume and not out.exists():
         raise ValueError(f"--resume: '{out}' does not exist; run without --resume first")
-    problem = build_problem(cfg, artifact)
     s = cfg.simulation
+    check_dtype("float64")  # before the file exists: float32 runs are validated in float64
+    problem = build_problem(cfg, artifact)
     P, I = problem.profiles.size, len(problem.x0s)
     flat_x0 = np.tile(problem.x0s, (P, 1))
     pidx = np.repeat(np.arange(P), I)
@@ -537,4 +692,6 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
     finally:
         if f is not None:
             f.close()
+    if writer:
+        _mark_complete(out)
     return out
