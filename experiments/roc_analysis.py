@@ -27,31 +27,33 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
-import xarray as xr
 
+from pwapv_jax import open_sweep
 from pwapv_jax._roc import plot_maps, summary, wilson_interval
+from pwapv_jax._sweep import IC_COORDS
 
 
 SWEEP_FILE = Path(os.environ.get("PWAPV_SWEEP_FILE", "results.nc"))
 FIGURES = Path(os.environ.get("PWAPV_FIGURES", "roc-figures"))
 FIGURES.mkdir(parents=True, exist_ok=True)
-ds = xr.load_dataset(SWEEP_FILE, engine="h5netcdf")
+# warns on an interrupted sweep (how many pairs are finished); its other pairs are NaN
+ds = open_sweep(SWEEP_FILE)
 config = json.loads(ds.attrs["config"])
 print(f"{SWEEP_FILE}: {ds.sizes['profile']} profiles x {ds.sizes['ic']} initial conditions, "
       f"level {config['simulation']['level']}, controller sha256 "
       f"{ds.attrs['artifact_sha256'][:12]}...")
 print("converged =", ds.attrs["convergence_definition"])
-if not ds["chunk_done"].values.all():
-    print(f"note: {int((ds['chunk_done'] == 0).sum())} chunks are not finished "
-          f"(an interrupted sweep; resume it with --resume); their pairs are left out")
+if not ds.attrs["complete"]:
+    print("note: an interrupted sweep (resume it with --resume); its unfinished pairs are "
+          "left out")
 
 # %% [markdown]
 # ## Converged fraction, with a 95 % Wilson interval
 # Failed pairs (NaN/inf) count as not converged; they are reported, never dropped.
 
 # %%
-done_pairs = np.isfinite(ds["final_error"].values) | ds["failed"].values
-conv = ds["converged"].values & done_pairs
+done_pairs = ds["failed"].notnull().values  # unfinished pairs are NaN
+conv = ds["converged"].values == 1
 s = summary(conv[done_pairs], ds["failed"].values[done_pairs])
 print(f"all pairs: {s['converged']} of {s['trials']} converged = {100 * s['fraction']:.1f} % "
       f"(95 % CI {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f} %), {s['failed']} failed")
@@ -71,12 +73,12 @@ ax.set_ylim(-0.05, 1.05)
 fig.savefig(FIGURES / "converged_by_profile.png", dpi=110)
 
 # %% [markdown]
-# ## Maps: θ0 × y1_0 and s1_0 × y1_0
+# ## Maps: theta_0 × y1_0 and s1_0 × y1_0
 # Coloured by the fraction of profiles on which the pair converged, and by the median
 # settling time of the converged ones. Sobol samples are shown within a slab around the slice.
 
 # %%
-ic = {a: ds[c].values for a, c in (("theta", "theta0"), ("s1", "s1_0"), ("y1", "y1_0"))}
+ic = {a: ds[IC_COORDS[a]].values for a in ("theta", "s1", "y1")}
 sobol = config["initial_conditions"]["sampling"] == "sobol"
 slab = None
 if sobol:
@@ -89,11 +91,12 @@ print("wrote", ", ".join(str(p) for p in paths))
 # ## Metric distributions
 
 # %%
-names = [("settling_time", "settling time [s]"), ("final_error", "final error norm"),
-         ("peak_r", "peak |r| [rad/s]"), ("peak_T", "peak |T| [N m]"),
-         ("peak_V", "peak |V| [V]"), ("energy", "control energy"),
-         ("switches", "region switches"), ("saturation_time", "saturation time [s]")]
-fig, axes = plt.subplots(2, 4, figsize=(14, 6), constrained_layout=True)
+names = [("settling_time", "settling time"), ("theta_final", "theta_final"),
+         ("s1_final", "s1_final"), ("y1_final", "y1_final"), ("peak_r", "peak |r|"),
+         ("peak_T", "peak |T|"), ("peak_V", "peak |V|"), ("energy", "control energy"),
+         ("switches", "region switches"), ("saturation_time", "saturation time")]
+names = [(k, f"{label} [{ds[k].attrs['units']}]") for k, label in names]  # the file's units
+fig, axes = plt.subplots(2, 5, figsize=(17, 6), constrained_layout=True)
 for ax, (k, label) in zip(axes.ravel(), names, strict=True):
     v = ds[k].values[done_pairs].astype(float)
     v = v[np.isfinite(v)]

@@ -1,5 +1,9 @@
 """Batched evaluation against per-trajectory runs, chunking, padding, failures, float32."""
 
+import os
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -13,6 +17,7 @@ from pwapv_jax._metrics import settling_time
 
 
 DATA = Path(__file__).parent / "data"
+ROOT = Path(__file__).parent.parent
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +49,9 @@ def reference_metrics(loop, traj, settings):
         "failed": failed,
         "converged": (not failed) and bool(ok[in_window].all()),
         "settling_time": settling_time(t, x1, th, pos),
-        "final_error": float(np.linalg.norm(x1[-1])),
+        "theta_final": float(x1[-1, 0]),
+        "s1_final": float(x1[-1, 1]),
+        "y1_final": float(x1[-1, 2]),
         "peak_r": float(np.abs(r).max()),
         "peak_T": (np.nan if level == "kinematic" else
                    float(np.abs(inputs if level == "dynamic" else x[:, :2]).max())),
@@ -174,11 +181,61 @@ def test_float32_is_validated_against_float64(parts, profiles):
     batch = ev.stack_profiles(profiles)
     a = ev.evaluate(loop, batch, x0s, pidx, settings, chunk_size=16)
     b = ev.evaluate(loop, batch, x0s, pidx, settings, chunk_size=16, dtype="float32")
-    diff = np.abs(a["final_error"] - b["final_error"])
+    diff = np.abs(a["y1_final"] - b["y1_final"])
     assert 0 < diff.max() < 1e-3  # really float32, and close
     report = ev.validate_dtype(loop, batch, x0s, pidx, settings, subset=8, chunk_size=8)
     assert report["n"] == 8 and report["converged_agreement"] == 1.0
-    assert report["max_final_error_diff"] < 1e-3
+    assert 0 < report["max_pos_final_diff"] < 1e-3
+    assert report["max_theta_final_diff"] < 1e-3
+
+
+def test_float64_without_x64_is_an_error():
+    """With JAX's x64 off (a fresh process; this one has it on, see conftest.py), float64 is
+    refused instead of silently computed in float32, float32 still runs, and importing the
+    library does not switch x64 on."""
+    script = textwrap.dedent(f"""
+        import jax, numpy as np
+        import pwapv, pwapv_jax as pj
+        from pwapv_jax import _evaluate as ev
+        assert not jax.config.jax_enable_x64, "the library switched x64 on"
+        art = pwapv.load_artifact({str(DATA / "jax_demo_controller.json")!r})
+        loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
+                                   pj.Plant.from_artifact(art), "kinematic")
+        batch = ev.stack_profiles([pj.random_profile(0, 10.0, -1.0, 1.0, 2.0, n_pieces=2)])
+        s = ev.EvalSettings.make(10.0, 0.05, 0.5, window=5.0)
+        x0s, pidx = np.full((2, 3), 0.1), np.zeros(2, int)
+        for name, call in (
+                ("evaluate", lambda: ev.evaluate(loop, batch, x0s, pidx, s)),
+                ("validate_dtype", lambda: ev.validate_dtype(loop, batch, x0s, pidx, s))):
+            try:
+                call()
+            except ValueError as err:
+                print(name, "raised:", err)
+            else:
+                print(name, "ran")
+        out = ev.evaluate(loop, batch, x0s, pidx, s, dtype="float32")
+        print("float32 ran:", bool(np.isfinite(out["y1_final"]).all()))
+        import pathlib, tempfile
+        from pwapv_jax import _sweep as sw
+        cfg = sw.load_sweep_config({str(ROOT / "experiments" / "sweep.toml")!r})
+        out = pathlib.Path(tempfile.mkdtemp()) / "x.nc"
+        try:
+            sw.sweep(cfg, art, "sha", out, progress=False)
+        except ValueError as err:
+            print("sweep raised:", err, "| file made:", out.exists())
+    """)
+    env = {**os.environ, "JAX_ENABLE_X64": "0", "JAX_PLATFORMS": "cpu"}
+    res = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    lines = res.stdout.splitlines()
+    for name in ("evaluate", "validate_dtype", "sweep"):
+        line = next(x for x in lines if x.startswith(name + " "))
+        assert line.startswith(f"{name} raised: dtype = 'float64' needs JAX's 64-bit mode, "
+                               f"which is off"), line
+        assert "jax_enable_x64" in line and "dtype = 'float32'" in line
+    assert "float32 ran: True" in lines
+    assert lines[-1].endswith("| file made: False")  # refused before the long computation
 
 
 def test_bad_settings_have_clear_errors(parts, profiles):

@@ -1,8 +1,10 @@
 """`pwapv sweep`: the results file, resume after interruption, bad configs, the command."""
 
+import json
 import subprocess
 import sys
 import textwrap
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -59,13 +61,23 @@ def reference_file(setup):
 
 def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
     _, _, cfg, art, sha = setup
-    ds = xr.open_dataset(reference_file, engine="h5netcdf")
-    assert dict(ds.sizes) == {"profile": 2, "ic": 18, "knot": 4, "chunk": 8}
+    with xr.open_dataset(reference_file, engine="h5netcdf") as raw:
+        assert dict(raw.sizes) == {"profile": 2, "ic": 18, "knot": 4, "chunk": 8}
+        assert raw["chunk_done"].values.all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a complete file opens without a warning
+        ds = pj.open_sweep(reference_file, complete=True)
+    # the bookkeeping is not ordinary data
+    assert dict(ds.sizes) == {"profile": 2, "ic": 18, "knot": 4}
+    assert "chunk_done" not in ds.variables and "pair_order" not in ds.attrs
+    assert ds.attrs["complete"] == 1
     assert ds.attrs["artifact_sha256"] == sha
-    assert sw.SweepConfig.from_dict(__import__("json").loads(ds.attrs["config"])) == cfg
+    assert sw.SweepConfig.from_dict(json.loads(ds.attrs["config"])) == cfg
     assert "jax" in ds.attrs["versions"] and "xarray" in ds.attrs["versions"]
-    assert ds["chunk_done"].values.all()
-    np.testing.assert_array_equal(np.unique(ds["theta0"].values), [-2.0, 0.0, 2.0])
+    # one name per axis: the config's [initial_conditions] keys with "_0"
+    assert {"theta_0", "s1_0", "y1_0"} <= set(ds.coords)
+    np.testing.assert_array_equal(np.unique(ds["theta_0"].values), [-2.0, 0.0, 2.0])
+    np.testing.assert_array_equal(np.unique(ds["s1_0"].values), [-0.3, 0.3])
     # independent: the same pairs through evaluate directly, one pair per profile row
     problem = sw.build_problem(cfg, art)
     loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
@@ -77,8 +89,61 @@ def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
             np.testing.assert_array_equal(ds[k].values[p], got[k], err_msg=k)
         np.testing.assert_array_equal(ds["profile_c"].values[p],
                                       np.asarray(problem.profiles.c[p]))
-    assert ds["converged"].dtype == bool and ds["switches"].dtype == np.int64
-    ds.close()
+    # flags and counts decode to floats, so that an unfinished pair can be NaN
+    assert ds["converged"].dtype.kind == "f" and ds["switches"].dtype.kind == "f"
+    assert set(np.unique(ds["converged"].values)) == {0.0, 1.0}  # both outcomes occur
+
+
+def test_file_follows_cf_conventions(setup, reference_file):
+    with xr.open_dataset(reference_file, engine="h5netcdf") as ds:
+        assert ds.attrs["Conventions"].startswith("CF-")
+        for name, var in ds.variables.items():
+            assert var.attrs.get("long_name"), name
+            assert isinstance(var.attrs.get("units"), str), name
+        units = {k: ds[k].attrs["units"] for k in ds.variables}
+        # the convergence definition in attributes, as numbers and in words
+        assert ds.attrs["convergence_theta_tol"] == 0.05  # the documented defaults
+        assert ds.attrs["convergence_pos_tol"] == 0.02
+        assert ds.attrs["convergence_window"] == 5.0  # SMALL's window
+        assert ds.attrs["convergence_include_s1"] == int(pj.INCLUDE_S1)
+        assert "include_s1 = true" in ds.attrs["convergence_definition"]
+    assert units["theta_0"] == "rad" and units["s1_0"] == "m" and units["y1_0"] == "m"
+    assert units["theta_final"] == "rad" and units["y1_final"] == "m"
+    assert units["settling_time"] == "s" and units["profile_c"] == "1/m"
+    assert "final_error" not in units  # was a norm mixing rad and m
+
+
+@pytest.mark.parametrize("level,input_units", [
+    ("kinematic", "rad2 s-1"),  # ∫ r_des² dt: (rad/s)² s
+    ("dynamic", "N2 m2 s"),     # ∫ T_R² + T_L² dt: (N m)² s
+    ("actuator", "V2 s"),       # ∫ V_R² + V_L² dt
+])
+def test_energy_units_follow_the_level(tmp_path, setup, level, input_units):
+    *_, art, sha = setup
+    path = tmp_path / "level.toml"
+    path.write_text(SMALL.replace('level = "kinematic"', f'level = "{level}"'))
+    cfg = sw.load_sweep_config(path)
+    ds = sw.empty_dataset(cfg, sw.build_problem(cfg, art), sha, None)
+    assert ds["energy"].attrs["units"] == input_units
+    assert level in ds["energy"].attrs["long_name"]
+
+
+def test_one_include_s1_default():
+    """The config, EvalSettings and the settling time share `INCLUDE_S1`; flipping it is
+    always an explicit choice."""
+    import inspect
+
+    from pwapv_jax._metrics import settling_time
+
+    cfg = sw.SweepConfig.from_dict({"initial_conditions": {
+        "theta": [0, 1], "s1": [0, 1], "y1": [0, 1], "counts": {"theta": 1, "s1": 1, "y1": 1}}})
+    assert cfg.convergence["include_s1"] is pj.INCLUDE_S1
+    assert ev.EvalSettings.make(10.0).include_s1 is pj.INCLUDE_S1
+    assert inspect.signature(settling_time).parameters["include_s1"].default is pj.INCLUDE_S1
+    # the default is the strict one: a trajectory with s1 outside the tolerance at the end
+    # has not settled
+    t, x1 = np.arange(3.0), np.array([[0.0, 0.5, 0.0]] * 3)
+    assert np.isnan(settling_time(t, x1)) and settling_time(t, x1, include_s1=False) == 0.0
 
 
 def test_resume_after_interruption_gives_an_identical_file(setup, reference_file):
@@ -93,7 +158,17 @@ def test_resume_after_interruption_gives_an_identical_file(setup, reference_file
         sw.sweep(cfg, art, sha, out, progress=False, on_chunk=stop)
     with xr.open_dataset(out, engine="h5netcdf") as part:
         assert part["chunk_done"].values.tolist() == [1, 1, 1, 0, 0, 0, 0, 0]
-        assert np.isnan(part["final_error"].values[1]).all()  # not computed yet
+        assert part.attrs["complete"] == 0
+    # 3 chunks of 5 pairs are done out of 2 profiles x 18 initial conditions
+    with pytest.warns(UserWarning, match=r"incomplete sweep: 15 of 36 pairs finished \(3 of 8 "
+                                         r"chunks\).*--resume"):
+        ds = pj.open_sweep(out)
+    flat = {k: ds[k].values.ravel() for k in ev.METRICS}
+    for k in ("failed", "converged", "switches", "theta_final", "saturation_time"):
+        assert np.isnan(flat[k][15:]).all(), k  # not computed yet: NaN, not False or -1
+        assert not np.isnan(flat[k][:15]).any(), k
+    with pytest.raises(ValueError, match=r"incomplete sweep: 15 of 36 pairs finished"):
+        pj.open_sweep(out, complete=True)
     seen = []
     sw.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
     assert seen == [3, 4, 5, 6, 7]  # only the missing chunks were computed
@@ -121,10 +196,23 @@ def test_resume_after_a_hard_kill_gives_an_identical_file(setup, reference_file)
     assert res.returncode == 3, res.stderr
     with xr.open_dataset(out, engine="h5netcdf") as part:
         assert part["chunk_done"].values.tolist() == [1, 1, 1, 1, 1, 0, 0, 0]
+        assert part.attrs["complete"] == 0
+    with pytest.warns(UserWarning, match="25 of 36 pairs finished"):
+        pj.open_sweep(out)
     rc = main(["sweep", str(cfg_path), "--controller", str(CONTROLLER), "--out", str(out),
                "--resume"])
     assert rc == 0
     assert out.read_bytes() == Path(reference_file).read_bytes()
+
+
+def test_open_sweep_refuses_other_files(tmp_path):
+    other = tmp_path / "other.nc"
+    xr.Dataset({"x": ("i", np.arange(3.0))}).to_netcdf(other, engine="h5netcdf")
+    with pytest.raises(ValueError, match="is not a pwapv sweep file of this format"):
+        pj.open_sweep(other)
+    (tmp_path / "text.nc").write_text("not netCDF")
+    with pytest.raises(ValueError, match="cannot read .* as netCDF"):
+        pj.open_sweep(tmp_path / "text.nc")
 
 
 def test_command_errors(setup, capsys):
