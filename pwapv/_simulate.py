@@ -1,9 +1,11 @@
 """`pwapv simulate`: one closed-loop trajectory of a controller artifact, written as npz."""
 
+from __future__ import annotations
+
 import argparse
+import dataclasses
 import math
 import re
-import sys
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -12,11 +14,28 @@ import numpy as np
 import pwapv_jax as pj
 from pwapv_contract import artifact_hash, load_artifact
 
+from ._console import note, VERBOSE, verbosity_of, warn
+from ._errors import input_boundary, InputError, module_of, NotCertified, SolverFailure
+from ._outputs import check_output_file
+
 
 _PI_TERM = re.compile(r"^([+-]?)(\d+(?:\.\d*)?|\.\d+)?\*?pi(?:/(\d+(?:\.\d*)?))?$")
 
+# Bounds on --x0: an angle error beyond ten turns or a distance beyond 1 km is a typo, and
+# 1e300 would overflow the first step into inf. Units: rad for theta, the state's own unit
+# (m, m/s, rad/s, N·m) for every other entry.
+X0_BOUNDS = {"theta": 10 * math.pi}
+X0_BOUND_DEFAULT = 1e3
+X0_UNITS = {"theta": "rad", "s1": "m", "y1": "m", "u": "m/s", "r": "rad/s", "T_R": "N·m",
+            "T_L": "N·m"}
+
+# Output samples (t_final / dt_save) allowed: 10^7 samples of 7 states are about 0.6 GB.
+MAX_SAMPLES = 10_000_000
+
 
 def _number(token: str) -> float:
+    """`token` as a float; also `pi`, `-pi/2`, `0.5pi`, `2*pi/3`. **Raises:** `ValueError`
+    with the reason."""
     token = token.strip().lower()
     try:
         return float(token)
@@ -24,128 +43,216 @@ def _number(token: str) -> float:
         pass
     match = _PI_TERM.match(token.replace(" ", ""))
     if match is None:
-        raise ValueError(token)
+        raise ValueError("is not a number")
     sign = -1.0 if match.group(1) == "-" else 1.0
     factor = float(match.group(2)) if match.group(2) else 1.0
     divisor = float(match.group(3)) if match.group(3) else 1.0
+    if divisor == 0:
+        raise ValueError("divides by zero")
     return sign * factor * math.pi / divisor
 
 
 def parse_x0(text: str, state_names: tuple[str, ...]) -> np.ndarray:
     """Parse `--x0`: 3 kinematic values "theta,s1,y1" or the level's full state.
 
-    Numbers may be written as `pi`, `-pi/2`, `0.5pi`. **Raises:** `ValueError` with the
-    expected layout.
+    **Arguments:** `text`: comma-separated numbers, which may be written as `pi`, `-pi/2`,
+    `0.5pi`; `state_names`: the level's state layout (the last three are theta, s1, y1).
+
+    **Returns:** the values. **Raises:** `InputError` (a `ValueError`) naming the entry, its
+    value and the expected layout or bound (`X0_BOUNDS`: |theta| <= 10 pi rad, every other
+    entry <= 1e3 in its unit).
     """
     full = ",".join(state_names)
-    tokens = [t for t in text.split(",")]
+    layout = "\"theta,s1,y1\"" + (f" or \"{full}\"" if len(state_names) > 3 else "")
     values = []
-    for k, tok in enumerate(tokens):
+    for k, tok in enumerate(text.split(",")):
         try:
             values.append(_number(tok))
-        except ValueError:
-            raise ValueError(f"--x0: entry {k + 1} ({tok.strip()!r}) is not a number; expected "
-                             f"\"theta,s1,y1\" or \"{full}\"") from None
+        except ValueError as why:
+            raise InputError(f"--x0: entry {k + 1} ({tok.strip()!r}) {why}; expected "
+                             f"{layout}") from None
     if len(values) not in (3, len(state_names)):
-        raise ValueError(f"--x0: expected 3 values \"theta,s1,y1\" or {len(state_names)} "
+        raise InputError(f"--x0: expected 3 values \"theta,s1,y1\" or {len(state_names)} "
                          f"values \"{full}\", found {len(values)}")
     if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"--x0: values must be finite, found {text!r}")
+        raise InputError(f"--x0: values must be finite, found {text!r}")
+    names = state_names[-len(values):]
+    for k, (name, v) in enumerate(zip(names, values, strict=True)):
+        bound = X0_BOUNDS.get(name, X0_BOUND_DEFAULT)
+        if abs(v) > bound:
+            shown = f"10 pi = {bound:.4g}" if name == "theta" else f"{bound:g}"
+            raise InputError(f"--x0: entry {k + 1} ({name} = {v:g}) is outside |{name}| <= "
+                             f"{shown} {X0_UNITS.get(name, '')}".rstrip())
     return np.asarray(values, dtype=float)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulateRequest:
+    """The checked options of one `pwapv simulate` run (times in s, voltage in V, gains in
+    1/s; None means the default: no saturation, the thesis's alpha/2 gains)."""
+
+    level: str
+    x0: np.ndarray
+    t_final: float
+    dt: float
+    dt_save: float
+    integrator: str
+    derivatives: str
+    saturation: float | None
+    k_vel: float | None
+    k_torque: float | None
+    out: Path
+
+
+def _positive(option: str, value, what: str, allow_none: bool = False) -> float | None:
+    if value is None and allow_none:
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"{option}: expected a positive, finite {what}, found {value}")
+    return v
+
+
+def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> SimulateRequest:
+    """Every option of `args` checked, before anything slow, so that a typo fails at once.
+
+    **Raises:** `InputError` naming the option, its value and what is allowed.
+    """
+    level = args.level
+    x0 = parse_x0(args.x0, state_names)
+    t_final = _positive("--t-final", args.t_final, "time [s]")
+    dt = _positive("--dt", getattr(args, "dt", 0.01), "step [s]")
+    dt_save = _positive("--dt-save", getattr(args, "dt_save", 0.1), "sampling interval [s]")
+    if t_final / dt_save > MAX_SAMPLES:
+        raise InputError(f"--t-final {t_final:g} s / --dt-save {dt_save:g} s gives "
+                         f"{t_final / dt_save:.3g} samples; at most {MAX_SAMPLES:.0e} are "
+                         f"allowed (raise --dt-save)")
+    saturation = _positive("--saturation", getattr(args, "saturation", None), "voltage [V]",
+                           allow_none=True)
+    if saturation is not None and level != "actuator":
+        warn(f"--saturation only acts at the actuator level; level '{level}' ignores it")
+        saturation = None
+    gains = {key: _positive(f"--{key.replace('_', '-')}", getattr(args, key, None),
+                            "gain [1/s]", allow_none=True) for key in ("k_vel", "k_torque")}
+    out = check_output_file(args.out, force=getattr(args, "force", False), suffix=".npz")
+    return SimulateRequest(level=level, x0=x0, t_final=t_final, dt=dt, dt_save=dt_save,
+                           integrator=getattr(args, "integrator", None) or "tsit5",
+                           derivatives=args.derivatives, saturation=saturation, out=out,
+                           **gains)
+
+
+def _load(args: argparse.Namespace, req: SimulateRequest):
+    """The profile, the artifact and the closed loop; warnings for a profile the design does
+    not cover. **Raises:** `InputError`, `ArtifactError`, `NotCertified`."""
+    with input_boundary(module_of(pj.load_profile)):
+        profile = pj.load_profile(args.profile)
+    artifact = load_artifact(args.controller)
+    if not artifact["certificate"]["certified"]:
+        text = "the controller artifact is not certified (certificate.certified = false)"
+        if getattr(args, "require_certified", False):
+            raise NotCertified(f"--controller '{args.controller}': {text}, and "
+                               f"--require-certified was given")
+        note(args, "simulate", text)
+    path = artifact["path"]
+    for problem in pj.check_limits(profile, path["curvature_min"], path["curvature_max"],
+                                   path["curvature_rate_max"]):
+        warn(f"the profile {problem}; the controller's design does not cover it")
+    with input_boundary(pj.PWAPVController.from_artifact,
+                        prefix=f"--controller '{args.controller}': "):
+        controller = pj.PWAPVController.from_artifact(artifact)
+    plant = pj.Plant.from_artifact(artifact)
+    loop = pj.ClosedLoop.build(controller, plant, level=req.level, derivatives=req.derivatives,
+                               v_max=req.saturation, k_vel=req.k_vel, k_torque=req.k_torque)
+    if loop.saturate and req.integrator == "rk4":
+        # While a voltage is clipped, R_a·i is no longer cancelled: the electrical pole
+        # −R_a/L_a returns, and explicit RK4 is stable only for dt·R_a/L_a ≲ 2.78.
+        pole = float(plant.R_a / plant.L_a)
+        if req.dt * pole > 2.5:
+            warn(f"with --saturation the motor pole −R_a/L_a = {-pole:.3g} 1/s is not "
+                 f"cancelled while clipping; RK4 needs dt < {2.5 / pole:.2g} s "
+                 f"(dt = {req.dt:g}); consider --integrator tsit5")
+    return profile, artifact, loop
+
+
+def _integrate(req: SimulateRequest, loop, profile):
+    """The trajectory. **Raises:** `InputError` for a --dt that does not divide --dt-save,
+    `SolverFailure` when the integrator does not reach t_final."""
+    with input_boundary(pj.simulate, prefix="--dt/--dt-save: "):
+        traj = pj.simulate(loop, profile, jnp.asarray(req.x0), req.t_final,
+                           dt_save=req.dt_save, method=req.integrator, dt=req.dt)
+    if not bool(traj.success):
+        why = ("non-finite state" if req.integrator == "rk4" else
+               "step budget exhausted, typically because the state slides along a region "
+               "facet, where the discontinuous field makes adaptive steps collapse, or a "
+               "non-finite state")
+        raise SolverFailure(f"the {req.integrator} integrator did not reach t = "
+                            f"{req.t_final:g} s ({why}); try the other --integrator, a smaller "
+                            f"--dt, a shorter --t-final or a better-conditioned controller")
+    return traj
+
+
+def _write(req: SimulateRequest, traj, state_names, input_names, controller: str) -> None:
+    # Written under a temporary name and then renamed: an interrupted write never leaves a
+    # truncated file, and with --force the old file survives until the new one is complete.
+    tmp = req.out.with_name(f".{req.out.name}.partial")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(
+                f, t=np.asarray(traj.t), x=np.asarray(traj.x),
+                state_names=np.asarray(state_names), inputs=np.asarray(traj.inputs),
+                input_names=np.asarray(input_names),
+                region=np.asarray(traj.region, dtype=np.int64), r_des=np.asarray(traj.r_des),
+                c=np.asarray(traj.c), saturated=np.asarray(traj.saturated),
+                level=np.asarray(req.level), derivatives=np.asarray(req.derivatives),
+                integrator=np.asarray(req.integrator),
+                controller_sha256=np.asarray(artifact_hash(controller)))
+        tmp.replace(req.out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def report_lines(req: SimulateRequest, traj, state_names, input_names) -> list[str]:
+    """The outcome line, then the final state, the peak inputs and the saturation."""
+    x_end = np.asarray(traj.x)[-1]
+    peaks = np.abs(np.asarray(traj.inputs)).max(axis=0)
+    finals = ", ".join(f"{n} = {v:+.4g}" for n, v in zip(state_names, x_end, strict=True))
+    peak_text = ", ".join(f"|{n}| = {v:.4g}" for n, v in zip(input_names, peaks, strict=True))
+    lines = [f"pwapv simulate: wrote {req.out} ({traj.t.shape[0]} samples, level {req.level}, "
+             f"derivatives {req.derivatives}, {req.integrator})",
+             f"  final: {finals}", f"  peak inputs: {peak_text}"]
+    if req.saturation is not None:
+        saturated = np.asarray(traj.saturated)
+        state = "ACTIVE" if saturated.any() else "never active"
+        lines.append(f"  voltage saturation ±{req.saturation:g} V: {state} "
+                     f"({100 * float(saturated.mean()):.1f}% of samples)")
+    return lines
 
 
 def run_simulate(args: argparse.Namespace) -> int:
     """`pwapv simulate`: simulate one closed-loop trajectory and write it as npz.
 
     **Arguments** (from the parser): `controller` artifact path, `profile` JSON path, `level`,
-    `x0`, `t_final` [s], `derivatives`, `out` npz path, and optionally `saturation` [V],
-    `integrator` ("tsit5" or "rk4"), `dt` [s] (RK4 step), `dt_save` [s], `k_vel` and
-    `k_torque` [1/s] (backstepping gains; None means the thesis's α/2).
+    `x0`, `t_final` [s], `derivatives`, `out` npz path (must end in .npz), and optionally
+    `force` (overwrite `out`), `require_certified`, `saturation` [V], `integrator` ("tsit5" or
+    "rk4"), `dt` [s] (RK4 step), `dt_save` [s], `k_vel` and `k_torque` [1/s] (backstepping
+    gains; None means the thesis's α/2), `verbosity` (-1, 0, 1).
 
-    **Returns:** 0 on success. **Raises:** `ValueError` (the CLI prints it) on bad input or if
-    the integrator fails.
+    **Returns:** 0 on success. **Raises:** `InputError` (exit 2) on bad input, before anything
+    slow; `NotCertified` (exit 3) under `require_certified`; `SolverFailure` (exit 1) if the
+    integrator fails.
     """
-    level = args.level
-    state_names, input_names = pj.LEVELS[level]
-    x0 = parse_x0(args.x0, state_names)  # before the slow parts, so a typo fails fast
-    t_final = float(args.t_final)
-    if not (math.isfinite(t_final) and t_final > 0):
-        raise ValueError(f"--t-final: expected a positive number of seconds, found {t_final}")
-    saturation = getattr(args, "saturation", None)
-    if saturation is not None and not saturation > 0:
-        raise ValueError(f"--saturation: expected a positive voltage, found {saturation}")
-    if saturation is not None and level != "actuator":
-        print(f"pwapv simulate: note: --saturation only acts at the actuator level; level "
-              f"'{level}' ignores it", file=sys.stderr)
-        saturation = None
-    profile = pj.load_profile(args.profile)
-    artifact = load_artifact(args.controller)
-    path = artifact["path"]
-    for problem in pj.check_limits(profile, path["curvature_min"], path["curvature_max"],
-                                path["curvature_rate_max"]):
-        print(f"pwapv simulate: warning: the profile {problem}; the controller's design does "
-              f"not cover it", file=sys.stderr)
-    if not artifact["certificate"]["certified"]:
-        print("pwapv simulate: note: the controller artifact is not certified "
-              "(certificate.certified = false)", file=sys.stderr)
-
-    controller = pj.PWAPVController.from_artifact(artifact)
-    plant = pj.Plant.from_artifact(artifact)
-    gains = {}
-    for key in ("k_vel", "k_torque"):
-        value = getattr(args, key, None)
-        if value is not None and not (math.isfinite(value) and value > 0):
-            raise ValueError(f"--{key.replace('_', '-')}: expected a positive gain [1/s], "
-                             f"found {value}")
-        gains[key] = value
-    loop = pj.ClosedLoop.build(controller, plant, level=level, derivatives=args.derivatives,
-                            v_max=saturation, **gains)
-    integrator = getattr(args, "integrator", None) or "tsit5"
-    dt = getattr(args, "dt", None) or 0.01
-    dt_save = getattr(args, "dt_save", None) or 0.1
-    if loop.saturate and integrator == "rk4":
-        # While a voltage is clipped, R_a·i is no longer cancelled: the electrical pole
-        # −R_a/L_a returns, and explicit RK4 is stable only for dt·R_a/L_a ≲ 2.78.
-        pole = float(plant.R_a / plant.L_a)
-        if dt * pole > 2.5:
-            print(f"pwapv simulate: warning: with --saturation the motor pole −R_a/L_a = "
-                  f"{-pole:.3g} 1/s is not cancelled while clipping; RK4 needs dt < "
-                  f"{2.5 / pole:.2g} s (dt = {dt:g}); consider --integrator tsit5",
-                  file=sys.stderr)
-    traj = pj.simulate(loop, profile, jnp.asarray(x0), t_final, dt_save=dt_save,
-                    method=integrator, dt=dt)
-    if not bool(traj.success):
-        why = ("non-finite state" if integrator == "rk4" else
-               "step budget exhausted, typically because the state slides along a region "
-               "facet, where the discontinuous field makes adaptive steps collapse, or a "
-               "non-finite state")
-        raise ValueError(f"the {integrator} integrator did not reach t = {t_final} s ({why}); "
-                         f"try the other --integrator, a smaller --dt, a shorter --t-final "
-                         f"or a better-conditioned controller")
-
-    out = Path(args.out)
-    if out.parent and not out.parent.exists():
-        raise ValueError(f"--out: folder '{out.parent}' does not exist")
-    saturated = np.asarray(traj.saturated)
-    np.savez(
-        out,
-        t=np.asarray(traj.t), x=np.asarray(traj.x), state_names=np.asarray(state_names),
-        inputs=np.asarray(traj.inputs), input_names=np.asarray(input_names),
-        region=np.asarray(traj.region, dtype=np.int64), r_des=np.asarray(traj.r_des),
-        c=np.asarray(traj.c), saturated=saturated, level=np.asarray(level),
-        derivatives=np.asarray(args.derivatives), integrator=np.asarray(integrator),
-        controller_sha256=np.asarray(artifact_hash(args.controller)),
-    )
-    x_end = np.asarray(traj.x)[-1]
-    peaks = np.abs(np.asarray(traj.inputs)).max(axis=0)
-    finals = ", ".join(f"{n} = {v:+.4g}" for n, v in zip(state_names, x_end, strict=True))
-    peak_text = ", ".join(f"|{n}| = {v:.4g}" for n, v in zip(input_names, peaks, strict=True))
-    print(f"pwapv simulate: wrote {out} ({traj.t.shape[0]} samples, level {level}, "
-          f"derivatives {args.derivatives}, {integrator})")
-    print(f"  final: {finals}")
-    print(f"  peak inputs: {peak_text}")
-    if loop.saturate:
-        frac = float(saturated.mean())
-        state = "ACTIVE" if saturated.any() else "never active"
-        print(f"  voltage saturation ±{saturation:g} V: {state} ({100 * frac:.1f}% of samples)")
+    state_names, input_names = pj.LEVELS[args.level]
+    req = check_request(args, state_names)
+    profile, artifact, loop = _load(args, req)
+    traj = _integrate(req, loop, profile)
+    _write(req, traj, state_names, input_names, args.controller)
+    lines = report_lines(req, traj, state_names, input_names)
+    if verbosity_of(args) >= VERBOSE:
+        lines.append(f"  integrator steps: {int(traj.num_steps)}; controller sha256 "
+                     f"{artifact_hash(args.controller)}")
+    for line in lines[:1] if verbosity_of(args) < 0 else lines:
+        print(line)
     return 0

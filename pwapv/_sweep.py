@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import sys
+import math
+from pathlib import Path
 
 import jax
 import xarray as xr
@@ -11,25 +12,83 @@ import xarray as xr
 import pwapv_jax as pj
 from pwapv_contract import artifact_hash, load_artifact
 
+from ._console import note, Progress, verbosity_of
+from ._errors import input_boundary, InputError, module_of, NotCertified
+from ._outputs import check_output_file
+
+
+def sweep_size(cfg: pj.SweepConfig) -> int:
+    """The number of (profile, initial condition) pairs a validated config asks for."""
+    ic, p = cfg.initial_conditions, cfg.profiles
+    axes = [a for a in ("theta", "s1", "y1", "u", "r") if a in ic]
+    n_ic = math.prod(ic["counts"][a] for a in axes) if ic["sampling"] == "grid" else ic["n"]
+    n_profiles = {"random": p.get("count", 1), "thesis": 1}.get(p["kind"])
+    if n_profiles is None:
+        n_profiles = len(p["curvatures"])
+    return int(n_profiles * n_ic)
+
+
+def _check_out(args: argparse.Namespace) -> Path:
+    """`--out` checked before anything slow; with --force an old file is named for removal.
+
+    **Raises:** `InputError` naming the option, the path and the rule.
+    """
+    out = Path(args.out)
+    force = getattr(args, "force", False)
+    if args.resume:
+        if force:
+            raise InputError("--force and --resume: choose one (--resume continues the "
+                             "--out file, --force replaces it)")
+        if out.is_dir():
+            raise InputError(f"--out '{out}' is a directory; expected the sweep file to "
+                             f"resume")
+        if not out.exists():
+            raise InputError(f"--resume: '{out}' does not exist; run without --resume first")
+        return out
+    if out.exists() and not out.is_dir() and not force:
+        raise InputError(f"--out '{out}' exists; pass --resume to continue it, --force to "
+                         f"replace it, or choose another file")
+    return check_output_file(out, force=force)
+
 
 def run_sweep(args: argparse.Namespace) -> int:
-    """`pwapv sweep CONFIG --controller C --out OUT [--resume]`; returns the exit code.
+    """`pwapv sweep CONFIG --controller C --out OUT [--resume | --force]`; the exit code.
 
-    Prints the converged fraction with its 95 % Wilson interval at the end. Bad configs,
-    files or controllers raise `ValueError` (the dispatcher prints it and exits with 2).
+    **Arguments** (from the parser): `config` TOML path, `controller` artifact path, `out`
+    netCDF path, `resume`, `force` (replace an existing `out`), `require_certified`,
+    `verbosity`. Prints the converged fraction with its interval at the end.
+
+    **Raises:** `InputError` / `ValueError` subclasses (exit 2) for bad configs, files or
+    controllers, before anything slow; `NotCertified` (exit 3) under `require_certified`.
     """
-    cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
+    with input_boundary(module_of(pj.load_sweep_config)):
+        cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
+    out = _check_out(args)
+    artifact = load_artifact(args.controller)
+    sha = artifact_hash(args.controller)
+    if not artifact["certificate"]["certified"]:
+        text = "the controller artifact is not certified (certificate.certified = false)"
+        if getattr(args, "require_certified", False):
+            raise NotCertified(f"--controller '{args.controller}': {text}, and "
+                               f"--require-certified was given")
+        note(args, "sweep", text)
     cpu = cfg.simulation["cpu_devices"]
     if cfg.simulation["sharding"] == "auto":  # before JAX starts: one CPU device per core
         pj.split_host_cpu(None if cpu == "auto" else cpu)
     pj.initialize_distributed()
-    artifact = load_artifact(args.controller)
-    sha = artifact_hash(args.controller)
-    if not artifact["certificate"]["certified"]:
-        print("pwapv sweep: note: the controller artifact is not certified "
-              "(certificate.certified = false)", file=sys.stderr)
-    out = pj.sweep(cfg, artifact, sha, args.out, resume=bool(args.resume),
-                   progress=sys.stderr.isatty())
+    if out.exists() and not args.resume and jax.process_index() == 0:
+        out.unlink()  # --force, checked above; removed only now, as late as it can be
+    total, chunk = sweep_size(cfg), cfg.simulation["chunk_size"]
+    show = verbosity_of(args) if jax.process_index() == 0 else -1
+    with Progress("sweep", "sweep", total, verbosity=show, unit="pairs") as bar:
+        # The bar shows where the sweep is: the end of the last chunk written. On --resume
+        # the chunks already in the file are skipped, so it starts there.
+        def chunk_done(j: int) -> None:
+            bar.update(min((j + 1) * chunk, total))
+
+        with input_boundary(module_of(pj.sweep)):
+            out = pj.sweep(cfg, artifact, sha, out, resume=bool(args.resume), progress=False,
+                           on_chunk=chunk_done)
     if jax.process_index() != 0:
         return 0
     with xr.open_dataset(out, engine="h5netcdf") as ds:

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
 import synthesis
 from pwapv_contract import save_artifact
+
+from ._console import Progress, QUIET, VERBOSE, verbosity_of
+from ._errors import EXIT_FAILURE, NotCertified
+from ._outputs import check_output_file
 
 
 def summarize(art: dict) -> list[str]:
@@ -51,24 +54,54 @@ def summarize(art: dict) -> list[str]:
     return lines
 
 
-def run_synthesize(args: argparse.Namespace) -> int:
-    """Handler of `pwapv synthesize`; returns 0 when gains were produced, 1 otherwise."""
+def _config(args: argparse.Namespace) -> synthesis.Config:
+    """The configuration the options ask for. **Raises:** `synthesis.ConfigError`."""
     if args.config:
         cfg = synthesis.load_config(args.config)
     else:
         cfg = synthesis.preset(args.preset or "thesis")
     if args.formulation:
         cfg = cfg.replace(formulation=args.formulation)
-    out = Path(args.out)
-    if not out.parent.exists():
-        raise ValueError(f"--out '{out}': folder '{out.parent}' does not exist")
+    return cfg
+
+
+def run_synthesize(args: argparse.Namespace) -> int:
+    """Handler of `pwapv synthesize`.
+
+    **Arguments** (from the parser): `config` TOML path or `preset` name, `formulation`
+    (override), `out` JSON path, `force` (overwrite `out`), `require_certified`,
+    `verbosity` (-1 only the outcome line, 0, 1 also the timings).
+
+    **Returns:** 0 when gains were produced, 1 when not (infeasible or a solver failure; the
+    artifact records it). **Raises:** `synthesis.ConfigError` / `InputError` (exit 2) on a
+    bad config or `--out`, before any solve; `NotCertified` (exit 3) under
+    `require_certified` when the written artifact is not certified.
+    """
+    verbosity = verbosity_of(args)
+    cfg = _config(args)
+    out = check_output_file(args.out, force=getattr(args, "force", False))
     t0 = time.perf_counter()
-    art = synthesis.synthesize(cfg)
-    save_artifact(art, out)
+    with Progress("synthesize", "synthesis", 3, verbosity=verbosity) as bar:
+        bar.stage("problems 3.1 and 3.2 (PWA fit, uncertainty bounds), building problem 5.1")
+        synthesizer = synthesis.Synthesizer(cfg)
+        bar.stage("solving problem 5.1 and re-checking the certificate in numpy")
+        art = synthesizer.run()
+        bar.stage(f"writing {out}")
+        save_artifact(art, out)
     lines = summarize(art)
-    if args.quiet:
-        lines = lines[2:3]
+    wrote = f"wrote {out} in {time.perf_counter() - t0:.1f} s"
+    if verbosity <= QUIET:
+        lines = [f"{lines[2]}; {wrote}"]
+    else:
+        if verbosity >= VERBOSE:
+            lines += [f"  timing {k}: {v:.2f} s" for k, v in art.get("timings", {}).items()
+                      if isinstance(v, (int, float))]
+        lines.append(wrote)
     for line in lines:
         print(line)
-    print(f"wrote {out} in {time.perf_counter() - t0:.1f} s")
-    return 0 if art["certificate"].get("solved") else 1
+    solved = bool(art["certificate"].get("solved"))
+    if solved and getattr(args, "require_certified", False) \
+            and not art["certificate"].get("certified"):
+        raise NotCertified(f"{out} is not certified (see the failed checks above) and "
+                           f"--require-certified was given")
+    return 0 if solved else EXIT_FAILURE

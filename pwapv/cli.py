@@ -1,4 +1,5 @@
-"""The `pwapv` command line.
+"""The `pwapv` command line: synthesize, simulate, sweep and tune PWAPV path-following
+controllers, and reproduce the thesis's chapter 6.
 
 Each subcommand's module is imported only when it runs, so that `pwapv --help` imports
 neither cvxpy nor JAX. Commands that run JAX get float64 here, once (`enable_x64`).
@@ -8,27 +9,130 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+import textwrap
+from collections.abc import Callable, Sequence
 
+from pwapv_contract._version import __version__
+
+from ._console import NORMAL, QUIET, VERBOSE, warning_lines
+from ._errors import EXIT_CODES_TEXT, EXIT_INTERRUPTED, report_error
 from ._startup import enable_x64
 
 
 JAX_COMMANDS = ("simulate", "reproduce", "sweep", "tune")
 
+EPILOG = "\n\n".join(textwrap.fill(t, 90) for t in (
+    EXIT_CODES_TEXT,
+    "-q prints only each command's outcome line (and warnings and errors); -v prints more, and "
+    "the traceback of any error. Outputs are never overwritten without --force. The synthesis "
+    "presets are listed by `pwapv synthesize --help` (it imports cvxpy, so it takes a few "
+    "seconds)."))
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown where there is one to show (not for flags, None or required options);
+    descriptions and epilogs keep their line breaks."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (action.nargs == 0 or action.default in (None, False, argparse.SUPPRESS)
+                or action.required or "%(default)" in text):
+            return text
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose help can be completed when, and only when, it is printed.
+
+    `help_hooks` run before the help is formatted: `synthesize --help` imports synthesis
+    (cvxpy, seconds) to list its presets there, not at every start of `pwapv`.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.help_hooks: list[Callable[[], None]] = []
+
+    def format_help(self) -> str:
+        while self.help_hooks:
+            self.help_hooks.pop(0)()
+        return super().format_help()
+
+
+def _verbosity_options(p: argparse.ArgumentParser, top: bool) -> None:
+    # The options exist on the top parser and on every subcommand, so that both
+    # `pwapv -v simulate ...` and `pwapv simulate -v ...` work. A subcommand's default must be
+    # SUPPRESS: otherwise its default would overwrite a value given before the subcommand.
+    default = NORMAL if top else argparse.SUPPRESS
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", dest="verbosity", action="store_const", const=QUIET,
+                   default=default, help="print only the outcome line, warnings and errors")
+    g.add_argument("-v", "--verbose", dest="verbosity", action="store_const", const=VERBOSE,
+                   default=default, help="print more, and the traceback of any error")
+
+
+def _sub(sub: argparse._SubParsersAction, name: str, **kwargs) -> argparse.ArgumentParser:
+    p = sub.add_parser(name, formatter_class=_Formatter, epilog=textwrap.fill(EXIT_CODES_TEXT, 90),
+                       **kwargs)
+    _verbosity_options(p, top=False)
+    return p
+
+
+def _force_option(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--force", action="store_true", help=f"overwrite an existing {what}")
+
+
+def _certified_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--require-certified", action="store_true",
+                   help="exit with code 3 if the controller artifact is not certified "
+                        "(certificate.certified = false)")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, found {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, found {value}")
+    return value
+
 
 def _add_synthesize(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "synthesize",
-        help="PWA fit, uncertainty bounds and PWAPV LMI synthesis; writes a controller artifact",
-        description="Run problems 3.1, 3.2 and 5.1 and re-check the certificate in numpy.",
-    )
+    p = _sub(sub, "synthesize",
+             help="PWA fit, uncertainty bounds and PWAPV LMI synthesis; writes a controller "
+                  "artifact",
+             description="Run problems 3.1, 3.2 and 5.1 and re-check the certificate in numpy.")
     src = p.add_mutually_exclusive_group()
-    src.add_argument("config", nargs="?", help="synthesis TOML file")
-    src.add_argument("--preset", help="a built-in configuration, e.g. 'thesis'")
-    p.add_argument("--formulation", help="override [lmi] formulation")
+    src.add_argument("config", nargs="?", help="synthesis TOML file (see experiments/thesis.toml)")
+    preset = src.add_argument("--preset", help="a built-in configuration (default: thesis)")
+    formulation = p.add_argument("--formulation", help="override [lmi] formulation")
     p.add_argument("--out", required=True, help="path of the pwapv-controller/1 JSON to write")
-    p.add_argument("--quiet", action="store_true", help="print only the one-line outcome")
+    _force_option(p, "--out file")
+    p.add_argument("--require-certified", action="store_true",
+                   help="exit with code 3 if the synthesized controller is not certified (the "
+                        "artifact is still written)")
     p.set_defaults(handler=_run_synthesize)
+
+    def list_choices() -> None:
+        import synthesis
+
+        preset.help = (f"a built-in configuration; one of: {', '.join(preset_names())} "
+                       f"(default: thesis)")
+        formulation.help = f"override [lmi] formulation; one of: " \
+                           f"{', '.join(synthesis.FORMULATIONS)}"
+
+    p.help_hooks.append(list_choices)
+
+
+def preset_names() -> tuple[str, ...]:
+    """The names of `synthesis`'s built-in presets (imports synthesis, hence cvxpy)."""
+    import synthesis
+
+    # `synthesis` does not export PRESETS (yet); its config module is where they are defined
+    presets = getattr(synthesis, "PRESETS", None)
+    if presets is None:
+        from synthesis._config import PRESETS as presets
+    return tuple(presets)
 
 
 def _run_synthesize(args: argparse.Namespace) -> int:
@@ -38,22 +142,30 @@ def _run_synthesize(args: argparse.Namespace) -> int:
 
 
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("simulate", help="simulate the closed loop of a controller artifact")
+    p = _sub(sub, "simulate", help="simulate the closed loop of a controller artifact",
+             description="Simulate one closed-loop trajectory and write it as npz.")
     p.add_argument("--controller", required=True, help="pwapv-controller/1 JSON")
     p.add_argument("--profile", required=True,
                    help='curvature profile JSON {"t": [...], "c": [...]}')
-    p.add_argument("--level", choices=("kinematic", "dynamic", "actuator"), default="kinematic")
-    p.add_argument("--x0", required=True, help='initial state, "theta,s1,y1[,...]"')
+    p.add_argument("--level", choices=("kinematic", "dynamic", "actuator"), default="kinematic",
+                   help="model level of the closed loop")
+    p.add_argument("--x0", required=True,
+                   help='initial state, "theta,s1,y1" or the level\'s full state; numbers may '
+                        'be written as pi, -pi/2, 0.5pi; |theta| <= 10 pi rad, every other '
+                        'entry <= 1e3 in its unit')
     p.add_argument("--t-final", type=float, default=200.0, help="final time [s]")
-    p.add_argument("--derivatives", choices=("thesis", "exact"), default="thesis")
-    p.add_argument("--out", required=True, help="npz file to write")
+    p.add_argument("--derivatives", choices=("thesis", "exact"), default="thesis",
+                   help="derivatives of the backstepping references")
+    p.add_argument("--out", required=True, help="npz file to write (its name must end in .npz)")
+    _force_option(p, "--out file")
+    _certified_option(p)
     p.add_argument("--saturation", type=float, default=None, metavar="VOLTS",
                    help="clip the motor voltages to ±VOLTS (actuator level; off by default)")
     p.add_argument("--integrator", choices=("tsit5", "rk4"), default="tsit5",
-                   help="adaptive diffrax Tsit5 (reference, default) or fixed-step RK4")
-    p.add_argument("--dt", type=float, default=0.01, help="RK4 step [s] (default 0.01)")
+                   help="adaptive diffrax Tsit5 (reference) or fixed-step RK4")
+    p.add_argument("--dt", type=float, default=0.01, help="RK4 step [s]")
     p.add_argument("--dt-save", type=float, default=0.1,
-                   help="sampling interval of the output [s] (default 0.1)")
+                   help="sampling interval of the output [s]")
     p.add_argument("--k-vel", type=float, default=None, metavar="GAIN",
                    help="backstepping gain [1/s] on the velocity errors u-u_des, r-r_des "
                         "(default: the thesis's alpha/2)")
@@ -69,24 +181,33 @@ def _run_simulate(args: argparse.Namespace) -> int:
 
 
 def _add_reproduce(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reproduce", help="reproduce the thesis's chapter 6 on the built-in preset")
+    p = _sub(sub, "reproduce", help="reproduce the thesis's chapter 6 on the built-in preset",
+             description="Reproduce chapter 6: synthesis, simulation, figures and report.md.")
     p.add_argument("--out", default="reproduce-out", help="output folder")
+    _force_option(p, "non-empty --out folder's files")
     p.set_defaults(handler=_run_reproduce)
 
 
 def _run_reproduce(args: argparse.Namespace) -> int:
+    from ._outputs import check_output_folder
+
+    check_output_folder(args.out, force=args.force)  # before the minute of work
     from ._reproduce import run_reproduce
 
     return run_reproduce(args)
 
 
 def _add_sweep(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sweep", help="batched closed-loop evaluation over initial conditions x "
-                                     "profiles, written chunk by chunk to netCDF")
+    p = _sub(sub, "sweep", help="batched closed-loop evaluation over initial conditions x "
+                                "profiles, written chunk by chunk to netCDF",
+             description="Evaluate every (profile, initial condition) pair of a sweep config.")
     p.add_argument("config", help="sweep TOML file (see experiments/sweep.toml)")
     p.add_argument("--controller", required=True, help="pwapv-controller/1 JSON")
     p.add_argument("--out", required=True, help="results netCDF file")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted sweep (the file must exist and match)")
+    _force_option(p, "--out file (not with --resume)")
+    _certified_option(p)
     p.set_defaults(handler=_run_sweep)
 
 
@@ -97,11 +218,14 @@ def _run_sweep(args: argparse.Namespace) -> int:
 
 
 def _add_tune(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("tune", help="search alpha, mu, eps against the measured converged "
-                                    "fraction (Optuna, resumable)")
+    p = _sub(sub, "tune", help="search alpha, mu, eps against the measured converged "
+                               "fraction (Optuna, resumable)",
+             description="Tune the LMI hyperparameters; running it again on the same --out "
+                         "resumes the study.")
     p.add_argument("config", help="tune TOML file (see experiments/tune.toml)")
-    p.add_argument("--trials", type=int, default=100, help="number of finished trials wanted")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--trials", type=_positive_int, default=100,
+                   help="number of finished trials wanted")
+    p.add_argument("--workers", type=_positive_int, default=1, help="parallel worker processes")
     p.add_argument("--out", required=True, help="study folder (journal, results, plots)")
     p.set_defaults(handler=_run_tune)
 
@@ -114,29 +238,83 @@ def _run_tune(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `pwapv` with every subcommand."""
-    parser = argparse.ArgumentParser(prog="pwapv", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="pwapv", description=" ".join(__doc__.split("\n\n")[0].split()),
+                     epilog=EPILOG,
+                     formatter_class=_Formatter)
+    parser.add_argument("--version", action="version", version=f"pwapv {__version__}")
+    _verbosity_options(parser, top=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_tune):
         add(sub)
     return parser
 
 
+def _parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    found = [parser]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for p in action.choices.values():
+                found += _parsers(p)
+    return found
+
+
+def join_dash_values(parser: argparse.ArgumentParser, argv: Sequence[str]) -> list[str]:
+    """Write `--opt VALUE` as `--opt=VALUE` where VALUE starts with '-' but is no option.
+
+    argparse reads any word that starts with '-' and is not a plain negative number as an
+    option, so `--x0 -2,0.1,0.5` or `--dt -1e-3` would fail with "expected one argument";
+    joined, they reach the option's own check. Words after `--` are left alone.
+    """
+    options, takes_value = set(), set()
+    for p in _parsers(parser):
+        for action in p._actions:
+            options.update(action.option_strings)
+            if action.option_strings and action.nargs is None:
+                takes_value.update(action.option_strings)
+    out: list[str] = []
+    args = list(argv)
+    k = 0
+    while k < len(args):
+        word = args[k]
+        if word == "--":
+            out += args[k:]
+            break
+        nxt = args[k + 1] if k + 1 < len(args) else None
+        if (word in takes_value and nxt is not None and nxt.startswith("-") and nxt != "--"
+                and nxt.split("=", 1)[0] not in options):
+            out.append(f"{word}={nxt}")
+            k += 2
+            continue
+        out.append(word)
+        k += 1
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the `pwapv` console script; returns the process exit code."""
+    """Entry point of the `pwapv` console script; returns the process exit code.
+
+    **Arguments:** `argv`: the arguments after `pwapv` (default `sys.argv[1:]`).
+
+    Exit codes: 0 ok, 1 solver failure or infeasible (or an internal error, which says so),
+    2 bad input, 3 not certified under `--require-certified`, 130 interrupted. `--help`,
+    `--version` and argparse's own errors return their code instead of exiting.
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args = parser.parse_args(join_dash_values(parser, argv))
+    except SystemExit as exit_:  # --help, --version, usage errors (code 2)
+        return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
     if args.command in JAX_COMMANDS:
         enable_x64()
-    try:
-        return int(args.handler(args) or 0)
-    except ValueError as err:
-        # Configuration, profile and artifact errors are ValueErrors with a complete message;
-        # the user needs that message, not a traceback.
-        print(f"pwapv {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"pwapv {args.command}: interrupted", file=sys.stderr)
-        return 130
+    with warning_lines(args.command):
+        try:
+            return int(args.handler(args) or 0)
+        except KeyboardInterrupt:
+            print(f"pwapv {args.command}: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except Exception as err:
+            return report_error(err, args.command, args.verbosity)
 
 
 if __name__ == "__main__":

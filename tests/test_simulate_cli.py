@@ -115,7 +115,8 @@ def test_saturation_with_coarse_rk4_warns_and_fails_cleanly(tmp_path, profile, c
                "--dt", "0.01", "--saturation", "5", "--out", str(tmp_path / "t.npz")])
     err = capsys.readouterr().err
     assert "RK4 needs dt <" in err
-    assert rc == 2 and "did not reach" in err
+    # an integrator that fails is a solver failure (exit 1), not bad input (2)
+    assert rc == 1 and "did not reach" in err
     assert not (tmp_path / "t.npz").exists()
 
 
