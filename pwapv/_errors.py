@@ -119,6 +119,10 @@ def input_boundary(*where: ModuleType | FunctionType, prefix: str = "") -> Itera
     `PWAPVController.from_artifact`); `prefix`: text put in front of the message, such as
     "--controller: ".
     """
+    import pwapv_contract
+
+    # The contract's file reader raises only about the file it reads: always input code.
+    where = (*where, module_of(pwapv_contract.read_file))
     try:
         yield
     except ValueError as err:
