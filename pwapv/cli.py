@@ -87,16 +87,6 @@ def _certified_option(p: argparse.ArgumentParser) -> None:
                         "(certificate.certified = false)")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, found {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, found {value}")
-    return value
-
-
 def _add_synthesize(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "synthesize",
              help="PWA fit, uncertainty bounds and PWAPV LMI synthesis; writes a controller "
@@ -223,9 +213,9 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
              description="Tune the LMI hyperparameters; running it again on the same --out "
                          "resumes the study.")
     p.add_argument("config", help="tune TOML file (see experiments/tune.toml)")
-    p.add_argument("--trials", type=_positive_int, default=100,
-                   help="number of finished trials wanted")
-    p.add_argument("--workers", type=_positive_int, default=1, help="parallel worker processes")
+    # --trials and --workers are checked by the tune module, with its own messages
+    p.add_argument("--trials", type=int, default=100, help="number of finished trials wanted")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--out", required=True, help="study folder (journal, results, plots)")
     p.set_defaults(handler=_run_tune)
 

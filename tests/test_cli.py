@@ -421,9 +421,26 @@ def test_interrupt_is_130(tmp_path, profile, failing_simulate, capsys):
 
 
 def test_usage_errors_return_2(capsys):
-    assert main(["tune", "t.toml", "--trials", "0", "--out", "x"]) == 2
-    assert "argument --trials: expected a positive integer, found 0" in capsys.readouterr().err
+    assert main(["simulate", "--level", "space", "--controller", "c", "--profile", "p",
+                 "--x0", "0,0,0", "--out", "o.npz"]) == 2
+    assert "argument --level: invalid choice: 'space'" in capsys.readouterr().err
     assert main(["simulate", "--nope"]) == 2
+
+
+def test_a_library_input_check_is_an_input_error(tmp_path, profile, no_simulation, capsys):
+    # pwapv_jax raises a bare ValueError for an unsolved artifact's NaN gains; raised by the
+    # reader itself, it is bad input (exit 2), not a bug
+    art = json.loads(Path(CONTROLLER).read_text())
+    art["decision"]["Q"]["c0"][0][0] = "nan"
+    art["certificate"]["solved"] = False
+    bad = tmp_path / "unsolved.json"
+    bad.write_text(json.dumps(art))
+    args = simulate_args(profile, tmp_path / "t.npz")
+    args[args.index("--controller") + 1] = str(bad)
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"error: --controller '{bad}': controller artifact: decision Q0 has non-finite" in err
+    assert not no_simulation
 
 
 def test_input_boundary_converts_only_its_own_raises():
