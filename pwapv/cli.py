@@ -77,8 +77,9 @@ def _sub(sub: argparse._SubParsersAction, name: str, **kwargs) -> argparse.Argum
     return p
 
 
-def _force_option(p: argparse.ArgumentParser, what: str) -> None:
-    p.add_argument("--force", action="store_true", help=f"overwrite an existing {what}")
+def _force_option(p: argparse.ArgumentParser, text: str = "overwrite an existing --out file"
+                  ) -> None:
+    p.add_argument("--force", action="store_true", help=text)
 
 
 def _certified_option(p: argparse.ArgumentParser) -> None:
@@ -97,7 +98,7 @@ def _add_synthesize(sub: argparse._SubParsersAction) -> None:
     preset = src.add_argument("--preset", help="a built-in configuration (default: thesis)")
     formulation = p.add_argument("--formulation", help="override [lmi] formulation")
     p.add_argument("--out", required=True, help="path of the pwapv-controller/1 JSON to write")
-    _force_option(p, "--out file")
+    _force_option(p)
     p.add_argument("--require-certified", action="store_true",
                    help="exit with code 3 if the synthesized controller is not certified (the "
                         "artifact is still written)")
@@ -147,7 +148,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--derivatives", choices=("thesis", "exact"), default="thesis",
                    help="derivatives of the backstepping references")
     p.add_argument("--out", required=True, help="npz file to write (its name must end in .npz)")
-    _force_option(p, "--out file")
+    _force_option(p)
     _certified_option(p)
     p.add_argument("--saturation", type=float, default=None, metavar="VOLTS",
                    help="clip the motor voltages to ±VOLTS (actuator level; off by default)")
@@ -174,7 +175,7 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "reproduce", help="reproduce the thesis's chapter 6 on the built-in preset",
              description="Reproduce chapter 6: synthesis, simulation, figures and report.md.")
     p.add_argument("--out", default="reproduce-out", help="output folder")
-    _force_option(p, "non-empty --out folder's files")
+    _force_option(p, "overwrite the files of a non-empty --out folder")
     p.set_defaults(handler=_run_reproduce)
 
 
@@ -196,7 +197,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="results netCDF file")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted sweep (the file must exist and match)")
-    _force_option(p, "--out file (not with --resume)")
+    _force_option(p, "overwrite an existing --out file (not with --resume)")
     _certified_option(p)
     p.set_defaults(handler=_run_sweep)
 

@@ -124,4 +124,4 @@ def test_bad_gain_via_cli(tmp_path, profile, capsys):
     rc = main(["simulate", "--controller", CONTROLLER, "--profile", profile, "--level",
                "dynamic", "--x0", "0,0,0", "--k-vel", "-1", "--out", str(tmp_path / "t.npz")])
     assert rc == 2
-    assert "--k-vel: expected a positive gain" in capsys.readouterr().err
+    assert "--k-vel: expected a positive, finite gain [1/s], found -1" in capsys.readouterr().err
