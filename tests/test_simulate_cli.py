@@ -115,7 +115,8 @@ def test_saturation_with_coarse_rk4_warns_and_fails_cleanly(tmp_path, profile, c
                "--dt", "0.01", "--saturation", "5", "--out", str(tmp_path / "t.npz")])
     err = capsys.readouterr().err
     assert "RK4 needs dt <" in err
-    assert rc == 2 and "did not reach" in err
+    # an integrator that fails is a solver failure (exit 1), not bad input (2)
+    assert rc == 1 and "did not reach" in err
     assert not (tmp_path / "t.npz").exists()
 
 
@@ -123,4 +124,4 @@ def test_bad_gain_via_cli(tmp_path, profile, capsys):
     rc = main(["simulate", "--controller", CONTROLLER, "--profile", profile, "--level",
                "dynamic", "--x0", "0,0,0", "--k-vel", "-1", "--out", str(tmp_path / "t.npz")])
     assert rc == 2
-    assert "--k-vel: expected a positive gain" in capsys.readouterr().err
+    assert "--k-vel: expected a positive, finite gain [1/s], found -1" in capsys.readouterr().err
