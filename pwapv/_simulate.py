@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import pwapv_jax as pj
-from pwapv_contract import artifact_hash, load_artifact
+from pwapv_contract import artifact_hash, ArtifactError, load_artifact, RK4_REAL_STABILITY
 
 from ._console import note, VERBOSE, verbosity_of, warn
-from ._errors import input_boundary, InputError, module_of, NotCertified, SolverFailure
+from ._errors import InputError, NotCertified, SolverFailure
 from ._outputs import check_output_file
 
 
@@ -147,8 +147,7 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
 def _load(args: argparse.Namespace, req: SimulateRequest):
     """The profile, the artifact and the closed loop; warnings for a profile the design does
     not cover. **Raises:** `InputError`, `ArtifactError`, `NotCertified`."""
-    with input_boundary(module_of(pj.load_profile)):
-        profile = pj.load_profile(args.profile)
+    profile = pj.load_profile(args.profile)
     artifact = load_artifact(args.controller)
     if not artifact["certificate"]["certified"]:
         text = "the controller artifact is not certified (certificate.certified = false)"
@@ -160,19 +159,20 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
     for problem in pj.check_limits(profile, path["curvature_min"], path["curvature_max"],
                                    path["curvature_rate_max"]):
         warn(f"the profile {problem}; the controller's design does not cover it")
-    with input_boundary(pj.PWAPVController.from_artifact,
-                        prefix=f"--controller '{args.controller}': "):
+    try:
         controller = pj.PWAPVController.from_artifact(artifact)
+    except ArtifactError as err:  # the loader checks the format; this, the numbers
+        raise ArtifactError(f"--controller '{args.controller}': {err}") from None
     plant = pj.Plant.from_artifact(artifact)
     loop = pj.ClosedLoop.build(controller, plant, level=req.level, derivatives=req.derivatives,
                                v_max=req.saturation, k_vel=req.k_vel, k_torque=req.k_torque)
     if loop.saturate and req.integrator == "rk4":
         # While a voltage is clipped, R_a·i is no longer cancelled: the electrical pole
-        # −R_a/L_a returns, and explicit RK4 is stable only for dt·R_a/L_a ≲ 2.78.
+        # −R_a/L_a returns, and explicit RK4 is stable only for dt·R_a/L_a ≤ 2.785.
         pole = float(plant.R_a / plant.L_a)
-        if req.dt * pole > 2.5:
+        if req.dt * pole > RK4_REAL_STABILITY:
             warn(f"with --saturation the motor pole −R_a/L_a = {-pole:.3g} 1/s is not "
-                 f"cancelled while clipping; RK4 needs dt < {2.5 / pole:.2g} s "
+                 f"cancelled while clipping; RK4 needs dt < {RK4_REAL_STABILITY / pole:.2g} s "
                  f"(dt = {req.dt:g}); consider --integrator tsit5")
     return profile, artifact, loop
 
@@ -180,9 +180,8 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
 def _integrate(req: SimulateRequest, loop, profile):
     """The trajectory. **Raises:** `InputError` for a --dt that does not divide --dt-save,
     `SolverFailure` when the integrator does not reach t_final."""
-    with input_boundary(pj.simulate, prefix="--dt/--dt-save: "):
-        traj = pj.simulate(loop, profile, jnp.asarray(req.x0), req.t_final,
-                           dt_save=req.dt_save, method=req.integrator, dt=req.dt)
+    traj = pj.simulate(loop, profile, jnp.asarray(req.x0), req.t_final,
+                       dt_save=req.dt_save, method=req.integrator, dt=req.dt)
     if not bool(traj.success):
         why = ("non-finite state" if req.integrator == "rk4" else
                "step budget exhausted, typically because the state slides along a region "

@@ -13,7 +13,7 @@ import pwapv_jax as pj
 from pwapv_contract import artifact_hash, load_artifact
 
 from ._console import note, Progress, verbosity_of
-from ._errors import input_boundary, InputError, module_of, NotCertified
+from ._errors import InputError, NotCertified
 from ._outputs import check_output_file
 
 
@@ -61,8 +61,7 @@ def run_sweep(args: argparse.Namespace) -> int:
     **Raises:** `InputError` / `ValueError` subclasses (exit 2) for bad configs, files or
     controllers, before anything slow; `NotCertified` (exit 3) under `require_certified`.
     """
-    with input_boundary(module_of(pj.load_sweep_config)):
-        cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
+    cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
     out = _check_out(args)
     artifact = load_artifact(args.controller)
     sha = artifact_hash(args.controller)
@@ -86,9 +85,8 @@ def run_sweep(args: argparse.Namespace) -> int:
         def chunk_done(j: int) -> None:
             bar.update(min((j + 1) * chunk, total))
 
-        with input_boundary(module_of(pj.sweep)):
-            out = pj.sweep(cfg, artifact, sha, out, resume=bool(args.resume), progress=False,
-                           on_chunk=chunk_done)
+        out = pj.sweep(cfg, artifact, sha, out, resume=bool(args.resume), progress=False,
+                       on_chunk=chunk_done)
     if jax.process_index() != 0:
         return 0
     with xr.open_dataset(out, engine="h5netcdf") as ds:

@@ -18,9 +18,11 @@ from ._artifact import (
 )
 from ._checks import (
     DERIVATIVES as DERIVATIVES,
+    divides as divides,
     LEVELS as LEVELS,
     RK4_REAL_STABILITY as RK4_REAL_STABILITY,
     save_every as save_every,
 )
+from ._errors import InputError as InputError
 from ._io import read_config as read_config, read_file as read_file
 from ._version import __version__ as __version__

@@ -15,13 +15,14 @@ from typing import Any
 
 import numpy as np
 
+from ._errors import InputError
 from ._io import read_file
 
 
 FORMAT = "pwapv-controller/1"
 
 
-class ArtifactError(ValueError):
+class ArtifactError(InputError):
     """An artifact that does not follow `pwapv-controller/1`; the message names the key."""
 
 

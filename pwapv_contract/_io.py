@@ -9,6 +9,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+from ._errors import InputError
+
 
 T = TypeVar("T")
 
@@ -19,7 +21,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 
-def read_file(path: str | Path, what: str, error: type[ValueError] = ValueError,
+def read_file(path: str | Path, what: str, error: type[ValueError] = InputError,
               fmt: str = "json") -> Any:
     """Read and parse a TOML or JSON file.
 
@@ -49,7 +51,7 @@ def read_file(path: str | Path, what: str, error: type[ValueError] = ValueError,
 
 
 def read_config(path: str | Path, what: str, parse: Callable[[Any], T],
-                error: type[ValueError] = ValueError) -> T:
+                error: type[ValueError] = InputError) -> T:
     """Read a TOML config with `read_file` and build it with `parse(data)`.
 
     **Raises:** `error` from `read_file`, or `parse`'s `error` with the file's path in front.

@@ -87,3 +87,4 @@ from ._sweep import (
     sweep_definition_text as sweep_definition_text,
     SweepConfig as SweepConfig,
 )
+from ._target import Target as Target, TARGET_MODES as TARGET_MODES

@@ -201,7 +201,8 @@ class ClosedLoop(eqx.Module):
                   c_dot: ScalarLike) -> Scalar:
         """ṙ_des along the loop: (5.20) in `thesis` mode, the exact derivative in `exact`."""
         if self.derivatives == "thesis" and not self.target.designed:
-            K, _ = self.controller.gains(c, self.controller.region(x1))
+            # K_i held constant (5.20); held under differentiation too, as (5.35) does
+            K, _ = self.controller.gains(jax.lax.stop_gradient(c), self.controller.region(x1))
             return _mm(K, x1_dot)[0]
         frozen = self.derivatives == "thesis"
         c = jnp.asarray(c, dtype=x1.dtype)

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pwapv_contract import ArtifactError
+
 from ._custom_types import (
     Edges,
     Gain,
@@ -175,7 +177,7 @@ class PWAPVController(eqx.Module):
         - `artifact`: the dict returned by `pwapv_contract.load_artifact` or
           `pwapv_contract.validate_artifact`.
 
-        **Raises:** `ValueError` if the decision variables are not finite.
+        **Raises:** `ArtifactError` if the decision variables are not finite.
         """
         dec = artifact["decision"]
         arrays = {
@@ -185,7 +187,8 @@ class PWAPVController(eqx.Module):
         }
         for key, value in arrays.items():
             if not np.all(np.isfinite(value)):
-                raise ValueError(f"controller artifact: decision {key} has non-finite entries")
+                raise ArtifactError(f"artifact key 'decision.{key}': expected finite numbers, "
+                                    f"found non-finite entries")
         edges = np.asarray(artifact["regions"]["edges"], dtype=float)
         # The thesis partitions an angle over [−π, π]; only then is wrapping meaningful.
         wrap = bool(math.isclose(edges[0], -math.pi, abs_tol=1e-6)

@@ -48,6 +48,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from pwapv_contract import divides
+
 from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
@@ -129,12 +131,12 @@ class EvalSettings(eqx.Module):
         if not (math.isfinite(window) and 0 <= window <= t_final):
             raise ValueError(f"window: expected 0 <= window <= t_final = {t_final}, found "
                              f"{window}")
-        save_every = int(round(dt_save / dt))
-        if save_every < 1 or abs(save_every * dt - dt_save) > 1e-9 * dt_save:
+        save_every = divides(dt, dt_save)
+        if save_every is None:
             raise ValueError(f"dt: expected a step that divides dt_save = {dt_save}, found "
                              f"{dt}")
-        n_save = int(round(t_final / dt_save))
-        if n_save < 1 or abs(n_save * dt_save - t_final) > 1e-9 * t_final:
+        n_save = divides(dt_save, t_final)
+        if n_save is None:
             raise ValueError(f"dt_save: expected an interval that divides t_final = "
                              f"{t_final}, found {dt_save}")
         return cls(dt=jnp.asarray(float(dt)), theta_tol=jnp.asarray(float(theta_tol)),

@@ -17,10 +17,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pwapv_contract import read_file
+from pwapv_contract import InputError, read_file
 
 from ._custom_types import Knots, Scalar, ScalarLike
 
+
+class ProfileError(InputError):
+    """A curvature profile that cannot be read or is not a profile; the message names it."""
 
 def _check_knots(t: Any, c: Any, source: str) -> tuple[np.ndarray, np.ndarray]:
     """Validate concrete knot arrays and return them as float64 numpy arrays."""
@@ -28,26 +31,26 @@ def _check_knots(t: Any, c: Any, source: str) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)
         c = np.asarray(c, dtype=float)
     except (TypeError, ValueError) as err:
-        raise ValueError(f"{source}: 't' and 'c' must be lists of numbers ({err})") from None
+        raise ProfileError(f"{source}: 't' and 'c' must be lists of numbers ({err})") from None
     if t.ndim != 1 or c.ndim != 1:
-        raise ValueError(f"{source}: 't' and 'c' must be flat lists, found shapes "
-                         f"{t.shape} and {c.shape}")
+        raise ProfileError(f"{source}: 't' and 'c' must be flat lists, found shapes "
+                           f"{t.shape} and {c.shape}")
     if t.shape != c.shape:
-        raise ValueError(f"{source}: 't' and 'c' must have the same length, found "
-                         f"{t.size} and {c.size}")
+        raise ProfileError(f"{source}: 't' and 'c' must have the same length, found "
+                           f"{t.size} and {c.size}")
     if t.size < 2:
-        raise ValueError(f"{source}: a profile needs at least 2 points, found {t.size}")
+        raise ProfileError(f"{source}: a profile needs at least 2 points, found {t.size}")
     for name, arr in (("t", t), ("c", c)):
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
-            raise ValueError(f"{source}: '{name}' must be finite, found {arr[bad[0]]} at "
-                             f"index {bad[0]}")
+            raise ProfileError(f"{source}: '{name}' must be finite, found {arr[bad[0]]} at "
+                               f"index {bad[0]}")
     steps = np.diff(t)
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
         j = int(bad[0])
-        raise ValueError(f"{source}: times must be strictly increasing, found t[{j + 1}] = "
-                         f"{t[j + 1]} after t[{j}] = {t[j]}")
+        raise ProfileError(f"{source}: times must be strictly increasing, found t[{j + 1}] = "
+                           f"{t[j + 1]} after t[{j}] = {t[j]}")
     return t, c
 
 
@@ -68,11 +71,11 @@ class CurvatureProfile(eqx.Module):
 
     def __check_init__(self):
         if jnp.ndim(self.t) != 1 or jnp.shape(self.t) != jnp.shape(self.c):
-            raise ValueError(f"CurvatureProfile: expected 't' and 'c' of the same shape (K,), "
-                             f"found {jnp.shape(self.t)} and {jnp.shape(self.c)}")
+            raise ProfileError(f"CurvatureProfile: expected 't' and 'c' of the same shape (K,), "
+                               f"found {jnp.shape(self.t)} and {jnp.shape(self.c)}")
         if jnp.shape(self.t)[0] < 2:
-            raise ValueError(f"CurvatureProfile: expected at least 2 knots, found "
-                             f"{jnp.shape(self.t)[0]}")
+            raise ProfileError(f"CurvatureProfile: expected at least 2 knots, found "
+                               f"{jnp.shape(self.t)[0]}")
         if not isinstance(self.t, jax.core.Tracer) and not isinstance(self.c, jax.core.Tracer):
             _check_knots(self.t, self.c, "CurvatureProfile")
 
@@ -110,12 +113,12 @@ def profile_from_dict(obj: Any, source: str = "profile") -> CurvatureProfile:
     non-finite values or times that do not increase.
     """
     if not isinstance(obj, dict):
-        raise ValueError(f"{source}: expected a JSON object {{\"t\": [...], \"c\": [...]}}, "
-                         f"found {type(obj).__name__}")
+        raise ProfileError(f"{source}: expected a JSON object {{\"t\": [...], \"c\": [...]}}, "
+                           f"found {type(obj).__name__}")
     for key in ("t", "c"):
         if key not in obj:
-            raise ValueError(f"{source}: missing key '{key}' (expected {{\"t\": [...], "
-                             f"\"c\": [...]}})")
+            raise ProfileError(f"{source}: missing key '{key}' (expected {{\"t\": [...], "
+                               f"\"c\": [...]}})")
     t, c = _check_knots(obj["t"], obj["c"], source)
     return CurvatureProfile(jnp.asarray(t), jnp.asarray(c))
 
@@ -123,7 +126,7 @@ def profile_from_dict(obj: Any, source: str = "profile") -> CurvatureProfile:
 def load_profile(path: str | Path) -> CurvatureProfile:
     """Read a curvature profile JSON file `{"t": [...], "c": [...]}` (seconds, 1/m)."""
     path = Path(path)
-    obj = read_file(path, "profile")
+    obj = read_file(path, "profile", ProfileError)
     return profile_from_dict(obj, source=f"profile '{path}'")
 
 

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from pwapv_contract import read_file
+from pwapv_contract import divides, InputError, read_file, RK4_REAL_STABILITY
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._metrics import INCLUDE_S1
@@ -44,9 +44,6 @@ SHARDING = ("auto", "none")
 # One name per quantity: the config's axis names (`[initial_conditions]` keys, `_roc.IC_AXES`),
 # "_0" for the initial value (the file's coordinates), "_final" for the value at t_final.
 IC_COORDS = {"theta": "theta_0", "s1": "s1_0", "y1": "y1_0", "u": "u_0", "r": "r_0"}
-# RK4's real stability interval is |λ·dt| ≤ 2.785; while the voltage clip is active the
-# motor's electrical pole λ = −R_a/L_a is no longer cancelled.
-RK4_REAL_STABILITY = 2.785
 
 _SCHEMA: dict[str, dict[str, tuple]] = {
     # key: (types, default); default None = optional, ... = required
@@ -77,8 +74,13 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
 }
 
 
-def _err(section: str, key: str, value: Any, allowed: str) -> ValueError:
-    return ValueError(f"sweep config: [{section}] {key} = {value!r}: expected {allowed}")
+class SweepInputError(InputError):
+    """A sweep config, results file or output path that cannot be used; the message names the
+    section and key (or the file), the value and what is allowed."""
+
+
+def _err(section: str, key: str, value: Any, allowed: str) -> SweepInputError:
+    return SweepInputError(f"sweep config: [{section}] {key} = {value!r}: expected {allowed}")
 
 
 @dataclass(frozen=True)
@@ -99,11 +101,11 @@ class SweepConfig:
     def from_dict(cls, raw: dict) -> SweepConfig:
         """Fill defaults and validate a parsed TOML document."""
         if not isinstance(raw, dict):
-            raise ValueError(f"sweep config: expected a table, found {type(raw).__name__}")
+            raise SweepInputError(f"sweep config: expected a table, found {type(raw).__name__}")
         for section in raw:
             if section not in _SCHEMA:
-                raise ValueError(f"sweep config: unknown section [{section}]; expected one of "
-                                 f"{', '.join(f'[{s}]' for s in _SCHEMA)}")
+                raise SweepInputError(f"sweep config: unknown section [{section}]; expected one of "
+                                      f"{', '.join(f'[{s}]' for s in _SCHEMA)}")
         out = {}
         for section, keys in _SCHEMA.items():
             given = raw.get(section, {})
@@ -111,13 +113,13 @@ class SweepConfig:
                 raise _err(section, "(section)", given, "a table")
             for key in given:
                 if key not in keys:
-                    raise ValueError(f"sweep config: unknown key [{section}] {key!r}; "
-                                     f"expected one of {', '.join(keys)}")
+                    raise SweepInputError(f"sweep config: unknown key [{section}] {key!r}; "
+                                          f"expected one of {', '.join(keys)}")
             sec = {}
             for key, (types, default) in keys.items():
                 if key not in given:
                     if default is ...:
-                        raise ValueError(f"sweep config: [{section}] {key} is required")
+                        raise SweepInputError(f"sweep config: [{section}] {key} is required")
                     if default is not None:
                         sec[key] = default
                     continue
@@ -151,12 +153,10 @@ class SweepConfig:
                 raise _err("simulation", key, s[key], "a positive number of seconds")
         if s["chunk_size"] < 1:
             raise _err("simulation", "chunk_size", s["chunk_size"], "a positive integer")
-        ratio = s["dt_save"] / s["dt"]
-        if round(ratio) < 1 or abs(round(ratio) - ratio) > 1e-9 * ratio:
+        if divides(s["dt"], s["dt_save"]) is None:
             raise _err("simulation", "dt", s["dt"], f"a step that divides dt_save = "
                        f"{s['dt_save']}")
-        ratio = s["t_final"] / s["dt_save"]
-        if round(ratio) < 1 or abs(round(ratio) - ratio) > 1e-9 * ratio:
+        if divides(s["dt_save"], s["t_final"]) is None:
             raise _err("simulation", "dt_save", s["dt_save"], f"an interval that divides "
                        f"t_final = {s['t_final']}")
         if "saturation" in s:
@@ -189,14 +189,14 @@ class SweepConfig:
             raise _err("initial_conditions", "u" if "u" in ic else "r", ic.get("u", ic.get(
                 "r")), "no u or r at level \"kinematic\" (they are dynamic states)")
         if ("u" in ic) != ("r" in ic):
-            raise ValueError("sweep config: [initial_conditions] give both u and r or neither")
+            raise SweepInputError("sweep config: [initial_conditions] give both u and r or neither")
         axes = [a for a in ("theta", "s1", "y1", "u", "r") if a in ic]
         if ic["sampling"] == "grid":
             counts = ic.get("counts")
             if counts is None or "n" in ic:
-                raise ValueError("sweep config: [initial_conditions] sampling = \"grid\" needs "
-                                 f"counts = {{ {', '.join(f'{a} = ...' for a in axes)} }} "
-                                 "(and no n)")
+                raise SweepInputError("sweep config: [initial_conditions] sampling = \"grid\" "
+                                      f"needs counts = {{ {', '.join(f'{a} = ...' for a in axes)} "
+                                      "} (and no n)")
             for a in counts:
                 if a not in axes:
                     raise _err("initial_conditions", f"counts.{a}", counts[a],
@@ -208,8 +208,8 @@ class SweepConfig:
         else:
             n = ic.get("n")
             if n is None or "counts" in ic:
-                raise ValueError("sweep config: [initial_conditions] sampling = \"sobol\" needs "
-                                 "n = <a power of two> (and no counts)")
+                raise SweepInputError("sweep config: [initial_conditions] sampling = \"sobol\" "
+                                      "needs n = <a power of two> (and no counts)")
             if n < 1 or n & (n - 1):
                 raise _err("initial_conditions", "n", n, "a power of two (Sobol balance)")
         if p["kind"] not in PROFILE_KINDS:
@@ -237,7 +237,7 @@ class SweepConfig:
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
     """Read and validate a sweep TOML file. **Raises:** `ValueError` with the problem."""
-    return SweepConfig.from_dict(read_file(path, "sweep config", fmt="toml"))
+    return SweepConfig.from_dict(read_file(path, "sweep config", SweepInputError, fmt="toml"))
 
 
 # ---- building the problem ----------------------------------------------------------------
@@ -508,26 +508,26 @@ def _check_resume(path: Path, cfg: SweepConfig, sha: str, n_chunks: int) -> np.n
             attrs = dict(f.attrs)
             done = np.asarray(f.variables["chunk_done"][:]).astype(bool)
     except (OSError, KeyError) as err:
-        raise ValueError(f"--resume: cannot read '{path}' as a sweep file: {err}") from None
+        raise SweepInputError(f"--resume: cannot read '{path}' as a sweep file: {err}") from None
     if "complete" not in attrs:
-        raise ValueError(f"--resume: '{path}' is a sweep file of an older format (no "
-                         f"'complete' attribute; unfinished pairs would read as False); "
-                         f"start a new file with another --out")
+        raise SweepInputError(f"--resume: '{path}' is a sweep file of an older format (no "
+                              f"'complete' attribute; unfinished pairs would read as False); "
+                              f"start a new file with another --out")
     if attrs.get("artifact_sha256") != sha:
-        raise ValueError(f"--resume: '{path}' was made with controller sha256 "
-                         f"{attrs.get('artifact_sha256')}, not {sha}; use the same --controller "
-                         f"or a new --out")
+        raise SweepInputError(f"--resume: '{path}' was made with controller sha256 "
+                              f"{attrs.get('artifact_sha256')}, not {sha}; use the same "
+                              f"--controller or a new --out")
     old = json.loads(attrs.get("config", "{}"))
     new = json.loads(cfg.to_json())
     if old != new:
         diffs = [f"[{s}] {k}: {old.get(s, {}).get(k)!r} in the file, {new[s].get(k)!r} now"
                  for s in new for k in sorted(set(new[s]) | set(old.get(s, {})))
                  if old.get(s, {}).get(k) != new[s].get(k)]
-        raise ValueError(f"--resume: the config differs from the one '{path}' was started "
-                         f"with: {'; '.join(diffs)}")
+        raise SweepInputError(f"--resume: the config differs from the one '{path}' was started "
+                              f"with: {'; '.join(diffs)}")
     if done.shape != (n_chunks,):
-        raise ValueError(f"--resume: '{path}' has {done.size} chunks, expected {n_chunks} for "
-                         f"this config")
+        raise SweepInputError(f"--resume: '{path}' has {done.size} chunks, expected {n_chunks} for "
+                              f"this config")
     return done
 
 
@@ -558,11 +558,11 @@ def open_sweep(path: str | Path, complete: bool = False):
     try:
         ds = xr.load_dataset(path, engine="h5netcdf")
     except (OSError, ValueError) as err:
-        raise ValueError(f"open_sweep: cannot read '{path}' as netCDF: {err}") from None
+        raise SweepInputError(f"open_sweep: cannot read '{path}' as netCDF: {err}") from None
     if "chunk_done" not in ds or "complete" not in ds.attrs or "failed" not in ds:
-        raise ValueError(f"open_sweep: '{path}' is not a pwapv sweep file of this format "
-                         f"(expected a 'complete' attribute and 'chunk_done', 'failed' "
-                         f"variables)")
+        raise SweepInputError(f"open_sweep: '{path}' is not a pwapv sweep file of this format "
+                              f"(expected a 'complete' attribute and 'chunk_done', 'failed' "
+                              f"variables)")
     n_pairs = int(ds.sizes["profile"] * ds.sizes["ic"])
     chunk = int(ds.attrs["chunk_size"])
     done = ds["chunk_done"].values == 1
@@ -576,7 +576,7 @@ def open_sweep(path: str | Path, complete: bool = False):
                    f"finished ({int(done.sum())} of {done.size} chunks); the other pairs are "
                    f"NaN. Continue it with `pwapv sweep ... --out {path} --resume`")
         if complete:
-            raise ValueError(f"open_sweep: {message}")
+            raise SweepInputError(f"open_sweep: {message}")
         warnings.warn(message, UserWarning, stacklevel=2)
     return ds
 
@@ -622,12 +622,12 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
 
     out = Path(out)
     if out.parent and not out.parent.exists():
-        raise ValueError(f"--out: folder '{out.parent}' does not exist")
+        raise SweepInputError(f"--out: folder '{out.parent}' does not exist")
     if out.exists() and not resume:
-        raise ValueError(f"--out: '{out}' exists; pass --resume to continue it or choose "
-                         f"another file")
+        raise SweepInputError(f"--out: '{out}' exists; pass --resume to continue it or choose "
+                              f"another file")
     if resume and not out.exists():
-        raise ValueError(f"--resume: '{out}' does not exist; run without --resume first")
+        raise SweepInputError(f"--resume: '{out}' does not exist; run without --resume first")
     s = cfg.simulation
     check_dtype("float64")  # before the file exists: float32 runs are validated in float64
     problem = build_problem(cfg, artifact)

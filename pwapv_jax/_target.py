@@ -19,11 +19,13 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from pwapv_contract import ArtifactError
+
 from ._controller import _mm, _select, PWAPVController
 from ._custom_types import KinState, RegionIndex, RegionMatrices, Scalar, ScalarLike
 
 
-MODES = ("fixed", "soeanto", "lmi")
+TARGET_MODES = ("fixed", "soeanto", "lmi")
 
 
 class Target(eqx.Module):
@@ -33,7 +35,7 @@ class Target(eqx.Module):
 
     - `k1`: () gain [1/s] of `soeanto` (unused otherwise).
     - `Yv0`, `Yv1`: (M, 1, n) — Y_v,i(c) = Yv0[i] + c·Yv1[i] of `lmi` (zeros otherwise).
-    - `mode` (static): one of `MODES`.
+    - `mode` (static): one of `TARGET_MODES`.
     """
 
     k1: Scalar
@@ -42,8 +44,8 @@ class Target(eqx.Module):
     mode: str = eqx.field(static=True, default="fixed")
 
     def __check_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"Target.mode: expected one of {MODES}, found {self.mode!r}")
+        if self.mode not in TARGET_MODES:
+            raise ValueError(f"Target.mode: expected one of {TARGET_MODES}, found {self.mode!r}")
         if jnp.shape(self.k1) != ():
             raise ValueError(f"Target.k1: expected a scalar, found shape {jnp.shape(self.k1)}")
         if jnp.ndim(self.Yv0) != 3 or jnp.shape(self.Yv1) != jnp.shape(self.Yv0):
@@ -63,25 +65,25 @@ class Target(eqx.Module):
     def from_artifact(cls, artifact: dict[str, Any]) -> "Target":
         """The artifact's `target` object; an artifact without one (format 1) is `fixed`.
 
-        **Raises:** `ValueError` naming the field for an unknown mode or missing gains.
+        **Raises:** `ArtifactError` naming the field for an unknown mode or missing gains.
         """
         M, n = int(artifact["M"]), int(artifact["n"])
         spec = artifact.get("target") or {"mode": "fixed"}
         mode = spec.get("mode", "fixed")
-        if mode not in MODES:
-            raise ValueError(f"artifact key 'target.mode': expected one of {MODES}, found "
-                             f"{mode!r}")
+        if mode not in TARGET_MODES:
+            raise ArtifactError(f"artifact key 'target.mode': expected one of "
+                                f"{TARGET_MODES}, found {mode!r}")
         if mode == "soeanto":
             k1 = spec.get("k1")
             if not (isinstance(k1, (int, float)) and np.isfinite(k1) and k1 > 0):
-                raise ValueError(f"artifact key 'target.k1': expected a positive number for "
-                                 f"mode 'soeanto', found {k1!r}")
+                raise ArtifactError(f"artifact key 'target.k1': expected a positive number "
+                                    f"for mode 'soeanto', found {k1!r}")
             return cls.make(mode, k1, M=M, n=n)
         if mode == "lmi":
             Yv = artifact["decision"].get("Y_v")
             if Yv is None:
-                raise ValueError("artifact key 'decision.Y_v' is missing (needed by target "
-                                 "mode 'lmi')")
+                raise ArtifactError("artifact key 'decision.Y_v' is missing (needed by "
+                                    "target mode 'lmi')")
             return cls.make(mode, 0.0, Yv["c0"], Yv["c1"], M=M, n=n)
         return cls.make(mode, M=M, n=n)
 

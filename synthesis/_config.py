@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from pwapv_contract import read_config, thesis
+from pwapv_contract import InputError, read_config, thesis
 
 
 FORMULATIONS = ("thesis", "two-sided", "robust")
@@ -15,7 +15,7 @@ RECOMMENDED = "robust"
 APPROXIMATION_METHODS = ("fit", "thesis-table")
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A configuration value that is not allowed; the message names key, value and rule."""
 
 

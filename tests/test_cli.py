@@ -439,26 +439,24 @@ def test_a_library_input_check_is_an_input_error(tmp_path, profile, no_simulatio
     args[args.index("--controller") + 1] = str(bad)
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert f"error: --controller '{bad}': controller artifact: decision Q0 has non-finite" in err
+    assert (f"error: --controller '{bad}': artifact key 'decision.Q0': expected finite numbers"
+            in err)
     assert not no_simulation
 
 
-def test_input_boundary_converts_only_its_own_raises():
-    def reader(text):
-        if not text:
-            raise ValueError("reader: empty")
-        return helper(text)
+def test_every_layers_input_errors_share_one_base():
+    import pwapv_contract
+    import synthesis
+    from pwapv._tune import TuneConfigError
+    from pwapv_jax._paths import ProfileError
+    from pwapv_jax._sweep import SweepInputError
 
-    def helper(text):
-        raise ValueError("deep: a bug")
-
-    with pytest.raises(_errors.InputError, match="--in: reader: empty"):
-        with _errors.input_boundary(reader, prefix="--in: "):
-            reader("")
-    with pytest.raises(ValueError, match="deep: a bug") as info:
-        with _errors.input_boundary(reader):
-            reader("x")
-    assert not isinstance(info.value, _errors.InputError)
+    for cls in (pwapv_contract.ArtifactError, synthesis.ConfigError, ProfileError,
+                SweepInputError, TuneConfigError):
+        assert issubclass(cls, pwapv_contract.InputError), cls
+    # the tiers read the base, so a bare ValueError (a bug) is not mistaken for input
+    assert _errors.is_input_error(ProfileError("x"))
+    assert not _errors.is_input_error(ValueError("a bug"))
 
 
 # ---- warnings, verbosity and progress ---------------------------------------------------

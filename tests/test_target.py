@@ -1,0 +1,284 @@
+"""The closed loops with a designed target speed (`pwapv_jax.Target`) against an independent
+numpy/scipy implementation, at all three levels and in both derivative modes, and the
+backstepping identity that makes the layers sound.
+
+The reference is written from (2.12), (2.13), (2.16) and the design in
+`pwapv_jax/_closed_loop.py`'s docstring directly in numpy: the gains' c-derivatives are
+analytic (dK/dc = (Y1 − K·Q1)·Q⁻¹), and the actuator level's Ṫ_des is a central finite
+difference of the numpy torque law, where `pwapv_jax` uses `jax.jvp`.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import pwapv_jax as pj
+from pwapv_contract import thesis
+
+
+K1 = 0.5
+# c(τ) = −1 + 0.1·τ, read at τ = s/u_des: smooth in s over the whole test (s < 2 m)
+PROF = pj.CurvatureProfile(jnp.array([0.0, 20.0]), jnp.array([-1.0, 1.0]))
+# θ0 = 1.2 starts in region 3 (π/4 < θ ≤ π/2) and crosses the facet at π/4
+X1_0 = np.array([1.2, 0.3, -0.4])
+TS = np.linspace(0.0, 12.0, 25)
+STATE_TOL = 1e-6  # as tests/test_closed_loop.py: adaptive solvers at rtol 1e-10 over facets
+
+
+@pytest.fixture(scope="module")
+def controller():
+    # the demo gains without their built-in feed-forward k_i(c) = u·c: a designed target
+    # adds c·ṡ itself
+    ctl = pj.PWAPVController.from_artifact(pj.demo_artifact())
+    z = jnp.zeros_like(ctl.k0)
+    return eqx.tree_at(lambda c: (c.k0, c.k1), ctl, (z, z))
+
+
+def _target(mode, ctl):
+    if mode == "soeanto":
+        return pj.Target.make("soeanto", K1, M=ctl.M)
+    rng = np.random.default_rng(0)
+    Yv0 = 0.05 * rng.standard_normal((ctl.M, 1, 3)) * float(ctl.Q0[0, 0])
+    Yv1 = 0.02 * rng.standard_normal((ctl.M, 1, 3)) * float(ctl.Q0[0, 0])
+    return pj.Target.make("lmi", 0.0, Yv0, Yv1, M=ctl.M)
+
+
+class NumpyTargetLoop:
+    """The three levels with a designed target, in numpy."""
+
+    def __init__(self, ctl, target, derivatives, k_vel=1.0, k_torque=1.0):
+        self.Q0, self.Q1 = np.asarray(ctl.Q0), np.asarray(ctl.Q1)
+        self.Y0, self.Y1 = np.asarray(ctl.Y0), np.asarray(ctl.Y1)
+        self.k0, self.k1 = np.asarray(ctl.k0), np.asarray(ctl.k1)
+        self.edges = np.asarray(ctl.edges)
+        self.mode, self.kk = target.mode, float(target.k1)
+        self.Yv0, self.Yv1 = np.asarray(target.Yv0), np.asarray(target.Yv1)
+        v, mo = thesis.VEHICLE, thesis.MOTOR
+        self.m, self.I, self.ch, self.rw = (v["mass"], v["inertia"], v["half_track"],
+                                            v["wheel_radius"])
+        self.Kb, self.Km, self.Ra, self.La = mo["K_b"], mo["K_m"], mo["R_a"], mo["L_a"]
+        self.ud = thesis.SPEED
+        self.derivatives, self.kv, self.kT = derivatives, k_vel, k_torque
+        self.pinned = None  # a region held while differencing, as a jvp is one-sided there
+
+    def curv(self, s):
+        tau = s / self.ud
+        t, c = np.asarray(PROF.t), np.asarray(PROF.c)
+        slope = (c[1] - c[0]) / (t[1] - t[0]) if t[0] <= tau < t[1] else 0.0
+        return np.interp(tau, t, c), slope / self.ud
+
+    def region(self, theta):
+        w = math.atan2(math.sin(theta), math.cos(theta))
+        i = int(np.sum(self.edges[1:-1] < w))
+        return (i if self.pinned is None else self.pinned), w
+
+    def gains(self, x1, c):
+        """xw, K, dK/dc, k, dk/dc, P of the region of x1."""
+        i, w = self.region(x1[0])
+        P = np.linalg.inv(self.Q0 + c * self.Q1)
+        Y = self.Y0[i] + c * self.Y1[i]
+        K = (Y @ P)[0]
+        dK = ((self.Y1[i] - Y @ P @ self.Q1) @ P)[0]
+        return (np.array([w, x1[1], x1[2]]), K, dK, (self.k0[i] + c * self.k1[i])[0],
+                self.k1[i][0], P, i)
+
+    def sigma(self, x1, u, c):
+        """ṡ, ∂ṡ/∂x1 (at the wrapped state), ∂ṡ/∂c."""
+        if self.mode == "soeanto":
+            return (u * math.cos(x1[0]) + self.kk * x1[1],
+                    np.array([-u * math.sin(x1[0]), self.kk, 0.0]), 0.0)
+        xw, _, _, _, _, P, i = self.gains(x1, c)
+        Yv = (self.Yv0[i] + c * self.Yv1[i])[0]
+        Kv = Yv @ P
+        dKv = (self.Yv1[i][0] - Kv @ self.Q1) @ P
+        return u + Kv @ xw, Kv, dKv @ xw
+
+    def kin(self, x1, u, r, c, sd):
+        th, s1, y1 = x1
+        return np.array([r - c * sd, u * math.cos(th) + c * sd * y1 - sd,
+                         u * math.sin(th) - c * sd * s1])
+
+    def r_des(self, x1, c, cg):
+        """r_des with the gains evaluated at cg (cg = c unless they are held)."""
+        xw, K, _, k, _, _, _ = self.gains(x1, cg)
+        return c * self.sigma(x1, self.ud, cg)[0] + K @ xw + k
+
+    def r_des_dot(self, x1, x1dot, c, cdot, cg):
+        xw, K, dK, _, dk, _, _ = self.gains(x1, cg)
+        s, ds_dx, ds_dc = self.sigma(x1, self.ud, cg)
+        dr_dx = K + c * ds_dx
+        dr_dc = s
+        if self.derivatives == "exact":
+            dr_dc = dr_dc + dK @ xw + dk + c * ds_dc
+        return dr_dx @ x1dot + dr_dc * cdot
+
+    def torques(self, x2, c, rate, cg=None):
+        cg = c if cg is None else cg
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        sd = self.sigma(x1, u, cg)[0]
+        x1dot = self.kin(x1, u, r, c, sd)
+        rd = self.r_des(x1, c, cg)
+        rd_dot = self.r_des_dot(x1, x1dot, c, rate * sd, cg)
+        xw, _, _, _, _, P, _ = self.gains(x1, c)
+        grad = 2 * P @ xw
+        th, s1, y1 = x1
+        su = math.cos(th) if self.mode == "soeanto" else 1.0
+        g_u = np.array([-c * su, math.cos(th) + (c * y1 - 1) * su, math.sin(th) - c * s1 * su])
+        au = -self.kv * (u - self.ud) - grad @ g_u
+        ar = rd_dot - self.kv * (r - rd) - grad[0]
+        common, diff = self.m * self.rw / 2 * au, self.I * self.rw / (2 * self.ch) * ar
+        return np.array([common + diff, common - diff]), rd
+
+    def x2dot(self, T, x2, c):
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        sd = self.sigma(x1, u, c)[0]
+        return np.concatenate([[(T[0] + T[1]) / (self.m * self.rw),
+                                self.ch * (T[0] - T[1]) / (self.I * self.rw)],
+                               self.kin(x1, u, r, c, sd), [sd]])
+
+    def rhs(self, level, x):
+        c, rate = self.curv(x[-1])
+        if level == "kinematic":
+            x1 = x[:3]
+            sd = self.sigma(x1, self.ud, c)[0]
+            return np.concatenate([self.kin(x1, self.ud, self.r_des(x1, c, c), c, sd), [sd]])
+        if level == "dynamic":
+            return self.x2dot(self.torques(x, c, rate)[0], x, c)
+        T, x2 = x[:2], x[2:]
+        xd = self.x2dot(T, x2, c)
+        cdot = rate * xd[-1]
+        h = 1e-6
+        # Ṫ_des along the loop by a central difference, c′ held (it is constant in s here)
+        cg = None if self.derivatives == "exact" else c
+        self.pinned = self.region(x2[2])[0]
+        Tp = self.torques(x2 + h * xd, c + h * cdot, rate, cg)[0]
+        Tm = self.torques(x2 - h * xd, c - h * cdot, rate, cg)[0]
+        self.pinned = None
+        Tdes, rd = self.torques(x2, c, rate)
+        Tdes_dot = (Tp - Tm) / (2 * h)
+        a = (x2[0] - self.ud) / (self.m * self.rw)
+        b = (x2[1] - rd) * self.ch / (self.I * self.rw)
+        Tdot_cmd = Tdes_dot - self.kT * (T - Tdes) - np.array([a + b, a - b])
+        phi = np.array([x2[0] + self.ch * x2[1], x2[0] - self.ch * x2[1]]) / self.rw
+        V = self.La / self.Km * Tdot_cmd + self.Kb * phi + self.Ra * T / self.Km  # (5.31)
+        Tdot = self.Km / self.La * (V - self.Ra * T / self.Km - self.Kb * phi)  # (2.16)
+        return np.concatenate([Tdot, xd])
+
+    def solve(self, level, x0, ts):
+        sol = solve_ivp(lambda t, y: self.rhs(level, y), (ts[0], ts[-1]), x0, method="DOP853",
+                        rtol=1e-11, atol=1e-13, t_eval=ts)
+        assert sol.success, sol.message
+        return sol.y.T
+
+
+@pytest.mark.parametrize("mode, level, derivatives", [
+    ("soeanto", "kinematic", "exact"), ("lmi", "kinematic", "exact"),
+    ("soeanto", "dynamic", "exact"), ("soeanto", "dynamic", "thesis"),
+    ("lmi", "dynamic", "exact"),
+    ("soeanto", "actuator", "exact"), ("soeanto", "actuator", "thesis"),
+])
+def test_matches_scipy_reference(controller, mode, level, derivatives):
+    target = _target(mode, controller)
+    loop = pj.ClosedLoop.build(controller, pj.Plant.thesis(), level, derivatives, k_vel=1.0,
+                               k_torque=1.0, target=target)
+    assert loop.state_names[-1] == "s" and loop.n_state == {"kinematic": 4, "dynamic": 6,
+                                                            "actuator": 8}[level]
+    x0 = loop.initial_state(jnp.asarray(X1_0), PROF)
+    traj = pj.solve_reference(loop, PROF, x0, jnp.asarray(TS), rtol=1e-10, atol=1e-12)
+    assert bool(traj.success)
+    assert len(set(np.asarray(traj.region).tolist())) >= 2  # the law switched
+    ref = NumpyTargetLoop(controller, target, derivatives)
+    # the reference starts from the same state; check that state independently first
+    x0n = np.asarray(x0)
+    c0 = ref.curv(0.0)[0]
+    np.testing.assert_allclose(x0n[loop._kin:loop._kin + 3], X1_0, atol=0)
+    if level != "kinematic":
+        np.testing.assert_allclose(x0n[loop._kin - 1], ref.r_des(X1_0, c0, c0), atol=1e-12)
+    expected = ref.solve(level, x0n, TS)
+    np.testing.assert_allclose(np.asarray(traj.x), expected, rtol=0, atol=STATE_TOL)
+
+
+@pytest.mark.parametrize("mode", ["soeanto", "lmi"])
+def test_backstepping_identity(controller, mode):
+    """Exact mode: V2 = V1 + (ξ_u² + ξ_r²)/2 decreases as the kinematic design says, minus
+    k_u·ξ_u² + k_r·ξ_r², at arbitrary states (the identity behind (5.17) with g_u)."""
+    target = _target(mode, controller)
+    loop = pj.ClosedLoop.build(controller, pj.Plant.thesis(), "dynamic", "exact", k_vel=0.7,
+                               k_torque=1.0, target=target)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        x1 = rng.uniform([-2.5, -1, -1], [2.5, 1, 1])
+        x = jnp.asarray(np.concatenate([[0.1 + rng.uniform(-0.05, 0.05),
+                                         rng.uniform(-0.5, 0.5)], x1, [rng.uniform(0, 1.5)]]))
+        c, rate = loop.curvature(x[-1], PROF)
+
+        def V2(y, cc):
+            y1 = y[2:5]
+            xi_u = y[0] - loop.plant.speed
+            xi_r = y[1] - loop.r_des(y1, cc)
+            return loop.controller.lyapunov(y1, cc) + 0.5 * (xi_u ** 2 + xi_r ** 2)
+
+        xdot = loop.field(x, c, rate)
+        cdot = rate * xdot[-1]
+        _, v2dot = jax.jvp(V2, (x, c), (xdot, cdot))
+        # the kinematic design's V̇1 at u = u_des, r = r_des, with the same ċ
+        x1j = x[2:5]
+        sd0 = loop.s_dot(x1j, loop.plant.speed, c)
+        f0 = pj.kinematics(x1j, loop.plant.speed, loop.r_des(x1j, c), c, sd0)
+        _, v1dot = jax.jvp(loop.controller.lyapunov, (x1j, c), (f0, cdot))
+        xi_u = x[0] - loop.plant.speed
+        xi_r = x[1] - loop.r_des(x1j, c)
+        expected = v1dot - 0.7 * xi_u ** 2 - 0.7 * xi_r ** 2
+        np.testing.assert_allclose(float(v2dot), float(expected), rtol=1e-9, atol=1e-12)
+
+
+def test_generic_thesis_derivative_is_the_printed_one(controller):
+    """For the fixed target the hand-written (5.35)–(5.37) and the generic "gains held" jvp,
+    which the designed targets use in `thesis` mode, are the same approximation."""
+    ctl = pj.PWAPVController.from_artifact(pj.demo_artifact())  # with its k_i(c)
+    loop = pj.ClosedLoop.build(ctl, pj.Plant.thesis(), "actuator", "thesis", k_vel=1.0,
+                               k_torque=1.0)
+    rng = np.random.default_rng(2)
+    for _ in range(10):
+        x2 = jnp.asarray(np.concatenate([[0.1, rng.uniform(-0.3, 0.3)],
+                                         rng.uniform([-2.5, -1, -1], [2.5, 1, 1])]))
+        T = jnp.asarray(rng.uniform(-0.5, 0.5, 2))
+        c, cdot = jnp.asarray(rng.uniform(-1, 1)), jnp.asarray(rng.uniform(-2, 2))
+        x2dot = loop._x2_dot(T, x2, c)
+        printed = loop._torque_law_dot_thesis(x2, x2dot, c, cdot)
+        _, generic = jax.jvp(lambda x, cc: loop.torque_law(x, cc, cdot, True), (x2, c),
+                             (x2dot, cdot))
+        np.testing.assert_allclose(np.asarray(generic), np.asarray(printed), rtol=1e-9,
+                                   atol=1e-12)
+
+
+def test_soeanto_target_regulates_s1_from_theta_pi(controller):
+    """The fixed target leaves s1 at −0.097 m (tests/test_closed_loop.py, xfail); with
+    ṡ = u·cos θ + k1·s1 the same steering gains bring every error to 0."""
+    loop = pj.ClosedLoop.build(controller, pj.Plant.thesis(), "kinematic",
+                               target=_target("soeanto", controller))
+    prof = pj.thesis_profile()
+    traj = pj.solve_rk4(loop, prof, loop.initial_state(jnp.array([math.pi, 0.0, 0.0]), prof),
+                        0.0, 0.01, 2500, 10)
+    x_end = np.asarray(traj.x[-1])
+    assert np.all(np.abs(x_end[:3]) < 1e-3), x_end
+
+
+def test_target_from_artifact_and_errors():
+    art = pj.demo_artifact()
+    assert pj.Target.from_artifact(art).mode == "fixed"  # format 1: no target object
+    t = pj.Target.from_artifact({**art, "target": {"mode": "soeanto", "k1": 0.1}})
+    assert t.mode == "soeanto" and float(t.k1) == 0.1
+    with pytest.raises(ValueError, match=r"'target.mode': expected one of .*found 'warp'"):
+        pj.Target.from_artifact({**art, "target": {"mode": "warp"}})
+    with pytest.raises(ValueError, match=r"'target.k1': expected a positive number"):
+        pj.Target.from_artifact({**art, "target": {"mode": "soeanto", "k1": -1}})
+    with pytest.raises(ValueError, match=r"'decision.Y_v' is missing"):
+        pj.Target.from_artifact({**art, "target": {"mode": "lmi"}})
+    with pytest.raises(ValueError, match="Target.mode: expected one of"):
+        pj.Target.make("warp")
