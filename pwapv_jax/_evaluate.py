@@ -53,7 +53,7 @@ from pwapv_contract import divides
 from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
-from ._integrate import _rk4_step_at, curvature_at
+from ._integrate import _rk4_step, _rk4_step_at, curvature_at
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA
 from ._paths import CurvatureProfile
 
@@ -186,7 +186,9 @@ def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -
     the ROC can also range over the velocity states.
     """
     if loop.level == "actuator" and x0.shape == (5,):
-        c, c_dot = profile(0.0), profile.rate(0.0)
+        if loop.target.designed:  # the target starts at s = 0
+            x0 = jnp.concatenate([x0, jnp.zeros(1, x0.dtype)])
+        c, c_dot = loop.curvature_at(0.0, x0, profile)
         return jnp.concatenate([loop.torque_law(x0, c, c_dot), x0]).astype(x0.dtype)
     return loop.initial_state(x0, profile).astype(x0.dtype)
 
@@ -201,8 +203,7 @@ def _sample(loop: ClosedLoop, settings: EvalSettings, x, c, c_dot):
         ok = ok & (jnp.abs(x1[1]) <= settings.pos_tol)
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(inputs))
     nan = jnp.full((), jnp.nan, x.dtype)
-    n = loop.n_state
-    r = rd if loop.level == "kinematic" else x[n - 4]
+    r = rd if loop.level == "kinematic" else x[loop.state_names.index("r")]
     if loop.level == "kinematic":
         T = nan
     elif loop.level == "dynamic":
@@ -215,9 +216,11 @@ def _sample(loop: ClosedLoop, settings: EvalSettings, x, c, c_dot):
 
 
 # One trajectory runs as n_save blocks of save_every RK4 steps, with the metrics updated at
-# each block's end. The curvature is exogenous, so [c, ċ] at a block's 2·save_every + 1 stage
-# times (`_block_stages`) is computed apart from the state: per profile, not per trajectory,
-# in a batch (`_chunk_fn`). `_start`, `_advance` and `_finish` are the per-trajectory parts.
+# each block's end. With the fixed target the curvature is exogenous, so [c, ċ] at a block's
+# 2·save_every + 1 stage times (`_block_stages`) is computed apart from the state: per
+# profile, not per trajectory, in a batch (`_chunk_fn`). With a designed target c = c(s)
+# depends on the state, and each trajectory reads its own profile (`stages` is then None).
+# `_start`, `_advance` and `_finish` are the per-trajectory parts.
 def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype
                   ) -> Float[Array, "S 2"]:
     """[c, ċ] at the stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k."""
@@ -232,7 +235,7 @@ def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: Curvatu
     x0 = full_initial_state(loop, x0, profile)
     dtype = x0.dtype
     zero = jnp.zeros((), dtype)
-    c0, c_dot0 = profile(zero), profile.rate(zero)
+    c0, c_dot0 = loop.curvature_at(zero, x0, profile)
     window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
     ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x0, c0, c_dot0)
     return dict(
@@ -245,19 +248,27 @@ def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: Curvatu
     )
 
 
-def _advance(loop: ClosedLoop, settings: EvalSettings, c: dict, stages, k) -> dict:
-    """Block k: save_every RK4 steps on the block's `stages` (S, 2), then sample k + 1."""
+def _advance(loop: ClosedLoop, settings: EvalSettings, c: dict, stages, k,
+             profile: CurvatureProfile | None = None) -> dict:
+    """Block k: save_every RK4 steps on the block's `stages` (S, 2), then sample k + 1; with
+    a designed target `stages` is None and the steps read `profile` at the state's s."""
     x = c["x"]
     dtype = x.dtype
     dt = settings.dt.astype(dtype)
     se = settings.save_every
-    # (save_every, 3, 2): the rows t, t + dt/2, t + dt of each step
-    steps = stages[2 * np.arange(se)[:, None] + np.arange(3)]
-    x, _ = jax.lax.scan(lambda y, st: (_rk4_step_at(loop, y, dt, st), None), x, steps)
     t = (k + 1) * (se * dt)
+    if stages is None:
+        t0 = k * (se * dt)
+        x, _ = jax.lax.scan(lambda y, j: (_rk4_step(loop, profile, t0 + j * dt, y, dt), None),
+                            x, jnp.arange(se))
+        c_end, rate_end = loop.curvature_at(t, x, profile)
+    else:
+        # (save_every, 3, 2): the rows t, t + dt/2, t + dt of each step
+        steps = stages[2 * np.arange(se)[:, None] + np.arange(3)]
+        x, _ = jax.lax.scan(lambda y, st: (_rk4_step_at(loop, y, dt, st), None), x, steps)
+        c_end, rate_end = stages[-1, 0], stages[-1, 1]
     window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
-    ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x, stages[-1, 0],
-                                                          stages[-1, 1])
+    ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x, c_end, rate_end)
     last = k + 1 == settings.n_save
     return dict(
         x=x, region=region, power=power, finite=c["finite"] & finite,
@@ -310,7 +321,8 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
     dtype = carry["x"].dtype
 
     def block(c, k):
-        return _advance(loop, settings, c, _block_stages(profile, k, settings, dtype), k), None
+        stages = None if loop.target.designed else _block_stages(profile, k, settings, dtype)
+        return _advance(loop, settings, c, stages, k, profile), None
 
     carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
     return _finish(loop, settings, carry)
@@ -366,6 +378,10 @@ def _chunk_fn(loop, profiles, x0s, pidx, settings):
     dtype = x0s.dtype
 
     def block(carry, k):
+        if loop.target.designed:  # c(s) is per trajectory: nothing to share
+            carry = jax.vmap(lambda ci, i: _advance(loop, settings, ci, None, k, profiles[i]))(
+                carry, pidx)
+            return carry, None
         stages = jax.vmap(lambda t, c: _block_stages(CurvatureProfile(t, c), k, settings,
                                                      dtype))(profiles.t, profiles.c)
         carry = jax.vmap(lambda ci, i: _advance(loop, settings, ci, stages[i], k))(carry, pidx)

@@ -282,3 +282,26 @@ def test_target_from_artifact_and_errors():
         pj.Target.from_artifact({**art, "target": {"mode": "lmi"}})
     with pytest.raises(ValueError, match="Target.mode: expected one of"):
         pj.Target.make("warp")
+
+
+@pytest.mark.parametrize("level", ["kinematic", "actuator"])
+def test_evaluate_runs_a_designed_target_as_single_trajectories_do(controller, level):
+    """The batched evaluator reads c(s) per trajectory: its metrics equal the single-trajectory
+    `trajectory_metrics` (plain, jit and vmap agree), and on the thesis-like scenario the
+    soeanto target converges with s1 counted."""
+    loop = pj.ClosedLoop.build(controller, pj.Plant.thesis(), level, "exact", k_vel=1.0,
+                               k_torque=1.0, target=_target("soeanto", controller))
+    profiles = pj.random_profiles(3, 5, 120.0, -1.0, 1.0, 2.0)
+    x0s = np.array([[math.pi - 0.1, 0.5, -0.5], [-2.0, -0.8, 0.9], [0.5, 0.2, 0.1],
+                    [3.0, -1.0, -1.0]])
+    x0s = np.tile(x0s, (3, 1))
+    pidx = np.repeat(np.arange(3), 4)
+    settings = pj.EvalSettings.make(120.0, 0.05, 0.5, window=10.0, include_s1=True)
+    batch = pj.evaluate(loop, profiles, x0s, pidx, settings, chunk_size=8)
+    one = jax.jit(lambda x0, i: pj.trajectory_metrics(loop, profiles[i], x0, settings))
+    for j in (0, 5, 11):
+        m = one(jnp.asarray(x0s[j]), pidx[j])
+        np.testing.assert_allclose(float(m.s1_final), batch["s1_final"][j], rtol=0,
+                                   atol=1e-10)
+        assert bool(m.converged) == bool(batch["converged"][j])
+    assert bool(np.all(batch["converged"])), batch["converged"]
