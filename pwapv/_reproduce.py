@@ -117,9 +117,7 @@ def _simulate(loop, x0s, profile):
 
 
 def _loop(art, derivatives="thesis", gain=None):
-    return pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art), pj.Plant.from_artifact(art),
-                               level="actuator", derivatives=derivatives, k_vel=gain,
-                               k_torque=gain)
+    return pj.ClosedLoop.from_artifact(art, "actuator", derivatives, k_vel=gain, k_torque=gain)
 
 
 def _timed(log: list[str], text: str, fn, *args):

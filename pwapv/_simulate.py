@@ -160,12 +160,11 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
                                    path["curvature_rate_max"]):
         warn(f"the profile {problem}; the controller's design does not cover it")
     try:
-        controller = pj.PWAPVController.from_artifact(artifact)
+        loop = pj.ClosedLoop.from_artifact(artifact, req.level, req.derivatives, req.k_vel,
+                                           req.k_torque, req.saturation)
     except ArtifactError as err:  # the loader checks the format; this, the numbers
         raise ArtifactError(f"--controller '{args.controller}': {err}") from None
-    plant = pj.Plant.from_artifact(artifact)
-    loop = pj.ClosedLoop.build(controller, plant, level=req.level, derivatives=req.derivatives,
-                               v_max=req.saturation, k_vel=req.k_vel, k_torque=req.k_torque)
+    plant = loop.plant
     if loop.saturate and req.integrator == "rk4":
         # While a voltage is clipped, R_a·i is no longer cancelled: the electrical pole
         # −R_a/L_a returns, and explicit RK4 is stable only for dt·R_a/L_a ≤ 2.785.
@@ -247,6 +246,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     req = check_request(args, state_names)
     profile, artifact, loop = _load(args, req)
     traj = _integrate(req, loop, profile)
+    # a designed target adds its arc length s to the state
+    state_names, input_names = loop.state_names, loop.input_names
     _write(req, traj, state_names, input_names, args.controller)
     lines = report_lines(req, traj, state_names, input_names)
     if verbosity_of(args) >= VERBOSE:

@@ -130,6 +130,19 @@ class ClosedLoop(eqx.Module):
             level=level, derivatives=derivatives, saturate=v_max is not None,
         )
 
+    @classmethod
+    def from_artifact(cls, artifact: dict, level: str = "kinematic",
+                      derivatives: str = "thesis", k_vel=None, k_torque=None,
+                      v_max: float | None = None) -> "ClosedLoop":
+        """The closed loop of a validated artifact: its controller, its robot (`Plant`) and
+        its target's speed law (`Target`; an artifact without one has the fixed target).
+
+        **Arguments:** as `build`. **Raises:** `ArtifactError` naming the field.
+        """
+        return cls.build(PWAPVController.from_artifact(artifact), Plant.from_artifact(artifact),
+                         level, derivatives, k_vel, k_torque, v_max,
+                         Target.from_artifact(artifact))
+
     # ---- layout -----------------------------------------------------------------------
     @property
     def state_names(self) -> tuple[str, ...]:

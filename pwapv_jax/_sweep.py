@@ -264,7 +264,6 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
     import jax.numpy as jnp
 
     from ._closed_loop import ClosedLoop
-    from ._controller import PWAPVController
     from ._evaluate import EvalSettings, stack_profiles
     from ._model import Plant
     from ._paths import CurvatureProfile
@@ -280,9 +279,9 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
                        f"(while clipped, the motor pole R_a/L_a = "
                        f"{float(plant.R_a / plant.L_a):.3g} 1/s is not cancelled; RK4 is "
                        f"stable only for dt·R_a/L_a <= {RK4_REAL_STABILITY})")
-    loop = ClosedLoop.build(PWAPVController.from_artifact(artifact), plant, s["level"],
-                            s["derivatives"], k_vel=s.get("k_vel"),
-                            k_torque=s.get("k_torque"), v_max=s.get("saturation"))
+    loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
+                                    k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),
+                                    v_max=s.get("saturation"))
     settings = EvalSettings.make(s["t_final"], s["dt"], s["dt_save"], c["theta_tol"],
                                  c["pos_tol"], c["window"], c["include_s1"])
     ranges = {a: ic[a] for a in ("theta", "s1", "y1", "u", "r") if a in ic}
