@@ -16,25 +16,39 @@ the torque level): with ξ_u = u − u_des, ξ_r = r − r_des,
 and the torques that produce (u̇_cmd, ṙ_cmd) through (2.13). ṙ_des is exact (`jax.jvp`).
 
 Because the virtual target's speed is a control, the path is parameterised by arc length:
-c(s) = profile(s/ṡ_nominal), and s is a state. State: [u, r, θ, s1, y1, s].
+c(s) = profile(s/ṡ_nominal), and s is a state. States: [u, r, θ, s1, y1, s] at the
+`dynamic` level (inputs: torques), [T_R, T_L, u, r, θ, s1, y1, s] at the `actuator` level,
+whose voltages come from the same backstepping layer (5.31) as the PWAPV loops
+(`backstep_voltages`) with Ṫ_des exact (`jax.jvp`), so that both laws' voltages compare.
+
+`SoeantoLoop` has the interface that `evaluate`, `sweep` and the integrators use
+(`field`, `curvature_at`, `outputs_at`, `initial_state`, ...), so the baseline runs on the
+same pairs as any PWAPV controller.
 """
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._custom_types import Flag, Input, KinState, RegionIndex, Scalar, ScalarLike, State
-from ._model import Plant, torques_for
+from ._closed_loop import backstep_voltages
+from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
+from ._model import body_accelerations, motor_torque_rates, Plant, torques_for, wheel_rates
 from ._paths import CurvatureProfile
+from ._target import Target
+
+
+BASELINE_LEVELS = ("dynamic", "actuator")
 
 
 class SoeantoLoop(eqx.Module):
-    """Soeanto et al.'s law with torque-level backstepping on the thesis's robot.
+    """Soeanto et al.'s law with torque-level backstepping on the thesis's robot, and
+    optionally the voltage layer on top.
 
     **Fields** (arrays): `k1` [1/s] target-speed gain, `k2` [1/s] heading gain, `gamma`
     [1/m²] cross-term weight, `k_delta` [1/m] and `theta_a` [rad] approach angle,
-    `k_u`, `k_r` [1/s] velocity-error gains; `plant` (its `speed` is u_des and the nominal
-    speed that maps the profile's time to arc length).
+    `k_u`, `k_r` [1/s] velocity-error gains, `k_torque` (2,) [1/s] torque-error gains of the
+    actuator level; `plant` (its `speed` is u_des and the nominal speed that maps the
+    profile's time to arc length); `level` (static): "dynamic" or "actuator".
     """
 
     plant: Plant
@@ -45,31 +59,60 @@ class SoeantoLoop(eqx.Module):
     theta_a: Scalar
     k_u: Scalar
     k_r: Scalar
+    k_torque: Pair
+    level: str = eqx.field(static=True, default="dynamic")
+    saturate = False
+    derivatives = "exact"
+
+    def __check_init__(self):
+        if self.level not in BASELINE_LEVELS:
+            raise ValueError(f"SoeantoLoop.level: expected one of {BASELINE_LEVELS}, found "
+                             f"{self.level!r}")
 
     @classmethod
     def build(cls, plant: Plant, k1=1.0, k2=1.0, gamma=1.0, k_delta=1.0,
-              theta_a=jnp.pi / 4, k_u=1.0, k_r=1.0) -> "SoeantoLoop":
-        """The typical gains k1 = k2 = γ = k_δ = 1, θ_a = π/4; k_u = k_r = 1 1/s."""
+              theta_a=jnp.pi / 4, k_u=1.0, k_r=1.0, k_torque=1.0,
+              level: str = "dynamic") -> "SoeantoLoop":
+        """The typical gains k1 = k2 = γ = k_δ = 1, θ_a = π/4; k_u = k_r = k_T = 1 1/s."""
         f = lambda v: jnp.asarray(v, dtype=float)
-        return cls(plant, f(k1), f(k2), f(gamma), f(k_delta), f(theta_a), f(k_u), f(k_r))
+        return cls(plant, f(k1), f(k2), f(gamma), f(k_delta), f(theta_a), f(k_u), f(k_r),
+                   jnp.broadcast_to(f(k_torque), (2,)) * jnp.ones(2), level=level)
 
-    state_names = ("u", "r", "theta", "s1", "y1", "s")
-    input_names = ("T_R", "T_L")
-    level = "dynamic"
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """Names of the state components at this level."""
+        base = ("u", "r", "theta", "s1", "y1", "s")
+        return ("T_R", "T_L") + base if self.level == "actuator" else base
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        """The level's inputs: torques, or voltages at the actuator level."""
+        return ("V_R", "V_L") if self.level == "actuator" else ("T_R", "T_L")
 
     @property
     def n_state(self) -> int:
-        """Size of the state (6)."""
-        return 6
+        """Size of the state (6, or 8 at the actuator level)."""
+        return len(self.state_names)
+
+    @property
+    def target(self) -> Target:
+        """The target's speed law ṡ = u·cos θ + k1·s1 (for code written for `ClosedLoop`)."""
+        return Target.make("soeanto", self.k1)
 
     def kinematic_state(self, x: State) -> KinState:
         """[θ, s1, y1] out of the state."""
-        return x[2:5]
+        k = self.n_state - 4
+        return x[k:k + 3]
 
     def curvature(self, s: ScalarLike, profile: CurvatureProfile) -> tuple[Scalar, Scalar]:
         """c(s) [1/m] and dc/ds [1/m²] at arc length `s` [m]."""
         tau = s / self.plant.speed
         return profile(tau), profile.rate(tau) / self.plant.speed
+
+    def curvature_at(self, t: ScalarLike, x: State, profile: CurvatureProfile
+                     ) -> tuple[Scalar, Scalar]:
+        """(c(s), c′(s)) with s from the state (as `ClosedLoop.curvature_at`)."""
+        return self.curvature(x[-1], profile)
 
     def delta(self, y1: ScalarLike) -> Scalar:
         """Approach angle δ(y1) [rad]."""
@@ -98,40 +141,74 @@ class SoeantoLoop(eqx.Module):
         theta_dot = d_dot - self.gamma * y1 * u * ratio - self.k2 * (theta - d)
         return c * sd + theta_dot
 
-    def _commands(self, t, x: State, profile: CurvatureProfile):
-        u, r, x1, s = x[0], x[1], x[2:5], x[5]
-        c, dc_ds = self.curvature(s, profile)
+    def torque_law(self, x2: State, c: ScalarLike, dc_ds: ScalarLike) -> Pair:
+        """The torque-level law [T_R, T_L] [N·m] at x2 = [u, r, θ, s1, y1, s] on curvature
+        `c` [1/m] changing at `dc_ds` [1/m²] along the path."""
+        u, r, x1 = x2[0], x2[1], x2[2:5]
         sd = self.target_speed(x1, u)
         x1_dot = self.kinematics(x1, u, r, c)
         a_u = -self.k_u * (u - self.plant.speed)
         rd, rd_dot = jax.jvp(self.r_des, (x1, u, c), (x1_dot, a_u, dc_ds * sd))
         theta_err = x1[0] - self.delta(x1[2])
         a_r = rd_dot - self.k_r * (r - rd) - theta_err / self.gamma
-        return torques_for(self.plant, jnp.stack([a_u, a_r])), rd, x1_dot, sd
+        return torques_for(self.plant, jnp.stack([a_u, a_r]))
+
+    def _x2_dot(self, T: Pair, x2: State, c: ScalarLike) -> State:
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        return jnp.concatenate([body_accelerations(self.plant, T),
+                                self.kinematics(x1, u, r, c), self.target_speed(x1, u)[None]])
+
+    def voltage_law(self, x3: State, c: ScalarLike, dc_ds: ScalarLike) -> Pair:
+        """Voltages [V_R, V_L] [V] of the layer (5.31) over the torque law, Ṫ_des exact."""
+        T, x2 = x3[:2], x3[2:]
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        x2_dot = self._x2_dot(T, x2, c)
+        # dc/ds is piecewise constant along the path: held, with ċ = c′(s)·ṡ
+        T_des, T_des_dot = jax.jvp(lambda x, cc: self.torque_law(x, cc, dc_ds), (x2, c),
+                                   (x2_dot, dc_ds * x2_dot[-1]))
+        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self.plant.speed,
+                                 r - self.r_des(x1, u, c), self.k_torque, u, r)
+
+    def field(self, x: State, c: ScalarLike, dc_ds: ScalarLike) -> State:
+        """dx/dt given c(s) and c′(s) at the state's s (`curvature_at`)."""
+        if self.level == "dynamic":
+            return self._x2_dot(self.torque_law(x, c, dc_ds), x, c)
+        T, x2 = x[:2], x[2:]
+        V = self.voltage_law(x, c, dc_ds)
+        T_dot = motor_torque_rates(self.plant, T, V, wheel_rates(self.plant, x2[0], x2[1]))
+        return jnp.concatenate([T_dot, self._x2_dot(T, x2, c)])
 
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
-        """dx/dt for x = [u, r, θ, s1, y1, s]."""
-        T, _, x1_dot, sd = self._commands(t, x, profile)
-        p = self.plant
-        u_dot = (T[0] + T[1]) / (p.mass * p.wheel_radius)
-        r_dot = p.half_track * (T[0] - T[1]) / (p.inertia * p.wheel_radius)
-        return jnp.concatenate([jnp.stack([u_dot, r_dot]), x1_dot, sd[None]])
+        """dx/dt (the law is time-invariant; the path is read at the state's s)."""
+        return self.field(x, *self.curvature_at(t, x, profile))
+
+    def outputs_at(self, x: State, c: ScalarLike, dc_ds: ScalarLike
+                   ) -> tuple[Input, Scalar, RegionIndex, Flag]:
+        """(the level's inputs, r_des, region = −1, no saturation) at one state."""
+        x2 = x[2:] if self.level == "actuator" else x
+        rd = self.r_des(x2[2:5], x2[0], c)
+        inputs = (self.voltage_law(x, c, dc_ds) if self.level == "actuator"
+                  else self.torque_law(x, c, dc_ds))
+        return inputs, rd, jnp.asarray(-1), jnp.asarray(False)
 
     def outputs(self, t, x: State, profile: CurvatureProfile
                 ) -> tuple[Input, Scalar, RegionIndex, Flag]:
-        """(torques, r_des, region = −1, no saturation) at one instant."""
-        T, rd, _, _ = self._commands(t, x, profile)
-        return T, rd, jnp.asarray(-1), jnp.asarray(False)
+        """`outputs_at` at the curvature the state reads."""
+        return self.outputs_at(x, *self.curvature_at(t, x, profile))
 
     def initial_state(self, x0, profile: CurvatureProfile, t0: ScalarLike = 0.0) -> State:
-        """[u_des, r_des, θ, s1, y1, s = ṡ·t0] from x0 = [θ, s1, y1] (or the full 6-state)."""
+        """The full state from x0 = [θ, s1, y1] (u = u_des, r = r_des, s = ṡ·t0, torques at
+        T_des) or the full state itself."""
         x0 = jnp.asarray(x0, dtype=float)
-        if x0.shape == (6,):
+        if x0.shape == (self.n_state,):
             return x0
         if x0.shape != (3,):
             raise ValueError(f"SoeantoLoop initial state: expected 3 values (theta,s1,y1) or "
-                             f"6 ({','.join(self.state_names)}), found {x0.size}")
+                             f"{self.n_state} ({','.join(self.state_names)}), found {x0.size}")
         s0 = self.plant.speed * t0
-        c, _ = self.curvature(s0, profile)
+        c, dc_ds = self.curvature(s0, profile)
         u = self.plant.speed
-        return jnp.concatenate([jnp.stack([u, self.r_des(x0, u, c)]), x0, jnp.stack([s0])])
+        x2 = jnp.concatenate([jnp.stack([u, self.r_des(x0, u, c)]), x0, jnp.stack([s0])])
+        if self.level == "dynamic":
+            return x2
+        return jnp.concatenate([self.torque_law(x2, c, dc_ds), x2])

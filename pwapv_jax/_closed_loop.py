@@ -53,6 +53,22 @@ LEVELS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = dict(zip(contract.L
 DERIVATIVES = contract.DERIVATIVES
 
 
+def backstep_voltages(plant: Plant, T: Pair, T_des: Pair, T_des_dot: Pair, xi_u: ScalarLike,
+                      xi_r: ScalarLike, k_torque: Pair, u: ScalarLike, r: ScalarLike) -> Pair:
+    """The voltage layer (5.31) on top of any torque law: V [V_R, V_L] that make the torques
+    follow Ṫ = Ṫ_des − k_T·(T − T_des) − coupling.
+
+    The coupling is (∂V2/∂x2)ᵀ·g_T with V2 = V1 + (ξ_u² + ξ_r²)/2, i.e. ∂V2/∂x2 = 2·P2·(x2 −
+    x2_des) as printed in (5.31)–(5.32): it cancels the cross term that the torque errors add
+    to V̇2. **Arguments:** `T`, `T_des`, `T_des_dot` [N·m, N·m/s]; `xi_u` = u − u_des [m/s],
+    `xi_r` = r − r_des [rad/s]; `k_torque` (2,) [1/s]; `u`, `r` the robot's speeds.
+    """
+    a = xi_u / (plant.mass * plant.wheel_radius)
+    b = xi_r * plant.half_track / (plant.inertia * plant.wheel_radius)
+    T_dot_cmd = T_des_dot - k_torque * (T - T_des) - jnp.stack([a + b, a - b])
+    return voltage_for(plant, T, T_dot_cmd, wheel_rates(plant, u, r))
+
+
 class ClosedLoop(eqx.Module):
     """The robot under the PWAPV law at one level, with its backstepping layers.
 
@@ -304,15 +320,8 @@ class ClosedLoop(eqx.Module):
         u, r, x1 = x2[0], x2[1], x2[2:5]
         x2_dot = self._x2_dot(T, x2, c)
         T_des, T_des_dot = self.torque_law_and_dot(x2, x2_dot, c, c_dot)
-        # (∂V2/∂x2)ᵀ·g_T with ∂V2/∂x2 = 2·P2·(x2 − x2_des) as printed in (5.31)–(5.32).
-        xi_u = u - self.plant.speed
-        xi_r = r - self.r_des(x1, c)
-        p = self.plant
-        a = xi_u / (p.mass * p.wheel_radius)
-        b = xi_r * p.half_track / (p.inertia * p.wheel_radius)
-        coupling = jnp.stack([a + b, a - b])
-        T_dot_cmd = T_des_dot - self.k_torque * (T - T_des) - coupling
-        return voltage_for(p, T, T_dot_cmd, wheel_rates(p, u, r))
+        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self.plant.speed,
+                                 r - self.r_des(x1, c), self.k_torque, u, r)
 
     def _x2_dot(self, T: Pair, x2: State, c: ScalarLike) -> State:
         """d/dt of x2 = [u, r, θ, s1, y1 (, s)] under the torques `T`."""

@@ -74,3 +74,99 @@ def test_torque_level_converges_from_theta_pi(loop):
 def test_bad_initial_state(loop):
     with pytest.raises(ValueError, match="expected 3 values"):
         loop.initial_state(jnp.zeros(4), pj.thesis_profile())
+
+
+class NumpySoeanto:
+    """The baseline's torque and voltage layers in numpy: ṙ_des and Ṫ_des by central finite
+    differences where `pwapv_jax` uses `jax.jvp`, the motors by (2.14)–(2.16)."""
+
+    def __init__(self, prof_t, prof_c):
+        from pwapv_contract import thesis
+
+        v, mo = thesis.VEHICLE, thesis.MOTOR
+        self.m, self.I, self.ch, self.rw = (v["mass"], v["inertia"], v["half_track"],
+                                            v["wheel_radius"])
+        self.Kb, self.Km, self.Ra, self.La = mo["K_b"], mo["K_m"], mo["R_a"], mo["L_a"]
+        self.ud, self.pt, self.pc = thesis.SPEED, prof_t, prof_c
+
+    def curv(self, s):
+        tau = s / self.ud
+        j = np.searchsorted(self.pt, tau, side="right") - 1
+        slopes = np.diff(self.pc) / np.diff(self.pt)
+        return np.interp(tau, self.pt, self.pc), (slopes[j] if 0 <= j < slopes.size
+                                                  else 0.0) / self.ud
+
+    def kin(self, x1, u, r, c):
+        th, s1, y1 = x1
+        sd = u * math.cos(th) + s1
+        return np.array([r - c * sd, u * math.cos(th) + c * sd * y1 - sd,
+                         u * math.sin(th) - c * sd * s1]), sd
+
+    def torques(self, x2, c, dcds):
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        x1dot, sd = self.kin(x1, u, r, c)
+        au = -(u - self.ud)
+        h = 1e-6
+        d = np.concatenate([x1dot, [au, dcds * sd]])
+        f = lambda z: _np_r_des(z[:3], z[3], z[4])
+        z = np.concatenate([x1, [u, c]])
+        rd = f(z)
+        rd_dot = (f(z + h * d) - f(z - h * d)) / (2 * h)
+        delta = -math.pi / 4 * math.tanh(x1[2])
+        ar = rd_dot - (r - rd) - (x1[0] - delta)
+        common, diff = self.m * self.rw / 2 * au, self.I * self.rw / (2 * self.ch) * ar
+        return np.array([common + diff, common - diff]), rd
+
+    def rhs(self, x):
+        T, x2 = x[:2], x[2:]
+        c, dcds = self.curv(x2[-1])
+        u, r = x2[0], x2[1]
+        x1dot, sd = self.kin(x2[2:5], u, r, c)
+        x2dot = np.concatenate([[(T[0] + T[1]) / (self.m * self.rw),
+                                 self.ch * (T[0] - T[1]) / (self.I * self.rw)], x1dot, [sd]])
+        h = 1e-6
+        Tdes, rd = self.torques(x2, c, dcds)
+        Tdes_dot = (self.torques(x2 + h * x2dot, c + h * dcds * sd, dcds)[0]
+                    - self.torques(x2 - h * x2dot, c - h * dcds * sd, dcds)[0]) / (2 * h)
+        a = (u - self.ud) / (self.m * self.rw)
+        b = (r - rd) * self.ch / (self.I * self.rw)
+        Tdot_cmd = Tdes_dot - (T - Tdes) - np.array([a + b, a - b])
+        phi = np.array([u + self.ch * r, u - self.ch * r]) / self.rw
+        V = self.La / self.Km * Tdot_cmd + self.Kb * phi + self.Ra * T / self.Km
+        Tdot = self.Km / self.La * (V - self.Ra * T / self.Km - self.Kb * phi)
+        return np.concatenate([Tdot, x2dot]), V
+
+
+def test_actuator_level_matches_numpy_reference():
+    from scipy.integrate import solve_ivp
+
+    # one smooth ramp in s over the horizon, so the adaptive solvers meet no kink
+    prof = pj.CurvatureProfile(jnp.array([0.0, 40.0]), jnp.array([-1.0, 1.0]))
+    loop = pj.SoeantoLoop.build(pj.Plant.thesis(), level="actuator")
+    assert loop.state_names == ("T_R", "T_L", "u", "r", "theta", "s1", "y1", "s")
+    x0 = loop.initial_state(jnp.array([2.5, -0.5, 0.6]), prof)
+    ts = np.linspace(0.0, 15.0, 31)
+    traj = pj.solve_reference(loop, prof, x0, jnp.asarray(ts), rtol=1e-10, atol=1e-12)
+    assert bool(traj.success)
+    ref = NumpySoeanto(np.asarray(prof.t), np.asarray(prof.c))
+    sol = solve_ivp(lambda t, y: ref.rhs(y)[0], (0.0, 15.0), np.asarray(x0), method="DOP853",
+                    rtol=1e-11, atol=1e-13, t_eval=ts)
+    assert sol.success
+    np.testing.assert_allclose(np.asarray(traj.x), sol.y.T, rtol=0, atol=1e-6)
+    V = np.array([ref.rhs(y)[1] for y in sol.y.T])
+    np.testing.assert_allclose(np.asarray(traj.inputs), V, rtol=0, atol=1e-5 * np.abs(V).max())
+
+
+def test_evaluate_runs_the_baseline_on_the_same_pairs():
+    """The baseline has the evaluator's interface: batched metrics equal the single ones, and
+    it converges (s1 included) at the actuator level with finite voltages."""
+    loop = pj.SoeantoLoop.build(pj.Plant.thesis(), level="actuator", k1=0.1)
+    profiles = pj.random_profiles(2, 3, 100.0, -1.0, 1.0, 2.0)
+    x0s = np.tile(np.array([[3.0, -1.0, 1.0], [-1.5, 0.8, -0.2], [0.3, 0.1, 0.0]]), (2, 1))
+    pidx = np.repeat(np.arange(2), 3)
+    settings = pj.EvalSettings.make(100.0, 0.02, 0.5, window=10.0, include_s1=True)
+    batch = pj.evaluate(loop, profiles, x0s, pidx, settings, chunk_size=8)
+    assert bool(np.all(batch["converged"])) and np.all(np.isfinite(batch["peak_V"]))
+    m = jax.jit(lambda x0, i: pj.trajectory_metrics(loop, profiles[i], x0, settings))(
+        jnp.asarray(x0s[4]), pidx[4])
+    np.testing.assert_allclose(float(m.peak_V), batch["peak_V"][4], rtol=1e-10)
