@@ -7,7 +7,8 @@ formulation's mu, the measurement behind the recommended mu = -3. With --closed-
 measures each formulation's closed loop on a seeded batch (64 initial conditions x 4 random
 profiles, 200 s, RK4 at dt = 0.01, backstepping gains 1 1/s) at the kinematic and actuator
 levels: converged fraction (|theta| <= 0.05 rad, |y1| <= 0.02 m over the last 20 s) with its
-95 % Wilson interval, failed (non-finite) trajectories and the peak voltage.
+95 % interval (a BCa bootstrap over the 4 profiles, `pwapv_jax.fraction_interval`; the row
+names the interval), failed (non-finite) trajectories and the peak voltage.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import warnings
 
 import numpy as np
 
+import pwapv
 import synthesis
 
 
@@ -28,40 +30,34 @@ def row(name: str, art: dict) -> str:
 
 
 def closed_loop_rows(cases, n_ic: int = 64, n_profiles: int = 4) -> list[str]:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     import pwapv
-    from pwapv._tune import eval_set, EvalSet, TuneConfig
-    from pwapv_jax._closed_loop import ClosedLoop
-    from pwapv_jax._controller import PWAPVController
-    from pwapv_jax._evaluate import EvalSettings, evaluate, stack_profiles
-    from pwapv_jax._model import Plant
-    from pwapv_jax._roc import wilson_interval
+    import pwapv_jax as pj
 
     base = synthesis.preset("thesis").path
-    tc = TuneConfig()
-    x0s, pidx, profiles = eval_set(tc, EvalSet(n_ic, n_profiles, seed=7), base.curvature_min,
-                                   base.curvature_max, base.curvature_rate_max)
-    batch = stack_profiles(profiles)
-    settings = EvalSettings.make(200.0, 0.01, 1.0, include_s1=False)
-    rows = ["| formulation | level | converged (95 % CI) | failed | median peak V | max peak V |",
-            "|---|---|---|---|---|---|"]
+    pairs = pj.eval_set(n_ic, n_profiles, 7, ranges={"theta": [-np.pi, np.pi],
+                                                     "s1": [-1.0, 1.0], "y1": [-1.0, 1.0]},
+                        t_final=200.0, c_min=base.curvature_min, c_max=base.curvature_max,
+                        rate_max=base.curvature_rate_max)
+    settings = pj.EvalSettings.make(200.0, 0.01, 1.0, include_s1=False)
+    rows = ["| formulation | level | converged [95 % CI] | interval | failed | median peak V |"
+            " max peak V |", "|---|---|---|---|---|---|---|"]
     for name, cfg in cases:
         art = pwapv.validate_artifact(synthesis.synthesize(cfg))
         for level in ("kinematic", "actuator"):
             # Backstepping error gains of 1 1/s (findings): the thesis's alpha/2 = 0.005 1/s
             # leaves the velocity errors a 200 s time constant.
-            loop = ClosedLoop.build(PWAPVController.from_artifact(art), Plant.from_artifact(art),
-                                    level, k_vel=1.0, k_torque=1.0)
-            m = evaluate(loop, batch, x0s, pidx, settings, chunk_size=256)
-            k, n = int(m["converged"].sum()), m["converged"].size
-            lo, hi = wilson_interval(k, n)
+            loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
+                                       pj.Plant.from_artifact(art), level, k_vel=1.0,
+                                       k_torque=1.0)
+            m = pj.evaluate(loop, pairs.profiles, pairs.x0s, pairs.profile_index, settings,
+                            chunk_size=256)
+            # Pairs that share a profile are not independent: the interval resamples profiles.
+            ci = pj.fraction_interval(m["converged"].reshape(n_profiles, n_ic))
             v = m["peak_V"][np.isfinite(m["peak_V"])]
             med = f"{np.median(v):.3g}" if v.size else "-"
             mx = f"{v.max():.3g}" if v.size else "-"
-            rows.append(f"| {name} | {level} | {k / n:.3f} [{lo:.3f}, {hi:.3f}] | "
-                        f"{int(m['failed'].sum())} | {med} | {mx} |")
+            rows.append(f"| {name} | {level} | {ci.fraction:.3f} [{ci.low:.3f}, {ci.high:.3f}] | "
+                        f"{ci.text} | {int(m['failed'].sum())} | {med} | {mx} |")
     return rows
 
 
@@ -70,6 +66,7 @@ def main() -> None:
     ap.add_argument("--mu-scan", action="store_true")
     ap.add_argument("--closed-loop", action="store_true")
     args = ap.parse_args()
+    pwapv.enable_x64()  # the application's start-up decides the precision, once
     warnings.simplefilter("ignore")
     base = synthesis.preset("thesis")
     cases = [

@@ -29,7 +29,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import xarray as xr
 
-from pwapv_jax._roc import plot_maps, summary, wilson_interval
+from pwapv_jax import fraction_interval, plot_maps, summary
 
 
 SWEEP_FILE = Path(os.environ.get("PWAPV_SWEEP_FILE", "results.nc"))
@@ -46,27 +46,30 @@ if not ds["chunk_done"].values.all():
           f"(an interrupted sweep; resume it with --resume); their pairs are left out")
 
 # %% [markdown]
-# ## Converged fraction, with a 95 % Wilson interval
-# Failed pairs (NaN/inf) count as not converged; they are reported, never dropped.
+# ## Converged fraction, with a 95 % bootstrap interval over profiles
+# Pairs that share a profile are not independent, so the interval of the overall fraction
+# resamples whole profiles (`pwapv_jax.fraction_interval`, BCa); a single profile's interval
+# is Wilson's. Pairs not computed (an interrupted sweep) are left out and counted; failed
+# pairs (NaN/inf) count as not converged: reported, never dropped.
 
 # %%
-done_pairs = np.isfinite(ds["final_error"].values) | ds["failed"].values
-conv = ds["converged"].values & done_pairs
-s = summary(conv[done_pairs], ds["failed"].values[done_pairs])
-print(f"all pairs: {s['converged']} of {s['trials']} converged = {100 * s['fraction']:.1f} % "
-      f"(95 % CI {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f} %), {s['failed']} failed")
+done_pairs = np.isfinite(ds["final_error"].values) | (ds["failed"].values == 1)
+conv = (ds["converged"].values == 1) & done_pairs
+s = summary(conv, ds["failed"].values, mask=done_pairs)
+print(f"all pairs: {s['converged']} of {s['trials']} converged = "
+      f"{s['interval'].describe(percent=True)}, {s['failed']} failed")
 per_profile = []
 for p in range(ds.sizes["profile"]):
-    k, n = int(conv[p].sum()), int(done_pairs[p].sum())
-    lo, hi = wilson_interval(k, n)
-    per_profile.append((k / max(n, 1), lo, hi))
+    ci = fraction_interval(conv[p:p + 1], done_pairs[p:p + 1])
+    per_profile.append((ci.fraction, ci.low, ci.high))
+    print(f"profile {int(ds['profile'].values[p])}: {ci.describe()}")
 per_profile = np.array(per_profile)
 fig, ax = plt.subplots(figsize=(6, 3.2), constrained_layout=True)
 ax.errorbar(ds["profile"].values, per_profile[:, 0],
             yerr=[per_profile[:, 0] - per_profile[:, 1], per_profile[:, 2] - per_profile[:, 0]],
             fmt="o", capsize=3)
 ax.set_xlabel("profile id")
-ax.set_ylabel("converged fraction")
+ax.set_ylabel("converged fraction (95 % Wilson CI)")
 ax.set_ylim(-0.05, 1.05)
 fig.savefig(FIGURES / "converged_by_profile.png", dpi=110)
 
@@ -117,8 +120,7 @@ print({k: float(np.nanmedian(ds[k].values.astype(float))) if np.isfinite(
 controller = os.environ.get("PWAPV_CONTROLLER")
 if controller:
     import pwapv
-    from pwapv_jax._lyapunov import check_artifact
-    from pwapv_jax._roc import report_section
+    from pwapv_jax import check_artifact, report_section
 
     if pwapv.artifact_hash(controller) != ds.attrs["artifact_sha256"]:
         raise ValueError(f"{controller} is not the controller of {SWEEP_FILE}")

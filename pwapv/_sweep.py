@@ -35,7 +35,6 @@ def run_sweep(args: argparse.Namespace) -> int:
     with xr.open_dataset(out, engine="h5netcdf") as ds:
         s = pj.summary(ds["converged"].values, ds["failed"].values)
     print(f"pwapv sweep: wrote {out}: {s['trials']:,} pairs, converged {s['converged']:,} "
-          f"({100 * s['fraction']:.1f} %, 95 % Wilson CI {100 * s['ci_low']:.1f}-"
-          f"{100 * s['ci_high']:.1f} %), failed {s['failed']}")
+          f"({s['interval'].describe(percent=True)}), failed {s['failed']}")
     print(f"  converged = {pj.sweep_definition_text(cfg)}")
     return 0

@@ -286,11 +286,11 @@ class Objective:
     def measure_artifact(self, art: dict, x0s=None, pidx=None, profiles=None) -> dict:
         """Evaluate the closed loop of one artifact on the search set (or the given one)."""
         import pwapv
+        from pwapv_jax import fraction_interval
         from pwapv_jax._closed_loop import ClosedLoop
         from pwapv_jax._controller import PWAPVController
         from pwapv_jax._evaluate import evaluate
         from pwapv_jax._model import Plant
-        from pwapv_jax._roc import wilson_interval
 
         c = art["certificate"]
         rec = {"certified": bool(c.get("certified")), "margin": c.get("margin"),
@@ -310,7 +310,9 @@ class Objective:
             return rec
         n = int(m["converged"].size)
         k = int(np.sum(m["converged"]))
-        lo, hi = wilson_interval(k, n)
+        n_prof = int(np.max(self.pidx if pidx is None else pidx)) + 1
+        ci = fraction_interval(np.asarray(m["converged"]).reshape(n_prof, -1))
+        lo, hi = ci.low, ci.high
         peak_v = m["peak_V"]
         rec.update(converged=k, n=n, fraction=k / n, ci_low=lo, ci_high=hi,
                    failed=int(np.sum(m["failed"])),

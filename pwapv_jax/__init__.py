@@ -54,6 +54,10 @@ from ._paths import (
 )
 from ._refine import refine_gains as refine_gains, surrogate as surrogate
 from ._roc import (
+    eval_set as eval_set,
+    EvalPairs as EvalPairs,
+    fraction_interval as fraction_interval,
+    FractionInterval as FractionInterval,
     ic_grid as ic_grid,
     ic_sobol as ic_sobol,
     measure as measure,
@@ -61,7 +65,6 @@ from ._roc import (
     random_profiles as random_profiles,
     report_section as report_section,
     summary as summary,
-    wilson_interval as wilson_interval,
 )
 from ._scenario import (
     thesis_profile as thesis_profile,

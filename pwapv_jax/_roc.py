@@ -1,13 +1,16 @@
 """Region of convergence: initial conditions on a grid or a Sobol sample, fixed or random
-profiles, the converged fraction with a Wilson interval, PNG maps, and the report section
-that puts the certificate, the sampled Lyapunov check and the measured ROC side by side.
+profiles, seeded evaluation sets, the converged fraction with an interval that respects how
+the pairs were drawn (a bootstrap over profiles), PNG maps, and the report section that puts
+the certificate, the sampled Lyapunov check and the measured ROC side by side.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -19,32 +22,203 @@ IC_AXES = ("theta", "s1", "y1", "u", "r")  # u, r: optional higher-level states 
 UNITS = {"theta": "rad", "s1": "m", "y1": "m", "u": "m/s", "r": "rad/s"}
 
 
-def wilson_interval(successes: int, trials: int, confidence: float = 0.95
-                    ) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion.
+PROFILE_SEED_STRIDE = 1 << 16  # profile seeds of evaluation set s: s·stride + j, j < stride
 
-    **Arguments:** `successes` k, `trials` n (k ≤ n), `confidence` in (0, 1).
 
-    **Returns:** (low, high); (0, 1) when n = 0.
+@dataclasses.dataclass(frozen=True)
+class FractionInterval:
+    """The converged fraction of the finished pairs, with its interval and what that is.
+
+    **Fields:**
+
+    - `fraction`: converged pairs / finished pairs (NaN when no pair finished).
+    - `low`, `high`: the interval's ends, within [0, 1].
+    - `confidence`: its nominal level, in (0, 1).
+    - `method`: `"bootstrap-bca"` (two profiles or more), `"wilson"` (one profile, pairs
+      independent), `"wilson-profiles"` (every profile converged on the same fraction, so a
+      bootstrap has no spread: each profile counts as one trial) or `"none"` (no pair finished).
+    - `text`: the interval in words, e.g. "95 % BCa bootstrap CI over 8 profiles"; every printer
+      shows it beside the numbers.
+    - `converged`, `finished`: pair counts; `unfinished`: pairs not computed (NaN or masked
+      out), left out of the fraction; `profiles`: profiles with at least one finished pair.
     """
-    from scipy.stats import norm
 
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence: expected a number in (0, 1), found {confidence}")
-    if trials < 0 or not 0 <= successes <= max(trials, 0):
-        raise ValueError(f"wilson_interval: expected 0 <= successes <= trials, found "
-                         f"{successes} of {trials}")
-    if trials == 0:
-        return 0.0, 1.0
-    z = float(norm.ppf(0.5 + confidence / 2))
-    p = successes / trials
-    denom = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    # At k = 0 (k = n) the low (high) end is exactly 0 (1); rounding would leave 1e-18.
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)
-    hi = 1.0 if successes == trials else min(1.0, centre + half)
-    return lo, hi
+    fraction: float
+    low: float
+    high: float
+    confidence: float
+    method: str
+    text: str
+    converged: int
+    finished: int
+    unfinished: int
+    profiles: int
+
+    def describe(self, percent: bool = False) -> str:
+        """"0.466 [0.280, 0.670] (95 % BCa bootstrap CI over 8 profiles)", plus the number of
+        unfinished pairs when there are any; `percent` prints 46.6 % [28.0, 67.0] instead."""
+        if percent:
+            head = (f"{100 * self.fraction:.1f} % [{100 * self.low:.1f}, {100 * self.high:.1f}]")
+        else:
+            head = f"{self.fraction:.3f} [{self.low:.3f}, {self.high:.3f}]"
+        left = (f"; {self.unfinished:,} unfinished pairs left out" if self.unfinished else "")
+        return f"{head} ({self.text}{left})"
+
+
+def _finished_pairs(converged, mask) -> tuple[np.ndarray, np.ndarray]:
+    """(finished, converged-and-finished), both bool (P, I), from bool or 0/1/NaN outcomes."""
+    conv = np.asarray(converged)
+    if conv.ndim != 2:
+        raise ValueError(f"converged: expected an array of shape (profiles, initial "
+                         f"conditions), found shape {conv.shape}")
+    if conv.dtype == bool:
+        done, hits = np.ones(conv.shape, bool), conv.copy()
+    else:
+        conv = conv.astype(float)
+        done = ~np.isnan(conv)
+        bad = done & (conv != 0) & (conv != 1)
+        if bad.any():
+            raise ValueError(f"converged: expected booleans, or 0, 1 and NaN (not computed), "
+                             f"found {float(conv[bad][0])!r}")
+        hits = done & (conv == 1)
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.shape != conv.shape or m.dtype != bool:
+            raise ValueError(f"mask: expected booleans of the shape of converged {conv.shape} "
+                             f"(True: pair computed), found {m.dtype} of shape {m.shape}")
+        done &= m
+        hits &= m
+    return done, hits
+
+
+def fraction_interval(converged, mask=None, *, confidence: float = 0.95, seed: int = 0,
+                      n_resamples: int = 9999) -> FractionInterval:
+    """The converged fraction over the finished pairs, with an interval over profiles.
+
+    Pairs that share a profile are not independent (the path shape decides much of the
+    outcome), so with two profiles or more the interval is a bootstrap that resamples whole
+    profiles (`scipy.stats.bootstrap`, paired over the per-profile counts); the statistic is
+    the pooled fraction Σk_j / Σn_j of the resampled profiles' finished pairs. The method is
+    BCa: the pooled fraction is a ratio whose bootstrap distribution is skewed near 0 and 1
+    and biased with few profiles, which BCa corrects (on Beta-clustered Bernoulli data with 8
+    profiles its 95 % interval covered the truth 94 % of the time, the percentile interval's
+    92 %, the basic interval's 86 %). When every profile has the same fraction the bootstrap
+    has no spread, and each profile is counted as one trial of a Wilson interval instead. With
+    one profile the pairs are independent and the interval is Wilson's
+    (`scipy.stats.binomtest(k, n).proportion_ci(method="wilson")`).
+
+    **Arguments:**
+
+    - `converged`: (P, I) outcomes per (profile, initial condition): booleans, or 0/1 with
+      NaN for pairs not computed (an interrupted sweep file).
+    - `mask`: optional (P, I) booleans, True where the pair was computed.
+    - `confidence`: nominal level in (0, 1).
+    - `seed`: seed of the bootstrap's resampling, so the interval is reproducible.
+    - `n_resamples`: bootstrap resamples (≥ 100).
+
+    **Returns:** a `FractionInterval`; unfinished pairs are left out and counted.
+    """
+    from scipy import stats
+
+    if not (isinstance(confidence, (int, float)) and 0 < confidence < 1):
+        raise ValueError(f"confidence: expected a number in (0, 1), found {confidence!r}")
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, int) or n_resamples < 100:
+        raise ValueError(f"n_resamples: expected an integer >= 100, found {n_resamples!r}")
+    done, hits = _finished_pairs(converged, mask)
+    k_all, n_all = hits.sum(axis=1), done.sum(axis=1)
+    k, n = k_all[n_all > 0], n_all[n_all > 0]
+    n_prof, K, N = int(k.size), int(k.sum()), int(n.sum())
+    level = f"{100 * confidence:g} %"
+    counts = dict(converged=K, finished=N, unfinished=int(done.size - N), profiles=n_prof)
+    if N == 0:
+        return FractionInterval(float("nan"), 0.0, 1.0, confidence, "none",
+                                "no finished pairs, no interval", **counts)
+    if n_prof == 1:
+        ci = stats.binomtest(K, N).proportion_ci(confidence_level=confidence, method="wilson")
+        return FractionInterval(K / N, float(ci.low), float(ci.high), confidence, "wilson",
+                                f"{level} Wilson CI over {N} pairs of 1 profile", **counts)
+    per_profile = k / n
+    if np.all(per_profile == per_profile[0]):
+        ci = stats.binomtest(int(round(per_profile[0] * n_prof)), n_prof).proportion_ci(
+            confidence_level=confidence, method="wilson")
+        return FractionInterval(K / N, float(ci.low), float(ci.high), confidence,
+                                "wilson-profiles", f"{level} Wilson CI over {n_prof} profiles "
+                                "counted as one trial each (all have the same fraction)",
+                                **counts)
+
+    def pooled(kb, nb, axis=-1):
+        return kb.sum(axis=axis) / nb.sum(axis=axis)
+
+    res = stats.bootstrap((k.astype(float), n.astype(float)), pooled, paired=True,
+                          vectorized=True, method="BCa", confidence_level=confidence,
+                          n_resamples=n_resamples, rng=np.random.default_rng(seed))
+    lo, hi = (float(v) for v in res.confidence_interval)
+    method, name = "bootstrap-bca", "BCa bootstrap"
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        # BCa's acceleration is undefined when the jackknife has no spread (2 profiles can
+        # give that); the percentile interval of the same resamples is still defined.
+        res = stats.bootstrap((k.astype(float), n.astype(float)), pooled, paired=True,
+                              vectorized=True, method="percentile", confidence_level=confidence,
+                              n_resamples=n_resamples, rng=np.random.default_rng(seed))
+        lo, hi = (float(v) for v in res.confidence_interval)
+        method, name = "bootstrap-percentile", "percentile bootstrap"
+    return FractionInterval(K / N, max(0.0, lo), min(1.0, hi), confidence, method,
+                            f"{level} {name} CI over {n_prof} profiles", **counts)
+
+
+class EvalPairs(NamedTuple):
+    """A seeded evaluation set: every initial condition paired with every profile.
+
+    **Fields:** `x0s` (B, 3) [θ, s1, y1] and `profile_index` (B,) for `evaluate`, with
+    B = n_profiles·n_ic ordered profile-major (pair b = p·n_ic + i), so outcomes reshape to
+    (n_profiles, n_ic) for `fraction_interval`; `profiles` the stacked `ProfileBatch`;
+    `ics` (n_ic, 3) the distinct initial conditions; `seed` the set's seed.
+    """
+
+    x0s: np.ndarray
+    profile_index: np.ndarray
+    profiles: ProfileBatch
+    ics: np.ndarray
+    seed: int
+
+
+def eval_set(n_ic: int, n_profiles: int, seed: int, *, ranges: Mapping[str, Sequence[float]],
+             t_final: float, c_min: float, c_max: float, rate_max: float,
+             n_pieces: int = 6) -> EvalPairs:
+    """Seeded initial conditions, uniform in a box, each paired with seeded random profiles.
+
+    The initial conditions come from `numpy.random.default_rng(seed)`; the profiles are
+    `random_profiles(n_profiles, seed·PROFILE_SEED_STRIDE, ...)`, so sets with different seeds
+    share no profile (a stride of 2¹⁶ profiles) and profile ids are stable when `n_profiles`
+    changes.
+
+    **Arguments:**
+
+    - `n_ic`, `n_profiles`: set sizes (≥ 1; n_profiles ≤ 2¹⁶); `seed`: integer ≥ 0.
+    - `ranges`: "theta" [rad], "s1" [m], "y1" [m] → [low, high] of the box.
+    - `t_final` [s], `c_min`, `c_max` [1/m], `rate_max` [1/(m·s)], `n_pieces`: as in
+      `random_profile`.
+
+    **Returns:** an `EvalPairs` of n_profiles·n_ic pairs.
+    """
+    for name, v, lo, hi in (("n_ic", n_ic, 1, None), ("n_profiles", n_profiles, 1,
+                                                       PROFILE_SEED_STRIDE),
+                            ("seed", seed, 0, None)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo or (
+                hi is not None and v > hi):
+            raise ValueError(f"eval_set {name}: expected an integer >= {lo}"
+                             + (f" and <= {hi}" if hi else "") + f", found {v!r}")
+    box = _check_ranges(ranges)
+    if set(box) != {"theta", "s1", "y1"}:
+        raise ValueError(f"eval_set ranges: expected exactly theta, s1 and y1, found "
+                         f"{sorted(box)}")
+    lo = np.array([box[a][0] for a in ("theta", "s1", "y1")])
+    hi = np.array([box[a][1] for a in ("theta", "s1", "y1")])
+    ics = lo + (hi - lo) * np.random.default_rng(int(seed)).uniform(size=(int(n_ic), 3))
+    profiles = random_profiles(int(n_profiles), int(seed) * PROFILE_SEED_STRIDE, t_final,
+                               c_min, c_max, rate_max, n_pieces=n_pieces)
+    return EvalPairs(np.tile(ics, (n_profiles, 1)), np.repeat(np.arange(n_profiles), n_ic),
+                     profiles, ics, int(seed))
 
 
 def _check_ranges(ranges: Mapping[str, Sequence[float]]) -> dict[str, tuple[float, float]]:
@@ -145,15 +319,30 @@ def measure(loop, profiles: ProfileBatch, x0s: np.ndarray, settings: EvalSetting
     return {k: v.reshape(P, I) for k, v in out.items()}
 
 
-def summary(converged: np.ndarray, failed: np.ndarray, confidence: float = 0.95) -> dict:
-    """Converged fraction over all pairs with its Wilson interval, and the failure count."""
-    converged = np.asarray(converged, bool)
-    n = int(converged.size)
-    k = int(converged.sum())
-    lo, hi = wilson_interval(k, n, confidence)
-    return {"trials": n, "converged": k, "fraction": k / n if n else float("nan"),
-            "ci_low": lo, "ci_high": hi, "confidence": confidence,
-            "failed": int(np.asarray(failed, bool).sum())}
+def summary(converged, failed, confidence: float = 0.95, *, mask=None, seed: int = 0
+            ) -> dict:
+    """Converged fraction of the finished pairs with its interval, and the failure count.
+
+    **Arguments:** `converged`, `failed`: (P, I) per (profile, initial condition), booleans or
+    0/1 with NaN for pairs not computed; `mask`: optional (P, I) booleans, True where computed;
+    `confidence`, `seed`: as in `fraction_interval`.
+
+    **Returns:** a dict with `trials` (finished pairs), `converged`, `fraction`, `ci_low`,
+    `ci_high`, `confidence`, `method`, `interval_text` (what the interval is, for printing),
+    `unfinished`, `profiles`, `failed` (finished pairs marked failed) and `interval` (the
+    `FractionInterval`).
+    """
+    ci = fraction_interval(converged, mask, confidence=confidence, seed=seed)
+    done, _ = _finished_pairs(converged, mask)
+    fail = np.asarray(failed)
+    if fail.shape != done.shape:
+        raise ValueError(f"failed: expected the shape of converged {done.shape}, found "
+                         f"{fail.shape}")
+    n_failed = int(np.sum(done & (np.nan_to_num(fail.astype(float), nan=0.0) == 1)))
+    return {"trials": ci.finished, "converged": ci.converged, "fraction": ci.fraction,
+            "ci_low": ci.low, "ci_high": ci.high, "confidence": ci.confidence,
+            "method": ci.method, "interval_text": ci.text, "unfinished": ci.unfinished,
+            "profiles": ci.profiles, "failed": n_failed, "interval": ci}
 
 
 def _slice_mask(values: np.ndarray, at: float, slab: float | None) -> np.ndarray:
@@ -232,7 +421,7 @@ def report_section(artifact: Mapping, lyapunov, roc: Mapping, *, level: str,
 
     - `artifact`: the controller artifact (its `certificate` and `parameters`).
     - `lyapunov`: a `_lyapunov.LyapunovReport`.
-    - `roc`: `summary(...)` of the measured pairs.
+    - `roc`: `summary(...)` of the measured pairs (its interval's text is printed).
     - `level`, `ic_box` (axis → [low, high]), `n_profiles`, `definition` (the convergence
       definition in words): what was measured.
     """
@@ -247,7 +436,8 @@ def report_section(artifact: Mapping, lyapunov, roc: Mapping, *, level: str,
              "grid, for |ρ̇| ≤ ρ̄ — globally, as the thesis states" if certified else
              "NOT certified" + (f" (failed: {', '.join(failed_checks)})" if failed_checks
                                 else ""))
-    conf = int(round(100 * roc["confidence"]))
+    unfinished = (f"; {roc['unfinished']:,} pairs not computed, left out"
+                  if roc.get("unfinished") else "")
     lines = [
         "## Certificate against measurement",
         "",
@@ -262,8 +452,9 @@ def report_section(artifact: Mapping, lyapunov, roc: Mapping, *, level: str,
         f"kinematic loop (5.12), θ ∈ (−π, π], abs(s1) ≤ {lyapunov.box[1]:g} m, "
         f"abs(y1) ≤ {lyapunov.box[2]:g} m, ρ̇ = ±ρ̄ |",
         f"| measured ROC | {roc['converged']:,} of {roc['trials']:,} pairs converged: "
-        f"{100 * roc['fraction']:.1f} % ({conf} % Wilson CI {100 * roc['ci_low']:.1f}–"
-        f"{100 * roc['ci_high']:.1f} %); {roc['failed']} failed (NaN/inf) | {level} level, "
+        f"{100 * roc['fraction']:.1f} % [{100 * roc['ci_low']:.1f}, "
+        f"{100 * roc['ci_high']:.1f}] % ({roc['interval_text']}){unfinished}; "
+        f"{roc['failed']} failed (NaN/inf) | {level} level, "
         f"{box}, {n_profiles} profiles; converged = {definition} |",
         "",
         "### Sampled Lyapunov check",

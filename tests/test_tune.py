@@ -141,17 +141,6 @@ def test_bad_cli_values(tmp_path, capsys):
     assert "--trials = 0" in capsys.readouterr().err
 
 
-def test_wilson_against_closed_form():
-    from pwapv_jax._roc import wilson_interval as wilson
-
-    # k = 0: the upper end is z^2 / (n + z^2).
-    z = 1.959963984540054
-    lo, hi = wilson(0, 50)
-    assert abs(lo) < 1e-15 and abs(hi - z * z / (50 + z * z)) < 1e-12
-    lo, hi = wilson(25, 50)
-    assert abs((lo + hi) / 2 - 0.5) < 1e-12 and hi - lo < 0.3
-
-
 def test_refine_gradient_matches_finite_differences(synthesized):
     import pwapv
     from pwapv_jax._closed_loop import ClosedLoop
