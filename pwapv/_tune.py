@@ -2,15 +2,19 @@
 
 Each trial re-solves Problem 5.1 through cvxpy Parameters (`synthesis.Synthesizer.run`) and
 measures the closed loop on a fixed, seeded batch of initial conditions and profiles
-(`pwapv_jax._evaluate.evaluate`). Parallel workers are separate processes (spawned, never
-forked: a fork after a Clarabel solve hangs) sharing one Optuna journal file, which is also
-what an interrupted study resumes from. This module orchestrates both halves, so it imports
-`synthesis` and `pwapv_jax` only inside functions.
+(`pwapv_jax.eval_set`, `pwapv_jax.evaluate`). Parallel workers are separate processes
+(spawned, never forked: a fork after a Clarabel solve hangs) sharing one Optuna journal file,
+which is also what an interrupted study resumes from. After the search, the best trial and the
+thesis's parameters are compared on K independent held-out sets as a paired difference
+(`compare_heldout`), rendered separately (`render_report`). The CLI imports this module only
+when `pwapv tune` runs, so its module-level imports of both halves and Optuna cost
+`pwapv --help` nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import dataclasses
 import json
@@ -20,14 +24,20 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
+import optuna
+from scipy import stats
 
-from pwapv_contract import read_config
+import pwapv_jax as pj
+import synthesis
+from pwapv_contract import read_config, save_artifact, validate_artifact
 
 
 STUDY_NAME = "pwapv-tune"
 FAILURE_SCORE = -1.0  # below any real score (a converged fraction minus penalties >= -1 - ...)
 LEVELS = ("kinematic", "dynamic", "actuator")
+MIN_HELDOUT_SETS = 8  # a paired t-interval over fewer sets is too wide to decide anything
 
 
 class TuneConfigError(ValueError):
@@ -74,6 +84,7 @@ class TuneConfig:
     chunk_size: int = 1024
     search: EvalSet = EvalSet()
     heldout: EvalSet = EvalSet(seed=1)
+    heldout_sets: int = 8
     v_limit: float = 20.0
     w_voltage: float = 0.0
     w_gain: float = 0.0
@@ -98,7 +109,7 @@ _KEYS = {
                   "seed": "search.seed", "v_limit": "v_limit", "w_voltage": "w_voltage",
                   "w_gain": "w_gain", "w_margin": "w_margin"},
     "heldout": {"n_ic": "heldout.n_ic", "n_profiles": "heldout.n_profiles",
-                "seed": "heldout.seed"},
+                "seed": "heldout.seed", "sets": "heldout_sets"},
     "refine": {"steps": "refine_steps", "learning_rate": "refine_learning_rate",
                "n_ic": "refine_n_ic", "t_final": "refine_t_final",
                "lyapunov_samples": "refine_lyapunov_samples"},
@@ -185,6 +196,19 @@ def _validate(cfg: TuneConfig) -> TuneConfig:
     if isinstance(cfg.refine_steps, bool) or not isinstance(cfg.refine_steps, int) \
             or cfg.refine_steps < 0:
         _fail("refine.steps", cfg.refine_steps, "must be an integer >= 0")
+    if isinstance(cfg.heldout_sets, bool) or not isinstance(cfg.heldout_sets, int) \
+            or cfg.heldout_sets < MIN_HELDOUT_SETS:
+        _fail("heldout.sets", cfg.heldout_sets, f"must be an integer >= {MIN_HELDOUT_SETS} "
+              "(independent held-out sets of the paired comparison)")
+    for s, which in (("objective.n_profiles", cfg.search), ("heldout.n_profiles", cfg.heldout)):
+        if which.n_profiles > pj.PROFILE_SEED_STRIDE:
+            _fail(s, which.n_profiles, f"must be <= {pj.PROFILE_SEED_STRIDE} (profiles per set)")
+    seeds = range(cfg.heldout.seed, cfg.heldout.seed + cfg.heldout_sets)
+    if cfg.search.seed in seeds:
+        _fail("heldout.seed", cfg.heldout.seed,
+              f"the held-out sets use seeds {seeds.start}..{seeds.stop - 1} (heldout.seed + k "
+              f"for k < heldout.sets), which must not include objective.seed = "
+              f"{cfg.search.seed}, the search set")
     if not isinstance(cfg.include_s1, bool):
         _fail("objective.include_s1", cfg.include_s1, "must be true or false")
     ranges = {k: _interval(f"objective.{k}", getattr(cfg, k))
@@ -197,10 +221,8 @@ def load_tune_config(path: str | Path) -> TuneConfig:
     return read_config(path, "tune config", tune_config_from_dict, TuneConfigError)
 
 
-def base_synthesis_config(cfg: TuneConfig):
+def base_synthesis_config(cfg: TuneConfig) -> synthesis.Config:
     """The synthesis configuration the study starts from (its values are the baseline)."""
-    import synthesis
-
     base = (synthesis.preset(cfg.base_preset) if cfg.base_preset is not None
             else synthesis.load_config(cfg.base_config))
     if cfg.formulation is not None:
@@ -208,23 +230,40 @@ def base_synthesis_config(cfg: TuneConfig):
     return base
 
 
-def eval_set(cfg: TuneConfig, which: EvalSet, c_min: float, c_max: float, rate: float):
-    """Seeded initial conditions (uniform in the configured box) and random profiles.
+def reference_params(n_regions: int) -> dict:
+    """The thesis's hand-picked LMI parameters (chapter 6), read from the `thesis` preset.
 
-    **Returns:** `(x0s (B, 3), profile_index (B,), profiles list)` with B = n_ic x n_profiles:
-    every initial condition is paired with every profile.
+    **Arguments:** `n_regions`: number of PWA regions M (the thesis uses one mu for all).
+
+    **Returns:** `{"alpha": 1/s, "mu": M values, "eps": 6 values}`.
     """
-    from pwapv_jax._paths import random_profile
+    lmi = synthesis.preset("thesis").lmi
+    return {"alpha": float(lmi.alpha), "mu": [float(lmi.mu[0])] * n_regions,
+            "eps": [float(e) for e in lmi.eps]}
 
-    rng = np.random.default_rng(which.seed)
-    lo = np.array([cfg.theta_range[0], cfg.s1_range[0], cfg.y1_range[0]])
-    hi = np.array([cfg.theta_range[1], cfg.s1_range[1], cfg.y1_range[1]])
-    ics = lo + (hi - lo) * rng.uniform(size=(which.n_ic, 3))
-    profiles = [random_profile(int(rng.integers(2 ** 31)), cfg.t_final, c_min, c_max, rate)
-                for _ in range(which.n_profiles)]
-    x0s = np.tile(ics, (which.n_profiles, 1))
-    pidx = np.repeat(np.arange(which.n_profiles), which.n_ic)
-    return x0s, pidx, profiles
+
+def eval_pairs(cfg: TuneConfig, which: EvalSet, path, seed: int | None = None
+               ) -> pj.EvalPairs:
+    """The seeded evaluation set `which` (or its size with another `seed`) in the study's box.
+
+    **Arguments:** `path`: the base's `synthesis` path limits (curvature range [1/m] and rate
+    [1/(m s)]) that the random profiles respect.
+    """
+    return pj.eval_set(which.n_ic, which.n_profiles, which.seed if seed is None else seed,
+                       ranges={"theta": cfg.theta_range, "s1": cfg.s1_range,
+                               "y1": cfg.y1_range},
+                       t_final=cfg.t_final, c_min=path.curvature_min, c_max=path.curvature_max,
+                       rate_max=path.curvature_rate_max)
+
+
+def heldout_pairs(cfg: TuneConfig, path) -> list[pj.EvalPairs]:
+    """The K = `heldout.sets` independent held-out sets, seeds heldout.seed + k.
+
+    `pwapv_jax.eval_set` gives sets of different seeds disjoint profile seeds and independent
+    initial conditions, and the config check keeps the search set's seed out of this range.
+    """
+    return [eval_pairs(cfg, cfg.heldout, path, cfg.heldout.seed + k)
+            for k in range(cfg.heldout_sets)]
 
 
 class Objective:
@@ -236,22 +275,15 @@ class Objective:
     """
 
     def __init__(self, cfg: TuneConfig):
-        import synthesis
-        from pwapv_jax._evaluate import EvalSettings, stack_profiles
-
         self.cfg = cfg
         self.base = base_synthesis_config(cfg)
         self.synth = synthesis.Synthesizer(self.base)
         self.M = self.synth.model.M
-        p = self.base.path
         self.tune_eps = (cfg.tune_eps if cfg.tune_eps is not None
                          else self.base.lmi.formulation != "robust")
-        x0s, pidx, profiles = eval_set(cfg, cfg.search, p.curvature_min, p.curvature_max,
-                                       p.curvature_rate_max)
-        self.x0s, self.pidx = x0s, pidx
-        self.profiles = stack_profiles(profiles)
-        self.settings = EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol,
-                                          cfg.pos_tol, cfg.window, cfg.include_s1)
+        self.pairs = eval_pairs(cfg, cfg.search, self.base.path)
+        self.settings = pj.EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol,
+                                             cfg.pos_tol, cfg.window, cfg.include_s1)
 
     def suggest(self, trial) -> dict:
         """Draw (alpha, mu, eps) from the configured search space."""
@@ -268,8 +300,13 @@ class Objective:
             eps = list(self.base.lmi.eps)
         return {"alpha": alpha, "mu": mu, "eps": eps}
 
-    def measure(self, params: dict, x0s=None, pidx=None, profiles=None) -> dict:
-        """Synthesize with `params` and evaluate; returns the record (never raises)."""
+    def synthesize(self, params: dict) -> tuple[dict | None, dict]:
+        """Re-solve Problem 5.1 with `params` (never raises).
+
+        **Returns:** `(validated artifact or None, record)`; the record holds the solver
+        status, certificate flag, margin, max |K|, cond Q and the SDP time [s], and
+        `failure` when there is no usable artifact.
+        """
         t0 = time.perf_counter()
         art = self.synth.run(alpha=params["alpha"], mu=params["mu"], eps=params["eps"])
         c = art["certificate"]
@@ -279,46 +316,49 @@ class Objective:
                "sdp_time_s": time.perf_counter() - t0}
         if not rec["solved"]:
             rec["failure"] = f"SDP not solved: {c.get('status')}"
-            return rec
-        rec.update(self.measure_artifact(art, x0s, pidx, profiles))
-        return rec
-
-    def measure_artifact(self, art: dict, x0s=None, pidx=None, profiles=None) -> dict:
-        """Evaluate the closed loop of one artifact on the search set (or the given one)."""
-        import pwapv
-        from pwapv_jax import fraction_interval
-        from pwapv_jax._closed_loop import ClosedLoop
-        from pwapv_jax._controller import PWAPVController
-        from pwapv_jax._evaluate import evaluate
-        from pwapv_jax._model import Plant
-
-        c = art["certificate"]
-        rec = {"certified": bool(c.get("certified")), "margin": c.get("margin"),
-               "max_abs_K": c.get("max_abs_K")}
+            return None, rec
         try:
-            art = pwapv.validate_artifact(art)
-            loop = ClosedLoop.build(PWAPVController.from_artifact(art), Plant.from_artifact(art),
-                                    self.cfg.level)
+            return validate_artifact(art), rec
+        except ValueError as err:
+            rec["failure"] = f"invalid artifact: {err}"
+            return None, rec
+
+    def evaluate(self, art: dict, pairs: pj.EvalPairs | None = None, level: str | None = None
+                 ) -> dict:
+        """Measure one artifact's closed loop on a set (default: the search set and level).
+
+        **Returns:** the converged fraction with its interval over profiles (`fraction`,
+        `ci_low`, `ci_high`, `ci_text`), `converged` and `n` pairs, `failed`, `peak_V` [V],
+        `over_v_limit` (fraction of pairs above `v_limit`), `eval_time_s` and `outcomes` (the
+        (P, I) converged booleans); or `failure` when the evaluation raised.
+        """
+        pairs = self.pairs if pairs is None else pairs
+        try:
+            loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
+                                       pj.Plant.from_artifact(art), level or self.cfg.level)
             t1 = time.perf_counter()
-            m = evaluate(loop, self.profiles if profiles is None else profiles,
-                         self.x0s if x0s is None else x0s,
-                         self.pidx if pidx is None else pidx, self.settings,
-                         chunk_size=self.cfg.chunk_size)
-            rec["eval_time_s"] = time.perf_counter() - t1
+            m = pj.evaluate(loop, pairs.profiles, pairs.x0s, pairs.profile_index,
+                            self.settings, chunk_size=self.cfg.chunk_size)
+            elapsed = time.perf_counter() - t1
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as err:
-            rec["failure"] = f"evaluation failed: {type(err).__name__}: {err}"
-            return rec
-        n = int(m["converged"].size)
-        k = int(np.sum(m["converged"]))
-        n_prof = int(np.max(self.pidx if pidx is None else pidx)) + 1
-        ci = fraction_interval(np.asarray(m["converged"]).reshape(n_prof, -1))
-        lo, hi = ci.low, ci.high
-        peak_v = m["peak_V"]
-        rec.update(converged=k, n=n, fraction=k / n, ci_low=lo, ci_high=hi,
-                   failed=int(np.sum(m["failed"])),
-                   peak_V=float(np.nanmax(peak_v)) if np.any(np.isfinite(peak_v)) else None,
-                   over_v_limit=float(np.mean(np.nan_to_num(peak_v, nan=0.0) > self.cfg.v_limit)),
-                   artifact=art)
+            return {"failure": f"evaluation failed: {type(err).__name__}: {err}"}
+        conv = np.asarray(m["converged"], bool).reshape(pairs.profiles.size, -1)
+        ci = pj.fraction_interval(conv)
+        peak_v = np.asarray(m["peak_V"], float)
+        return {"eval_time_s": elapsed, "converged": ci.converged, "n": ci.finished,
+                "fraction": ci.fraction, "ci_low": ci.low, "ci_high": ci.high,
+                "ci_text": ci.text, "failed": int(np.sum(m["failed"])),
+                "peak_V": float(np.nanmax(peak_v)) if np.any(np.isfinite(peak_v)) else None,
+                "over_v_limit": float(np.mean(np.nan_to_num(peak_v, nan=0.0)
+                                              > self.cfg.v_limit)),
+                "outcomes": conv}
+
+    def measure(self, params: dict) -> dict:
+        """Synthesize with `params` and evaluate on the search set: the trial's record."""
+        art, rec = self.synthesize(params)
+        if art is not None:
+            rec.update(self.evaluate(art))
+            rec.pop("outcomes", None)
         return rec
 
     def score(self, rec: dict) -> float:
@@ -334,7 +374,6 @@ class Objective:
     def __call__(self, trial) -> float:
         params = self.suggest(trial)
         rec = self.measure(params)
-        rec.pop("artifact", None)
         trial.set_user_attr("params_full", params)
         for key, value in rec.items():
             trial.set_user_attr(key, value)
@@ -352,26 +391,17 @@ def refine_best(objective: Objective, art: dict) -> tuple[dict, dict]:
 
     **Returns:** `(refined artifact, record)` with the surrogate history.
     """
-    import copy
-
-    import pwapv
-    import synthesis
-    from pwapv_jax._closed_loop import ClosedLoop
-    from pwapv_jax._controller import PWAPVController
-    from pwapv_jax._lyapunov import check_artifact
-    from pwapv_jax._model import Plant
-    from pwapv_jax._refine import refine_gains
-
     cfg = objective.cfg
-    loop = ClosedLoop.build(PWAPVController.from_artifact(art), Plant.from_artifact(art),
-                            cfg.level)
+    loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
+                               pj.Plant.from_artifact(art), cfg.level)
     n = min(cfg.refine_n_ic, cfg.search.n_ic)
     save_every = max(1, int(round(cfg.dt_save / cfg.dt)))
     n_save = max(1, int(round(cfg.refine_t_final / (save_every * cfg.dt))))
-    refined, history = refine_gains(
-        loop, objective.profiles.t[:1], objective.profiles.c[:1], objective.x0s[:n],
-        np.zeros(n, dtype=int), dt=cfg.dt, n_save=n_save, save_every=save_every,
-        steps=cfg.refine_steps, learning_rate=cfg.refine_learning_rate)
+    profiles = objective.pairs.profiles
+    refined, history = pj.refine_gains(
+        loop, profiles.t[:1], profiles.c[:1], objective.pairs.ics[:n], np.zeros(n, dtype=int),
+        dt=cfg.dt, n_save=n_save, save_every=save_every, steps=cfg.refine_steps,
+        learning_rate=cfg.refine_learning_rate)
     new = copy.deepcopy(art)
     c = refined.controller
     new["decision"]["Y"] = {"c0": np.asarray(c.Y0), "c1": np.asarray(c.Y1)}
@@ -379,38 +409,33 @@ def refine_best(objective: Objective, art: dict) -> tuple[dict, dict]:
     new["parameters"]["refined"] = {"steps": cfg.refine_steps,
                                     "learning_rate": cfg.refine_learning_rate,
                                     "surrogate_history": history}
-    cert = synthesis.recheck(pwapv.validate_artifact(new))
+    cert = synthesis.recheck(validate_artifact(new))
     new["certificate"].update(cert)
     new["certificate"]["solver_margin"] = None  # the solver never saw these gains
-    new = pwapv.validate_artifact(new)
+    new = validate_artifact(new)
     # The measured side of the certificate: V_dot <= -alpha V sampled on the true loop.
-    sampled = check_artifact(new, n_samples=cfg.refine_lyapunov_samples)
+    sampled = pj.check_artifact(new, n_samples=cfg.refine_lyapunov_samples)
     new["certificate"]["sampled_lyapunov"] = {
         "n_checks": sampled.n_checks, "violations": sampled.violations,
         "fraction": sampled.fraction, "worst_ratio": sampled.worst_ratio}
     return new, {"surrogate_history": history, "certified": cert["certified"],
-                 "margin": cert["margin"], "sampled_violation_fraction": sampled.fraction,
+                 "margin": cert["margin"], "max_abs_K": new["certificate"].get("max_abs_K"),
+                 "sampled_violation_fraction": sampled.fraction,
                  "sampled_worst_ratio": sampled.worst_ratio}
 
 
 def _storage(folder: Path):
-    import optuna
-
     backend = optuna.storages.journal.JournalFileBackend(str(folder / "journal.log"))
     return optuna.storages.JournalStorage(backend)
 
 
 def _finished(study) -> int:
-    import optuna
-
     return sum(t.state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL)
                for t in study.get_trials(deepcopy=False))
 
 
 def _worker(config_path: str, folder: str, n_trials: int, worker_seed: int) -> None:
     """One worker process: build the objective once, then run trials until n_trials finish."""
-    import optuna
-
     from ._startup import enable_x64
 
     enable_x64()  # a spawned worker is a process start-up of its own
@@ -432,8 +457,6 @@ def run_study(config_path: str | Path, folder: str | Path, n_trials: int, worker
     Trials left RUNNING by an interrupted run are marked FAIL (their worker is gone), so a
     resumed study keeps every finished trial and only adds new ones.
     """
-    import optuna
-
     cfg = load_tune_config(config_path)
     if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
         raise TuneConfigError(f"--trials = {n_trials!r}: must be an integer >= 1")
@@ -467,9 +490,8 @@ def run_study(config_path: str | Path, folder: str | Path, n_trials: int, worker
     return optuna.load_study(study_name=STUDY_NAME, storage=storage)
 
 
-def _trial_rows(study) -> list[dict]:
-    import optuna
-
+def trial_rows(study) -> list[dict]:
+    """One flat record per finished (COMPLETE or FAIL) trial, in trial order."""
     rows = []
     for t in study.get_trials(deepcopy=False):
         if t.state not in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL):
@@ -481,11 +503,190 @@ def _trial_rows(study) -> list[dict]:
             "score": t.value if t.value is not None else float("nan"),
             "alpha": p.get("alpha"), "mu": p.get("mu"), "eps": p.get("eps"),
             "fraction": a.get("fraction"), "ci_low": a.get("ci_low"), "ci_high": a.get("ci_high"),
-            "peak_V": a.get("peak_V"), "max_abs_K": a.get("max_abs_K"),
-            "certified": a.get("certified"), "margin": a.get("margin"),
-            "failure": a.get("failure", ""),
+            "ci_text": a.get("ci_text"), "peak_V": a.get("peak_V"),
+            "max_abs_K": a.get("max_abs_K"), "certified": a.get("certified"),
+            "margin": a.get("margin"), "failure": a.get("failure", ""),
         })
     return rows
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedDifference:
+    """A candidate's converged fraction minus the reference's, per held-out set, and its mean.
+
+    The K held-out sets are independent draws of the whole design (fresh profiles and initial
+    conditions each), so the K per-set differences are i.i.d., and each, an average over
+    n_ic x n_profiles pairs, is close to normal: the interval is Student's t-interval of their
+    mean (`scipy.stats.ttest_1samp`), exact for normal differences. A bootstrap over K = 8 sets
+    would under-cover. Pairing removes what the two share on a set (its profiles' difficulty).
+
+    **Fields:** `per_set` (K,) differences; `mean`, `low`, `high`; `confidence`; `text`, the
+    interval in words.
+    """
+
+    per_set: tuple[float, ...]
+    mean: float
+    low: float
+    high: float
+    confidence: float
+    text: str
+
+    @property
+    def verdict(self) -> str:
+        """"shown: better", "shown: worse", or "not shown" when the interval holds 0."""
+        if self.low > 0:
+            return "shown: better"
+        if self.high < 0:
+            return "shown: worse"
+        return "not shown"
+
+
+def paired_difference(candidate, reference, confidence: float = 0.95) -> PairedDifference:
+    """`candidate − reference` per held-out set, with the t-interval of the mean difference.
+
+    **Arguments:** `candidate`, `reference`: (K,) converged fractions on the same K sets
+    (K >= 2); `confidence` in (0, 1).
+    """
+    d = np.asarray(candidate, float) - np.asarray(reference, float)
+    if d.ndim != 1 or d.size < 2 or not np.all(np.isfinite(d)):
+        raise ValueError(f"paired_difference: expected two equal-length lists of >= 2 finite "
+                         f"fractions, found differences {d.tolist()}")
+    if np.all(d == d[0]):
+        lo = hi = float(d[0])  # no spread: the t-interval shrinks to the point
+    else:
+        ci = stats.ttest_1samp(d, 0.0).confidence_interval(confidence_level=confidence)
+        lo, hi = float(ci.low), float(ci.high)
+    return PairedDifference(tuple(float(x) for x in d), float(d.mean()), lo, hi, confidence,
+                            f"{100 * confidence:g} % t-interval of the mean over {d.size} "
+                            "held-out sets")
+
+
+@dataclasses.dataclass(frozen=True)
+class LevelResult:
+    """One candidate at one level on every held-out set.
+
+    **Fields:** `per_set` (K,) converged fractions; `pooled`, the fraction over all sets'
+    pairs with its bootstrap interval over their K x n_profiles profiles; `failed`
+    (non-finite) pairs; `peak_V` [V], the largest finite peak voltage (None below actuator).
+    """
+
+    per_set: tuple[float, ...]
+    pooled: pj.FractionInterval
+    failed: int
+    peak_V: float | None
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """A parameter set of the held-out comparison and what it measured.
+
+    **Fields:** `name`; `params` (alpha, mu, eps); `record` (certified, margin, max_abs_K,
+    `failure` when it could not be measured, refinement details); `levels`: level →
+    `LevelResult` (empty on failure); `artifact`: its controller, or None.
+    """
+
+    name: str
+    params: dict
+    record: dict
+    levels: dict
+    artifact: dict | None = dataclasses.field(default=None, repr=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class HeldoutComparison:
+    """The best trial, the reference and the others on K independent held-out sets.
+
+    **Fields:** `seeds` of the K sets; `n_ic`, `n_profiles` per set; `levels` compared (the
+    optimised one first, then the actuator level); `formulation`; `reference` (the name of the
+    thesis parameters' candidate); `candidates`; `differences`: (candidate name, level) →
+    `PairedDifference` against the reference; `refine`: the refinement record or None.
+    """
+
+    seeds: tuple[int, ...]
+    n_ic: int
+    n_profiles: int
+    levels: tuple[str, ...]
+    formulation: str
+    reference: str
+    candidates: tuple[Candidate, ...]
+    differences: dict
+    refine: dict | None = None
+
+
+REFERENCE = "thesis parameters"
+
+
+def candidate_params(study, objective: Objective) -> list[tuple[str, dict]]:
+    """(name, params) of the best trial, the thesis's parameters and, when they differ, the
+    base config's own."""
+    base = objective.base.lmi
+    thesis = reference_params(objective.M)
+    out = [("best trial", study.best_trial.user_attrs["params_full"]), (REFERENCE, thesis)]
+    own = {"alpha": float(base.alpha), "mu": [float(m) for m in base.mu],
+           "eps": [float(e) for e in base.eps]}
+    if own != thesis:
+        out.append(("base config parameters", own))
+    return out
+
+
+def _joined(sets: list[pj.EvalPairs]) -> pj.EvalPairs:
+    """The K held-out sets as one batch (profiles renumbered set after set), so each
+    candidate and level is one `evaluate` call in full chunks rather than K small ones."""
+    offsets = np.cumsum([0] + [s.profiles.size for s in sets[:-1]])
+    profiles = pj.ProfileBatch(jnp.concatenate([s.profiles.t for s in sets]),
+                               jnp.concatenate([s.profiles.c for s in sets]))
+    return pj.EvalPairs(np.concatenate([s.x0s for s in sets]),
+                        np.concatenate([s.profile_index + o for s, o in zip(sets, offsets,
+                                                                           strict=True)]),
+                        profiles, np.concatenate([s.ics for s in sets]), sets[0].seed)
+
+
+def _measure_candidate(objective: Objective, name: str, params: dict, art: dict | None,
+                       record: dict, joined: pj.EvalPairs, n_sets: int,
+                       levels: tuple[str, ...]) -> Candidate:
+    if art is None:
+        return Candidate(name, params, record, {}, None)
+    results = {}
+    for level in levels:
+        r = objective.evaluate(art, joined, level)
+        if "failure" in r:
+            return Candidate(name, params, {**record, "failure": r["failure"]}, {}, art)
+        conv = r["outcomes"]  # (K * n_profiles, n_ic), set after set
+        per_set = conv.reshape(n_sets, -1).mean(axis=1)
+        results[level] = LevelResult(tuple(float(f) for f in per_set),
+                                     pj.fraction_interval(conv), r["failed"], r["peak_V"])
+    return Candidate(name, params, record, results, art)
+
+
+def compare_heldout(objective: Objective, candidates: list[tuple[str, dict]]
+                    ) -> HeldoutComparison:
+    """Synthesize each candidate and measure it on the K held-out sets at both levels.
+
+    The first candidate is the best trial (refined by optax too when `refine.steps > 0`);
+    the one named `REFERENCE` is what every other is compared with, set by set.
+    """
+    cfg = objective.cfg
+    sets = heldout_pairs(cfg, objective.base.path)
+    joined = _joined(sets)
+    levels = (cfg.level,) if cfg.level == "actuator" else (cfg.level, "actuator")
+    measured = []
+    for name, params in candidates:
+        art, rec = objective.synthesize(params)
+        measured.append(_measure_candidate(objective, name, params, art, rec, joined,
+                                           len(sets), levels))
+    refine = None
+    if cfg.refine_steps > 0 and measured[0].artifact is not None:
+        refined, refine = refine_best(objective, measured[0].artifact)
+        measured.append(_measure_candidate(objective, "best trial, refined (optax)",
+                                           measured[0].params, refined, dict(refine), joined,
+                                           len(sets), levels))
+    ref = next(c for c in measured if c.name == REFERENCE)
+    diffs = {(c.name, level): paired_difference(c.levels[level].per_set,
+                                                ref.levels[level].per_set)
+             for c in measured if c is not ref and c.levels and ref.levels for level in levels}
+    return HeldoutComparison(tuple(p.seed for p in sets), cfg.heldout.n_ic,
+                             cfg.heldout.n_profiles, levels, objective.base.lmi.formulation,
+                             REFERENCE, tuple(measured), diffs, refine)
 
 
 def _fmt(v, spec=".3g") -> str:
@@ -496,36 +697,140 @@ def _fmt(v, spec=".3g") -> str:
     return format(v, spec) if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
 
 
-def write_outputs(study, cfg: TuneConfig, folder: Path, objective: Objective | None = None,
-                  top: int = 10) -> dict:
-    """Summary table, history and importance plots, best artifact and held-out comparison."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import optuna
-
-    import pwapv
-
-    rows = _trial_rows(study)
-    with open(folder / "trials.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["trial"])
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
-    done = [r for r in rows if r["state"] == "COMPLETE"]
-    done.sort(key=lambda r: -r["score"])
-    lines = ["| trial | score | alpha | mu | converged (95 % CI) | peak V | max abs K | certified |"
-             " failure |", "|---|---|---|---|---|---|---|---|---|"]
+def render_top_trials(rows: list[dict], top: int = 10) -> str:
+    """Markdown table of the `top` best-scoring completed trials on the search set."""
+    done = sorted((r for r in rows if r["state"] == "COMPLETE"), key=lambda r: -r["score"])
+    lines = ["| trial | score | alpha [1/s] | mu | converged [95 % CI] | interval | peak V [V] |"
+             " max abs K | certified | failure |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in done[:top]:
         frac = (f"{r['fraction']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
                 if r["fraction"] is not None else "-")
         mu = r["mu"][0] if r["mu"] and len(set(r["mu"])) == 1 else r["mu"]
         lines.append(f"| {r['trial']} | {r['score']:.4f} | {_fmt(r['alpha'])} | {_fmt(mu)} | "
-                     f"{frac} | {_fmt(r['peak_V'])} | {_fmt(r['max_abs_K'])} | "
-                     f"{r['certified']} | {r['failure'] or ''} |")
+                     f"{frac} | {r['ci_text'] or '-'} | {_fmt(r['peak_V'])} | "
+                     f"{_fmt(r['max_abs_K'])} | {r['certified']} | {r['failure'] or ''} |")
+    return "\n".join(lines)
+
+
+def _signed_range(lo: float, hi: float) -> str:
+    return f"[{lo:+.3f}, {hi:+.3f}]"
+
+
+def render_heldout(comp: HeldoutComparison) -> list[str]:
+    """Markdown: the candidates per level, then the paired differences with their verdicts."""
+    k = len(comp.seeds)
+    lines = ["## Held-out comparison", "",
+             f"{k} independent held-out sets of {comp.n_ic} initial conditions x "
+             f"{comp.n_profiles} profiles each (seeds {comp.seeds[0]}..{comp.seeds[-1]}: fresh "
+             "profiles and initial conditions per set, never the search set), formulation "
+             f"{comp.formulation}, levels {' and '.join(comp.levels)} (the study optimised "
+             f"{comp.levels[0]}).", "",
+             "| parameters | level | converged, all sets [95 % CI] | interval | failed | "
+             "peak V [V] | certified | margin | max abs K |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for c in comp.candidates:
+        r = c.record
+        if not c.levels:
+            lines.append(f"| {c.name} | - | failed: {r.get('failure', '?')} | | | | "
+                         f"{r.get('certified')} | {_fmt(r.get('margin'))} | "
+                         f"{_fmt(r.get('max_abs_K'))} |")
+        for level, res in c.levels.items():
+            p = res.pooled
+            lines.append(f"| {c.name} | {level} | {p.fraction:.3f} [{p.low:.3f}, {p.high:.3f}] | "
+                         f"{p.text} | {res.failed} | {_fmt(res.peak_V)} | {r.get('certified')} | "
+                         f"{_fmt(r.get('margin'))} | {_fmt(r.get('max_abs_K'))} |")
+    lines += ["", f"Paired differences against the {comp.reference}, set by set:", "",
+              "| comparison | level | mean difference [95 % CI] | interval | sets with a "
+              "higher fraction | improvement |", "|---|---|---|---|---|---|"]
+    for (name, level), d in comp.differences.items():
+        up = sum(x > 0 for x in d.per_set)
+        lines.append(f"| {name} − {comp.reference} | {level} | {d.mean:+.3f} "
+                     f"{_signed_range(d.low, d.high)} | {d.text} | {up} of {len(d.per_set)} | "
+                     f"{d.verdict} |")
+    return lines
+
+
+def verdict_text(comp: HeldoutComparison | None) -> str:
+    """The headline: is the best trial better than the reference, at each level?"""
+    if comp is None:
+        return "No trial completed; there is nothing to compare."
+    parts = []
+    for level in comp.levels:
+        d = comp.differences.get(("best trial", level))
+        if d is None:
+            return ("The best trial or the thesis parameters could not be measured on the "
+                    "held-out sets; no comparison is possible.")
+        what = {"shown: better": "converges more often than the thesis parameters: shown",
+                "shown: worse": "converges LESS often than the thesis parameters: shown",
+                "not shown": "beats the thesis parameters: not shown, the interval holds 0"}
+        optimised = " (the optimised level)" if level == comp.levels[0] else ""
+        parts.append(f"at the {level} level{optimised} the best trial {what[d.verdict]} "
+                     f"(best − thesis {d.mean:+.3f} {_signed_range(d.low, d.high)}, {d.text})")
+    return "Held-out verdict: " + "; ".join(parts) + "."
+
+
+def render_refine(refine: dict, steps: int) -> list[str]:
+    """One paragraph on the optax refinement and the refined gains' certificate."""
+    return [f"Refined gains (optax, {steps} steps): surrogate "
+            f"{refine['surrogate_history'][0]:.4g} -> {refine['surrogate_history'][-1]:.4g}; "
+            f"numpy LMI re-check: {'certified' if refine['certified'] else 'NOT certified'}"
+            f" (margin {_fmt(refine['margin'])}); sampled Lyapunov check: "
+            f"{refine['sampled_violation_fraction']:.4f} of the checks violate "
+            f"V_dot <= -alpha V (worst ratio {refine['sampled_worst_ratio']:+.3g} 1/s).", ""]
+
+
+def render_report(rows: list[dict], comp: HeldoutComparison | None, cfg: TuneConfig,
+                  top: int = 10) -> str:
+    """`report.md`: the verdict first, the top trials, the held-out comparison, the plots."""
     n_fail = sum(1 for r in rows if r["failure"])
-    summary = {"trials": len(rows), "failures": n_fail, "table": "\n".join(lines)}
+    lines = ["# Tuning study", "", verdict_text(comp), "",
+             f"{len(rows)} finished trials, {n_fail} failures (infeasible SDP, solver failure "
+             f"or evaluation error; scored {FAILURE_SCORE}).", "",
+             f"## Top trials (search set: {cfg.search.n_ic} initial conditions x "
+             f"{cfg.search.n_profiles} profiles, seed {cfg.search.seed}, level {cfg.level})", "",
+             render_top_trials(rows, top), ""]
+    if comp is not None:
+        lines += render_heldout(comp) + [""]
+        if comp.refine is not None:
+            lines += render_refine(comp.refine, cfg.refine_steps)
+    lines += ["![history](history.png)", "", "![importance](importance.png)", ""]
+    return "\n".join(lines)
+
+
+def comparison_summary(comp: HeldoutComparison | None) -> dict:
+    """The held-out comparison as JSON-ready numbers (for `summary.json` and callers)."""
+    if comp is None:
+        return {}
+    held = {}
+    for c in comp.candidates:
+        rec = dict(c.record)
+        rec["levels"] = {lv: {"fraction": r.pooled.fraction, "ci_low": r.pooled.low,
+                              "ci_high": r.pooled.high, "ci_text": r.pooled.text,
+                              "per_set": list(r.per_set), "failed": r.failed,
+                              "peak_V": r.peak_V} for lv, r in c.levels.items()}
+        held[c.name] = rec
+    diffs = {f"{name} - {comp.reference} ({level})": {
+        "mean": d.mean, "ci_low": d.low, "ci_high": d.high, "ci_text": d.text,
+        "per_set": list(d.per_set), "verdict": d.verdict}
+        for (name, level), d in comp.differences.items()}
+    return {"heldout": held, "differences": diffs, "heldout_seeds": list(comp.seeds)}
+
+
+def write_trials_csv(rows: list[dict], path: Path) -> None:
+    """Every finished trial as one CSV row (lists JSON-encoded)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["trial"])
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
+
+
+def plot_history(rows: list[dict], path: Path) -> None:
+    """PNG: each trial's score and the best so far."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     nums = [r["trial"] for r in rows]
@@ -537,105 +842,64 @@ def write_outputs(study, cfg: TuneConfig, folder: Path, objective: Objective | N
     ax.set_ylabel("score")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(folder / "history.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
 
+
+def plot_importance(study, path: Path) -> tuple[dict, str | None]:
+    """PNG of the fANOVA importances; returns (importances, error text or None)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     try:
-        imp = optuna.importance.get_param_importances(study)
+        imp, error = optuna.importance.get_param_importances(study), None
     except (RuntimeError, ValueError, ZeroDivisionError) as err:
-        imp = {}
-        summary["importance_error"] = str(err)
+        imp, error = {}, str(err)
     fig, ax = plt.subplots(figsize=(6, 3.5))
     if imp:
         ax.barh(list(imp), list(imp.values()))
         ax.set_xlabel("importance (fANOVA)")
     else:
-        ax.text(0.5, 0.5, "importance not available: " + summary.get("importance_error", ""),
-                ha="center", va="center", wrap=True)
+        ax.text(0.5, 0.5, f"importance not available: {error}", ha="center", va="center",
+                wrap=True)
     fig.tight_layout()
-    fig.savefig(folder / "importance.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    summary["importance"] = imp
+    return imp, error
 
-    report = ["# Tuning study", "", f"{len(rows)} finished trials, {n_fail} failures "
-              f"(infeasible SDP, solver failure or evaluation error; scored {FAILURE_SCORE}).",
-              "", "## Top trials", "", summary["table"], ""]
-    if done:
+
+def write_outputs(study, cfg: TuneConfig, folder: Path, objective: Objective | None = None,
+                  top: int = 10) -> dict:
+    """Compute the held-out comparison, then write trials.csv, the plots, the controllers,
+    report.md and summary.json to `folder`.
+
+    **Returns:** the summary: `trials`, `failures`, `table` (top trials, Markdown),
+    `importance`, `verdict`, and `heldout` / `differences` (see `comparison_summary`).
+    """
+    folder = Path(folder)
+    rows = trial_rows(study)
+    write_trials_csv(rows, folder / "trials.csv")
+    plot_history(rows, folder / "history.png")
+    imp, imp_error = plot_importance(study, folder / "importance.png")
+    comp = None
+    if any(r["state"] == "COMPLETE" for r in rows):
         objective = objective or Objective(cfg)
-        best_params = study.best_trial.user_attrs["params_full"]
-        base = objective.base.lmi
-        thesis = {"alpha": 0.01, "mu": [-100.0] * objective.M,
-                  "eps": [7.2e6, 50.0, 100.0, 500.0, 50.0, 0.5]}
-        p = objective.base.path
-        x0s, pidx, profiles = eval_set(cfg, cfg.heldout, p.curvature_min, p.curvature_max,
-                                       p.curvature_rate_max)
-        from pwapv_jax._evaluate import stack_profiles
-
-        batch = stack_profiles(profiles)
-        held = {}
-        candidates = [("best trial", best_params), ("thesis parameters", thesis)]
-        if (list(base.mu), list(base.eps), base.alpha) != (thesis["mu"], thesis["eps"], 0.01):
-            candidates.append(("base config parameters", {"alpha": base.alpha,
-                                                          "mu": list(base.mu),
-                                                          "eps": list(base.eps)}))
-        best_art = None
-        for name, params in candidates:
-            rec = objective.measure(params, x0s, pidx, batch)
-            if name == "best trial" and "artifact" in rec:
-                best_art = rec["artifact"]
-                pwapv.save_artifact(best_art, folder / "best_controller.json")
-            rec.pop("artifact", None)
-            held[name] = rec
-        if cfg.refine_steps > 0 and best_art is not None:
-            refined, info = refine_best(objective, best_art)
-            pwapv.save_artifact(refined, folder / "refined_controller.json")
-            rec = objective.measure_artifact(refined, x0s, pidx, batch)
-            rec.update(info)
-            held["best trial, refined (optax)"] = rec
-            summary["refine"] = info
-        summary["heldout"] = held
-        report += ["## Held-out comparison", "",
-                   f"{cfg.heldout.n_ic} initial conditions x {cfg.heldout.n_profiles} profiles, "
-                   f"seed {cfg.heldout.seed} (never seen by the search), level {cfg.level}, "
-                   f"formulation {base.formulation}.", "",
-                   "| parameters | converged | 95 % CI | certified | margin | max abs K |",
-                   "|---|---|---|---|---|---|"]
-        for name, rec in held.items():
-            if "failure" in rec:
-                report.append(f"| {name} | failed: {rec['failure']} | | | | |")
-            else:
-                report.append(f"| {name} | {rec['fraction']:.3f} | [{rec['ci_low']:.3f}, "
-                              f"{rec['ci_high']:.3f}] | {rec['certified']} | "
-                              f"{_fmt(rec['margin'])} | {_fmt(rec['max_abs_K'])} |")
-        b, t = held["best trial"], held["thesis parameters"]
-        if "failure" in b or "failure" in t:
-            verdict = "One of the two could not be evaluated; no comparison is possible."
-        elif b["ci_low"] > t["ci_high"]:
-            verdict = ("The best trial beats the thesis parameters with non-overlapping 95 % "
-                       "intervals.")
-        else:
-            if b["fraction"] <= t["fraction"]:
-                why = ("on the held-out set the best trial converges no more often than the "
-                       "thesis parameters, so the search's gain did not generalise")
-            else:
-                why = (f"its converged fraction is higher ({b['fraction']:.3f} against "
-                       f"{t['fraction']:.3f}) but the intervals of {b['n']} trajectories each "
-                       "overlap; a larger held-out set would be needed to separate them")
-            verdict = ("The best trial does NOT beat the thesis parameters with non-overlapping "
-                       f"95 % intervals ([{b['ci_low']:.3f}, {b['ci_high']:.3f}] against "
-                       f"[{t['ci_low']:.3f}, {t['ci_high']:.3f}]): {why}.")
-        summary["verdict"] = verdict
-        report += ["", verdict, ""]
-        if "refine" in summary:
-            r = summary["refine"]
-            report += [f"Refined gains (optax, {cfg.refine_steps} steps): surrogate "
-                       f"{r['surrogate_history'][0]:.4g} -> {r['surrogate_history'][-1]:.4g}; "
-                       f"numpy LMI re-check: {'certified' if r['certified'] else 'NOT certified'}"
-                       f" (margin {_fmt(r['margin'])}); sampled Lyapunov check: "
-                       f"{r['sampled_violation_fraction']:.4f} of the checks violate "
-                       f"V_dot <= -alpha V (worst ratio {r['sampled_worst_ratio']:+.3g} 1/s).", ""]
-    report += ["![history](history.png)", "", "![importance](importance.png)", ""]
-    (folder / "report.md").write_text("\n".join(report))
+        comp = compare_heldout(objective, candidate_params(study, objective))
+        for c in comp.candidates:
+            if c.artifact is not None and c.name.startswith("best trial"):
+                refined = c.name != "best trial"
+                save_artifact(c.artifact, folder / ("refined_controller.json" if refined
+                                                    else "best_controller.json"))
+    (folder / "report.md").write_text(render_report(rows, comp, cfg, top))
+    summary = {"trials": len(rows), "failures": sum(1 for r in rows if r["failure"]),
+               "table": render_top_trials(rows, top), "importance": imp,
+               "verdict": verdict_text(comp), **comparison_summary(comp)}
+    if imp_error:
+        summary["importance_error"] = imp_error
+    if comp is not None and comp.refine is not None:
+        summary["refine"] = comp.refine
     (folder / "summary.json").write_text(json.dumps(
         {k: v for k, v in summary.items() if k != "table"}, indent=1, default=str))
     return summary
@@ -651,8 +915,7 @@ def run_tune(args: argparse.Namespace) -> int:
     print(f"{summary['trials']} trials finished ({summary['failures']} failures) in "
           f"{elapsed:.1f} s")
     print(summary["table"])
-    if "verdict" in summary:
-        print(summary["verdict"])
+    print(summary["verdict"])
     print(f"wrote {args.out}/report.md, trials.csv, history.png, importance.png"
           + (", best_controller.json" if (Path(args.out) / "best_controller.json").exists()
              else ""))

@@ -62,6 +62,7 @@ from ._roc import (
     ic_sobol as ic_sobol,
     measure as measure,
     plot_maps as plot_maps,
+    PROFILE_SEED_STRIDE as PROFILE_SEED_STRIDE,
     random_profiles as random_profiles,
     report_section as report_section,
     summary as summary,

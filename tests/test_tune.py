@@ -10,10 +10,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy import stats
 
 from pwapv._tune import (
+    base_synthesis_config,
+    eval_pairs,
     FAILURE_SCORE,
+    heldout_pairs,
     load_tune_config,
+    paired_difference,
     run_study,
     tune_config_from_dict,
     TuneConfigError,
@@ -62,10 +67,28 @@ def test_small_study_completes_with_outputs(tmp_path):
     for f in ("report.md", "trials.csv", "history.png", "importance.png",
               "best_controller.json", "refined_controller.json"):
         assert (tmp_path / "study" / f).exists(), f
-    assert "verdict" in summary and "thesis parameters" in summary["heldout"]
+    assert "thesis parameters" in summary["heldout"]
     refined = summary["heldout"]["best trial, refined (optax)"]
     assert isinstance(refined["certified"], bool) and len(refined["surrogate_history"]) == 3
     assert 0.0 <= refined["sampled_violation_fraction"] <= 1.0
+    # The verdict compares on the 8 held-out sets at the optimised and the actuator level, and
+    # says "not shown" exactly when the paired interval holds 0.
+    report = (tmp_path / "study" / "report.md").read_text()
+    for level in ("kinematic", "actuator"):
+        d = summary["differences"][f"best trial - thesis parameters ({level})"]
+        assert len(d["per_set"]) == 8
+        best = summary["heldout"]["best trial"]["levels"][level]["per_set"]
+        thesis = summary["heldout"]["thesis parameters"]["levels"][level]["per_set"]
+        np.testing.assert_allclose(d["per_set"], np.subtract(best, thesis), atol=1e-15)
+        holds_zero = d["ci_low"] <= 0.0 <= d["ci_high"]
+        assert (d["verdict"] == "not shown") == holds_zero
+        assert f"at the {level} level" in summary["verdict"]
+        assert f"| best trial − thesis parameters | {level} |" in report
+    assert summary["verdict"].count("not shown") == sum(
+        d["verdict"] == "not shown" for k, d in summary["differences"].items()
+        if k.startswith("best trial - "))
+    assert "t-interval of the mean over 8 held-out sets" in report
+    assert "bootstrap CI over 8 profiles" in report or "Wilson CI over 8 profiles" in report
 
 
 def test_infeasible_trials_are_recorded_as_failures(tmp_path):
@@ -124,6 +147,11 @@ BAD = [
     ({"objective": {"colour": 1}}, r"'objective\.colour' is unknown"),
     ({"base": {"preset": "thesis", "config": "x.toml"}}, r"exactly one of"),
     ({"tuning": {}}, r"section '\[tuning\]' is unknown"),
+    ({"heldout": {"sets": 4}}, r"heldout\.sets' = 4: must be an integer >= 8"),
+    ({"heldout": {"sets": True}}, r"heldout\.sets' = True"),
+    ({"heldout": {"seed": 0}}, r"heldout\.seed' = 0: the held-out sets use seeds 0\.\.7.*"
+                               r"objective\.seed = 0"),
+    ({"objective": {"seed": 5}}, r"heldout\.seed' = 1: .*seeds 1\.\.8.*objective\.seed = 5"),
 ]
 
 
@@ -139,6 +167,37 @@ def test_bad_cli_values(tmp_path, capsys):
     assert main(["tune", str(_config(tmp_path)), "--trials", "0", "--out",
                  str(tmp_path / "s")]) == 2
     assert "--trials = 0" in capsys.readouterr().err
+
+
+def test_paired_difference_is_the_t_interval_of_the_mean():
+    best = np.array([0.52, 0.61, 0.47, 0.58, 0.66, 0.49, 0.55, 0.60])
+    ref = np.array([0.50, 0.55, 0.49, 0.52, 0.58, 0.50, 0.49, 0.57])
+    d = best - ref
+    half = stats.t.ppf(0.975, 7) * d.std(ddof=1) / np.sqrt(8)  # Student's closed form
+    r = paired_difference(best, ref)
+    assert (r.low, r.high) == pytest.approx((d.mean() - half, d.mean() + half), rel=1e-12)
+    assert r.mean == pytest.approx(d.mean()) and r.verdict == "shown: better"
+    assert r.text == "95 % t-interval of the mean over 8 held-out sets"
+    # A positive mean with a large spread: the interval holds 0, so it is not shown.
+    noisy = paired_difference(ref + [0.2, -0.15, 0.1, -0.12, 0.18, -0.2, 0.05, -0.02], ref)
+    assert noisy.low < 0 < noisy.high and noisy.verdict == "not shown"
+    assert paired_difference(ref - 0.1, ref).verdict == "shown: worse"
+    with pytest.raises(ValueError, match="paired_difference"):
+        paired_difference([0.5], [0.4])
+
+
+def test_heldout_sets_are_independent_of_the_search_set(tmp_path):
+    cfg = load_tune_config(_config(tmp_path))
+    path = base_synthesis_config(cfg).path
+    search = eval_pairs(cfg, cfg.search, path)
+    sets = heldout_pairs(cfg, path)
+    assert [s.seed for s in sets] == list(range(1, 9))
+    every = [search] + sets
+    for i, a in enumerate(every):
+        for b in every[i + 1:]:
+            assert not np.any(np.isin(a.ics, b.ics))
+            assert not any(np.array_equal(x, y) for x in np.asarray(a.profiles.c)
+                           for y in np.asarray(b.profiles.c))
 
 
 def test_refine_gradient_matches_finite_differences(synthesized):
