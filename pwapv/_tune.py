@@ -78,6 +78,7 @@ class TuneConfig:
     pos_tol: float = 0.02
     window: float = 20.0
     include_s1: bool = False
+    backstepping_gain: float | str = 1.0
     theta_range: tuple[float, float] = (-math.pi, math.pi)
     s1_range: tuple[float, float] = (-1.0, 1.0)
     y1_range: tuple[float, float] = (-1.0, 1.0)
@@ -103,7 +104,8 @@ _KEYS = {
                "tune_eps": "tune_eps", "sampler_seed": "sampler_seed"},
     "objective": {"level": "level", "t_final": "t_final", "dt": "dt", "dt_save": "dt_save",
                   "theta_tol": "theta_tol", "pos_tol": "pos_tol", "window": "window",
-                  "include_s1": "include_s1", "theta_range": "theta_range",
+                  "include_s1": "include_s1", "backstepping_gain": "backstepping_gain",
+                  "theta_range": "theta_range",
                   "s1_range": "s1_range", "y1_range": "y1_range", "chunk_size": "chunk_size",
                   "n_ic": "search.n_ic", "n_profiles": "search.n_profiles",
                   "seed": "search.seed", "v_limit": "v_limit", "w_voltage": "w_voltage",
@@ -209,6 +211,9 @@ def _validate(cfg: TuneConfig) -> TuneConfig:
               f"the held-out sets use seeds {seeds.start}..{seeds.stop - 1} (heldout.seed + k "
               f"for k < heldout.sets), which must not include objective.seed = "
               f"{cfg.search.seed}, the search set")
+    g = cfg.backstepping_gain
+    if g != "alpha/2" and (not _num(g) or g <= 0):
+        _fail("objective.backstepping_gain", g, 'must be a number > 0 [1/s] or "alpha/2"')
     if not isinstance(cfg.include_s1, bool):
         _fail("objective.include_s1", cfg.include_s1, "must be true or false")
     ranges = {k: _interval(f"objective.{k}", getattr(cfg, k))
@@ -334,8 +339,7 @@ class Objective:
         """
         pairs = self.pairs if pairs is None else pairs
         try:
-            loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
-                                       pj.Plant.from_artifact(art), level or self.cfg.level)
+            loop = self.loop(art, level or self.cfg.level)
             t1 = time.perf_counter()
             m = pj.evaluate(loop, pairs.profiles, pairs.x0s, pairs.profile_index,
                             self.settings, chunk_size=self.cfg.chunk_size)
@@ -352,6 +356,15 @@ class Objective:
                 "over_v_limit": float(np.mean(np.nan_to_num(peak_v, nan=0.0)
                                               > self.cfg.v_limit)),
                 "outcomes": conv}
+
+    def loop(self, art: dict, level: str) -> pj.ClosedLoop:
+        """The closed loop of `art` at `level`, with the configured backstepping gains (used
+        by the dynamic and actuator levels)."""
+        g = self.cfg.backstepping_gain
+        gain = None if g == "alpha/2" else float(g)  # None: ClosedLoop's alpha/2 default
+        return pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
+                                   pj.Plant.from_artifact(art), level, k_vel=gain,
+                                   k_torque=gain)
 
     def measure(self, params: dict) -> dict:
         """Synthesize with `params` and evaluate on the search set: the trial's record."""
@@ -392,8 +405,7 @@ def refine_best(objective: Objective, art: dict) -> tuple[dict, dict]:
     **Returns:** `(refined artifact, record)` with the surrogate history.
     """
     cfg = objective.cfg
-    loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
-                               pj.Plant.from_artifact(art), cfg.level)
+    loop = objective.loop(art, cfg.level)
     n = min(cfg.refine_n_ic, cfg.search.n_ic)
     save_every = max(1, int(round(cfg.dt_save / cfg.dt)))
     n_save = max(1, int(round(cfg.refine_t_final / (save_every * cfg.dt))))
@@ -599,7 +611,8 @@ class HeldoutComparison:
     **Fields:** `seeds` of the K sets; `n_ic`, `n_profiles` per set; `levels` compared (the
     optimised one first, then the actuator level); `formulation`; `reference` (the name of the
     thesis parameters' candidate); `candidates`; `differences`: (candidate name, level) →
-    `PairedDifference` against the reference; `refine`: the refinement record or None.
+    `PairedDifference` against the reference; `refine`: the refinement record or None;
+    `gain`: the backstepping gains in words.
     """
 
     seeds: tuple[int, ...]
@@ -611,6 +624,7 @@ class HeldoutComparison:
     candidates: tuple[Candidate, ...]
     differences: dict
     refine: dict | None = None
+    gain: str = "1 1/s"
 
 
 REFERENCE = "thesis parameters"
@@ -686,7 +700,9 @@ def compare_heldout(objective: Objective, candidates: list[tuple[str, dict]]
              for c in measured if c is not ref and c.levels and ref.levels for level in levels}
     return HeldoutComparison(tuple(p.seed for p in sets), cfg.heldout.n_ic,
                              cfg.heldout.n_profiles, levels, objective.base.lmi.formulation,
-                             REFERENCE, tuple(measured), diffs, refine)
+                             REFERENCE, tuple(measured), diffs, refine,
+                             "alpha/2" if cfg.backstepping_gain == "alpha/2"
+                             else f"{cfg.backstepping_gain:g} 1/s")
 
 
 def _fmt(v, spec=".3g") -> str:
@@ -724,7 +740,8 @@ def render_heldout(comp: HeldoutComparison) -> list[str]:
              f"{comp.n_profiles} profiles each (seeds {comp.seeds[0]}..{comp.seeds[-1]}: fresh "
              "profiles and initial conditions per set, never the search set), formulation "
              f"{comp.formulation}, levels {' and '.join(comp.levels)} (the study optimised "
-             f"{comp.levels[0]}).", "",
+             f"{comp.levels[0]}); backstepping gains {comp.gain} at the dynamic and actuator "
+             "levels.", "",
              "| parameters | level | converged, all sets [95 % CI] | interval | failed | "
              "peak V [V] | certified | margin | max abs K |",
              "|---|---|---|---|---|---|---|---|---|"]

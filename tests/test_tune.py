@@ -147,6 +147,9 @@ BAD = [
     ({"objective": {"colour": 1}}, r"'objective\.colour' is unknown"),
     ({"base": {"preset": "thesis", "config": "x.toml"}}, r"exactly one of"),
     ({"tuning": {}}, r"section '\[tuning\]' is unknown"),
+    ({"objective": {"backstepping_gain": 0}},
+     r"objective\.backstepping_gain' = 0: must be a number > 0 \[1/s\] or \"alpha/2\""),
+    ({"objective": {"backstepping_gain": "fast"}}, r"backstepping_gain' = 'fast'"),
     ({"heldout": {"sets": 4}}, r"heldout\.sets' = 4: must be an integer >= 8"),
     ({"heldout": {"sets": True}}, r"heldout\.sets' = True"),
     ({"heldout": {"seed": 0}}, r"heldout\.seed' = 0: the held-out sets use seeds 0\.\.7.*"
