@@ -102,10 +102,10 @@ def fraction_interval(converged, mask=None, *, confidence: float = 0.95, seed: i
     BCa: the pooled fraction is a ratio whose bootstrap distribution is skewed near 0 and 1
     and biased with few profiles, which BCa corrects (on Beta(0.6, 0.6)-clustered Bernoulli
     data, 8 profiles x 64 pairs, 300 replications, its 95 % interval covered the truth 94 % of
-    the time, the percentile interval 92 %, the basic interval 86 %). When every profile has the same fraction the bootstrap
-    has no spread, and each profile is counted as one trial of a Wilson interval instead. With
-    one profile the pairs are independent and the interval is Wilson's
-    (`scipy.stats.binomtest(k, n).proportion_ci(method="wilson")`).
+    the time, the percentile interval 92 %, the basic interval 86 %). When every profile has
+    the same fraction the bootstrap has no spread, and each profile is counted as one trial of
+    a Wilson interval instead. With one profile the pairs are independent and the interval is
+    Wilson's (`scipy.stats.binomtest(k, n).proportion_ci(method="wilson")`).
 
     **Arguments:**
 
