@@ -46,9 +46,7 @@ def closed_loop_rows(cases, n_ic: int = 64, n_profiles: int = 4) -> list[str]:
         for level in ("kinematic", "actuator"):
             # Backstepping error gains of 1 1/s (findings): the thesis's alpha/2 = 0.005 1/s
             # leaves the velocity errors a 200 s time constant.
-            loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
-                                       pj.Plant.from_artifact(art), level, k_vel=1.0,
-                                       k_torque=1.0)
+            loop = pj.ClosedLoop.from_artifact(art, level, k_vel=1.0, k_torque=1.0)
             m = pj.evaluate(loop, pairs.profiles, pairs.x0s, pairs.profile_index, settings,
                             chunk_size=256)
             # Pairs that share a profile are not independent: the interval resamples profiles.

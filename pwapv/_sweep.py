@@ -7,7 +7,6 @@ import math
 from pathlib import Path
 
 import jax
-import xarray as xr
 
 import pwapv_jax as pj
 from pwapv_contract import artifact_hash, load_artifact
@@ -89,8 +88,8 @@ def run_sweep(args: argparse.Namespace) -> int:
                        on_chunk=chunk_done)
     if jax.process_index() != 0:
         return 0
-    with xr.open_dataset(out, engine="h5netcdf") as ds:
-        s = pj.summary(ds["converged"].values, ds["failed"].values)
+    ds = pj.open_sweep(out, complete=True)
+    s = pj.summary(ds["converged"].values, ds["failed"].values)
     print(f"pwapv sweep: wrote {out}: {s['trials']:,} pairs, converged {s['converged']:,} "
           f"({s['interval'].describe(percent=True)}), failed {s['failed']}")
     print(f"  converged = {pj.sweep_definition_text(cfg)}")

@@ -31,16 +31,15 @@ from scipy import stats
 
 import pwapv_jax as pj
 import synthesis
-from pwapv_contract import read_config, save_artifact, validate_artifact
+from pwapv_contract import InputError, LEVELS, read_config, save_artifact, validate_artifact
 
 
 STUDY_NAME = "pwapv-tune"
 FAILURE_SCORE = -1.0  # below any real score (a converged fraction minus penalties >= -1 - ...)
-LEVELS = ("kinematic", "dynamic", "actuator")
 MIN_HELDOUT_SETS = 8  # a paired t-interval over fewer sets is too wide to decide anything
 
 
-class TuneConfigError(ValueError):
+class TuneConfigError(InputError):
     """A tuning configuration value that is not allowed."""
 
 
@@ -77,7 +76,7 @@ class TuneConfig:
     theta_tol: float = 0.05
     pos_tol: float = 0.02
     window: float = 20.0
-    include_s1: bool = False
+    include_s1: bool = pj.INCLUDE_S1
     backstepping_gain: float | str = 1.0
     theta_range: tuple[float, float] = (-math.pi, math.pi)
     s1_range: tuple[float, float] = (-1.0, 1.0)
@@ -362,9 +361,7 @@ class Objective:
         by the dynamic and actuator levels)."""
         g = self.cfg.backstepping_gain
         gain = None if g == "alpha/2" else float(g)  # None: ClosedLoop's alpha/2 default
-        return pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
-                                   pj.Plant.from_artifact(art), level, k_vel=gain,
-                                   k_torque=gain)
+        return pj.ClosedLoop.from_artifact(art, level, k_vel=gain, k_torque=gain)
 
     def measure(self, params: dict) -> dict:
         """Synthesize with `params` and evaluate on the search set: the trial's record."""

@@ -67,7 +67,6 @@ from ._roc import (
     FractionInterval as FractionInterval,
     ic_grid as ic_grid,
     ic_sobol as ic_sobol,
-    measure as measure,
     plot_maps as plot_maps,
     PROFILE_SEED_STRIDE as PROFILE_SEED_STRIDE,
     random_profiles as random_profiles,

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from ._evaluate import EvalSettings, evaluate, ProfileBatch, stack_profiles
+from ._evaluate import ProfileBatch, stack_profiles
 from ._paths import random_profile
 
 
@@ -305,20 +306,6 @@ def to_state_x0(names: Sequence[str], points: np.ndarray, level: str) -> np.ndar
     return np.concatenate([points[:, [idx["u"], idx["r"]]], kin], axis=1)
 
 
-def measure(loop, profiles: ProfileBatch, x0s: np.ndarray, settings: EvalSettings,
-            **kwargs) -> dict[str, np.ndarray]:
-    """Evaluate every (profile, initial condition) pair; metrics shaped (P, I).
-
-    Pairs are ordered profile-major (flat index p·I + i), as in the sweep file.
-    `kwargs` go to `evaluate` (chunk_size, dtype, mesh, ...).
-    """
-    P, I = profiles.size, len(x0s)
-    flat_x0 = np.tile(np.asarray(x0s), (P, 1))
-    pidx = np.repeat(np.arange(P), I)
-    out = evaluate(loop, profiles, flat_x0, pidx, settings, **kwargs)
-    return {k: v.reshape(P, I) for k, v in out.items()}
-
-
 def summary(converged, failed, confidence: float = 0.95, *, mask=None, seed: int = 0
             ) -> dict:
     """Converged fraction of the finished pairs with its interval, and the failure count.
@@ -365,7 +352,8 @@ def plot_maps(ic: Mapping[str, np.ndarray], converged: np.ndarray,
     **Arguments:**
 
     - `ic`: axis name → (I,) initial values (theta, s1, y1 at least).
-    - `converged`, `settling_time`: (P, I) from `measure` (or the sweep file).
+    - `converged`, `settling_time`: (P, I) per (profile, initial condition), e.g. from the
+      sweep file (`open_sweep`); NaN marks pairs not computed.
     - `out_dir`: folder for `roc_theta_y1.png` and `roc_s1_y1.png`.
     - `at`: slice positions (default 0); `slab`: half-widths for scattered (Sobol) points;
       without it the nearest grid value is used.
@@ -381,12 +369,17 @@ def plot_maps(ic: Mapping[str, np.ndarray], converged: np.ndarray,
     slab = slab or {}
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    conv = np.asarray(converged, bool).reshape(-1, len(ic["theta"]))
+    # float with NaN for pairs not computed (an interrupted sweep), which are left out
+    conv = np.asarray(converged, float).reshape(-1, len(ic["theta"]))
     st = np.asarray(settling_time, float).reshape(conv.shape)
-    frac = conv.mean(axis=0)
-    with np.errstate(all="ignore"):
-        med = np.nanmedian(np.where(conv, st, np.nan), axis=0) if conv.any() else \
-            np.full(conv.shape[1], np.nan)
+    n_prof = conv.shape[0]
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns stay NaN
+        frac = np.nanmean(conv, axis=0)
+        med = np.nanmedian(np.where(conv == 1, st, np.nan), axis=0)
+    never = frac == 0
+    # the fraction over P profiles takes P + 1 values: one colour each
+    frac_cmap = plt.get_cmap("RdYlGn", n_prof + 1)
     paths = []
     for xa, fixed, name in (("theta", "s1", "roc_theta_y1.png"), ("s1", "theta",
                                                                    "roc_s1_y1.png")):
@@ -394,13 +387,21 @@ def plot_maps(ic: Mapping[str, np.ndarray], converged: np.ndarray,
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
         xs, ys = np.asarray(ic[xa])[mask], np.asarray(ic["y1"])[mask]
         for ax, val, label, cmap, lim in (
-                (axes[0], frac[mask], "converged fraction", "RdYlGn", (0, 1)),
-                (axes[1], med[mask], "median settling time [s]", "viridis", (None, None))):
+                (axes[0], frac[mask], f"converged fraction over {n_prof} profiles", frac_cmap,
+                 (-0.5 / n_prof, 1 + 0.5 / n_prof)),
+                (axes[1], med[mask], "median settling time of converged pairs [s]",
+                 "viridis", (None, None))):
+            ax.set_facecolor("0.85")  # grey: no value (not computed, or never converged)
             sc = ax.scatter(xs, ys, c=val, cmap=cmap, vmin=lim[0], vmax=lim[1], s=36,
-                            marker="s", edgecolors="none", plotnonfinite=True)
+                            marker="s", edgecolors="none")
             fig.colorbar(sc, ax=ax, label=label)
             ax.set_xlabel(f"{xa}_0 [{UNITS[xa]}]")
             ax.set_ylabel("y1_0 [m]")
+        nv = never[mask]
+        if nv.any():  # shown, not dropped: the settling panel has no value for them
+            axes[1].scatter(xs[nv], ys[nv], marker="x", c="k", s=20,
+                            label=f"never converged ({int(nv.sum())})")
+            axes[1].legend(fontsize=8, loc="upper right")
         where = (f"{fixed}_0 = {np.asarray(ic[fixed])[mask][0]:+.3g}" if slab.get(fixed) is None
                  and mask.any() else f"|{fixed}_0 − {at[fixed]:g}| ≤ {slab.get(fixed)}")
         fig.suptitle(f"{title} region of convergence, {where} ({int(mask.sum())} ICs × "

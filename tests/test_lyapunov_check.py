@@ -1,7 +1,6 @@
 """The sampled Lyapunov check: V̇ against finite differences, and a wrong certificate flagged.
 Also the ROC helpers (Wilson interval, Sobol/grid ICs, maps, report section)."""
 
-import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -82,24 +81,6 @@ def test_sampled_check_errors(robust):
         ly.sampled_check(ctl, speed=0.1, rho_min=-1, rho_max=1, rho_bar=2, n_samples=0)
     with pytest.raises(ValueError, match="expected rho_max > rho_min"):
         ly.sampled_check(ctl, speed=0.1, rho_min=1, rho_max=-1, rho_bar=2)
-
-
-def test_wilson_interval_closed_forms():
-    # k = 0: the interval is [0, z²/(n + z²)]
-    z = 1.959963984540054
-    lo, hi = roc.wilson_interval(0, 100)
-    assert lo == 0.0 and hi == pytest.approx(z * z / (100 + z * z), rel=1e-12)
-    # k = n/2: symmetric around 1/2 with half-width z·sqrt(n/4 + z²/4)/(n + z²)
-    lo, hi = roc.wilson_interval(50, 100)
-    half = z * math.sqrt(100 / 4 + z * z / 4) / (100 + z * z)
-    assert (lo, hi) == pytest.approx((0.5 - half, 0.5 + half), rel=1e-12)
-    # a textbook value (Wilson 1927; Newcombe 1998, case 81/263): 0.2553–0.3662
-    lo, hi = roc.wilson_interval(81, 263)
-    assert (round(lo, 4), round(hi, 4)) == (0.2553, 0.3662)
-    with pytest.raises(ValueError, match="expected 0 <= successes <= trials"):
-        roc.wilson_interval(5, 3)
-    with pytest.raises(ValueError, match=r"confidence: expected a number in \(0, 1\)"):
-        roc.wilson_interval(1, 3, confidence=1.5)
 
 
 def test_initial_condition_designs():
