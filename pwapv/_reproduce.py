@@ -29,6 +29,8 @@ import pwapv_jax as pj
 import synthesis
 from pwapv_contract import save_artifact, save_every, thesis
 
+from ._console import Progress, verbosity_of
+
 
 T_FINAL = pj.THESIS_T_FINAL
 DT = 0.01  # RK4 step [s]; the fast path, because sliding on facets stalls adaptive steps
@@ -128,18 +130,23 @@ def _timed(log: list[str], text: str, fn, *args):
     return value
 
 
-def reproduce(out: Path, echo=print) -> Reproduction:
+STAGES = ("synthesis 'thesis'", "synthesis 'recommended'", "closed-loop simulations",
+          "Soeanto baseline", "figures and report")
+
+
+def reproduce(out: Path, stage=lambda name: None) -> Reproduction:
     """Synthesize, simulate and run the baseline; writes only the two artifacts into `out`.
 
-    **Arguments:** `out`: an existing folder; `echo`: called with one progress line per stage.
+    **Arguments:** `out`: an existing folder; `stage`: called with the name of each stage of
+    `STAGES` as it starts (the last one, the files, is the caller's).
     """
     start = time.perf_counter()
     log: list[str] = []
     synthesized = {}
     for label in LABELS:
+        stage(f"synthesis '{label}'")
         synthesized[label] = _synthesize(label, out, log)
-        err = synthesized[label].error
-        echo(f"pwapv reproduce: synthesis '{label}': {'failed: ' + err if err else 'done'}")
+    stage("closed-loop simulations")
 
     profile = pj.thesis_profile()
     x0s = pj.THESIS_X0S
@@ -155,7 +162,6 @@ def reproduce(out: Path, echo=print) -> Reproduction:
             traj = _timed(log, f"'{name}': 5 actuator-level trajectories (RK4, dt = {DT} s, "
                                f"{T_FINAL:g} s)", _simulate, loop, x0s, profile)
             runs.append(Run(name, loop, traj, s.artifact))
-            echo(f"pwapv reproduce: simulated '{name}'")
 
     exact = reference = None
     if runs:
@@ -175,10 +181,10 @@ def reproduce(out: Path, echo=print) -> Reproduction:
         except Exception as err:  # pragma: no cover - diagnostic only
             log.append(f"Tsit5 reference failed: {err!r}")
 
+    stage("Soeanto baseline")
     base_loop = pj.SoeantoLoop.build(pj.Plant.thesis())
     baseline = Run("Soeanto et al.", base_loop, _timed(
         log, "Soeanto baseline, particular case", _simulate, base_loop, x0s[:1], profile))
-    echo("pwapv reproduce: simulated the Soeanto baseline")
     return Reproduction(synthesized, runs, exact, reference, baseline, profile, log,
                         time.perf_counter() - start)
 
@@ -596,9 +602,12 @@ def run_reproduce(args: argparse.Namespace) -> int:
     """`pwapv reproduce`: the whole chapter-6 reproduction into `args.out`."""
     out = Path(getattr(args, "out", None) or "reproduce-out")
     out.mkdir(parents=True, exist_ok=True)
-    rep = reproduce(out, echo=lambda line: print(line, flush=True))
-    figures = write_figures(out, rep)
-    (out / "report.md").write_text(render_report(rep, figures))
+    with Progress("reproduce", "reproduce", len(STAGES), verbosity=verbosity_of(args),
+                  unit="stages") as bar:
+        rep = reproduce(out, stage=bar.stage)
+        bar.stage("figures and report")
+        figures = write_figures(out, rep)
+        (out / "report.md").write_text(render_report(rep, figures))
     print(f"pwapv reproduce: wrote {out / 'report.md'} and {len(figures)} figures in "
           f"{rep.elapsed_s:.0f} s")
     return 0

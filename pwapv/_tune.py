@@ -33,6 +33,8 @@ import pwapv_jax as pj
 import synthesis
 from pwapv_contract import InputError, LEVELS, read_config, save_artifact, validate_artifact
 
+from ._console import optuna_log_level, Progress, verbosity_of
+
 
 STUDY_NAME = "pwapv-tune"
 FAILURE_SCORE = -1.0  # below any real score (a converged fraction minus penalties >= -1 - ...)
@@ -443,28 +445,36 @@ def _finished(study) -> int:
                for t in study.get_trials(deepcopy=False))
 
 
-def _worker(config_path: str, folder: str, n_trials: int, worker_seed: int) -> None:
-    """One worker process: build the objective once, then run trials until n_trials finish."""
+def _worker(config_path: str, folder: str, n_trials: int, worker_seed: int,
+            verbosity: int = 0, on_trial=None) -> None:
+    """One worker process: build the objective once, then run trials until n_trials finish.
+
+    `verbosity` sets Optuna's log level (`-q`/`-v`); `on_trial(finished)` is called after
+    each trial (in-process runs only: a spawned worker cannot call back).
+    """
     from ._startup import enable_x64
 
     enable_x64()  # a spawned worker is a process start-up of its own
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    optuna.logging.set_verbosity(optuna_log_level(verbosity))
     cfg = load_tune_config(config_path)
     objective = Objective(cfg)
     study = optuna.load_study(study_name=STUDY_NAME, storage=_storage(Path(folder)),
                               sampler=optuna.samplers.TPESampler(seed=worker_seed))
     states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL)
+    callbacks = [optuna.study.MaxTrialsCallback(n_trials, states=states)]
+    if on_trial is not None:
+        callbacks.append(lambda st, _trial: on_trial(_finished(st)))
     while _finished(study) < n_trials:
-        study.optimize(objective, n_trials=1, catch=(Exception,),
-                       callbacks=[optuna.study.MaxTrialsCallback(n_trials, states=states)])
+        study.optimize(objective, n_trials=1, catch=(Exception,), callbacks=callbacks)
 
 
-def run_study(config_path: str | Path, folder: str | Path, n_trials: int, workers: int = 1
-              ) -> Any:
+def run_study(config_path: str | Path, folder: str | Path, n_trials: int, workers: int = 1,
+              verbosity: int = 0) -> Any:
     """Create or resume the study in `folder` and run it until `n_trials` trials finished.
 
     Trials left RUNNING by an interrupted run are marked FAIL (their worker is gone), so a
-    resumed study keeps every finished trial and only adds new ones.
+    resumed study keeps every finished trial and only adds new ones. `verbosity` (-1, 0, 1)
+    sets Optuna's log level and the progress shown on stderr.
     """
     cfg = load_tune_config(config_path)
     if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
@@ -480,22 +490,30 @@ def run_study(config_path: str | Path, folder: str | Path, n_trials: int, worker
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         storage.set_trial_user_attr(t._trial_id, "failure", "interrupted (worker stopped)")
         storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
-    if workers == 1:
-        _worker(str(config_path), str(folder), n_trials, cfg.sampler_seed)
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        procs = [ctx.Process(target=_worker,
-                             args=(str(config_path), str(folder), n_trials, cfg.sampler_seed + w))
-                 for w in range(workers)]
-        for p in procs:
-            p.start()
-        try:
+    with Progress("tune", "trials", n_trials, verbosity=verbosity, unit="trials",
+                  completed=_finished(study)) as bar:
+        if workers == 1:
+            _worker(str(config_path), str(folder), n_trials, cfg.sampler_seed, verbosity,
+                    bar.update)
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            procs = [ctx.Process(target=_worker,
+                                 args=(str(config_path), str(folder), n_trials,
+                                       cfg.sampler_seed + w, verbosity))
+                     for w in range(workers)]
             for p in procs:
-                p.join()
-        except KeyboardInterrupt:
-            for p in procs:
-                p.terminate()
-            raise
+                p.start()
+            try:
+                while any(p.is_alive() for p in procs):
+                    procs[0].join(timeout=2.0)  # the journal tells how far the workers are
+                    bar.update(_finished(optuna.load_study(study_name=STUDY_NAME,
+                                                           storage=storage)))
+                for p in procs:
+                    p.join()
+            except KeyboardInterrupt:
+                for p in procs:
+                    p.terminate()
+                raise
     return optuna.load_study(study_name=STUDY_NAME, storage=storage)
 
 
@@ -923,7 +941,7 @@ def run_tune(args: argparse.Namespace) -> int:
     """Handler of `pwapv tune CONFIG --trials N --workers W --out FOLDER`."""
     cfg = load_tune_config(args.config)
     t0 = time.perf_counter()
-    study = run_study(args.config, args.out, args.trials, args.workers)
+    study = run_study(args.config, args.out, args.trials, args.workers, verbosity_of(args))
     elapsed = time.perf_counter() - t0
     summary = write_outputs(study, cfg, Path(args.out))
     print(f"{summary['trials']} trials finished ({summary['failures']} failures) in "

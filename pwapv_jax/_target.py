@@ -57,7 +57,7 @@ class Target(eqx.Module):
              n: int = 3) -> "Target":
         """A target law; `Yv0`, `Yv1` default to zeros of shape (M, 1, n)."""
         zeros = np.zeros((M, 1, n))
-        return cls(k1=jnp.asarray(float(k1)),
+        return cls(k1=jnp.asarray(k1, dtype=float),
                    Yv0=jnp.asarray(zeros if Yv0 is None else Yv0, dtype=float),
                    Yv1=jnp.asarray(zeros if Yv1 is None else Yv1, dtype=float), mode=mode)
 

@@ -76,9 +76,21 @@ def test_bad_initial_state(loop):
         loop.initial_state(jnp.zeros(4), pj.thesis_profile())
 
 
+def _np_r_des_complex(x1, u, c, k1=1.0, k2=1.0, gamma=1.0, kd=1.0, ta=math.pi / 4):
+    """`_np_r_des` in numpy functions that take complex arguments (for the complex step)."""
+    th, s1, y1 = x1
+    sd = u * np.cos(th) + k1 * s1
+    y1dot = u * np.sin(th) - c * sd * s1
+    d = -ta * np.tanh(kd * y1)
+    ddot = -ta * kd * (1 - np.tanh(kd * y1) ** 2) * y1dot
+    ratio = np.cos((th + d) / 2) * np.sinc((th - d) / (2 * np.pi))
+    return c * sd + ddot - gamma * y1 * u * ratio - k2 * (th - d)
+
+
 class NumpySoeanto:
-    """The baseline's torque and voltage layers in numpy: ṙ_des and Ṫ_des by central finite
-    differences where `pwapv_jax` uses `jax.jvp`, the motors by (2.14)–(2.16)."""
+    """The baseline's torque and voltage layers in numpy: ṙ_des by the complex step and Ṫ_des
+    by a central finite difference, where `pwapv_jax` uses `jax.jvp`; the motors by
+    (2.14)–(2.16)."""
 
     def __init__(self, prof_t, prof_c):
         from pwapv_contract import thesis
@@ -106,12 +118,12 @@ class NumpySoeanto:
         u, r, x1 = x2[0], x2[1], x2[2:5]
         x1dot, sd = self.kin(x1, u, r, c)
         au = -(u - self.ud)
-        h = 1e-6
         d = np.concatenate([x1dot, [au, dcds * sd]])
-        f = lambda z: _np_r_des(z[:3], z[3], z[4])
+        f = lambda z: _np_r_des_complex(z[:3], z[3], z[4])
         z = np.concatenate([x1, [u, c]])
-        rd = f(z)
-        rd_dot = (f(z + h * d) - f(z - h * d)) / (2 * h)
+        rd = f(z).real
+        # the complex step is exact to rounding, so the outer difference below stays clean
+        rd_dot = f(z + 1e-30j * d).imag / 1e-30
         delta = -math.pi / 4 * math.tanh(x1[2])
         ar = rd_dot - (r - rd) - (x1[0] - delta)
         common, diff = self.m * self.rw / 2 * au, self.I * self.rw / (2 * self.ch) * ar
@@ -124,7 +136,7 @@ class NumpySoeanto:
         x1dot, sd = self.kin(x2[2:5], u, r, c)
         x2dot = np.concatenate([[(T[0] + T[1]) / (self.m * self.rw),
                                  self.ch * (T[0] - T[1]) / (self.I * self.rw)], x1dot, [sd]])
-        h = 1e-6
+        h = 1e-5
         Tdes, rd = self.torques(x2, c, dcds)
         Tdes_dot = (self.torques(x2 + h * x2dot, c + h * dcds * sd, dcds)[0]
                     - self.torques(x2 - h * x2dot, c - h * dcds * sd, dcds)[0]) / (2 * h)
