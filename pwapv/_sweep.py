@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 
@@ -61,10 +62,15 @@ def run_sweep(args: argparse.Namespace) -> int:
     controllers, before anything slow; `NotCertified` (exit 3) under `require_certified`.
     """
     cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
+    if getattr(args, "baseline", None):
+        # through the config, so the file records it and --resume checks it
+        raw = json.loads(cfg.to_json())
+        cfg = pj.SweepConfig.from_dict({**raw, "simulation": {**raw["simulation"],
+                                                              "law": args.baseline}})
     out = _check_out(args)
     artifact = load_artifact(args.controller)
     sha = artifact_hash(args.controller)
-    if not artifact["certificate"]["certified"]:
+    if not artifact["certificate"]["certified"] and cfg.simulation["law"] == "pwapv":
         text = "the controller artifact is not certified (certificate.certified = false)"
         if getattr(args, "require_certified", False):
             raise NotCertified(f"--controller '{args.controller}': {text}, and "

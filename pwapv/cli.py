@@ -197,6 +197,10 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="results netCDF file")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted sweep (the file must exist and match)")
+    p.add_argument("--baseline", choices=("soeanto",), default=None,
+                   help="run the Soeanto et al. baseline instead of the controller's law, on "
+                        "the controller's robot and path and the same pairs (sets "
+                        "[simulation] law)")
     _force_option(p, "overwrite an existing --out file (not with --resume)")
     _certified_option(p)
     p.set_defaults(handler=_run_sweep)

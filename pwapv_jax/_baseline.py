@@ -37,7 +37,7 @@ from ._paths import CurvatureProfile
 from ._target import Target
 
 
-BASELINE_LEVELS = ("dynamic", "actuator")
+BASELINE_LEVELS = ("kinematic", "dynamic", "actuator")
 
 
 class SoeantoLoop(eqx.Module):
@@ -81,13 +81,16 @@ class SoeantoLoop(eqx.Module):
     @property
     def state_names(self) -> tuple[str, ...]:
         """Names of the state components at this level."""
+        if self.level == "kinematic":
+            return ("theta", "s1", "y1", "s")
         base = ("u", "r", "theta", "s1", "y1", "s")
         return ("T_R", "T_L") + base if self.level == "actuator" else base
 
     @property
     def input_names(self) -> tuple[str, ...]:
-        """The level's inputs: torques, or voltages at the actuator level."""
-        return ("V_R", "V_L") if self.level == "actuator" else ("T_R", "T_L")
+        """The level's inputs: r_des, torques, or voltages at the actuator level."""
+        return {"kinematic": ("r_des",), "dynamic": ("T_R", "T_L")}.get(self.level,
+                                                                       ("V_R", "V_L"))
 
     @property
     def n_state(self) -> int:
@@ -171,6 +174,10 @@ class SoeantoLoop(eqx.Module):
 
     def field(self, x: State, c: ScalarLike, dc_ds: ScalarLike) -> State:
         """dx/dt given c(s) and c′(s) at the state's s (`curvature_at`)."""
+        if self.level == "kinematic":
+            x1, u = x[:3], self.plant.speed
+            return jnp.concatenate([self.kinematics(x1, u, self.r_des(x1, u, c), c),
+                                    self.target_speed(x1, u)[None]])
         if self.level == "dynamic":
             return self._x2_dot(self.torque_law(x, c, dc_ds), x, c)
         T, x2 = x[:2], x[2:]
@@ -185,6 +192,9 @@ class SoeantoLoop(eqx.Module):
     def outputs_at(self, x: State, c: ScalarLike, dc_ds: ScalarLike
                    ) -> tuple[Input, Scalar, RegionIndex, Flag]:
         """(the level's inputs, r_des, region = −1, no saturation) at one state."""
+        if self.level == "kinematic":
+            rd = self.r_des(x[:3], self.plant.speed, c)
+            return rd[None], rd, jnp.asarray(-1), jnp.asarray(False)
         x2 = x[2:] if self.level == "actuator" else x
         rd = self.r_des(x2[2:5], x2[0], c)
         inputs = (self.voltage_law(x, c, dc_ds) if self.level == "actuator"
@@ -206,6 +216,8 @@ class SoeantoLoop(eqx.Module):
             raise ValueError(f"SoeantoLoop initial state: expected 3 values (theta,s1,y1) or "
                              f"{self.n_state} ({','.join(self.state_names)}), found {x0.size}")
         s0 = self.plant.speed * t0
+        if self.level == "kinematic":
+            return jnp.concatenate([x0, jnp.stack([s0])])
         c, dc_ds = self.curvature(s0, profile)
         u = self.plant.speed
         x2 = jnp.concatenate([jnp.stack([u, self.r_des(x0, u, c)]), x0, jnp.stack([s0])])

@@ -30,14 +30,22 @@ from typing import Any
 
 import numpy as np
 
-from pwapv_contract import divides, InputError, read_file, RK4_REAL_STABILITY
+from pwapv_contract import (
+    DERIVATIVES,
+    divides,
+    InputError,
+    LEVELS,
+    read_file,
+    RK4_REAL_STABILITY,
+)
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._metrics import INCLUDE_S1
 
 
-LEVELS = ("kinematic", "dynamic", "actuator")
-DERIVATIVES = ("thesis", "exact")
+# the law under test: the artifact's PWAPV controller, or the Soeanto baseline on the
+# artifact's robot and path (the same pairs, so the two compare)
+LAWS = ("pwapv", "soeanto")
 SAMPLINGS = ("grid", "sobol")
 PROFILE_KINDS = ("random", "thesis", "constant")
 SHARDING = ("auto", "none")
@@ -55,6 +63,7 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
         "sharding": (str, "auto"), "cpu_devices": ((str, int), "auto"),
         "k_vel": ((int, float), None),
         "k_torque": ((int, float), None),
+        "law": (str, "pwapv"), "soeanto_k1": ((int, float), 1.0),
     },
     "convergence": {
         "theta_tol": ((int, float), 0.05), "pos_tol": ((int, float), 0.02),
@@ -141,7 +150,7 @@ class SweepConfig:
     def _check(self) -> None:
         s, c, ic, p = self.simulation, self.convergence, self.initial_conditions, self.profiles
         for key, allowed in (("level", LEVELS), ("derivatives", DERIVATIVES),
-                             ("dtype", DTYPES), ("sharding", SHARDING)):
+                             ("dtype", DTYPES), ("sharding", SHARDING), ("law", LAWS)):
             if s[key] not in allowed:
                 raise _err("simulation", key, s[key], f"one of {', '.join(allowed)}")
         cpu = s["cpu_devices"]
@@ -159,6 +168,11 @@ class SweepConfig:
         if divides(s["dt_save"], s["t_final"]) is None:
             raise _err("simulation", "dt_save", s["dt_save"], f"an interval that divides "
                        f"t_final = {s['t_final']}")
+        if not (math.isfinite(s["soeanto_k1"]) and s["soeanto_k1"] > 0):
+            raise _err("simulation", "soeanto_k1", s["soeanto_k1"], "a positive gain [1/s]")
+        if s["law"] == "soeanto" and "saturation" in s:
+            raise _err("simulation", "saturation", s["saturation"],
+                       "no saturation with law = \"soeanto\" (the baseline has no clip)")
         if "saturation" in s:
             if s["level"] != "actuator":
                 raise _err("simulation", "saturation", s["saturation"],
@@ -263,6 +277,7 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
     """The closed loop, profiles, initial conditions and settings of a config."""
     import jax.numpy as jnp
 
+    from ._baseline import SoeantoLoop
     from ._closed_loop import ClosedLoop
     from ._evaluate import EvalSettings, stack_profiles
     from ._model import Plant
@@ -279,9 +294,15 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
                        f"(while clipped, the motor pole R_a/L_a = "
                        f"{float(plant.R_a / plant.L_a):.3g} 1/s is not cancelled; RK4 is "
                        f"stable only for dt·R_a/L_a <= {RK4_REAL_STABILITY})")
-    loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
-                                    k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),
-                                    v_max=s.get("saturation"))
+    if s["law"] == "soeanto":
+        # the baseline's own default gains are 1 1/s; ClosedLoop's are the thesis's α/2
+        loop = SoeantoLoop.build(plant, k1=s["soeanto_k1"], k_u=s.get("k_vel", 1.0),
+                                 k_r=s.get("k_vel", 1.0), k_torque=s.get("k_torque", 1.0),
+                                 level=s["level"])
+    else:
+        loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
+                                        k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),
+                                        v_max=s.get("saturation"))
     settings = EvalSettings.make(s["t_final"], s["dt"], s["dt_save"], c["theta_tol"],
                                  c["pos_tol"], c["window"], c["include_s1"])
     ranges = {a: ic[a] for a in ("theta", "s1", "y1", "u", "r") if a in ic}

@@ -7,6 +7,7 @@ import textwrap
 import warnings
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
@@ -294,3 +295,25 @@ def test_saturation_step_limit_and_bad_toml(tmp_path, setup):
 def test_example_config_is_valid():
     cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep.toml")
     assert cfg.simulation["level"] in sw.LEVELS
+
+
+def test_baseline_runs_on_the_same_pairs(setup, tmp_path):
+    """`pwapv sweep --baseline soeanto`: the Soeanto law on the controller's robot and the
+    config's pairs; its file records the law, and its metrics equal single trajectories of
+    `SoeantoLoop` on the same profiles and initial conditions."""
+    d, cfg_path, cfg, art, sha = setup
+    out = tmp_path / "base.nc"
+    assert main(["sweep", str(cfg_path), "--controller", str(CONTROLLER), "--baseline",
+                 "soeanto", "--out", str(out)]) == 0
+    ds = pj.open_sweep(out, complete=True)
+    assert json.loads(ds.attrs["config"])["simulation"]["law"] == "soeanto"
+    problem = sw.build_problem(sw.SweepConfig.from_dict(
+        {**json.loads(cfg.to_json()), "simulation": {**cfg.simulation, "law": "soeanto"}}), art)
+    assert isinstance(problem.loop, pj.SoeantoLoop)
+    loop = pj.SoeantoLoop.build(pj.Plant.from_artifact(art), level="kinematic")
+    for p, i in ((0, 0), (1, 7)):
+        m = pj.trajectory_metrics(loop, problem.profiles[p], jnp.asarray(problem.x0s[i]),
+                                  problem.settings)
+        np.testing.assert_allclose(float(ds["y1_final"].values[p, i]), float(m.y1_final),
+                                   rtol=0, atol=1e-12)
+        assert float(ds["converged"].values[p, i]) == float(m.converged)
