@@ -1,4 +1,7 @@
-"""The `pwapv-controller/1` artifact: the one data boundary between synthesis and simulation.
+"""The `pwapv-controller/2` artifact: the one data boundary between synthesis and simulation.
+
+Version 2 adds the virtual target (`target`, `decision.Y_v`, `certificate.region`); version 1
+files still load, unchanged, as target mode "fixed".
 
 This module uses only the standard library and numpy, so that `synthesis` (cvxpy, never JAX)
 and `pwapv_jax` (JAX, never cvxpy) can both read and write the same file. The format is
@@ -18,11 +21,14 @@ import numpy as np
 from ._io import read_file
 
 
-FORMAT = "pwapv-controller/1"
+FORMAT = "pwapv-controller/2"
+FORMATS_READ = ("pwapv-controller/1", FORMAT)
+TARGET_MODES = ("fixed", "soeanto", "lmi")
+FIXED_TARGET = {"mode": "fixed", "k1": None, "v_max": None, "feedforward": False}
 
 
 class ArtifactError(ValueError):
-    """An artifact that does not follow `pwapv-controller/1`; the message names the key."""
+    """An artifact that does not follow `pwapv-controller/2` (or /1); the message names the key."""
 
 
 def _fail(key: str, found: Any, expected: str) -> None:
@@ -89,9 +95,9 @@ def validate_artifact(obj: Any) -> dict:
     if not isinstance(obj, dict):
         _fail("<root>", type(obj).__name__, "a JSON object")
     fmt = _get(obj, "format", "")
-    if fmt != FORMAT:
-        _fail("format", fmt, f"'{FORMAT}'")
-    out: dict[str, Any] = {"format": FORMAT}
+    if fmt not in FORMATS_READ:
+        _fail("format", fmt, " or ".join(f"'{f}'" for f in FORMATS_READ))
+    out: dict[str, Any] = {"format": fmt}
     for key in ("n", "m", "M"):
         value = _get(obj, key, "")
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -199,6 +205,10 @@ def validate_artifact(obj: Any) -> dict:
             out["decision"]["multipliers"][name] = _affine(
                 mult, name, "decision.multipliers", c0.shape, finite=solved)
 
+    out["target"] = _target(obj, n, M, out["decision"], dec, solved)
+    if "region" in cert:
+        out["certificate"]["region"] = _region(cert["region"], n)
+
     for section, keys in (
         ("vehicle", ("mass", "inertia", "half_track", "wheel_radius")),
         ("motor", ("K_b", "K_m", "R_a", "L_a")),
@@ -222,6 +232,67 @@ def validate_artifact(obj: Any) -> dict:
     for key in obj:
         if key not in out:
             out[key] = obj[key]
+    return out
+
+
+def _optional_positive(obj: dict, key: str, path: str, needed: bool) -> float | None:
+    value = obj.get(key)
+    if value is None:
+        if needed:
+            _fail(f"{path}.{key}", value, "a positive number")
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
+            value) or value <= 0:
+        _fail(f"{path}.{key}", value, "a positive number or null")
+    return float(value)
+
+
+def _target(obj: dict, n: int, M: int, decision: dict, dec: dict, solved: bool) -> dict:
+    """The `target` object (how the virtual target moves); absent means mode "fixed"."""
+    if "target" not in obj:
+        return dict(FIXED_TARGET)
+    tgt = _get(obj, "target", "")
+    mode = _get(tgt, "mode", "target")
+    if mode not in TARGET_MODES:
+        _fail("target.mode", mode, " or ".join(f"'{m}'" for m in TARGET_MODES))
+    out = dict(tgt)
+    out["k1"] = _optional_positive(tgt, "k1", "target", mode == "soeanto")
+    out["v_max"] = _optional_positive(tgt, "v_max", "target", mode == "lmi")
+    ff = _get(tgt, "feedforward", "target")
+    if not isinstance(ff, bool):
+        _fail("target.feedforward", ff, "true or false")
+    if mode != "fixed" and not ff:
+        _fail("target.feedforward", ff, f"true for mode '{mode}' (r = c s_dot + K x + k)")
+    if mode == "lmi":
+        decision["Y_v"] = _affine(dec, "Y_v", "decision", (M, 1, n), finite=solved)
+    return out
+
+
+def _region(reg: Any, n: int) -> dict:
+    """The `certificate.region` object: E(c) = {x^T Q(c)^-1 x <= gamma} inside a box."""
+    if not isinstance(reg, dict):
+        _fail("certificate.region", reg, "an object")
+    out = dict(reg)
+    gamma = _scalar(reg, "gamma", "certificate.region")
+    if gamma <= 0:
+        _fail("certificate.region.gamma", gamma, "a positive number")
+    box = _get(reg, "box", "certificate.region")
+    out["box"] = {}
+    for key in ("theta", "s1", "y1"):
+        v = _scalar(box, key, "certificate.region.box")
+        if v <= 0:
+            _fail(f"certificate.region.box.{key}", v, "a positive half-width")
+        out["box"][key] = v
+    if out["box"]["theta"] >= math.pi:
+        _fail("certificate.region.box.theta", out["box"]["theta"], "a half-width < pi")
+    if "extents" in reg:
+        out["extents"] = _array(reg, "extents", "certificate.region", (n,), finite=False)
+    pts = reg.get("contains", [])
+    try:
+        arr = np.asarray(pts, dtype=float).reshape(-1, n)
+    except (TypeError, ValueError):
+        _fail("certificate.region.contains", pts, f"a list of points of {n} numbers")
+    out["contains"] = arr
     return out
 
 
@@ -269,7 +340,7 @@ def _from_json(obj: Any) -> Any:
 
 
 def load_artifact(path: str | Path) -> dict:
-    """Read and validate a `pwapv-controller/1` file.
+    """Read and validate a `pwapv-controller/2` (or /1) file.
 
     **Arguments:**
 

@@ -157,6 +157,8 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9) -> dict:
     """
     par = art["parameters"]
     form = par["formulation"]
+    if form == "virtual-target":
+        return vt_recheck(art, dense_factor)
     grid = np.asarray(art["rho"]["grid"], dtype=float)
     dense = dense_grid(art["rho"]["min"], art["rho"]["max"], len(grid), dense_factor)
     M = art["M"]
@@ -228,5 +230,348 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9) -> dict:
         smin = min(float(_affine(mult[k], r).min()) for k in ("sigma", "nu") for r in dense)
         checks["multipliers_positive"] = {"ok": smin > 0, "value": smin}
     out["checks"] = checks
+    out["certified"] = bool(all(c["ok"] for c in checks.values()))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The virtual-target certificate (issue 11): everything rebuilt from the artifact's numbers and
+# the kinematics (2.12) written out again here, not imported from synthesis._vt.
+
+_J = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+_PHI = {"y1": (2, np.sin), "s1": (1, lambda t: np.cos(t) - 1.0)}
+
+
+def _vt_rows(mode: str) -> tuple[str, ...]:
+    # soeanto's target cancels u cos(theta) in s1'; the lmi target leaves u (cos - 1) there
+    return ("y1",) if mode == "soeanto" else ("y1", "s1")
+
+
+def vt_speed_range(art: dict, points: int = 100001) -> np.ndarray:
+    """Per slab, an enclosure [lo, hi] of s_dot [m/s] over the slab inside the box: (M, 2).
+
+    soeanto: u cos(theta) + k1 s1 with |s1| <= box.s1; the range of cos on the slab is taken
+    from a grid widened by spacing / 2 (|d cos| <= 1). lmi: u -/+ v_max.
+    """
+    tgt, u = art["target"], art["path"]["speed"]
+    box = art["certificate"]["region"]["box"]
+    edges = np.asarray(art["regions"]["edges"])
+    out = np.empty((art["M"], 2))
+    for i in range(art["M"]):
+        if tgt["mode"] == "lmi":
+            out[i] = (u - tgt["v_max"], u + tgt["v_max"])
+            continue
+        th = np.linspace(max(edges[i], -box["theta"]), min(edges[i + 1], box["theta"]), points)
+        pad = (th[1] - th[0]) / 2
+        cmin, cmax = np.cos(th).min() - pad, min(np.cos(th).max() + pad, 1.0)
+        out[i] = (u * cmin - tgt["k1"] * box["s1"], u * cmax + tgt["k1"] * box["s1"])
+    return out
+
+
+def vt_sectors(art: dict, points: int = 200001) -> dict:
+    """Enclosures of phi(theta)/theta per slab inside the box, for sin and cos - 1.
+
+    **Returns:** {row: (M, 2) array of [lo, hi]}. Grid extrema widened by 2 * spacing / 2,
+    with 2 a Lipschitz bound of both ratios (see `synthesis._vt.slab_bounds`).
+    """
+    box = art["certificate"]["region"]["box"]["theta"]
+    edges = np.asarray(art["regions"]["edges"])
+    out = {}
+    for name in _vt_rows(art["target"]["mode"]):
+        phi = _PHI[name][1]
+        rng = np.empty((art["M"], 2))
+        for i in range(art["M"]):
+            th = np.linspace(max(edges[i], -box), min(edges[i + 1], box), points)
+            nz = th[th != 0.0]
+            ratio = phi(nz) / nz
+            pad = 2.0 * (th[1] - th[0]) / 2
+            rng[i] = (ratio.min() - pad, ratio.max() + pad)
+        out[name] = rng
+    return out
+
+
+def vt_vertices(mode: str) -> list[tuple[int, int, tuple[int, ...]]]:
+    """All (rate sign, speed end, sector ends) vertices: (+-1, 0 or 1, one 0/1 per row)."""
+    rows = _vt_rows(mode)
+    out = []
+    for rate in (-1, 1):
+        for end in (0, 1):
+            for k in range(2 ** len(rows)):
+                out.append((rate, end, tuple((k >> j) & 1 for j in range(len(rows)))))
+    return out
+
+
+def vt_lmi_lhs(art: dict, i: int, c: float, vertex, speed: np.ndarray, sectors: dict,
+               rate_max: float) -> np.ndarray:
+    """The virtual-target LMI of region `i` at curvature `c` and `vertex`, which must be < 0.
+
+    The exact S-procedure matrix (with -tau Q L^T L Q kept; the synthesis used an upper bound
+    of it): V' + alpha V <= 0 on slab i inside E for every c_dot = rate * rate_max, every
+    w = c s_dot with s_dot in `speed[i]` and every sector slope in `sectors`.
+
+    **Arguments:** `art`: a validated virtual-target artifact; `i`: region; `c`: curvature
+    [1/m]; `vertex`: (rate sign, speed end, sector ends) of `vt_vertices`; `speed`: (M, 2)
+    [m/s]; `sectors`: {row: (M, 2)}; `rate_max`: |c_dot| bound [1/(m s)].
+    """
+    tgt, par, dec = art["target"], art["parameters"], art["decision"]
+    mode, u, n = tgt["mode"], art["path"]["speed"], art["n"]
+    rate, end, ends = vertex
+    Q = _affine(dec["Q"], c)
+    Q1 = np.asarray(dec["Q"]["c1"])
+    A = c * speed[i, end] * _J
+    if mode == "soeanto":
+        A[1, 1] -= tgt["k1"]
+    for name, e in zip(_vt_rows(mode), ends):
+        A[_PHI[name][0], 0] += u * sectors[name][i, e]
+    B = np.zeros((n, 1))
+    B[0, 0] = 1.0
+    AQ = A @ Q + B @ _affine(dec["Y"], c)[i]
+    if mode == "lmi":
+        Bv = np.zeros((n, 1))
+        Bv[1, 0] = -1.0
+        AQ = AQ + Bv @ _affine(dec["Y_v"], c)[i]
+    Om = AQ + AQ.T + par["alpha"] * Q - rate * rate_max * Q1
+    if i == art["regions"]["istar"]:
+        return _sym(Om)
+    tau, lam = float(par["tau"][i]), float(par["lam"])
+    L = np.asarray(art["regions"]["L"][i]).reshape(1, n)
+    l = float(art["regions"]["l"][i])
+    LQ = L @ Q
+    k = float(_affine(dec["k"], c)[i][0])
+    b = B * k - tau * l * LQ.T
+    top = Om - lam * Q - tau * LQ.T @ LQ
+    return _sym(np.block([[top, b], [b.T, np.full((1, 1), tau * (1 - l * l) + lam)]]))
+
+
+def _interval_bound(F0: np.ndarray, Fm: np.ndarray, F1: np.ndarray) -> float:
+    """Upper bound of lambda_max(F(c)) on an interval, F quadratic, from F at ends and middle.
+
+    With c = mid + h t, F = G0 + G1 t + G2 t^2 (t in [-1, 1]); (t, t^2) lies in the triangle
+    (-1, 1), (1, 1), (0, -1) (the chord and the two end tangents of the parabola), F is affine
+    in (t, t^2) and lambda_max is convex, so the bound is the largest lambda_max at the three
+    corners: F(-1) = F0, F(1) = F1 and G0 - G2 = 2 Fm - (F0 + F1) / 2.
+    """
+    corner = 2 * Fm - (F0 + F1) / 2
+    return float(max(np.linalg.eigvalsh(M).max() for M in (F0, F1, corner)))
+
+
+def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_000) -> dict:
+    """Sampled check of V' <= -alpha V on the TRUE nonlinear kinematic loop, inside and outside E.
+
+    The loop: r = c s_dot + K_i(c) x + k_i(c) (i the slab of the wrapped theta), s_dot as the
+    target mode designs it, theta' = r - c s_dot, s1' = u cos(theta) + c s_dot y1 - s_dot,
+    y1' = u sin(theta) - c s_dot s1 (2.12); V = x^T Q(c)^-1 x, V' = 2 x^T Q^-1 x' - c_dot
+    x^T Q^-1 Q1 Q^-1 x with c_dot at a random vertex +-rate_max (V' is affine in c_dot).
+
+    **Arguments:** `art`: a validated virtual-target artifact; `points`: samples inside E and
+    again outside E; `seed`: random seed; `chunk`: samples per numpy batch.
+
+    **Sampling:** c uniform on [rho.min, rho.max]; inside: x = chol(Q(c)) w, w uniform in the
+    unit ball (a quarter of them on its surface, where violations start); outside: x uniform
+    in theta in (-pi, pi], s1, y1 in [-2, 2] m with V > 1.
+
+    **Returns:** a dict with, for "inside" and "outside", the number of samples, of
+    violations, the worst (V' + alpha V) / V, and for "inside" the largest |r~| and |v| seen.
+    """
+    rng = np.random.default_rng(seed)
+    tgt, par, dec = art["target"], art["parameters"], art["decision"]
+    mode, u, alpha = tgt["mode"], art["path"]["speed"], par["alpha"]
+    cmin, cmax = art["rho"]["min"], art["rho"]["max"]
+    rate = art["certificate"].get("rate_max_recheck", art["rho"]["rate_max"])
+    edges = np.asarray(art["regions"]["edges"])
+    M = art["M"]
+    Qc0, Qc1 = np.asarray(dec["Q"]["c0"]), np.asarray(dec["Q"]["c1"])
+    Y0, Y1 = np.asarray(dec["Y"]["c0"])[:, 0], np.asarray(dec["Y"]["c1"])[:, 0]
+    k0, k1 = np.asarray(dec["k"]["c0"])[:, 0], np.asarray(dec["k"]["c1"])[:, 0]
+    if mode == "lmi":
+        Yv0, Yv1 = np.asarray(dec["Y_v"]["c0"])[:, 0], np.asarray(dec["Y_v"]["c1"])[:, 0]
+
+    def evaluate(c, x, cdot):
+        Q = Qc0[None] + c[:, None, None] * Qc1[None]
+        P = np.linalg.inv(Q)
+        th = (x[:, 0] + np.pi) % (2 * np.pi) - np.pi  # wrapped into [-pi, pi)
+        reg = np.clip(np.searchsorted(edges, th, side="right") - 1, 0, M - 1)
+        Px = np.einsum("nij,nj->ni", P, x)
+        Y = Y0[reg] + c[:, None] * Y1[reg]
+        r_t = np.einsum("ni,ni->n", Y, Px) + k0[reg] + c * k1[reg]
+        if mode == "soeanto":
+            sdot = u * np.cos(th) + tgt["k1"] * x[:, 1]
+            v = np.zeros_like(c)
+        else:
+            Yv = Yv0[reg] + c[:, None] * Yv1[reg]
+            v = np.einsum("ni,ni->n", Yv, Px)
+            sdot = u + v
+        w = c * sdot
+        r = w + r_t  # the feed-forward law
+        xd = np.stack([r - w, u * np.cos(th) + w * x[:, 2] - sdot,
+                       u * np.sin(th) - w * x[:, 1]], axis=1)
+        V = np.einsum("ni,ni->n", x, Px)
+        Vd = 2 * np.einsum("ni,ni->n", Px, xd) - cdot * np.einsum(
+            "ni,ij,nj->n", Px, Qc1, Px)
+        return V, Vd, r_t, v
+
+    out = {}
+    for where in ("inside", "outside"):
+        n_done, viol, worst, rmax, vmax = 0, 0, -np.inf, 0.0, 0.0
+        while n_done < points:
+            m = min(chunk, points - n_done)
+            c = rng.uniform(cmin, cmax, m)
+            cdot = rate * rng.choice([-1.0, 1.0], m)
+            if where == "inside":
+                g = rng.standard_normal((m, 3))
+                g /= np.linalg.norm(g, axis=1, keepdims=True)
+                radius = np.where(rng.uniform(size=m) < 0.25, 1.0, rng.uniform(size=m) ** (1 / 3))
+                Lc = np.linalg.cholesky(Qc0[None] + c[:, None, None] * Qc1[None])
+                x = np.einsum("nij,nj->ni", Lc, g * radius[:, None])
+            else:
+                x = np.column_stack([rng.uniform(-np.pi, np.pi, m), rng.uniform(-2, 2, m),
+                                     rng.uniform(-2, 2, m)])
+            V, Vd, r_t, v = evaluate(c, x, cdot)
+            keep = V <= 1.0 if where == "inside" else V > 1.0
+            if not keep.any():
+                continue
+            V, Vd = V[keep], Vd[keep]
+            ratio = (Vd + alpha * V) / np.maximum(V, 1e-300)
+            viol += int(np.sum(ratio > 1e-9))
+            worst = max(worst, float(ratio.max()))
+            if where == "inside":
+                rmax = max(rmax, float(np.abs(r_t[keep]).max()))
+                vmax = max(vmax, float(np.abs(v[keep]).max()))
+            n_done += int(keep.sum())
+        out[where] = {"samples": int(n_done), "violations": viol, "worst_ratio": worst}
+        if where == "inside":
+            out[where].update(max_abs_r_tilde=rmax, max_abs_v=vmax)
+    return out
+
+
+def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = None,
+               seed: int = 0) -> dict:
+    """Re-check a virtual-target certificate in numpy and decide `certified`.
+
+    **Checks:** every LMI (`vt_lmi_lhs`, all vertices) on a grid `dense_factor` times finer than
+    the synthesis grid that holds c = 0, and between its points (each LMI is quadratic in c:
+    `_interval_bound`); the sector and speed enclosures recomputed here and compared with the
+    artifact's; Q(c) > 0; E(c) inside the box (Q_jj(c) <= box_j^2; affine in c, so the interval
+    ends decide); each required point x0 in E(c) ([[1, x0^T], [x0, Q(c)]] >= 0 at both ends);
+    |v| <= v_max on E ([[v_max^2, Y_v], [Y_v^T, Q]] >= 0 at both ends; mode lmi); k_i* = 0; tau,
+    lambda >= 0; and the sampled check of the true loop (`vt_lyapunov_samples`), inside E with
+    0 violations. `certified` is true only if every check passed.
+
+    **Returns:** the same keys as `recheck` where they apply (`margin`, `margin_grid`,
+    `max_eig_grid`, `max_eig_dense`, `worst_eig_dense`, `worst_rho_dense`, `dense_grid`,
+    `cond_Q`, `max_abs_K`, `checks`, `certified`), plus `margin_between`, `sampled`, and
+    `region` (`extents`, `reach`, `contains` verified, `max_abs_r_tilde_bound`).
+    """
+    par, dec = art["parameters"], art["decision"]
+    tgt, M, n = art["target"], art["M"], art["n"]
+    grid = np.asarray(art["rho"]["grid"], dtype=float)
+    dense = dense_grid(art["rho"]["min"], art["rho"]["max"], len(grid), dense_factor)
+    out: dict = {"dense_grid": dense.tolist(), "formulation": par["formulation"]}
+    finite = all(np.all(np.isfinite(np.asarray(dec[k][c]))) for k in dec if k != "multipliers"
+                 for c in ("c0", "c1"))
+    if not finite:
+        out.update(certified=False, margin=float("inf"), checks={
+            "decision_finite": {"ok": False, "value": "decision values are not finite"}})
+        return out
+    region = art["certificate"]["region"]
+    box = np.array([region["box"][k] for k in ("theta", "s1", "y1")])
+    speed = vt_speed_range(art)
+    sectors = vt_sectors(art)
+    rate = float(tgt["curvature_slope_max"]) * float(np.abs(speed).max())
+    out["rate_max_recheck"] = rate
+    verts = vt_vertices(tgt["mode"])
+
+    def worst_at(i, c):
+        return max(np.linalg.eigvalsh(vt_lmi_lhs(art, i, c, v, speed, sectors, rate)).max()
+                   for v in verts)
+
+    eg = np.array([[worst_at(i, c) for c in grid] for i in range(M)])
+    ed = np.array([[worst_at(i, c) for c in dense] for i in range(M)])
+    between = np.full((M, len(dense) - 1), -np.inf)
+    for i in range(M):
+        for v in verts:
+            F = [vt_lmi_lhs(art, i, c, v, speed, sectors, rate) for c in dense]
+            for j in range(len(dense) - 1):
+                Fm = vt_lmi_lhs(art, i, 0.5 * (dense[j] + dense[j + 1]), v, speed, sectors, rate)
+                between[i, j] = max(between[i, j], _interval_bound(F[j], Fm, F[j + 1]))
+    out.update(max_eig_grid=eg.tolist(), max_eig_dense=ed.tolist(),
+               worst_eig_grid=eg.max(axis=1).tolist(), worst_eig_dense=ed.max(axis=1).tolist(),
+               worst_rho_dense=dense[np.argmax(ed, axis=1)].tolist(),
+               margin=float(ed.max()), margin_grid=float(eg.max()),
+               margin_between=float(between.max()), worst_eig_between=between.max(axis=1).tolist())
+    # The quadratic-in-c claim behind the interval bound, tested: the cubic part of a
+    # 4-point interpolation must vanish (relative to the matrix size).
+    cs = np.linspace(dense[0], dense[-1], 4)
+    Fs = np.array([vt_lmi_lhs(art, 0 if art["regions"]["istar"] else 1, c, verts[0], speed,
+                              sectors, rate) for c in cs])
+    cubic = np.abs(Fs[3] - 3 * Fs[2] + 3 * Fs[1] - Fs[0]).max() / max(np.abs(Fs).max(), 1e-300)
+
+    ends = (art["rho"]["min"], art["rho"]["max"])
+    Qs = [_affine(dec["Q"], c) for c in dense]
+    qmin = min(float(np.linalg.eigvalsh(Q).min()) for Q in Qs)
+    qmax = max(float(np.linalg.eigvalsh(Q).max()) for Q in Qs)
+    box_excess = max(float((np.diag(_affine(dec["Q"], c)) - box ** 2).max()) for c in ends)
+    pts = np.asarray(region.get("contains", np.zeros((0, n))), dtype=float).reshape(-1, n)
+    held = []
+    for x0 in pts:
+        worst = min(float(np.linalg.eigvalsh(np.block([[np.ones((1, 1)), x0[None]],
+                                                       [x0[:, None], _affine(dec["Q"], c)]])).min())
+                    for c in ends)
+        held.append(worst >= -1e-9)
+    checks = {
+        "solver_solved": {"ok": bool(art["certificate"].get("solved", False)),
+                          "value": art["certificate"].get("status")},
+        "lmi_grid": {"ok": bool(eg.max() < 0), "value": float(eg.max())},
+        "lmi_dense": {"ok": bool(ed.max() < 0), "value": float(ed.max())},
+        "lmi_between_points": {"ok": bool(between.max() < 0), "value": float(between.max())},
+        "quadratic_in_c": {"ok": bool(cubic < 1e-9), "value": float(cubic)},
+        "Q_positive_dense": {"ok": qmin > 0, "value": qmin},
+        "region_in_box": {"ok": box_excess <= 1e-9, "value": box_excess},
+        "box_theta_below_pi": {"ok": bool(box[0] < np.pi), "value": float(box[0])},
+        "contains_points": {"ok": all(held), "value": [bool(h) for h in held]},
+        "equilibrium": {"ok": bool(np.abs(np.asarray(dec["k"]["c0"])[art["regions"]["istar"]]
+                                          ).max() + np.abs(np.asarray(dec["k"]["c1"])[
+                                              art["regions"]["istar"]]).max() <= 1e-12),
+                        "value": "k_i*(c) = 0 (the central slab has no offset)"},
+        "multipliers_nonnegative": {"ok": bool(np.min(par["tau"]) >= 0 and par["lam"] >= 0),
+                                    "value": [float(np.min(par["tau"])), float(par["lam"])]},
+    }
+    stored = art["uncertainty"].get("sector", {})
+    sector_ok = all(
+        name in stored
+        and np.all(np.asarray(stored[name]["lo"]) <= sectors[name][:, 0] + 1e-12)
+        and np.all(np.asarray(stored[name]["hi"]) >= sectors[name][:, 1] - 1e-12)
+        for name in sectors)
+    checks["sector_bounds_contained"] = {
+        "ok": bool(sector_ok),
+        "value": {name: sectors[name].tolist() for name in sectors}}
+    if tgt["mode"] == "lmi":
+        worst_v = min(float(np.linalg.eigvalsh(np.block([
+            [np.full((1, 1), tgt["v_max"] ** 2), _affine(dec["Y_v"], c)[i]],
+            [_affine(dec["Y_v"], c)[i].T, _affine(dec["Q"], c)]])).min())
+            for c in ends for i in range(M))
+        checks["v_bound_on_region"] = {"ok": worst_v >= -1e-9, "value": worst_v}
+
+    K = np.array([_affine(dec["Y"], c)[:, 0] @ np.linalg.inv(Q) for c, Q in zip(dense, Qs)])
+    out["cond_Q"] = qmax / qmin if qmin > 0 else float("inf")
+    out["max_abs_K"] = float(np.abs(K).max())
+    r_bound = max(float(np.sqrt(max((_affine(dec["Y"], c)[i] @ np.linalg.solve(
+        _affine(dec["Q"], c), _affine(dec["Y"], c)[i].T)).item(), 0.0)))
+        + abs(float(_affine(dec["k"], c)[i][0])) for c in dense for i in range(M))
+    P_diag = np.array([np.diag(np.linalg.inv(Q)) for Q in Qs])
+    out["region"] = {
+        "extents": (1.0 / np.sqrt(P_diag.max(axis=0))).tolist(),
+        "reach": np.sqrt(np.array([np.diag(Q) for Q in Qs]).max(axis=0)).tolist(),
+        "contains": [x.tolist() for x, h in zip(pts, held) if h],
+        "max_abs_r_tilde_bound": r_bound,
+    }
+    points = int(sample_points or par.get("sample_points", 1_000_000))
+    sampled = vt_lyapunov_samples(dict(art, certificate=dict(
+        art["certificate"], rate_max_recheck=rate)), points, seed)
+    out["sampled"] = sampled
+    checks["sampled_inside_E"] = {"ok": sampled["inside"]["violations"] == 0,
+                                  "value": sampled["inside"]["violations"]}
+    out["checks"] = checks
+    out["uncontrollable_rho_dense"] = []
     out["certified"] = bool(all(c["ok"] for c in checks.values()))
     return out

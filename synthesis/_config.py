@@ -13,6 +13,9 @@ from pwapv_contract import read_config, thesis
 FORMULATIONS = ("thesis", "two-sided", "robust")
 RECOMMENDED = "robust"
 APPROXIMATION_METHODS = ("fit", "thesis-table")
+TARGET_MODES = ("fixed", "soeanto", "lmi")
+TRADEOFFS = ("region-first", "gains-first")
+VT_FORMULATION = "virtual-target"  # parameters.formulation of the new target modes
 
 
 class ConfigError(ValueError):
@@ -113,6 +116,53 @@ class LMI:
 
 
 @dataclasses.dataclass(frozen=True)
+class Target:
+    """How the virtual target moves along the path (issue 11).
+
+    `mode`: "fixed" (the thesis: s_dot = u, no certificate exists with alpha > 0), "soeanto"
+    (s_dot = u cos(theta) + k1 s1) or "lmi" (s_dot = u + v, v = K_v(c) x designed by the LMIs,
+    |v| <= v_max on the certified region). `k1` [1/s] is used by soeanto, `v_max` [m/s] by lmi.
+    `curvature_slope_max` [1/m^2] bounds |c'(s)|: with the target's speed designed, curvature
+    is a function of arc length and |c_dot| <= curvature_slope_max * max |s_dot| (the default
+    20 is the thesis's |c_dot| <= 2 at s_dot = u = 0.1). The new modes use curvature
+    feed-forward: r = c s_dot + K_i(c) x + k_i(c).
+    """
+
+    mode: str = "fixed"
+    k1: float = 0.1
+    v_max: float = 0.05
+    curvature_slope_max: float = 20.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Region:
+    """The certified region and the design trade-off of the virtual-target synthesis.
+
+    `box_theta` [rad] (< pi, so theta never wraps on the region), `box_s1`, `box_y1` [m]: the
+    box where every bound used holds; the region E(c) = {x^T Q(c)^-1 x <= 1} lies inside it.
+    `contains`: points [theta, s1, y1] that E(c) must hold for every c. `tradeoff`:
+    "region-first" (maximise the region, then minimise the gains keeping `relax` of it) or
+    "gains-first" (the reverse). `fixed_margin`: every LMI <= -fixed_margin I in the design
+    stages. `slab_multiplier`, `ellipsoid_multiplier`: the fixed S-procedure multipliers tau of
+    the non-central slabs and lambda of E. `iterations`: convex-concave steps at most.
+    `sample_points`: points of the sampled Lyapunov check, inside E and outside E each.
+    """
+
+    box_theta: float = 3.1
+    box_s1: float = 2.5
+    box_y1: float = 5.0
+    contains: tuple = ((3.0, 0.0, 0.0), (-3.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0),
+                       (0.0, 0.0, 2.0), (0.0, 0.0, -2.0))
+    tradeoff: str = "region-first"
+    relax: float = 0.95
+    fixed_margin: float = 1e-4
+    slab_multiplier: float = 0.3
+    ellipsoid_multiplier: float = 0.1
+    iterations: int = 6
+    sample_points: int = 1_000_000
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """A complete, validated synthesis configuration."""
 
@@ -122,6 +172,8 @@ class Config:
     partition: Partition = Partition()
     approximation: Approximation = Approximation()
     lmi: LMI = LMI()
+    target: Target = Target()
+    region: Region = Region()
 
     def __post_init__(self):
         _validate(self)
@@ -147,7 +199,7 @@ class Config:
         for sec in out.values():
             for k, v in sec.items():
                 if isinstance(v, tuple):
-                    sec[k] = list(v)
+                    sec[k] = [list(x) if isinstance(x, tuple) else x for x in v]
         return out
 
 
@@ -253,6 +305,47 @@ def _validate(cfg: Config) -> None:
             _fail(f"lmi.{key}", v, f"must be an integer >= {low}")
     if m.solver not in ("CLARABEL", "SCS"):
         _fail("lmi.solver", m.solver, "allowed: CLARABEL, SCS")
+    _validate_target(cfg)
+
+
+def _validate_target(cfg: Config) -> None:
+    t, r = cfg.target, cfg.region
+    if t.mode not in TARGET_MODES:
+        _fail("target.mode", t.mode, f"allowed: {', '.join(TARGET_MODES)}")
+    for key in ("k1", "v_max", "curvature_slope_max"):
+        v = getattr(t, key)
+        if not _is_number(v) or v < 0:
+            _fail(f"target.{key}", v, "must be a number >= 0")
+    if t.mode == "soeanto" and t.k1 <= 0:
+        _fail("target.k1", t.k1, "must be > 0 for mode 'soeanto' (s1 would not be regulated)")
+    if t.mode == "lmi" and t.v_max <= 0:
+        _fail("target.v_max", t.v_max, "must be > 0 for mode 'lmi'")
+    for key in ("box_theta", "box_s1", "box_y1", "fixed_margin", "slab_multiplier", "relax"):
+        v = getattr(r, key)
+        if not _is_number(v) or v <= 0:
+            _fail(f"region.{key}", v, "must be a number > 0")
+    if r.box_theta >= math.pi:
+        _fail("region.box_theta", r.box_theta,
+              "must be < pi = 3.141592653589793 (theta must not wrap on the certified region)")
+    if not _is_number(r.ellipsoid_multiplier) or r.ellipsoid_multiplier < 0:
+        _fail("region.ellipsoid_multiplier", r.ellipsoid_multiplier, "must be a number >= 0")
+    if r.relax > 1:
+        _fail("region.relax", r.relax, "must be in (0, 1]")
+    if r.tradeoff not in TRADEOFFS:
+        _fail("region.tradeoff", r.tradeoff, f"allowed: {', '.join(TRADEOFFS)}")
+    for key, low in (("iterations", 1), ("sample_points", 1000)):
+        v = getattr(r, key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            _fail(f"region.{key}", v, f"must be an integer >= {low}")
+    if not isinstance(r.contains, tuple) or not all(
+            isinstance(x, tuple) and len(x) == 3 and all(_is_number(e) for e in x)
+            for x in r.contains):
+        _fail("region.contains", r.contains, "must be a list of [theta, s1, y1] points")
+    box = (r.box_theta, r.box_s1, r.box_y1)
+    for j, x in enumerate(r.contains):
+        if any(abs(e) > b for e, b in zip(x, box)):
+            _fail(f"region.contains[{j}]", list(x),
+                  f"must lie inside the box [box_theta, box_s1, box_y1] = {list(box)}")
 
 
 _SECTIONS = {
@@ -262,6 +355,8 @@ _SECTIONS = {
     "partition": Partition,
     "approximation": Approximation,
     "lmi": LMI,
+    "target": Target,
+    "region": Region,
 }
 
 
@@ -293,7 +388,8 @@ def config_from_dict(data: dict[str, Any], base: Config | None = None) -> Config
                 raise ConfigError(f"config key '{name}.{key}' is unknown; allowed: "
                                   f"{', '.join(fields)}")
             if isinstance(value, list):
-                value = tuple(value)
+                # nested lists (region.contains) become tuples too, so configs compare equal
+                value = tuple(tuple(x) if isinstance(x, list) else x for x in value)
             values[key] = value
         kwargs[name] = dataclasses.replace(getattr(base, name), **values)
     M = len(kwargs.get("partition", base.partition).edges) - 1
@@ -325,13 +421,22 @@ def recommended(cfg: Config) -> Config:
     return cfg.replace(**RECOMMENDED_LMI)
 
 
-PRESETS = {"thesis": Config, "thesis-robust": lambda: recommended(Config())}
+# The recommended virtual-target design (issue 11): Soeanto's target with k1 = 0.1 1/s and
+# LMI-designed steering, alpha = 0.02, an 11-point grid holding c = 0 (the re-check covers the
+# intervals between the points). `experiments/thesis-vt.toml` writes it out.
+THESIS_VT = {"mode": "soeanto", "k1": 0.1, "alpha": 0.02, "grid_points": 11}
+
+
+PRESETS = {"thesis": Config, "thesis-robust": lambda: recommended(Config()),
+           "thesis-vt": lambda: Config().replace(**THESIS_VT)}
 
 
 def preset(name: str) -> Config:
     """A built-in configuration. `thesis` holds the chapter 6 values, with c = 0.10 m.
 
     `thesis-robust` is the same data with the recommended formulation (`recommended`).
+    `thesis-vt` is the same data with the recommended virtual-target design (`THESIS_VT`:
+    Soeanto's target, k1 = 0.1 1/s, alpha = 0.02, 11 grid points).
 
     The chapter's text says c = 0.20 m, but its equations (6.19), (6.20) and (6.28) use
     c = 0.10 m (track 2c = 0.20 m); see `shared/design/findings.md`.

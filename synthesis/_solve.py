@@ -42,13 +42,14 @@ _OPTIONS = {
 }
 
 
-def solve(prob: cp.Problem, first: str = "CLARABEL") -> SolveRecord:
+def solve(prob: cp.Problem, first: str = "CLARABEL", fallback: bool = True) -> SolveRecord:
     """Solve `prob` with `first`, then with the other of Clarabel and SCS if that fails.
 
     A `cvxpy.SolverError` (Clarabel raises one for many infeasible LMIs, see findings item 8)
     and a non-optimal status are both recorded and lead to the next solver; nothing is raised.
+    `fallback = False` tries `first` only (SCS can take minutes on large LMI problems).
     """
-    order = [first] + [s for s in ("CLARABEL", "SCS") if s != first]
+    order = [first] + ([s for s in ("CLARABEL", "SCS") if s != first] if fallback else [])
     attempts: list[tuple[str, str]] = []
     record = None
     for name in order:

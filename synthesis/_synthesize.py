@@ -9,7 +9,7 @@ import numpy as np
 
 import pwapv_contract
 
-from . import _model
+from . import _config, _model, _vt
 from ._approximation import build_pwa_model, PWAModel
 from ._bounds import Bounds, build_bounds
 from ._certificate import recheck
@@ -33,6 +33,17 @@ class Synthesizer:
         self.cfg = cfg
         t0 = time.perf_counter()
         self.model: PWAModel = build_pwa_model(cfg)
+        self.vt: dict | None = None
+        if cfg.target.mode != "fixed":
+            # The virtual-target design (synthesis._vt): sector bounds over whole slabs
+            # replace problem 3.2; the PWA fit is kept as the nominal model of the record.
+            self.vt = _vt.design_data(cfg, self.model)
+            self.grid = self.vt["grid"]
+            self.timings = {"approximation_and_bounds_s": time.perf_counter() - t0}
+            t0 = time.perf_counter()
+            self.vt_problem = _vt.build_problem(cfg, self.model, self.vt)
+            self.timings["lmi_build_s"] = time.perf_counter() - t0
+            return
         self.bounds: Bounds = build_bounds(cfg, self.model)
         self.timings = {"approximation_and_bounds_s": time.perf_counter() - t0}
         p, lmi = cfg.path, cfg.lmi
@@ -53,6 +64,8 @@ class Synthesizer:
         recorded in `certificate` (`solved: false`, the solver's status), never raised.
         """
         lmi = self.cfg.lmi
+        if self.vt is not None:
+            return self._run_vt(alpha)
         alpha = lmi.alpha if alpha is None else float(alpha)
         mu = np.broadcast_to(np.asarray(lmi.mu if mu is None else mu, dtype=float),
                              (self.model.M,)).copy()
@@ -68,6 +81,102 @@ class Synthesizer:
             art["certificate"].update(check)
             art["certificate"]["recheck_time_s"] = time.perf_counter() - t0
         return art
+
+    def _run_vt(self, alpha: float | None) -> dict:
+        """The virtual-target synthesis: two design stages, then the numpy re-check."""
+        cfg = self.cfg
+        if alpha is not None and float(alpha) != cfg.lmi.alpha:
+            # alpha is a constant of the built problem: a new one needs a new build
+            cfg = cfg.replace(alpha=float(alpha))
+            self.cfg = cfg
+            self.vt_problem = _vt.build_problem(cfg, self.model, self.vt)
+        r = cfg.region
+        t0 = time.perf_counter()
+        sol = self.vt_problem.solve(r.tradeoff, r.relax, cfg.lmi.solver, fallback=False,
+                                    iterations=r.iterations)
+        self.timings["lmi_solve_s"] = time.perf_counter() - t0
+        art = self._vt_artifact(sol)
+        if sol.solved:
+            t0 = time.perf_counter()
+            check = recheck(pwapv_contract.validate_artifact(art), cfg.lmi.dense_factor)
+            art["certificate"]["region"].update(check.pop("region", {}))
+            art["certificate"].update(check)
+            art["certificate"]["recheck_time_s"] = time.perf_counter() - t0
+        return art
+
+    def _vt_artifact(self, sol) -> dict:
+        cfg, model, vt = self.cfg, self.model, self.vt
+        M, n, m = model.M, _model.N_STATES, _model.N_INPUTS
+        t, r, p = cfg.target, cfg.region, cfg.path
+        decision = {"Q": {"c0": sol.Q0, "c1": sol.Q1}, "Y": {"c0": sol.Y0, "c1": sol.Y1},
+                    "k": {"c0": sol.k0, "c1": sol.k1}}
+        if t.mode == "lmi":
+            decision["Y_v"] = {"c0": sol.Yv0, "c1": sol.Yv1}
+        cert = {"certified": False, "solved": bool(sol.solved), **sol.record.to_dict(),
+                "stages": sol.stages, "solver_margin": sol.margin,
+                "strictly_feasible_claimed": bool(sol.solved and sol.margin < 0),
+                "margin": sol.margin if sol.solved else float("inf"),
+                "region": {"gamma": 1.0,
+                           "box": {"theta": r.box_theta, "s1": r.box_s1, "y1": r.box_y1},
+                           "contains": [list(x) for x in r.contains],
+                           "zeta": sol.zeta, "r_bar": sol.r_bar}}
+        # The nominal model of the record: w = c u (s_dot = u at x = 0), the PWA fit's slope
+        # and offset in the nonlinear rows, no -u c in theta' (the feed-forward cancels it).
+        A0 = np.zeros((M, n, n))
+        a0 = np.zeros((M, n))
+        if t.mode == "soeanto":
+            A0[:, 1, 1] = -t.k1
+        rows = [_vt.ROWS[name][0] for name in _vt.nonlinear_rows(t.mode)]
+        for row in rows:
+            A0[:, row, _model.THETA] = model.slope[:, row]
+            a0[:, row] = model.offset[:, row]
+        A1 = np.broadcast_to(p.speed * _vt.J, (M, n, n)).copy()
+        B0, B1 = model.B0, model.B1
+        lmi = cfg.lmi
+        target = {"mode": t.mode, "k1": t.k1 if t.mode == "soeanto" else None,
+                  "v_max": t.v_max if t.mode == "lmi" else None, "feedforward": True,
+                  "curvature_slope_max": t.curvature_slope_max,
+                  "speed_range": vt["s_range"], "speed_max": vt["speed_max"]}
+        sector = {name: {"lo": b["lo"], "hi": b["hi"], "theta": b["theta"]}
+                  for name, b in vt["bounds"].items()}
+        return {
+            "format": pwapv_contract.FORMAT,
+            "pwapv_version": pwapv_contract.__version__,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "n": n, "m": m, "M": M,
+            "state_names": list(_model.STATE_NAMES),
+            "input_names": list(_model.INPUT_NAMES),
+            "target": target,
+            "regions": {"edges": model.edges, "state_index": _model.THETA, "istar": model.istar,
+                        "L": model.L, "l": model.l},
+            "rho": {"min": p.curvature_min, "max": p.curvature_max,
+                    "rate_max": vt["rate_max"], "grid": self.grid},
+            "system": {"A": {"c0": A0, "c1": A1}, "a": {"c0": a0, "c1": np.zeros((M, n))},
+                       "B": {"c0": B0, "c1": B1}},
+            "approximation": {"method": model.method, "samples": cfg.approximation.samples,
+                              "poly_order": cfg.approximation.poly_order,
+                              "slope": model.slope, "offset": model.offset},
+            "uncertainty": {"W_A": np.zeros((M, n, n)), "W_a": np.zeros((M, n, n)),
+                            "method": "sector", "sector": sector,
+                            "containment": {"method": "sector"}, "solve": None},
+            "parameters": {"formulation": _config.VT_FORMULATION, "alpha": lmi.alpha,
+                           "mu": np.asarray(lmi.mu, dtype=float),
+                           "eps": np.asarray(lmi.eps, dtype=float),
+                           "k_lim": lmi.k_lim, "lambda_max": lmi.lambda_max, "Y_lim": lmi.Y_lim,
+                           "cond_max": lmi.cond_max, "gain_max": lmi.gain_max,
+                           "q_min": lmi.q_min, "grid_points": lmi.grid_points,
+                           "dense_factor": lmi.dense_factor, "tau": vt["tau"],
+                           "lam": vt["lam"], "fixed_margin": r.fixed_margin,
+                           "tradeoff": r.tradeoff, "relax": r.relax,
+                           "sample_points": r.sample_points},
+            "decision": decision,
+            "certificate": cert,
+            "vehicle": dict(vars(cfg.vehicle)),
+            "motor": dict(vars(cfg.motor)),
+            "path": dict(vars(p)),
+            "config": cfg.to_dict(),
+            "timings": dict(self.timings),
+        }
 
     def _artifact(self, alpha, mu, eps, sol: LMISolution | None) -> dict:
         cfg, model, bounds = self.cfg, self.model, self.bounds

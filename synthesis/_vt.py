@@ -1,0 +1,420 @@
+"""Virtual-target synthesis: the target's speed is part of the design (issue 11).
+
+With curvature feed-forward r = c s_dot + r~ the kinematics (2.12) become
+
+    theta' = r~,   s1' = u cos(theta) + w y1 - s_dot,   y1' = u sin(theta) - w s1,   w = c s_dot.
+
+Two target laws are offered:
+
+`soeanto`
+    s_dot = u cos(theta) + k1 s1, so s1' = -k1 s1 + w y1. The only nonlinearity is u sin(theta).
+`lmi`
+    s_dot = u + v with v = K_v,i(c) x a second LMI-designed input, so
+    s1' = u (cos(theta) - 1) + w y1 - v. Both u sin(theta) and u (cos(theta) - 1) remain.
+
+On the box |s1| <= s1_bar the speed is bounded, |s_dot| <= s_dot_max (u + k1 s1_bar, or u + v_bar),
+so w lies in [-|c| s_dot_max, |c| s_dot_max] = conv{eta c s_dot_max : eta = -1, +1}. The LMIs are
+affine in w, so both eta vertices cover every w (polytopic). With c = c(s), c_dot = c'(s) s_dot
+and |c_dot| <= c'_max s_dot_max; both c_dot vertices are imposed with -c_dot dQ/dc kept exactly.
+
+The nonlinearities phi(theta) (sin theta, cos theta - 1) are described per theta-slab, soundly
+over the WHOLE slab (not only at samples):
+
+- the central slab (holding 0): a sector phi(theta) = sigma theta, sigma in [lo, hi] (polytopic:
+  both vertices), so the central dynamics stay linear and x = 0 stays an equilibrium;
+- the other slabs: the project's PWA fit g theta + h plus a bounded remainder delta,
+  |delta| <= e_bar, where e_bar is the maximum over the slab (dense grid plus a Lipschitz margin).
+
+The S-procedure per non-central slab uses the slab constraint 1 - (L x + l)^2 >= 0 (multiplier
+tau >= 0) and delta^2 <= e_bar^2 (multiplier nu >= 0), with tau, nu decision variables affine in c,
+one set per (c_dot, eta) vertex. In Q coordinates (x = Q z) the condition V' <= -alpha V is
+
+    [[Omega,  b,                  E      ],
+     [b^T,    tau (1 - l^2) + sum nu e_bar^2, 0],
+     [E^T,    0,                  -diag nu]]  <= -delta_fix I,
+
+Omega = A Q + Q A^T + B Y + Y^T B^T (+ B_v Y_v + Y_v^T B_v^T) + alpha Q - c_dot Q1,
+b = a + B k - tau l Q L^T. The term -tau Q L^T L Q <= 0 of the exact S-procedure is dropped, which
+is conservative. Every matrix is a polynomial of degree <= 2 in c on each grid interval.
+
+The certified region is E(c) = {x^T Q(c)^-1 x <= 1} (gamma = 1: the scale of Q carries the size).
+E(c) lies in the box |theta| <= box_theta < pi, |s1| <= box_s1, |y1| <= box_y1 through
+Q_jj(c) <= box_j^2, and holds each required point x0 through [[1, x0^T], [x0, Q(c)]] >= 0. These,
+the steering bound K Q K^T <= r_bar^2 ([[r_bar^2, Y], [Y^T, Q]] >= 0), the target-speed bound
+|v| <= v_bar on E, conditioning kappa I <= Q <= cond_max kappa I and the multiplier signs are all
+affine in c, so imposing them at c_min and c_max makes them hold for every c in between.
+
+The design has two stages (`region.tradeoff`): "region-first" maximises the region (Q >= zeta D,
+D = diag(box^2)) at the fixed margin, then minimises r_bar with zeta >= relax * zeta*;
+"gains-first" minimises r_bar first, then maximises zeta with r_bar <= r_bar* / relax.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cvxpy as cp
+import numpy as np
+
+from ._approximation import PWAModel
+from ._solve import solve, SolveRecord
+
+
+N = 3
+THETA, S1, Y1 = 0, 1, 2
+J = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # w enters as w J x
+E_THETA = np.array([[1.0], [0.0], [0.0]])  # r~ enters theta'
+E_V = np.array([[0.0], [-1.0], [0.0]])  # v enters s1' with a minus sign
+ROWS = {"y1": (Y1, np.sin), "s1": (S1, lambda t: np.cos(t) - 1.0)}
+LIPSCHITZ_PHI = 1.0  # |d/dtheta sin|, |d/dtheta (cos - 1)| <= 1
+LIPSCHITZ_SECTOR = 2.0  # |d/dtheta (phi(theta)/theta)| <= 2 for both phi (see slab_bounds)
+
+
+def nonlinear_rows(mode: str) -> tuple[str, ...]:
+    """The rows of x' that keep a nonlinearity: ("y1",) for soeanto, ("y1", "s1") for lmi."""
+    return ("y1",) if mode == "soeanto" else ("y1", "s1")
+
+
+def speed_max(mode: str, u: float, k1: float | None, v_max: float | None, s1_bar: float) -> float:
+    """The bound on |s_dot| [m/s] on the box |s1| <= s1_bar (E lies inside it)."""
+    return u + k1 * s1_bar if mode == "soeanto" else u + v_max
+
+
+def speed_range(edges: np.ndarray, mode: str, u: float, k1: float | None,
+                v_max: float | None, s1_bar: float) -> np.ndarray:
+    """Per slab, [min, max] of s_dot [m/s] over theta in the slab and |s1| <= s1_bar: (M, 2).
+
+    soeanto: s_dot = u cos(theta) + k1 s1, so u [min cos, max cos] -/+ k1 s1_bar (the extrema of
+    cos over a slab are at its edges or at theta = 0, +-pi). lmi: s_dot = u + v, |v| <= v_bar.
+    """
+    M = len(edges) - 1
+    out = np.empty((M, 2))
+    for i in range(M):
+        if mode == "lmi":
+            out[i] = (u - v_max, u + v_max)
+            continue
+        cands = [edges[i], edges[i + 1]] + [t for t in (0.0, -np.pi, np.pi)
+                                            if edges[i] <= t <= edges[i + 1]]
+        cs = np.cos(cands)
+        out[i] = (u * cs.min() - k1 * s1_bar, u * cs.max() + k1 * s1_bar)
+    return out
+
+
+def slab_bounds(edges: np.ndarray, mode: str, theta_bar: float, points: int = 20001,
+                slack: float = 1e-6) -> dict:
+    """Sector bounds of each nonlinearity over the whole of each slab (not only at samples).
+
+    phi(theta) = sigma(theta) theta with sigma = phi/theta in [lo_i, hi_i] for every theta of
+    slab i inside the box |theta| <= theta_bar (E lies in that box).
+
+    **Arguments:**
+
+    - `edges`: (M+1,) slab edges [rad]; `mode`: "soeanto" or "lmi".
+    - `theta_bar`: the box half-width of theta [rad], < pi.
+    - `points`: grid points per slab; `slack`: added to every bound (a safety margin).
+
+    **Returns:** a dict keyed by row ("y1": sin, "s1": cos - 1) of dicts with (M,) arrays
+    `lo`, `hi` (dimensionless) and the (M, 2) theta interval `theta` they hold on. Each bound
+    is the grid extremum widened by Lipschitz * spacing / 2 + slack, with Lipschitz = 2 for
+    phi/theta (|theta cos - sin| <= |theta|^3/3 for |theta| <= 1 and <= |theta| + 1 beyond;
+    |1 - cos - theta sin| <= 3 theta^2 / 2 and <= 2 + |theta|), so they hold on the continuum.
+    """
+    M = len(edges) - 1
+    out = {}
+    ranges = np.array([[max(edges[i], -theta_bar), min(edges[i + 1], theta_bar)]
+                       for i in range(M)])
+    for name in nonlinear_rows(mode):
+        phi = ROWS[name][1]
+        lo, hi = np.empty(M), np.empty(M)
+        for i in range(M):
+            th = np.linspace(ranges[i, 0], ranges[i, 1], points)
+            step = th[1] - th[0]
+            nz = th[th != 0.0]
+            ratio = phi(nz) / nz
+            pad = LIPSCHITZ_SECTOR * step / 2 + slack
+            lo[i], hi[i] = ratio.min() - pad, ratio.max() + pad
+        out[name] = {"lo": lo, "hi": hi, "theta": ranges}
+    return out
+
+
+def vertices(mode: str) -> list[dict]:
+    """The vertex set of one region's LMIs (the same for every region).
+
+    Each vertex is a dict with `rate` (-1 or +1: c_dot = rate * rate_max), `eta` (-1 or +1:
+    w = c * s_dot at the low or high end of the slab's speed range) and `sector` {row: 0 (lo) or
+    1 (hi)} for the rows of `nonlinear_rows(mode)`. The LMIs are affine in (c_dot, w, sigma)
+    jointly, so these vertices cover the whole box of them.
+    """
+    rows = nonlinear_rows(mode)
+    out = []
+    for rate in (-1, 1):
+        for eta in (-1, 1):
+            for k in range(2 ** len(rows)):
+                out.append({"rate": rate, "eta": eta,
+                            "sector": {r: (k >> j) & 1 for j, r in enumerate(rows)}})
+    return out
+
+
+@dataclasses.dataclass
+class VTSolution:
+    """Decision values and outcome of the virtual-target synthesis.
+
+    Affine quantities are (value at c = 0, d/dc): `Q0`, `Q1` (n, n); `Y0`, `Y1` (M, 1, n);
+    `k0`, `k1` (M, 1); `Yv0`, `Yv1` (M, 1, n) (zero unless mode "lmi"); `multipliers`:
+    {"tau", "nu_y1", "nu_s1"} each {"c0", "c1"} of shape (M, 4) (index `mult` of `vertices`;
+    tau is the fixed slab multiplier, the same at every vertex). `zeta`: the region measure
+    (Q(c) >= zeta diag(box^2)); `r_bar`: the bound on |K_i(c) x| over E [rad/s].
+    `stages`: per stage (and convex-concave iteration) the solver record and objective.
+    """
+
+    Q0: np.ndarray
+    Q1: np.ndarray
+    Y0: np.ndarray
+    Y1: np.ndarray
+    k0: np.ndarray
+    k1: np.ndarray
+    Yv0: np.ndarray
+    Yv1: np.ndarray
+    zeta: float
+    r_bar: float
+    margin: float
+    stages: list
+    record: SolveRecord
+
+    @property
+    def solved(self) -> bool:
+        return self.record.ok and bool(np.all(np.isfinite(self.Q0)))
+
+
+class VTProblem:
+    """The virtual-target LMIs as a cvxpy problem, solved by a convex-concave iteration.
+
+    The exact S-procedure term -tau Q L^T L Q of each non-central slab is what carries the slab
+    (theta far from 0) into the condition; without it a common Q is impossible here, because
+    the sign of the fitted slope of sin(theta) changes between slabs. It is concave in Q, so it
+    is replaced by its linearisation at a reference Q_ref(c) (Z = L Q_ref):
+    -tau X^T X <= -tau (X^T Z + Z^T X - Z^T Z) for X = L Q, any Z. This is an upper bound, so
+    every iterate is sound; the numpy re-check uses the exact term. The slab multipliers tau_i
+    and the ellipsoid multiplier lam (S-procedure for E: lam (1 - x^T Q^-1 x) >= 0 on E) are
+    fixed numbers, which keeps the problem jointly linear.
+
+    **Arguments:**
+
+    - `model`: the PWA model (its slabs, L, l and the fit's slope and offset).
+    - `bounds`: `slab_bounds(...)` of that model.
+    - `mode`: "soeanto" or "lmi"; `u`: forward speed [m/s]; `k1`: [1/s] (soeanto);
+      `v_max`: [m/s] (lmi).
+    - `grid`: (N,) curvature grid [1/m]; `rate_max`: |c_dot| bound [1/(m s)].
+    - `alpha`: decay rate [1/s]; `box`: (3,) half-widths of theta [rad], s1, y1 [m];
+      `contains`: (P, 3) points E must hold; `fixed_margin`: every LMI <= -fixed_margin I in
+      the design stages; `k_lim`: |k_i(c)| bound [rad/s]; `cond_max`: bound on cond Q(c);
+      `tau`: (M,) slab multipliers (the central one unused); `lam`: ellipsoid multiplier.
+    """
+
+    def __init__(self, model: PWAModel, bounds: dict, mode: str, u: float, k1: float | None,
+                 v_max: float | None, grid: np.ndarray, rate_max: float, alpha: float,
+                 box, contains, fixed_margin: float, k_lim: float, cond_max: float,
+                 tau, lam: float = 0.0):
+        self.mode, self.grid = mode, np.asarray(grid, dtype=float)
+        M, n = model.M, N
+        self.M, self.istar, self.model = M, model.istar, model
+        self.fixed_margin = float(fixed_margin)
+        self.tau = np.asarray(tau, dtype=float)
+        self.box = np.asarray(box, dtype=float)
+        self.s_range = speed_range(model.edges, mode, u, k1, v_max, self.box[S1])
+        lmi_mode = mode == "lmi"
+        A_base = np.zeros((n, n))
+        if mode == "soeanto":
+            A_base[S1, S1] = -k1
+
+        Q0 = cp.Variable((n, n), symmetric=True, name="Q0")
+        Q1 = cp.Variable((n, n), symmetric=True, name="Q1")
+        Y0, Y1 = cp.Variable((M, n), name="Y0"), cp.Variable((M, n), name="Y1")
+        k0, k1v = cp.Variable(M, name="k0"), cp.Variable(M, name="k1")
+        Yv0, Yv1 = cp.Variable((M, n), name="Yv0"), cp.Variable((M, n), name="Yv1")
+        kappa = cp.Variable(name="kappa")
+        zeta = cp.Variable(name="zeta")
+        rbar2 = cp.Variable(name="r_bar_sq")
+        t = cp.Variable(name="t")
+        # Z = L Q_ref at every grid point and region: the linearisation point (a Parameter, so
+        # the iteration re-solves without rebuilding); tZZ = tau Z^T Z.
+        self.Z = {(i, j): cp.Parameter((1, n), name=f"Z_{i}_{j}")
+                  for i in range(M) if i != model.istar for j in range(len(self.grid))}
+        self.tZZ = {key: cp.Parameter((n, n), symmetric=True, name=f"tZZ_{key[0]}_{key[1]}")
+                    for key in self.Z}
+        self._v = dict(Q0=Q0, Q1=Q1, Y0=Y0, Y1=Y1, k0=k0, k1=k1v, Yv0=Yv0, Yv1=Yv1,
+                       zeta=zeta, rbar2=rbar2, kappa=kappa, t=t)
+        cons = [k0[model.istar] == 0, k1v[model.istar] == 0, t >= -1.0, kappa >= 0]
+        if not lmi_mode:
+            cons += [Yv0 == 0, Yv1 == 0]
+        D = np.diag(self.box ** 2)
+        for c in (self.grid[0], self.grid[-1]):
+            # Everything below is affine in c: holding at both ends, it holds on the interval.
+            Q = Q0 + c * Q1
+            cons += [Q >> kappa * np.eye(n), Q << cond_max * kappa * np.eye(n), Q >> zeta * D]
+            cons += [cp.diag(Q) <= self.box ** 2]
+            for x0 in np.atleast_2d(np.asarray(contains, dtype=float)):
+                col = x0.reshape(n, 1)
+                cons.append(cp.bmat([[np.ones((1, 1)), col.T], [col, Q]]) >> 0)
+            cons += [cp.abs(k0 + c * k1v) <= k_lim]
+            for i in range(M):
+                Yi = cp.reshape(Y0[i] + c * Y1[i], (1, n), order="C")
+                cons.append(cp.bmat([[cp.reshape(rbar2, (1, 1), order="C"), Yi], [Yi.T, Q]]) >> 0)
+                if lmi_mode:
+                    Yvi = cp.reshape(Yv0[i] + c * Yv1[i], (1, n), order="C")
+                    cons.append(cp.bmat([[np.full((1, 1), v_max ** 2), Yvi], [Yvi.T, Q]]) >> 0)
+        self.lmis = []
+        for j, c in enumerate(self.grid):
+            Q = Q0 + c * Q1
+            for i in range(M):
+                central = i == model.istar
+                Y = cp.reshape(Y0[i] + c * Y1[i], (1, n), order="C")
+                Yv = cp.reshape(Yv0[i] + c * Yv1[i], (1, n), order="C")
+                for vert in vertices(mode):
+                    A = region_matrix(mode, A_base, bounds, u, c, self.s_range[i], i, vert)
+                    AQ = A @ Q + E_THETA @ Y + (E_V @ Yv if lmi_mode else 0)
+                    Om = AQ + AQ.T + alpha * Q - vert["rate"] * rate_max * Q1
+                    if central:
+                        lhs = Om
+                    else:
+                        ti = float(self.tau[i])
+                        LQ = model.L[i].reshape(1, n) @ Q
+                        W = self.Z[i, j]
+                        Om = Om - lam * Q - ti * (LQ.T @ W + W.T @ LQ) + self.tZZ[i, j]
+                        b = E_THETA * (k0[i] + c * k1v[i]) - ti * model.l[i] * LQ.T
+                        corner = np.full((1, 1), ti * (1 - model.l[i] ** 2) + lam)
+                        lhs = cp.bmat([[Om, b], [b.T, corner]])
+                    size = lhs.shape[0]
+                    cons.append((lhs + lhs.T) / 2 << t * np.eye(size))
+                    self.lmis.append((i, float(c), vert))
+        # One problem for every stage: weights and caps are Parameters, so it compiles once.
+        self._weights = [cp.Parameter(nonneg=True, name=f"w_{k}") for k in ("t", "zeta", "r")]
+        self._t_cap = cp.Parameter(name="t_cap")
+        self._z_min = cp.Parameter(name="zeta_min")
+        self._r_cap = cp.Parameter(name="r_cap")
+        cons += [t <= self._t_cap, zeta >= self._z_min, rbar2 <= self._r_cap]
+        wt, wz, wr = self._weights
+        self.problem = cp.Problem(cp.Minimize(wt * t - wz * zeta + wr * rbar2), cons)
+
+    def set_reference(self, Q0r: np.ndarray, Q1r: np.ndarray) -> None:
+        """Linearise -tau Q L^T L Q at Q_ref(c) = Q0r + c Q1r (both (n, n))."""
+        for (i, j), par in self.Z.items():
+            c = self.grid[j]
+            Z = self.model.L[i].reshape(1, N) @ (Q0r + c * Q1r)
+            par.value = Z
+            self.tZZ[i, j].value = float(self.tau[i]) * (Z.T @ Z)
+
+    def _stage(self, key: str, solver: str) -> tuple[SolveRecord, float]:
+        """Solve one stage ("margin", "region" or "gains") of the one compiled problem."""
+        w = {"margin": (1.0, 0.0, 0.0), "region": (0.0, 1.0, 0.0), "gains": (0.0, 0.0, 1.0)}[key]
+        for par, value in zip(self._weights, w):
+            par.value = value
+        self._t_cap.value = 1e3 if key == "margin" else -self.fixed_margin
+        record = solve(self.problem, solver, fallback=self.fallback)
+        value = float(self.problem.value) if record.ok and self.problem.value is not None \
+            else float("nan")
+        return record, value
+
+    def solve(self, tradeoff: str, relax: float, solver: str = "CLARABEL",
+              fallback: bool = False, iterations: int = 6) -> VTSolution:
+        """Iterate the margin problem, then run the two stages of `tradeoff`.
+
+        **Arguments:** `tradeoff`: "region-first" or "gains-first"; `relax`: in (0, 1], the
+        fraction of the first stage's optimum kept by the second; `fallback`: also try SCS when
+        `solver` fails (slow here: minutes); `iterations`: convex-concave steps at most.
+
+        Never raises on infeasibility or a solver failure: see `record` and `stages`.
+        """
+        self.fallback = fallback
+        v, stages = self._v, []
+        self._z_min.value, self._r_cap.value = -1e3, 1e6
+        # Start from the box-shaped ellipsoid, then re-linearise at each solution.
+        self.set_reference(np.diag(self.box ** 2) / 2, np.zeros((N, N)))
+        rec = None
+        for it in range(iterations):
+            rec, val = self._stage("margin", solver)
+            stages.append({"stage": f"margin, iteration {it}", "objective": val, **rec.to_dict()})
+            if not rec.ok:
+                return self._solution(rec, stages)
+            self.set_reference(v["Q0"].value, v["Q1"].value)
+            if val < -2 * self.fixed_margin:
+                break
+        if not val < -self.fixed_margin:
+            return self._solution(rec, stages)
+        first, second = (("region", "gains") if tradeoff == "region-first"
+                         else ("gains", "region"))
+        for name in (first, second):
+            rec, val = self._stage(name, solver)
+            stages.append({"stage": name, "objective": val, **rec.to_dict()})
+            if not rec.ok:
+                break
+            self.set_reference(v["Q0"].value, v["Q1"].value)
+            if name == "region":
+                self._z_min.value = relax * float(v["zeta"].value)
+            else:
+                self._r_cap.value = float(v["rbar2"].value) / relax ** 2
+        return self._solution(rec, stages)
+
+    def _solution(self, record: SolveRecord, stages: list) -> VTSolution:
+        v, M = self._v, self.M
+
+        def val(x, shape):
+            if not record.ok or x.value is None:
+                return np.full(shape, np.nan)
+            return np.array(x.value, dtype=float).reshape(shape)
+
+        Q0, Q1 = val(v["Q0"], (N, N)), val(v["Q1"], (N, N))
+        ok = record.ok
+        return VTSolution(
+            Q0=(Q0 + Q0.T) / 2, Q1=(Q1 + Q1.T) / 2,
+            Y0=val(v["Y0"], (M, 1, N)), Y1=val(v["Y1"], (M, 1, N)),
+            k0=val(v["k0"], (M, 1)), k1=val(v["k1"], (M, 1)),
+            Yv0=val(v["Yv0"], (M, 1, N)), Yv1=val(v["Yv1"], (M, 1, N)),
+            zeta=float(v["zeta"].value) if ok else float("nan"),
+            r_bar=float(np.sqrt(max(v["rbar2"].value, 0.0))) if ok else float("nan"),
+            margin=float(v["t"].value) if ok else float("nan"),
+            stages=stages, record=record)
+
+
+def region_matrix(mode: str, A_base: np.ndarray, bounds: dict, u: float, c: float,
+                  s_range: np.ndarray, i: int, vert: dict) -> np.ndarray:
+    """The (n, n) matrix A of x' = A x + B r~ (+ B_v v) in region `i` at curvature `c` [1/m].
+
+    w = c s_dot with s_dot at the vertex's end of `s_range` (2,) [m/s]; each nonlinear row
+    takes u times the vertex's end of the sector of phi(theta)/theta on this slab.
+    """
+    A = A_base + c * s_range[int(vert["eta"] > 0)] * J
+    for r in nonlinear_rows(mode):
+        side = "hi" if vert["sector"][r] else "lo"
+        A[ROWS[r][0], THETA] += u * bounds[r][side][i]
+    return A
+
+
+def design_data(cfg, model: PWAModel) -> dict:
+    """The numbers the virtual-target LMIs are built from, for one configuration.
+
+    **Returns:** a dict with `grid` (N,) [1/m], `box` (3,), `s_range` (M, 2) [m/s], `speed_max`
+    (max |s_dot| over the box) [m/s], `rate_max` = curvature_slope_max * speed_max [1/(m s)],
+    `bounds` (`slab_bounds`), `tau` (M,) (0 for the central slab) and `lam`.
+    """
+    t, r, p = cfg.target, cfg.region, cfg.path
+    box = np.array([r.box_theta, r.box_s1, r.box_y1], dtype=float)
+    s_range = speed_range(model.edges, t.mode, p.speed, t.k1, t.v_max, r.box_s1)
+    s_max = float(np.abs(s_range).max())
+    tau = np.full(model.M, float(r.slab_multiplier))
+    tau[model.istar] = 0.0
+    return {
+        "grid": np.linspace(p.curvature_min, p.curvature_max, cfg.lmi.grid_points),
+        "box": box, "s_range": s_range, "speed_max": s_max,
+        "rate_max": float(t.curvature_slope_max) * s_max,
+        "bounds": slab_bounds(model.edges, t.mode, r.box_theta),
+        "tau": tau, "lam": float(r.ellipsoid_multiplier),
+    }
+
+
+def build_problem(cfg, model: PWAModel, data: dict) -> VTProblem:
+    """The `VTProblem` of a configuration whose target mode is "soeanto" or "lmi"."""
+    t, r, lmi = cfg.target, cfg.region, cfg.lmi
+    return VTProblem(model, data["bounds"], t.mode, cfg.path.speed, t.k1, t.v_max, data["grid"],
+                     data["rate_max"], lmi.alpha, data["box"], np.asarray(r.contains, float),
+                     r.fixed_margin, lmi.k_lim, lmi.cond_max, data["tau"], data["lam"])
