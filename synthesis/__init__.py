@@ -1,6 +1,7 @@
 """Offline synthesis (cvxpy + Clarabel): PWA fit, uncertainty bounds, PWAPV LMIs, re-check.
 
-This half never imports JAX. Its output is the `pwapv-controller/1` artifact (see `pwapv`).
+This half never imports JAX. Its output is the `pwapv-controller/2` artifact
+(`docs/artifact.md`).
 """
 
 from ._approximation import (
@@ -22,6 +23,9 @@ from ._certificate import (
     dense_grid as dense_grid,
     lmi_lhs as lmi_lhs,
     recheck as recheck,
+    vt_lmi_lhs as vt_lmi_lhs,
+    vt_lyapunov_samples as vt_lyapunov_samples,
+    vt_recheck as vt_recheck,
 )
 from ._config import (
     Config as Config,
@@ -33,6 +37,8 @@ from ._config import (
     RECOMMENDED as RECOMMENDED,
     recommended as recommended,
     RECOMMENDED_LMI as RECOMMENDED_LMI,
+    TARGET_MODES as TARGET_MODES,
+    THESIS_VT as THESIS_VT,
 )
 from ._lmi import (
     coefficients as coefficients,
@@ -41,3 +47,4 @@ from ._lmi import (
     synthesis_grid as synthesis_grid,
 )
 from ._synthesize import synthesize as synthesize, Synthesizer as Synthesizer
+from ._vt import slab_bounds as slab_bounds, speed_range as speed_range, VTProblem as VTProblem

@@ -271,8 +271,8 @@ def vt_speed_range(art: dict, points: int = 100001) -> np.ndarray:
 def vt_sectors(art: dict, points: int = 200001) -> dict:
     """Enclosures of phi(theta)/theta per slab inside the box, for sin and cos - 1.
 
-    **Returns:** {row: (M, 2) array of [lo, hi]}. Grid extrema widened by 2 * spacing / 2,
-    with 2 a Lipschitz bound of both ratios (see `synthesis._vt.slab_bounds`).
+    **Returns:** {row: (M, 2) array of [lo, hi]}. Grid extrema widened by 3 * spacing / 2,
+    with 3 a Lipschitz bound of both ratios (see `synthesis._vt.slab_bounds`).
     """
     box = art["certificate"]["region"]["box"]["theta"]
     edges = np.asarray(art["regions"]["edges"])
@@ -284,7 +284,7 @@ def vt_sectors(art: dict, points: int = 200001) -> dict:
             th = np.linspace(max(edges[i], -box), min(edges[i + 1], box), points)
             nz = th[th != 0.0]
             ratio = phi(nz) / nz
-            pad = 2.0 * (th[1] - th[0]) / 2
+            pad = 3.0 * (th[1] - th[0]) / 2
             rng[i] = (ratio.min() - pad, ratio.max() + pad)
         out[name] = rng
     return out

@@ -60,7 +60,7 @@ class Synthesizer:
     def run(self, alpha: float | None = None, mu=None, eps=None) -> dict:
         """Solve Problem 5.1 for (alpha, mu, eps) (defaults from the config) and re-check it.
 
-        **Returns:** a `pwapv-controller/1` artifact dict. A failed or infeasible solve is
+        **Returns:** a `pwapv-controller/2` artifact dict. A failed or infeasible solve is
         recorded in `certificate` (`solved: false`, the solver's status), never raised.
         """
         lmi = self.cfg.lmi
@@ -215,6 +215,7 @@ class Synthesizer:
             "n": n, "m": m, "M": M,
             "state_names": list(_model.STATE_NAMES),
             "input_names": list(_model.INPUT_NAMES),
+            "target": dict(pwapv_contract._artifact.FIXED_TARGET),
             "regions": {"edges": model.edges, "state_index": _model.THETA, "istar": model.istar,
                         "L": model.L, "l": model.l},
             "rho": {"min": cfg.path.curvature_min, "max": cfg.path.curvature_max,

@@ -12,41 +12,46 @@ Two target laws are offered:
     s_dot = u + v with v = K_v,i(c) x a second LMI-designed input, so
     s1' = u (cos(theta) - 1) + w y1 - v. Both u sin(theta) and u (cos(theta) - 1) remain.
 
-On the box |s1| <= s1_bar the speed is bounded, |s_dot| <= s_dot_max (u + k1 s1_bar, or u + v_bar),
-so w lies in [-|c| s_dot_max, |c| s_dot_max] = conv{eta c s_dot_max : eta = -1, +1}. The LMIs are
-affine in w, so both eta vertices cover every w (polytopic). With c = c(s), c_dot = c'(s) s_dot
-and |c_dot| <= c'_max s_dot_max; both c_dot vertices are imposed with -c_dot dQ/dc kept exactly.
+**The certified region.** E(c) = {x^T Q(c)^-1 x <= 1} (gamma = 1: the scale of Q carries the
+size), inside the box |theta| <= box_theta < pi, |s1| <= box_s1, |y1| <= box_y1 through
+Q_jj(c) <= box_j^2, so theta never wraps on E and every bound below holds on E.
 
-The nonlinearities phi(theta) (sin theta, cos theta - 1) are described per theta-slab, soundly
-over the WHOLE slab (not only at samples):
+**Bilinear target terms (polytopic).** On the box, s_dot lies in [lo_i, hi_i] on slab i
+(`speed_range`), so w = c s_dot lies in conv{c lo_i, c hi_i}; the LMIs are affine in w, so
+both ends cover every w. With c = c(s), c_dot = c'(s) s_dot and |c_dot| <= c'_max max |s_dot|;
+both c_dot vertices are imposed with -c_dot dQ/dc kept exactly.
 
-- the central slab (holding 0): a sector phi(theta) = sigma theta, sigma in [lo, hi] (polytopic:
-  both vertices), so the central dynamics stay linear and x = 0 stays an equilibrium;
-- the other slabs: the project's PWA fit g theta + h plus a bounded remainder delta,
-  |delta| <= e_bar, where e_bar is the maximum over the slab (dense grid plus a Lipschitz margin).
+**The remaining nonlinearity (sector, over whole slabs).** phi(theta) = sigma theta with sigma
+= phi/theta in [lo_i, hi_i] on slab i inside the box (`slab_bounds`: a grid plus a Lipschitz
+margin, so it holds on the continuum, not only at samples); both ends are vertices. sigma > 0
+for |theta| < pi, which is why a common Q exists here: the PWA fit's slope of sin(theta)
+changes sign between slabs, and with it the sign that Q_theta,y1 would need.
 
-The S-procedure per non-central slab uses the slab constraint 1 - (L x + l)^2 >= 0 (multiplier
-tau >= 0) and delta^2 <= e_bar^2 (multiplier nu >= 0), with tau, nu decision variables affine in c,
-one set per (c_dot, eta) vertex. In Q coordinates (x = Q z) the condition V' <= -alpha V is
+**S-procedure.** The central slab's LMI is imposed without slab information (it is linear).
+Each other slab i uses 1 - (L_i x + l_i)^2 >= 0 (multiplier tau_i) and 1 - x^T Q^-1 x >= 0
+(E itself, multiplier lam); both are fixed numbers, which keeps the problem linear in
+(Q, Y, k). In Q coordinates (x = Q z) the condition V' + alpha V <= 0 on slab i inside E is
 
-    [[Omega,  b,                  E      ],
-     [b^T,    tau (1 - l^2) + sum nu e_bar^2, 0],
-     [E^T,    0,                  -diag nu]]  <= -delta_fix I,
+    [[Omega - lam Q - tau Q L^T L Q,  B k - tau l Q L^T],
+     [(B k - tau l Q L^T)^T,          tau (1 - l^2) + lam]]  <= 0,
 
-Omega = A Q + Q A^T + B Y + Y^T B^T (+ B_v Y_v + Y_v^T B_v^T) + alpha Q - c_dot Q1,
-b = a + B k - tau l Q L^T. The term -tau Q L^T L Q <= 0 of the exact S-procedure is dropped, which
-is conservative. Every matrix is a polynomial of degree <= 2 in c on each grid interval.
+Omega = A Q + Q A^T + B Y + Y^T B^T (+ B_v Y_v + Y_v^T B_v^T) + alpha Q - c_dot Q1. The term
+-tau Q L^T L Q is concave in Q; it carries the fact that theta is far from 0 on the slab (without
+it the slab S-procedure gives nothing, and no common Q exists). It is replaced by its
+linearisation at a reference Q_ref (an upper bound, so each iterate is sound) and the
+reference is updated from each solution: a convex-concave iteration. The numpy re-check uses
+the exact term. Every matrix is a polynomial of degree <= 2 in c.
 
-The certified region is E(c) = {x^T Q(c)^-1 x <= 1} (gamma = 1: the scale of Q carries the size).
-E(c) lies in the box |theta| <= box_theta < pi, |s1| <= box_s1, |y1| <= box_y1 through
-Q_jj(c) <= box_j^2, and holds each required point x0 through [[1, x0^T], [x0, Q(c)]] >= 0. These,
-the steering bound K Q K^T <= r_bar^2 ([[r_bar^2, Y], [Y^T, Q]] >= 0), the target-speed bound
-|v| <= v_bar on E, conditioning kappa I <= Q <= cond_max kappa I and the multiplier signs are all
-affine in c, so imposing them at c_min and c_max makes them hold for every c in between.
+**Side conditions,** all affine in c, so imposing them at c_min and c_max makes them hold for
+every c in between: each required point x0 in E ([[1, x0^T], [x0, Q(c)]] >= 0); the steering
+bound K Q K^T <= r_bar^2 ([[r_bar^2, Y], [Y^T, Q]] >= 0, so |K_i x| <= r_bar on E); |v| <= v_bar
+on E (mode lmi); kappa I <= Q <= cond_max kappa I; |k_i| <= k_lim; k_i* = 0 (equilibrium).
 
-The design has two stages (`region.tradeoff`): "region-first" maximises the region (Q >= zeta D,
-D = diag(box^2)) at the fixed margin, then minimises r_bar with zeta >= relax * zeta*;
-"gains-first" minimises r_bar first, then maximises zeta with r_bar <= r_bar* / relax.
+**Stages.** The margin problem (every LMI <= t I, minimise t) is iterated until t < 0; then
+`region.tradeoff` = "region-first" maximises the region (Q >= zeta diag(box^2)) at the fixed
+margin, then minimises r_bar keeping zeta >= relax zeta*; "gains-first" minimises r_bar first,
+then maximises zeta with r_bar <= r_bar* / relax. One compiled cvxpy problem serves every stage
+(weights and caps are Parameters).
 """
 
 from __future__ import annotations
@@ -66,18 +71,12 @@ J = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # w enters a
 E_THETA = np.array([[1.0], [0.0], [0.0]])  # r~ enters theta'
 E_V = np.array([[0.0], [-1.0], [0.0]])  # v enters s1' with a minus sign
 ROWS = {"y1": (Y1, np.sin), "s1": (S1, lambda t: np.cos(t) - 1.0)}
-LIPSCHITZ_PHI = 1.0  # |d/dtheta sin|, |d/dtheta (cos - 1)| <= 1
-LIPSCHITZ_SECTOR = 2.0  # |d/dtheta (phi(theta)/theta)| <= 2 for both phi (see slab_bounds)
+LIPSCHITZ_SECTOR = 3.0  # |d/dtheta (phi(theta)/theta)| <= 3 for both phi (see slab_bounds)
 
 
 def nonlinear_rows(mode: str) -> tuple[str, ...]:
     """The rows of x' that keep a nonlinearity: ("y1",) for soeanto, ("y1", "s1") for lmi."""
     return ("y1",) if mode == "soeanto" else ("y1", "s1")
-
-
-def speed_max(mode: str, u: float, k1: float | None, v_max: float | None, s1_bar: float) -> float:
-    """The bound on |s_dot| [m/s] on the box |s1| <= s1_bar (E lies inside it)."""
-    return u + k1 * s1_bar if mode == "soeanto" else u + v_max
 
 
 def speed_range(edges: np.ndarray, mode: str, u: float, k1: float | None,
@@ -115,9 +114,10 @@ def slab_bounds(edges: np.ndarray, mode: str, theta_bar: float, points: int = 20
 
     **Returns:** a dict keyed by row ("y1": sin, "s1": cos - 1) of dicts with (M,) arrays
     `lo`, `hi` (dimensionless) and the (M, 2) theta interval `theta` they hold on. Each bound
-    is the grid extremum widened by Lipschitz * spacing / 2 + slack, with Lipschitz = 2 for
-    phi/theta (|theta cos - sin| <= |theta|^3/3 for |theta| <= 1 and <= |theta| + 1 beyond;
-    |1 - cos - theta sin| <= 3 theta^2 / 2 and <= 2 + |theta|), so they hold on the continuum.
+    is the grid extremum widened by Lipschitz * spacing / 2 + slack, with Lipschitz = 3 for
+    phi/theta: its derivatives are (theta cos - sin)/theta^2 and (1 - cos - theta sin)/theta^2,
+    whose numerators are <= |theta|^3/3 and <= 3 theta^2/2 in size for |theta| <= 1, and
+    <= |theta| + 1 and <= 2 + |theta| beyond; so the bounds hold on the continuum.
     """
     M = len(edges) - 1
     out = {}

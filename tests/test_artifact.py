@@ -1,4 +1,4 @@
-"""The pwapv-controller/1 artifact: round trip, validation errors, and the CLI that writes it."""
+"""The pwapv-controller/2 artifact: round trip, validation errors, and the CLI that writes it."""
 
 import copy
 import json
@@ -37,7 +37,8 @@ def test_round_trip(synthesized, tmp_path, formulation):
     _equal(pwapv.validate_artifact(json.loads(json.dumps(_to_jsonable(art)))),
            back)
     np.testing.assert_array_equal(back["decision"]["Q"]["c0"], art["decision"]["Q"]["c0"])
-    assert back["format"] == "pwapv-controller/1"
+    assert back["format"] == "pwapv-controller/2"
+    assert back["target"]["mode"] == "fixed" and back["target"]["feedforward"] is False
     assert back["certificate"]["certified"] is False
     assert len(pwapv.artifact_hash(path)) == 64
 

@@ -33,6 +33,20 @@ def test_robust_file_equals_recommended_preset():
     assert cfg == synthesis.preset("thesis-robust")
 
 
+def test_vt_file_equals_preset():
+    cfg = synthesis.load_config(ROOT / "experiments" / "thesis-vt.toml")
+    assert cfg == synthesis.preset("thesis-vt")
+    assert cfg.target.mode == "soeanto" and cfg.target.k1 == 0.1 and cfg.lmi.alpha == 0.02
+    assert cfg.region.box_theta < PI and cfg.lmi.grid_points % 2 == 1  # the grid holds c = 0
+
+
+def test_fixed_target_is_the_default_and_thesis_is_unchanged():
+    assert synthesis.preset("thesis").target.mode == "fixed"
+    assert synthesis.preset("thesis-robust").target.mode == "fixed"
+    cfg = synthesis.preset("thesis")
+    assert synthesis.config_from_dict(cfg.to_dict()) == cfg  # nested lists round-trip too
+
+
 def test_scalar_mu_is_broadcast_to_regions():
     cfg = synthesis.config_from_dict({"partition": {"edges": list(
         [-PI, -2.0, -1.0, 0.5, 1.5, 2.5, PI])}, "lmi": {"mu": -7.0}})
@@ -72,6 +86,19 @@ BAD = [
     ({"vehicle": {"mass": "heavy"}}, r"vehicle\.mass' = 'heavy': must be a finite number"),
     ({"motor": {"L_a": 0.0}}, r"motor\.L_a' = 0\.0: must be > 0"),
     ({"lmi": {"colour": 1}}, r"config key 'lmi\.colour' is unknown"),
+    ({"target": {"mode": "moving"}}, r"target\.mode' = 'moving': allowed: fixed, soeanto, lmi"),
+    ({"target": {"mode": "soeanto", "k1": 0.0}}, r"target\.k1' = 0\.0: must be > 0 for mode"),
+    ({"target": {"mode": "lmi", "v_max": 0.0}}, r"target\.v_max' = 0\.0: must be > 0"),
+    ({"target": {"k1": -1.0}}, r"target\.k1' = -1\.0: must be a number >= 0"),
+    ({"target": {"curvature_slope_max": "x"}}, r"target\.curvature_slope_max' = 'x'"),
+    ({"region": {"box_theta": 3.2}}, r"region\.box_theta' = 3\.2: must be < pi"),
+    ({"region": {"box_s1": 0.0}}, r"region\.box_s1' = 0\.0: must be a number > 0"),
+    ({"region": {"tradeoff": "both"}}, r"region\.tradeoff' = 'both': allowed: region-first"),
+    ({"region": {"relax": 1.5}}, r"region\.relax' = 1\.5: must be in \(0, 1\]"),
+    ({"region": {"contains": [[1.0, 2.0]]}}, r"region\.contains.*list of \[theta, s1, y1\]"),
+    ({"region": {"contains": [[0.0, 3.0, 0.0]]}}, r"region\.contains\[0\]' = \[0\.0, 3\.0"),
+    ({"region": {"sample_points": 10}}, r"region\.sample_points' = 10: must be an integer"),
+    ({"region": {"ellipsoid_multiplier": -1.0}}, r"region\.ellipsoid_multiplier' = -1\.0"),
     ({"lmx": {}}, r"config section '\[lmx\]' is unknown"),
 ]
 
