@@ -423,8 +423,13 @@ def recommended(cfg: Config) -> Config:
 
 # The recommended virtual-target design (issue 11): Soeanto's target with k1 = 0.1 1/s and
 # LMI-designed steering, alpha = 0.02, an 11-point grid holding c = 0 (the re-check covers the
-# intervals between the points). `experiments/thesis-vt.toml` writes it out.
-THESIS_VT = {"mode": "soeanto", "k1": 0.1, "alpha": 0.02, "grid_points": 11}
+# intervals between the points). The region must hold theta0 = +-3.13 rad (99.6 % of pi; the
+# box is |theta| <= 3.1415 < pi), s1 = +-1 m and y1 = +-2 m. `experiments/thesis-vt.toml`
+# writes it out.
+THESIS_VT = {"mode": "soeanto", "k1": 0.1, "alpha": 0.02, "grid_points": 11,
+             "box_theta": 3.1415,
+             "contains": ((3.13, 0.0, 0.0), (-3.13, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0),
+                          (0.0, 0.0, 2.0), (0.0, 0.0, -2.0))}
 
 
 PRESETS = {"thesis": Config, "thesis-robust": lambda: recommended(Config()),
