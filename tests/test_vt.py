@@ -223,3 +223,41 @@ def test_enclosures_of_the_recheck_match_synthesis(vt_art):
         np.asarray(stored["hi"]) >= sec[:, 1])
     sp = vt_speed_range(vt_art)
     np.testing.assert_allclose(sp, vt_art["target"]["speed_range"], atol=1e-4)
+
+
+def test_committed_v1_file_loads_unchanged_as_fixed(tmp_path):
+    from pathlib import Path
+
+    src = Path(__file__).parent / "data" / "jax_demo_controller.json"
+    art = pwapv_contract.load_artifact(src)
+    assert art["format"] == "pwapv-controller/1" and art["target"]["mode"] == "fixed"
+    assert "Y_v" not in art["decision"] and "region" not in art["certificate"]
+    again = pwapv_contract.load_artifact(pwapv_contract.save_artifact(art, tmp_path / "a.json"))
+    np.testing.assert_array_equal(again["decision"]["Y"]["c0"], art["decision"]["Y"]["c0"])
+
+
+def test_too_narrow_sector_is_flagged(vt_art):
+    # A sector claimed narrower than sin(theta)/theta really is on slab 0: the re-check's own
+    # enclosure is not contained, so the certificate must not stand.
+    art = copy.deepcopy(vt_art)
+    art["uncertainty"]["sector"]["y1"]["lo"] = np.asarray(
+        art["uncertainty"]["sector"]["y1"]["lo"]) + 0.01
+    out = synthesis.vt_recheck(art, sample_points=5000)
+    assert out["checks"]["sector_bounds_contained"]["ok"] is False and not out["certified"]
+
+
+def test_solver_failure_is_a_recorded_outcome(monkeypatch, tmp_path):
+    from synthesis import _vt
+    from synthesis._solve import SolveRecord
+
+    def failing(prob, first="CLARABEL", fallback=True):
+        return SolveRecord(first, "solver_error: SolverError: injected", None, 0.0,
+                           [(first, "solver_error: SolverError: injected")])
+
+    monkeypatch.setattr(_vt, "solve", failing)
+    cfg = synthesis.preset("thesis-vt").replace(grid_points=3)
+    art = synthesis.synthesize(cfg)
+    c = art["certificate"]
+    assert c["solved"] is False and c["certified"] is False and "injected" in c["status"]
+    back = pwapv_contract.load_artifact(pwapv_contract.save_artifact(art, tmp_path / "f.json"))
+    assert np.all(np.isnan(back["decision"]["Q"]["c0"]))
