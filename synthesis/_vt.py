@@ -71,6 +71,7 @@ J = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # w enters a
 E_THETA = np.array([[1.0], [0.0], [0.0]])  # r~ enters theta'
 E_V = np.array([[0.0], [-1.0], [0.0]])  # v enters s1' with a minus sign
 ROWS = {"y1": (Y1, np.sin), "s1": (S1, lambda t: np.cos(t) - 1.0)}
+TIGHTEN = 1e-6  # relative slack of the region constraints (see VTProblem)
 LIPSCHITZ_SECTOR = 3.0  # |d/dtheta (phi(theta)/theta)| <= 3 for both phi (see slab_bounds)
 
 
@@ -252,9 +253,11 @@ class VTProblem:
             # Everything below is affine in c: holding at both ends, it holds on the interval.
             Q = Q0 + c * Q1
             cons += [Q >> kappa * np.eye(n), Q << cond_max * kappa * np.eye(n), Q >> zeta * D]
-            cons += [cp.diag(Q) <= self.box ** 2]
+            # A relative slack of 1e-6 on the region's constraints, so that a solution that
+            # is only accurate to the solver's tolerance still passes the exact re-check.
+            cons += [cp.diag(Q) <= self.box ** 2 * (1 - TIGHTEN)]
             for x0 in np.atleast_2d(np.asarray(contains, dtype=float)):
-                col = x0.reshape(n, 1)
+                col = x0.reshape(n, 1) * (1 + TIGHTEN)
                 cons.append(cp.bmat([[np.ones((1, 1)), col.T], [col, Q]]) >> 0)
             cons += [cp.abs(k0 + c * k1v) <= k_lim]
             for i in range(M):
@@ -262,7 +265,8 @@ class VTProblem:
                 cons.append(cp.bmat([[cp.reshape(rbar2, (1, 1), order="C"), Yi], [Yi.T, Q]]) >> 0)
                 if lmi_mode:
                     Yvi = cp.reshape(Yv0[i] + c * Yv1[i], (1, n), order="C")
-                    cons.append(cp.bmat([[np.full((1, 1), v_max ** 2), Yvi], [Yvi.T, Q]]) >> 0)
+                    cons.append(cp.bmat([[np.full((1, 1), v_max ** 2 * (1 - TIGHTEN)), Yvi],
+                                         [Yvi.T, Q]]) >> 0)
         self.lmis = []
         for j, c in enumerate(self.grid):
             Q = Q0 + c * Q1

@@ -261,3 +261,15 @@ def test_solver_failure_is_a_recorded_outcome(monkeypatch, tmp_path):
     assert c["solved"] is False and c["certified"] is False and "injected" in c["status"]
     back = pwapv_contract.load_artifact(pwapv_contract.save_artifact(art, tmp_path / "f.json"))
     assert np.all(np.isnan(back["decision"]["Q"]["c0"]))
+
+
+def test_committed_vt_artifact_rechecks_certified():
+    # tests/data/thesis_vt_controller.json: `pwapv synthesize --preset thesis-vt`, for the
+    # closed-loop side to test against; re-checked here from its numbers alone.
+    from pathlib import Path
+
+    art = pwapv_contract.load_artifact(Path(__file__).parent / "data" /
+                                       "thesis_vt_controller.json")
+    assert art["format"] == "pwapv-controller/2" and art["target"]["feedforward"] is True
+    out = synthesis.vt_recheck(art, sample_points=20000, seed=3)
+    assert out["certified"] is True and out["margin_between"] < 0
