@@ -19,7 +19,9 @@ def summarize(art: dict) -> list[str]:
     """Human-readable lines: certificate outcome first, with the margins and the reasons."""
     c = art["certificate"]
     par = art["parameters"]
-    lines = [f"formulation: {par['formulation']}   approximation: {art['approximation']['method']}"]
+    method = ("sector bounds per slab" if art["uncertainty"].get("method") == "sector"
+              else art["approximation"]["method"])
+    lines = [f"formulation: {par['formulation']}   approximation: {method}"]
     lines.append(f"solver: {c.get('solver')}  status: {c.get('status')}  "
                  f"iterations: {c.get('iterations')}  "
                  f"time: {c.get('solve_time_s') or float('nan'):.2f} s")
@@ -51,6 +53,35 @@ def summarize(art: dict) -> list[str]:
         lines.append(f"bounds (3.8) on {cont['grid_points']} thetas: worst violation per region "
                      f"[{viol}] (0 = contained)")
     lines.append(f"cond(Q) max: {c['cond_Q']:.4g}   max |K|: {c['max_abs_K']:.4g}")
+    lines += region_lines(art)
+    return lines
+
+
+def region_lines(art: dict) -> list[str]:
+    """Where the certificate holds: the target law, the certified region E(c) and its box, the
+    margin between grid points and the sampled check inside and outside E (designed-target
+    artifacts; a fixed-target certificate claims no region, so nothing is printed)."""
+    c, t = art["certificate"], art.get("target") or {"mode": "fixed"}
+    reg = c.get("region")
+    if t["mode"] == "fixed" or not reg:
+        return []
+    law = {"soeanto": f"ṡ = u·cos θ + k1·s1 (k1 = {t.get('k1')} 1/s)",
+           "lmi": f"ṡ = u + v, |v| ≤ {t.get('v_max')} m/s"}[t["mode"]]
+    box, ext = reg["box"], reg["extents"]
+    lines = [f"target: {t['mode']}, {law}; steering r = c·ṡ + K_i(c)·x + k_i(c)",
+             f"region E(c) = {{x: xᵀQ(c)⁻¹x ≤ {reg['gamma']:g}}} for every c in "
+             f"[{art['path']['curvature_min']:g}, {art['path']['curvature_max']:g}], inside the "
+             f"box |θ| ≤ {box['theta']:g} rad, |s1| ≤ {box['s1']:g} m, |y1| ≤ {box['y1']:g} m; "
+             f"semi-axes θ {ext[0]:.3g} rad, s1 {ext[1]:.3g} m, y1 {ext[2]:.3g} m"]
+    if c.get("margin_between") is not None:
+        lines.append(f"margin between grid points (interval bound): {c['margin_between']:.4e}")
+    for where in ("inside", "outside"):
+        sm = (c.get("sampled") or {}).get(where)
+        if sm:
+            lines.append(f"sampled V̇ ≤ −αV on the true loop, {where} E: {sm['violations']} "
+                         f"violations in {sm['samples']:,} samples (worst (V̇+αV)/V "
+                         f"{sm['worst_ratio']:+.3g})" + ("" if where == "inside" else
+                                                          "; measured, not certified"))
     return lines
 
 
