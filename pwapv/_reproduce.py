@@ -38,7 +38,14 @@ DT_SAVE = 0.1
 # Backstepping error gains: the thesis reuses α/2 (= 0.005 1/s, a 200 s time constant); the
 # findings recommend separate gains. The figures use the separate gains when both are run.
 GAINS = {"separate 1/s": 1.0, "thesis α/2": None}
-LABELS = ("thesis", "recommended")
+LABELS = ("thesis", "recommended", "virtual-target")
+# each label's built-in configuration: the thesis's formulation, the recommended sound one,
+# and the recommended virtual-target design (a designed target speed, certified on a region)
+PRESETS = {"thesis": "thesis", "recommended": "thesis-robust", "virtual-target": "thesis-vt"}
+# The summary sweep: seeded pairs nothing was tuned on, at the actuator level, s1 counted
+ROC_SET = {"n_ic": 32, "n_profiles": 16, "seed": 2026}
+ROC_RANGES = {"theta": (-math.pi, math.pi), "s1": (-1.0, 1.0), "y1": (-1.0, 1.0)}
+ROC_T_FINAL, ROC_DT, ROC_GAIN = 200.0, 0.02, 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,25 +80,23 @@ class Reproduction:
     reference: Any
     baseline: Run
     profile: Any
+    roc: dict[str, dict]
     log: list[str]
     elapsed_s: float
 
 
 def _synthesize(label: str, out: Path, log: list[str]) -> Synthesized:
-    """Synthesize `label` ("thesis" or "recommended") on the thesis preset and save it."""
-    cfg = synthesis.preset("thesis")
-    form = synthesis.RECOMMENDED if label == "recommended" else "thesis"
+    """Synthesize `label` (a key of `PRESETS`) on the thesis's data and save it."""
     t0 = time.perf_counter()
     try:
-        # The recommended formulation comes with its own LMI settings (synthesis.recommended).
-        art = synthesis.synthesize(synthesis.recommended(cfg) if form == synthesis.RECOMMENDED
-                                   else cfg.replace(formulation=form))
+        art = synthesis.synthesize(synthesis.preset(PRESETS[label]))
     except Exception as err:  # report, do not crash: the other half may still run
         log.append(f"synthesis '{label}' raised: {err!r}")
         return Synthesized(label, None, None, f"{type(err).__name__}: {err}", False,
                            "synthesis failed")
     path = save_artifact(art, out / f"controller-{label}.json")
-    log.append(f"synthesis '{label}' ({form}): {time.perf_counter() - t0:.1f} s")
+    log.append(f"synthesis '{label}' (--preset {PRESETS[label]}, "
+               f"{art['parameters']['formulation']}): {time.perf_counter() - t0:.1f} s")
     if not np.all(np.isfinite(art["decision"]["Q"]["c0"])):
         return Synthesized(label, art, path, None, False, "non-finite decision variables")
     usable, why, _ = pj.gain_usability(pj.PWAPVController.from_artifact(art),
@@ -130,8 +135,9 @@ def _timed(log: list[str], text: str, fn, *args):
     return value
 
 
-STAGES = ("synthesis 'thesis'", "synthesis 'recommended'", "closed-loop simulations",
-          "Soeanto baseline", "figures and report")
+STAGES = (*(f"synthesis '{label}'" for label in LABELS), "closed-loop simulations",
+          "Soeanto baseline", f"region-of-convergence sweeps "
+          f"({ROC_SET['n_ic'] * ROC_SET['n_profiles']} pairs each)", "figures and report")
 
 
 def reproduce(out: Path, stage=lambda name: None) -> Reproduction:
@@ -151,13 +157,18 @@ def reproduce(out: Path, stage=lambda name: None) -> Reproduction:
     profile = pj.thesis_profile()
     x0s = pj.THESIS_X0S
     runs = []
-    for label in ("recommended", "thesis"):
+    for label in ("recommended", "virtual-target", "thesis"):
         s = synthesized[label]
         if not s.usable:
             log.append(f"'{label}' controller not simulated: {s.why}")
             continue
-        for gname, gain in GAINS.items():
-            loop = _loop(s.artifact, gain=gain)
+        # the designed target's certificate needs the exact backstepping derivatives; the
+        # fixed-target controllers run as the thesis does, with both gain choices
+        variants = ({"separate 1/s, exact derivatives": (1.0, "exact")}
+                    if label == "virtual-target" else
+                    {gname: (gain, "thesis") for gname, gain in GAINS.items()})
+        for gname, (gain, derivatives) in variants.items():
+            loop = _loop(s.artifact, derivatives, gain)
             name = f"{label}, gains {gname}"
             traj = _timed(log, f"'{name}': 5 actuator-level trajectories (RK4, dt = {DT} s, "
                                f"{T_FINAL:g} s)", _simulate, loop, x0s, profile)
@@ -182,11 +193,45 @@ def reproduce(out: Path, stage=lambda name: None) -> Reproduction:
             log.append(f"Tsit5 reference failed: {err!r}")
 
     stage("Soeanto baseline")
-    base_loop = pj.SoeantoLoop.build(pj.Plant.thesis())
+    base_loop = pj.SoeantoLoop.build(pj.Plant.thesis(), level="actuator")
     baseline = Run("Soeanto et al.", base_loop, _timed(
-        log, "Soeanto baseline, particular case", _simulate, base_loop, x0s[:1], profile))
-    return Reproduction(synthesized, runs, exact, reference, baseline, profile, log,
+        log, "Soeanto baseline, 5 actuator-level trajectories", _simulate, base_loop, x0s,
+        profile))
+    stage(STAGES[-2])
+    roc = _roc(synthesized, base_loop, log)
+    return Reproduction(synthesized, runs, exact, reference, baseline, profile, roc, log,
                         time.perf_counter() - start)
+
+
+def _roc(synthesized: dict[str, Synthesized], base_loop, log: list[str]) -> dict[str, dict]:
+    """The summary sweep of every usable controller and of the baseline on one seeded set:
+    converged fraction (s1 counted) with its interval over profiles, median settling time of
+    the converged pairs and the peak voltages (`ROC_SET`, actuator level, exact derivatives,
+    backstepping gains `ROC_GAIN`)."""
+    pairs = pj.eval_set(**ROC_SET, ranges=ROC_RANGES, t_final=ROC_T_FINAL,
+                        c_min=thesis.CURVATURE_MIN, c_max=thesis.CURVATURE_MAX,
+                        rate_max=thesis.CURVATURE_RATE_MAX)
+    settings = pj.EvalSettings.make(ROC_T_FINAL, ROC_DT, 0.5, include_s1=True)
+    loops = {label: _loop(s.artifact, "exact", ROC_GAIN)
+             for label, s in synthesized.items() if s.usable}
+    loops["Soeanto et al."] = base_loop
+    out = {}
+    for label, loop in loops.items():
+        t0 = time.perf_counter()
+        m = pj.evaluate(loop, pairs.profiles, pairs.x0s, pairs.profile_index, settings,
+                        chunk_size=256)
+        shape = (ROC_SET["n_profiles"], ROC_SET["n_ic"])
+        conv = np.asarray(m["converged"], bool).reshape(shape)
+        v = np.asarray(m["peak_V"], float)
+        settle = np.asarray(m["settling_time"], float)[conv.ravel()]
+        out[label] = {"interval": pj.fraction_interval(conv),
+                      "settling": float(np.median(settle)) if settle.size else float("nan"),
+                      "v_median": float(np.nanmedian(v)), "v_max": float(np.nanmax(v)),
+                      "v_ok": float(np.mean(v <= thesis.V_CLAIM)),
+                      "failed": int(np.sum(m["failed"]))}
+        log.append(f"summary sweep '{label}': {conv.size} pairs in "
+                   f"{time.perf_counter() - t0:.1f} s")
+    return out
 
 
 # --------------------------------------------------------------------------- the numbers
@@ -256,15 +301,57 @@ def _certificate_rows(rep: Reproduction) -> list[list]:
     return rows
 
 
+def _roc_rows(rep: Reproduction) -> list[list]:
+    rows = []
+    for label in (*LABELS, "Soeanto et al."):
+        s = rep.synthesized.get(label)
+        if s is not None and s.artifact is not None:
+            c = s.artifact["certificate"]
+            reg = c.get("region")
+            cert = "yes" if c.get("certified") is True else "no"
+            region = ("E(c), semi-axes " + ", ".join(f"{v:.3g}" for v in reg["extents"])
+                      if reg and cert == "yes" else "none")
+            margin = _fmt(c.get("margin"))
+        elif s is None:
+            cert, region, margin = "no (no LMI certificate)", "—", "—"
+        else:
+            cert, region, margin = "no", "—", "—"
+        r = rep.roc.get(label)
+        if r is None:
+            rows.append([label, cert, region, margin, "not simulated", "—", "—", "—"])
+            continue
+        ci = r["interval"]
+        rows.append([label, cert, region, margin,
+                     f"{ci.fraction:.3f} [{ci.low:.3f}, {ci.high:.3f}]",
+                     _fmt(r["settling"], ".1f"), f"{r['v_median']:.3g} / {r['v_max']:.3g}",
+                     f"{r['v_ok']:.3f}"])
+    return rows
+
+
 def _summary_lines(rep: Reproduction) -> list[str]:
     certified = [lb for lb in LABELS if rep.synthesized[lb].artifact is not None
                  and rep.synthesized[lb].artifact["certificate"].get("certified") is True]
-    lines = ["## Summary", ""]
+    n = ROC_SET["n_ic"] * ROC_SET["n_profiles"]
+    any_roc = next(iter(rep.roc.values()), None)
+    lines = ["## Summary", "",
+             f"On {n} seeded pairs nothing was tuned on ({ROC_SET['n_ic']} initial conditions "
+             f"θ0 ∈ (−π, π], s1, y1 ∈ [−1, 1] m × {ROC_SET['n_profiles']} random profiles "
+             f"within c ∈ [−1, 1] 1/m, |ċ| ≤ 2 1/(m·s); {ROC_T_FINAL:g} s; actuator level, exact "
+             f"derivatives, backstepping gains {ROC_GAIN:g} 1/s, RK4 dt = {ROC_DT} s; converged "
+             f"counts s1; interval: "
+             f"{any_roc['interval'].text if any_roc else '—'}; the region's semi-axes are "
+             f"θ [rad], s1 [m], y1 [m]):", ""]
+    lines += _table(["controller", "certified", "certified region", "margin",
+                     "converged, s1 counted [95 % CI]", "median settling [s]",
+                     "peak abs V median / max [V]", "fraction peak abs V ≤ 20 V"],
+                    _roc_rows(rep)) + [""]
+    fixed = [lb for lb in LABELS if lb not in certified]
     lines.append("- **Certificates:** " + (
-        f"certified by the numpy re-check: {', '.join(certified)}." if certified else
-        "neither controller is certified: the numpy re-check finds a positive LMI margin "
-        "(table below). On straight segments s1 is uncontrollable with the fixed-speed "
-        "target ṡ = u, so no α > 0 certificate can hold there."))
+        f"certified by the numpy re-check, on the region stated: {', '.join(certified)}. "
+        if certified else "no controller is certified. ") + (
+        f"Not certified: {', '.join(fixed)} (a positive LMI margin, table below): with the "
+        f"thesis's fixed-speed target ṡ = u, s1 is uncontrollable on straight segments, so no "
+        f"α > 0 certificate can hold there." if fixed else ""))
     unusable = [lb for lb in LABELS if not rep.synthesized[lb].usable]
     if unusable:
         lines.append(f"- **Not simulated:** {', '.join(unusable)} "
@@ -340,8 +427,9 @@ def _baseline_lines(rep: Reproduction) -> list[str]:
                      f"{s['final']['s1']:+.3g}", f"{s['final']['y1']:+.3g}"])
     return ["## Comparison with Soeanto et al. (section 6.5)", "",
             "Same scenario, initial condition (on the path, θ = π). Soeanto's law with "
-            "k1 = k2 = γ = k_δ = 1, θ_a = π/4 and a torque-level backstepping law "
-            "(k_u = k_r = 1 1/s); torques are its inputs, as in the thesis.", ""
+            "k1 = k2 = γ = k_δ = 1, θ_a = π/4, a torque-level backstepping law "
+            "(k_u = k_r = 1 1/s) and, on top, the same voltage layer (5.31) as the PWAPV "
+            "loops (k_T = 1 1/s, Ṫ_des exact), so its voltages are real, not equivalent.", ""
             ] + _table(header, rows) + [
             "", "Note: Soeanto's s1 is measured to a virtual target that it steers itself, "
                 f"the PWAPV s1 to a target moving at the fixed speed ṡ = {thesis.SPEED:g} m/s.",
@@ -557,20 +645,36 @@ def _fig_actuation(out: Path, rep: Reproduction, figures: list[str]) -> None:
     _save(fig, out, "fig6_12_regions.png", figures)
 
 
-def _fig_baseline_torques(out: Path, rep: Reproduction, figures: list[str]) -> None:
-    """Figure 6.16: Soeanto's torques and the first PWAPV run's on shared axes."""
-    run = rep.runs[0]
-    fig = Figure(figsize=(7, 5))
-    ax = fig.subplots(2, 1, sharex=True)
-    tb, Tb = np.asarray(rep.baseline.traj.t[0]), np.asarray(rep.baseline.traj.inputs[0])
-    tp, xp = np.asarray(run.traj.t[0]), np.asarray(run.traj.x[0])
-    for j, n in enumerate(("T_R [N m]", "T_L [N m]")):
-        ax[j].plot(tb, Tb[:, j], label="Soeanto et al.")
-        ax[j].plot(tp, xp[:, j], "--", label=f"PWAPV ({run.name})")
-        ax[j].set_ylabel(n)
-    ax[1].set_xlabel("t [s]")
-    ax[0].legend(fontsize=8)
-    _save(fig, out, "fig6_16_torques_soeanto.png", figures)
+def _fig_baseline(out: Path, rep: Reproduction, figures: list[str]) -> None:
+    """Figure 6.16 and its voltage twin: the particular case's torques and voltages of the
+    baseline and of every PWAPV controller shown (recommended, virtual target) on shared
+    axes; all run at the actuator level."""
+    runs = [rep.baseline] + [r for r in _shown(rep)]
+    for name, col, units, claim in (("fig6_16_torques_soeanto.png", 0, "N m", None),
+                                    ("fig_vt_voltages.png", 1, "V", thesis.V_CLAIM)):
+        fig = Figure(figsize=(7, 5))
+        ax = fig.subplots(2, 1, sharex=True)
+        for r in runs:
+            t = np.asarray(r.traj.t[0])
+            # torques are the actuator-level state's first two entries; voltages its inputs
+            y = np.asarray(r.traj.x[0])[:, :2] if col == 0 else np.asarray(r.traj.inputs[0])
+            for j in range(2):
+                ax[j].plot(t, y[:, j], label=r.name)
+        for j, side in enumerate("RL"):
+            ax[j].set_ylabel(f"{'T' if col == 0 else 'V'}_{side} [{units}]")
+            if claim is not None:
+                ax[j].axhline(claim, ls=":", c="gray", label=f"±{claim:g} V (thesis)")
+                ax[j].axhline(-claim, ls=":", c="gray")
+        ax[1].set_xlabel("t [s]")
+        ax[0].legend(fontsize=7)
+        _save(fig, out, name, figures)
+
+
+def _shown(rep: Reproduction) -> list[Run]:
+    """The PWAPV runs compared with the baseline: the first (recommended) run and the
+    virtual-target run, if there is one."""
+    vt = [r for r in rep.runs if r.name.startswith("virtual-target")]
+    return rep.runs[:1] + vt[:1]
 
 
 def write_figures(out: Path, rep: Reproduction) -> list[str]:
@@ -592,9 +696,9 @@ def write_figures(out: Path, rep: Reproduction) -> list[str]:
     for j, run in enumerate(rep.runs[1:]):  # further usable controllers, side by side
         _fig_case(out, (f"side{j + 1}_06", f"side{j + 1}_07", f"side{j + 1}_08"), [run], rep,
                   geometry, figures)
-    _fig_case(out, ("fig6_13", "fig6_14", "fig6_15"), [rep.baseline, rep.runs[0]], rep,
+    _fig_case(out, ("fig6_13", "fig6_14", "fig6_15"), [rep.baseline, *_shown(rep)], rep,
               geometry, figures)
-    _fig_baseline_torques(out, rep, figures)
+    _fig_baseline(out, rep, figures)
     return figures
 
 

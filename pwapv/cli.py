@@ -97,7 +97,7 @@ def _add_synthesize(sub: argparse._SubParsersAction) -> None:
     src.add_argument("config", nargs="?", help="synthesis TOML file (see experiments/thesis.toml)")
     preset = src.add_argument("--preset", help="a built-in configuration (default: thesis)")
     formulation = p.add_argument("--formulation", help="override [lmi] formulation")
-    p.add_argument("--out", required=True, help="path of the pwapv-controller/1 JSON to write")
+    p.add_argument("--out", required=True, help="path of the pwapv-controller/2 JSON to write")
     _force_option(p)
     p.add_argument("--require-certified", action="store_true",
                    help="exit with code 3 if the synthesized controller is not certified (the "
@@ -135,7 +135,7 @@ def _run_synthesize(args: argparse.Namespace) -> int:
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "simulate", help="simulate the closed loop of a controller artifact",
              description="Simulate one closed-loop trajectory and write it as npz.")
-    p.add_argument("--controller", required=True, help="pwapv-controller/1 JSON")
+    p.add_argument("--controller", required=True, help="pwapv-controller JSON (format 2, or 1)")
     p.add_argument("--profile", required=True,
                    help='curvature profile JSON {"t": [...], "c": [...]}')
     p.add_argument("--level", choices=("kinematic", "dynamic", "actuator"), default="kinematic",
@@ -193,7 +193,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                                 "profiles, written chunk by chunk to netCDF",
              description="Evaluate every (profile, initial condition) pair of a sweep config.")
     p.add_argument("config", help="sweep TOML file (see experiments/sweep.toml)")
-    p.add_argument("--controller", required=True, help="pwapv-controller/1 JSON")
+    p.add_argument("--controller", required=True, help="pwapv-controller JSON (format 2, or 1)")
     p.add_argument("--out", required=True, help="results netCDF file")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted sweep (the file must exist and match)")

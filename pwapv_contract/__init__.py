@@ -1,9 +1,9 @@
 """The contract layer of pwapv-jax: what both halves agree on, and nothing else.
 
-The `pwapv-controller/1` artifact (reading, writing, validation, hashing), reading the
-project's input files, and the thesis's numbers. It imports numpy and the standard library
-only: never cvxpy, never JAX, and never `synthesis`, `pwapv_jax` or `pwapv` (the layers above
-it; `tests/test_layers.py` checks this).
+The `pwapv-controller/2` artifact (format 1 still loads; reading, writing, validation,
+hashing), reading the project's input files, and the thesis's numbers. It imports numpy and
+the standard library only: never cvxpy, never JAX, and never `synthesis`, `pwapv_jax` or
+`pwapv` (the layers above it; `tests/test_layers.py` checks this).
 """
 
 from . import thesis as thesis
@@ -12,6 +12,7 @@ from ._artifact import (
     ArtifactError as ArtifactError,
     dumps_artifact as dumps_artifact,
     FORMAT as FORMAT,
+    FORMATS_READ as FORMATS_READ,
     load_artifact as load_artifact,
     save_artifact as save_artifact,
     validate_artifact as validate_artifact,

@@ -170,7 +170,7 @@ class PWAPVController(eqx.Module):
 
     @classmethod
     def from_artifact(cls, artifact: dict[str, Any]) -> "PWAPVController":
-        """Build the controller from a validated `pwapv-controller/1` dict.
+        """Build the controller from a validated `pwapv-controller` dict (format 2 or 1).
 
         **Arguments:**
 

@@ -1,4 +1,4 @@
-"""A hand-written, uncertified `pwapv-controller/1` artifact on the thesis's robot.
+"""A hand-written, uncertified `pwapv-controller/2` artifact on the thesis's robot.
 
 It exists so that the JAX side can be exercised without the synthesis side (tests, the
 benchmark, examples). Its gains are chosen by hand, not by an LMI solver, and its
@@ -27,7 +27,7 @@ def demo_artifact(k_theta: float = 1.0, k_y: float = 5.0, outer_scale: float = 0
     - `q_scale`: overall scale of Q (P1 = Q⁻¹ shrinks as it grows, which weakens the
       backstepping cross terms).
 
-    **Returns:** a validated `pwapv-controller/1` dict (numpy arrays).
+    **Returns:** a validated `pwapv-controller/2` dict (numpy arrays).
     """
     u = thesis.SPEED
     M, n, m = 5, 3, 1

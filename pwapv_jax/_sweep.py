@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -668,9 +667,10 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
                                  problem.settings, subset=cfg.validation["float32_subset"],
                                  chunk_size=min(cfg.validation["float32_subset"], 256))
             if f32["converged_agreement"] < 1.0:
-                print(f"pwapv sweep: warning: float32 and float64 disagree on 'converged' for "
-                      f"{100 * (1 - f32['converged_agreement']):.1f} % of the validation "
-                      f"subset; consider dtype = \"float64\"", file=sys.stderr)
+                warnings.warn(f"float32 and float64 disagree on 'converged' for "
+                              f"{100 * (1 - f32['converged_agreement']):.1f} % of the "
+                              f"validation subset; consider dtype = \"float64\"",
+                              UserWarning, stacklevel=2)
         if writer:
             ds = empty_dataset(cfg, problem, artifact_sha, f32)
             ds.to_netcdf(out, engine="h5netcdf")

@@ -53,7 +53,7 @@ def reproduced(tmp_path_factory):
 def test_reproduce_runs_and_writes_everything(reproduced):
     rc, out, elapsed = reproduced
     assert rc == 0
-    assert elapsed < 300, f"pwapv reproduce took {elapsed:.0f} s"
+    assert elapsed < 600, f"pwapv reproduce took {elapsed:.0f} s"
     report = (out / "report.md").read_text()
     figures = re.findall(r"`(fig6_\d\d_[a-z_]+\.png)`", report)
     expected = {f"fig6_{k:02d}" for k in (2, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16)}
@@ -66,7 +66,7 @@ def test_reproduce_runs_and_writes_everything(reproduced):
 def test_reproduce_certificate_is_reported_honestly(reproduced):
     _, out, _ = reproduced
     report = (out / "report.md").read_text()
-    for label in ("thesis", "recommended"):
+    for label in ("thesis", "recommended", "virtual-target"):
         # both syntheses produce gains on the thesis data, so both artifacts must be there
         art = pwapv.load_artifact(out / f"controller-{label}.json")
         row = next(line for line in report.splitlines() if line.startswith(f"| {label} ("))
@@ -115,3 +115,26 @@ def test_report_reads_like_a_table(reproduced):
         else:
             k += 1
     assert tables >= 4
+
+
+def test_summary_compares_the_four_on_one_sweep(reproduced):
+    """The summary table has the thesis, recommended, virtual-target and Soeanto rows, each
+    simulated one with a converged fraction inside its interval."""
+    _, out, _ = reproduced
+    lines = (out / "report.md").read_text().splitlines()
+    start = lines.index("## Summary")
+    rows = {}
+    for line in lines[start:]:
+        if line.startswith("| ") and not line.startswith("| controller"):
+            cells = _cells(line)
+            rows[cells[0]] = cells
+        elif rows and not line.startswith("|"):
+            break
+    assert set(rows) == {"thesis", "recommended", "virtual-target", "Soeanto et al."}
+    for name, cells in rows.items():
+        if cells[4] == "not simulated":
+            continue
+        m = re.match(r"([0-9.]+) \[([0-9.]+), ([0-9.]+)\]", cells[4])
+        assert m, cells
+        frac, lo, hi = map(float, m.groups())
+        assert lo <= frac <= hi
