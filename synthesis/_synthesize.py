@@ -106,7 +106,7 @@ class Synthesizer:
 
     def _vt_artifact(self, sol) -> dict:
         cfg, model, vt = self.cfg, self.model, self.vt
-        M, n, m = model.M, _model.N_STATES, _model.N_INPUTS
+        M, n = model.M, _model.N_STATES
         t, r, p = cfg.target, cfg.region, cfg.path
         decision = {"Q": {"c0": sol.Q0, "c1": sol.Q1}, "Y": {"c0": sol.Y0, "c1": sol.Y1},
                     "k": {"c0": sol.k0, "c1": sol.k1}}
@@ -140,22 +140,9 @@ class Synthesizer:
         sector = {name: {"lo": b["lo"], "hi": b["hi"], "theta": b["theta"]}
                   for name, b in vt["bounds"].items()}
         return {
-            "format": pwapv_contract.FORMAT,
-            "pwapv_version": pwapv_contract.__version__,
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "n": n, "m": m, "M": M,
-            "state_names": list(_model.STATE_NAMES),
-            "input_names": list(_model.INPUT_NAMES),
-            "target": target,
-            "regions": {"edges": model.edges, "state_index": _model.THETA, "istar": model.istar,
-                        "L": model.L, "l": model.l},
-            "rho": {"min": p.curvature_min, "max": p.curvature_max,
-                    "rate_max": vt["rate_max"], "grid": self.grid},
+            **self._common(target, vt["rate_max"]),
             "system": {"A": {"c0": A0, "c1": A1}, "a": {"c0": a0, "c1": np.zeros((M, n))},
                        "B": {"c0": B0, "c1": B1}},
-            "approximation": {"method": model.method, "samples": cfg.approximation.samples,
-                              "poly_order": cfg.approximation.poly_order,
-                              "slope": model.slope, "offset": model.offset},
             "uncertainty": {"W_A": np.zeros((M, n, n)), "W_a": np.zeros((M, n, n)),
                             "method": "sector", "sector": sector,
                             "containment": {"method": "sector"}, "solve": None},
@@ -171,11 +158,7 @@ class Synthesizer:
                            "sample_points": r.sample_points},
             "decision": decision,
             "certificate": cert,
-            "vehicle": dict(vars(cfg.vehicle)),
-            "motor": dict(vars(cfg.motor)),
-            "path": dict(vars(p)),
-            "config": cfg.to_dict(),
-            "timings": dict(self.timings),
+            **self._record(),
         }
 
     def _artifact(self, alpha, mu, eps, sol: LMISolution | None) -> dict:
@@ -209,23 +192,11 @@ class Synthesizer:
                     "margin": sol.margin if sol.solved else float("inf")}
         lmi = cfg.lmi
         return {
-            "format": pwapv_contract.FORMAT,
-            "pwapv_version": pwapv_contract.__version__,
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "n": n, "m": m, "M": M,
-            "state_names": list(_model.STATE_NAMES),
-            "input_names": list(_model.INPUT_NAMES),
-            "target": dict(pwapv_contract._artifact.FIXED_TARGET),
-            "regions": {"edges": model.edges, "state_index": _model.THETA, "istar": model.istar,
-                        "L": model.L, "l": model.l},
-            "rho": {"min": cfg.path.curvature_min, "max": cfg.path.curvature_max,
-                    "rate_max": cfg.path.curvature_rate_max, "grid": self.grid},
+            **self._common(dict(pwapv_contract._artifact.FIXED_TARGET),
+                           cfg.path.curvature_rate_max),
             "system": {"A": {"c0": model.A0, "c1": model.A1},
                        "a": {"c0": model.a0, "c1": model.a1},
                        "B": {"c0": model.B0, "c1": model.B1}},
-            "approximation": {"method": model.method, "samples": cfg.approximation.samples,
-                              "poly_order": cfg.approximation.poly_order,
-                              "slope": model.slope, "offset": model.offset},
             "uncertainty": {"W_A": bounds.W_A, "W_a": bounds.W_a, "poly": bounds.poly,
                             "containment": bounds.containment,
                             "solve": bounds.record.to_dict() if bounds.record else None},
@@ -236,12 +207,36 @@ class Synthesizer:
                            "grid_points": lmi.grid_points, "dense_factor": lmi.dense_factor},
             "decision": decision,
             "certificate": cert,
-            "vehicle": dict(vars(cfg.vehicle)),
-            "motor": dict(vars(cfg.motor)),
-            "path": dict(vars(cfg.path)),
-            "config": cfg.to_dict(),
-            "timings": dict(self.timings),
+            **self._record(),
         }
+
+    def _common(self, target: dict, rate_max: float) -> dict:
+        """The artifact's fields that every formulation writes alike: the format, the layout,
+        the target law, the partition and the curvature range with its rate bound."""
+        cfg, model = self.cfg, self.model
+        return {
+            "format": pwapv_contract.FORMAT,
+            "pwapv_version": pwapv_contract.__version__,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "n": _model.N_STATES, "m": _model.N_INPUTS, "M": model.M,
+            "state_names": list(_model.STATE_NAMES),
+            "input_names": list(_model.INPUT_NAMES),
+            "target": target,
+            "regions": {"edges": model.edges, "state_index": _model.THETA, "istar": model.istar,
+                        "L": model.L, "l": model.l},
+            "rho": {"min": cfg.path.curvature_min, "max": cfg.path.curvature_max,
+                    "rate_max": rate_max, "grid": self.grid},
+            "approximation": {"method": model.method, "samples": cfg.approximation.samples,
+                              "poly_order": cfg.approximation.poly_order,
+                              "slope": model.slope, "offset": model.offset},
+        }
+
+    def _record(self) -> dict:
+        """The robot, the path, the whole config and the timings, as run."""
+        cfg = self.cfg
+        return {"vehicle": dict(vars(cfg.vehicle)), "motor": dict(vars(cfg.motor)),
+                "path": dict(vars(cfg.path)), "config": cfg.to_dict(),
+                "timings": dict(self.timings)}
 
 
 def synthesize(cfg: Config) -> dict:
