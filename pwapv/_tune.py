@@ -27,6 +27,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 import optuna
+from matplotlib.ticker import MaxNLocator
 from scipy import stats
 
 import pwapv_jax as pj
@@ -38,6 +39,7 @@ from ._console import optuna_log_level, Progress, verbosity_of
 
 STUDY_NAME = "pwapv-tune"
 FAILURE_SCORE = -1.0  # below any real score (a converged fraction minus penalties >= -1 - ...)
+MIN_IMPORTANCE_TRIALS = 20
 MIN_HELDOUT_SETS = 8  # a paired t-interval over fewer sets is too wide to decide anything
 
 
@@ -871,6 +873,7 @@ def plot_history(rows: list[dict], path: Path) -> None:
     best = np.maximum.accumulate(np.nan_to_num(np.asarray(scores, dtype=float), nan=-np.inf))
     ax.step(nums, best, where="post", label="best so far")
     ax.set_xlabel("trial")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # trials are counted, not measured
     ax.set_ylabel("score")
     ax.legend()
     fig.tight_layout()
@@ -889,10 +892,16 @@ def plot_importance(study, path: Path) -> tuple[dict, str | None]:
         imp, error = optuna.importance.get_param_importances(study), None
     except (RuntimeError, ValueError, ZeroDivisionError) as err:
         imp, error = {}, str(err)
+    n = sum(t.state == optuna.trial.TrialState.COMPLETE for t in study.get_trials(deepcopy=False))
     fig, ax = plt.subplots(figsize=(6, 3.5))
     if imp:
         ax.barh(list(imp), list(imp.values()))
         ax.set_xlabel("importance (fANOVA)")
+        # fANOVA's forest needs trials: below MIN_IMPORTANCE_TRIALS its ranking is noise
+        warn = f"; fewer than {MIN_IMPORTANCE_TRIALS}: unreliable" if n < MIN_IMPORTANCE_TRIALS \
+            else ""
+        ax.set_title(f"from {n} completed trials{warn}", fontsize=9,
+                     color="C3" if warn else "k")
     else:
         ax.text(0.5, 0.5, f"importance not available: {error}", ha="center", va="center",
                 wrap=True)
