@@ -98,15 +98,21 @@ names = [("settling_time", "settling time"), ("theta_final", "theta_final"),
          ("peak_T", "peak |T|"), ("peak_V", "peak |V|"), ("energy", "control energy"),
          ("switches", "region switches"), ("saturation_time", "saturation time")]
 names = [(k, f"{label} [{ds[k].attrs['units']}]") for k, label in names]  # the file's units
-fig, axes = plt.subplots(2, 5, figsize=(17, 6), constrained_layout=True)
-for ax, (k, label) in zip(axes.ravel(), names, strict=True):
-    v = ds[k].values[done_pairs].astype(float)
-    v = v[np.isfinite(v)]
-    if v.size:
-        ax.hist(v, bins=30, color="tab:blue", alpha=0.8)
-    else:
-        ax.text(0.5, 0.5, "not measured at this level", ha="center", transform=ax.transAxes)
+values = {k: ds[k].values[done_pairs].astype(float) for k, _ in names}
+# a metric this level does not measure (torques at the kinematic level, ...) gets no panel
+shown = [(k, label) for k, label in names if np.isfinite(values[k]).any()]
+print("not measured at this level:", [k for k, _ in names if (k, _) not in shown] or "none")
+cols = 5
+rows = -(-len(shown) // cols)
+fig, axes = plt.subplots(rows, cols, figsize=(17, 3 * rows), constrained_layout=True,
+                         squeeze=False)
+for ax in axes.ravel()[len(shown):]:
+    ax.remove()
+for ax, (k, label) in zip(axes.ravel(), shown):
+    v = values[k][np.isfinite(values[k])]
+    ax.hist(v, bins=30, color="tab:blue", alpha=0.8)
     ax.set_xlabel(label)
+    ax.set_ylabel("pairs")
 fig.savefig(FIGURES / "metric_distributions.png", dpi=110)
 print({k: float(np.nanmedian(ds[k].values.astype(float))) if np.isfinite(
     ds[k].values.astype(float)).any() else None for k, _ in names})
