@@ -16,12 +16,14 @@ def loop():
 
 
 def _np_r_des(x1, u, c, k1=1.0, k2=1.0, gamma=1.0, kd=1.0, ta=math.pi / 4):
+    """Soeanto's r_des from its formula, in numpy functions that also take complex arguments
+    (the complex step below)."""
     th, s1, y1 = x1
-    sd = u * math.cos(th) + k1 * s1
-    y1dot = u * math.sin(th) - c * sd * s1
-    d = -ta * math.tanh(kd * y1)
-    ddot = -ta * kd * (1 - math.tanh(kd * y1) ** 2) * y1dot
-    ratio = math.cos(d) if th == d else (math.sin(th) - math.sin(d)) / (th - d)
+    sd = u * np.cos(th) + k1 * s1
+    y1dot = u * np.sin(th) - c * sd * s1
+    d = -ta * np.tanh(kd * y1)
+    ddot = -ta * kd * (1 - np.tanh(kd * y1) ** 2) * y1dot
+    ratio = np.cos(d) if th == d else (np.sin(th) - np.sin(d)) / (th - d)
     return c * sd + ddot - gamma * y1 * u * ratio - k2 * (th - d)
 
 
@@ -76,17 +78,6 @@ def test_bad_initial_state(loop):
         loop.initial_state(jnp.zeros(4), pj.thesis_profile())
 
 
-def _np_r_des_complex(x1, u, c, k1=1.0, k2=1.0, gamma=1.0, kd=1.0, ta=math.pi / 4):
-    """`_np_r_des` in numpy functions that take complex arguments (for the complex step)."""
-    th, s1, y1 = x1
-    sd = u * np.cos(th) + k1 * s1
-    y1dot = u * np.sin(th) - c * sd * s1
-    d = -ta * np.tanh(kd * y1)
-    ddot = -ta * kd * (1 - np.tanh(kd * y1) ** 2) * y1dot
-    ratio = np.cos((th + d) / 2) * np.sinc((th - d) / (2 * np.pi))
-    return c * sd + ddot - gamma * y1 * u * ratio - k2 * (th - d)
-
-
 class NumpySoeanto:
     """The baseline's torque and voltage layers in numpy: ṙ_des by the complex step and Ṫ_des
     by a central finite difference, where `pwapv_jax` uses `jax.jvp`; the motors by
@@ -119,7 +110,7 @@ class NumpySoeanto:
         x1dot, sd = self.kin(x1, u, r, c)
         au = -(u - self.ud)
         d = np.concatenate([x1dot, [au, dcds * sd]])
-        f = lambda z: _np_r_des_complex(z[:3], z[3], z[4])
+        f = lambda z: _np_r_des(z[:3], z[3], z[4])
         z = np.concatenate([x1, [u, c]])
         rd = f(z).real
         # the complex step is exact to rounding, so the outer difference below stays clean
