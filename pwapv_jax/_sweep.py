@@ -267,10 +267,6 @@ class Problem:
     profile_ids: np.ndarray
     profile_seeds: np.ndarray
 
-    @property
-    def n_pairs(self) -> int:
-        return self.profiles.size * len(self.x0s)
-
 
 def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
     """The closed loop, profiles, initial conditions and settings of a config."""
