@@ -3,7 +3,9 @@
 - **Input errors** (exit 2, one line): `pwapv_contract.InputError`, the base that every
   layer's input errors subclass (`ArtifactError`, `synthesis.ConfigError`, `ProfileError`,
   `SweepInputError`, `TuneConfigError`), plus `OSError` (a file that is missing, unreadable,
-  a directory) and `MemoryError` (a request too large for this machine).
+  a directory), `MemoryError` (a request too large for this machine),
+  `UnicodeDecodeError` (a file that is not text) and `TypeError` (a value of the wrong type
+  that no check caught; the line says where, `-v` shows the traceback).
 - **Outcomes that are not successes** (exit 1 or 3, one line): `SolverFailure` and
   `NotCertified`.
 - **Everything else is a bug** (exit 1): one line that says so and where it was raised; with
@@ -99,6 +101,17 @@ def report_error(err: Exception, command: str, verbosity: int,
         detail = f": {err}" if str(err) else ""
         code, line = EXIT_INPUT, (f"{prefix} error: out of memory{detail}; ask for less "
                                   f"(fewer samples, a shorter --t-final, smaller chunks)")
+    elif isinstance(err, UnicodeDecodeError):
+        # read_file names the file; this is the fallback for a reader that does not
+        code, line = EXIT_INPUT, (f"{prefix} error: an input file is not UTF-8 text "
+                                  f"(byte {err.start}: {err.reason})")
+    elif isinstance(err, TypeError):
+        # A value of a type no check expected: most likely input (a table where a number
+        # belongs), possibly a bug; the location and -v tell which.
+        code, line = EXIT_INPUT, (f"{prefix} error: a value has the wrong type: {err}"
+                                  f"{_location(err)}")
+        if verbosity < 1:
+            line += "; rerun with -v for the traceback"
     else:
         code = EXIT_FAILURE
         line = (f"{prefix} internal error (a bug in pwapv, not in your input): "
@@ -107,5 +120,6 @@ def report_error(err: Exception, command: str, verbosity: int,
             line += "; rerun with -v for the traceback"
     if verbosity >= 1:
         traceback.print_exception(type(err), err, err.__traceback__, file=stream)
-    print(line, file=stream)
+    # one line whatever the message holds (a parser's or solver's text may span several)
+    print("; ".join(part.strip() for part in line.splitlines() if part.strip()), file=stream)
     return code

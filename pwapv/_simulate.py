@@ -12,7 +12,19 @@ import jax.numpy as jnp
 import numpy as np
 
 import pwapv_jax as pj
-from pwapv_contract import artifact_hash, ArtifactError, load_artifact, RK4_REAL_STABILITY
+from pwapv_contract import (
+    artifact_hash,
+    ArtifactError,
+    check_memory,
+    check_steps,
+    DEFAULT_MAX_MEMORY_GB,
+    DEFAULT_MAX_STEPS,
+    limit_value,
+    load_artifact,
+    RK4_REAL_STABILITY,
+    state_bound,
+    state_bound_text,
+)
 
 from ._console import note, VERBOSE, verbosity_of, warn
 from ._errors import InputError, NotCertified, SolverFailure
@@ -21,16 +33,11 @@ from ._outputs import check_output_file
 
 _PI_TERM = re.compile(r"^([+-]?)(\d+(?:\.\d*)?|\.\d+)?\*?pi(?:/(\d+(?:\.\d*)?))?$")
 
-# Bounds on --x0: an angle error beyond ten turns or a distance beyond 1 km is a typo, and
-# 1e300 would overflow the first step into inf. Units: rad for theta, the state's own unit
-# (m, m/s, rad/s, N·m) for every other entry.
-X0_BOUNDS = {"theta": 10 * math.pi}
-X0_BOUND_DEFAULT = 1e3
-X0_UNITS = {"theta": "rad", "s1": "m", "y1": "m", "u": "m/s", "r": "rad/s", "T_R": "N·m",
-            "T_L": "N·m"}
-
-# Output samples (t_final / dt_save) allowed: 10^7 samples of 7 states are about 0.6 GB.
-MAX_SAMPLES = 10_000_000
+# Bounds on --x0 (`pwapv_contract.state_bound`): |theta| <= 10 pi rad, every other entry
+# <= 1e3 in its unit; an angle error beyond ten turns or a distance beyond 1 km is a typo.
+# Memory per output sample [bytes]: t, up to 7 states, 2 inputs, region, r_des, c and the
+# saturation flag in float64, held about four times (device, host, npz buffer, file).
+BYTES_PER_SAMPLE = 4 * 8 * 14
 
 
 def _number(token: str) -> float:
@@ -59,7 +66,7 @@ def parse_x0(text: str, state_names: tuple[str, ...]) -> np.ndarray:
     `0.5pi`; `state_names`: the level's state layout (the last three are theta, s1, y1).
 
     **Returns:** the values. **Raises:** `InputError` (a `ValueError`) naming the entry, its
-    value and the expected layout or bound (`X0_BOUNDS`: |theta| <= 10 pi rad, every other
+    value and the expected layout or bound (`state_bound`: |theta| <= 10 pi rad, every other
     entry <= 1e3 in its unit).
     """
     full = ",".join(state_names)
@@ -78,11 +85,9 @@ def parse_x0(text: str, state_names: tuple[str, ...]) -> np.ndarray:
         raise InputError(f"--x0: values must be finite, found {text!r}")
     names = state_names[-len(values):]
     for k, (name, v) in enumerate(zip(names, values, strict=True)):
-        bound = X0_BOUNDS.get(name, X0_BOUND_DEFAULT)
-        if abs(v) > bound:
-            shown = f"10 pi = {bound:.4g}" if name == "theta" else f"{bound:g}"
-            raise InputError(f"--x0: entry {k + 1} ({name} = {v:g}) is outside |{name}| <= "
-                             f"{shown} {X0_UNITS.get(name, '')}".rstrip())
+        if abs(v) > state_bound(name):
+            raise InputError(f"--x0: entry {k + 1} ({name} = {v:g}) is outside "
+                             f"{state_bound_text(name)}")
     return np.asarray(values, dtype=float)
 
 
@@ -126,10 +131,17 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
     t_final = _positive("--t-final", args.t_final, "time [s]")
     dt = _positive("--dt", getattr(args, "dt", 0.01), "step [s]")
     dt_save = _positive("--dt-save", getattr(args, "dt_save", 0.1), "sampling interval [s]")
-    if t_final / dt_save > MAX_SAMPLES:
-        raise InputError(f"--t-final {t_final:g} s / --dt-save {dt_save:g} s gives "
-                         f"{t_final / dt_save:.3g} samples; at most {MAX_SAMPLES:.0e} are "
-                         f"allowed (raise --dt-save)")
+    max_memory = limit_value(getattr(args, "max_memory", None), "--max-memory",
+                             DEFAULT_MAX_MEMORY_GB)
+    max_steps = limit_value(getattr(args, "max_steps", None), "--max-steps",
+                            DEFAULT_MAX_STEPS, integer=True)
+    samples = t_final / dt_save
+    check_memory(samples * BYTES_PER_SAMPLE, f"--t-final {t_final:g} s / --dt-save "
+                 f"{dt_save:g} s = {samples:.3g} output samples", max_memory,
+                 hint="raise --dt-save or shorten --t-final")
+    if (getattr(args, "integrator", None) or "tsit5") == "rk4":
+        check_steps(t_final / dt, f"--t-final {t_final:g} s / --dt {dt:g} s", max_steps,
+                    hint="raise --dt or shorten --t-final")
     saturation = _positive("--saturation", getattr(args, "saturation", None), "voltage [V]",
                            allow_none=True)
     if saturation is not None and level != "actuator":

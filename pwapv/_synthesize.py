@@ -8,9 +8,9 @@ import time
 import numpy as np
 
 import synthesis
-from pwapv_contract import save_artifact
+from pwapv_contract import DEFAULT_MAX_MEMORY_GB, limit_value, read_file, save_artifact
 
-from ._console import Progress, QUIET, VERBOSE, verbosity_of
+from ._console import note, Progress, QUIET, VERBOSE, verbosity_of
 from ._errors import EXIT_FAILURE, NotCertified
 from ._outputs import check_output_file
 
@@ -86,14 +86,37 @@ def region_lines(art: dict) -> list[str]:
 
 
 def _config(args: argparse.Namespace) -> synthesis.Config:
-    """The configuration the options ask for. **Raises:** `synthesis.ConfigError`."""
+    """The configuration the options ask for, its size checked against `--max-memory`; a
+    note names the sections a config file leaves to the thesis preset.
+
+    **Raises:** `synthesis.ConfigError` / `InputError`.
+    """
+    max_memory = limit_value(getattr(args, "max_memory", None), "--max-memory",
+                             DEFAULT_MAX_MEMORY_GB)
     if args.config:
         cfg = synthesis.load_config(args.config)
+        _note_defaults(args, cfg)
     else:
         cfg = synthesis.preset(args.preset or "thesis")
     if args.formulation:
         cfg = cfg.replace(formulation=args.formulation)
+    synthesis.check_size(cfg, max_memory)
     return cfg
+
+
+def _note_defaults(args: argparse.Namespace, cfg: synthesis.Config) -> None:
+    """Say which sections of the config file were missing, hence the thesis preset's."""
+    given = read_file(args.config, "config", synthesis.ConfigError, fmt="toml")
+    missing = [name for name in cfg.to_dict() if name not in given]
+    if not missing:
+        return
+    physical = [name for name in ("vehicle", "motor", "path") if name in missing]
+    values = "; ".join(f"[{name}] " + ", ".join(f"{k} = {v:g}" for k, v in
+                                                 cfg.to_dict()[name].items())
+                       for name in physical)
+    what = "is empty" if not given else "has no " + ", ".join(f"[{m}]" for m in missing)
+    note(args, "synthesize", f"config '{args.config}' {what}: those sections take the thesis "
+                             f"preset's values" + (f" ({values})" if values else ""))
 
 
 def run_synthesize(args: argparse.Namespace) -> int:

@@ -12,6 +12,7 @@ import sys
 import textwrap
 from collections.abc import Callable, Sequence
 
+from pwapv_contract._limits import DEFAULT_MAX_MEMORY_GB, DEFAULT_MAX_STEPS
 from pwapv_contract._version import __version__
 
 from ._console import NORMAL, QUIET, VERBOSE, warning_lines
@@ -88,6 +89,17 @@ def _certified_option(p: argparse.ArgumentParser) -> None:
                         "(certificate.certified = false)")
 
 
+def _limit_options(p: argparse.ArgumentParser, steps: bool = True) -> None:
+    # Checked (positive, finite) by the command; the estimates are made before any work.
+    p.add_argument("--max-memory", type=float, default=None, metavar="GB",
+                   help=f"refuse a request whose estimated memory is above GB gigabytes "
+                        f"(default {DEFAULT_MAX_MEMORY_GB:g})")
+    if steps:
+        p.add_argument("--max-steps", type=float, default=None, metavar="N",
+                       help=f"refuse more than N fixed integration steps per trajectory "
+                            f"(default {DEFAULT_MAX_STEPS:.0e})")
+
+
 def _add_synthesize(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "synthesize",
              help="PWA fit, uncertainty bounds and PWAPV LMI synthesis; writes a controller "
@@ -102,6 +114,7 @@ def _add_synthesize(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--require-certified", action="store_true",
                    help="exit with code 3 if the synthesized controller is not certified (the "
                         "artifact is still written)")
+    _limit_options(p, steps=False)
     p.set_defaults(handler=_run_synthesize)
 
     def list_choices() -> None:
@@ -162,6 +175,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                         "(default: the thesis's alpha/2)")
     p.add_argument("--k-torque", type=float, default=None, metavar="GAIN",
                    help="backstepping gain [1/s] on the torque errors (default: alpha/2)")
+    _limit_options(p)
     p.set_defaults(handler=_run_simulate)
 
 
@@ -203,6 +217,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                         "[simulation] law)")
     _force_option(p, "overwrite an existing --out file (not with --resume)")
     _certified_option(p)
+    _limit_options(p)
     p.set_defaults(handler=_run_sweep)
 
 

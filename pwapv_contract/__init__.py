@@ -26,4 +26,13 @@ from ._checks import (
 )
 from ._errors import InputError as InputError
 from ._io import read_config as read_config, read_file as read_file
+from ._limits import (
+    check_memory as check_memory,
+    check_steps as check_steps,
+    DEFAULT_MAX_MEMORY_GB as DEFAULT_MAX_MEMORY_GB,
+    DEFAULT_MAX_STEPS as DEFAULT_MAX_STEPS,
+    limit_value as limit_value,
+    state_bound as state_bound,
+    state_bound_text as state_bound_text,
+)
 from ._version import __version__ as __version__

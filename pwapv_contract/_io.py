@@ -35,9 +35,12 @@ def read_file(path: str | Path, what: str, error: type[ValueError] = InputError,
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise error(f"cannot read {what} '{path}': {err}") from None
+    except UnicodeDecodeError as err:  # a binary file, or another encoding
+        raise error(f"{what} '{path}' is not UTF-8 text (byte {err.start}: {err.reason}); "
+                    f"expected a {fmt.upper()} file") from None
     if fmt == "toml":
         try:
             return tomllib.loads(text)

@@ -28,11 +28,14 @@ from ._certificate import (
     vt_recheck as vt_recheck,
 )
 from ._config import (
+    check_size as check_size,
     Config as Config,
     config_from_dict as config_from_dict,
     ConfigError as ConfigError,
     FORMULATIONS as FORMULATIONS,
     load_config as load_config,
+    memory_estimate as memory_estimate,
+    PHYSICAL_RANGES as PHYSICAL_RANGES,
     preset as preset,
     RECOMMENDED as RECOMMENDED,
     recommended as recommended,

@@ -7,7 +7,13 @@ import math
 from pathlib import Path
 from typing import Any
 
-from pwapv_contract import InputError, read_config, thesis
+from pwapv_contract import (
+    check_memory,
+    DEFAULT_MAX_MEMORY_GB,
+    InputError,
+    read_config,
+    thesis,
+)
 
 
 FORMULATIONS = ("thesis", "two-sided", "robust")
@@ -215,6 +221,46 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+# Sane physical ranges of a wheeled mobile robot and its path, [low, high] and the unit; a
+# value outside is a typo (a unit slip, 1e308, a subnormal 1e-320), and would otherwise only
+# overflow the PWA fit or the LMIs into an error about some other key.
+PHYSICAL_RANGES: dict[str, tuple[float, float, str]] = {
+    "vehicle.mass": (1e-2, 1e4, "kg"),
+    "vehicle.inertia": (1e-6, 1e5, "kg m^2"),
+    "vehicle.half_track": (1e-3, 10.0, "m"),
+    "vehicle.wheel_radius": (1e-3, 5.0, "m"),
+    "motor.K_b": (0.0, 100.0, "V s/rad"),
+    "motor.K_m": (1e-6, 100.0, "N m/A"),
+    "motor.R_a": (0.0, 1e3, "ohm"),
+    "motor.L_a": (1e-9, 10.0, "H"),
+    "path.speed": (1e-4, 100.0, "m/s"),
+    "path.curvature_min": (-1e3, 1e3, "1/m"),
+    "path.curvature_max": (-1e3, 1e3, "1/m"),
+    "path.curvature_rate_max": (0.0, 1e4, "1/(m s)"),
+}
+# Upper bounds of the size settings: beyond them the fit is ill-conditioned (theta^k reaches
+# pi^16 = 9e7) or the work takes hours; `memory_estimate` bounds the memory separately.
+SIZE_CAPS = {"approximation.samples": 1_000_000, "approximation.poly_order": 16,
+             "approximation.check_factor": 1000, "lmi.grid_points": 10_000,
+             "lmi.dense_factor": 1000, "region.iterations": 100,
+             "region.sample_points": 100_000_000}
+
+
+def _check_range(key: str, v: float) -> None:
+    low, high, unit = PHYSICAL_RANGES[key]
+    if not low <= v <= high:
+        _fail(key, v, f"must be in [{low:g}, {high:g}] {unit} (a physical range for a "
+                      f"wheeled mobile robot)")
+
+
+def _check_int(key: str, v: Any, low: int) -> None:
+    high = SIZE_CAPS.get(key)
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        _fail(key, v, f"must be an integer >= {low}" + (f" and <= {high:,}" if high else ""))
+    if high is not None and v > high:
+        _fail(key, v, f"must be an integer in [{low}, {high:,}]")
+
+
 def _validate(cfg: Config) -> None:
     for sec_name in ("vehicle", "motor"):
         sec = getattr(cfg, sec_name)
@@ -222,18 +268,13 @@ def _validate(cfg: Config) -> None:
             v = getattr(sec, f.name)
             if not _is_number(v):
                 _fail(f"{sec_name}.{f.name}", v, "must be a finite number")
-            positive = not (sec_name == "motor" and f.name in ("K_b", "R_a"))
-            if positive and v <= 0:
-                _fail(f"{sec_name}.{f.name}", v, "must be > 0")
-            if v < 0:
-                _fail(f"{sec_name}.{f.name}", v, "must be >= 0")
+            _check_range(f"{sec_name}.{f.name}", v)
 
     p = cfg.path
     for f in dataclasses.fields(p):
         if not _is_number(getattr(p, f.name)):
             _fail(f"path.{f.name}", getattr(p, f.name), "must be a finite number")
-    if p.speed <= 0:
-        _fail("path.speed", p.speed, "must be > 0")
+        _check_range(f"path.{f.name}", getattr(p, f.name))
     if p.curvature_min >= p.curvature_max:
         _fail("path.curvature_min", p.curvature_min,
               f"must be < path.curvature_max = {p.curvature_max!r}")
@@ -256,9 +297,7 @@ def _validate(cfg: Config) -> None:
     if a.method not in APPROXIMATION_METHODS:
         _fail("approximation.method", a.method, f"allowed: {', '.join(APPROXIMATION_METHODS)}")
     for key, low in (("samples", 10), ("poly_order", 0), ("check_factor", 20)):
-        v = getattr(a, key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
-            _fail(f"approximation.{key}", v, f"must be an integer >= {low}")
+        _check_int(f"approximation.{key}", getattr(a, key), low)
     if not isinstance(a.inflate, bool):
         _fail("approximation.inflate", a.inflate, "must be true or false")
     if a.method == "thesis-table":
@@ -300,9 +339,7 @@ def _validate(cfg: Config) -> None:
         if not _is_number(v) or v <= 0:
             _fail(f"lmi.Y_lim[{j}]", v, "must be > 0")
     for key, low in (("grid_points", 2), ("dense_factor", 10)):
-        v = getattr(m, key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
-            _fail(f"lmi.{key}", v, f"must be an integer >= {low}")
+        _check_int(f"lmi.{key}", getattr(m, key), low)
     if m.solver not in ("CLARABEL", "SCS"):
         _fail("lmi.solver", m.solver, "allowed: CLARABEL, SCS")
     _validate_target(cfg)
@@ -334,9 +371,7 @@ def _validate_target(cfg: Config) -> None:
     if r.tradeoff not in TRADEOFFS:
         _fail("region.tradeoff", r.tradeoff, f"allowed: {', '.join(TRADEOFFS)}")
     for key, low in (("iterations", 1), ("sample_points", 1000)):
-        v = getattr(r, key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
-            _fail(f"region.{key}", v, f"must be an integer >= {low}")
+        _check_int(f"region.{key}", getattr(r, key), low)
     if not isinstance(r.contains, tuple) or not all(
             isinstance(x, tuple) and len(x) == 3 and all(_is_number(e) for e in x)
             for x in r.contains):
@@ -346,6 +381,50 @@ def _validate_target(cfg: Config) -> None:
         if any(abs(e) > b for e, b in zip(x, box)):
             _fail(f"region.contains[{j}]", list(x),
                   f"must lie inside the box [box_theta, box_s1, box_y1] = {list(box)}")
+
+
+# Memory per unit of the size settings [bytes], measured with the peak RSS of `Synthesizer`
+# on the thesis data (samples 200 -> 2000: +314 MB, 175 kB per sample; grid_points 20 -> 320
+# with 5 regions: +85 MB built, 56 kB per point and region, doubled here for the solve).
+BYTES_PER_SAMPLE = 200e3
+BYTES_PER_GRID_POINT_REGION = 120e3
+
+
+def memory_estimate(cfg: Config) -> dict[str, float]:
+    """Rough memory [bytes] that synthesizing `cfg` needs, by the setting that drives it.
+
+    **Returns:** `{key: bytes}` for "approximation.samples" (problem 3.2's constraints, one
+    pair of LMIs per sample), "approximation.poly_order" (the polynomial terms of every
+    sample), "approximation.check_factor" (the dense containment grid), "lmi.grid_points"
+    (problem 5.1, its LMIs at every grid point and region) and "lmi.dense_factor" (the
+    re-check's dense grid). Within a factor of about two of the measured peak.
+    """
+    a, m, n = cfg.approximation, cfg.lmi, 3
+    M = cfg.partition.M
+    return {
+        "approximation.samples": BYTES_PER_SAMPLE * a.samples,
+        "approximation.poly_order": 10.0 * a.samples * (a.poly_order + 1) * n * 8,
+        "approximation.check_factor": 8.0 * a.check_factor * a.samples * n * 8,
+        "lmi.grid_points": BYTES_PER_GRID_POINT_REGION * m.grid_points * M,
+        "lmi.dense_factor": 8.0 * (m.grid_points - 1) * m.dense_factor * M * 100,
+    }
+
+
+def check_size(cfg: Config, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> None:
+    """Refuse a configuration whose estimated memory (`memory_estimate`) is above the limit.
+
+    **Arguments:** `cfg`: a validated config; `max_memory_gb`: the limit [GB] (`pwapv
+    synthesize --max-memory`). **Raises:** `ConfigError` naming the key that needs the most.
+    """
+    parts = memory_estimate(cfg)
+    key = max(parts, key=parts.get)
+    section, name = key.split(".")
+    value = getattr(getattr(cfg, section), name)
+    try:
+        check_memory(sum(parts.values()), f"config key '{key}' = {value!r}", max_memory_gb,
+                     hint=f"lower {key}")
+    except InputError as err:
+        raise ConfigError(str(err)) from None
 
 
 _SECTIONS = {

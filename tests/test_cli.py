@@ -181,7 +181,9 @@ def test_bad_numbers_are_clear_errors(tmp_path, profile, no_simulation, capsys, 
 
 def test_too_many_samples_is_refused(tmp_path, profile, no_simulation, capsys):
     assert main(simulate_args(profile, tmp_path / "t.npz", "--t-final", "1e9")) == 2
-    assert "at most 1e+07 are allowed" in capsys.readouterr().err
+    # 1e10 samples of 448 bytes: 4.48e12 bytes, above the default 8 GB
+    assert "1e+10 output samples needs about 4.48e+03 GB of memory, above the limit of 8 GB " \
+           "(--max-memory)" in capsys.readouterr().err
 
 
 # ---- outputs: --force, and --out checked first ------------------------------------------

@@ -62,8 +62,8 @@ BAD = [
     ({"partition": {"edges": [-PI, 0.0, 1.0, PI]}}, r"edges.*0 must lie strictly inside"),
     ({"path": {"curvature_min": 1.0, "curvature_max": 1.0}}, r"path\.curvature_min.*must be <"),
     ({"path": {"curvature_min": 2.0}}, r"path\.curvature_min' = 2\.0"),
-    ({"path": {"curvature_rate_max": -1.0}}, r"path\.curvature_rate_max' = -1\.0: must be >= 0"),
-    ({"path": {"speed": 0.0}}, r"path\.speed' = 0\.0: must be > 0"),
+    ({"path": {"curvature_rate_max": -1.0}}, r"path\.curvature_rate_max' = -1\.0: must be in \[0, 10000\] 1/\(m s\)"),
+    ({"path": {"speed": 0.0}}, r"path\.speed' = 0\.0: must be in \[0\.0001, 100\] m/s"),
     ({"lmi": {"mu": 0.0}}, r"lmi\.mu\[0\]' = 0\.0: must be < 0"),
     ({"lmi": {"mu": [-1.0, -1.0, 5.0, -1.0, -1.0]}}, r"lmi\.mu\[2\]' = 5\.0: must be < 0"),
     ({"lmi": {"mu": [-1.0, -1.0]}}, r"lmi\.mu.*list of 5"),
@@ -82,9 +82,9 @@ BAD = [
     ({"approximation": {"method": "spline"}}, r"approximation\.method' = 'spline'"),
     ({"approximation": {"method": "thesis-table"}, "partition": {"edges": [-PI, -1.0, 1.0, PI]}},
      r"approximation\.method.*only valid for the thesis partition"),
-    ({"vehicle": {"mass": -6.0}}, r"vehicle\.mass' = -6\.0: must be > 0"),
+    ({"vehicle": {"mass": -6.0}}, r"vehicle\.mass' = -6\.0: must be in \[0\.01, 10000\] kg"),
     ({"vehicle": {"mass": "heavy"}}, r"vehicle\.mass' = 'heavy': must be a finite number"),
-    ({"motor": {"L_a": 0.0}}, r"motor\.L_a' = 0\.0: must be > 0"),
+    ({"motor": {"L_a": 0.0}}, r"motor\.L_a' = 0\.0: must be in \[1e-09, 10\] H"),
     ({"lmi": {"colour": 1}}, r"config key 'lmi\.colour' is unknown"),
     ({"target": {"mode": "moving"}}, r"target\.mode' = 'moving': allowed: fixed, soeanto, lmi"),
     ({"target": {"mode": "soeanto", "k1": 0.0}}, r"target\.k1' = 0\.0: must be > 0 for mode"),
@@ -100,6 +100,26 @@ BAD = [
     ({"region": {"sample_points": 10}}, r"region\.sample_points' = 10: must be an integer"),
     ({"region": {"ellipsoid_multiplier": -1.0}}, r"region\.ellipsoid_multiplier' = -1\.0"),
     ({"lmx": {}}, r"config section '\[lmx\]' is unknown"),
+    # sane physical ranges (issue 12): each names its own key, not one it overflows into
+    ({"vehicle": {"mass": 1e308}}, r"vehicle\.mass' = 1e\+308: must be in \[0\.01, 10000\] kg"),
+    ({"vehicle": {"inertia": 1e9}}, r"vehicle\.inertia' = 1000000000\.0: must be in \[1e-06, 100000\]"),
+    ({"vehicle": {"half_track": 50.0}}, r"vehicle\.half_track' = 50\.0: must be in \[0\.001, 10\] m"),
+    ({"vehicle": {"wheel_radius": 1e-320}}, r"vehicle\.wheel_radius' = 1e-320"),
+    ({"motor": {"K_m": 1e200}}, r"motor\.K_m' = 1e\+200: must be in \[1e-06, 100\] N m/A"),
+    ({"motor": {"R_a": -1.0}}, r"motor\.R_a' = -1\.0: must be in \[0, 1000\] ohm"),
+    ({"path": {"speed": 1e300}}, r"path\.speed' = 1e\+300: must be in \[0\.0001, 100\] m/s"),
+    ({"path": {"curvature_max": 1e9}}, r"path\.curvature_max' = 1000000000\.0: must be in \[-1000"),
+    ({"path": {"curvature_rate_max": 1e30}}, r"path\.curvature_rate_max' = 1e\+30"),
+    # size caps: refused before anything is allocated
+    ({"approximation": {"samples": 10**12}},
+     r"approximation\.samples' = 1000000000000: must be an integer in \[10, 1,000,000\]"),
+    ({"approximation": {"poly_order": 10**6}}, r"poly_order' = 1000000: .*\[0, 16\]"),
+    ({"approximation": {"check_factor": 10**9}}, r"check_factor' = 1000000000: .*\[20, 1,000\]"),
+    ({"lmi": {"grid_points": 10**9}}, r"lmi\.grid_points' = 1000000000: .*\[2, 10,000\]"),
+    ({"lmi": {"dense_factor": 10**7}}, r"lmi\.dense_factor' = 10000000: .*\[10, 1,000\]"),
+    ({"region": {"sample_points": 10**12}}, r"region\.sample_points' = 1000000000000"),
+    ({"region": {"iterations": 10**6}}, r"region\.iterations' = 1000000: .*\[1, 100\]"),
+    ({"approximation": {"samples": 1e12}}, r"approximation\.samples' = 1000000000000\.0: must be an integer"),
 ]
 
 
@@ -131,3 +151,30 @@ def test_unknown_preset_and_missing_file(tmp_path, capsys):
 def test_replace_rejects_unknown_keys():
     with pytest.raises(synthesis.ConfigError, match="'gain' is unknown"):
         synthesis.preset("thesis").replace(gain=1.0)
+
+
+def test_physical_ranges_hold_the_thesis_values():
+    # the ranges refuse typos, not the thesis robot: its every value lies inside
+    cfg = synthesis.preset("thesis").to_dict()
+    for key, (low, high, _unit) in synthesis.PHYSICAL_RANGES.items():
+        section, name = key.split(".")
+        assert low <= cfg[section][name] <= high, key
+
+
+def test_memory_estimate_grows_with_the_sizes_and_refuses_above_the_limit():
+    base = synthesis.preset("thesis")
+    est = synthesis.memory_estimate(base)
+    # linear in samples (problem 3.2 holds one pair of LMIs per sample)
+    big = synthesis.memory_estimate(base.replace(samples=2000))
+    assert big["approximation.samples"] == pytest.approx(10 * est["approximation.samples"])
+    # grid points times regions
+    assert synthesis.memory_estimate(base.replace(grid_points=40))["lmi.grid_points"] == \
+        pytest.approx(2 * est["lmi.grid_points"])
+    synthesis.check_size(base)  # the thesis needs well under the default 8 GB
+    assert sum(est.values()) < 0.2e9
+    with pytest.raises(synthesis.ConfigError, match=r"approximation\.samples' = 100000 needs "
+                       r"about 20\.\d GB of memory, above the limit of 8 GB \(--max-memory\)"):
+        synthesis.check_size(base.replace(samples=100_000))
+    with pytest.raises(synthesis.ConfigError, match=r"above the limit of 0\.01 GB"):
+        synthesis.check_size(base, max_memory_gb=0.01)
+    synthesis.check_size(base.replace(samples=100_000), max_memory_gb=30.0)  # configurable
