@@ -4,28 +4,27 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import jax
 
 import pwapv_jax as pj
-from pwapv_contract import artifact_hash, load_artifact
+from pwapv_contract import (
+    artifact_hash,
+    DEFAULT_MAX_MEMORY_GB,
+    DEFAULT_MAX_STEPS,
+    limit_value,
+    load_artifact,
+)
 
-from ._console import note, Progress, verbosity_of
+from ._console import note, Progress, verbosity_of, warn
 from ._errors import InputError, NotCertified
 from ._outputs import check_output_file
 
 
 def sweep_size(cfg: pj.SweepConfig) -> int:
     """The number of (profile, initial condition) pairs a validated config asks for."""
-    ic, p = cfg.initial_conditions, cfg.profiles
-    axes = [a for a in ("theta", "s1", "y1", "u", "r") if a in ic]
-    n_ic = math.prod(ic["counts"][a] for a in axes) if ic["sampling"] == "grid" else ic["n"]
-    n_profiles = {"random": p.get("count", 1), "thesis": 1}.get(p["kind"])
-    if n_profiles is None:
-        n_profiles = len(p["curvatures"])
-    return int(n_profiles * n_ic)
+    return cfg.n_pairs
 
 
 def _check_out(args: argparse.Namespace) -> Path:
@@ -62,6 +61,10 @@ def run_sweep(args: argparse.Namespace) -> int:
     controllers, before anything slow; `NotCertified` (exit 3) under `require_certified`.
     """
     cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
+    cfg.check_size(limit_value(getattr(args, "max_memory", None), "--max-memory",
+                               DEFAULT_MAX_MEMORY_GB),
+                   limit_value(getattr(args, "max_steps", None), "--max-steps",
+                               DEFAULT_MAX_STEPS, integer=True))
     if getattr(args, "baseline", None):
         # through the config, so the file records it and --resume checks it
         raw = json.loads(cfg.to_json())
@@ -76,6 +79,8 @@ def run_sweep(args: argparse.Namespace) -> int:
             raise NotCertified(f"--controller '{args.controller}': {text}, and "
                                f"--require-certified was given")
         note(args, "sweep", text)
+    for problem in cfg.design_problems(artifact["path"]):  # the words simulate uses
+        warn(f"the profiles' {problem}; the controller's design does not cover it")
     cpu = cfg.simulation["cpu_devices"]
     if cfg.simulation["sharding"] == "auto":  # before JAX starts: one CPU device per core
         pj.split_host_cpu(None if cpu == "auto" else cpu)

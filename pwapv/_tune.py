@@ -32,7 +32,18 @@ from scipy import stats
 
 import pwapv_jax as pj
 import synthesis
-from pwapv_contract import InputError, LEVELS, read_config, save_artifact, validate_artifact
+from pwapv_contract import (
+    check_memory,
+    check_steps,
+    InputError,
+    LEVELS,
+    read_config,
+    save_artifact,
+    state_bound,
+    state_bound_text,
+    validate_artifact,
+)
+from pwapv_jax._sweep import BYTES_PER_CALL_TRAJECTORY, BYTES_PER_PAIR
 
 from ._console import optuna_log_level, Progress, verbosity_of
 
@@ -221,7 +232,66 @@ def _validate(cfg: TuneConfig) -> TuneConfig:
         _fail("objective.include_s1", cfg.include_s1, "must be true or false")
     ranges = {k: _interval(f"objective.{k}", getattr(cfg, k))
               for k in ("theta_range", "s1_range", "y1_range")}
+    for k, (lo, hi) in ranges.items():
+        axis = k.removesuffix("_range")
+        if max(abs(lo), abs(hi)) > state_bound(axis):
+            _fail(f"objective.{k}", list(getattr(cfg, k)),
+                  f"must lie within {state_bound_text(axis)}")
+    _validate_sizes(cfg)
+    _validate_base(cfg)
     return dataclasses.replace(cfg, alpha=alpha, mu_abs=mu_abs, eps=eps, **ranges)
+
+
+# Upper bounds of the tuning counts: beyond them one study runs for days.
+TUNE_CAPS = {"heldout.sets": 1000, "refine.steps": 10_000,
+             "refine.lyapunov_samples": 100_000_000}
+
+
+def _validate_sizes(cfg: TuneConfig) -> None:
+    """The time grid, the step count per trajectory and the memory of one evaluation, checked
+    before any worker starts (a worker's own error would only fail its trials)."""
+    try:
+        pj.EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol, cfg.pos_tol,
+                             cfg.window, cfg.include_s1)
+    except ValueError as err:
+        _fail("objective.dt", cfg.dt, f"must give a valid time grid with objective.dt_save = "
+              f"{cfg.dt_save!r} and objective.t_final = {cfg.t_final!r} ({err})")
+    for key, value in (("heldout.sets", cfg.heldout_sets), ("refine.steps", cfg.refine_steps),
+                       ("refine.lyapunov_samples", cfg.refine_lyapunov_samples)):
+        if value > TUNE_CAPS[key]:
+            _fail(key, value, f"must be <= {TUNE_CAPS[key]:,}")
+    try:
+        check_steps(cfg.t_final / cfg.dt, f"tune config: objective.t_final = {cfg.t_final:g} s "
+                    f"/ objective.dt = {cfg.dt:g} s", hint="raise dt or lower t_final")
+        check_steps(cfg.refine_t_final / cfg.dt, f"tune config: refine.t_final = "
+                    f"{cfg.refine_t_final:g} s / objective.dt = {cfg.dt:g} s",
+                    hint="lower refine.t_final")
+        for key, which in (("objective", cfg.search), ("heldout", cfg.heldout)):
+            pairs = which.n_ic * which.n_profiles
+            check_memory(BYTES_PER_PAIR * pairs, f"tune config: {key}.n_ic = {which.n_ic} x "
+                         f"{key}.n_profiles = {which.n_profiles} = {pairs:.3g} pairs",
+                         hint="fewer pairs")
+        check_memory(BYTES_PER_CALL_TRAJECTORY * cfg.chunk_size,
+                     f"tune config: objective.chunk_size = {cfg.chunk_size}",
+                     hint="lower objective.chunk_size")
+    except InputError as err:
+        raise TuneConfigError(str(err)) from None
+
+
+def _validate_base(cfg: TuneConfig) -> None:
+    """The base synthesis configuration exists and is valid, before any worker starts."""
+    if cfg.base_preset is not None and cfg.base_preset not in synthesis.PRESETS:
+        _fail("base.preset", cfg.base_preset, f"allowed: {', '.join(synthesis.PRESETS)}")
+    if cfg.formulation is not None and cfg.formulation not in synthesis.FORMULATIONS:
+        _fail("base.formulation", cfg.formulation,
+              f"allowed: {', '.join(synthesis.FORMULATIONS)}")
+    if cfg.base_config is not None:
+        if not isinstance(cfg.base_config, str):
+            _fail("base.config", cfg.base_config, "must be the path of a synthesis TOML file")
+        try:
+            synthesis.load_config(cfg.base_config)
+        except synthesis.ConfigError as err:
+            raise TuneConfigError(f"tune config key 'base.config': {err}") from None
 
 
 def load_tune_config(path: str | Path) -> TuneConfig:

@@ -30,12 +30,18 @@ from typing import Any
 import numpy as np
 
 from pwapv_contract import (
+    check_memory,
+    check_steps,
+    DEFAULT_MAX_MEMORY_GB,
+    DEFAULT_MAX_STEPS,
     DERIVATIVES,
     divides,
     InputError,
     LEVELS,
     read_file,
     RK4_REAL_STABILITY,
+    state_bound,
+    state_bound_text,
 )
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
@@ -80,6 +86,19 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
     },
     "validation": {"float32_subset": (int, 64)},
 }
+
+
+# Bounds of the profile settings [1/m], [1/(m s)]: the synthesis config's physical ranges.
+MAX_CURVATURE = 1e3
+MAX_CURVATURE_RATE = 1e4
+MAX_PIECES = 1000
+# Memory per pair [bytes]: up to 7 initial states, the profile index, 12 metrics and the
+# initial-condition coordinates in float64, held about twice while the file is created.
+BYTES_PER_PAIR = 2 * 8 * 26
+# Working memory of one trajectory in a compiled call [bytes]: the RK4 stages, the metric
+# accumulators and XLA's temporaries of a vmapped step; a generous bound, so that a
+# chunk_size of 10^9 is refused and the default 1024 needs a few MB.
+BYTES_PER_CALL_TRAJECTORY = 4096
 
 
 class SweepInputError(InputError):
@@ -167,6 +186,8 @@ class SweepConfig:
         if divides(s["dt_save"], s["t_final"]) is None:
             raise _err("simulation", "dt_save", s["dt_save"], f"an interval that divides "
                        f"t_final = {s['t_final']}")
+        if s["seed"] < 0:
+            raise _err("simulation", "seed", s["seed"], "an integer >= 0")
         if not (math.isfinite(s["soeanto_k1"]) and s["soeanto_k1"] > 0):
             raise _err("simulation", "soeanto_k1", s["soeanto_k1"], "a positive gain [1/s]")
         if s["law"] == "soeanto" and "saturation" in s:
@@ -177,14 +198,15 @@ class SweepConfig:
                 raise _err("simulation", "saturation", s["saturation"],
                            "no saturation unless level = \"actuator\" (voltages exist only "
                            "there)")
-            if not s["saturation"] > 0:
-                raise _err("simulation", "saturation", s["saturation"], "a positive voltage")
+            if not (math.isfinite(s["saturation"]) and s["saturation"] > 0):
+                raise _err("simulation", "saturation", s["saturation"],
+                           "a positive, finite voltage")
         for key in ("k_vel", "k_torque"):
-            if key in s and not s[key] > 0:
-                raise _err("simulation", key, s[key], "a positive gain [1/s]")
+            if key in s and not (math.isfinite(s[key]) and s[key] > 0):
+                raise _err("simulation", key, s[key], "a positive, finite gain [1/s]")
         for key in ("theta_tol", "pos_tol"):
-            if not c[key] > 0:
-                raise _err("convergence", key, c[key], "a positive tolerance")
+            if not (math.isfinite(c[key]) and c[key] > 0):
+                raise _err("convergence", key, c[key], "a positive, finite tolerance")
         if not 0 <= c["window"] <= s["t_final"]:
             raise _err("convergence", "window", c["window"],
                        f"a number of seconds in [0, t_final = {s['t_final']}]")
@@ -198,6 +220,9 @@ class SweepConfig:
                                            not isinstance(x, bool) for x in v)
                         or not v[0] <= v[1]):
                     raise _err("initial_conditions", key, v, "[low, high] with low <= high")
+                if not all(abs(x) <= state_bound(key) for x in v):  # also refuses inf, nan
+                    raise _err("initial_conditions", key, v,
+                               f"[low, high] within {state_bound_text(key)}")
         if ("u" in ic or "r" in ic) and s["level"] == "kinematic":
             raise _err("initial_conditions", "u" if "u" in ic else "r", ic.get("u", ic.get(
                 "r")), "no u or r at level \"kinematic\" (they are dynamic states)")
@@ -237,8 +262,20 @@ class SweepConfig:
                                  and math.isfinite(x) for x in cs):
                 raise _err("profiles", "curvatures", cs, "a non-empty list of curvatures "
                            "[1/m] with kind = \"constant\"")
-        if p["n_pieces"] < 1:
-            raise _err("profiles", "n_pieces", p["n_pieces"], "a positive integer")
+            if any(abs(x) > MAX_CURVATURE for x in cs):
+                raise _err("profiles", "curvatures", cs, f"curvatures within |c| <= "
+                           f"{MAX_CURVATURE:g} 1/m")
+        if not 1 <= p["n_pieces"] <= MAX_PIECES:
+            raise _err("profiles", "n_pieces", p["n_pieces"], f"an integer in [1, {MAX_PIECES}]")
+        for key in ("c_min", "c_max"):
+            if key in p and not abs(p[key]) <= MAX_CURVATURE:
+                raise _err("profiles", key, p[key], f"a curvature within |c| <= "
+                           f"{MAX_CURVATURE:g} 1/m")
+        if "rate_max" in p and not 0 < p["rate_max"] <= MAX_CURVATURE_RATE:
+            raise _err("profiles", "rate_max", p["rate_max"], f"a rate bound in (0, "
+                       f"{MAX_CURVATURE_RATE:g}] 1/(m s)")
+        if "c_min" in p and "c_max" in p and not p["c_min"] < p["c_max"]:
+            raise _err("profiles", "c_min", p["c_min"], f"c_min < c_max = {p['c_max']}")
         if self.validation["float32_subset"] < 1:
             raise _err("validation", "float32_subset", self.validation["float32_subset"],
                        "a positive integer")
@@ -246,6 +283,104 @@ class SweepConfig:
     def to_json(self) -> str:
         """Canonical JSON of the whole config (stored in the file, compared on resume)."""
         return json.dumps(asdict(self), sort_keys=True)
+
+
+    @property
+    def n_pairs(self) -> int:
+        """The number of (profile, initial condition) pairs the config asks for."""
+        return int(self._n_profiles * self._n_ic)
+
+    @property
+    def _n_profiles(self) -> int:
+        p = self.profiles
+        return {"random": p.get("count", 1), "thesis": 1}.get(p["kind"]) \
+            or len(p["curvatures"])
+
+    def memory_estimate(self) -> dict[str, float]:
+        """Rough memory [bytes] of the sweep, by what drives it.
+
+        **Returns:** `{"pairs": ..., "chunk_size": ..., "profiles": ...}`: every pair's initial
+        state, indices and metrics, held about twice while the file is created
+        (`BYTES_PER_PAIR`); the working set of one compiled call, which is padded to
+        `chunk_size` trajectories (`BYTES_PER_CALL_TRAJECTORY`); the profiles' knots.
+        """
+        s, p = self.simulation, self.profiles
+        knots = 2 * p["n_pieces"] if p["kind"] == "random" else 64
+        return {"pairs": BYTES_PER_PAIR * self.n_pairs,
+                "chunk_size": BYTES_PER_CALL_TRAJECTORY * s["chunk_size"],
+                "profiles": 4.0 * 8 * knots * self._n_profiles}
+
+    @property
+    def _n_ic(self) -> int:
+        ic = self.initial_conditions
+        axes = [a for a in ("theta", "s1", "y1", "u", "r") if a in ic]
+        return math.prod(ic["counts"][a] for a in axes) if ic["sampling"] == "grid" \
+            else ic["n"]
+
+    def check_size(self, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB,
+                   max_steps: int = DEFAULT_MAX_STEPS) -> None:
+        """Refuse a sweep above the memory limit or with more RK4 steps per trajectory than
+        `max_steps`, before anything is allocated (`pwapv sweep --max-memory/--max-steps`).
+
+        **Raises:** `SweepInputError` naming the keys that drive the estimate.
+        """
+        s, ic = self.simulation, self.initial_conditions
+        steps = s["t_final"] / s["dt"]
+        parts = self.memory_estimate()
+        drivers = {"pairs": ("[initial_conditions] counts = " + json.dumps(ic["counts"])
+                             if ic["sampling"] == "grid" else f"[initial_conditions] n = "
+                             f"{ic['n']}") + f" x {self._n_profiles} profiles = "
+                            f"{self.n_pairs:.3g} pairs",
+                   "chunk_size": f"[simulation] chunk_size = {s['chunk_size']}",
+                   "profiles": f"[profiles] count = {self.profiles.get('count')}"}
+        key = max(parts, key=parts.get)
+        try:
+            check_steps(steps, f"sweep config: [simulation] t_final = {s['t_final']:g} s / "
+                        f"dt = {s['dt']:g} s", max_steps, hint="raise dt or lower t_final")
+            check_memory(sum(parts.values()), f"sweep config: {drivers[key]}", max_memory_gb,
+                         hint=f"lower it (the estimate is {parts[key] / 1e9:.3g} GB for "
+                              f"{key.replace('_', ' ')})")
+        except InputError as err:
+            raise SweepInputError(str(err)) from None
+
+    def design_problems(self, path: dict) -> list[str]:
+        """Ways in which the config's profiles leave the curvature range or rate bound of a
+        controller's design (`artifact["path"]`); the same words `check_limits` uses.
+
+        **Raises:** `SweepInputError` where the profiles cannot be built at all: c_min >=
+        c_max once the artifact fills the missing one, or ramps longer than t_final.
+        """
+        p, t_final = self.profiles, self.simulation["t_final"]
+        lo, hi = float(path["curvature_min"]), float(path["curvature_max"])
+        rate_design = float(path["curvature_rate_max"])
+        problems = []
+        if p["kind"] == "constant":
+            c_lo, c_hi, rate = min(p["curvatures"]), max(p["curvatures"]), 0.0
+        elif p["kind"] == "random":
+            c_lo, c_hi = p.get("c_min", lo), p.get("c_max", hi)
+            rate = p.get("rate_max", rate_design)
+            if not c_lo < c_hi:
+                raise _err("profiles", "c_min" if "c_min" in p else "c_max",
+                           p.get("c_min", p.get("c_max")), f"c_min < c_max (the controller's "
+                           f"design range [{lo:g}, {hi:g}] fills the one not given)")
+            if not rate > 0:
+                raise _err("profiles", "rate_max", rate, "a positive rate bound (the "
+                           "controller's design has 0; give [profiles] rate_max)")
+            if (c_hi - c_lo) / rate * p["n_pieces"] >= t_final:
+                raise _err("profiles", "n_pieces", p["n_pieces"],
+                           f"fewer pieces: {p['n_pieces']} ramps across [{c_lo:g}, {c_hi:g}] "
+                           f"1/m at rate_max = {rate:g} 1/(m s) take longer than t_final = "
+                           f"{t_final:g} s")
+        else:
+            return problems
+        tol = 1e-9
+        if c_lo < lo - tol or c_hi > hi + tol:
+            problems.append(f"curvature spans [{c_lo:.4g}, {c_hi:.4g}] 1/m, outside the "
+                            f"design range [{lo:.4g}, {hi:.4g}]")
+        if rate > rate_design * (1 + 1e-9) + tol:
+            problems.append(f"|dc/dt| reaches {rate:.4g} 1/(m·s), above the design bound "
+                            f"{rate_design:.4g}")
+        return problems
 
 
 def load_sweep_config(path: str | Path) -> SweepConfig:

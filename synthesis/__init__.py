@@ -37,6 +37,7 @@ from ._config import (
     memory_estimate as memory_estimate,
     PHYSICAL_RANGES as PHYSICAL_RANGES,
     preset as preset,
+    PRESETS as PRESETS,
     RECOMMENDED as RECOMMENDED,
     recommended as recommended,
     RECOMMENDED_LMI as RECOMMENDED_LMI,
