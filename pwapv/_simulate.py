@@ -19,6 +19,7 @@ from pwapv_contract import (
     check_steps,
     DEFAULT_MAX_MEMORY_GB,
     DEFAULT_MAX_STEPS,
+    divides,
     limit_value,
     load_artifact,
     RK4_REAL_STABILITY,
@@ -140,6 +141,9 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
                  f"{dt_save:g} s = {samples:.3g} output samples", max_memory,
                  hint="raise --dt-save or shorten --t-final")
     if (getattr(args, "integrator", None) or "tsit5") == "rk4":
+        if divides(dt, dt_save) is None:  # checked here too, so that it fails before loading
+            raise InputError(f"--dt: expected an RK4 step that divides --dt-save = "
+                             f"{dt_save:g} s, found {dt:g} s")
         check_steps(t_final / dt, f"--t-final {t_final:g} s / --dt {dt:g} s", max_steps,
                     hint="raise --dt or shorten --t-final")
     saturation = _positive("--saturation", getattr(args, "saturation", None), "voltage [V]",
