@@ -25,6 +25,11 @@ from ._custom_types import Knots, Scalar, ScalarLike
 class ProfileError(InputError):
     """A curvature profile that cannot be read or is not a profile; the message names it."""
 
+
+# The largest |curvature| a profile may hold [1/m], as the synthesis config's physical range:
+# beyond it the path is a typo, and 1e300 would overflow the closed loop's first step.
+MAX_CURVATURE = 1e3
+
 def _check_knots(t: Any, c: Any, source: str) -> tuple[np.ndarray, np.ndarray]:
     """Validate concrete knot arrays and return them as float64 numpy arrays."""
     try:
@@ -45,6 +50,10 @@ def _check_knots(t: Any, c: Any, source: str) -> tuple[np.ndarray, np.ndarray]:
         if bad.size:
             raise ProfileError(f"{source}: '{name}' must be finite, found {arr[bad[0]]} at "
                                f"index {bad[0]}")
+    bad = np.flatnonzero(np.abs(c) > MAX_CURVATURE)
+    if bad.size:
+        raise ProfileError(f"{source}: 'c' must lie within |c| <= {MAX_CURVATURE:g} 1/m (a "
+                           f"turn radius of 1 mm), found {c[bad[0]]:g} at index {bad[0]}")
     steps = np.diff(t)
     bad = np.flatnonzero(steps <= 0)
     if bad.size:

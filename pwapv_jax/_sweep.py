@@ -46,6 +46,7 @@ from pwapv_contract import (
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._metrics import INCLUDE_S1
+from ._paths import MAX_CURVATURE
 
 
 # the law under test: the artifact's PWAPV controller, or the Soeanto baseline on the
@@ -88,8 +89,8 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
 }
 
 
-# Bounds of the profile settings [1/m], [1/(m s)]: the synthesis config's physical ranges.
-MAX_CURVATURE = 1e3
+# Bounds of the profile settings [1/m], [1/(m s)]: the synthesis config's physical ranges
+# (MAX_CURVATURE is `_paths`'s, the bound of every profile's knots).
 MAX_CURVATURE_RATE = 1e4
 MAX_PIECES = 1000
 # Memory per pair [bytes]: up to 7 initial states, the profile index, 12 metrics and the

@@ -168,6 +168,10 @@ BAD_PROFILES = {  # content -> match
     "strings": (json.dumps({"t": ["a", "b"], "c": [0, 0]}), r"lists of numbers"),
     "nested": (json.dumps({"t": [[0, 1]], "c": [[0, 0]]}), r"flat lists"),
     "scalar": (json.dumps({"t": 1, "c": 0}), r"flat lists"),
+    "c-1e300": (json.dumps({"t": [0, 1], "c": [0, 1e300]}),
+                r"'c' must lie within \|c\| <= 1000 1/m .*found 1e\+300 at index 1"),
+    "bool": (json.dumps({"t": [0, 1], "c": True}), r"flat lists"),
+    "null": (json.dumps({"t": None, "c": [0, 1]}), r"profile '.*p\.json'"),
 }
 
 CASES: list[Case] = [
