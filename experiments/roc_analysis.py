@@ -132,13 +132,16 @@ if controller:
 
     if pwapv.artifact_hash(controller) != ds.attrs["artifact_sha256"]:
         raise ValueError(f"{controller} is not the controller of {SWEEP_FILE}")
+    from pwapv._check import check_artifact as recheck_artifact, report_recheck
+
     artifact = pwapv.load_artifact(controller)
+    recheck = report_recheck(recheck_artifact(artifact))  # certified only from the re-check
     lyap = check_artifact(artifact,
                           n_samples=int(os.environ.get("PWAPV_LYAPUNOV_SAMPLES", 1_000_000)))
     ic_box = {a: config["initial_conditions"][a] for a in ("theta", "s1", "y1")}
     section = report_section(artifact, lyap, s, level=config["simulation"]["level"],
                              ic_box=ic_box, n_profiles=ds.sizes["profile"],
-                             definition=ds.attrs["convergence_definition"])
+                             definition=ds.attrs["convergence_definition"], recheck=recheck)
     (FIGURES / "report.md").write_text(section + "\n")
     print(section)
 else:

@@ -14,6 +14,7 @@ import numpy as np
 import pwapv_jax as pj
 from pwapv_contract import artifact_hash, ArtifactError, load_artifact, RK4_REAL_STABILITY
 
+from ._check import trusted_certificate
 from ._console import note, VERBOSE, verbosity_of, warn
 from ._errors import InputError, NotCertified, SolverFailure
 from ._outputs import check_output_file
@@ -149,7 +150,7 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
     not cover. **Raises:** `InputError`, `ArtifactError`, `NotCertified`."""
     profile = pj.load_profile(args.profile)
     artifact = load_artifact(args.controller)
-    if not artifact["certificate"]["certified"]:
+    if not trusted_certificate(args, "simulate", artifact, args.controller):
         text = "the controller artifact is not certified (certificate.certified = false)"
         if getattr(args, "require_certified", False):
             raise NotCertified(f"--controller '{args.controller}': {text}, and "

@@ -12,6 +12,7 @@ import jax
 import pwapv_jax as pj
 from pwapv_contract import artifact_hash, load_artifact
 
+from ._check import trusted_certificate
 from ._console import note, Progress, verbosity_of
 from ._errors import InputError, NotCertified
 from ._outputs import check_output_file
@@ -70,7 +71,8 @@ def run_sweep(args: argparse.Namespace) -> int:
     out = _check_out(args)
     artifact = load_artifact(args.controller)
     sha = artifact_hash(args.controller)
-    if not artifact["certificate"]["certified"] and cfg.simulation["law"] == "pwapv":
+    if cfg.simulation["law"] == "pwapv" and not trusted_certificate(args, "sweep", artifact,
+                                                                     args.controller):
         text = "the controller artifact is not certified (certificate.certified = false)"
         if getattr(args, "require_certified", False):
             raise NotCertified(f"--controller '{args.controller}': {text}, and "

@@ -231,6 +231,27 @@ def _run_tune(args: argparse.Namespace) -> int:
     return run_tune(args)
 
 
+def _add_check(sub: argparse._SubParsersAction) -> None:
+    p = _sub(sub, "check", help="re-derive and re-check a controller artifact's certificate",
+             description="Re-derive the PWA model, the system matrices and the bounds' "
+                         "containment from the file's own settings, re-check the LMIs on the "
+                         "dense grid, run the sampled Lyapunov check and compare each result "
+                         "with what the file claims. Exit 0: certified; 3: not certified (as "
+                         "the file says); 2: a claim does not hold or the file is no "
+                         "controller.")
+    p.add_argument("controller", help="pwapv-controller JSON (format 2, or 1)")
+    p.add_argument("--samples", type=int, default=None,
+                   help="samples of the sampled Lyapunov check (default: the file's "
+                        "parameters.sample_points, else 100000)")
+    p.set_defaults(handler=_run_check)
+
+
+def _run_check(args: argparse.Namespace) -> int:
+    from ._check import run_check
+
+    return run_check(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `pwapv` with every subcommand."""
     parser = _Parser(prog="pwapv", description=" ".join(__doc__.split("\n\n")[0].split()),
@@ -239,7 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"pwapv {__version__}")
     _verbosity_options(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_tune):
+    for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_tune,
+                _add_check):
         add(sub)
     return parser
 

@@ -10,9 +10,11 @@ from . import thesis as thesis
 from ._artifact import (
     artifact_hash as artifact_hash,
     ArtifactError as ArtifactError,
+    content_digest as content_digest,
     dumps_artifact as dumps_artifact,
     FORMAT as FORMAT,
     FORMATS_READ as FORMATS_READ,
+    integrity_status as integrity_status,
     load_artifact as load_artifact,
     save_artifact as save_artifact,
     validate_artifact as validate_artifact,

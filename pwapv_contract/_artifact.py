@@ -27,6 +27,16 @@ FORMATS_READ = ("pwapv-controller/1", FORMAT)
 TARGET_MODES = ("fixed", "soeanto", "lmi")
 FIXED_TARGET = {"mode": "fixed", "k1": None, "v_max": None, "feedforward": False}
 
+# Entries beyond these cannot come from a synthesis of this robot: a bound on |entry| of the
+# gains and matrices (Y_lim, k_lim, q_min * cond_max and the kinematics keep every synthesized
+# value many orders of magnitude below it) and the decay rates [1/s] any preset or tuning range
+# uses (thesis 0.01, virtual target 0.02, tune.toml [0, 0.05]).
+ABSURD_ENTRY = 1e6
+ALPHA_RANGE = (0.0, 1.0)
+# The integrity field: what it covers and which scheme wrote it (docs/artifact.md).
+INTEGRITY_SCHEME = "sha256/canonical-1"
+INTEGRITY = ("intact", "modified after synthesis", "absent")
+
 
 class ArtifactError(InputError):
     """An artifact that does not follow `pwapv-controller/2` (or /1); the message names the key."""
@@ -125,6 +135,13 @@ def validate_artifact(obj: Any) -> dict:
         _fail("regions.istar", istar, f"an integer in [0, {M - 1}]")
     if not edges[istar] < 0.0 < edges[istar + 1]:
         _fail("regions.istar", istar, "the index of the region holding 0 strictly inside")
+    if out["state_names"][state_index] == "theta" and not (
+            abs(edges[0] + math.pi) <= 1e-9 and abs(edges[-1] - math.pi) <= 1e-9):
+        # the law wraps theta into (-pi, pi] and picks its slab there: edges that do not span
+        # exactly that interval leave headings without a slab (or turn the wrapping off)
+        _fail("regions.edges", [float(edges[0]), float(edges[-1])],
+              "slabs that partition (-pi, pi] (first edge -pi, last edge pi) for the angle "
+              "theta")
     out["regions"] = {
         "edges": edges,
         "state_index": state_index,
@@ -166,6 +183,9 @@ def validate_artifact(obj: Any) -> dict:
     par = _get(obj, "parameters", "")
     out["parameters"] = dict(par)
     out["parameters"]["alpha"] = _scalar(par, "alpha", "parameters")
+    if not ALPHA_RANGE[0] <= out["parameters"]["alpha"] <= ALPHA_RANGE[1]:
+        _fail("parameters.alpha", out["parameters"]["alpha"],
+              f"a decay rate in [{ALPHA_RANGE[0]:g}, {ALPHA_RANGE[1]:g}] 1/s")
     out["parameters"]["mu"] = _array(par, "mu", "parameters", (M,))
     out["parameters"]["eps"] = _array(par, "eps", "parameters", (6,))
     out["parameters"]["k_lim"] = _scalar(par, "k_lim", "parameters")
@@ -207,6 +227,11 @@ def validate_artifact(obj: Any) -> dict:
                 mult, name, "decision.multipliers", c0.shape, finite=solved)
 
     out["target"] = _target(obj, n, M, out["decision"], dec, solved)
+    if solved:
+        _sane_decision(out)
+    for name in ("A", "a", "B"):
+        for c in ("c0", "c1"):
+            _not_absurd(out["system"][name][c], f"system.{name}.{c}")
     if "region" in cert:
         out["certificate"]["region"] = _region(cert["region"], n)
 
@@ -233,7 +258,103 @@ def validate_artifact(obj: Any) -> dict:
     for key in obj:
         if key not in out:
             out[key] = obj[key]
+    out["integrity"] = _integrity(obj)
     return out
+
+
+def _not_absurd(arr: np.ndarray, key: str) -> None:
+    big = float(np.max(np.abs(arr))) if arr.size else 0.0
+    if big > ABSURD_ENTRY:
+        _fail(key, f"an entry of magnitude {big:.3g}", f"entries of magnitude <= {ABSURD_ENTRY:g}")
+
+
+def _sane_decision(out: dict) -> None:
+    """What a solved artifact's decision values must be to be a controller at all: entries of
+    a sane size, and Q(rho) positive definite on [rho.min, rho.max]. Q is affine in rho and
+    the positive definite matrices are a convex cone, so both ends decide."""
+    dec = out["decision"]
+    for name in ("Q", "Y", "k", "Y_v"):
+        if name in dec:
+            for c in ("c0", "c1"):
+                _not_absurd(dec[name][c], f"decision.{name}.{c}")
+    for end in ("min", "max"):
+        rho = out["rho"][end]
+        Q = dec["Q"]["c0"] + rho * dec["Q"]["c1"]
+        lam = float(np.linalg.eigvalsh((Q + Q.T) / 2).min())
+        if not lam > 0:
+            _fail("decision.Q", f"smallest eigenvalue {lam:.3g} at rho = rho.{end} = {rho:g}",
+                  "Q(rho) positive definite on [rho.min, rho.max]")
+
+
+def _canonical(value: Any) -> Any:
+    """The canonical numeric form that the integrity digest covers: every number a float
+    written by repr (exact, and the same whether the file said 1 or 1.0), non-finite numbers
+    as "inf"/"-inf"/"nan", arrays as nested lists, keys sorted when dumped."""
+    if isinstance(value, np.ndarray):
+        return _canonical(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        v = float(value)
+        return repr(v) if math.isfinite(v) else str(v)
+    if isinstance(value, str) and value in ("inf", "-inf", "nan"):
+        return value
+    if isinstance(value, dict):
+        return {str(k): _canonical(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_canonical(v) for v in value]
+    return value
+
+
+def content_digest(artifact: dict) -> str:
+    """SHA-256 of an artifact's canonical content: every key but `integrity` (hex).
+
+    **Arguments:** `artifact`: parsed JSON or a validated artifact (numpy arrays and the
+    strings "inf"/"nan" give the same digest as the numbers they stand for).
+    """
+    body = {k: v for k, v in artifact.items() if k != "integrity"}
+    text = json.dumps(_canonical(body), sort_keys=True, separators=(",", ":"),
+                      ensure_ascii=True)
+    return hashlib.sha256(text.encode("ascii")).hexdigest()
+
+
+def _integrity(obj: dict) -> dict:
+    """The `integrity` field checked: its `status` is "intact", "modified after synthesis"
+    or "absent" (an older file: unverified). Accidents only, not a security boundary."""
+    if "integrity" not in obj:
+        return {"status": "absent"}
+    rec = obj["integrity"]
+    if not isinstance(rec, dict):
+        _fail("integrity", rec, "an object")
+    if set(rec) == {"status"} and rec["status"] == "absent":
+        return {"status": "absent"}  # an artifact validated before, in memory
+    digest = rec.get("sha256")
+    if not (isinstance(digest, str) and len(digest) == 64
+            and all(ch in "0123456789abcdef" for ch in digest)):
+        _fail("integrity.sha256", digest, "64 lower-case hex digits")
+    if rec.get("scheme") != INTEGRITY_SCHEME:
+        _fail("integrity.scheme", rec.get("scheme"), f"'{INTEGRITY_SCHEME}'")
+    version = rec.get("pwapv_version")
+    if not isinstance(version, str):
+        _fail("integrity.pwapv_version", version, "a version string")
+    status = "intact" if content_digest(obj) == digest else "modified after synthesis"
+    return {"scheme": INTEGRITY_SCHEME, "sha256": digest, "pwapv_version": version,
+            "status": status}
+
+
+def integrity_status(artifact: dict) -> str:
+    """"intact", "modified after synthesis" or "absent" for a validated artifact."""
+    return artifact.get("integrity", {}).get("status", "absent")
+
+
+def with_integrity(artifact: dict) -> dict:
+    """A shallow copy of `artifact` with a fresh `integrity` field over its content."""
+    from ._version import __version__
+
+    body = {k: v for k, v in artifact.items() if k != "integrity"}
+    body["integrity"] = {"scheme": INTEGRITY_SCHEME, "sha256": content_digest(body),
+                         "pwapv_version": __version__}
+    return body
 
 
 def _optional_positive(obj: dict, key: str, path: str, needed: bool) -> float | None:
@@ -315,9 +436,11 @@ def _to_jsonable(value: Any) -> Any:
 
 
 def dumps_artifact(artifact: dict) -> str:
-    """Serialise an artifact (validated first) to JSON text."""
-    validate_artifact(_from_json(json.loads(json.dumps(_to_jsonable(artifact)))))
-    return json.dumps(_to_jsonable(artifact), indent=1)
+    """Serialise an artifact (validated first) to JSON text, with a fresh `integrity` field
+    (the SHA-256 of its canonical content and the version of pwapv that wrote it)."""
+    stamped = with_integrity(artifact)
+    validate_artifact(_from_json(json.loads(json.dumps(_to_jsonable(stamped)))))
+    return json.dumps(_to_jsonable(stamped), indent=1)
 
 
 def save_artifact(artifact: dict, path: str | Path) -> Path:

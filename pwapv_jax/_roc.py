@@ -413,50 +413,84 @@ def plot_maps(ic: Mapping[str, np.ndarray], converged: np.ndarray,
     return paths
 
 
+def _certificate_region(artifact: Mapping) -> tuple[str, bool]:
+    """Where the artifact's certificate claims V̇ ≤ −α·V, in words, and whether that is global."""
+    cert = artifact.get("certificate", {})
+    region = cert.get("region")
+    if isinstance(region, Mapping) and isinstance(region.get("box"), Mapping):
+        b = region["box"]
+        return (f"E(c) = {{xᵀQ(c)⁻¹x ≤ {region.get('gamma', 1):g}}} inside abs(θ) ≤ "
+                f"{b.get('theta', float('nan')):g} rad, abs(s1) ≤ {b.get('s1', float('nan')):g} m, "
+                f"abs(y1) ≤ {b.get('y1', float('nan')):g} m (a region, not global)", False)
+    # the fixed-target LMIs constrain no state: the claim is for every x, θ ∈ (−π, π]
+    return "every x (θ ∈ (−π, π], any s1, y1): global", True
+
+
 def report_section(artifact: Mapping, lyapunov, roc: Mapping, *, level: str,
                    ic_box: Mapping[str, Sequence[float]], n_profiles: int,
-                   definition: str) -> str:
-    """Markdown: the certified claim, the sampled Lyapunov check and the measured ROC.
+                   definition: str, recheck: Mapping | None = None) -> str:
+    """Markdown: the certificate as re-checked, the sampled Lyapunov check and the measured ROC.
 
     **Arguments:**
 
-    - `artifact`: the controller artifact (its `certificate` and `parameters`).
+    - `artifact`: the controller artifact (its `certificate`, `parameters`, `rho`).
     - `lyapunov`: a `_lyapunov.LyapunovReport`.
     - `roc`: `summary(...)` of the measured pairs (its interval's text is printed).
     - `level`, `ic_box` (axis → [low, high]), `n_profiles`, `definition` (the convergence
       definition in words): what was measured.
+    - `recheck`: the independent numpy re-check of this artifact (`synthesis.recheck`, or
+      `pwapv check`'s), with `certified`, `margin`, `checks` and `mismatches` (the file's
+      claims it contradicts). Certified / not certified is stated from it alone: the file's
+      own `certificate.certified` is a claim, and without a re-check the section says
+      "not re-checked", never "certified". pwapv_jax cannot run the re-check itself (it may
+      not import `synthesis`); the application layer does.
     """
     cert = artifact.get("certificate", {})
     params = artifact.get("parameters", {})
-    certified = bool(cert.get("certified", False))
-    failed_checks = [k for k, v in (cert.get("checks") or {}).items()
-                     if isinstance(v, Mapping) and not v.get("ok", True)]
     rho = artifact.get("rho", {})
-    box = ", ".join(f"{a} ∈ [{lo:g}, {hi:g}] {UNITS[a]}" for a, (lo, hi) in ic_box.items())
-    claim = ("certified: V̇ ≤ −α·V on the PWA model with its uncertainty, on the dense ρ "
-             "grid, for |ρ̇| ≤ ρ̄ — globally, as the thesis states" if certified else
-             "NOT certified" + (f" (failed: {', '.join(failed_checks)})" if failed_checks
-                                else ""))
+    where, is_global = _certificate_region(artifact)
+    claimed = bool(cert.get("certified", False))
+    if recheck is None:
+        certified = False
+        claim = ("NOT re-checked: the file claims certified, which is not trusted "
+                 "(run `pwapv check`)" if claimed else "NOT certified (the file says so; "
+                 "not re-checked)")
+        margin = cert.get("margin", float("nan"))
+        margin_text = f"margin {float(margin):+.3e} as stored, not re-checked"
+    else:
+        mismatches = list(recheck.get("mismatches") or [])
+        certified = bool(recheck.get("certified", False)) and not mismatches
+        failed = [k for k, v in (recheck.get("checks") or {}).items()
+                  if isinstance(v, Mapping) and not v.get("ok", True)]
+        if certified:
+            claim = ("certified by the numpy re-check: V̇ ≤ −α·V on the dense ρ grid for "
+                     "abs(ρ̇) ≤ ρ̄, " + ("globally" if is_global else "on the region stated"))
+        else:
+            claim = "NOT certified" + (f" (failed: {', '.join(failed)})" if failed else "")
+            if mismatches:
+                claim += f"; the file's claims do not hold: {', '.join(mismatches)}"
+        margin_text = f"margin {float(recheck.get('margin', float('nan'))):+.3e} (re-checked)"
     unfinished = (f"; {roc['unfinished']:,} pairs not computed, left out"
                   if roc.get("unfinished") else "")
+    box = ", ".join(f"{a} ∈ [{lo:g}, {hi:g}] {UNITS[a]}" for a, (lo, hi) in ic_box.items())
     lines = [
         "## Certificate against measurement",
         "",
-        "| | what it says | on what |",
-        "|---|---|---|",
-        f"| certified claim | {claim}; margin {float(cert.get('margin', float('nan'))):+.3e} | "
-        f"formulation {params.get('formulation', '?')}, α = {params.get('alpha', '?')} 1/s, "
-        f"ρ ∈ [{rho.get('min', '?')}, {rho.get('max', '?')}], ρ̄ = {rho.get('rate_max', '?')} |",
-        f"| sampled check | V̇ ≤ −α·V violated at {100 * lyapunov.fraction:.3g} % of "
-        f"{lyapunov.n_checks:,} checks; worst (V̇+αV)/V = {lyapunov.worst_ratio:+.3e} 1/s "
-        f"(region {lyapunov.worst_region}, ρ = {lyapunov.worst_rho:+.2f}) | true nonlinear "
-        f"kinematic loop (5.12), θ ∈ (−π, π], abs(s1) ≤ {lyapunov.box[1]:g} m, "
-        f"abs(y1) ≤ {lyapunov.box[2]:g} m, ρ̇ = ±ρ̄ |",
-        f"| measured ROC | {roc['converged']:,} of {roc['trials']:,} pairs converged: "
-        f"{100 * roc['fraction']:.1f} % [{100 * roc['ci_low']:.1f}, "
+        "| | certificate (re-check) | sampled check | measured ROC |",
+        "|---|---|---|---|",
+        f"| result | {claim}; {margin_text} | V̇ ≤ −α·V violated at "
+        f"{100 * lyapunov.fraction:.3g} % of {lyapunov.n_checks:,} checks; worst (V̇+αV)/V = "
+        f"{lyapunov.worst_ratio:+.3e} 1/s (region {lyapunov.worst_region}, ρ = "
+        f"{lyapunov.worst_rho:+.2f}) | {roc['converged']:,} of {roc['trials']:,} pairs "
+        f"converged: {100 * roc['fraction']:.1f} % [{100 * roc['ci_low']:.1f}, "
         f"{100 * roc['ci_high']:.1f}] % ({roc['interval_text']}){unfinished}; "
-        f"{roc['failed']} failed (NaN/inf) | {level} level, "
-        f"{box}, {n_profiles} profiles; converged = {definition} |",
+        f"{roc['failed']} failed (NaN/inf) |",
+        f"| region | {where} | θ ∈ (−π, π], abs(s1) ≤ {lyapunov.box[1]:g} m, "
+        f"abs(y1) ≤ {lyapunov.box[2]:g} m | {box} |",
+        f"| on what | formulation {params.get('formulation', '?')}, α = "
+        f"{params.get('alpha', '?')} 1/s, ρ ∈ [{rho.get('min', '?')}, {rho.get('max', '?')}], "
+        f"ρ̄ = {rho.get('rate_max', '?')} | true nonlinear kinematic loop (5.12), ρ̇ = ±ρ̄ | "
+        f"{level} level, {n_profiles} profiles; converged = {definition} |",
         "",
         "### Sampled Lyapunov check",
         "",

@@ -1,13 +1,26 @@
 """Independent numpy re-check of a controller artifact's certificate.
 
-Everything here is rebuilt from the artifact's own numbers (system, bounds, parameters and
-decision values) with the formulas of the thesis written out again, not from the cvxpy
-problem: a solver's "optimal" is a claim, and this module is where it is checked.
+Everything here is rebuilt from the artifact's own numbers with the formulas of the thesis
+written out again, not from the cvxpy problem: a solver's "optimal" is a claim, and this module
+is where it is checked. Nothing derived is taken from the file either: the PWA model, the
+system matrices and the containment of the bounds are re-derived from the artifact's vehicle
+speed, partition and approximation settings (`rederive`), and the LMIs are evaluated on the
+re-derived system, not on the stored one.
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
+import math
+
 import numpy as np
+
+from pwapv_contract import ArtifactError, thesis
+
+from . import _model
+from ._approximation import fit_pwa, PWAModel, sample_thetas, slab_ellipsoids
+from ._bounds import containment_check
 
 
 def _affine(d: dict, rho: float) -> np.ndarray:
@@ -140,7 +153,200 @@ def _gains(art: dict, rho: float) -> np.ndarray:
     return _affine(art["decision"]["Y"], rho) @ np.linalg.inv(Q)
 
 
-def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9) -> dict:
+# ---------------------------------------------------------------------------------------------
+# Re-derivation of what the file states about the model (issue 12): never trusted, recomputed.
+
+REDERIVE_TOL = 1e-9  # relative to the largest entry; the fit is a least-squares solve
+
+
+def _model_of(art: dict) -> PWAModel:
+    """The PWA model (problem 3.1, or the printed table) from the artifact's own path speed,
+    partition and approximation settings. **Raises:** `ValueError` naming the field."""
+    edges = np.asarray(art["regions"]["edges"], dtype=float)
+    istar = int(art["regions"]["istar"])
+    u = float(art["path"]["speed"])
+    approx = art["approximation"]
+    samples = approx.get("samples")
+    if isinstance(samples, bool) or not isinstance(samples, int) or not 2 <= samples <= 10**6:
+        raise ArtifactError(f"artifact key 'approximation.samples': expected an integer in "
+                            f"[2, 1e6], found {samples!r}")
+    thetas = sample_thetas(samples)
+    M = len(edges) - 1
+    if approx["method"] == "thesis-table":
+        if thesis.TABLE_SLOPE.shape != (M, _model.N_STATES):
+            raise ArtifactError(f"artifact key 'approximation.method': the printed table has "
+                             f"{thesis.TABLE_SLOPE.shape[0]} regions, the artifact {M}")
+        slope, offset = thesis.TABLE_SLOPE.copy(), thesis.TABLE_OFFSET.copy()
+    else:
+        slope, offset = fit_pwa(edges, istar, thetas, u)
+    n = _model.N_STATES
+    A0, A1 = _model.A_affine(u)
+    a0, a1 = _model.a_affine(u)
+    B0, B1 = _model.B_affine()
+    At = np.zeros((M, n, n))
+    At[:, :, _model.THETA] = slope
+    L, l = slab_ellipsoids(edges)
+    return PWAModel(edges=edges, istar=istar, slope=slope, offset=offset,
+                    A0=A0[None] + At, A1=np.broadcast_to(A1, (M, n, n)).copy(),
+                    a0=a0[None] + offset, a1=np.broadcast_to(a1, (M, n)).copy(),
+                    B0=np.broadcast_to(B0, (M, n, 1)).copy(),
+                    B1=np.broadcast_to(B1, (M, n, 1)).copy(),
+                    L=L, l=l, method=approx["method"], samples=thetas, speed=u)
+
+
+def _system_of(art: dict, model: PWAModel) -> dict:
+    """System matrices {A, a, B: {c0, c1}} as the synthesis writes them for this target mode."""
+    mode = art["target"]["mode"]
+    if mode == "fixed":
+        return {"A": {"c0": model.A0, "c1": model.A1}, "a": {"c0": model.a0, "c1": model.a1},
+                "B": {"c0": model.B0, "c1": model.B1}}
+    # the virtual target's record: w = c u, the PWA fit in the nonlinear rows only
+    M, n = model.M, _model.N_STATES
+    A0, a0 = np.zeros((M, n, n)), np.zeros((M, n))
+    if mode == "soeanto":
+        A0[:, 1, 1] = -float(art["target"]["k1"])
+    for name in _vt_rows(mode):
+        row = _PHI[name][0]
+        A0[:, row, _model.THETA] = model.slope[:, row]
+        a0[:, row] = model.offset[:, row]
+    return {"A": {"c0": A0, "c1": np.broadcast_to(model.speed * _J, (M, n, n)).copy()},
+            "a": {"c0": a0, "c1": np.zeros((M, n))},
+            "B": {"c0": model.B0, "c1": model.B1}}
+
+
+def _field_check(stored, derived) -> dict:
+    stored = np.asarray(stored, dtype=float)
+    derived = np.asarray(derived, dtype=float)
+    if stored.shape != derived.shape:
+        return {"ok": False, "value": f"shape {stored.shape}, re-derived {derived.shape}"}
+    diff = float(np.max(np.abs(stored - derived))) if stored.size else 0.0
+    scale = max(1.0, float(np.max(np.abs(derived))) if derived.size else 1.0)
+    return {"ok": bool(np.isfinite(diff) and diff <= REDERIVE_TOL * scale), "value": diff}
+
+
+def rederive(art: dict, check_points: int | None = None,
+             containment: dict | None = None) -> dict:
+    """Re-derive the model data of an artifact and compare it with what the file stores.
+
+    **Arguments:**
+
+    - `art`: a validated artifact.
+    - `check_points`: thetas of the dense containment grid (default: the config's
+      `approximation.check_factor` x samples, else 20 x samples, at least 4000).
+    - `containment`: a containment check the caller has just computed itself from the same
+      model and bounds (the synthesizer, in the same process); never one read from a file.
+
+    **Returns:** `system` (the re-derived matrices), `fields` ({artifact key: {ok, value}}
+    with `value` the largest absolute difference) and, for the fixed target, `containment`
+    (the dense check of the stored W_A, W_a against the re-derived model's error).
+    """
+    model = _model_of(art)
+    system = _system_of(art, model)
+    fields = {}
+    for name in ("A", "a", "B"):
+        for c in ("c0", "c1"):
+            fields[f"system.{name}.{c}"] = _field_check(art["system"][name][c], system[name][c])
+    fields["regions.L"] = _field_check(art["regions"]["L"], model.L)
+    fields["regions.l"] = _field_check(art["regions"]["l"], model.l)
+    for key, value in (("slope", model.slope), ("offset", model.offset)):
+        if key in art["approximation"]:
+            fields[f"approximation.{key}"] = _field_check(art["approximation"][key], value)
+    path, rho = art["path"], art["rho"]
+    for end in ("min", "max"):
+        fields[f"rho.{end}"] = _field_check(rho[end], path[f"curvature_{end}"])
+    out = {"system": system, "fields": fields}
+    if art["target"]["mode"] != "fixed":
+        return out
+    fields["rho.rate_max"] = _field_check(rho["rate_max"], path["curvature_rate_max"])
+    W_A = np.asarray(art["uncertainty"]["W_A"], dtype=float)
+    W_a = np.asarray(art["uncertainty"]["W_a"], dtype=float)
+    if containment is None:
+        if check_points is None:
+            factor = (art.get("config") or {}).get("approximation", {}).get("check_factor", 20)
+            factor = factor if isinstance(factor, int) and 1 <= factor <= 1000 else 20
+            check_points = max(4000, factor * len(model.samples))
+        key = _containment_key(model, W_A, W_a, int(check_points))
+        if key in _CONTAINMENT_CACHE:
+            out["containment"] = copy.deepcopy(_CONTAINMENT_CACHE[key])
+            return out
+        psd = all(np.linalg.eigvalsh((W + W.T) / 2).min() >= -1e-12 * max(1.0, np.abs(W).max())
+                  for W in (*W_A, *W_a))
+        containment = (containment_check(model, W_A, W_a, int(check_points)) if psd else
+                       {"grid_points": 0, "contained": [False] * model.M,
+                        "error": "uncertainty.W_A or W_a is not positive semidefinite"})
+        _CONTAINMENT_CACHE[key] = copy.deepcopy(containment)
+    out["containment"] = containment
+    return out
+
+
+# Containment checks computed in this process, keyed by every input they depend on (never a
+# result read from a file): a second load of the same controller does not pay it again.
+_CONTAINMENT_CACHE: dict[str, dict] = {}
+
+
+def _containment_key(model: PWAModel, W_A: np.ndarray, W_a: np.ndarray, points: int) -> str:
+    h = hashlib.sha256()
+    for arr in (model.edges, model.slope, model.offset, model.samples, W_A, W_a,
+                np.array([model.speed, points, model.istar], dtype=float)):
+        h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
+    return h.hexdigest()
+
+
+def lyapunov_samples(art: dict, points: int, seed: int = 0,
+                     box: tuple[float, float] = (1.0, 1.0), chunk: int = 100_000) -> dict:
+    """Sampled V' <= -alpha V on the TRUE nonlinear kinematic loop of a fixed-target artifact.
+
+    The loop: r = K_i(c) x + k_i(c) (plus c u with feed-forward), i the slab of the wrapped
+    theta, s_dot = u, theta' = r - c u, s1' = u cos(theta) + c u y1 - u, y1' = u sin(theta) -
+    c u s1 (2.12); V = x^T Q(c)^-1 x, V' = 2 x^T Q^-1 x' - c_dot x^T Q^-1 Q1 Q^-1 x at
+    c_dot = +-rate_max (V' is affine in c_dot, so both vertices are checked at every sample).
+
+    **Arguments:** `art`: a validated artifact with Q(c) > 0; `points`: number of (x, c)
+    samples, theta uniform in (-pi, pi], s1, y1 uniform in +-`box` [m], c uniform on
+    [rho.min, rho.max]; `seed`; `chunk`: samples per numpy batch.
+
+    **Returns:** `samples`, `checks` (2 per sample), `violations` (checks with
+    (V' + alpha V)/V > 1e-9), `worst_ratio` [1/s], `box` [pi, s1, y1].
+    """
+    rng = np.random.default_rng(seed)
+    dec, u = art["decision"], float(art["path"]["speed"])
+    alpha, rate = float(art["parameters"]["alpha"]), float(art["rho"]["rate_max"])
+    edges = np.asarray(art["regions"]["edges"])
+    M = art["M"]
+    ff = bool(art["target"].get("feedforward", False))
+    Qc0, Qc1 = np.asarray(dec["Q"]["c0"]), np.asarray(dec["Q"]["c1"])
+    Y0, Y1 = np.asarray(dec["Y"]["c0"])[:, 0], np.asarray(dec["Y"]["c1"])[:, 0]
+    k0, k1 = np.asarray(dec["k"]["c0"])[:, 0], np.asarray(dec["k"]["c1"])[:, 0]
+    done, viol, worst = 0, 0, -np.inf
+    while done < points:
+        m = min(chunk, points - done)
+        th = np.pi - 2 * np.pi * rng.uniform(size=m)  # (-pi, pi]
+        x = np.column_stack([th, rng.uniform(-box[0], box[0], m), rng.uniform(-box[1], box[1], m)])
+        c = rng.uniform(art["rho"]["min"], art["rho"]["max"], m)
+        P = np.linalg.inv(Qc0[None] + c[:, None, None] * Qc1[None])
+        reg = np.clip(np.searchsorted(edges, th, side="right") - 1, 0, M - 1)
+        Px = np.einsum("nij,nj->ni", P, x)
+        r = np.einsum("ni,ni->n", Y0[reg] + c[:, None] * Y1[reg], Px) + k0[reg] + c * k1[reg]
+        if ff:
+            r = r + c * u
+        xd = np.stack([r - c * u, u * np.cos(th) + c * u * x[:, 2] - u,
+                       u * np.sin(th) - c * u * x[:, 1]], axis=1)
+        V = np.einsum("ni,ni->n", x, Px)
+        base = 2 * np.einsum("ni,ni->n", Px, xd) + alpha * V
+        curv = np.einsum("ni,ij,nj->n", Px, Qc1, Px)
+        for sign in (-1.0, 1.0):
+            ratio = (base - sign * rate * curv) / np.maximum(V, 1e-300)
+            ratio = np.where(np.isfinite(ratio), ratio, np.inf)
+            viol += int(np.sum(ratio > 1e-9))
+            worst = max(worst, float(ratio.max()))
+        done += m
+    return {"samples": int(points), "checks": 2 * int(points), "violations": viol,
+            "worst_ratio": worst, "box": [math.pi, float(box[0]), float(box[1])]}
+
+
+def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9,
+            sample_points: int | None = None, seed: int = 0,
+            containment: dict | None = None) -> dict:
     """Re-check every condition of the certificate in numpy and decide `certified`.
 
     **Arguments:**
@@ -148,6 +354,13 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9) -> dict:
     - `art`: a validated artifact (its `certificate` section is not read, except the solver
       outcome). `dense_factor`: refinement of the dense rho grid (>= 10). `tol`: relative
       tolerance of the equality and bound checks.
+    - `sample_points`: (x, rho) samples of the sampled Lyapunov check on the true loop
+      (default `parameters.sample_points`, else 100 000); `seed`: its seed.
+    - `containment`: see `rederive` (only a check computed in the same process).
+
+    The system matrices and the containment of the bounds are re-derived (`rederive`), the
+    LMIs are evaluated on the re-derived system, and a stored system that differs from it
+    fails `system_rederived`.
 
     **Returns:** a dict with the largest eigenvalue per region on the synthesis grid
     (`max_eig_grid`, M x N) and on the dense grid (`max_eig_dense`), `dense_grid`,
@@ -158,14 +371,17 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9) -> dict:
     par = art["parameters"]
     form = par["formulation"]
     if form == "virtual-target":
-        return vt_recheck(art, dense_factor)
+        return vt_recheck(art, dense_factor, sample_points, seed)
+    red = rederive(art, containment=containment)
+    stored_art, art = art, dict(art, system=red["system"])
     grid = np.asarray(art["rho"]["grid"], dtype=float)
     dense = dense_grid(art["rho"]["min"], art["rho"]["max"], len(grid), dense_factor)
     M = art["M"]
     solved = bool(art["certificate"].get("solved", False))
     finite = all(np.all(np.isfinite(np.asarray(art["decision"][k][c])))
                  for k in ("Q", "Y", "k") for c in ("c0", "c1"))
-    out: dict = {"dense_grid": dense.tolist(), "formulation": form}
+    out: dict = {"dense_grid": dense.tolist(), "formulation": form,
+                 "rederived": red["fields"], "containment": red["containment"]}
     if not finite:
         out.update(certified=False, margin=float("inf"), checks={
             "decision_finite": {"ok": False, "value": "decision values are not finite"}})
@@ -213,11 +429,14 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9) -> dict:
         "Q_positive_dense": {"ok": bool(Qmin.min() > 0), "value": float(Qmin.min())},
         "equilibrium_residual": {"ok": resid <= tol * 1e3, "value": resid},
     }
-    contained = art["uncertainty"].get("containment", {}).get("contained")
+    # recomputed, never read from the file (issue 12)
+    contained = red["containment"].get("contained")
     checks["bounds_contained_dense"] = {
         "ok": bool(contained is not None and all(contained)),
-        "value": art["uncertainty"].get("containment", {}).get("worst_gauge"),
+        "value": red["containment"].get("worst_gauge", red["containment"].get("error")),
     }
+    bad = {k: v["value"] for k, v in red["fields"].items() if not v["ok"]}
+    checks["system_rederived"] = {"ok": not bad, "value": bad or "matches the re-derived model"}
     if form in ("thesis", "two-sided"):
         # Lemma 4.2 step of the proof needs |k_i(rho)| <= k_lim.
         checks["k_lim"] = {"ok": kmax <= par["k_lim"] * (1 + tol), "value": kmax}
@@ -229,6 +448,13 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9) -> dict:
         mult = art["decision"]["multipliers"]
         smin = min(float(_affine(mult[k], r).min()) for k in ("sigma", "nu") for r in dense)
         checks["multipliers_positive"] = {"ok": smin > 0, "value": smin}
+    if Qmin.min() > 0:
+        points = int(sample_points or par.get("sample_points") or 100_000)
+        # the stored decision with the re-derived system: the sampled loop uses neither
+        sampled = lyapunov_samples(stored_art, points, seed)
+        out["sampled"] = sampled
+        checks["sampled_lyapunov"] = {"ok": sampled["violations"] == 0,
+                                      "value": sampled["violations"]}
     out["checks"] = checks
     out["certified"] = bool(all(c["ok"] for c in checks.values()))
     return out
@@ -466,7 +692,9 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
     tgt, M, n = art["target"], art["M"], art["n"]
     grid = np.asarray(art["rho"]["grid"], dtype=float)
     dense = dense_grid(art["rho"]["min"], art["rho"]["max"], len(grid), dense_factor)
-    out: dict = {"dense_grid": dense.tolist(), "formulation": par["formulation"]}
+    red = rederive(art)
+    out: dict = {"dense_grid": dense.tolist(), "formulation": par["formulation"],
+                 "rederived": red["fields"]}
     finite = all(np.all(np.isfinite(np.asarray(dec[k][c]))) for k in dec if k != "multipliers"
                  for c in ("c0", "c1"))
     if not finite:
@@ -571,6 +799,9 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
     out["sampled"] = sampled
     checks["sampled_inside_E"] = {"ok": sampled["inside"]["violations"] == 0,
                                   "value": sampled["inside"]["violations"]}
+    # the LMIs above rebuild A from the kinematics; the stored record must still match it
+    bad = {k: v["value"] for k, v in red["fields"].items() if not v["ok"]}
+    checks["system_rederived"] = {"ok": not bad, "value": bad or "matches the re-derived model"}
     out["checks"] = checks
     out["uncontrollable_rho_dense"] = []
     out["certified"] = bool(all(c["ok"] for c in checks.values()))

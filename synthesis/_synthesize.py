@@ -77,7 +77,8 @@ class Synthesizer:
         art = self._artifact(alpha, mu, eps, sol)
         if sol is not None and sol.solved:
             t0 = time.perf_counter()
-            check = recheck(pwapv_contract.validate_artifact(art), lmi.dense_factor)
+            check = recheck(pwapv_contract.validate_artifact(art), lmi.dense_factor,
+                            containment=self.bounds.containment)  # computed just now
             art["certificate"].update(check)
             art["certificate"]["recheck_time_s"] = time.perf_counter() - t0
         return art

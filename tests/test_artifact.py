@@ -34,8 +34,11 @@ def test_round_trip(synthesized, tmp_path, formulation):
     art, _ = synthesized(formulation)
     path = pwapv.save_artifact(art, tmp_path / "c.json")
     back = pwapv.load_artifact(path)
-    _equal(pwapv.validate_artifact(json.loads(json.dumps(_to_jsonable(art)))),
-           back)
+    # the file adds the integrity field; everything else reads back exactly
+    assert back.pop("integrity")["status"] == "intact"
+    direct = pwapv.validate_artifact(json.loads(json.dumps(_to_jsonable(art))))
+    assert direct.pop("integrity") == {"status": "absent"}
+    _equal(direct, back)
     np.testing.assert_array_equal(back["decision"]["Q"]["c0"], art["decision"]["Q"]["c0"])
     assert back["format"] == "pwapv-controller/2"
     assert back["target"]["mode"] == "fixed" and back["target"]["feedforward"] is False
@@ -56,6 +59,16 @@ MUTATIONS = [
     (lambda a: a["certificate"].update(certified="yes"), r"certificate\.certified.*true or false"),
     (lambda a: a["system"]["A"]["c1"].__setitem__((0, 0, 0), np.nan),
      r"system\.A\.c1.*finite"),
+    # issue 12: what cannot be a controller
+    (lambda a: a["decision"]["Q"].update(c0=-a["decision"]["Q"]["c0"]),
+     r"decision\.Q.*positive definite on \[rho\.min, rho\.max\]"),
+    (lambda a: a["regions"]["edges"].__setitem__(-1, 3.0), r"regions\.edges.*partition"),
+    (lambda a: a["parameters"].update(alpha=-0.1), r"parameters\.alpha.*decay rate in \[0, 1\]"),
+    (lambda a: a["decision"]["k"]["c1"].__setitem__((0, 0), 2e6),
+     r"decision\.k\.c1.*magnitude 2e\+06"),
+    (lambda a: a["system"]["B"]["c0"].__setitem__((0, 0, 0), -1e7), r"system\.B\.c0.*magnitude"),
+    (lambda a: a.update(integrity={"scheme": "md5", "sha256": "0" * 64,
+                                   "pwapv_version": "0.1.0"}), r"integrity\.scheme"),
 ]
 
 

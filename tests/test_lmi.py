@@ -113,17 +113,21 @@ def _easy_artifact(synthesized):
 
 def test_certified_only_when_every_check_passes(synthesized):
     art = _easy_artifact(synthesized)
-    c = synthesis.recheck(art)
-    assert c["certified"], {k: v for k, v in c["checks"].items() if not v["ok"]}
-    assert c["margin"] < 0
+    # The LMI formulas themselves hold with margin on the hand-made system ...
+    grid = np.asarray(art["rho"]["grid"], dtype=float)
+    assert synthesis._certificate._worst_eigs(art, grid).max() < 0
+    # ... but the re-check does not take a system or a containment flag from the artifact
+    # (issue 12): it re-derives both from the path, the partition and the approximation, so
+    # the hand-made file is not certified, and says which stored fields do not hold.
+    c = synthesis.recheck(art, sample_points=2000)
+    assert not c["certified"]
+    failed = {k for k, v in c["checks"].items() if not v["ok"]}
+    assert {"system_rederived", "bounds_contained_dense"} <= failed
+    assert {"system.A.c0", "system.a.c1"} <= set(c["checks"]["system_rederived"]["value"])
     # The same gains with a Q that is not positive definite at rho = 1 are not certified.
     bad = copy.deepcopy(art)
     bad["decision"]["Q"]["c1"] = -1.5 * np.eye(3)
-    assert not synthesis.recheck(bad)["certified"]
-    # A bound that is not contained on the dense grid withdraws the certificate.
-    bad = copy.deepcopy(art)
-    bad["uncertainty"]["containment"]["contained"][0] = False
-    assert not synthesis.recheck(bad)["certified"]
+    assert not synthesis.recheck(bad, sample_points=2000)["certified"]
 
 
 def test_printed_problem_margin_is_the_schur_constant():
