@@ -119,8 +119,9 @@ print({k: float(np.nanmedian(ds[k].values.astype(float))) if np.isfinite(
 
 # %% [markdown]
 # ## Certificate against measurement
-# The certified claim (the artifact's own certificate), the sampled check of V̇ ≤ −αV on the
-# true nonlinear kinematic loop and the measured ROC, side by side. Set `PWAPV_CONTROLLER` to
+# The certificate as the numpy re-check finds it (`pwapv check`: the file's own claim is not
+# trusted), the sampled check of V̇ ≤ −αV on the true nonlinear kinematic loop and the
+# measured ROC, side by side. Set `PWAPV_CONTROLLER` to
 # the controller JSON the sweep used (its SHA-256 is checked); `PWAPV_LYAPUNOV_SAMPLES` sets
 # the number of (x, ρ) samples (default 10⁶).
 

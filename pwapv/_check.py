@@ -118,7 +118,10 @@ def compare(art: dict, rc: dict | None) -> list[Mismatch]:
                             f"{rc['certified']} (failed: {', '.join(failed)})" if failed
                             else rc["certified"]))
     for key in ("margin", "margin_grid", "margin_between"):
-        if key in cert and key in rc and not _close(cert[key], rc[key]):
+        said = cert.get(key)
+        if isinstance(said, float) and math.isnan(said):
+            continue  # no margin stated (a hand-written file): no claim to compare
+        if key in cert and key in rc and not _close(said, rc[key]):
             out.append(Mismatch(f"certificate.{key}", cert[key], rc[key]))
     stored_checks = cert.get("checks") if isinstance(cert.get("checks"), dict) else {}
     for name, check in rc.get("checks", {}).items():
@@ -232,7 +235,10 @@ def trusted_certificate(args: argparse.Namespace, command: str, artifact: dict,
              f"not trusted")
     if not artifact["certificate"]["certified"]:
         return False
-    res = check_artifact(artifact, sample_points=LOADER_SAMPLES)
+    try:
+        res = check_artifact(artifact, sample_points=LOADER_SAMPLES)
+    except ArtifactError as err:
+        raise ArtifactError(f"--controller '{source}': {err}") from None
     if res.mismatches:
         raise ArtifactError(res.error_text(f"--controller '{source}'"))
     note(args, command, f"certificate re-checked in {res.seconds:.1f} s: {summary_text(res)}")
@@ -251,7 +257,10 @@ def run_check(args: argparse.Namespace) -> int:
         raise ArtifactError(f"--samples: expected an integer in [1, 1e8], found {samples!r}")
     path = Path(args.controller)
     art = load_artifact(path)
-    res = check_artifact(art, sample_points=samples)
+    try:
+        res = check_artifact(art, sample_points=samples)
+    except ArtifactError as err:
+        raise ArtifactError(f"{path}: {err}") from None
     if res.mismatches:
         raise ArtifactError(res.error_text(str(path)))
     lines = [f"pwapv check: {path}: {summary_text(res)}",

@@ -10,6 +10,7 @@ from . import thesis as thesis
 from ._artifact import (
     artifact_hash as artifact_hash,
     ArtifactError as ArtifactError,
+    check_controller as check_controller,
     content_digest as content_digest,
     dumps_artifact as dumps_artifact,
     FORMAT as FORMAT,

@@ -90,12 +90,14 @@ def _affine(obj: dict, key: str, path: str, shape: tuple[int, ...],
     return {c: _array(value, c, full, shape, finite=finite) for c in ("c0", "c1")}
 
 
-def validate_artifact(obj: Any) -> dict:
+def validate_artifact(obj: Any, controller: bool = False) -> dict:
     """Check an artifact already parsed from JSON and return it with arrays as numpy.
 
     **Arguments:**
 
     - `obj`: the parsed JSON object.
+    - `controller`: also apply `check_controller` (what cannot be a controller at all);
+      `load_artifact` does.
 
     **Returns:** a new dict of the same layout, in which every array field is an `np.ndarray`
     of float64 (int for index fields) with the documented shape.
@@ -135,13 +137,6 @@ def validate_artifact(obj: Any) -> dict:
         _fail("regions.istar", istar, f"an integer in [0, {M - 1}]")
     if not edges[istar] < 0.0 < edges[istar + 1]:
         _fail("regions.istar", istar, "the index of the region holding 0 strictly inside")
-    if out["state_names"][state_index] == "theta" and not (
-            abs(edges[0] + math.pi) <= 1e-9 and abs(edges[-1] - math.pi) <= 1e-9):
-        # the law wraps theta into (-pi, pi] and picks its slab there: edges that do not span
-        # exactly that interval leave headings without a slab (or turn the wrapping off)
-        _fail("regions.edges", [float(edges[0]), float(edges[-1])],
-              "slabs that partition (-pi, pi] (first edge -pi, last edge pi) for the angle "
-              "theta")
     out["regions"] = {
         "edges": edges,
         "state_index": state_index,
@@ -183,9 +178,6 @@ def validate_artifact(obj: Any) -> dict:
     par = _get(obj, "parameters", "")
     out["parameters"] = dict(par)
     out["parameters"]["alpha"] = _scalar(par, "alpha", "parameters")
-    if not ALPHA_RANGE[0] <= out["parameters"]["alpha"] <= ALPHA_RANGE[1]:
-        _fail("parameters.alpha", out["parameters"]["alpha"],
-              f"a decay rate in [{ALPHA_RANGE[0]:g}, {ALPHA_RANGE[1]:g}] 1/s")
     out["parameters"]["mu"] = _array(par, "mu", "parameters", (M,))
     out["parameters"]["eps"] = _array(par, "eps", "parameters", (6,))
     out["parameters"]["k_lim"] = _scalar(par, "k_lim", "parameters")
@@ -227,11 +219,6 @@ def validate_artifact(obj: Any) -> dict:
                 mult, name, "decision.multipliers", c0.shape, finite=solved)
 
     out["target"] = _target(obj, n, M, out["decision"], dec, solved)
-    if solved:
-        _sane_decision(out)
-    for name in ("A", "a", "B"):
-        for c in ("c0", "c1"):
-            _not_absurd(out["system"][name][c], f"system.{name}.{c}")
     if "region" in cert:
         out["certificate"]["region"] = _region(cert["region"], n)
 
@@ -259,7 +246,40 @@ def validate_artifact(obj: Any) -> dict:
         if key not in out:
             out[key] = obj[key]
     out["integrity"] = _integrity(obj)
+    if controller:
+        check_controller(out)
     return out
+
+
+def check_controller(art: dict) -> None:
+    """Reject a validated artifact that cannot be a controller, whatever it claims (issue 12).
+
+    The rules: `regions.edges` partition (-pi, pi] when the partitioned state is the angle
+    theta (the law wraps theta there and must find a slab); `parameters.alpha` in
+    `ALPHA_RANGE` [1/s]; every entry of `system.*` and (when solved) of `decision.Q`, `Y`,
+    `k`, `Y_v` of magnitude at most `ABSURD_ENTRY`; Q(rho) positive definite on
+    [rho.min, rho.max]. `load_artifact` applies them to every file; a synthesis still records
+    (and saves) whatever its solver returned.
+
+    **Raises:** `ArtifactError` naming the key, the value and what is allowed.
+    """
+    edges = art["regions"]["edges"]
+    if art["state_names"][art["regions"]["state_index"]] == "theta" and not (
+            abs(edges[0] + math.pi) <= 1e-9 and abs(edges[-1] - math.pi) <= 1e-9):
+        # edges that do not span exactly (-pi, pi] leave headings without a slab (or, as
+        # [-10, 10], turn the wrapping of theta off)
+        _fail("regions.edges", [float(edges[0]), float(edges[-1])],
+              "slabs that partition (-pi, pi] (first edge -pi, last edge pi) for the angle "
+              "theta")
+    alpha = art["parameters"]["alpha"]
+    if not ALPHA_RANGE[0] <= alpha <= ALPHA_RANGE[1]:
+        _fail("parameters.alpha", alpha,
+              f"a decay rate in [{ALPHA_RANGE[0]:g}, {ALPHA_RANGE[1]:g}] 1/s")
+    for name in ("A", "a", "B"):
+        for c in ("c0", "c1"):
+            _not_absurd(art["system"][name][c], f"system.{name}.{c}")
+    if art["certificate"].get("solved", True):
+        _sane_decision(art)
 
 
 def _not_absurd(arr: np.ndarray, key: str) -> None:
@@ -475,7 +495,7 @@ def load_artifact(path: str | Path) -> dict:
     path = Path(path)
     obj = read_file(path, "controller artifact", ArtifactError)
     try:
-        return validate_artifact(_from_json(obj))
+        return validate_artifact(_from_json(obj), controller=True)
     except ArtifactError as err:
         raise ArtifactError(f"{path}: {err}") from None
 

@@ -167,6 +167,10 @@ def _model_of(art: dict) -> PWAModel:
     u = float(art["path"]["speed"])
     approx = art["approximation"]
     samples = approx.get("samples")
+    if samples is None and approx["method"] == "thesis-table":
+        # the printed table does not depend on samples; they only place the sample-point
+        # part of the containment record (200, the configuration's default)
+        samples = 200
     if isinstance(samples, bool) or not isinstance(samples, int) or not 2 <= samples <= 10**6:
         raise ArtifactError(f"artifact key 'approximation.samples': expected an integer in "
                             f"[2, 1e6], found {samples!r}")

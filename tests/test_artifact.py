@@ -59,7 +59,12 @@ MUTATIONS = [
     (lambda a: a["certificate"].update(certified="yes"), r"certificate\.certified.*true or false"),
     (lambda a: a["system"]["A"]["c1"].__setitem__((0, 0, 0), np.nan),
      r"system\.A\.c1.*finite"),
-    # issue 12: what cannot be a controller
+    (lambda a: a.update(integrity={"scheme": "md5", "sha256": "0" * 64,
+                                   "pwapv_version": "0.1.0"}), r"integrity\.scheme"),
+]
+
+# issue 12: what cannot be a controller, rejected by every loader (`load_artifact`)
+NOT_CONTROLLERS = [
     (lambda a: a["decision"]["Q"].update(c0=-a["decision"]["Q"]["c0"]),
      r"decision\.Q.*positive definite on \[rho\.min, rho\.max\]"),
     (lambda a: a["regions"]["edges"].__setitem__(-1, 3.0), r"regions\.edges.*partition"),
@@ -67,8 +72,6 @@ MUTATIONS = [
     (lambda a: a["decision"]["k"]["c1"].__setitem__((0, 0), 2e6),
      r"decision\.k\.c1.*magnitude 2e\+06"),
     (lambda a: a["system"]["B"]["c0"].__setitem__((0, 0, 0), -1e7), r"system\.B\.c0.*magnitude"),
-    (lambda a: a.update(integrity={"scheme": "md5", "sha256": "0" * 64,
-                                   "pwapv_version": "0.1.0"}), r"integrity\.scheme"),
 ]
 
 
@@ -78,6 +81,20 @@ def test_validation_names_the_key(synthesized, mutate, match):
     mutate(art)
     with pytest.raises(pwapv.ArtifactError, match=match):
         pwapv.validate_artifact(art)
+
+
+@pytest.mark.parametrize("mutate,match", NOT_CONTROLLERS, ids=[m for _, m in NOT_CONTROLLERS])
+def test_loader_rejects_what_cannot_be_a_controller(synthesized, mutate, match, tmp_path):
+    art = copy.deepcopy(synthesized("thesis")[0])
+    pwapv.validate_artifact(art, controller=True)  # the untampered one is accepted
+    mutate(art)
+    with pytest.raises(pwapv.ArtifactError, match=match):
+        pwapv.validate_artifact(art, controller=True)
+    # a synthesis still writes what its solver returned; loading the file refuses it
+    path = tmp_path / "c.json"
+    path.write_text(pwapv.dumps_artifact(art))
+    with pytest.raises(pwapv.ArtifactError, match="c.json: .*" + match):
+        pwapv.load_artifact(path)
 
 
 def test_load_errors_name_the_file(tmp_path):

@@ -53,5 +53,6 @@ def test_roc_notebook_runs_on_a_small_sweep(tmp_path):
     assert made == ["converged_by_profile.png", "metric_distributions.png", "report.md",
                     "roc_s1_y1.png", "roc_theta_y1.png"]
     report = (figures / "report.md").read_text()
-    assert "| certified claim | NOT certified" in report
-    assert "| sampled check |" in report and "| measured ROC |" in report
+    # certified / not certified from the numpy re-check, beside the sampled check and the ROC
+    assert "| result | NOT certified (failed: " in report
+    assert "| | certificate (re-check) | sampled check | measured ROC |" in report
