@@ -119,8 +119,9 @@ print({k: float(np.nanmedian(ds[k].values.astype(float))) if np.isfinite(
 
 # %% [markdown]
 # ## Certificate against measurement
-# The certified claim (the artifact's own certificate), the sampled check of V̇ ≤ −αV on the
-# true nonlinear kinematic loop and the measured ROC, side by side. Set `PWAPV_CONTROLLER` to
+# The certificate as the numpy re-check finds it (`pwapv check`: the file's own claim is not
+# trusted), the sampled check of V̇ ≤ −αV on the true nonlinear kinematic loop and the
+# measured ROC, side by side. Set `PWAPV_CONTROLLER` to
 # the controller JSON the sweep used (its SHA-256 is checked); `PWAPV_LYAPUNOV_SAMPLES` sets
 # the number of (x, ρ) samples (default 10⁶).
 
@@ -132,13 +133,16 @@ if controller:
 
     if pwapv.artifact_hash(controller) != ds.attrs["artifact_sha256"]:
         raise ValueError(f"{controller} is not the controller of {SWEEP_FILE}")
+    from pwapv._check import check_artifact as recheck_artifact, report_recheck
+
     artifact = pwapv.load_artifact(controller)
+    recheck = report_recheck(recheck_artifact(artifact))  # certified only from the re-check
     lyap = check_artifact(artifact,
                           n_samples=int(os.environ.get("PWAPV_LYAPUNOV_SAMPLES", 1_000_000)))
     ic_box = {a: config["initial_conditions"][a] for a in ("theta", "s1", "y1")}
     section = report_section(artifact, lyap, s, level=config["simulation"]["level"],
                              ic_box=ic_box, n_profiles=ds.sizes["profile"],
-                             definition=ds.attrs["convergence_definition"])
+                             definition=ds.attrs["convergence_definition"], recheck=recheck)
     (FIGURES / "report.md").write_text(section + "\n")
     print(section)
 else:

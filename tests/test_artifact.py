@@ -34,8 +34,11 @@ def test_round_trip(synthesized, tmp_path, formulation):
     art, _ = synthesized(formulation)
     path = pwapv.save_artifact(art, tmp_path / "c.json")
     back = pwapv.load_artifact(path)
-    _equal(pwapv.validate_artifact(json.loads(json.dumps(_to_jsonable(art)))),
-           back)
+    # the file adds the integrity field; everything else reads back exactly
+    assert back.pop("integrity")["status"] == "intact"
+    direct = pwapv.validate_artifact(json.loads(json.dumps(_to_jsonable(art))))
+    assert direct.pop("integrity") == {"status": "absent"}
+    _equal(direct, back)
     np.testing.assert_array_equal(back["decision"]["Q"]["c0"], art["decision"]["Q"]["c0"])
     assert back["format"] == "pwapv-controller/2"
     assert back["target"]["mode"] == "fixed" and back["target"]["feedforward"] is False
@@ -56,6 +59,19 @@ MUTATIONS = [
     (lambda a: a["certificate"].update(certified="yes"), r"certificate\.certified.*true or false"),
     (lambda a: a["system"]["A"]["c1"].__setitem__((0, 0, 0), np.nan),
      r"system\.A\.c1.*finite"),
+    (lambda a: a.update(integrity={"scheme": "md5", "sha256": "0" * 64,
+                                   "pwapv_version": "0.1.0"}), r"integrity\.scheme"),
+]
+
+# issue 12: what cannot be a controller, rejected by every loader (`load_artifact`)
+NOT_CONTROLLERS = [
+    (lambda a: a["decision"]["Q"].update(c0=-a["decision"]["Q"]["c0"]),
+     r"decision\.Q.*positive definite on \[rho\.min, rho\.max\]"),
+    (lambda a: a["regions"]["edges"].__setitem__(-1, 3.0), r"regions\.edges.*partition"),
+    (lambda a: a["parameters"].update(alpha=-0.1), r"parameters\.alpha.*decay rate in \[0, 1\]"),
+    (lambda a: a["decision"]["k"]["c1"].__setitem__((0, 0), 2e6),
+     r"decision\.k\.c1.*magnitude 2e\+06"),
+    (lambda a: a["system"]["B"]["c0"].__setitem__((0, 0, 0), -1e7), r"system\.B\.c0.*magnitude"),
 ]
 
 
@@ -65,6 +81,20 @@ def test_validation_names_the_key(synthesized, mutate, match):
     mutate(art)
     with pytest.raises(pwapv.ArtifactError, match=match):
         pwapv.validate_artifact(art)
+
+
+@pytest.mark.parametrize("mutate,match", NOT_CONTROLLERS, ids=[m for _, m in NOT_CONTROLLERS])
+def test_loader_rejects_what_cannot_be_a_controller(synthesized, mutate, match, tmp_path):
+    art = copy.deepcopy(synthesized("thesis")[0])
+    pwapv.validate_artifact(art, controller=True)  # the untampered one is accepted
+    mutate(art)
+    with pytest.raises(pwapv.ArtifactError, match=match):
+        pwapv.validate_artifact(art, controller=True)
+    # a synthesis still writes what its solver returned; loading the file refuses it
+    path = tmp_path / "c.json"
+    path.write_text(pwapv.dumps_artifact(art))
+    with pytest.raises(pwapv.ArtifactError, match="c.json: .*" + match):
+        pwapv.load_artifact(path)
 
 
 def test_load_errors_name_the_file(tmp_path):
