@@ -1,10 +1,15 @@
 """Output paths, checked before any long computation: nothing is overwritten without
-`--force`, and a path that cannot be written fails in the first second, not after the work."""
+`--force`, a path that cannot be written fails in the first second, not after the work, and
+two runs never share an output (`claim_output_file`, `pwapv_contract._lock`)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
+
+from pwapv_contract._lock import hold_output
 
 from ._errors import InputError
 
@@ -69,6 +74,48 @@ def check_output_folder(path: str | os.PathLike, *, force: bool = False,
         if any(out.iterdir()) and not force:
             raise InputError(f"{option} '{out}' exists and is not empty; pass --force to "
                              f"overwrite its files, or choose another folder")
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise InputError(f"{option} '{out}': folder is not writable")
+        return out
+    ancestor = out.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(f"{option} '{out}': '{ancestor}' is not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(f"{option} '{out}': cannot create it, folder '{ancestor}' is not "
+                         f"writable")
+    return out
+
+
+@contextlib.contextmanager
+def claim_output_file(path: str | os.PathLike, *, force: bool = False, option: str = "--out",
+                      suffix: str | None = None) -> Iterator[Path]:
+    """Check `path` (`check_output_file`), then hold its lock for the block's run.
+
+    The check is repeated once the lock is held: a run that waited for nothing but saw the
+    file missing before another run finished writing it still never overwrites it without
+    `force`.
+
+    **Yields:** `path` as a `Path`. **Raises:** `InputError` as `check_output_file`, and
+    `OutputInUse` (an `InputError`) when another run holds the lock.
+    """
+    out = check_output_file(path, force=force, option=option, suffix=suffix)
+    with hold_output(out, option):
+        yield check_output_file(out, force=force, option=option, suffix=suffix)
+
+
+def check_study_folder(path: str | os.PathLike, option: str = "--out") -> Path:
+    """Check that `path` can hold a study: an existing writable folder (a study to resume,
+    or an empty one) or one that can be created.
+
+    **Returns:** `path` as a `Path`. **Raises:** `InputError` naming the option, the path and
+    what is wrong.
+    """
+    out = Path(path)
+    if out.exists():
+        if not out.is_dir():
+            raise InputError(f"{option} '{out}' is a file; expected a study folder")
         if not os.access(out, os.W_OK | os.X_OK):
             raise InputError(f"{option} '{out}': folder is not writable")
         return out

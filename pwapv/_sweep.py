@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 from pathlib import Path
@@ -11,6 +12,7 @@ import jax
 
 import pwapv_jax as pj
 from pwapv_contract import artifact_hash, load_artifact
+from pwapv_contract._lock import hold_output, temp_path
 
 from ._console import note, Progress, verbosity_of
 from ._errors import InputError, NotCertified
@@ -42,7 +44,7 @@ def _check_out(args: argparse.Namespace) -> Path:
         if out.is_dir():
             raise InputError(f"--out '{out}' is a directory; expected the sweep file to "
                              f"resume")
-        if not out.exists():
+        if not out.exists() and not temp_path(out).exists():  # a leftover temp restarts
             raise InputError(f"--resume: '{out}' does not exist; run without --resume first")
         return out
     if out.exists() and not out.is_dir() and not force:
@@ -80,18 +82,23 @@ def run_sweep(args: argparse.Namespace) -> int:
     if cfg.simulation["sharding"] == "auto":  # before JAX starts: one CPU device per core
         pj.split_host_cpu(None if cpu == "auto" else cpu)
     pj.initialize_distributed()
-    if out.exists() and not args.resume and jax.process_index() == 0:
-        out.unlink()  # --force, checked above; removed only now, as late as it can be
-    total, chunk = sweep_size(cfg), cfg.simulation["chunk_size"]
-    show = verbosity_of(args) if jax.process_index() == 0 else -1
-    with Progress("sweep", "sweep", total, verbosity=show, unit="pairs") as bar:
-        # The bar shows where the sweep is: the end of the last chunk written. On --resume
-        # the chunks already in the file are skipped, so it starts there.
-        def chunk_done(j: int) -> None:
-            bar.update(min((j + 1) * chunk, total))
+    writer = jax.process_index() == 0
+    # The writer holds --out's lock from here to the end (pj.sweep takes it again, which is
+    # re-entrant): a second run on the same file fails now, before the work, and --force
+    # never removes a file that another run is writing.
+    with hold_output(out) if writer else contextlib.nullcontext():
+        if out.exists() and not args.resume and writer:
+            out.unlink()  # --force, checked above; removed only now, as late as it can be
+        total, chunk = sweep_size(cfg), cfg.simulation["chunk_size"]
+        show = verbosity_of(args) if writer else -1
+        with Progress("sweep", "sweep", total, verbosity=show, unit="pairs") as bar:
+            # The bar shows where the sweep is: the end of the last chunk written. On
+            # --resume the chunks already in the file are skipped, so it starts there.
+            def chunk_done(j: int) -> None:
+                bar.update(min((j + 1) * chunk, total))
 
-        out = pj.sweep(cfg, artifact, sha, out, resume=bool(args.resume), progress=False,
-                       on_chunk=chunk_done)
+            out = pj.sweep(cfg, artifact, sha, out, resume=bool(args.resume), progress=False,
+                           on_chunk=chunk_done, on_note=lambda text: note(args, "sweep", text))
     if jax.process_index() != 0:
         return 0
     ds = pj.open_sweep(out, complete=True)

@@ -12,7 +12,7 @@ from pwapv_contract import save_artifact
 
 from ._console import Progress, QUIET, VERBOSE, verbosity_of
 from ._errors import EXIT_FAILURE, NotCertified
-from ._outputs import check_output_file
+from ._outputs import claim_output_file
 
 
 def summarize(art: dict) -> list[str]:
@@ -110,15 +110,16 @@ def run_synthesize(args: argparse.Namespace) -> int:
     """
     verbosity = verbosity_of(args)
     cfg = _config(args)
-    out = check_output_file(args.out, force=getattr(args, "force", False))
     t0 = time.perf_counter()
-    with Progress("synthesize", "synthesis", 3, verbosity=verbosity) as bar:
+    # checked and locked before the solve: a second run on the same --out fails at once
+    with claim_output_file(args.out, force=getattr(args, "force", False)) as out, \
+            Progress("synthesize", "synthesis", 3, verbosity=verbosity) as bar:
         bar.stage("problems 3.1 and 3.2 (PWA fit, uncertainty bounds), building problem 5.1")
         synthesizer = synthesis.Synthesizer(cfg)
         bar.stage("solving problem 5.1 and re-checking the certificate in numpy")
         art = synthesizer.run()
         bar.stage(f"writing {out}")
-        save_artifact(art, out)
+        save_artifact(art, out)  # atomic: a temporary file renamed into place
     lines = summarize(art)
     wrote = f"wrote {out} in {time.perf_counter() - t0:.1f} s"
     if verbosity <= QUIET:

@@ -325,8 +325,12 @@ def save_artifact(artifact: dict, path: str | Path) -> Path:
     path = Path(path)
     text = dumps_artifact(artifact)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a failed write leaves nothing behind
+        raise
     return path
 
 

@@ -20,6 +20,7 @@ The TOML config is documented in `experiments/sweep.toml`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import warnings
@@ -37,6 +38,7 @@ from pwapv_contract import (
     read_file,
     RK4_REAL_STABILITY,
 )
+from pwapv_contract._lock import atomic_output, hold_output, temp_path
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._metrics import INCLUDE_S1
@@ -514,16 +516,39 @@ def _mark_complete(path: Path) -> bool:
     return done
 
 
+class _NoHeader(Exception):
+    """The file is not readable as HDF5 at all: a creation that never finished (a file made
+    in place by an older version and killed, or a truncated copy)."""
+
+
 def _check_resume(path: Path, cfg: SweepConfig, sha: str, n_chunks: int) -> np.ndarray:
-    """Check that `path` continues this sweep; return its `chunk_done` flags (read-only)."""
+    """Check that `path` continues this sweep; return its `chunk_done` flags (read-only).
+
+    **Raises:** `_NoHeader` when the file cannot be opened as HDF5 (the caller starts afresh);
+    `SweepInputError` when it opens but is not this sweep's file.
+    """
     import h5netcdf
 
     try:
-        with h5netcdf.File(path, "r") as f:
+        f = h5netcdf.File(path, "r")
+    except OSError as err:
+        raise _NoHeader(str(err)) from None
+    try:
+        with f:
             attrs = dict(f.attrs)
-            done = np.asarray(f.variables["chunk_done"][:]).astype(bool)
-    except (OSError, KeyError) as err:
+            names = set(f.variables)
+            done = (np.asarray(f.variables["chunk_done"][:]).astype(bool)
+                    if "chunk_done" in names else None)
+    except OSError as err:
         raise SweepInputError(f"--resume: cannot read '{path}' as a sweep file: {err}") from None
+    if done is None or "config" not in attrs:
+        # An HDF5 file that is empty, or titled as ours, without the bookkeeping: its
+        # creation stopped part-way. Anything else is some other file and is left alone.
+        if (not attrs and not names) or str(attrs.get("title", "")).startswith("pwapv sweep"):
+            raise _NoHeader("the file has no complete header")
+        raise SweepInputError(f"--resume: '{path}' is not a pwapv sweep file (no "
+                              f"'chunk_done' variable or 'config' attribute); choose another "
+                              f"--out")
     if "complete" not in attrs:
         raise SweepInputError(f"--resume: '{path}' is a sweep file of an older format (no "
                               f"'complete' attribute; unfinished pairs would read as False); "
@@ -609,40 +634,108 @@ def _traj_rate_column():
     return TrajRate()
 
 
+def _restart_reason(out: Path, resume: bool, cfg: SweepConfig, sha: str,
+                    n_chunks: int) -> tuple[np.ndarray | None, str | None]:
+    """What a run finds at `out`: the done flags to continue from, or why it starts afresh.
+
+    **Returns:** `(done, None)` to continue `out`; `(None, note)` to create it afresh, `note`
+    saying what was found (None when there was nothing to say). **Raises:**
+    `SweepInputError` when `out` must not be touched: it exists and `resume` is off, it is
+    another file, or it belongs to another sweep.
+    """
+    tmp = temp_path(out)
+    leftover = tmp.exists()
+    if not resume:
+        if out.exists():
+            raise SweepInputError(f"--out: '{out}' exists; pass --resume to continue it or "
+                                  f"choose another file")
+        return None, (f"removed '{tmp}', left by a run stopped while creating the file"
+                      if leftover else None)
+    if not out.exists():
+        if leftover:
+            return None, (f"--resume: '{out}' was never completed (only the temporary "
+                          f"'{tmp}' of a run stopped while creating it is there); starting "
+                          f"afresh")
+        raise SweepInputError(f"--resume: '{out}' does not exist; run without --resume first")
+    try:
+        return _check_resume(out, cfg, sha, n_chunks), None
+    except _NoHeader as err:
+        return None, (f"--resume: '{out}' never got its header ({err}; a run stopped while "
+                      f"creating it); nothing in it was finished, starting afresh")
+
+
+def _create(out: Path, ds) -> None:
+    """Write the whole empty file under its temporary name, flush it, then rename it onto
+    `out`: `out` exists only with its complete header, whenever the run stops."""
+    with atomic_output(out) as tmp:
+        ds.to_netcdf(tmp, engine="h5netcdf")
+        _pause("created")  # tests kill the run here: the temporary file is whole, not renamed
+
+
+def _pause(stage: str) -> None:
+    """Stop at `stage` when the environment variable PWAPV_SWEEP_PAUSE names it (tests kill
+    the process there): print a marker line on stderr, then sleep."""
+    import os
+    import sys
+    import time
+
+    if os.environ.get("PWAPV_SWEEP_PAUSE") == stage:
+        print(f"PWAPV_SWEEP_PAUSE {stage}", file=sys.stderr, flush=True)
+        time.sleep(3600)
+
+
 def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, *,
-          resume: bool = False, progress: bool = True, on_chunk=None, mesh=None) -> Path:
+          resume: bool = False, progress: bool = True, on_chunk=None, mesh=None,
+          on_note=None) -> Path:
     """Run (or resume) a sweep and write `out`.
 
     **Arguments:**
 
     - `cfg`: the validated config; `artifact`: the controller dict; `artifact_sha`: its hash.
     - `out`: netCDF path; must not exist unless `resume`.
-    - `resume`: continue a file made with the same config and controller.
+    - `resume`: continue a file made with the same config and controller. A file that never
+      got its header (a run stopped while creating it), or only the temporary file such a
+      run leaves, is started afresh, with a note.
     - `progress`: show a rich progress bar (trajectories/s, ETA) on stderr.
     - `on_chunk`: optional callback `(chunk_number)` after a chunk is safely written (tests
       use it to interrupt).
     - `mesh`: a device mesh; default from `[simulation] sharding` ("auto": all devices when
       there are several).
+    - `on_note`: optional callback `(text)` for what the run found and did about it (a
+      leftover temporary file, a header-less file); default: a `UserWarning`.
 
-    The file's `complete` attribute becomes 1 once every chunk is written; read the file with
-    `open_sweep`.
+    The file is written under the temporary name `out` + ".tmp" and renamed once its header
+    is whole; the writing process holds the lock `out` + ".lock" (`pwapv_contract._lock`)
+    until the end, so a second run on the same `out` fails at once with "in use by another
+    run". The file's `complete` attribute becomes 1 once every chunk is written; read the
+    file with `open_sweep`.
 
     **Returns:** the path written. **Raises:** `ValueError` for a bad setup, including
-    float64 (the default, and needed to validate float32) while JAX's x64 mode is off.
+    float64 (the default, and needed to validate float32) while JAX's x64 mode is off;
+    `OutputInUse` (an `InputError`) when another run holds `out`.
     """
+    import jax
+
+    out = Path(out)
+    if out.parent and not out.parent.exists():
+        raise SweepInputError(f"--out: folder '{out.parent}' does not exist")
+    if out.is_dir():
+        raise SweepInputError(f"--out: '{out}' is a directory; expected a file name")
+    writer = jax.process_index() == 0
+    with hold_output(out) if writer else contextlib.nullcontext():
+        _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, mesh,
+                      on_note, writer)
+    return out
+
+
+def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, mesh,
+                  on_note, writer) -> None:
+    """`sweep` with the output lock held (by the writing process)."""
     import jax
 
     from ._evaluate import check_dtype, evaluate, validate_dtype
     from ._sharding import make_mesh
 
-    out = Path(out)
-    if out.parent and not out.parent.exists():
-        raise SweepInputError(f"--out: folder '{out.parent}' does not exist")
-    if out.exists() and not resume:
-        raise SweepInputError(f"--out: '{out}' exists; pass --resume to continue it or choose "
-                              f"another file")
-    if resume and not out.exists():
-        raise SweepInputError(f"--resume: '{out}' does not exist; run without --resume first")
     s = cfg.simulation
     check_dtype("float64")  # before the file exists: float32 runs are validated in float64
     problem = build_problem(cfg, artifact)
@@ -651,12 +744,23 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
     pidx = np.repeat(np.arange(P), I)
     if mesh is None and s["sharding"] == "auto" and len(jax.devices()) > 1:
         mesh = make_mesh()
-    writer = jax.process_index() == 0
     n_chunks = -(-P * I // s["chunk_size"])
-    done = np.zeros(n_chunks, bool)
-    if resume:  # every process reads the flags (the file must be on a shared filesystem)
-        done = _check_resume(out, cfg, artifact_sha, n_chunks)
-    else:
+    # every process reads the flags (the file must be on a shared filesystem); a non-writer
+    # does not look at a fresh run's --out, which only the writer creates
+    done, note = (_restart_reason(out, resume, cfg, artifact_sha, n_chunks)
+                  if writer or resume else (None, None))
+    if note is not None and writer:
+        if on_note is None:
+            warnings.warn(note, UserWarning, stacklevel=3)
+        else:
+            on_note(note)
+    if jax.process_count() > 1:  # pragma: no cover - tested in a subprocess pair
+        from jax.experimental import multihost_utils
+
+        # every process has read the old file before process 0 replaces it
+        multihost_utils.sync_global_devices("pwapv sweep: state read")
+    if done is None:
+        done = np.zeros(n_chunks, bool)
         f32 = None
         if s["dtype"] == "float32":
             f32 = validate_dtype(problem.loop, problem.profiles, flat_x0, pidx,
@@ -666,15 +770,16 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
                 warnings.warn(f"float32 and float64 disagree on 'converged' for "
                               f"{100 * (1 - f32['converged_agreement']):.1f} % of the "
                               f"validation subset; consider dtype = \"float64\"",
-                              UserWarning, stacklevel=2)
+                              UserWarning, stacklevel=3)
         if writer:
-            ds = empty_dataset(cfg, problem, artifact_sha, f32)
-            ds.to_netcdf(out, engine="h5netcdf")
+            out.unlink(missing_ok=True)  # a header-less file found by --resume
+            _create(out, empty_dataset(cfg, problem, artifact_sha, f32))
     if jax.process_count() > 1:  # pragma: no cover - tested in a subprocess pair
         from jax.experimental import multihost_utils
 
         # nobody reads the file once process 0 opens it for writing (HDF5 locks it)
         multihost_utils.sync_global_devices("pwapv sweep: file ready")
+    _pause("renamed")
     f = SweepFile(out, I, s["chunk_size"]) if writer else None
     try:
         todo = [j for j in range(len(done)) if not done[j]]
@@ -710,4 +815,3 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
             f.close()
     if writer:
         _mark_complete(out)
-    return out
