@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import math
+import warnings
 from pathlib import Path
 
 import jax
@@ -14,7 +15,7 @@ import pwapv_jax as pj
 from pwapv_contract import artifact_hash, load_artifact
 from pwapv_contract._lock import hold_output, temp_path
 
-from ._console import note, Progress, verbosity_of
+from ._console import note, Progress, PwapvWarning, verbosity_of
 from ._errors import InputError, NotCertified
 from ._outputs import check_output_file
 
@@ -51,6 +52,11 @@ def _check_out(args: argparse.Namespace) -> Path:
         raise InputError(f"--out '{out}' exists; pass --resume to continue it, --force to "
                          f"replace it, or choose another file")
     return check_output_file(out, force=force)
+
+
+def _warn(text: str) -> None:
+    # a warning, not a note: starting afresh replaces what --out held, so -q shows it too
+    warnings.warn(text, PwapvWarning, stacklevel=2)
 
 
 def run_sweep(args: argparse.Namespace) -> int:
@@ -98,7 +104,7 @@ def run_sweep(args: argparse.Namespace) -> int:
                 bar.update(min((j + 1) * chunk, total))
 
             out = pj.sweep(cfg, artifact, sha, out, resume=bool(args.resume), progress=False,
-                           on_chunk=chunk_done, on_note=lambda text: note(args, "sweep", text))
+                           on_chunk=chunk_done, on_note=_warn)
     if jax.process_index() != 0:
         return 0
     ds = pj.open_sweep(out, complete=True)

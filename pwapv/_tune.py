@@ -442,10 +442,13 @@ def refine_best(objective: Objective, art: dict) -> tuple[dict, dict]:
                  "sampled_worst_ratio": sampled.worst_ratio}
 
 
-class _FlockLock(optuna.storages.journal.BaseJournalFileLock):
+class _FlockLock:
     """The journal's write lock as an `fcntl.flock` (Optuna's default is a symlink that a
     SIGKILLed writer leaves behind, blocking the next run for its 30 s grace period; the
-    kernel drops a flock with its holder). Without fcntl, Optuna's open-file lock."""
+    kernel drops a flock with its holder). Without fcntl, Optuna's open-file lock.
+
+    It has the two methods `JournalFileBackend` calls on its `lock_obj` (Optuna's base class
+    for them is private)."""
 
     def __init__(self, path: Path):
         self.path = str(path)
@@ -680,6 +683,27 @@ def _mark_interrupted(storage, study) -> int:
     return len(stale)
 
 
+def _checked_run(config_path, n_trials, workers) -> TuneConfig:
+    """The validated config of a run, with `--trials`, `--workers` and the base synthesis
+    config checked too: everything a worker would otherwise fail on, one line each."""
+    cfg = load_tune_config(config_path)
+    if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
+        raise TuneConfigError(f"--trials = {n_trials!r}: must be an integer >= 1")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise TuneConfigError(f"--workers = {workers!r}: must be an integer >= 1")
+    try:
+        base = base_synthesis_config(cfg)  # a bad preset or base file fails here, not in workers
+    except InputError as err:
+        raise TuneConfigError(f"tune config [base]: {err}") from None
+    try:  # the seeded sets (profiles that fit in t_final, ...), as each worker draws them
+        eval_pairs(cfg, cfg.search, base.path)
+        eval_pairs(cfg, cfg.heldout, base.path)
+    except ValueError as err:
+        raise TuneConfigError(f"tune config [objective]: the evaluation set cannot be drawn: "
+                              f"{err}") from None
+    return cfg
+
+
 def run_study(config_path: str | Path, folder: str | Path, n_trials: int, workers: int = 1,
               verbosity: int = 0) -> Any:
     """Create or resume the study in `folder` and run it until `n_trials` trials are COMPLETE.
@@ -696,15 +720,7 @@ def run_study(config_path: str | Path, folder: str | Path, n_trials: int, worker
     **Raises:** `TuneConfigError` / `InputError` on bad input; `TuneWorkerFailure` when a
     worker process ended with an error.
     """
-    cfg = load_tune_config(config_path)
-    if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
-        raise TuneConfigError(f"--trials = {n_trials!r}: must be an integer >= 1")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise TuneConfigError(f"--workers = {workers!r}: must be an integer >= 1")
-    try:
-        base_synthesis_config(cfg)  # a bad preset or base config fails here, not in workers
-    except InputError as err:
-        raise TuneConfigError(f"tune config [base]: {err}") from None
+    cfg = _checked_run(config_path, n_trials, workers)
     folder = check_study_folder(folder)
     folder.mkdir(parents=True, exist_ok=True)
     with hold_output(folder):
@@ -1192,7 +1208,7 @@ def write_outputs(study, cfg: TuneConfig, folder: Path, objective: Objective | N
 
 def run_tune(args: argparse.Namespace) -> int:
     """Handler of `pwapv tune CONFIG --trials N --workers W --out FOLDER`."""
-    cfg = load_tune_config(args.config)
+    cfg = _checked_run(args.config, args.trials, args.workers)  # before the folder exists
     t0 = time.perf_counter()
     folder = check_study_folder(args.out)
     folder.mkdir(parents=True, exist_ok=True)

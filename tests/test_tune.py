@@ -1,9 +1,7 @@
-"""`pwapv tune`: a small study, resume after a kill, failures recorded, gradient check."""
+"""`pwapv tune`: a small study, failures recorded, resume checks, gradient check (kills:
+tests/test_kill.py)."""
 
-import os
-import signal
-import subprocess
-import sys
+import json
 import time
 
 import jax
@@ -104,35 +102,86 @@ def test_infeasible_trials_are_recorded_as_failures(tmp_path):
         assert t.user_attrs["solved"] is False
 
 
-def test_kill_and_resume_keeps_every_finished_trial(tmp_path):
-    cfg_path = _config(tmp_path)
+def test_failing_base_config_is_refused_before_any_worker(tmp_path, capsys):
+    """preset = "foo" with 2 workers: one line, exit 2, nothing spawned or written."""
+    from pwapv.cli import main
+
+    cfg_path = _config(tmp_path, '[base]\npreset = "foo"\n')
+    folder = tmp_path / "s"
+    t0 = time.perf_counter()
+    assert main(["tune", str(cfg_path), "--trials", "2", "--workers", "2", "--out",
+                 str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert "tune config [base]: preset 'foo' is unknown" in err
+    assert not folder.exists()
+    assert time.perf_counter() - t0 < 10  # no worker start-up (each imports JAX and cvxpy)
+
+
+def test_evaluation_set_errors_are_found_before_any_worker(tmp_path):
+    cfg_path = tmp_path / "short.toml"
+    cfg_path.write_text(SMALL.replace("t_final = 10.0", "t_final = 4.0"))
+    with pytest.raises(TuneConfigError, match=r"\[objective\]: the evaluation set cannot be "
+                                              r"drawn: .*t_final = 4.0 s is too short"):
+        run_study(cfg_path, tmp_path / "s", 1, workers=2)
+    assert not (tmp_path / "s").exists()
+
+
+def test_resume_with_another_config_is_refused_naming_the_keys(tmp_path):
+    from pwapv._tune import _config_json
+
     folder = tmp_path / "study"
-    env = dict(os.environ, PYTHONWARNINGS="ignore")
-    proc = subprocess.Popen([sys.executable, "-m", "pwapv.cli", "tune", str(cfg_path),
-                             "--trials", "50", "--out", str(folder)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.time() + 240
-        while time.time() < deadline:
-            time.sleep(1.0)
-            if (folder / "journal.log").exists():
-                done = [t for t in _study(folder).trials if t.state.name == "COMPLETE"]
-                if len(done) >= 3:
-                    break
-        else:
-            pytest.fail("the study did not finish 3 trials in time")
-    finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    before = {t.number: (t.value, t.params) for t in _study(folder).trials
-              if t.state.name == "COMPLETE"}
-    assert len(before) >= 3
-    study = run_study(cfg_path, folder, len(before) + 2)
-    after = {t.number: (t.value, t.params) for t in study.trials if t.state.name == "COMPLETE"}
-    for number, record in before.items():
-        assert after[number] == record
-    assert len(after) >= len(before) + 1
-    assert all(t.state.name in ("COMPLETE", "FAIL") for t in study.trials)
+    folder.mkdir()
+    stored = json.dumps(_config_json(load_tune_config(_config(tmp_path))))
+    (folder / "tune_config.json").write_text(stored)  # as a started study holds it
+    changed = _config(tmp_path, "[search]\nalpha = [0.0, 0.1]\n", name="other.toml")
+    with pytest.raises(TuneConfigError, match=r"another config.*search\.alpha: \[0\.0, 0\.05\] "
+                                              r"in the study, \[0\.0, 0\.1\] now"):
+        run_study(changed, folder, 1)
+    assert (folder / "tune_config.json").read_text() == stored
+    assert not (folder / "journal.log").exists()
+
+
+def test_workers_never_reserve_more_trials_than_missing(tmp_path):
+    """Two workers' views of one journal: once COMPLETE + RUNNING trials reach --trials, no
+    worker gets another (the cause of `--trials 12` finishing 13)."""
+    import optuna
+
+    from pwapv._tune import _reserve, _storage, STUDY_NAME
+
+    folder = tmp_path / "study"
+    folder.mkdir()
+    a = optuna.create_study(study_name=STUDY_NAME, storage=_storage(folder))
+    b = optuna.load_study(study_name=STUDY_NAME, storage=_storage(folder))
+    first = _reserve(a, folder, 2)
+    second = _reserve(b, folder, 2)
+    assert first is not None and second is not None
+    assert _reserve(a, folder, 2) is None and _reserve(b, folder, 2) is None  # 2 running
+    b.tell(second, state=optuna.trial.TrialState.FAIL)  # an interrupted trial frees its slot
+    third = _reserve(a, folder, 2)
+    assert third is not None and _reserve(b, folder, 2) is None
+    a.tell(first, 0.5)
+    a.tell(third, 0.25)
+    assert _reserve(b, folder, 2) is None  # two COMPLETE: done
+
+
+def test_worker_seeds_are_fresh_per_run_and_worker():
+    from pwapv._tune import worker_seed
+
+    seeds = {worker_seed(0, w, n) for w in range(4) for n in (0, 5, 9)}
+    assert len(seeds) == 12
+    assert worker_seed(3, 1, 5) == worker_seed(3, 1, 5)  # reproducible from the study state
+
+
+def test_journal_repair_cuts_only_a_partial_last_line(tmp_path):
+    from pwapv._tune import _repair_journal
+
+    j = tmp_path / "journal.log"
+    j.write_bytes(b'{"a":1}\n{"b":2}\n{"c":')
+    _repair_journal(j)
+    assert j.read_bytes() == b'{"a":1}\n{"b":2}\n'
+    _repair_journal(j)
+    assert j.read_bytes() == b'{"a":1}\n{"b":2}\n'
 
 
 BAD = [
