@@ -193,8 +193,27 @@ def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -
     return loop.initial_state(x0, profile).astype(x0.dtype)
 
 
-def _sample(loop: ClosedLoop, settings: EvalSettings, x, c, c_dot):
-    """What the metrics need at one sample: (ok, finite, r, T, V, power, region, clipped)."""
+class _Sample(eqx.Module):
+    """What the metrics need of one sample (scalars, or (B,) under `vmap`).
+
+    **Fields:** `ok`: the convergence tolerance holds; `finite`: state and inputs are finite;
+    `r`: |r| [rad/s] (r_des at the kinematic level); `T`: max |T| [N·m] (NaN at the kinematic
+    level); `V`: max applied |V| [V] (NaN below the actuator level); `power`: ‖input‖²;
+    `region`: the PWAPV region index; `clipped`: whether the voltage clip is active.
+    """
+
+    ok: jax.Array
+    finite: jax.Array
+    r: jax.Array
+    T: jax.Array
+    V: jax.Array
+    power: jax.Array
+    region: jax.Array
+    clipped: jax.Array
+
+
+def _sample(loop: ClosedLoop, settings: EvalSettings, x, c, c_dot) -> _Sample:
+    """The `_Sample` of state `x` at curvature `c` [1/m] and rate `c_dot`."""
     inputs, rd, region, clipped = loop.outputs_at(x, c, c_dot)
     x1 = loop.kinematic_state(x)
     theta = wrap_angle(x1[0])
@@ -211,8 +230,33 @@ def _sample(loop: ClosedLoop, settings: EvalSettings, x, c, c_dot):
     else:
         T = jnp.max(jnp.abs(x[:2]))
     V = jnp.max(jnp.abs(inputs)) if loop.level == "actuator" else nan
-    power = jnp.sum(inputs ** 2)
-    return ok, finite, jnp.abs(r), T, V, power, region, clipped
+    return _Sample(ok=ok, finite=finite, r=jnp.abs(r), T=T, V=V, power=jnp.sum(inputs ** 2),
+                   region=region, clipped=clipped)
+
+
+class _Carry(eqx.Module):
+    """The running metrics of one trajectory after sample k (the state of the block scan).
+
+    **Fields:** `x`: the state; `region`, `power`: those of sample k (for `switches` and the
+    trapezoid of `energy`); `finite`: every sample so far was finite; `last_bad`: the last
+    sample index at which the tolerance failed (−1 if none); `window_ok`: the tolerance held
+    at every sample so far inside the window; `peak_r`, `peak_T`, `peak_V`, `energy`,
+    `switches`: as the metrics of the same names so far; `sat`: number of clipped samples
+    before k (`saturation_time` = sat·dt_save).
+    """
+
+    x: jax.Array
+    region: jax.Array
+    power: jax.Array
+    finite: jax.Array
+    last_bad: jax.Array
+    window_ok: jax.Array
+    peak_r: jax.Array
+    peak_T: jax.Array
+    peak_V: jax.Array
+    energy: jax.Array
+    switches: jax.Array
+    sat: jax.Array
 
 
 # One trajectory runs as n_save blocks of save_every RK4 steps, with the metrics updated at
@@ -230,29 +274,29 @@ def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype
 
 
 def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: CurvatureProfile
-           ) -> dict:
+           ) -> _Carry:
     """The metrics carry at t = 0 from `x0` as `trajectory_metrics` takes it."""
     x0 = full_initial_state(loop, x0, profile)
     dtype = x0.dtype
     zero = jnp.zeros((), dtype)
     c0, c_dot0 = loop.curvature_at(zero, x0, profile)
     window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
-    ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x0, c0, c_dot0)
-    return dict(
-        x=x0, region=region, power=power, finite=finite,
-        last_bad=jnp.where(ok, jnp.asarray(-1), 0),
+    s = _sample(loop, settings, x0, c0, c_dot0)
+    return _Carry(
+        x=x0, region=s.region, power=s.power, finite=s.finite,
+        last_bad=jnp.where(s.ok, jnp.asarray(-1), 0),
         # sample 0 is in the window only if the window is the whole horizon
-        window_ok=jnp.where(window_start <= 0, ok, True),
-        peak_r=r, peak_T=T, peak_V=V, energy=jnp.zeros((), dtype),
-        switches=jnp.asarray(0, jnp.int32), sat=clipped.astype(jnp.int32),
+        window_ok=jnp.where(window_start <= 0, s.ok, True),
+        peak_r=s.r, peak_T=s.T, peak_V=s.V, energy=jnp.zeros((), dtype),
+        switches=jnp.asarray(0, jnp.int32), sat=s.clipped.astype(jnp.int32),
     )
 
 
-def _advance(loop: ClosedLoop, settings: EvalSettings, c: dict, stages, k,
-             profile: CurvatureProfile | None = None) -> dict:
+def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
+             profile: CurvatureProfile | None = None) -> _Carry:
     """Block k: save_every RK4 steps on the block's `stages` (S, 2), then sample k + 1; with
     a designed target `stages` is None and the steps read `profile` at the state's s."""
-    x = c["x"]
+    x = c.x
     dtype = x.dtype
     dt = settings.dt.astype(dtype)
     se = settings.save_every
@@ -268,37 +312,37 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: dict, stages, k,
         x, _ = jax.lax.scan(lambda y, st: (_rk4_step_at(loop, y, dt, st), None), x, steps)
         c_end, rate_end = stages[-1, 0], stages[-1, 1]
     window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
-    ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x, c_end, rate_end)
+    s = _sample(loop, settings, x, c_end, rate_end)
     last = k + 1 == settings.n_save
-    return dict(
-        x=x, region=region, power=power, finite=c["finite"] & finite,
-        last_bad=jnp.where(ok, c["last_bad"], k + 1),
-        window_ok=c["window_ok"] & jnp.where(t >= window_start, ok, True),
-        peak_r=jnp.maximum(c["peak_r"], r), peak_T=jnp.maximum(c["peak_T"], T),
-        peak_V=jnp.maximum(c["peak_V"], V),
-        energy=c["energy"] + se * dt / 2 * (c["power"] + power),
-        switches=c["switches"] + (region != c["region"]).astype(jnp.int32),
+    return _Carry(
+        x=x, region=s.region, power=s.power, finite=c.finite & s.finite,
+        last_bad=jnp.where(s.ok, c.last_bad, k + 1),
+        window_ok=c.window_ok & jnp.where(t >= window_start, s.ok, True),
+        peak_r=jnp.maximum(c.peak_r, s.r), peak_T=jnp.maximum(c.peak_T, s.T),
+        peak_V=jnp.maximum(c.peak_V, s.V),
+        energy=c.energy + se * dt / 2 * (c.power + s.power),
+        switches=c.switches + (s.region != c.region).astype(jnp.int32),
         # left Riemann sum: sample n (t_final) opens no interval
-        sat=c["sat"] + jnp.where(last, 0, clipped.astype(jnp.int32)),
+        sat=c.sat + jnp.where(last, 0, s.clipped.astype(jnp.int32)),
     )
 
 
-def _finish(loop: ClosedLoop, settings: EvalSettings, c: dict) -> Metrics:
+def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry) -> Metrics:
     """The `Metrics` of a finished carry."""
-    dtype = c["x"].dtype
+    dtype = c.x.dtype
     n = settings.n_save
-    x1 = loop.kinematic_state(c["x"])
-    failed = ~c["finite"]
-    settled_at_end = c["last_bad"] < n
+    x1 = loop.kinematic_state(c.x)
+    failed = ~c.finite
+    settled_at_end = c.last_bad < n
     dt_s = settings.save_every * settings.dt.astype(dtype)
-    settling = jnp.where(settled_at_end & ~failed, (c["last_bad"] + 1) * dt_s,
+    settling = jnp.where(settled_at_end & ~failed, (c.last_bad + 1) * dt_s,
                          jnp.nan).astype(dtype)
     return Metrics(
-        failed=failed, converged=~failed & c["window_ok"] & settled_at_end,
+        failed=failed, converged=~failed & c.window_ok & settled_at_end,
         settling_time=settling, theta_final=wrap_angle(x1[0]), s1_final=x1[1],
-        y1_final=x1[2], peak_r=c["peak_r"], peak_T=c["peak_T"],
-        peak_V=c["peak_V"], energy=c["energy"], switches=c["switches"],
-        saturation_time=c["sat"] * dt_s,
+        y1_final=x1[2], peak_r=c.peak_r, peak_T=c.peak_T,
+        peak_V=c.peak_V, energy=c.energy, switches=c.switches,
+        saturation_time=c.sat * dt_s,
     )
 
 
@@ -318,7 +362,7 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
     numbers with the curvature evaluated once per profile of the batch.
     """
     carry = _start(loop, settings, x0, profile)
-    dtype = carry["x"].dtype
+    dtype = carry.x.dtype
 
     def block(c, k):
         stages = None if loop.target.designed else _block_stages(profile, k, settings, dtype)
@@ -329,7 +373,6 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
 
 
 # ---- batches ----------------------------------------------------------------------------
-_TRACES = [0]  # number of times the chunk function was traced (tests check it stays at 1)
 
 
 class ProfileBatch(eqx.Module):
@@ -371,10 +414,14 @@ def stack_profiles(profiles: list[CurvatureProfile]) -> ProfileBatch:
                         jnp.stack([jnp.asarray(p.c) for p in profiles]))
 
 
-def _chunk_fn(loop, profiles, x0s, pidx, settings):
+def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
+              x0s: BatchInit, pidx: BatchIndex) -> Metrics:
     """`trajectory_metrics` of every pair of a chunk, with the stage curvatures of each block
-    evaluated once per profile of `profiles` (those the chunk uses) and shared."""
-    _TRACES[0] += 1
+    evaluated once per profile of `profiles` (those the chunk uses) and shared.
+
+    The replicated arguments (loop, profiles, settings) come first and the batched ones
+    (x0s, pidx) last: the order `_sharding.shard_batch_fn` takes.
+    """
     dtype = x0s.dtype
 
     def block(carry, k):
@@ -392,18 +439,9 @@ def _chunk_fn(loop, profiles, x0s, pidx, settings):
     return jax.vmap(lambda ci: _finish(loop, settings, ci))(carry)
 
 
+# JAX's jit cache (keyed on the static parts: the loop's config, the settings' step counts)
+# holds the executables; `jax.monitoring` counts the traces in the tests.
 _chunk_jit = eqx.filter_jit(_chunk_fn)
-_SHARDED: dict = {}
-
-
-def _sharded_chunk(mesh):
-    """The chunk function under `shard_map` over the mesh's one axis (cached per mesh)."""
-    if mesh not in _SHARDED:
-        from ._sharding import shard_batch_fn
-
-        _SHARDED[mesh] = shard_batch_fn(_chunk_fn, mesh, n_replicated=3, n_batched=2,
-                                        replicated_after=True)
-    return _SHARDED[mesh]
 
 
 def check_dtype(dtype: str) -> None:
@@ -484,7 +522,12 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
         call_size = -(-chunk_size // n_dev) * n_dev
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
     loop_c, prof_c, set_c = cast_tree((loop, profiles, settings), jdt)
-    fn = _chunk_jit if mesh is None else _sharded_chunk(mesh)
+    if mesh is None:
+        fn = _chunk_jit
+    else:  # each chunk split over the mesh's devices; the executable is cached by JAX
+        from ._sharding import shard_batch_fn
+
+        fn = shard_batch_fn(_chunk_fn, mesh, n_replicated=3)
     n_chunks = -(-B // chunk_size)
     todo = range(n_chunks) if chunks is None else chunks
     # Each call carries only the profiles its pairs use, padded to the largest count over ALL
@@ -508,10 +551,7 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
         ps = jnp.asarray(np.searchsorted(ids, pidx[sel]), dtype=jnp.int32)
         ids = jnp.asarray(np.concatenate([ids, np.full(n_used - ids.size, ids[0])]))
         sub = ProfileBatch(prof_c.t[ids], prof_c.c[ids])
-        if mesh is None:
-            m = fn(loop_c, sub, xs, ps, set_c)
-        else:
-            m = fn(loop_c, sub, set_c, xs, ps)
+        m = fn(loop_c, sub, set_c, xs, ps)
         res = {k: np.asarray(getattr(m, k))[: stop - start] for k in METRICS}
         for k in METRICS:
             out[k][start:stop] = res[k]

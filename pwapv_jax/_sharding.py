@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 
+import equinox as eqx
 import jax
 import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec as P
@@ -91,54 +92,50 @@ def make_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), (AXIS,), axis_types=(AxisType.Auto,))
 
 
-def shard_batch_fn(fn, mesh: Mesh, n_replicated: int, n_batched: int,
-                   replicated_after: bool = False):
+def _sharded_call(fn, mesh: Mesh, n_replicated: int, *args):
+    """`fn(*args)` under `shard_map` over the mesh's one axis: the first `n_replicated`
+    arguments replicated, the others split along their leading axis."""
+    r, b = args[:n_replicated], args[n_replicated:]
+    dyn, static = eqx.partition(r, eqx.is_array)
+
+    def inner(d, *bb):
+        return fn(*eqx.combine(d, static), *bb)
+
+    return jax.shard_map(inner, mesh=mesh, in_specs=(P(),) + (P(AXIS),) * len(b),
+                         out_specs=P(AXIS), check_vma=False)(dyn, *b)
+
+
+# `fn`, `mesh` and `n_replicated` are static (hashable), so JAX's jit cache keeps one
+# executable per function, mesh and argument structure: no cache of our own is needed.
+_sharded_jit = eqx.filter_jit(_sharded_call)
+
+
+def shard_batch_fn(fn, mesh: Mesh, n_replicated: int):
     """Wrap `fn(*replicated, *batched)` so that the batched arguments are split over `mesh`.
 
     **Arguments:**
 
-    - `fn`: a function of `n_replicated` pytrees (same on every device: the loop, profiles,
-      settings), then `n_batched` arrays with a leading batch axis, returning a pytree of
-      arrays with the same leading batch axis (vmapped inside).
+    - `fn`: a function of `n_replicated` pytrees (the same on every device: e.g. the loop,
+      profiles, settings), then arrays with a leading batch axis, returning a pytree of
+      arrays with the same leading batch axis (vmapped inside). Pass the same function
+      object each time (a module-level function): it is part of the jit cache's key.
     - `mesh`: a one-axis mesh (`make_mesh`); the batch size must divide by its size.
-    - `replicated_after`: if true, the wrapped function takes `(r0, r1, r2, b0, b1)` and
-      calls `fn(r0, r1, b0, b1, r2)` — the order of `_evaluate._chunk_fn`, whose last
-      argument (settings) is replicated.
+    - `n_replicated`: how many leading arguments are replicated.
 
-    **Returns:** a jitted function of the same arguments; its outputs are gathered to every
-    process (plain arrays usable with `np.asarray`).
+    **Returns:** a function of the same arguments, in the same order; its outputs are
+    gathered to every process (plain arrays usable with `np.asarray`).
     """
-    import equinox as eqx
-
     bat = NamedSharding(mesh, P(AXIS))
-
-    def call(*args):
-        r, b = args[:n_replicated], args[n_replicated:]
-        if replicated_after:
-            return fn(*r[:-1], *b, r[-1])
-        return fn(*r, *b)
-
-    def inner(dynamic_rep, static_rep, *batched):
-        return call(*eqx.combine(dynamic_rep, static_rep), *batched)
-
-    @eqx.filter_jit
-    def wrapped(*args):
-        r, b = args[:n_replicated], args[n_replicated:]
-        dyn, static = eqx.partition(r, eqx.is_array)
-        smap = jax.shard_map(
-            lambda d, *bb: inner(d, static, *bb), mesh=mesh,
-            in_specs=(P(),) + (P(AXIS),) * len(b), out_specs=P(AXIS), check_vma=False)
-        return smap(dyn, *b)
+    size = mesh.devices.size
 
     def run(*args):
         r, b = args[:n_replicated], args[n_replicated:]
-        size = mesh.devices.size
         for a in b:
             if a.shape[0] % size:
                 raise ValueError(f"shard_batch_fn: batch of {a.shape[0]} does not divide over "
                                  f"{size} devices")
         b = tuple(jax.device_put(a, bat) for a in b)
-        out = wrapped(*r, *b)
+        out = _sharded_jit(fn, mesh, n_replicated, *r, *b)
         if jax.process_count() > 1:  # pragma: no cover - needs several hosts
             from jax.experimental import multihost_utils
 

@@ -38,3 +38,29 @@ def synthesized():
         return cache[formulation]
 
     return get
+
+
+@pytest.fixture
+def count_traces():
+    """A context manager `count_traces(name)` yielding a list that collects one entry per jit
+    trace of a function called `name` inside the block (JAX's own monitoring events)."""
+    import contextlib
+
+    import jax
+
+    @contextlib.contextmanager
+    def counting(name):
+        found = []
+
+        def listener(event, duration, **kwargs):
+            if (event == "/jax/core/compile/jaxpr_trace_duration"
+                    and kwargs.get("fun_name") == name):
+                found.append(duration)
+
+        jax.monitoring.register_event_duration_secs_listener(listener)
+        try:
+            yield found
+        finally:
+            jax.monitoring.unregister_event_duration_listener(listener)
+
+    return counting

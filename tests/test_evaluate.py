@@ -130,18 +130,24 @@ def test_chunking_and_padding_change_nothing(parts, profiles):
             np.testing.assert_array_equal(other[key], base[key], err_msg=f"{key}, {size}")
 
 
-def test_one_executable_serves_every_chunk(parts, profiles):
+def test_one_executable_serves_every_chunk(parts, profiles, count_traces):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
-    settings = ev.EvalSettings.make(10.0, 0.05, 0.5, window=5.0)
+    # a horizon no other test uses, so that the first call must trace
+    settings = ev.EvalSettings.make(10.5, 0.05, 0.5, window=5.0)
     x0s, pidx = _pairs(25, seed=2)
-    before = ev._TRACES[0]
-    ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, settings, chunk_size=11)
-    assert ev._TRACES[0] == before + 1  # 3 chunks (the last padded), traced once
-    # a new tunable value (array field) does not retrace either
-    tighter = ev.EvalSettings.make(10.0, 0.05, 0.5, theta_tol=0.01, window=5.0)
-    ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, tighter, chunk_size=11)
-    assert ev._TRACES[0] == before + 1
+    with count_traces("_chunk_fn") as traces:
+        ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, settings, chunk_size=11)
+    assert len(traces) == 1  # 3 chunks (the last padded), traced once
+    with count_traces("_chunk_fn") as traces:
+        # a new tunable value (array field) does not retrace
+        tighter = ev.EvalSettings.make(10.5, 0.05, 0.5, theta_tol=0.01, window=5.0)
+        ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, tighter, chunk_size=11)
+        assert len(traces) == 0
+        # a new step count (static field) does, so the counter can see a retrace
+        longer = ev.EvalSettings.make(11.0, 0.05, 0.5, window=5.0)
+        ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, longer, chunk_size=11)
+        assert len(traces) == 1
 
 
 def test_nan_trajectories_are_failed_not_dropped(parts, profiles):

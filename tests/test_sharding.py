@@ -15,7 +15,7 @@ import pytest
 import pwapv
 import pwapv_jax as pj
 from pwapv_jax import _evaluate as ev, _sweep as sw
-from pwapv_jax._sharding import make_mesh
+from pwapv_jax._sharding import make_mesh, shard_batch_fn
 
 
 ROOT = Path(__file__).parent.parent
@@ -102,7 +102,7 @@ def test_sharded_run_equals_single_device_run(tmp_path):
     assert one["switches"].max() >= 1 and np.isfinite(one["peak_T"]).all()
 
 
-def test_mesh_over_one_device_runs_the_same_code_path():
+def test_mesh_over_one_device_runs_the_same_code_path(count_traces):
     mesh = make_mesh()
     art = pwapv.load_artifact(CONTROLLER)
     loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
@@ -114,6 +114,30 @@ def test_mesh_over_one_device_runs_the_same_code_path():
     b = ev.evaluate(loop, prof, x0s, np.zeros(9, int), s, chunk_size=4)
     for k in ev.METRICS:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # the sharded executable is JAX's cached one: a second run with a new mesh object over
+    # the same devices and new tunable values traces nothing again
+    with count_traces("_sharded_call") as traces:
+        tighter = ev.EvalSettings.make(10.0, 0.05, 0.5, theta_tol=0.01, window=5.0)
+        ev.evaluate(loop, prof, x0s, np.zeros(9, int), tighter, chunk_size=4,
+                    mesh=make_mesh())
+    assert len(traces) == 0
+
+
+def test_shard_batch_fn_keeps_the_argument_order():
+    """Replicated arguments first, batched ones last, as the wrapped function takes them;
+    a batch that does not divide over the devices is refused."""
+    mesh = make_mesh()
+
+    def fn(scale, offset, xs, ys):
+        return scale * xs + offset - ys
+
+    run = shard_batch_fn(fn, mesh, n_replicated=2)
+    xs, ys = np.arange(4.0), np.array([1.0, 0.0, 2.0, 5.0])
+    np.testing.assert_array_equal(np.asarray(run(np.float64(3.0), 0.5, xs, ys)),
+                                  3.0 * xs + 0.5 - ys)
+    if mesh.devices.size > 1:  # pragma: no cover - one device in this process
+        with pytest.raises(ValueError, match="does not divide over"):
+            run(np.float64(3.0), 0.5, xs[:3], ys[:3])
 
 
 def test_split_host_cpu_before_and_after_jax_starts():
