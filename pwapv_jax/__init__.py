@@ -2,6 +2,11 @@
 integrators, the Soeanto baseline, batched evaluation (region of convergence, sampled
 Lyapunov check, sweeps, sharding) and gradient refinement of the gains.
 
+Importing the package loads JAX and equinox (every module needs them) but not diffrax (the
+reference integrator imports it on first use) nor optax (`refine_gains` and `surrogate` are
+loaded on first access, through the module `__getattr__` below); the sweep's xarray, the
+plots' matplotlib and the tuner's optuna are imported inside the functions that use them.
+
 JAX should run in float64 (`jax.config.update("jax_enable_x64", True)`), as the reference
 integrator is meant to; the `pwapv` command switches it on at start-up, the library never
 does, and `evaluate(dtype="float64")` raises while it is off.
@@ -59,7 +64,6 @@ from ._paths import (
     save_profile as save_profile,
     vehicle_pose as vehicle_pose,
 )
-from ._refine import refine_gains as refine_gains, surrogate as surrogate
 from ._roc import (
     eval_set as eval_set,
     EvalPairs as EvalPairs,
@@ -91,3 +95,21 @@ from ._sweep import (
     SweepConfig as SweepConfig,
 )
 from ._target import Target as Target, TARGET_MODES as TARGET_MODES
+
+
+# Names whose modules pull in a heavy optional library, loaded on first access (PEP 562).
+_LAZY = {"refine_gains": "._refine", "surrogate": "._refine"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+        globals()[name] = value  # later look-ups skip this function
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

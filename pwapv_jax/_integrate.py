@@ -4,7 +4,6 @@ Both take a single initial state and profile; batch with `jax.vmap` at the call 
 are jit-compatible; their numbers of steps are static.
 """
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -72,6 +71,8 @@ def solve_reference(loop: ClosedLoop, profile: CurvatureProfile, x0: State, ts: 
     **Returns:** a `Trajectory`; `success` is false if the budget ran out (no exception, so
     that one bad member does not stop a `vmap` batch).
     """
+    import diffrax  # here, not at the top: it adds seconds to `import pwapv_jax`
+
     term = diffrax.ODETerm(lambda t, y, args: loop.vector_field(t, y, args))
     controller = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=profile.t)

@@ -195,15 +195,31 @@ def test_float32_is_validated_against_float64(parts, profiles):
     assert report["max_theta_final_diff"] < 1e-3
 
 
+# libraries that `import pwapv, pwapv_jax` must not load (each is imported where it is used)
+LAZY = ("diffrax", "optax", "optimistix", "lineax", "scipy", "matplotlib", "xarray", "h5netcdf",
+        "optuna", "rich", "cvxpy")
+
+
+def test_lazy_names_resolve_on_first_access():
+    from pwapv_jax import _refine
+
+    assert {"refine_gains", "surrogate"} <= set(dir(pj))
+    assert pj.refine_gains is _refine.refine_gains and pj.surrogate is _refine.surrogate
+    with pytest.raises(AttributeError, match="has no attribute 'no_such_name'"):
+        pj.no_such_name  # noqa: B018
+
+
 def test_float64_without_x64_is_an_error():
     """With JAX's x64 off (a fresh process; this one has it on, see conftest.py), float64 is
     refused instead of silently computed in float32, float32 still runs, and importing the
     library does not switch x64 on."""
     script = textwrap.dedent(f"""
+        import sys
         import jax, numpy as np
         import pwapv, pwapv_jax as pj
         from pwapv_jax import _evaluate as ev
         assert not jax.config.jax_enable_x64, "the library switched x64 on"
+        print("loaded at import:", sorted(m for m in {LAZY!r} if m in sys.modules))
         art = pwapv.load_artifact({str(DATA / "jax_demo_controller.json")!r})
         loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
                                    pj.Plant.from_artifact(art), "kinematic")
@@ -241,6 +257,8 @@ def test_float64_without_x64_is_an_error():
                                f"which is off"), line
         assert "jax_enable_x64" in line and "dtype = 'float32'" in line
     assert "float32 ran: True" in lines
+    # issue 14: the import loads none of the optional heavy libraries (they cost seconds)
+    assert "loaded at import: []" in lines
     assert lines[-1].endswith("| file made: False")  # refused before the long computation
 
 
