@@ -130,18 +130,24 @@ def test_chunking_and_padding_change_nothing(parts, profiles):
             np.testing.assert_array_equal(other[key], base[key], err_msg=f"{key}, {size}")
 
 
-def test_one_executable_serves_every_chunk(parts, profiles):
+def test_one_executable_serves_every_chunk(parts, profiles, count_traces):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
-    settings = ev.EvalSettings.make(10.0, 0.05, 0.5, window=5.0)
+    # a horizon no other test uses, so that the first call must trace
+    settings = ev.EvalSettings.make(10.5, 0.05, 0.5, window=5.0)
     x0s, pidx = _pairs(25, seed=2)
-    before = ev._TRACES[0]
-    ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, settings, chunk_size=11)
-    assert ev._TRACES[0] == before + 1  # 3 chunks (the last padded), traced once
-    # a new tunable value (array field) does not retrace either
-    tighter = ev.EvalSettings.make(10.0, 0.05, 0.5, theta_tol=0.01, window=5.0)
-    ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, tighter, chunk_size=11)
-    assert ev._TRACES[0] == before + 1
+    with count_traces("_chunk_fn") as traces:
+        ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, settings, chunk_size=11)
+    assert len(traces) == 1  # 3 chunks (the last padded), traced once
+    with count_traces("_chunk_fn") as traces:
+        # a new tunable value (array field) does not retrace
+        tighter = ev.EvalSettings.make(10.5, 0.05, 0.5, theta_tol=0.01, window=5.0)
+        ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, tighter, chunk_size=11)
+        assert len(traces) == 0
+        # a new step count (static field) does, so the counter can see a retrace
+        longer = ev.EvalSettings.make(11.0, 0.05, 0.5, window=5.0)
+        ev.evaluate(loop, ev.stack_profiles(profiles), x0s, pidx, longer, chunk_size=11)
+        assert len(traces) == 1
 
 
 def test_nan_trajectories_are_failed_not_dropped(parts, profiles):
@@ -189,15 +195,31 @@ def test_float32_is_validated_against_float64(parts, profiles):
     assert report["max_theta_final_diff"] < 1e-3
 
 
+# libraries that `import pwapv, pwapv_jax` must not load (each is imported where it is used)
+LAZY = ("diffrax", "optax", "optimistix", "lineax", "scipy", "matplotlib", "xarray", "h5netcdf",
+        "optuna", "rich", "cvxpy")
+
+
+def test_lazy_names_resolve_on_first_access():
+    from pwapv_jax import _refine
+
+    assert {"refine_gains", "surrogate"} <= set(dir(pj))
+    assert pj.refine_gains is _refine.refine_gains and pj.surrogate is _refine.surrogate
+    with pytest.raises(AttributeError, match="has no attribute 'no_such_name'"):
+        pj.no_such_name  # noqa: B018
+
+
 def test_float64_without_x64_is_an_error():
     """With JAX's x64 off (a fresh process; this one has it on, see conftest.py), float64 is
     refused instead of silently computed in float32, float32 still runs, and importing the
     library does not switch x64 on."""
     script = textwrap.dedent(f"""
+        import sys
         import jax, numpy as np
         import pwapv, pwapv_jax as pj
         from pwapv_jax import _evaluate as ev
         assert not jax.config.jax_enable_x64, "the library switched x64 on"
+        print("loaded at import:", sorted(m for m in {LAZY!r} if m in sys.modules))
         art = pwapv.load_artifact({str(DATA / "jax_demo_controller.json")!r})
         loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
                                    pj.Plant.from_artifact(art), "kinematic")
@@ -235,6 +257,8 @@ def test_float64_without_x64_is_an_error():
                                f"which is off"), line
         assert "jax_enable_x64" in line and "dtype = 'float32'" in line
     assert "float32 ran: True" in lines
+    # issue 14: the import loads none of the optional heavy libraries (they cost seconds)
+    assert "loaded at import: []" in lines
     assert lines[-1].endswith("| file made: False")  # refused before the long computation
 
 
