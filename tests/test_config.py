@@ -62,7 +62,8 @@ BAD = [
     ({"partition": {"edges": [-PI, 0.0, 1.0, PI]}}, r"edges.*0 must lie strictly inside"),
     ({"path": {"curvature_min": 1.0, "curvature_max": 1.0}}, r"path\.curvature_min.*must be <"),
     ({"path": {"curvature_min": 2.0}}, r"path\.curvature_min' = 2\.0"),
-    ({"path": {"curvature_rate_max": -1.0}}, r"path\.curvature_rate_max' = -1\.0: must be in \[0, 10000\] 1/\(m s\)"),
+    ({"path": {"curvature_rate_max": -1.0}},
+     r"path\.curvature_rate_max' = -1\.0: must be in \[0, 10000\] 1/\(m s\)"),
     ({"path": {"speed": 0.0}}, r"path\.speed' = 0\.0: must be in \[0\.0001, 100\] m/s"),
     ({"lmi": {"mu": 0.0}}, r"lmi\.mu\[0\]' = 0\.0: must be < 0"),
     ({"lmi": {"mu": [-1.0, -1.0, 5.0, -1.0, -1.0]}}, r"lmi\.mu\[2\]' = 5\.0: must be < 0"),
@@ -102,8 +103,10 @@ BAD = [
     ({"lmx": {}}, r"config section '\[lmx\]' is unknown"),
     # sane physical ranges (issue 12): each names its own key, not one it overflows into
     ({"vehicle": {"mass": 1e308}}, r"vehicle\.mass' = 1e\+308: must be in \[0\.01, 10000\] kg"),
-    ({"vehicle": {"inertia": 1e9}}, r"vehicle\.inertia' = 1000000000\.0: must be in \[1e-06, 100000\]"),
-    ({"vehicle": {"half_track": 50.0}}, r"vehicle\.half_track' = 50\.0: must be in \[0\.001, 10\] m"),
+    ({"vehicle": {"inertia": 1e9}},
+     r"vehicle\.inertia' = 1000000000\.0: must be in \[1e-06, 100000\]"),
+    ({"vehicle": {"half_track": 50.0}},
+     r"vehicle\.half_track' = 50\.0: must be in \[0\.001, 10\] m"),
     ({"vehicle": {"wheel_radius": 1e-320}}, r"vehicle\.wheel_radius' = 1e-320"),
     ({"motor": {"K_m": 1e200}}, r"motor\.K_m' = 1e\+200: must be in \[1e-06, 100\] N m/A"),
     ({"motor": {"R_a": -1.0}}, r"motor\.R_a' = -1\.0: must be in \[0, 1000\] ohm"),
@@ -119,7 +122,8 @@ BAD = [
     ({"lmi": {"dense_factor": 10**7}}, r"lmi\.dense_factor' = 10000000: .*\[10, 1,000\]"),
     ({"region": {"sample_points": 10**12}}, r"region\.sample_points' = 1000000000000"),
     ({"region": {"iterations": 10**6}}, r"region\.iterations' = 1000000: .*\[1, 100\]"),
-    ({"approximation": {"samples": 1e12}}, r"approximation\.samples' = 1000000000000\.0: must be an integer"),
+    ({"approximation": {"samples": 1e12}},
+     r"approximation\.samples' = 1000000000000\.0: must be an integer"),
 ]
 
 
