@@ -544,11 +544,14 @@ def _reserve(study, folder: Path, n_trials: int):
     Counting and asking happen under the study's slot lock, so that workers never start
     more trials than are missing (else `--trials 12` with 2 workers finishes 13).
     """
-    import fcntl
-
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: one worker at a time is exact
+        fcntl = None
     fd = os.open(folder / "slots.flock", os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
         busy = sum(t.state in (_STATE.COMPLETE, _STATE.RUNNING)
                    for t in study.get_trials(deepcopy=False))
         return study.ask() if busy < n_trials else None

@@ -7,13 +7,16 @@ definition, the artifact's SHA-256 and package versions; every variable and attr
 described, with units, in `docs/sweep-file.md`.
 
 The file is created whole at the start (every variable written with its fill value, so HDF5
-allocates all storage at once and a pair not computed yet reads as NaN), then each finished
-chunk's values are written in place, its `chunk_done` flag set, and the file flushed. The
-only metadata change after creation is the `complete` attribute, written in place (same
-type and size) from 0 to 1 once every chunk is done. So an interruption (Ctrl-C, a kill)
-loses at most the chunk being computed, and `--resume` recomputes exactly the chunks not
-marked done: the final file is byte-for-byte the file of an uninterrupted run
-(tests/test_sweep.py checks it).
+allocates all storage at once and a pair not computed yet reads as NaN), under the temporary
+name `out` + ".tmp", flushed and renamed onto `out`: `out` never exists without its whole
+header. Then each finished chunk's values are written in place, its `chunk_done` flag set,
+and the file flushed. The only metadata change after creation is the `complete` attribute,
+written in place (same type and size) from 0 to 1 once every chunk is done. So an
+interruption (Ctrl-C, a kill) loses at most the chunk being computed, and `--resume`
+recomputes exactly the chunks not marked done: the final file is byte-for-byte the file of
+an uninterrupted run (tests/test_sweep.py and tests/test_kill.py check it). A `--resume`
+that finds only the temporary file, or a file that never got its header, starts afresh with
+a note. The writer holds the lock `out` + ".lock" throughout, so two runs never share `out`.
 
 The TOML config is documented in `experiments/sweep.toml`.
 """
@@ -773,6 +776,7 @@ def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, 
                               UserWarning, stacklevel=3)
         if writer:
             out.unlink(missing_ok=True)  # a header-less file found by --resume
+            temp_path(out).unlink(missing_ok=True)  # a leftover of a stopped creation
             _create(out, empty_dataset(cfg, problem, artifact_sha, f32))
     if jax.process_count() > 1:  # pragma: no cover - tested in a subprocess pair
         from jax.experimental import multihost_utils

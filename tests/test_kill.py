@@ -361,3 +361,25 @@ def test_tune_killed_parent_only_and_whole_resumes_with_right_counts(tmp_path):
         run_study(other, folder, n + 1)
     assert (folder / "tune_config.json").read_text() == stored
     assert json.loads(stored)["t_final"] == 10.0
+
+
+def test_atomic_output_is_whole_or_absent(tmp_path):
+    """A write that fails part-way leaves the old file and no temporary file; one that
+    succeeds replaces the file at once."""
+    from pwapv_contract._lock import atomic_output, write_atomic
+
+    out = tmp_path / "a.json"
+    out.write_text("old")
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_output(out) as tmp:
+            tmp.write_text("half")
+            raise KeyboardInterrupt
+    assert out.read_text() == "old" and not temp_path(out).exists()
+    write_atomic(out, "new")
+    assert out.read_text() == "new" and not temp_path(out).exists()
+    # the lock is re-entrant in one process and released (its file removed) at the end
+    with hold_output(out) as lock:
+        with hold_output(out):
+            assert lock.exists()
+        assert lock.exists()
+    assert not lock.exists() and not _lock_held(out)
