@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import warnings
 from pathlib import Path
 
@@ -47,6 +48,8 @@ def _check_out(args: argparse.Namespace) -> Path:
                              f"resume")
         if not out.exists() and not temp_path(out).exists():  # a leftover temp restarts
             raise InputError(f"--resume: '{out}' does not exist; run without --resume first")
+        if out.exists() and not os.access(out, os.W_OK):
+            raise InputError(f"--resume: '{out}' is not writable")
         return out
     if out.exists() and not out.is_dir() and not force:
         raise InputError(f"--out '{out}' exists; pass --resume to continue it, --force to "

@@ -593,7 +593,14 @@ def _worker(config_path: str, folder: str, n_trials: int, seed: int,
             study.tell(trial, state=_STATE.FAIL)
             raise
         else:
-            study.tell(trial, value)
+            try:
+                study.tell(trial, value)
+            except ValueError:
+                # A later run took the study over and marked this trial failed (a worker
+                # that outlived its parent): its result belongs to no run, stop quietly.
+                if study.get_trials(deepcopy=False)[trial.number].state == _STATE.FAIL:
+                    return
+                raise
         if on_trial is not None:
             on_trial(_finished(study))
 

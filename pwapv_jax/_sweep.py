@@ -677,7 +677,9 @@ def _create(out: Path, ds) -> None:
 
 def _pause(stage: str) -> None:
     """Stop at `stage` when the environment variable PWAPV_SWEEP_PAUSE names it (tests kill
-    the process there): print a marker line on stderr, then sleep."""
+    the process there): print a marker line on stderr, then sleep. Stages: "created" (the
+    temporary file is whole, not renamed yet) and "renamed" (the file is in place, no chunk
+    computed yet)."""
     import os
     import sys
     import time
