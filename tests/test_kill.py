@@ -106,20 +106,43 @@ def test_sweep_killed_at_creation_and_at_a_random_moment_resumes_identically(swe
                             f"file")
     finally:
         _kill(proc)
+        proc.stderr.close()
     assert not out.exists() and temp_path(out).exists()
     assert not lock_path(out).exists() or not _lock_held(out)  # the kernel dropped the lock
     # a plain run refuses nothing here: only a temporary file is left
     # (resumed instead, in a second process killed at a random moment)
-    delay = random.Random(12).uniform(0.0, 4.0)
+    # Resumed in a process that is slowed to 0.25 s per chunk after its first chunk and
+    # killed at a random moment in the chunk phase (a seeded draw, reported on failure).
+    delay = random.Random(12).uniform(0.0, 1.5)
+    script = textwrap.dedent(f"""
+        import sys, time, jax
+        jax.config.update("jax_enable_x64", True)
+        import pwapv
+        from pwapv_jax import _sweep as sw
+        def slow(j):
+            print("chunk", j, file=sys.stderr, flush=True)
+            time.sleep(0.25)
+        sw.sweep(sw.load_sweep_config({str(cfg_path)!r}),
+                 pwapv.load_artifact({str(CONTROLLER)!r}), pwapv.artifact_hash({str(CONTROLLER)!r}),
+                 {str(out)!r}, resume=True, progress=False, on_chunk=slow,
+                 on_note=lambda text: print(text, file=sys.stderr, flush=True))
+    """)
     env.pop("PWAPV_SWEEP_PAUSE")
-    proc = subprocess.Popen(_sweep_cmd(cfg_path, out, "--resume"), cwd=ROOT, env=env,
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        _wait_for(out.exists, 120, proc, "the sweep file appeared")
-        time.sleep(delay)
-    finally:
-        _kill(proc)
-    assert "starting afresh" in proc.stderr.read()
+    with proc.stderr:
+        err = ""
+        try:
+            while "chunk 0" not in err:
+                line = proc.stderr.readline()
+                if not line and proc.poll() is not None:
+                    pytest.fail(f"the resumed sweep ended (code {proc.returncode}): {err}")
+                err += line
+            time.sleep(delay)
+        finally:
+            _kill(proc)
+    assert proc.returncode == -signal.SIGKILL, f"not killed mid-run (delay {delay:.3f} s)"
+    assert "starting afresh" in err
     assert not temp_path(out).exists()
     with xr.open_dataset(out, engine="h5netcdf") as part:
         done = part["chunk_done"].values.astype(bool)
@@ -191,6 +214,7 @@ def holder(tmp_path):
     for p in procs:
         p.stdin.close()
         p.wait(timeout=30)
+        p.stdout.close()
 
 
 def test_two_runs_cannot_share_an_output(tmp_path, holder, capsys):
