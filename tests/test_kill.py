@@ -147,6 +147,7 @@ def test_sweep_killed_at_creation_and_at_a_random_moment_resumes_identically(swe
     with xr.open_dataset(out, engine="h5netcdf") as part:
         done = part["chunk_done"].values.astype(bool)
         failed = part["failed"].values.ravel()  # NaN where not computed
+    assert 0 < done.sum() < done.size  # killed between the first and the last chunk
     for j, flag in enumerate(done):  # a flag never claims a chunk that is not written
         if flag:
             assert not any(map(_isnan, failed[3 * j:3 * j + 3])), j
