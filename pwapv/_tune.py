@@ -614,11 +614,14 @@ def _reserve(study, folder: Path, n_trials: int):
     Counting and asking happen under the study's slot lock, so that workers never start
     more trials than are missing (else `--trials 12` with 2 workers finishes 13).
     """
-    import fcntl
-
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: one worker at a time is exact
+        fcntl = None
     fd = os.open(folder / "slots.flock", os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
         busy = sum(t.state in (_STATE.COMPLETE, _STATE.RUNNING)
                    for t in study.get_trials(deepcopy=False))
         return study.ask() if busy < n_trials else None
@@ -660,7 +663,14 @@ def _worker(config_path: str, folder: str, n_trials: int, seed: int,
             study.tell(trial, state=_STATE.FAIL)
             raise
         else:
-            study.tell(trial, value)
+            try:
+                study.tell(trial, value)
+            except ValueError:
+                # A later run took the study over and marked this trial failed (a worker
+                # that outlived its parent): its result belongs to no run, stop quietly.
+                if study.get_trials(deepcopy=False)[trial.number].state == _STATE.FAIL:
+                    return
+                raise
         if on_trial is not None:
             on_trial(_finished(study))
 
