@@ -112,7 +112,9 @@ def compare(art: dict, rc: dict | None) -> list[Mismatch]:
     if rc is None:
         return [Mismatch("certificate.certified", True, False)] if claimed else []
     out = []
-    if claimed != bool(rc["certified"]):
+    if not claimed and rc["certified"] and _stored_sampled_failed(art):
+        pass  # the file's own, larger sampled check found violations this one missed
+    elif claimed != bool(rc["certified"]):
         failed = [k for k, v in rc.get("checks", {}).items() if not v["ok"]]
         out.append(Mismatch("certificate.certified", claimed,
                             f"{rc['certified']} (failed: {', '.join(failed)})" if failed
@@ -157,6 +159,14 @@ def compare(art: dict, rc: dict | None) -> list[Mismatch]:
     return out
 
 
+def _stored_sampled_failed(art: dict) -> bool:
+    """Whether the file records a failed sampled check (which a smaller one may not see)."""
+    checks = art["certificate"].get("checks")
+    return isinstance(checks, dict) and any(
+        name.startswith("sampled") and isinstance(c, dict) and c.get("ok") is False
+        for name, c in checks.items())
+
+
 def check_artifact(art: dict, sample_points: int | None = None, seed: int = 0) -> CheckResult:
     """Re-derive and re-check a validated artifact and compare it with its claims.
 
@@ -174,6 +184,10 @@ def check_artifact(art: dict, sample_points: int | None = None, seed: int = 0) -
         dense = art["parameters"].get("dense_factor", 10)
         dense = dense if isinstance(dense, int) and 10 <= dense <= 100 else 10
         rc = synthesis.recheck(art, dense, sample_points=sample_points, seed=seed)
+    if rc is not None and rc["certified"] and _stored_sampled_failed(art):
+        # never "certified" where the file's own sampled check saw a violation
+        rc = dict(rc, certified=False, checks={**rc["checks"], "sampled_as_recorded": {
+            "ok": False, "value": "the file's sampled check (more samples) found violations"}})
     return CheckResult(integrity=integrity_status(art), claimed=bool(cert["certified"]),
                        recheck=rc, mismatches=compare(art, rc),
                        seconds=time.perf_counter() - t0)

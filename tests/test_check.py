@@ -256,3 +256,14 @@ def test_report_section_states_certified_only_from_the_recheck():
     text = roc.report_section(robust, lyap, s, recheck={"certified": True, "margin": -1.0,
                                                         "checks": {}}, **kw)
     assert "globally" in text and "every x" in text
+
+
+def test_a_smaller_sampled_check_never_overrules_the_files(tmp_path, capsys):
+    # the file's own 10^6-sample check found a violation and says not certified; a re-check
+    # with fewer samples that happens to find none must not print "certified"
+    obj = _raw(VT)
+    obj["certificate"]["certified"] = False
+    obj["certificate"]["checks"]["sampled_inside_E"] = {"ok": False, "value": 1}
+    assert main(["check", _write(tmp_path, obj), "--samples", SAMPLES]) == 3
+    out, _ = capsys.readouterr()
+    assert "NOT certified (failed: sampled_as_recorded)" in out
