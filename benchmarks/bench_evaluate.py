@@ -2,6 +2,12 @@
 
     python benchmarks/bench_evaluate.py            # full: N = 4096 actuator, 1e5 kinematic
     python benchmarks/bench_evaluate.py --quick    # small sizes, a smoke run
+    python benchmarks/bench_evaluate.py --before dfeeb70   # + that commit's evaluator, 1 device
+    python benchmarks/bench_evaluate.py --device gpu       # 1e6 actuator-level trajectories
+
+`--device auto` (the default) uses a GPU when JAX sees one and the CPU otherwise; `--device
+gpu` without a GPU stops at once with a message saying so (exit code 2). On a GPU the run is
+the scale measurement only (section 4); `--scale-only` runs that section on any device.
 
 1. **Against scipy.** Trajectories/s of the batched actuator-level simulation (JAX, RK4 in
    `lax.scan`, vmapped, chunks of `--chunk`) against a loop of
@@ -19,6 +25,17 @@
    measured fused-elementwise ceiling (one jitted Horner polynomial of degree 64 over 2²²
    doubles: 128 flops per element, one fused loop).
 3. **A large run.** 10⁵ kinematic trajectories over 200 s (dt = 0.05 s).
+4. **At scale** (`--device gpu` or `--scale-only`): N actuator-level trajectories (10⁶ on a
+   GPU) over 200 s in chunks of `--chunk` (2¹⁷ on a GPU), with the achieved FLOP/s and memory
+   bandwidth (XLA's cost analysis: flops and bytes accessed of one vmapped RK4 step, sample
+   and curvature table, times their counts, over the measured time) against measured
+   ceilings on the same device (the Horner loop above; a streaming a·x + y over 2²⁶ doubles)
+   and against the card's datasheet peaks where its name is in `PEAKS`. "Bytes accessed"
+   counts every kernel's operands and results: on a GPU that is traffic to HBM between
+   kernels; on a CPU most of it stays in cache, so it can exceed the streaming figure.
+5. **Before/after** (`--before REV`): the actuator-level chunk timed with this tree's
+   evaluator and with `pwapv_jax/_evaluate.py` as of git revision REV, interleaved, on one
+   device, and their metrics compared.
 """
 
 import argparse
@@ -176,15 +193,185 @@ def elementwise_ceiling(mesh, n=1 << 22, degree=64):
     return 2 * degree * n / best / 1e9
 
 
+# Datasheet peaks (FP64 vector FLOP/s without tensor cores, FP32, memory bandwidth), by a
+# substring of `jax.Device.device_kind`; NVIDIA's published figures.
+PEAKS = {
+    "H200": {"fp64": 34e12, "fp32": 67e12, "bw": 4.8e12},
+    "H100 PCIe": {"fp64": 26e12, "fp32": 51e12, "bw": 2.0e12},
+    "H100": {"fp64": 34e12, "fp32": 67e12, "bw": 3.35e12},  # SXM
+    "A100": {"fp64": 9.7e12, "fp32": 19.5e12, "bw": 2.0e12},  # 80 GB SXM
+}
+
+
+def gpus() -> list:
+    """The GPUs JAX sees (empty if none, or if no CUDA-enabled jaxlib is installed)."""
+    try:
+        return jax.devices("gpu")
+    except RuntimeError:
+        return []
+
+
+def bandwidth_ceiling(n=1 << 26):
+    """GB/s of one streaming a·x + y over `n` doubles (2 reads and 1 write per element)."""
+    x = jnp.linspace(0.0, 1.0, n)
+    y = jnp.linspace(1.0, 2.0, n)
+    axpy = jax.jit(lambda a, x, y: a * x + y)
+    axpy(2.0, x, y).block_until_ready()
+    best = min(timed(axpy, 2.0, x, y)[1] for _ in range(5))
+    return 3 * 8 * n / best / 1e9
+
+
+def counted_cost(loop, settings, prof, batch, x0s, m):
+    """(flops, bytes) per trajectory of one RK4 step and one metric sample, and per chunk
+    of one block's curvature table, by XLA's cost analysis on `m` trajectories.
+
+    XLA's cost analysis counts a while loop's body once, so the pieces that the chunk repeats
+    are counted on their own; inputs are built outside the counted code.
+    """
+    def cost_of(fn, *a):
+        c = jax.jit(fn).lower(*a).compile().cost_analysis()
+        c = c[0] if isinstance(c, list) else c
+        return float(c.get("flops", float("nan"))), float(c.get("bytes accessed", float("nan")))
+
+    xs = jax.vmap(lambda x0: ev.full_initial_state(loop, x0, prof))(jnp.asarray(x0s[:m]))
+    stages = jnp.broadcast_to(ev._block_stages(prof, 0, settings, jnp.float64),
+                              (m, 2 * settings.save_every + 1, 2))
+    step = cost_of(jax.vmap(lambda x, st: ev._rk4_step_at(loop, x, settings.dt, st[:3])),
+                   xs, stages)
+    sample = cost_of(jax.vmap(lambda x, st: ev._sample(loop, settings, x, st[0, 0],
+                                                       st[0, 1])), xs, stages)
+    table = cost_of(lambda pb: jax.vmap(lambda t, c: ev._block_stages(
+        pj.CurvatureProfile(t, c), 1, settings, jnp.float64))(pb.t, pb.c), batch)
+    return [v / m for v in step], [v / m for v in sample], table
+
+
+def scale_run(args, loop, prof, x0s, machine):
+    """Section 4: N actuator-level trajectories on the default device, FLOP/s and bandwidth
+    against measured ceilings and the datasheet."""
+    dev = jax.devices()[0]
+    settings = ev.EvalSettings.make(T_FINAL, args.dt, 0.5)
+    batch = ev.stack_profiles([prof])
+    pidx = np.zeros(args.n, int)
+    ev.evaluate(loop, batch, x0s[: args.chunk], pidx[: args.chunk], settings,
+                chunk_size=args.chunk)  # compile
+    res, t_run = timed(lambda: ev.evaluate(loop, batch, x0s, pidx, settings,
+                                           chunk_size=args.chunk))
+    step, sample, table = counted_cost(loop, settings, prof, batch, x0s,
+                                       min(args.chunk, 4096))
+    n_steps = settings.n_save * settings.save_every
+    n_chunks = -(-args.n // args.chunk)
+    total = [args.n * (step[i] * n_steps + sample[i] * (settings.n_save + 1))
+             + n_chunks * table[i] * settings.n_save for i in range(2)]
+    flops, nbytes = total[0] / t_run, total[1] / t_run
+    f_ceiling = elementwise_ceiling(None) * 1e9
+    b_ceiling = bandwidth_ceiling() * 1e9
+    rows = [
+        (f"actuator level, {args.n:,} trajectories x 200 s, RK4 dt {args.dt:g} s, float64, "
+         f"chunks of {args.chunk:,} on {dev.platform} ({dev.device_kind})",
+         f"{t_run:.1f} s", f"{args.n / t_run:,.0f} traj/s; converged "
+         f"{100 * res['converged'].mean():.1f} %; failed {int(res['failed'].sum())}"),
+        ("achieved FLOP/s (XLA cost analysis / time)", f"{flops / 1e9:,.1f} GFLOP/s",
+         f"{100 * flops / f_ceiling:.1f} % of the measured elementwise ceiling "
+         f"{f_ceiling / 1e9:,.1f} GFLOP/s"),
+        ("achieved memory traffic (XLA bytes accessed / time)", f"{nbytes / 1e9:,.1f} GB/s",
+         f"{100 * nbytes / b_ceiling:.1f} % of the measured a*x+y bandwidth "
+         f"{b_ceiling / 1e9:,.1f} GB/s"),
+    ]
+    peak = next((v for k, v in PEAKS.items() if k in dev.device_kind), None)
+    if peak is not None:
+        rows.append((f"against the datasheet of {dev.device_kind} (FP64 {peak['fp64'] / 1e12:g} "
+                     f"TFLOP/s, {peak['bw'] / 1e12:g} TB/s)",
+                     f"{100 * flops / peak['fp64']:.2f} % FP64, "
+                     f"{100 * nbytes / peak['bw']:.1f} % bandwidth", ""))
+    elif dev.platform == "gpu":
+        rows.append((f"no datasheet entry for {dev.device_kind!r} in PEAKS", "", ""))
+    print(f"\nMachine: {machine}; jax {jax.__version__}\n")
+    print("| measurement | result | notes |")
+    print("|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]} |")
+
+
+def load_evaluator_at(rev: str):
+    """`pwapv_jax/_evaluate.py` as of git revision `rev`, as module
+    `pwapv_jax._evaluate_before` (its relative imports resolve against this tree)."""
+    import importlib.util
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    src = subprocess.run(["git", "show", f"{rev}:pwapv_jax/_evaluate.py"], cwd=root,
+                         capture_output=True, text=True, check=True).stdout
+    name = "pwapv_jax._evaluate_before"
+    module = importlib.util.module_from_spec(importlib.util.spec_from_loader(name, None))
+    module.__package__ = "pwapv_jax"
+    sys.modules[name] = module
+    exec(compile(src, f"{rev}:pwapv_jax/_evaluate.py", "exec"), module.__dict__)
+    return module
+
+
+def before_after(rev, loop, prof, x0s, args, reps=3):
+    """Rows of section 5: this tree's evaluator against REV's on one device, interleaved."""
+    old = load_evaluator_at(rev)
+    n = args.chunk
+    pidx = np.zeros(n, int)
+
+    def run(m):
+        return m.evaluate(loop, m.stack_profiles([prof]), x0s[:n], pidx,
+                          m.EvalSettings.make(T_FINAL, args.dt, 0.5), chunk_size=n)
+
+    out = {"before": run(old), "after": run(ev)}  # compile both
+    best = {"before": math.inf, "after": math.inf}
+    for _ in range(reps):
+        for name, m in (("before", old), ("after", ev)):
+            best[name] = min(best[name], timed(run, m)[1])
+    diff = max(float(np.nanmax(np.abs(out["after"][k] - out["before"][k])
+                               / np.maximum(np.abs(out["before"][k]), 1e-300)))
+               for k in ev.METRICS if k not in ("failed", "converged", "switches")
+               and np.isfinite(out["before"][k]).any())
+    same_flags = all(np.array_equal(out["after"][k], out["before"][k])
+                     for k in ("failed", "converged", "switches"))
+    return [
+        (f"actuator level, {n} trajectories x 200 s on 1 device: evaluator of {rev}",
+         f"{n / best['before']:,.1f} traj/s", f"{best['before']:.2f} s (best of {reps})"),
+        ("the same, this tree's evaluator", f"{n / best['after']:,.1f} traj/s",
+         f"{best['after']:.2f} s; after/before time = {best['after'] / best['before']:.3f}; "
+         f"max relative metric difference {diff:.1e}; flags and switches "
+         f"{'identical' if same_flags else 'DIFFER'}"),
+    ]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
-    ap.add_argument("--n", type=int, default=4096, help="actuator-level batch size")
+    ap.add_argument("--n", type=int, default=None,
+                    help="actuator-level batch size (default 4096; 1e6 on a GPU)")
     ap.add_argument("--n-large", type=int, default=100_000, help="kinematic large run")
     ap.add_argument("--scipy-n", type=int, default=8, help="scipy LSODA subset size")
-    ap.add_argument("--chunk", type=int, default=1024, help="actuator-level chunk size")
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="actuator-level chunk size (default 1024; 2^17 on a GPU)")
     ap.add_argument("--dt", type=float, default=0.05, help="RK4 step at the actuator level")
+    ap.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto",
+                    help="gpu: the scale run of 1e6 trajectories (section 4); auto: gpu if "
+                         "JAX sees one")
+    ap.add_argument("--scale-only", action="store_true",
+                    help="run only section 4 (what --device gpu runs), on any device")
+    ap.add_argument("--before", metavar="REV",
+                    help="also time the evaluator of git revision REV (section 5)")
     args = ap.parse_args(argv)
+    if args.device == "cpu":  # before JAX starts its backends
+        jax.config.update("jax_platforms", "cpu")
+    found = [] if args.device == "cpu" else gpus()
+    if args.device == "gpu" and not found:
+        print("bench_evaluate: --device gpu: JAX sees no GPU here (jax.devices('gpu') fails; "
+              "a CUDA build of jaxlib, e.g. pip install 'jax[cuda12]', and an NVIDIA GPU are "
+              "needed); run with --device cpu, or --device auto to pick what exists",
+              file=sys.stderr)
+        return 2
+    on_gpu = args.device == "gpu" or (args.device == "auto" and bool(found))
+    if args.n is None:
+        args.n = 1_000_000 if on_gpu else 4096
+    if args.chunk is None:
+        args.chunk = 1 << 17 if on_gpu else 1024
     if args.quick:
         args.n, args.n_large, args.scipy_n = 256, 2048, 2
     args.chunk = min(args.chunk, args.n)
@@ -205,6 +392,9 @@ def main(argv=None):
     mesh = pj.make_mesh() if len(jax.devices()) > 1 else None
     machine = (f"{dev.platform} ({dev.device_kind}), {os.cpu_count()} CPU cores visible, "
                f"{len(jax.devices())} JAX devices")
+    if on_gpu or args.scale_only:
+        scale_run(args, loop, prof, x0s, machine)
+        return 0
 
     # -- numpy loop = JAX loop
     nl = NumpyLoop(art, prof)
@@ -273,28 +463,11 @@ def main(argv=None):
                      f"{one_rate / scipy_rate:,.0f}x", ""))
 
     # -- FLOP/s of the batched run above, against the machine
-    # XLA's cost analysis counts a while loop's body once, so the count is taken on the
-    # pieces that the chunk repeats: one vmapped RK4 step (times the number of steps), one
-    # vmapped metric sample (times the number of samples) and one block's stage curvatures
-    # (times the number of blocks and chunks). Inputs are built outside the counted code.
-    def cost_of(fn, *a):
-        c = jax.jit(fn).lower(*a).compile().cost_analysis()
-        c = c[0] if isinstance(c, list) else c
-        return float(c.get("flops", float("nan")))
-
-    m = args.chunk
-    xs = jax.vmap(lambda x0: ev.full_initial_state(loop, x0, prof))(jnp.asarray(x0s[:m]))
-    stages = jnp.broadcast_to(ev._block_stages(prof, 0, settings, jnp.float64),
-                              (m, 2 * settings.save_every + 1, 2))
-    step = cost_of(jax.vmap(lambda x, st: ev._rk4_step_at(loop, x, settings.dt, st[:3])),
-                   xs, stages) / m
-    sample = cost_of(jax.vmap(lambda x, st: ev._sample(loop, settings, x, st[0, 0],
-                                                       st[0, 1])), xs, stages) / m
-    table = cost_of(lambda pb: jax.vmap(lambda t, c: ev._block_stages(
-        pj.CurvatureProfile(t, c), 1, settings, jnp.float64))(pb.t, pb.c), batch)
+    step, sample, table = counted_cost(loop, settings, prof, batch, x0s, args.chunk)
+    step, sample, table = step[0], sample[0], table[0]
     n_steps = settings.n_save * settings.save_every
     n_chunks = -(-args.n // args.chunk)
-    flops = (args.n * (step * n_steps + sample * settings.n_save)
+    flops = (args.n * (step * n_steps + sample * (settings.n_save + 1))
              + n_chunks * table * settings.n_save)
     ceiling = elementwise_ceiling(mesh)
     achieved = flops / jax_time / 1e9
@@ -321,6 +494,9 @@ def main(argv=None):
                      f"{args.n_large / t_large:,.0f} traj/s; target <= 120 s; converged "
                      f"{100 * res['converged'].mean():.1f} %"))
 
+    if args.before:
+        rows.extend(before_after(args.before, loop, prof, x0s, args))
+
     print(f"\nMachine: {machine}; jax {jax.__version__}; load average "
           f"{os.getloadavg()[0]:.1f} at the end (shared machine: timings are noisy)\n")
     print("| measurement | result | notes |")
@@ -330,4 +506,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -259,15 +259,29 @@ class _Carry(eqx.Module):
     sat: jax.Array
 
 
-# One trajectory runs as n_save blocks of save_every RK4 steps, with the metrics updated at
-# each block's end. With the fixed target the curvature is exogenous, so [c, ċ] at a block's
-# 2·save_every + 1 stage times (`_block_stages`) is computed apart from the state: per
-# profile, not per trajectory, in a batch (`_chunk_fn`). With a designed target c = c(s)
-# depends on the state, and each trajectory reads its own profile (`stages` is then None).
-# `_start`, `_advance` and `_finish` are the per-trajectory parts.
+# One trajectory runs as n_save blocks of save_every RK4 steps. Block k takes sample k (at
+# its start, t_k = k·save_every·dt) in the same computation as its first RK4 step, whose first
+# stage evaluates the law at the same state and curvature: XLA's common-subexpression pass
+# then computes the law once for both (the metrics are fused into the step). Sample n (at
+# t_final) is taken after the last block. With the fixed target the curvature is exogenous,
+# so [c, ċ] at a block's 2·save_every + 1 stage times (`_block_stages`) is computed apart from
+# the state: per profile, not per trajectory, in a batch (`_chunk_fn`). With a designed
+# target c = c(s) depends on the state, and each trajectory reads its own profile (`stages`
+# is then None). `_start`, `_advance` and `_finish` are the per-trajectory parts.
+# Whether block k's first RK4 step is taken out of the step scan, into the computation of
+# sample k (so that XLA computes their common law once). Measured (README, "Evaluation
+# speed"): about 1.3x faster at the actuator level, where the law with its derivatives is most
+# of a step. At the kinematic level it gains little, and the peeled step makes XLA's rounding
+# depend on the chunk's width (one trajectory in 23 differed in the last bit), which would
+# end the byte-identical sweep files across chunk sizes and device counts; the dynamic and
+# actuator levels already differ there at 1e-13 (tests/test_sharding.py).
+_PEEL_FIRST_STEP = {"kinematic": False, "dynamic": True, "actuator": True}
+
+
 def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype
                   ) -> Float[Array, "S 2"]:
-    """[c, ċ] at the stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k."""
+    """[c, ċ] at the stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k
+    (k = n_save gives sample n's time t_final as row 0)."""
     half = settings.dt.astype(dtype) / 2
     s = jnp.arange(2 * settings.save_every + 1)
     return curvature_at(profile, (2 * k * settings.save_every + s).astype(dtype) * half)
@@ -275,60 +289,70 @@ def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype
 
 def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: CurvatureProfile
            ) -> _Carry:
-    """The metrics carry at t = 0 from `x0` as `trajectory_metrics` takes it."""
+    """The metrics carry before sample 0, from `x0` as `trajectory_metrics` takes it."""
     x0 = full_initial_state(loop, x0, profile)
     dtype = x0.dtype
     zero = jnp.zeros((), dtype)
-    c0, c_dot0 = loop.curvature_at(zero, x0, profile)
+    low = jnp.full((), -jnp.inf, dtype)  # the peaks are maxima: sample 0 replaces it
+    # region: any value of the right type (sample 0 counts no switch)
+    region = loop.controller.region(loop.kinematic_state(x0))
+    return _Carry(x=x0, region=region, power=zero,
+                  finite=jnp.asarray(True), last_bad=jnp.asarray(-1), window_ok=jnp.asarray(True),
+                  peak_r=low, peak_T=low, peak_V=low, energy=zero,
+                  switches=jnp.asarray(0, jnp.int32), sat=jnp.asarray(0, jnp.int32))
+
+
+def _take(settings: EvalSettings, c: _Carry, s: _Sample, k) -> _Carry:
+    """The carry `c` (samples before k) updated with sample k, `s` (the state is kept)."""
+    dtype = c.x.dtype
+    dt_s = settings.save_every * settings.dt.astype(dtype)
     window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
-    s = _sample(loop, settings, x0, c0, c_dot0)
+    first = k == 0
     return _Carry(
-        x=x0, region=s.region, power=s.power, finite=s.finite,
-        last_bad=jnp.where(s.ok, jnp.asarray(-1), 0),
-        # sample 0 is in the window only if the window is the whole horizon
-        window_ok=jnp.where(window_start <= 0, s.ok, True),
-        peak_r=s.r, peak_T=s.T, peak_V=s.V, energy=jnp.zeros((), dtype),
-        switches=jnp.asarray(0, jnp.int32), sat=s.clipped.astype(jnp.int32),
+        x=c.x, region=s.region, power=s.power, finite=c.finite & s.finite,
+        last_bad=jnp.where(s.ok, c.last_bad, k),
+        window_ok=c.window_ok & jnp.where(k * dt_s >= window_start, s.ok, True),
+        peak_r=jnp.maximum(c.peak_r, s.r), peak_T=jnp.maximum(c.peak_T, s.T),
+        peak_V=jnp.maximum(c.peak_V, s.V),
+        # trapezoid over [t_{k-1}, t_k]
+        energy=jnp.where(first, c.energy, c.energy + dt_s / 2 * (c.power + s.power)),
+        switches=c.switches + (~first & (s.region != c.region)).astype(jnp.int32),
+        # left Riemann sum: sample n (t_final) opens no interval
+        sat=c.sat + jnp.where(k < settings.n_save, s.clipped.astype(jnp.int32), 0),
     )
 
 
 def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
              profile: CurvatureProfile | None = None) -> _Carry:
-    """Block k: save_every RK4 steps on the block's `stages` (S, 2), then sample k + 1; with
-    a designed target `stages` is None and the steps read `profile` at the state's s."""
+    """Block k: sample k at the block's start, then save_every RK4 steps on the block's
+    `stages` (S, 2); with a designed target `stages` is None and the steps read `profile` at
+    the state's s."""
     x = c.x
     dtype = x.dtype
     dt = settings.dt.astype(dtype)
     se = settings.save_every
-    t = (k + 1) * (se * dt)
     if stages is None:
         t0 = k * (se * dt)
+        c0, rate0 = loop.curvature_at(t0, x, profile)
+        c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
         x, _ = jax.lax.scan(lambda y, j: (_rk4_step(loop, profile, t0 + j * dt, y, dt), None),
                             x, jnp.arange(se))
-        c_end, rate_end = loop.curvature_at(t, x, profile)
     else:
-        # (save_every, 3, 2): the rows t, t + dt/2, t + dt of each step
-        steps = stages[2 * np.arange(se)[:, None] + np.arange(3)]
-        x, _ = jax.lax.scan(lambda y, st: (_rk4_step_at(loop, y, dt, st), None), x, steps)
-        c_end, rate_end = stages[-1, 0], stages[-1, 1]
-    window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
-    s = _sample(loop, settings, x, c_end, rate_end)
-    last = k + 1 == settings.n_save
-    return _Carry(
-        x=x, region=s.region, power=s.power, finite=c.finite & s.finite,
-        last_bad=jnp.where(s.ok, c.last_bad, k + 1),
-        window_ok=c.window_ok & jnp.where(t >= window_start, s.ok, True),
-        peak_r=jnp.maximum(c.peak_r, s.r), peak_T=jnp.maximum(c.peak_T, s.T),
-        peak_V=jnp.maximum(c.peak_V, s.V),
-        energy=c.energy + se * dt / 2 * (c.power + s.power),
-        switches=c.switches + (s.region != c.region).astype(jnp.int32),
-        # left Riemann sum: sample n (t_final) opens no interval
-        sat=c.sat + jnp.where(last, 0, s.clipped.astype(jnp.int32)),
-    )
+        c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
+        peel = _PEEL_FIRST_STEP[loop.level]
+        if peel:  # the first step beside the sample: its first stage is the sample's law
+            x = _rk4_step_at(loop, x, dt, stages[:3])
+        # rows t, t + dt/2, t + dt of each (further) step
+        steps = stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)]
+        if steps.shape[0]:
+            x, _ = jax.lax.scan(lambda y, st: (_rk4_step_at(loop, y, dt, st), None), x, steps)
+    return eqx.tree_at(lambda cc: cc.x, c, x)
 
 
-def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry) -> Metrics:
-    """The `Metrics` of a finished carry."""
+def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry, c_end, rate_end) -> Metrics:
+    """The `Metrics` of a carry after the last block, with sample n taken at curvature
+    `c_end` and rate `rate_end` (those at t_final)."""
+    c = _take(settings, c, _sample(loop, settings, c.x, c_end, rate_end), settings.n_save)
     dtype = c.x.dtype
     n = settings.n_save
     x1 = loop.kinematic_state(c.x)
@@ -344,6 +368,17 @@ def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry) -> Metrics:
         peak_V=c.peak_V, energy=c.energy, switches=c.switches,
         saturation_time=c.sat * dt_s,
     )
+
+
+def _end_curvature(loop: ClosedLoop, settings: EvalSettings, x: State,
+                   profile: CurvatureProfile):
+    """[c, ċ] at t_final for sample n: from the state's s with a designed target, else at
+    the time computed as the stage tables compute it (the same rounding)."""
+    if loop.target.designed:
+        t_final = settings.n_save * (settings.save_every * settings.dt.astype(x.dtype))
+        return loop.curvature_at(t_final, x, profile)
+    row = _block_stages(profile, settings.n_save, settings, x.dtype)[0]
+    return row[0], row[1]
 
 
 def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
@@ -369,7 +404,7 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
         return _advance(loop, settings, c, stages, k, profile), None
 
     carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
-    return _finish(loop, settings, carry)
+    return _finish(loop, settings, carry, *_end_curvature(loop, settings, carry.x, profile))
 
 
 # ---- batches ----------------------------------------------------------------------------
@@ -436,7 +471,8 @@ def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
 
     carry = jax.vmap(lambda x0, i: _start(loop, settings, x0, profiles[i]))(x0s, pidx)
     carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
-    return jax.vmap(lambda ci: _finish(loop, settings, ci))(carry)
+    return jax.vmap(lambda ci, i: _finish(loop, settings, ci, *_end_curvature(
+        loop, settings, ci.x, profiles[i])))(carry, pidx)
 
 
 # JAX's jit cache (keyed on the static parts: the loop's config, the settings' step counts)
