@@ -294,8 +294,10 @@ def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: Curvatu
     dtype = x0.dtype
     zero = jnp.zeros((), dtype)
     low = jnp.full((), -jnp.inf, dtype)  # the peaks are maxima: sample 0 replaces it
-    # region: any value of the right type (sample 0 counts no switch)
-    region = loop.controller.region(loop.kinematic_state(x0))
+    # region: any value of the right type (sample 0 counts no switch); any loop (the
+    # baseline's too) gives its type through `outputs_at`
+    c0, rate0 = loop.curvature_at(zero, x0, profile)
+    region = jnp.zeros((), jax.eval_shape(loop.outputs_at, x0, c0, rate0)[2].dtype)
     return _Carry(x=x0, region=region, power=zero,
                   finite=jnp.asarray(True), last_bad=jnp.asarray(-1), window_ok=jnp.asarray(True),
                   peak_r=low, peak_T=low, peak_V=low, energy=zero,
