@@ -39,12 +39,23 @@ from pwapv_contract import (
     divides,
     InputError,
     LEVELS,
-    read_file,
+    read_config,
     RK4_REAL_STABILITY,
     state_bound,
     state_bound_text,
 )
 from pwapv_contract._lock import atomic_output, hold_output, temp_path
+from pwapv_contract._schema import (
+    above,
+    ABSENT,
+    ConfigInputError,
+    declare,
+    Key,
+    one_of,
+    REQUIRED,
+    Rule,
+    Schema,
+)
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._metrics import INCLUDE_S1
@@ -61,36 +72,6 @@ SHARDING = ("auto", "none")
 # "_0" for the initial value (the file's coordinates), "_final" for the value at t_final.
 IC_COORDS = {"theta": "theta_0", "s1": "s1_0", "y1": "y1_0", "u": "u_0", "r": "r_0"}
 
-_SCHEMA: dict[str, dict[str, tuple]] = {
-    # key: (types, default); default None = optional, ... = required
-    "simulation": {
-        "level": (str, "kinematic"), "derivatives": (str, "thesis"),
-        "t_final": ((int, float), 200.0), "dt": ((int, float), 0.05),
-        "dt_save": ((int, float), 0.5), "saturation": ((int, float), None),
-        "dtype": (str, "float64"), "chunk_size": (int, 1024), "seed": (int, 0),
-        "sharding": (str, "auto"), "cpu_devices": ((str, int), "auto"),
-        "k_vel": ((int, float), None),
-        "k_torque": ((int, float), None),
-        "law": (str, "pwapv"), "soeanto_k1": ((int, float), 1.0),
-    },
-    "convergence": {
-        "theta_tol": ((int, float), 0.05), "pos_tol": ((int, float), 0.02),
-        "window": ((int, float), 20.0), "include_s1": (bool, INCLUDE_S1),
-    },
-    "initial_conditions": {
-        "sampling": (str, "grid"), "theta": (list, ...), "s1": (list, ...),
-        "y1": (list, ...), "u": (list, None), "r": (list, None), "counts": (dict, None),
-        "n": (int, None),
-    },
-    "profiles": {
-        "kind": (str, "random"), "count": (int, 1), "n_pieces": (int, 6),
-        "c_min": ((int, float), None), "c_max": ((int, float), None),
-        "rate_max": ((int, float), None), "curvatures": (list, None),
-    },
-    "validation": {"float32_subset": (int, 64)},
-}
-
-
 # Bounds of the profile settings [1/m], [1/(m s)]: the synthesis config's physical ranges
 # (MAX_CURVATURE is `_paths`'s, the bound of every profile's knots).
 MAX_CURVATURE_RATE = 1e4
@@ -104,21 +85,105 @@ BYTES_PER_PAIR = 2 * 8 * 26
 BYTES_PER_CALL_TRAJECTORY = 4096
 
 
-class SweepInputError(InputError):
+class SweepInputError(ConfigInputError):
     """A sweep config, results file or output path that cannot be used; the message names the
     section and key (or the file), the value and what is allowed."""
 
 
+_POSITIVE_INT = Rule(lambda v: v >= 1, "must be a positive integer")
+
+
+def _seconds(default: float, doc: str) -> Key:
+    return declare("number", above(0, "must be a positive number of seconds"), default=default,
+               unit="s", doc=doc)
+
+
+def _gain(doc: str) -> Key:
+    return declare("number", above(0, "must be a positive, finite gain [1/s]"), default=ABSENT,
+               unit="1/s", doc=doc)
+
+
+def _ic_box(axis: str, default: Any) -> Key:
+    interval = Rule(lambda v: len(v) == 2 and all(isinstance(x, (int, float)) and not
+                                                  isinstance(x, bool) for x in v)
+                    and v[0] <= v[1], "must be [low, high] with low <= high")
+    bounded = Rule(lambda v: all(abs(x) <= state_bound(axis) for x in v),  # refuses inf, nan
+                   f"must be [low, high] within {state_bound_text(axis)}")
+    return declare("list", interval, bounded, default=default, unit=state_bound_text(axis)
+               .split()[-1], doc=f"the range of the initial {axis}")
+
+
+def _curvature(doc: str) -> Key:
+    return declare("number", Rule(lambda v: abs(v) <= MAX_CURVATURE, f"must be a curvature "
+                              f"within |c| <= {MAX_CURVATURE:g} 1/m"),
+               default=ABSENT, unit="1/m", doc=doc)
+
+
+SCHEMA = Schema("sweep config", {
+    "simulation": {
+        "level": declare("string", one_of(LEVELS), default="kinematic", doc="the loop's level"),
+        "derivatives": declare("string", one_of(DERIVATIVES), default="thesis"),
+        "t_final": _seconds(200.0, "the horizon"),
+        "dt": _seconds(0.05, "the RK4 step; divides dt_save"),
+        "dt_save": _seconds(0.5, "the metrics' sampling interval; divides t_final"),
+        "saturation": declare("number", above(0, "must be a positive, finite voltage"),
+                          default=ABSENT, unit="V", doc="the voltage clip (actuator level)"),
+        "dtype": declare("string", one_of(DTYPES), default="float64"),
+        "chunk_size": declare("integer", _POSITIVE_INT, default=1024,
+                          doc="trajectories per compiled call"),
+        "seed": declare("integer", Rule(lambda v: v >= 0, "must be an integer >= 0"), default=0),
+        "sharding": declare("string", one_of(SHARDING), default="auto"),
+        "cpu_devices": declare(("string", "integer"), Rule(
+            lambda v: v == "auto" or (isinstance(v, int) and v >= 1),
+            'must be "auto" or a positive integer'), default="auto"),
+        "k_vel": _gain("the velocity loop's gain"),
+        "k_torque": _gain("the torque loop's gain"),
+        "law": declare("string", one_of(LAWS), default="pwapv"),
+        "soeanto_k1": declare("number", above(0, "must be a positive gain [1/s]"), default=1.0,
+                          unit="1/s", doc="the baseline's k1"),
+    },
+    "convergence": {
+        "theta_tol": declare("number", above(0, "must be a positive, finite tolerance"),
+                         default=0.05, unit="rad"),
+        "pos_tol": declare("number", above(0, "must be a positive, finite tolerance"),
+                       default=0.02, unit="m"),
+        "window": declare("number", default=20.0, unit="s", doc="in [0, t_final]"),
+        "include_s1": declare("bool", default=INCLUDE_S1),
+    },
+    "initial_conditions": {
+        "sampling": declare("string", one_of(SAMPLINGS), default="grid"),
+        **{axis: _ic_box(axis, REQUIRED) for axis in ("theta", "s1", "y1")},
+        **{axis: _ic_box(axis, ABSENT) for axis in ("u", "r")},
+        "counts": declare("table", default=ABSENT, doc="grid points per axis (sampling grid)"),
+        "n": declare("integer", default=ABSENT, doc="Sobol points, a power of two"),
+    },
+    "profiles": {
+        "kind": declare("string", one_of(PROFILE_KINDS), default="random"),
+        "count": declare("integer", _POSITIVE_INT, default=1),
+        "n_pieces": declare("integer", Rule(lambda v: 1 <= v <= MAX_PIECES,
+                                        f"must be an integer in [1, {MAX_PIECES}]"), default=6),
+        "c_min": _curvature("the random profiles' lowest curvature"),
+        "c_max": _curvature("the random profiles' highest curvature"),
+        "rate_max": declare("number", Rule(lambda v: 0 < v <= MAX_CURVATURE_RATE,
+                                       f"must be a rate bound in (0, {MAX_CURVATURE_RATE:g}] "
+                                       "1/(m s)"), default=ABSENT, unit="1/(m s)"),
+        "curvatures": declare("list", default=ABSENT, unit="1/m", doc="kind constant"),
+    },
+    "validation": {"float32_subset": declare("integer", _POSITIVE_INT, default=64)},
+}, SweepInputError, floats=True)
+
+
 def _err(section: str, key: str, value: Any, allowed: str) -> SweepInputError:
-    return SweepInputError(f"sweep config: [{section}] {key} = {value!r}: expected {allowed}")
+    return SCHEMA.error_for(f"{section}.{key}", value, allowed)
 
 
 @dataclass(frozen=True)
 class SweepConfig:
-    """A validated sweep configuration (sections of the TOML file as dicts).
+    """A validated sweep configuration (sections of the TOML file as dicts, keys as `SCHEMA`
+    declares them; an optional key without a default is absent unless given).
 
-    Build it with `SweepConfig.from_dict` or `load_sweep_config`; every check raises `ValueError`
-    naming the section, key, value found and what is allowed.
+    Build it with `SweepConfig.from_dict` or `load_sweep_config`; every check raises
+    `SweepInputError` naming the key, the value found and what is allowed.
     """
 
     simulation: dict = field(default_factory=dict)
@@ -130,158 +195,76 @@ class SweepConfig:
     @classmethod
     def from_dict(cls, raw: dict) -> SweepConfig:
         """Fill defaults and validate a parsed TOML document."""
-        if not isinstance(raw, dict):
-            raise SweepInputError(f"sweep config: expected a table, found {type(raw).__name__}")
-        for section in raw:
-            if section not in _SCHEMA:
-                raise SweepInputError(f"sweep config: unknown section [{section}]; expected one of "
-                                      f"{', '.join(f'[{s}]' for s in _SCHEMA)}")
-        out = {}
-        for section, keys in _SCHEMA.items():
-            given = raw.get(section, {})
-            if not isinstance(given, dict):
-                raise _err(section, "(section)", given, "a table")
-            for key in given:
-                if key not in keys:
-                    raise SweepInputError(f"sweep config: unknown key [{section}] {key!r}; "
-                                          f"expected one of {', '.join(keys)}")
-            sec = {}
-            for key, (types, default) in keys.items():
-                if key not in given:
-                    if default is ...:
-                        raise SweepInputError(f"sweep config: [{section}] {key} is required")
-                    if default is not None:
-                        sec[key] = default
-                    continue
-                value = given[key]
-                bad_bool = isinstance(value, bool) and types is not bool
-                if bad_bool or not isinstance(value, types):
-                    names = (types,) if isinstance(types, type) else types
-                    raise _err(section, key, value,
-                               " or ".join({int: "an integer", float: "a number",
-                                            str: "a string", bool: "true or false",
-                                            list: "a list", dict: "a table"}[t]
-                                           for t in names))
-                sec[key] = float(value) if types == (int, float) else value
-            out[section] = sec
-        cfg = cls(**out)
+        cfg = cls(**SCHEMA.parse(raw))
         cfg._check()
         return cfg
 
     def _check(self) -> None:
-        s, c, ic, p = self.simulation, self.convergence, self.initial_conditions, self.profiles
-        for key, allowed in (("level", LEVELS), ("derivatives", DERIVATIVES),
-                             ("dtype", DTYPES), ("sharding", SHARDING), ("law", LAWS)):
-            if s[key] not in allowed:
-                raise _err("simulation", key, s[key], f"one of {', '.join(allowed)}")
-        cpu = s["cpu_devices"]
-        if not (cpu == "auto" or (isinstance(cpu, int) and not isinstance(cpu, bool)
-                                  and cpu >= 1)):
-            raise _err("simulation", "cpu_devices", cpu, '"auto" or a positive integer')
-        for key in ("t_final", "dt", "dt_save"):
-            if not (math.isfinite(s[key]) and s[key] > 0):
-                raise _err("simulation", key, s[key], "a positive number of seconds")
-        if s["chunk_size"] < 1:
-            raise _err("simulation", "chunk_size", s["chunk_size"], "a positive integer")
+        """The checks across keys (each key's own are `SCHEMA`'s)."""
+        s, c, p = self.simulation, self.convergence, self.profiles
         if divides(s["dt"], s["dt_save"]) is None:
-            raise _err("simulation", "dt", s["dt"], f"a step that divides dt_save = "
+            raise _err("simulation", "dt", s["dt"], f"must be a step that divides dt_save = "
                        f"{s['dt_save']}")
         if divides(s["dt_save"], s["t_final"]) is None:
-            raise _err("simulation", "dt_save", s["dt_save"], f"an interval that divides "
-                       f"t_final = {s['t_final']}")
-        if s["seed"] < 0:
-            raise _err("simulation", "seed", s["seed"], "an integer >= 0")
-        if not (math.isfinite(s["soeanto_k1"]) and s["soeanto_k1"] > 0):
-            raise _err("simulation", "soeanto_k1", s["soeanto_k1"], "a positive gain [1/s]")
+            raise _err("simulation", "dt_save", s["dt_save"], f"must be an interval that "
+                       f"divides t_final = {s['t_final']}")
         if s["law"] == "soeanto" and "saturation" in s:
             raise _err("simulation", "saturation", s["saturation"],
-                       "no saturation with law = \"soeanto\" (the baseline has no clip)")
-        if "saturation" in s:
-            if s["level"] != "actuator":
-                raise _err("simulation", "saturation", s["saturation"],
-                           "no saturation unless level = \"actuator\" (voltages exist only "
-                           "there)")
-            if not (math.isfinite(s["saturation"]) and s["saturation"] > 0):
-                raise _err("simulation", "saturation", s["saturation"],
-                           "a positive, finite voltage")
-        for key in ("k_vel", "k_torque"):
-            if key in s and not (math.isfinite(s[key]) and s[key] > 0):
-                raise _err("simulation", key, s[key], "a positive, finite gain [1/s]")
-        for key in ("theta_tol", "pos_tol"):
-            if not (math.isfinite(c[key]) and c[key] > 0):
-                raise _err("convergence", key, c[key], "a positive, finite tolerance")
+                       "must not be given with law = \"soeanto\" (the baseline has no clip)")
+        if "saturation" in s and s["level"] != "actuator":
+            raise _err("simulation", "saturation", s["saturation"],
+                       "must not be given unless level = \"actuator\" (voltages exist only "
+                       "there)")
         if not 0 <= c["window"] <= s["t_final"]:
             raise _err("convergence", "window", c["window"],
-                       f"a number of seconds in [0, t_final = {s['t_final']}]")
-        if ic["sampling"] not in SAMPLINGS:
-            raise _err("initial_conditions", "sampling", ic["sampling"],
-                       f"one of {', '.join(SAMPLINGS)}")
-        for key in ("theta", "s1", "y1", "u", "r"):
-            if key in ic:
-                v = ic[key]
-                if (len(v) != 2 or not all(isinstance(x, (int, float)) and
-                                           not isinstance(x, bool) for x in v)
-                        or not v[0] <= v[1]):
-                    raise _err("initial_conditions", key, v, "[low, high] with low <= high")
-                if not all(abs(x) <= state_bound(key) for x in v):  # also refuses inf, nan
-                    raise _err("initial_conditions", key, v,
-                               f"[low, high] within {state_bound_text(key)}")
-        if ("u" in ic or "r" in ic) and s["level"] == "kinematic":
-            raise _err("initial_conditions", "u" if "u" in ic else "r", ic.get("u", ic.get(
-                "r")), "no u or r at level \"kinematic\" (they are dynamic states)")
-        if ("u" in ic) != ("r" in ic):
-            raise SweepInputError("sweep config: [initial_conditions] give both u and r or neither")
-        axes = [a for a in ("theta", "s1", "y1", "u", "r") if a in ic]
-        if ic["sampling"] == "grid":
-            counts = ic.get("counts")
-            if counts is None or "n" in ic:
-                raise SweepInputError("sweep config: [initial_conditions] sampling = \"grid\" "
-                                      f"needs counts = {{ {', '.join(f'{a} = ...' for a in axes)} "
-                                      "} (and no n)")
-            for a in counts:
-                if a not in axes:
-                    raise _err("initial_conditions", f"counts.{a}", counts[a],
-                               f"counts only for the axes given ({', '.join(axes)})")
-            for a in axes:
-                n = counts.get(a)
-                if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-                    raise _err("initial_conditions", f"counts.{a}", n, "a positive integer")
-        else:
-            n = ic.get("n")
-            if n is None or "counts" in ic:
-                raise SweepInputError("sweep config: [initial_conditions] sampling = \"sobol\" "
-                                      "needs n = <a power of two> (and no counts)")
-            if n < 1 or n & (n - 1):
-                raise _err("initial_conditions", "n", n, "a power of two (Sobol balance)")
-        if p["kind"] not in PROFILE_KINDS:
-            raise _err("profiles", "kind", p["kind"], f"one of {', '.join(PROFILE_KINDS)}")
-        if p["count"] < 1:
-            raise _err("profiles", "count", p["count"], "a positive integer")
+                       f"must be a number of seconds in [0, t_final = {s['t_final']}]")
+        self._check_ic()
         if p["kind"] == "thesis" and p["count"] != 1:
-            raise _err("profiles", "count", p["count"], "1 with kind = \"thesis\"")
+            raise _err("profiles", "count", p["count"], "must be 1 with kind = \"thesis\"")
         if p["kind"] == "constant":
             cs = p.get("curvatures")
             if not cs or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                  and math.isfinite(x) for x in cs):
-                raise _err("profiles", "curvatures", cs, "a non-empty list of curvatures "
-                           "[1/m] with kind = \"constant\"")
+                raise _err("profiles", "curvatures", cs, "must be a non-empty list of "
+                           "curvatures [1/m] with kind = \"constant\"")
             if any(abs(x) > MAX_CURVATURE for x in cs):
-                raise _err("profiles", "curvatures", cs, f"curvatures within |c| <= "
+                raise _err("profiles", "curvatures", cs, f"must hold curvatures within |c| <= "
                            f"{MAX_CURVATURE:g} 1/m")
-        if not 1 <= p["n_pieces"] <= MAX_PIECES:
-            raise _err("profiles", "n_pieces", p["n_pieces"], f"an integer in [1, {MAX_PIECES}]")
-        for key in ("c_min", "c_max"):
-            if key in p and not abs(p[key]) <= MAX_CURVATURE:
-                raise _err("profiles", key, p[key], f"a curvature within |c| <= "
-                           f"{MAX_CURVATURE:g} 1/m")
-        if "rate_max" in p and not 0 < p["rate_max"] <= MAX_CURVATURE_RATE:
-            raise _err("profiles", "rate_max", p["rate_max"], f"a rate bound in (0, "
-                       f"{MAX_CURVATURE_RATE:g}] 1/(m s)")
         if "c_min" in p and "c_max" in p and not p["c_min"] < p["c_max"]:
-            raise _err("profiles", "c_min", p["c_min"], f"c_min < c_max = {p['c_max']}")
-        if self.validation["float32_subset"] < 1:
-            raise _err("validation", "float32_subset", self.validation["float32_subset"],
-                       "a positive integer")
+            raise _err("profiles", "c_min", p["c_min"], f"must be < c_max = {p['c_max']}")
+
+    def _check_ic(self) -> None:
+        level, ic = self.simulation["level"], self.initial_conditions
+        if ("u" in ic or "r" in ic) and level == "kinematic":
+            raise _err("initial_conditions", "u" if "u" in ic else "r", ic.get("u", ic.get(
+                "r")), "must not be given at level \"kinematic\" (u and r are dynamic states)")
+        if ("u" in ic) != ("r" in ic):
+            one, other = ("u", "r") if "u" in ic else ("r", "u")
+            raise _err("initial_conditions", one, ic[one], f"must come with "
+                       f"initial_conditions.{other} (give both u and r or neither)")
+        axes = [a for a in ("theta", "s1", "y1", "u", "r") if a in ic]
+        if ic["sampling"] == "grid":
+            counts = ic.get("counts")
+            if counts is None or "n" in ic:
+                raise _err("initial_conditions", "sampling", "grid", "needs counts = { "
+                           f"{', '.join(f'{a} = ...' for a in axes)} }} (and no n)")
+            for a in counts:
+                if a not in axes:
+                    raise _err("initial_conditions", f"counts.{a}", counts[a],
+                               f"allowed only for the axes given ({', '.join(axes)})")
+            for a in axes:
+                n = counts.get(a)
+                if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+                    raise _err("initial_conditions", f"counts.{a}", n, "must be a positive "
+                               "integer")
+        else:
+            n = ic.get("n")
+            if n is None or "counts" in ic:
+                raise _err("initial_conditions", "sampling", "sobol", "needs n = <a power of "
+                           "two> (and no counts)")
+            if n < 1 or n & (n - 1):
+                raise _err("initial_conditions", "n", n, "must be a power of two (Sobol "
+                           "balance)")
 
     def to_json(self) -> str:
         """Canonical JSON of the whole config (stored in the file, compared on resume)."""
@@ -330,17 +313,20 @@ class SweepConfig:
         s, ic = self.simulation, self.initial_conditions
         steps = s["t_final"] / s["dt"]
         parts = self.memory_estimate()
-        drivers = {"pairs": ("[initial_conditions] counts = " + json.dumps(ic["counts"])
-                             if ic["sampling"] == "grid" else f"[initial_conditions] n = "
-                             f"{ic['n']}") + f" x {self._n_profiles} profiles = "
-                            f"{self.n_pairs:.3g} pairs",
-                   "chunk_size": f"[simulation] chunk_size = {s['chunk_size']}",
-                   "profiles": f"[profiles] count = {self.profiles.get('count')}"}
+        drivers = {"pairs": ("sweep config: initial_conditions.counts = "
+                             + json.dumps(ic["counts"]) if ic["sampling"] == "grid" else
+                             f"sweep config: initial_conditions.n = {ic['n']}")
+                            + f" x {self._n_profiles} profiles = {self.n_pairs:.3g} pairs",
+                   "chunk_size": f"sweep config key 'simulation.chunk_size' = "
+                                 f"{s['chunk_size']}",
+                   "profiles": f"sweep config key 'profiles.count' = "
+                               f"{self.profiles.get('count')}"}
         key = max(parts, key=parts.get)
         try:
-            check_steps(steps, f"sweep config: [simulation] t_final = {s['t_final']:g} s / "
-                        f"dt = {s['dt']:g} s", max_steps, hint="raise dt or lower t_final")
-            check_memory(sum(parts.values()), f"sweep config: {drivers[key]}", max_memory_gb,
+            check_steps(steps, f"sweep config: simulation.t_final = {s['t_final']:g} s / "
+                        f"simulation.dt = {s['dt']:g} s", max_steps,
+                        hint="raise dt or lower t_final")
+            check_memory(sum(parts.values()), drivers[key], max_memory_gb,
                          hint=f"lower it (the estimate is {parts[key] / 1e9:.3g} GB for "
                               f"{key.replace('_', ' ')})")
         except InputError as err:
@@ -364,14 +350,14 @@ class SweepConfig:
             rate = p.get("rate_max", rate_design)
             if not c_lo < c_hi:
                 raise _err("profiles", "c_min" if "c_min" in p else "c_max",
-                           p.get("c_min", p.get("c_max")), f"c_min < c_max (the controller's "
-                           f"design range [{lo:g}, {hi:g}] fills the one not given)")
+                           p.get("c_min", p.get("c_max")), f"must leave c_min < c_max (the "
+                           f"controller's design range [{lo:g}, {hi:g}] fills the one not given)")
             if not rate > 0:
-                raise _err("profiles", "rate_max", rate, "a positive rate bound (the "
+                raise _err("profiles", "rate_max", rate, "must be a positive rate bound (the "
                            "controller's design has 0; give [profiles] rate_max)")
             if (c_hi - c_lo) / rate * p["n_pieces"] >= t_final:
                 raise _err("profiles", "n_pieces", p["n_pieces"],
-                           f"fewer pieces: {p['n_pieces']} ramps across [{c_lo:g}, {c_hi:g}] "
+                           f"must be fewer: {p['n_pieces']} ramps across [{c_lo:g}, {c_hi:g}] "
                            f"1/m at rate_max = {rate:g} 1/(m s) take longer than t_final = "
                            f"{t_final:g} s")
         else:
@@ -387,8 +373,8 @@ class SweepConfig:
 
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
-    """Read and validate a sweep TOML file. **Raises:** `ValueError` with the problem."""
-    return SweepConfig.from_dict(read_file(path, "sweep config", SweepInputError, fmt="toml"))
+    """Read and validate a sweep TOML file. **Raises:** `SweepInputError` with the problem."""
+    return read_config(path, "sweep config", SweepConfig.from_dict, SweepInputError)
 
 
 # ---- building the problem ----------------------------------------------------------------
@@ -423,7 +409,7 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
     if "saturation" in s:
         limit = RK4_REAL_STABILITY * float(plant.L_a) / float(plant.R_a)
         if s["dt"] > limit:
-            raise _err("simulation", "dt", s["dt"], f"dt <= {limit:.3g} s with saturation on "
+            raise _err("simulation", "dt", s["dt"], f"must be <= {limit:.3g} s with saturation on "
                        f"(while clipped, the motor pole R_a/L_a = "
                        f"{float(plant.R_a / plant.L_a):.3g} 1/s is not cancelled; RK4 is "
                        f"stable only for dt·R_a/L_a <= {RK4_REAL_STABILITY})")

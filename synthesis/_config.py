@@ -14,6 +14,19 @@ from pwapv_contract import (
     read_config,
     thesis,
 )
+from pwapv_contract._schema import (
+    above,
+    at_least,
+    at_most,
+    ConfigInputError,
+    declare,
+    FINITE,
+    Key,
+    one_of,
+    Rule,
+    Schema,
+    within,
+)
 
 
 FORMULATIONS = ("thesis", "two-sided", "robust")
@@ -24,12 +37,8 @@ TRADEOFFS = ("region-first", "gains-first")
 VT_FORMULATION = "virtual-target"  # parameters.formulation of the new target modes
 
 
-class ConfigError(InputError):
+class ConfigError(ConfigInputError):
     """A configuration value that is not allowed; the message names key, value and rule."""
-
-
-def _fail(key: str, value: Any, allowed: str) -> None:
-    raise ConfigError(f"config key '{key}' = {value!r}: {allowed}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,12 +200,11 @@ class Config:
         """
         data: dict[str, dict[str, Any]] = {}
         for key, value in changes.items():
-            for name, cls in _SECTIONS.items():
-                if key in {f.name for f in dataclasses.fields(cls)}:
-                    data.setdefault(name, {})[key] = value
-                    break
-            else:
-                raise ConfigError(f"config key '{key}' is unknown")
+            section = next((s for s, keys in SCHEMA.sections.items() if key in keys), None)
+            if section is None:
+                raise SCHEMA.unknown(key, [k for keys in SCHEMA.sections.values()
+                                           for k in keys], section="")
+            data.setdefault(section, {})[key] = value
         return config_from_dict(data, base=self)
 
     def to_dict(self) -> dict[str, Any]:
@@ -214,7 +222,7 @@ def _broadcast_mu(mu: Any, M: int) -> tuple[float, ...]:
         return (float(mu),) * M
     if isinstance(mu, (list, tuple)):
         return tuple(mu)
-    return mu  # left for _validate to reject with the value as given
+    return mu  # left for the schema to reject with the value as given
 
 
 def _is_number(v: Any) -> bool:
@@ -246,61 +254,118 @@ SIZE_CAPS = {"approximation.samples": 1_000_000, "approximation.poly_order": 16,
              "region.sample_points": 100_000_000}
 
 
-def _check_range(key: str, v: float) -> None:
-    low, high, unit = PHYSICAL_RANGES[key]
-    if not low <= v <= high:
-        _fail(key, v, f"must be in [{low:g}, {high:g}] {unit} (a physical range for a "
-                      f"wheeled mobile robot)")
+def _physical(name: str) -> Key:
+    low, high, unit = PHYSICAL_RANGES[name]
+    return declare("number", FINITE, within(low, high, f"must be in [{low:g}, {high:g}] {unit} "
+                                                      "(a physical range for a wheeled mobile "
+                                                      "robot)"), unit=unit)
 
 
-def _check_int(key: str, v: Any, low: int) -> None:
-    high = SIZE_CAPS.get(key)
-    if isinstance(v, bool) or not isinstance(v, int) or v < low:
-        _fail(key, v, f"must be an integer >= {low}" + (f" and <= {high:,}" if high else ""))
-    if high is not None and v > high:
-        _fail(key, v, f"must be an integer in [{low}, {high:,}]")
+def _count(name: str, low: int) -> Key:
+    high = SIZE_CAPS[name]
+    return declare("integer", at_least(low, f"must be an integer >= {low} and <= {high:,}"),
+                   at_most(high, f"must be an integer in [{low}, {high:,}]"))
+
+
+def _positive(text: str = "must be > 0") -> Key:
+    return declare("number", above(0, text))
+
+
+def _nonnegative() -> Key:
+    return declare("number", at_least(0, "must be a number >= 0"))
+
+
+def _vector(n: int, text: str, unit: str = "") -> Key:
+    return Key("list", (Rule(lambda v: len(v) == n, text),), each=(above(0, "must be > 0"),),
+               unit=unit)
+
+
+def _edges_increase(edges: tuple) -> bool:
+    return all(b > a for a, b in zip(edges, edges[1:]))
+
+
+def _sections(**sections: tuple[type, dict[str, Key]]) -> dict[str, dict[str, Key]]:
+    """Each section's keys with their defaults taken from its dataclass, which must declare
+    exactly these fields (one declaration of each default: the dataclass's)."""
+    out = {}
+    for name, (cls, keys) in sections.items():
+        defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+        if set(defaults) != set(keys):
+            raise TypeError(f"[{name}]: the schema's keys differ from {cls.__name__}'s fields")
+        out[name] = {k: dataclasses.replace(key, default=defaults[k]) for k, key in
+                     keys.items()}
+    return out
+
+
+SCHEMA = Schema("config", _sections(
+    vehicle=(Vehicle, {k: _physical(f"vehicle.{k}") for k in
+                       ("mass", "inertia", "half_track", "wheel_radius")}),
+    motor=(Motor, {k: _physical(f"motor.{k}") for k in ("K_b", "K_m", "R_a", "L_a")}),
+    path=(PathSpec, {k: _physical(f"path.{k}") for k in
+                     ("speed", "curvature_min", "curvature_max", "curvature_rate_max")}),
+    partition=(Partition, {"edges": declare(
+        "list",
+        Rule(lambda e: len(e) >= 3 and all(_is_number(x) for x in e),
+             "must be a list of at least 3 finite numbers"),
+        Rule(_edges_increase, "must be strictly increasing"),
+        Rule(lambda e: abs(e[0] + math.pi) <= 1e-9 and abs(e[-1] - math.pi) <= 1e-9,
+             "must cover [-pi, pi]: first edge -3.141592653589793, last 3.141592653589793"),
+        Rule(lambda e: all(abs(x) > 1e-12 for x in e),
+             "0 must lie strictly inside one slab, not on an edge"), unit="rad")}),
+    approximation=(Approximation, {
+        "method": declare("string", one_of(APPROXIMATION_METHODS)),
+        "samples": _count("approximation.samples", 10),
+        "poly_order": _count("approximation.poly_order", 0),
+        "check_factor": _count("approximation.check_factor", 20),
+        "inflate": declare("bool")}),
+    lmi=(LMI, {
+        "formulation": declare("string", one_of(FORMULATIONS)),
+        "alpha": _nonnegative(),
+        "mu": Key(("number", "list"), each=(Rule(lambda v: _is_number(v) and v < 0,
+                                                 "must be < 0"),)),
+        "eps": _vector(6, "must be a list of 6 numbers (eps_1 ... eps_6)"),
+        "k_lim": _positive(), "lambda_max": _positive(),
+        "Y_lim": _vector(3, "must be a list of 3 numbers (one per state)"),
+        "grid_points": _count("lmi.grid_points", 2),
+        "dense_factor": _count("lmi.dense_factor", 10),
+        "cond_max": declare("number", above(0, "must be > 0"), at_least(1, "must be >= 1")),
+        "gain_max": _positive(), "q_min": _positive(),
+        "solver": declare("string", one_of(("CLARABEL", "SCS")))}),
+    target=(Target, {
+        "mode": declare("string", one_of(TARGET_MODES)),
+        "k1": _nonnegative(), "v_max": _nonnegative(), "curvature_slope_max": _nonnegative()}),
+    region=(Region, {
+        "box_theta": declare("number", above(0, "must be a number > 0"), Rule(
+            lambda v: v < math.pi, "must be < pi = 3.141592653589793 (theta must not wrap on "
+                                   "the certified region)")),
+        "box_s1": _positive("must be a number > 0"), "box_y1": _positive("must be a number > 0"),
+        "contains": declare("list", Rule(lambda c: all(
+            isinstance(x, tuple) and len(x) == 3 and all(_is_number(e) for e in x) for x in c),
+            "must be a list of [theta, s1, y1] points")),
+        "tradeoff": declare("string", one_of(TRADEOFFS)),
+        "relax": declare("number", above(0, "must be a number > 0"), at_most(1, "must be in "
+                                                                              "(0, 1]")),
+        "fixed_margin": _positive("must be a number > 0"),
+        "slab_multiplier": _positive("must be a number > 0"),
+        "ellipsoid_multiplier": _nonnegative(),
+        "iterations": _count("region.iterations", 1),
+        "sample_points": _count("region.sample_points", 1000)}),
+), ConfigError)
+_fail = SCHEMA.fail
 
 
 def _validate(cfg: Config) -> None:
-    for sec_name in ("vehicle", "motor"):
-        sec = getattr(cfg, sec_name)
-        for f in dataclasses.fields(sec):
-            v = getattr(sec, f.name)
-            if not _is_number(v):
-                _fail(f"{sec_name}.{f.name}", v, "must be a finite number")
-            _check_range(f"{sec_name}.{f.name}", v)
-
-    p = cfg.path
-    for f in dataclasses.fields(p):
-        if not _is_number(getattr(p, f.name)):
-            _fail(f"path.{f.name}", getattr(p, f.name), "must be a finite number")
-        _check_range(f"path.{f.name}", getattr(p, f.name))
+    """Every key's own checks (`SCHEMA`), then the checks across keys."""
+    for name in SCHEMA.sections:
+        sec = getattr(cfg, name)
+        SCHEMA.check_section(name, {f.name: getattr(sec, f.name)
+                                    for f in dataclasses.fields(sec)})
+    p, a, m = cfg.path, cfg.approximation, cfg.lmi
     if p.curvature_min >= p.curvature_max:
         _fail("path.curvature_min", p.curvature_min,
               f"must be < path.curvature_max = {p.curvature_max!r}")
-    if p.curvature_rate_max < 0:
-        _fail("path.curvature_rate_max", p.curvature_rate_max, "must be >= 0")
-
-    edges = cfg.partition.edges
-    if not isinstance(edges, tuple) or len(edges) < 3 or not all(_is_number(e) for e in edges):
-        _fail("partition.edges", edges, "must be a list of at least 3 finite numbers")
-    if any(b <= a for a, b in zip(edges, edges[1:])):
-        _fail("partition.edges", list(edges), "must be strictly increasing")
-    if abs(edges[0] + math.pi) > 1e-9 or abs(edges[-1] - math.pi) > 1e-9:
-        _fail("partition.edges", list(edges),
-              "must cover [-pi, pi]: first edge -3.141592653589793, last 3.141592653589793")
-    if any(abs(e) <= 1e-12 for e in edges):
-        _fail("partition.edges", list(edges),
-              "0 must lie strictly inside one slab, not on an edge")
-
-    a = cfg.approximation
-    if a.method not in APPROXIMATION_METHODS:
-        _fail("approximation.method", a.method, f"allowed: {', '.join(APPROXIMATION_METHODS)}")
-    for key, low in (("samples", 10), ("poly_order", 0), ("check_factor", 20)):
-        _check_int(f"approximation.{key}", getattr(a, key), low)
-    if not isinstance(a.inflate, bool):
-        _fail("approximation.inflate", a.inflate, "must be true or false")
     if a.method == "thesis-table":
+        edges = cfg.partition.edges
         if len(edges) != len(thesis.EDGES) or any(
             abs(x - y) > 1e-9 for x, y in zip(edges, thesis.EDGES)
         ):
@@ -310,72 +375,14 @@ def _validate(cfg: Config) -> None:
         if abs(p.speed - thesis.SPEED) > 1e-12:
             _fail("approximation.method", a.method,
                   "the printed table (6.6) is only valid for path.speed = 0.1")
-
-    m = cfg.lmi
     M = cfg.partition.M
-    if m.formulation not in FORMULATIONS:
-        _fail("lmi.formulation", m.formulation, f"allowed: {', '.join(FORMULATIONS)}")
-    if not _is_number(m.alpha) or m.alpha < 0:
-        _fail("lmi.alpha", m.alpha, "must be a number >= 0")
     if not isinstance(m.mu, tuple) or len(m.mu) != M:
         _fail("lmi.mu", m.mu, f"must be one number or a list of {M} (one per region)")
-    for i, v in enumerate(m.mu):
-        if not _is_number(v) or v >= 0:
-            _fail(f"lmi.mu[{i}]", v, "must be < 0")
-    if not isinstance(m.eps, tuple) or len(m.eps) != 6:
-        _fail("lmi.eps", m.eps, "must be a list of 6 numbers (eps_1 ... eps_6)")
-    for j, v in enumerate(m.eps):
-        if not _is_number(v) or v <= 0:
-            _fail(f"lmi.eps[{j}]", v, "must be > 0")
-    for key in ("k_lim", "lambda_max", "cond_max", "gain_max", "q_min"):
-        v = getattr(m, key)
-        if not _is_number(v) or v <= 0:
-            _fail(f"lmi.{key}", v, "must be > 0")
-    if m.cond_max < 1:
-        _fail("lmi.cond_max", m.cond_max, "must be >= 1")
-    if not isinstance(m.Y_lim, tuple) or len(m.Y_lim) != 3:
-        _fail("lmi.Y_lim", m.Y_lim, "must be a list of 3 numbers (one per state)")
-    for j, v in enumerate(m.Y_lim):
-        if not _is_number(v) or v <= 0:
-            _fail(f"lmi.Y_lim[{j}]", v, "must be > 0")
-    for key, low in (("grid_points", 2), ("dense_factor", 10)):
-        _check_int(f"lmi.{key}", getattr(m, key), low)
-    if m.solver not in ("CLARABEL", "SCS"):
-        _fail("lmi.solver", m.solver, "allowed: CLARABEL, SCS")
-    _validate_target(cfg)
-
-
-def _validate_target(cfg: Config) -> None:
     t, r = cfg.target, cfg.region
-    if t.mode not in TARGET_MODES:
-        _fail("target.mode", t.mode, f"allowed: {', '.join(TARGET_MODES)}")
-    for key in ("k1", "v_max", "curvature_slope_max"):
-        v = getattr(t, key)
-        if not _is_number(v) or v < 0:
-            _fail(f"target.{key}", v, "must be a number >= 0")
     if t.mode == "soeanto" and t.k1 <= 0:
         _fail("target.k1", t.k1, "must be > 0 for mode 'soeanto' (s1 would not be regulated)")
     if t.mode == "lmi" and t.v_max <= 0:
         _fail("target.v_max", t.v_max, "must be > 0 for mode 'lmi'")
-    for key in ("box_theta", "box_s1", "box_y1", "fixed_margin", "slab_multiplier", "relax"):
-        v = getattr(r, key)
-        if not _is_number(v) or v <= 0:
-            _fail(f"region.{key}", v, "must be a number > 0")
-    if r.box_theta >= math.pi:
-        _fail("region.box_theta", r.box_theta,
-              "must be < pi = 3.141592653589793 (theta must not wrap on the certified region)")
-    if not _is_number(r.ellipsoid_multiplier) or r.ellipsoid_multiplier < 0:
-        _fail("region.ellipsoid_multiplier", r.ellipsoid_multiplier, "must be a number >= 0")
-    if r.relax > 1:
-        _fail("region.relax", r.relax, "must be in (0, 1]")
-    if r.tradeoff not in TRADEOFFS:
-        _fail("region.tradeoff", r.tradeoff, f"allowed: {', '.join(TRADEOFFS)}")
-    for key, low in (("iterations", 1), ("sample_points", 1000)):
-        _check_int(f"region.{key}", getattr(r, key), low)
-    if not isinstance(r.contains, tuple) or not all(
-            isinstance(x, tuple) and len(x) == 3 and all(_is_number(e) for e in x)
-            for x in r.contains):
-        _fail("region.contains", r.contains, "must be a list of [theta, s1, y1] points")
     box = (r.box_theta, r.box_s1, r.box_y1)
     for j, x in enumerate(r.contains):
         if any(abs(e) > b for e, b in zip(x, box)):
@@ -427,18 +434,6 @@ def check_size(cfg: Config, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> Non
         raise ConfigError(str(err)) from None
 
 
-_SECTIONS = {
-    "vehicle": Vehicle,
-    "motor": Motor,
-    "path": PathSpec,
-    "partition": Partition,
-    "approximation": Approximation,
-    "lmi": LMI,
-    "target": Target,
-    "region": Region,
-}
-
-
 def config_from_dict(data: dict[str, Any], base: Config | None = None) -> Config:
     """Build a validated `Config` from parsed TOML; missing keys keep `base`'s values.
 
@@ -450,26 +445,11 @@ def config_from_dict(data: dict[str, Any], base: Config | None = None) -> Config
     **Raises:** `ConfigError` naming the key, the value and what is allowed.
     """
     base = base or Config()
-    if not isinstance(data, dict):
-        raise ConfigError(f"config must be a table of sections, found {type(data).__name__}")
     kwargs: dict[str, Any] = {}
-    for name, table in data.items():
-        if name not in _SECTIONS:
-            raise ConfigError(f"config section '[{name}]' is unknown; allowed: "
-                              f"{', '.join('[' + s + ']' for s in _SECTIONS)}")
-        if not isinstance(table, dict):
-            raise ConfigError(f"config section '[{name}]' must be a table, found {table!r}")
-        cls = _SECTIONS[name]
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        values = {}
-        for key, value in table.items():
-            if key not in fields:
-                raise ConfigError(f"config key '{name}.{key}' is unknown; allowed: "
-                                  f"{', '.join(fields)}")
-            if isinstance(value, list):
-                # nested lists (region.contains) become tuples too, so configs compare equal
-                value = tuple(tuple(x) if isinstance(x, list) else x for x in value)
-            values[key] = value
+    for name, table in SCHEMA.given(data).items():
+        values = {key: tuple(tuple(x) if isinstance(x, list) else x for x in value)
+                  if isinstance(value, list) else value  # nested lists (region.contains) too,
+                  for key, value in table.items()}  # so that configs compare equal
         kwargs[name] = dataclasses.replace(getattr(base, name), **values)
     M = len(kwargs.get("partition", base.partition).edges) - 1
     lmi = kwargs.get("lmi", base.lmi)

@@ -345,123 +345,125 @@ CASES: list[Case] = [
       "@tmp/adir", files={"adir": None}),
 
     # ---- sweep: the config -------------------------------------------------------------
-    W("y1-1e300", r"\[initial_conditions\] y1 = \[-1e\+300, 1e\+300\]: expected \[low, high\] "
+    W("y1-1e300", r"initial_conditions\.y1' = \[-1e\+300, 1e\+300\]: must be \[low, high\] "
       r"within \|y1\| <= 1000 m", {"initial_conditions": {"y1": "[-1e300, 1e300]"}}),
-    W("theta-huge", r"\[initial_conditions\] theta = .*within \|theta\| <= 10 pi",
+    W("theta-huge", r"initial_conditions\.theta' = .*within \|theta\| <= 10 pi",
       {"initial_conditions": {"theta": "[-100.0, 100.0]"}}),
-    W("s1-nan", r"\[initial_conditions\] s1 = \[nan, 0\.3\]",
+    W("s1-nan", r"initial_conditions\.s1' = \[nan, 0\.3\]",
       {"initial_conditions": {"s1": "[nan, 0.3]"}}),
-    W("theta-reversed", r"\[initial_conditions\] theta = \[2\.0, -2\.0\]: expected \[low, "
+    W("theta-reversed", r"initial_conditions\.theta' = \[2\.0, -2\.0\]: must be \[low, "
       r"high\] with low <= high", {"initial_conditions": {"theta": "[2.0, -2.0]"}}),
-    W("theta-three", r"\[initial_conditions\] theta = \[1, 2, 3\]",
+    W("theta-three", r"initial_conditions\.theta' = \[1, 2, 3\]",
       {"initial_conditions": {"theta": "[1, 2, 3]"}}),
-    W("theta-missing", r"\[initial_conditions\] theta is required",
+    W("theta-missing", r"key 'initial_conditions\.theta' is required",
       {"initial_conditions": {"theta": None}}),
-    W("u-kinematic", r"\[initial_conditions\] u = .*no u or r at level \"kinematic\"",
+    W("u-kinematic", r"initial_conditions\.u' = .*must not be given at level \"kinematic\"",
       {"initial_conditions": {"u": "[0.0, 0.1]", "r": "[0.0, 0.1]"}}),
-    W("counts-1e5", r"\[initial_conditions\] counts = .*100000.* = 2e\+15 pairs needs about "
+    W("counts-1e5", r"initial_conditions\.counts = .*100000.* = 2e\+15 pairs needs about "
       r".* GB of memory, above the limit of 8 GB", {"initial_conditions": {
           "counts": "{ theta = 100000, s1 = 100000, y1 = 100000 }"}}),
-    W("counts-zero", r"\[initial_conditions\] counts\.theta = 0: expected a positive integer",
+    W("counts-zero", r"initial_conditions\.counts\.theta' = 0: must be a positive integer",
       {"initial_conditions": {"counts": "{ theta = 0, s1 = 2, y1 = 3 }"}}),
-    W("counts-axis-missing", r"counts\.y1 = None: expected a positive integer",
+    W("counts-axis-missing", r"counts\.y1' = None: must be a positive integer",
       {"initial_conditions": {"counts": "{ theta = 3, s1 = 2 }"}}),
-    W("counts-extra-axis", r"counts\.u = 2: expected counts only for the axes given",
+    W("counts-extra-axis", r"counts\.u' = 2: allowed only for the axes given",
       {"initial_conditions": {"counts": "{ theta = 3, s1 = 2, y1 = 3, u = 2 }"}}),
-    W("counts-float", r"counts\.theta = 3\.5", {"initial_conditions": {
+    W("counts-float", r"counts\.theta' = 3\.5", {"initial_conditions": {
         "counts": "{ theta = 3.5, s1 = 2, y1 = 3 }"}}),
-    W("sampling-unknown", r"\[initial_conditions\] sampling = 'lhs'",
+    W("sampling-unknown", r"initial_conditions\.sampling' = 'lhs'",
       {"initial_conditions": {"sampling": '"lhs"'}}),
-    W("sobol-not-power", r"\[initial_conditions\] n = 100: expected a power of two",
+    W("sobol-not-power", r"initial_conditions\.n' = 100: must be a power of two",
       {"initial_conditions": {"sampling": '"sobol"', "counts": None, "n": "100"}}),
-    W("t-final-1e9", r"\[simulation\] t_final = 1e\+09 s / dt = 0\.05 s gives 2e\+10 "
+    W("t-final-1e9", r"simulation\.t_final = 1e\+09 s / simulation\.dt = 0\.05 s gives 2e\+10 "
       r"integration steps per trajectory, above the limit of 1e\+08 \(--max-steps\)",
       {"simulation": {"t_final": "1e9", "dt_save": "0.5"}}),
-    W("dt-1e-12", r"\[simulation\] t_final = 20 s / dt = 1e-12 s gives 2e\+13 integration "
+    W("dt-1e-12", r"simulation\.t_final = 20 s / simulation\.dt = 1e-12 s gives 2e\+13 integration "
       r"steps", {"simulation": {"dt": "1e-12"}}),
-    W("t-final-zero", r"\[simulation\] t_final = 0\.0: expected a positive number of seconds",
+    W("t-final-zero", r"simulation\.t_final' = 0\.0: must be a positive number of seconds",
       {"simulation": {"t_final": "0.0"}}),
-    W("t-final-inf", r"\[simulation\] t_final = inf", {"simulation": {"t_final": "inf"}}),
-    W("dt-nan", r"\[simulation\] dt = nan", {"simulation": {"dt": "nan"}}),
-    W("dt-not-dividing", r"\[simulation\] dt = 0\.03: expected a step that divides dt_save",
+    W("t-final-inf", r"simulation\.t_final' = inf", {"simulation": {"t_final": "inf"}}),
+    W("dt-nan", r"simulation\.dt' = nan", {"simulation": {"dt": "nan"}}),
+    W("dt-not-dividing", r"simulation\.dt' = 0\.03: must be a step that divides dt_save",
       {"simulation": {"dt": "0.03"}}),
-    W("dt-save-not-dividing", r"\[simulation\] dt_save = 0\.3: expected an interval that "
+    W("dt-save-not-dividing", r"simulation\.dt_save' = 0\.3: must be an interval that "
       r"divides t_final", {"simulation": {"dt_save": "0.3", "dt": "0.05"}}),
-    W("t-final-string", r"\[simulation\] t_final = 'long': expected an integer or a number",
+    W("t-final-string", r"simulation\.t_final' = 'long': must be a finite number",
       {"simulation": {"t_final": '"long"'}}),
-    W("chunk-size-1e9", r"\[simulation\] chunk_size = 1000000000 needs about 4\.1e\+03 GB of "
+    W("chunk-size-1e9", r"simulation\.chunk_size' = 1000000000 needs about 4\.1e\+03 GB of "
       r"memory", {"simulation": {"chunk_size": "1000000000"}}),
-    W("chunk-size-zero", r"\[simulation\] chunk_size = 0: expected a positive integer",
+    W("chunk-size-zero", r"simulation\.chunk_size' = 0: must be a positive integer",
       {"simulation": {"chunk_size": "0"}}),
-    W("chunk-size-float", r"\[simulation\] chunk_size = 5\.0: expected an integer",
+    W("chunk-size-float", r"simulation\.chunk_size' = 5\.0: must be an integer",
       {"simulation": {"chunk_size": "5.0"}}),
-    W("level-unknown", r"\[simulation\] level = 'wheel': expected one of kinematic",
+    W("level-unknown", r"simulation\.level' = 'wheel': allowed: kinematic",
       {"simulation": {"level": '"wheel"'}}),
-    W("derivatives-unknown", r"\[simulation\] derivatives = 'numeric'",
+    W("derivatives-unknown", r"simulation\.derivatives' = 'numeric'",
       {"simulation": {"derivatives": '"numeric"'}}),
-    W("dtype-unknown", r"\[simulation\] dtype = 'float16'", {"simulation": {"dtype": '"float16"'}}),
-    W("law-unknown", r"\[simulation\] law = 'pid'", {"simulation": {"law": '"pid"'}}),
-    W("sharding-unknown", r"\[simulation\] sharding = 'all'",
+    W("dtype-unknown", r"simulation\.dtype' = 'float16'", {"simulation": {"dtype": '"float16"'}}),
+    W("law-unknown", r"simulation\.law' = 'pid'", {"simulation": {"law": '"pid"'}}),
+    W("sharding-unknown", r"simulation\.sharding' = 'all'",
       {"simulation": {"sharding": '"all"'}}),
-    W("cpu-devices-zero", r"\[simulation\] cpu_devices = 0", {"simulation": {"cpu_devices": "0"}}),
-    W("seed-negative", r"\[simulation\] seed = -1: expected an integer >= 0",
+    W("cpu-devices-zero", r"simulation\.cpu_devices' = 0", {"simulation": {"cpu_devices": "0"}}),
+    W("seed-negative", r"simulation\.seed' = -1: must be an integer >= 0",
       {"simulation": {"seed": "-1"}}),
-    W("saturation-kinematic", r"\[simulation\] saturation = 12\.0: expected no saturation "
+    W("saturation-kinematic", r"simulation\.saturation' = 12\.0: must not be given "
       r"unless level = \"actuator\"", {"simulation": {"saturation": "12.0"}}),
-    W("saturation-inf", r"\[simulation\] saturation = inf: expected a positive, finite voltage",
+    W("saturation-inf", r"simulation\.saturation' = inf: must be a positive, finite voltage",
       {"simulation": {"saturation": "inf", "level": '"actuator"'}}),
-    W("k-vel-inf", r"\[simulation\] k_vel = inf: expected a positive, finite gain",
+    W("k-vel-inf", r"simulation\.k_vel' = inf: must be a positive, finite gain",
       {"simulation": {"k_vel": "inf"}}),
-    W("k-torque-zero", r"\[simulation\] k_torque = 0\.0", {"simulation": {"k_torque": "0.0"}}),
-    W("soeanto-k1-nan", r"\[simulation\] soeanto_k1 = nan", {"simulation": {"soeanto_k1": "nan"}}),
-    W("theta-tol-inf", r"\[convergence\] theta_tol = inf: expected a positive, finite "
+    W("k-torque-zero", r"simulation\.k_torque' = 0\.0", {"simulation": {"k_torque": "0.0"}}),
+    W("soeanto-k1-nan", r"simulation\.soeanto_k1' = nan", {"simulation": {"soeanto_k1": "nan"}}),
+    W("theta-tol-inf", r"convergence\.theta_tol' = inf: must be a positive, finite "
       r"tolerance", {"convergence": {"theta_tol": "inf"}}),
-    W("pos-tol-zero", r"\[convergence\] pos_tol = 0\.0", {"convergence": {"pos_tol": "0.0"}}),
-    W("window-long", r"\[convergence\] window = 50\.0: expected a number of seconds in \[0, "
+    W("pos-tol-zero", r"convergence\.pos_tol' = 0\.0", {"convergence": {"pos_tol": "0.0"}}),
+    W("window-long", r"convergence\.window' = 50\.0: must be a number of seconds in \[0, "
       r"t_final", {"convergence": {"window": "50.0"}}),
-    W("include-s1-string", r"\[convergence\] include_s1 = 'yes': expected true or false",
+    W("include-s1-string", r"convergence\.include_s1' = 'yes': must be true or false",
       {"convergence": {"include_s1": '"yes"'}}),
-    W("profiles-kind", r"\[profiles\] kind = 'spiral'", {"profiles": {"kind": '"spiral"'}}),
-    W("profiles-count-zero", r"\[profiles\] count = 0: expected a positive integer",
+    W("profiles-kind", r"profiles\.kind' = 'spiral'", {"profiles": {"kind": '"spiral"'}}),
+    W("profiles-count-zero", r"profiles\.count' = 0: must be a positive integer",
       {"profiles": {"count": "0"}}),
-    W("profiles-thesis-count", r"\[profiles\] count = 2: expected 1 with kind = \"thesis\"",
+    W("profiles-thesis-count", r"profiles\.count' = 2: must be 1 with kind = \"thesis\"",
       {"profiles": {"kind": '"thesis"'}}),
-    W("profiles-constant-empty", r"\[profiles\] curvatures = None: expected a non-empty list",
+    W("profiles-constant-empty", r"profiles\.curvatures' = None: must be a non-empty list",
       {"profiles": {"kind": '"constant"'}}),
-    W("profiles-constant-inf", r"\[profiles\] curvatures = \[0\.0, inf\]",
+    W("profiles-constant-inf", r"profiles\.curvatures' = \[0\.0, inf\]",
       {"profiles": {"kind": '"constant"', "curvatures": "[0.0, inf]"}}),
-    W("profiles-constant-huge", r"\[profiles\] curvatures = \[0\.0, 1000000000\.0\]: expected "
+    W("profiles-constant-huge", r"profiles\.curvatures' = \[0\.0, 1000000000\.0\]: must hold "
       r"curvatures within \|c\| <= 1000",
       {"profiles": {"kind": '"constant"', "curvatures": "[0.0, 1e9]"}}),
-    W("rate-max-inf", r"\[profiles\] rate_max = inf: expected a rate bound in \(0, 10000\]",
+    W("rate-max-inf", r"profiles\.rate_max' = inf: must be a rate bound in \(0, 10000\]",
       {"profiles": {"rate_max": "inf"}}),
-    W("rate-max-zero", r"\[profiles\] rate_max = 0\.0", {"profiles": {"rate_max": "0.0"}}),
-    W("c-min-nan", r"\[profiles\] c_min = nan", {"profiles": {"c_min": "nan"}}),
-    W("c-order", r"\[profiles\] c_min = 1\.0: expected c_min < c_max = -1\.0",
+    W("rate-max-zero", r"profiles\.rate_max' = 0\.0", {"profiles": {"rate_max": "0.0"}}),
+    W("c-min-nan", r"profiles\.c_min' = nan", {"profiles": {"c_min": "nan"}}),
+    W("c-order", r"profiles\.c_min' = 1\.0: must be < c_max = -1\.0",
       {"profiles": {"c_min": "1.0", "c_max": "-1.0"}}),
-    W("c-min-above-design", r"\[profiles\] c_min = 3\.0: expected c_min < c_max \(the "
+    W("c-min-above-design", r"profiles\.c_min' = 3\.0: must leave c_min < c_max \(the "
       r"controller's design range", {"profiles": {"c_min": "3.0"}}),
-    W("ramps-too-long", r"\[profiles\] n_pieces = 100: expected fewer pieces",
+    W("ramps-too-long", r"profiles\.n_pieces' = 100: must be fewer: 100 ramps",
       {"profiles": {"n_pieces": "100"}}),
-    W("n-pieces-huge", r"\[profiles\] n_pieces = 1000000: expected an integer in \[1, 1000\]",
+    W("n-pieces-huge", r"profiles\.n_pieces' = 1000000: must be an integer in \[1, 1000\]",
       {"profiles": {"n_pieces": "1000000"}}),
-    W("float32-subset-zero", r"\[validation\] float32_subset = 0",
+    W("float32-subset-zero", r"validation\.float32_subset' = 0",
       {"validation": {"float32_subset": "0"}}),
-    W("unknown-section", r"unknown section \[simulations\]", {"simulations": {"dt": "1"}}),
-    W("unknown-key", r"unknown key \[simulation\] 'tfinal'", {"simulation": {"tfinal": "1"}}),
-    W("section-not-table", r"\[simulation\] \(section\) = 3: expected a table", None,
+    W("unknown-section", r"sweep config section '\[simulations\]' is unknown; did you mean "
+      r"'\[simulation\]'", {"simulations": {"dt": "1"}}),
+    W("unknown-key", r"sweep config key 'simulation\.tfinal' is unknown; did you mean 't_final'",
+      {"simulation": {"tfinal": "1"}}),
+    W("section-not-table", r"sweep config section '\[simulation\]' must be a table, found 3", None,
       "@tmp/flat.toml", files={"flat.toml": "simulation = 3\n"}),
-    W("no-initial-conditions", r"\[initial_conditions\] theta is required",
+    W("no-initial-conditions", r"key 'initial_conditions\.theta' is required",
       drop=("initial_conditions",)),
     W("config-binary", r"sweep config '.*bin\.toml' is not UTF-8 text", None, "@tmp/bin.toml",
       files={"bin.toml": BINARY}),
     W("config-not-toml", r"sweep config '.*bad\.toml' is not valid TOML", None,
       "@tmp/bad.toml", files={"bad.toml": "[simulation\n"}),
     W("config-missing", r"cannot read sweep config '.*none\.toml'", None, "@tmp/none.toml"),
-    W("config-empty", r"\[initial_conditions\] theta is required", None, "@tmp/empty.toml",
+    W("config-empty", r"key 'initial_conditions\.theta' is required", None, "@tmp/empty.toml",
       files={"empty.toml": ""}),
     # ---- sweep: the command line and outputs -------------------------------------------
-    W("max-memory-exceeded", r"chunk_size = 5 needs about 3\.\d+e-05 GB of memory, above "
+    W("max-memory-exceeded", r"chunk_size' = 5 needs about 3\.\d+e-05 GB of memory, above "
       r"the limit of 1e-09 GB", None, "--max-memory", "1e-9"),
     W("max-steps-exceeded", r"gives 400 integration steps per trajectory, above the limit "
       r"of 100", None, "--max-steps", "100"),
@@ -761,7 +763,7 @@ def test_x0_bounds_are_the_sweep_bounds():
         ic[name] = [-bound, bound]
         pj.SweepConfig.from_dict({"initial_conditions": ic})
         ic[name] = [-bound * 1.001, bound]
-        with pytest.raises(SweepInputError, match=rf"\] {name} = "):
+        with pytest.raises(SweepInputError, match=rf"initial_conditions\.{name}' = "):
             pj.SweepConfig.from_dict({"initial_conditions": ic})
 
 

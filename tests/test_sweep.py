@@ -236,39 +236,40 @@ def test_command_errors(setup, capsys):
 
 @pytest.mark.parametrize("change,message", [
     (("level = \"kinematic\"", "level = \"kinetic\""),
-     r"\[simulation\] level = 'kinetic': expected one of kinematic, dynamic, actuator"),
+     r"simulation\.level' = 'kinetic': allowed: kinematic, dynamic, actuator"),
     (("chunk_size = 5", "chunk_size = 0"),
-     r"\[simulation\] chunk_size = 0: expected a positive integer"),
+     r"simulation\.chunk_size' = 0: must be a positive integer"),
     (("chunk_size = 5", "chunk_size = \"5\""),
-     r"\[simulation\] chunk_size = '5': expected an integer"),
-    (("dt = 0.05", "dt = 0.3"), r"\[simulation\] dt = 0.3: expected a step that divides"),
+     r"simulation\.chunk_size' = '5': must be an integer"),
+    (("dt = 0.05", "dt = 0.3"), r"simulation\.dt' = 0.3: must be a step that divides"),
     (("dt = 0.05", "dt = 0.05\ndtype = \"float16\""),
-     r"\[simulation\] dtype = 'float16': expected one of float64, float32"),
+     r"simulation\.dtype' = 'float16': allowed: float64, float32"),
     (("dt = 0.05", "dt = 0.05\nsaturation = 5.0"),
-     r"saturation = 5.0: expected no saturation unless level = \"actuator\""),
-    (("seed = 3", "seed = 3\nspeed = 1.0"), r"unknown key \[simulation\] 'speed'"),
+     r"saturation' = 5.0: must not be given unless level = \"actuator\""),
+    (("seed = 3", "seed = 3\nspeed = 1.0"),
+     r"key 'simulation\.speed' is unknown; did you mean 'seed'"),
     (("seed = 3", "seed = 3\ncpu_devices = 0"),
-     r"\[simulation\] cpu_devices = 0: expected \"auto\" or a positive integer"),
+     r"simulation\.cpu_devices' = 0: must be \"auto\" or a positive integer"),
     (("seed = 3", "seed = 3\ncpu_devices = \"all\""),
-     r"\[simulation\] cpu_devices = 'all': expected \"auto\" or a positive integer"),
+     r"simulation\.cpu_devices' = 'all': must be \"auto\" or a positive integer"),
     (("seed = 3", "seed = 3\ncpu_devices = 2.0"),
-     r"\[simulation\] cpu_devices = 2.0: expected a string or an integer"),
-    (("[profiles]", "[profile]"), r"unknown section \[profile\]"),
+     r"simulation\.cpu_devices' = 2.0: must be a string or an integer"),
+    (("[profiles]", "[profile]"), r"section '\[profile\]' is unknown; did you mean '\[profiles\]'"),
     (("window = 5.0", "window = 50.0"),
-     r"\[convergence\] window = 50.0: expected a number of seconds in \[0, t_final = 20.0\]"),
+     r"convergence\.window' = 50.0: must be a number of seconds in \[0, t_final = 20.0\]"),
     (("theta = [-2.0, 2.0]", "theta = [2.0, -2.0]"),
-     r"\[initial_conditions\] theta = \[2.0, -2.0\]: expected \[low, high\]"),
+     r"initial_conditions\.theta' = \[2.0, -2.0\]: must be \[low, high\]"),
     (("counts = { theta = 3, s1 = 2, y1 = 3 }", "counts = { theta = 3, s1 = 2 }"),
-     r"counts.y1 = None: expected a positive integer"),
-    (("sampling = \"grid\"", "sampling = \"sobol\""), r"sampling = \"sobol\" needs n ="),
+     r"counts.y1' = None: must be a positive integer"),
+    (("sampling = \"grid\"", "sampling = \"sobol\""), r"sampling' = 'sobol': needs n ="),
     (("sampling = \"grid\"", "sampling = \"sobol\"\nn = 100")
      , r"needs n = <a power of two> \(and no counts\)"),
     (("kind = \"random\"", "kind = \"constant\""),
-     r"\[profiles\] curvatures = None: expected a non-empty list"),
+     r"profiles\.curvatures' = None: must be a non-empty list"),
     (("kind = \"random\"", "kind = \"thesis\""),
-     r"\[profiles\] count = 2: expected 1 with kind = \"thesis\""),
+     r"profiles\.count' = 2: must be 1 with kind = \"thesis\""),
     (("y1 = [-0.5, 0.5]", "y1 = [-0.5, 0.5]\nu = [0.0, 0.2]\nr = [0.0, 0.1]"),
-     r"expected no u or r at level \"kinematic\""),
+     r"u' = \[0.0, 0.2\]: must not be given at level \"kinematic\""),
 ])
 def test_bad_configs_have_clear_errors(tmp_path, change, message):
     path = tmp_path / "bad.toml"
@@ -284,7 +285,7 @@ def test_saturation_step_limit_and_bad_toml(tmp_path, setup):
     path = tmp_path / "sat.toml"
     path.write_text(text)
     cfg = sw.load_sweep_config(path)
-    with pytest.raises(ValueError, match=r"dt = 0.05: expected dt <= 0.000278 s with "
+    with pytest.raises(ValueError, match=r"dt' = 0.05: must be <= 0.000278 s with "
                                          r"saturation on"):
         sw.build_problem(cfg, art)
     path.write_text("[simulation\nlevel = 1")
