@@ -46,6 +46,19 @@ from pwapv_contract import (
     validate_artifact,
 )
 from pwapv_contract._lock import atomic_output, hold_output, write_atomic
+from pwapv_contract._schema import (
+    above,
+    at_least,
+    at_most,
+    ConfigInputError,
+    declare,
+    finite_number,
+    Key,
+    one_of,
+    Rule,
+    Schema,
+    with_defaults,
+)
 from pwapv_jax._sweep import BYTES_PER_CALL_TRAJECTORY, BYTES_PER_PAIR
 
 from ._console import optuna_log_level, Progress, verbosity_of
@@ -59,12 +72,8 @@ MIN_IMPORTANCE_TRIALS = 20
 MIN_HELDOUT_SETS = 8  # a paired t-interval over fewer sets is too wide to decide anything
 
 
-class TuneConfigError(InputError):
+class TuneConfigError(ConfigInputError):
     """A tuning configuration value that is not allowed."""
-
-
-def _fail(key: str, value: Any, allowed: str) -> None:
-    raise TuneConfigError(f"tune config key '{key}' = {value!r}: {allowed}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,139 +126,129 @@ class TuneConfig:
     refine_lyapunov_samples: int = 1_000_000
 
 
-_KEYS = {
-    "base": {"preset": "base_preset", "config": "base_config", "formulation": "formulation"},
-    "search": {"alpha": "alpha", "mu_abs": "mu_abs", "mu_mode": "mu_mode", "eps": "eps",
-               "tune_eps": "tune_eps", "sampler_seed": "sampler_seed"},
-    "objective": {"level": "level", "t_final": "t_final", "dt": "dt", "dt_save": "dt_save",
-                  "theta_tol": "theta_tol", "pos_tol": "pos_tol", "window": "window",
-                  "include_s1": "include_s1", "backstepping_gain": "backstepping_gain",
-                  "theta_range": "theta_range",
-                  "s1_range": "s1_range", "y1_range": "y1_range", "chunk_size": "chunk_size",
-                  "n_ic": "search.n_ic", "n_profiles": "search.n_profiles",
-                  "seed": "search.seed", "v_limit": "v_limit", "w_voltage": "w_voltage",
-                  "w_gain": "w_gain", "w_margin": "w_margin"},
-    "heldout": {"n_ic": "heldout.n_ic", "n_profiles": "heldout.n_profiles",
-                "seed": "heldout.seed", "sets": "heldout_sets"},
-    "refine": {"steps": "refine_steps", "learning_rate": "refine_learning_rate",
-               "n_ic": "refine_n_ic", "t_final": "refine_t_final",
-               "lyapunov_samples": "refine_lyapunov_samples"},
-}
+def _is_interval(v) -> bool:
+    return isinstance(v, (list, tuple)) and len(v) == 2 and all(finite_number(x) for x in v)
 
 
-def _num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+_INTERVAL = (Rule(_is_interval, "must be a list [low, high] of two finite numbers"),
+             Rule(lambda v: v[0] < v[1], "needs low < high"))
+_LOG_INTERVAL = (*_INTERVAL, Rule(lambda v: v[0] > 0, "needs low > 0 (searched on a log "
+                                                      "scale)"))
 
 
-def _interval(key: str, v, positive: bool = False) -> tuple[float, float]:
-    if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(_num(x) for x in v)):
-        _fail(key, v, "must be a list [low, high] of two finite numbers")
-    lo, hi = float(v[0]), float(v[1])
-    if not lo < hi:
-        _fail(key, list(v), "needs low < high")
-    if positive and lo <= 0:
-        _fail(key, list(v), "needs low > 0 (searched on a log scale)")
-    return lo, hi
+def _range(axis: str) -> Key:
+    return declare("list", *_INTERVAL, Rule(lambda v: max(abs(v[0]), abs(v[1])) <=
+                                            state_bound(axis),
+                                            f"must lie within {state_bound_text(axis)}"),
+                   field=f"{axis}_range", unit=state_bound_text(axis).split()[-1])
+
+
+def _count(low: int, field: str, *more: Rule, text: str = "") -> Key:
+    return declare("integer", at_least(low, text or f"must be an integer >= {low}"), *more,
+                   field=field)
+
+
+_POSITIVE = above(0, "must be a number > 0")
+_NONNEGATIVE = at_least(0, "must be a number >= 0")
+_PROFILES_PER_SET = at_most(pj.PROFILE_SEED_STRIDE, f"must be <= {pj.PROFILE_SEED_STRIDE} "
+                                                    "(profiles per set)")
+# Upper bounds of the tuning counts: beyond them one study runs for days.
+TUNE_CAPS = {"heldout.sets": 1000, "refine.steps": 10_000,
+             "refine.lyapunov_samples": 100_000_000}
+
+# Each key's `field` is its TuneConfig attribute ("search.n_ic": `TuneConfig.search.n_ic`),
+# whose default is the key's.
+SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for section, keys in {
+    "base": {
+        "preset": declare("string", one_of(synthesis.PRESETS), field="base_preset", none=True),
+        "config": declare("string", field="base_config", none=True,
+                          doc="the path of a synthesis TOML file"),
+        "formulation": declare("string", one_of(synthesis.FORMULATIONS), none=True)},
+    "search": {
+        "alpha": declare("list", *_INTERVAL, Rule(lambda v: v[0] >= 0, "needs low >= 0 "
+                                                                       "(alpha >= 0)"),
+                         unit="1/s"),
+        "mu_abs": declare("list", *_LOG_INTERVAL),
+        "mu_mode": declare("string", one_of(("shared", "per-region"))),
+        "eps": Key("list", (Rule(lambda v: len(v) == 6, "must be a list of 6 intervals "
+                                                        "[low, high]"),), each=_LOG_INTERVAL),
+        "tune_eps": declare("bool", none=True),
+        "sampler_seed": _count(0, "sampler_seed")},
+    "objective": {
+        "level": declare("string", one_of(LEVELS)),
+        **{k: declare("number", _POSITIVE, unit=u) for k, u in (
+            ("t_final", "s"), ("dt", "s"), ("dt_save", "s"), ("theta_tol", "rad"),
+            ("pos_tol", "m"))},
+        "window": declare("number", _NONNEGATIVE, unit="s"),
+        "include_s1": declare("bool"),
+        "backstepping_gain": declare(("number", "string"), Rule(
+            lambda g: g == "alpha/2" or (finite_number(g) and g > 0),
+            'must be a number > 0 [1/s] or "alpha/2"')),
+        **{f"{axis}_range": _range(axis) for axis in ("theta", "s1", "y1")},
+        "chunk_size": _count(1, "chunk_size"),
+        "n_ic": _count(1, "search.n_ic"),
+        "n_profiles": _count(1, "search.n_profiles", _PROFILES_PER_SET),
+        "seed": _count(0, "search.seed"),
+        "v_limit": declare("number", _POSITIVE, unit="V"),
+        **{k: declare("number", _NONNEGATIVE) for k in ("w_voltage", "w_gain", "w_margin")}},
+    "heldout": {
+        "n_ic": _count(1, "heldout.n_ic"),
+        "n_profiles": _count(1, "heldout.n_profiles", _PROFILES_PER_SET),
+        "seed": _count(0, "heldout.seed"),
+        "sets": _count(MIN_HELDOUT_SETS, "heldout_sets", at_most(TUNE_CAPS["heldout.sets"]),
+                       text=f"must be an integer >= {MIN_HELDOUT_SETS} (independent held-out "
+                            "sets of the paired comparison)")},
+    "refine": {
+        "steps": _count(0, "refine_steps", at_most(TUNE_CAPS["refine.steps"])),
+        "learning_rate": declare("number", _POSITIVE, field="refine_learning_rate"),
+        "n_ic": _count(1, "refine_n_ic"),
+        "t_final": declare("number", _POSITIVE, field="refine_t_final", unit="s"),
+        "lyapunov_samples": _count(1, "refine_lyapunov_samples",
+                                   at_most(TUNE_CAPS["refine.lyapunov_samples"]))},
+}.items()}, TuneConfigError)
+_fail = SCHEMA.fail
 
 
 def tune_config_from_dict(data: dict) -> TuneConfig:
     """Validate parsed TOML into a `TuneConfig`; errors name the key, value and rule."""
     kw: dict[str, Any] = {}
-    sets = {"search": {}, "heldout": {}}
-    for section, table in data.items():
-        if section not in _KEYS:
-            raise TuneConfigError(f"tune config section '[{section}]' is unknown; allowed: "
-                                  + ", ".join(f"[{s}]" for s in _KEYS))
-        if not isinstance(table, dict):
-            raise TuneConfigError(f"tune config section '[{section}]' must be a table")
-        for key, value in table.items():
-            if key not in _KEYS[section]:
-                raise TuneConfigError(f"tune config key '{section}.{key}' is unknown; allowed: "
-                                      + ", ".join(_KEYS[section]))
-            target = _KEYS[section][key]
+    sets: dict[str, dict[str, Any]] = {"search": {}, "heldout": {}}
+    for section, table in SCHEMA.given(data).items():
+        for name, value in SCHEMA.check_section(section, table).items():
+            target = SCHEMA.sections[section][name].field or name
+            if isinstance(value, list):  # intervals as tuples of floats
+                value = tuple(tuple(map(float, v)) if name == "eps" else float(v)
+                              for v in value)
             if "." in target:
                 s, k = target.split(".")
                 sets[s][k] = value
             else:
                 kw[target] = value
     for s, values in sets.items():
-        for k, v in values.items():
-            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if k == "seed" else 1):
-                _fail(f"{'objective' if s == 'search' else s}.{k}", v,
-                      "must be an integer >= " + ("0" if k == "seed" else "1"))
         kw[s] = dataclasses.replace(getattr(TuneConfig, s), **values)
     if "base_config" in kw and "base_preset" not in kw:
         kw["base_preset"] = None
-    cfg = TuneConfig(**{k: tuple(v) if isinstance(v, list) and k != "eps" else v
-                        for k, v in kw.items()})
-    return _validate(cfg)
+    cfg = TuneConfig(**kw)
+    _validate(cfg)
+    return cfg
 
 
-def _validate(cfg: TuneConfig) -> TuneConfig:
+def _validate(cfg: TuneConfig) -> None:
+    """The checks across keys (each key's own are `SCHEMA`'s)."""
     if (cfg.base_preset is None) == (cfg.base_config is None):
         _fail("base.preset", cfg.base_preset, "give exactly one of base.preset and base.config")
-    alpha = _interval("search.alpha", cfg.alpha)
-    if alpha[0] < 0:
-        _fail("search.alpha", list(cfg.alpha), "needs low >= 0 (alpha >= 0)")
-    mu_abs = _interval("search.mu_abs", cfg.mu_abs, positive=True)
-    if cfg.mu_mode not in ("shared", "per-region"):
-        _fail("search.mu_mode", cfg.mu_mode, "allowed: shared, per-region")
-    if not (isinstance(cfg.eps, (list, tuple)) and len(cfg.eps) == 6):
-        _fail("search.eps", cfg.eps, "must be a list of 6 intervals [low, high]")
-    eps = tuple(_interval(f"search.eps[{j}]", e, positive=True) for j, e in enumerate(cfg.eps))
-    if cfg.tune_eps is not None and not isinstance(cfg.tune_eps, bool):
-        _fail("search.tune_eps", cfg.tune_eps, "must be true or false")
-    if cfg.level not in LEVELS:
-        _fail("objective.level", cfg.level, f"allowed: {', '.join(LEVELS)}")
-    for key in ("t_final", "dt", "dt_save", "theta_tol", "pos_tol", "v_limit",
-                "refine_learning_rate", "refine_t_final"):
-        v = getattr(cfg, key)
-        if not _num(v) or v <= 0:
-            _fail(key.replace("refine_", "refine."), v, "must be a number > 0")
-    for key in ("window", "w_voltage", "w_gain", "w_margin"):
-        v = getattr(cfg, key)
-        if not _num(v) or v < 0:
-            _fail(key, v, "must be a number >= 0")
-    for key in ("chunk_size", "refine_n_ic", "refine_lyapunov_samples"):
-        v = getattr(cfg, key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            _fail(key.replace("refine_", "refine."), v, "must be an integer >= 1")
-    if isinstance(cfg.refine_steps, bool) or not isinstance(cfg.refine_steps, int) \
-            or cfg.refine_steps < 0:
-        _fail("refine.steps", cfg.refine_steps, "must be an integer >= 0")
-    if isinstance(cfg.heldout_sets, bool) or not isinstance(cfg.heldout_sets, int) \
-            or cfg.heldout_sets < MIN_HELDOUT_SETS:
-        _fail("heldout.sets", cfg.heldout_sets, f"must be an integer >= {MIN_HELDOUT_SETS} "
-              "(independent held-out sets of the paired comparison)")
-    for s, which in (("objective.n_profiles", cfg.search), ("heldout.n_profiles", cfg.heldout)):
-        if which.n_profiles > pj.PROFILE_SEED_STRIDE:
-            _fail(s, which.n_profiles, f"must be <= {pj.PROFILE_SEED_STRIDE} (profiles per set)")
     seeds = range(cfg.heldout.seed, cfg.heldout.seed + cfg.heldout_sets)
     if cfg.search.seed in seeds:
         _fail("heldout.seed", cfg.heldout.seed,
               f"the held-out sets use seeds {seeds.start}..{seeds.stop - 1} (heldout.seed + k "
               f"for k < heldout.sets), which must not include objective.seed = "
               f"{cfg.search.seed}, the search set")
-    g = cfg.backstepping_gain
-    if g != "alpha/2" and (not _num(g) or g <= 0):
-        _fail("objective.backstepping_gain", g, 'must be a number > 0 [1/s] or "alpha/2"')
-    if not isinstance(cfg.include_s1, bool):
-        _fail("objective.include_s1", cfg.include_s1, "must be true or false")
-    ranges = {k: _interval(f"objective.{k}", getattr(cfg, k))
-              for k in ("theta_range", "s1_range", "y1_range")}
-    for k, (lo, hi) in ranges.items():
-        axis = k.removesuffix("_range")
-        if max(abs(lo), abs(hi)) > state_bound(axis):
-            _fail(f"objective.{k}", list(getattr(cfg, k)),
-                  f"must lie within {state_bound_text(axis)}")
     _validate_sizes(cfg)
-    _validate_base(cfg)
-    return dataclasses.replace(cfg, alpha=alpha, mu_abs=mu_abs, eps=eps, **ranges)
-
-
-# Upper bounds of the tuning counts: beyond them one study runs for days.
-TUNE_CAPS = {"heldout.sets": 1000, "refine.steps": 10_000,
-             "refine.lyapunov_samples": 100_000_000}
+    if cfg.base_config is not None:  # the base synthesis config is valid, before any worker
+        try:
+            synthesis.load_config(cfg.base_config)
+        except synthesis.ConfigError as err:
+            raise TuneConfigError(f"tune config key 'base.config': {err}") from None
 
 
 def _validate_sizes(cfg: TuneConfig) -> None:
@@ -261,10 +260,6 @@ def _validate_sizes(cfg: TuneConfig) -> None:
     except ValueError as err:
         _fail("objective.dt", cfg.dt, f"must give a valid time grid with objective.dt_save = "
               f"{cfg.dt_save!r} and objective.t_final = {cfg.t_final!r} ({err})")
-    for key, value in (("heldout.sets", cfg.heldout_sets), ("refine.steps", cfg.refine_steps),
-                       ("refine.lyapunov_samples", cfg.refine_lyapunov_samples)):
-        if value > TUNE_CAPS[key]:
-            _fail(key, value, f"must be <= {TUNE_CAPS[key]:,}")
     try:
         check_steps(cfg.t_final / cfg.dt, f"tune config: objective.t_final = {cfg.t_final:g} s "
                     f"/ objective.dt = {cfg.dt:g} s", hint="raise dt or lower t_final")
@@ -277,26 +272,10 @@ def _validate_sizes(cfg: TuneConfig) -> None:
                          f"{key}.n_profiles = {which.n_profiles} = {pairs:.3g} pairs",
                          hint="fewer pairs")
         check_memory(BYTES_PER_CALL_TRAJECTORY * cfg.chunk_size,
-                     f"tune config: objective.chunk_size = {cfg.chunk_size}",
+                     f"tune config key 'objective.chunk_size' = {cfg.chunk_size}",
                      hint="lower objective.chunk_size")
     except InputError as err:
         raise TuneConfigError(str(err)) from None
-
-
-def _validate_base(cfg: TuneConfig) -> None:
-    """The base synthesis configuration exists and is valid, before any worker starts."""
-    if cfg.base_preset is not None and cfg.base_preset not in synthesis.PRESETS:
-        _fail("base.preset", cfg.base_preset, f"allowed: {', '.join(synthesis.PRESETS)}")
-    if cfg.formulation is not None and cfg.formulation not in synthesis.FORMULATIONS:
-        _fail("base.formulation", cfg.formulation,
-              f"allowed: {', '.join(synthesis.FORMULATIONS)}")
-    if cfg.base_config is not None:
-        if not isinstance(cfg.base_config, str):
-            _fail("base.config", cfg.base_config, "must be the path of a synthesis TOML file")
-        try:
-            synthesis.load_config(cfg.base_config)
-        except synthesis.ConfigError as err:
-            raise TuneConfigError(f"tune config key 'base.config': {err}") from None
 
 
 def load_tune_config(path: str | Path) -> TuneConfig:
@@ -695,8 +674,8 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 
 # the TOML key of each TuneConfig field ("search.n_ic" -> "objective.n_ic")
-_TOML_KEY = {target: f"{section}.{key}" for section, keys in _KEYS.items()
-             for key, target in keys.items()}
+_TOML_KEY = {k.field or key: f"{section}.{key}" for section, keys in SCHEMA.sections.items()
+             for key, k in keys.items()}
 
 
 def _config_json(cfg: TuneConfig) -> dict:

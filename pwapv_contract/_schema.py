@@ -128,6 +128,19 @@ def declare(kind: str | tuple[str, ...], *rules: Rule, **kw: Any) -> Key:
     return Key(kind, rules, **kw)
 
 
+def with_defaults(keys: dict[str, Key], source: Any) -> dict[str, Key]:
+    """`keys` with each default read from the result's own default `source` (its attribute
+    `field`, dotted for a nested one, or the key's name), so that a default is declared once,
+    in the result's dataclass."""
+    def read(path: str) -> Any:
+        value = source
+        for part in path.split("."):
+            value = getattr(value, part)
+        return value
+    return {name: dataclasses.replace(k, default=read(k.field or name))
+            for name, k in keys.items()}
+
+
 def _shown(value: Any) -> Any:
     return [_shown(v) for v in value] if isinstance(value, tuple) else value
 

@@ -507,7 +507,7 @@ CASES: list[Case] = [
     T("eps-length", r"search\.eps' .*must be a list of 6 intervals",
       {"search": {"eps": "[[1.0, 2.0]]"}}),
     T("level-unknown", r"objective\.level' = 'wheel'", {"objective": {"level": '"wheel"'}}),
-    T("t-final-zero", r"'t_final' = 0\.0: must be a number > 0",
+    T("t-final-zero", r"objective\.t_final' = 0\.0: must be a number > 0",
       {"objective": {"t_final": "0.0"}}),
     T("dt-not-dividing", r"objective\.dt' = 0\.03: must give a valid time grid",
       {"objective": {"dt": "0.03"}}),
@@ -517,7 +517,7 @@ CASES: list[Case] = [
       {"objective": {"n_ic": "0"}}),
     T("n-ic-memory", r"objective\.n_ic = 1000000000 x objective\.n_profiles = 2 = 2e\+09 pairs "
       r"needs about .* GB of memory", {"objective": {"n_ic": "1000000000"}}),
-    T("chunk-size-1e9", r"objective\.chunk_size = 1000000000 needs about",
+    T("chunk-size-1e9", r"objective\.chunk_size' = 1000000000 needs about",
       {"objective": {"chunk_size": "1000000000"}}),
     T("theta-range-huge", r"objective\.theta_range' = \[-1e\+300, 1e\+300\]: must lie within "
       r"\|theta\| <= 10 pi", {"objective": {"theta_range": "[-1e300, 1e300]"}}),
