@@ -35,30 +35,28 @@ from scipy import stats
 import pwapv_jax as pj
 import synthesis
 from pwapv_contract import (
-    check_memory,
-    check_steps,
-    InputError,
-    LEVELS,
-    read_config,
-    save_artifact,
-    state_bound,
-    state_bound_text,
-    validate_artifact,
-)
-from pwapv_contract._lock import atomic_output, hold_output, write_atomic
-from pwapv_contract._schema import (
     above,
     at_least,
     at_most,
+    check_memory,
+    check_steps,
     ConfigInputError,
     declare,
     finite_number,
+    InputError,
     Key,
+    LEVELS,
     one_of,
+    read_config,
     Rule,
+    save_artifact,
     Schema,
+    state_bound,
+    state_bound_text,
+    validate_artifact,
     with_defaults,
 )
+from pwapv_contract._lock import atomic_output, hold_output, write_atomic
 from pwapv_jax._sweep import BYTES_PER_CALL_TRAJECTORY, BYTES_PER_PAIR
 
 from ._console import optuna_log_level, Progress, verbosity_of

@@ -1,7 +1,8 @@
 """The contract layer of pwapv-jax: what both halves agree on, and nothing else.
 
 The `pwapv-controller/2` artifact (format 1 still loads; reading, writing, validation,
-hashing), reading the project's input files, and the thesis's numbers. It imports numpy and
+hashing), reading the project's input files, the one way to declare and check a config
+file (`Schema`), and the thesis's numbers. It imports numpy and
 the standard library only: never cvxpy, never JAX, and never `synthesis`, `pwapv_jax` or
 `pwapv` (the layers above it; `tests/test_layers.py` checks this).
 """
@@ -37,5 +38,22 @@ from ._limits import (
     limit_value as limit_value,
     state_bound as state_bound,
     state_bound_text as state_bound_text,
+)
+from ._schema import (
+    above as above,
+    ABSENT as ABSENT,
+    at_least as at_least,
+    at_most as at_most,
+    ConfigInputError as ConfigInputError,
+    declare as declare,
+    FINITE as FINITE,
+    finite_number as finite_number,
+    Key as Key,
+    one_of as one_of,
+    REQUIRED as REQUIRED,
+    Rule as Rule,
+    Schema as Schema,
+    with_defaults as with_defaults,
+    within as within,
 )
 from ._version import __version__ as __version__

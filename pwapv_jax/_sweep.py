@@ -31,31 +31,29 @@ from typing import Any
 import numpy as np
 
 from pwapv_contract import (
+    above,
+    ABSENT,
     check_memory,
     check_steps,
+    ConfigInputError,
+    declare,
     DEFAULT_MAX_MEMORY_GB,
     DEFAULT_MAX_STEPS,
     DERIVATIVES,
     divides,
     InputError,
+    Key,
     LEVELS,
+    one_of,
     read_config,
+    REQUIRED,
     RK4_REAL_STABILITY,
+    Rule,
+    Schema,
     state_bound,
     state_bound_text,
 )
 from pwapv_contract._lock import atomic_output, hold_output, temp_path
-from pwapv_contract._schema import (
-    above,
-    ABSENT,
-    ConfigInputError,
-    declare,
-    Key,
-    one_of,
-    REQUIRED,
-    Rule,
-    Schema,
-)
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._metrics import INCLUDE_S1

@@ -31,6 +31,7 @@ from ._config import (
     check_size as check_size,
     Config as Config,
     config_from_dict as config_from_dict,
+    CONFIG_SCHEMA as CONFIG_SCHEMA,
     ConfigError as ConfigError,
     FORMULATIONS as FORMULATIONS,
     load_config as load_config,

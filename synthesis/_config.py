@@ -8,23 +8,22 @@ from pathlib import Path
 from typing import Any
 
 from pwapv_contract import (
-    check_memory,
-    DEFAULT_MAX_MEMORY_GB,
-    InputError,
-    read_config,
-    thesis,
-)
-from pwapv_contract._schema import (
     above,
     at_least,
     at_most,
+    check_memory,
     ConfigInputError,
     declare,
+    DEFAULT_MAX_MEMORY_GB,
     FINITE,
+    InputError,
     Key,
     one_of,
+    read_config,
     Rule,
     Schema,
+    thesis,
+    with_defaults,
     within,
 )
 
@@ -200,9 +199,9 @@ class Config:
         """
         data: dict[str, dict[str, Any]] = {}
         for key, value in changes.items():
-            section = next((s for s, keys in SCHEMA.sections.items() if key in keys), None)
+            section = next((s for s, keys in CONFIG_SCHEMA.sections.items() if key in keys), None)
             if section is None:
-                raise SCHEMA.unknown(key, [k for keys in SCHEMA.sections.values()
+                raise CONFIG_SCHEMA.unknown(key, [k for keys in CONFIG_SCHEMA.sections.values()
                                            for k in keys], section="")
             data.setdefault(section, {})[key] = value
         return config_from_dict(data, base=self)
@@ -287,17 +286,13 @@ def _edges_increase(edges: tuple) -> bool:
 def _sections(**sections: tuple[type, dict[str, Key]]) -> dict[str, dict[str, Key]]:
     """Each section's keys with their defaults taken from its dataclass, which must declare
     exactly these fields (one declaration of each default: the dataclass's)."""
-    out = {}
     for name, (cls, keys) in sections.items():
-        defaults = {f.name: f.default for f in dataclasses.fields(cls)}
-        if set(defaults) != set(keys):
+        if {f.name for f in dataclasses.fields(cls)} != set(keys):
             raise TypeError(f"[{name}]: the schema's keys differ from {cls.__name__}'s fields")
-        out[name] = {k: dataclasses.replace(key, default=defaults[k]) for k, key in
-                     keys.items()}
-    return out
+    return {name: with_defaults(keys, cls()) for name, (cls, keys) in sections.items()}
 
 
-SCHEMA = Schema("config", _sections(
+CONFIG_SCHEMA = Schema("config", _sections(
     vehicle=(Vehicle, {k: _physical(f"vehicle.{k}") for k in
                        ("mass", "inertia", "half_track", "wheel_radius")}),
     motor=(Motor, {k: _physical(f"motor.{k}") for k in ("K_b", "K_m", "R_a", "L_a")}),
@@ -351,14 +346,14 @@ SCHEMA = Schema("config", _sections(
         "iterations": _count("region.iterations", 1),
         "sample_points": _count("region.sample_points", 1000)}),
 ), ConfigError)
-_fail = SCHEMA.fail
+_fail = CONFIG_SCHEMA.fail
 
 
 def _validate(cfg: Config) -> None:
-    """Every key's own checks (`SCHEMA`), then the checks across keys."""
-    for name in SCHEMA.sections:
+    """Every key's own checks (`CONFIG_SCHEMA`), then the checks across keys."""
+    for name in CONFIG_SCHEMA.sections:
         sec = getattr(cfg, name)
-        SCHEMA.check_section(name, {f.name: getattr(sec, f.name)
+        CONFIG_SCHEMA.check_section(name, {f.name: getattr(sec, f.name)
                                     for f in dataclasses.fields(sec)})
     p, a, m = cfg.path, cfg.approximation, cfg.lmi
     if p.curvature_min >= p.curvature_max:
@@ -446,7 +441,7 @@ def config_from_dict(data: dict[str, Any], base: Config | None = None) -> Config
     """
     base = base or Config()
     kwargs: dict[str, Any] = {}
-    for name, table in SCHEMA.given(data).items():
+    for name, table in CONFIG_SCHEMA.given(data).items():
         values = {key: tuple(tuple(x) if isinstance(x, list) else x for x in value)
                   if isinstance(value, list) else value  # nested lists (region.contains) too,
                   for key, value in table.items()}  # so that configs compare equal

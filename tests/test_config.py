@@ -1,12 +1,15 @@
 """Configuration: every bad value gets an error naming the key, the value and the rule."""
 
+import dataclasses
 import math
+import re
 from pathlib import Path
 
 import pytest
 
 import synthesis
 from pwapv.cli import main
+from pwapv_contract import ABSENT, ConfigInputError, InputError, REQUIRED, Schema
 
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -182,3 +185,124 @@ def test_memory_estimate_grows_with_the_sizes_and_refuses_above_the_limit():
     with pytest.raises(synthesis.ConfigError, match=r"above the limit of 0\.01 GB"):
         synthesis.check_size(base, max_memory_gb=0.01)
     synthesis.check_size(base.replace(samples=100_000), max_memory_gb=30.0)  # configurable
+
+
+# ---- one config mechanism (issue 10): each error form, for each of the three config kinds --
+def _kinds():
+    from pwapv import _tune
+    from pwapv_jax import _sweep
+
+    sweep_doc = {"initial_conditions": {"theta": [-1.0, 1.0], "s1": [-0.1, 0.1],
+                                        "y1": [-0.1, 0.1],
+                                        "counts": {"theta": 1, "s1": 1, "y1": 1}}}
+    return {  # kind: (build from parsed TOML, its schema, its error class, a valid document)
+        "synthesis": (synthesis.config_from_dict, synthesis.CONFIG_SCHEMA,
+                      synthesis.ConfigError, {}),
+        "sweep": (_sweep.SweepConfig.from_dict, _sweep.SCHEMA, _sweep.SweepInputError,
+                  sweep_doc),
+        "tune": (_tune.tune_config_from_dict, _tune.SCHEMA, _tune.TuneConfigError, {}),
+    }
+
+
+def _with(doc, section, key, value):
+    out = {s: dict(keys) for s, keys in doc.items()}
+    out.setdefault(section, {})[key] = value
+    return out
+
+
+# kind, section, key, bad value, the rule the message must state after the value
+FORMS = {
+    "wrong type": [("synthesis", "lmi", "alpha", "x", "must be a finite number"),
+                   ("sweep", "simulation", "dt", "x", "must be a finite number"),
+                   ("tune", "objective", "dt", "x", "must be a finite number"),
+                   ("synthesis", "approximation", "inflate", 1, "must be true or false"),
+                   ("sweep", "simulation", "chunk_size", 5.0, "must be an integer"),
+                   ("tune", "heldout", "sets", True, "must be an integer")],
+    "out of range": [("synthesis", "vehicle", "mass", 1e308,
+                      r"must be in [0.01, 10000] kg (a physical range"),
+                     ("sweep", "profiles", "n_pieces", 10**6, "must be an integer in [1, 1000]"),
+                     ("tune", "heldout", "sets", 10**6, "must be <= 1,000"),
+                     ("synthesis", "lmi", "solver", "MOSEK", "allowed: CLARABEL, SCS"),
+                     ("sweep", "simulation", "level", "wheel",
+                      "allowed: kinematic, dynamic, actuator"),
+                     ("tune", "objective", "level", "wheel",
+                      "allowed: kinematic, dynamic, actuator")],
+}
+CASES = [(form, *case) for form, cases in FORMS.items() for case in cases]
+
+
+@pytest.mark.parametrize("form,kind,section,key,value,rule", CASES,
+                         ids=[f"{c[0]}-{c[1]}-{c[3]}" for c in CASES])
+def test_one_error_form_for_a_bad_value(form, kind, section, key, value, rule):
+    build, schema, error, doc = _kinds()[kind]
+    build(doc)  # the document itself is valid
+    expected = f"{schema.what} key '{section}.{key}' = {value!r}: {rule}"
+    with pytest.raises(error) as info:
+        build(_with(doc, section, key, value))
+    assert str(info.value).startswith(expected), (str(info.value), expected)
+    assert isinstance(info.value, InputError) and isinstance(info.value, ConfigInputError)
+
+
+UNKNOWN = [("synthesis", "lmi", "alpah", "alpha"), ("sweep", "simulation", "dtt", "dt"),
+           ("tune", "search", "alpah", "alpha")]
+
+
+@pytest.mark.parametrize("kind,section,key,close", UNKNOWN, ids=[u[0] for u in UNKNOWN])
+def test_one_error_form_for_an_unknown_key_and_section(kind, section, key, close):
+    build, schema, error, doc = _kinds()[kind]
+    allowed = ", ".join(schema.sections[section])
+    with pytest.raises(error) as info:
+        build(_with(doc, section, key, 1))
+    assert str(info.value) == (f"{schema.what} key '{section}.{key}' is unknown; did you mean "
+                               f"'{close}'? allowed: {allowed}")
+    with pytest.raises(error, match=re.escape(
+            f"{schema.what} section '[{section}s]' is unknown; did you mean '[{section}]'?")):
+        build({**doc, f"{section}s": {}})
+    with pytest.raises(error, match=re.escape(
+            f"{schema.what} section '[{section}]' must be a table, found 3")):
+        build({**doc, section: 3})
+
+
+@pytest.mark.parametrize("kind", ["synthesis", "sweep", "tune"])
+def test_one_error_form_for_a_missing_required_key(kind):
+    build, schema, error, doc = _kinds()[kind]
+    if kind == "sweep":  # the sweep's initial-condition box is required
+        doc = {"initial_conditions": {k: v for k, v in doc["initial_conditions"].items()
+                                      if k != "s1"}}
+        with pytest.raises(error, match=re.escape(
+                "sweep config key 'initial_conditions.s1' is required")):
+            build(doc)
+        return
+    # every synthesis and tune key has a default (an empty file is the default config); the
+    # same schema with one key made required refuses a file without it
+    assert not any(k.default is REQUIRED for keys in schema.sections.values()
+                   for k in keys.values())
+    section, (key, k) = next(iter(schema.sections.items()))[0], next(iter(
+        next(iter(schema.sections.values())).items()))
+    strict = Schema(schema.what, {**schema.sections, section: {
+        **schema.sections[section], key: dataclasses.replace(k, default=REQUIRED)}},
+        schema.error)
+    with pytest.raises(error, match=re.escape(
+            f"{schema.what} key '{section}.{key}' is required")):
+        strict.parse(doc)
+    assert strict.parse({section: {key: k.default}})[section][key] == k.default
+
+
+@pytest.mark.parametrize("kind", ["synthesis", "sweep", "tune"])
+def test_the_defaults_are_the_results_own(kind):
+    """The schema's defaults are those of the result an empty (or minimal) file gives."""
+    build, schema, _, doc = _kinds()[kind]
+    cfg = build(doc)
+    for section, keys in schema.sections.items():
+        for name, k in keys.items():
+            if kind == "synthesis":
+                got = getattr(getattr(cfg, section), name)
+            elif kind == "sweep":
+                got = getattr(cfg, section).get(name, ABSENT)
+            else:
+                got = cfg
+                for part in (k.field or name).split("."):
+                    got = getattr(got, part)
+            if kind == "sweep" and name in doc.get(section, {}):
+                continue
+            assert got == k.default, (section, name)
