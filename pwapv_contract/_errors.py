@@ -7,6 +7,6 @@ class InputError(ValueError):
 
     The layers subclass it (`ArtifactError`, `ProfileError`, and through `ConfigInputError`
     the three configs' `synthesis.ConfigError`, `SweepInputError` and `TuneConfigError`), so a
-    caller
-    tells bad input from a bug by `isinstance(err, InputError)`: any other exception is a bug.
+    caller tells bad input from a bug by `isinstance(err, InputError)`: any other exception is
+    a bug.
     """

@@ -16,6 +16,7 @@ from pwapv_contract import (
     declare,
     DEFAULT_MAX_MEMORY_GB,
     FINITE,
+    finite_number,
     InputError,
     Key,
     one_of,
@@ -224,10 +225,6 @@ def _broadcast_mu(mu: Any, M: int) -> tuple[float, ...]:
     return mu  # left for the schema to reject with the value as given
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 # Sane physical ranges of a wheeled mobile robot and its path, [low, high] and the unit; a
 # value outside is a typo (a unit slip, 1e308, a subnormal 1e-320), and would otherwise only
 # overflow the PWA fit or the LMIs into an error about some other key.
@@ -300,7 +297,7 @@ CONFIG_SCHEMA = Schema("config", _sections(
                      ("speed", "curvature_min", "curvature_max", "curvature_rate_max")}),
     partition=(Partition, {"edges": declare(
         "list",
-        Rule(lambda e: len(e) >= 3 and all(_is_number(x) for x in e),
+        Rule(lambda e: len(e) >= 3 and all(finite_number(x) for x in e),
              "must be a list of at least 3 finite numbers"),
         Rule(_edges_increase, "must be strictly increasing"),
         Rule(lambda e: abs(e[0] + math.pi) <= 1e-9 and abs(e[-1] - math.pi) <= 1e-9,
@@ -316,7 +313,7 @@ CONFIG_SCHEMA = Schema("config", _sections(
     lmi=(LMI, {
         "formulation": declare("string", one_of(FORMULATIONS)),
         "alpha": _nonnegative(),
-        "mu": Key(("number", "list"), each=(Rule(lambda v: _is_number(v) and v < 0,
+        "mu": Key(("number", "list"), each=(Rule(lambda v: finite_number(v) and v < 0,
                                                  "must be < 0"),)),
         "eps": _vector(6, "must be a list of 6 numbers (eps_1 ... eps_6)"),
         "k_lim": _positive(), "lambda_max": _positive(),
@@ -335,7 +332,7 @@ CONFIG_SCHEMA = Schema("config", _sections(
                                    "the certified region)")),
         "box_s1": _positive("must be a number > 0"), "box_y1": _positive("must be a number > 0"),
         "contains": declare("list", Rule(lambda c: all(
-            isinstance(x, tuple) and len(x) == 3 and all(_is_number(e) for e in x) for x in c),
+            isinstance(x, tuple) and len(x) == 3 and all(finite_number(e) for e in x) for x in c),
             "must be a list of [theta, s1, y1] points")),
         "tradeoff": declare("string", one_of(TRADEOFFS)),
         "relax": declare("number", above(0, "must be a number > 0"), at_most(1, "must be in "
