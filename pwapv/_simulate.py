@@ -102,6 +102,7 @@ class SimulateRequest:
     k_vel: float | None
     k_torque: float | None
     out: Path
+    dead_zone: float | None = None
 
 
 def _positive(option: str, value, what: str, allow_none: bool = False) -> float | None:
@@ -135,13 +136,24 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
     if saturation is not None and level != "actuator":
         warn(f"--saturation only acts at the actuator level; level '{level}' ignores it")
         saturation = None
+    dead_zone = getattr(args, "dead_zone", None)
+    if dead_zone is not None:
+        if not (math.isfinite(dead_zone) and dead_zone >= 0):
+            raise InputError(f"--dead-zone: expected a width >= 0 V, found {dead_zone}")
+        if level != "actuator":
+            raise InputError(f"--dead-zone: acts on the voltages: expected --level actuator, "
+                             f"found {level!r}")
+    integrator = getattr(args, "integrator", None) or "tsit5"
+    if integrator == "exp-motor" and level != "actuator":
+        raise InputError(f"--integrator exp-motor: integrates the motor currents: expected "
+                         f"--level actuator, found {level!r}")
     gains = {key: _positive(f"--{key.replace('_', '-')}", getattr(args, key, None),
                             "gain [1/s]", allow_none=True) for key in ("k_vel", "k_torque")}
     out = check_output_file(args.out, force=getattr(args, "force", False), suffix=".npz")
     return SimulateRequest(level=level, x0=x0, t_final=t_final, dt=dt, dt_save=dt_save,
-                           integrator=getattr(args, "integrator", None) or "tsit5",
+                           integrator=integrator,
                            derivatives=args.derivatives, saturation=saturation, out=out,
-                           **gains)
+                           dead_zone=dead_zone, **gains)
 
 
 def _load(args: argparse.Namespace, req: SimulateRequest):
@@ -161,18 +173,18 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
         warn(f"the profile {problem}; the controller's design does not cover it")
     try:
         loop = pj.ClosedLoop.from_artifact(artifact, req.level, req.derivatives, req.k_vel,
-                                           req.k_torque, req.saturation)
+                                           req.k_torque, req.saturation, req.dead_zone)
     except ArtifactError as err:  # the loader checks the format; this, the numbers
         raise ArtifactError(f"--controller '{args.controller}': {err}") from None
     plant = loop.plant
-    if loop.saturate and req.integrator == "rk4":
+    if loop.saturate and req.integrator == "rk4":  # --saturation or --dead-zone
         # While a voltage is clipped, R_a·i is no longer cancelled: the electrical pole
         # −R_a/L_a returns, and explicit RK4 is stable only for dt·R_a/L_a ≤ 2.785.
         pole = float(plant.R_a / plant.L_a)
         if req.dt * pole > RK4_REAL_STABILITY:
             warn(f"with --saturation the motor pole −R_a/L_a = {-pole:.3g} 1/s is not "
                  f"cancelled while clipping; RK4 needs dt < {RK4_REAL_STABILITY / pole:.2g} s "
-                 f"(dt = {req.dt:g}); consider --integrator tsit5")
+                 f"(dt = {req.dt:g}); consider --integrator exp-motor")
     return profile, artifact, loop
 
 
@@ -234,9 +246,10 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     **Arguments** (from the parser): `controller` artifact path, `profile` JSON path, `level`,
     `x0`, `t_final` [s], `derivatives`, `out` npz path (must end in .npz), and optionally
-    `force` (overwrite `out`), `require_certified`, `saturation` [V], `integrator` ("tsit5" or
-    "rk4"), `dt` [s] (RK4 step), `dt_save` [s], `k_vel` and `k_torque` [1/s] (backstepping
-    gains; None means the thesis's α/2), `verbosity` (-1, 0, 1).
+    `force` (overwrite `out`), `require_certified`, `saturation` [V], `dead_zone` [V],
+    `integrator` ("tsit5", "rk4" or "exp-motor"), `dt` [s] (fixed step), `dt_save` [s],
+    `k_vel` and `k_torque` [1/s] (backstepping gains; None means the thesis's α/2),
+    `verbosity` (-1, 0, 1).
 
     **Returns:** 0 on success. **Raises:** `InputError` (exit 2) on bad input, before anything
     slow; `NotCertified` (exit 3) under `require_certified`; `SolverFailure` (exit 1) if the

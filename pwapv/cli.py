@@ -152,9 +152,14 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     _certified_option(p)
     p.add_argument("--saturation", type=float, default=None, metavar="VOLTS",
                    help="clip the motor voltages to ±VOLTS (actuator level; off by default)")
-    p.add_argument("--integrator", choices=("tsit5", "rk4"), default="tsit5",
-                   help="adaptive diffrax Tsit5 (reference) or fixed-step RK4")
-    p.add_argument("--dt", type=float, default=0.01, help="RK4 step [s]")
+    p.add_argument("--dead-zone", type=float, default=None, metavar="VOLTS",
+                   help="symmetric dead-zone of width VOLTS on each motor voltage: no output "
+                        "for |V| <= VOLTS, then V -/+ VOLTS (actuator level; off by default)")
+    p.add_argument("--integrator", choices=("tsit5", "rk4", "exp-motor"), default="tsit5",
+                   help="adaptive diffrax Tsit5 (reference), fixed-step RK4, or fixed-step "
+                        "exp-motor (actuator level: exact motor pole while a voltage is "
+                        "clipped, so dt = 0.01 s works with --saturation)")
+    p.add_argument("--dt", type=float, default=0.01, help="fixed step [s] (rk4, exp-motor)")
     p.add_argument("--dt-save", type=float, default=0.1,
                    help="sampling interval of the output [s]")
     p.add_argument("--k-vel", type=float, default=None, metavar="GAIN",

@@ -32,6 +32,7 @@ import pwapv_contract as contract
 from ._controller import _mm, PWAPVController
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
 from ._model import (
+    actuator,
     body_accelerations,
     kinematics,
     motor_torque_rates,
@@ -80,6 +81,8 @@ class ClosedLoop(eqx.Module):
       α/2 for both.
     - `k_torque`: (2,) gains [1/s] of the torque errors ξ_TR, ξ_TL in (5.31); thesis α/2.
     - `v_max`: () voltage limit [V], applied only when `saturate` is true.
+    - `dead_zone`: () width d [V] of a symmetric dead-zone on each voltage (no output for
+      |V| ≤ d, then V ∓ d), applied before the clip; 0 means none.
     - `target`: the target's speed law (`Target`; `fixed` is the thesis's ṡ = u_des).
     - `level` (static): "kinematic", "dynamic" or "actuator".
     - `derivatives` (static): "thesis" or "exact".
@@ -92,6 +95,7 @@ class ClosedLoop(eqx.Module):
     k_torque: Pair
     v_max: Scalar
     target: Target = eqx.field(default_factory=Target.make)
+    dead_zone: Scalar = eqx.field(default_factory=lambda: jnp.asarray(0.0))
     level: str = eqx.field(static=True, default="kinematic")
     derivatives: str = eqx.field(static=True, default="thesis")
     saturate: bool = eqx.field(static=True, default=False)
@@ -111,9 +115,10 @@ class ClosedLoop(eqx.Module):
             if jnp.shape(getattr(self, name)) != (2,):
                 raise ValueError(f"ClosedLoop.{name}: expected shape (2,), found "
                                  f"{jnp.shape(getattr(self, name))}")
-        if jnp.shape(self.v_max) != ():
-            raise ValueError(f"ClosedLoop.v_max: expected a scalar, found shape "
-                             f"{jnp.shape(self.v_max)}")
+        for name in ("v_max", "dead_zone"):
+            if jnp.shape(getattr(self, name)) != ():
+                raise ValueError(f"ClosedLoop.{name}: expected a scalar, found shape "
+                                 f"{jnp.shape(getattr(self, name))}")
         if self.target.mode == "lmi" and jnp.shape(self.target.Yv0)[:1] != (self.controller.M,):
             raise ValueError(f"ClosedLoop.target: expected Y_v gains for "
                              f"{self.controller.M} regions, found shape "
@@ -122,7 +127,8 @@ class ClosedLoop(eqx.Module):
     @classmethod
     def build(cls, controller: PWAPVController, plant: Plant, level: str = "kinematic",
               derivatives: str = "thesis", k_vel=None, k_torque=None,
-              v_max: float | None = None, target: Target | None = None) -> "ClosedLoop":
+              v_max: float | None = None, target: Target | None = None,
+              dead_zone: float | None = None) -> "ClosedLoop":
         """Convenience constructor; gains default to the thesis's α/2.
 
         **Arguments:**
@@ -132,7 +138,20 @@ class ClosedLoop(eqx.Module):
         - `k_vel`, `k_torque`: scalar or (2,) gains [1/s], or None for α/2.
         - `v_max`: voltage limit [V]; None (default) means no saturation.
         - `target`: the target's speed law; None means the thesis's fixed speed.
+        - `dead_zone`: dead-zone width d [V] on each voltage; None (default) or 0 means none.
+
+        **Raises:** `ValueError` if `v_max` is not positive or `dead_zone` is negative, or
+        either is given below the actuator level.
         """
+        if v_max is not None and not float(v_max) > 0:
+            raise ValueError(f"ClosedLoop.build: v_max: expected a positive voltage, found "
+                             f"{v_max}")
+        if dead_zone is not None and not float(dead_zone) >= 0:
+            raise ValueError(f"ClosedLoop.build: dead_zone: expected a width >= 0 V, found "
+                             f"{dead_zone}")
+        if level != "actuator" and (v_max is not None or dead_zone):
+            raise ValueError(f"ClosedLoop.build: v_max and dead_zone act on the voltages: "
+                             f"expected level 'actuator', found {level!r}")
         half_alpha = controller.alpha / 2
 
         def gain(g):
@@ -143,13 +162,16 @@ class ClosedLoop(eqx.Module):
             controller=controller, plant=plant, k_vel=gain(k_vel), k_torque=gain(k_torque),
             v_max=jnp.asarray(jnp.inf if v_max is None else float(v_max)),
             target=Target.make(M=controller.M, n=controller.n) if target is None else target,
-            level=level, derivatives=derivatives, saturate=v_max is not None,
+            dead_zone=jnp.asarray(0.0 if dead_zone is None else float(dead_zone)),
+            level=level, derivatives=derivatives,
+            saturate=v_max is not None or bool(dead_zone),
         )
 
     @classmethod
     def from_artifact(cls, artifact: dict, level: str = "kinematic",
                       derivatives: str = "thesis", k_vel=None, k_torque=None,
-                      v_max: float | None = None) -> "ClosedLoop":
+                      v_max: float | None = None,
+                      dead_zone: float | None = None) -> "ClosedLoop":
         """The closed loop of a validated artifact: its controller, its robot (`Plant`) and
         its target's speed law (`Target`; an artifact without one has the fixed target).
 
@@ -157,7 +179,7 @@ class ClosedLoop(eqx.Module):
         """
         return cls.build(PWAPVController.from_artifact(artifact), Plant.from_artifact(artifact),
                          level, derivatives, k_vel, k_torque, v_max,
-                         Target.from_artifact(artifact))
+                         Target.from_artifact(artifact), dead_zone)
 
     # ---- layout -----------------------------------------------------------------------
     @property
@@ -333,11 +355,17 @@ class ClosedLoop(eqx.Module):
         return jnp.concatenate(parts)
 
     def applied_voltage(self, V: Pair) -> tuple[Pair, Flag]:
-        """The voltage the motors see (clipped if `saturate`) and whether a clip is active."""
+        """The voltage the motors see (through the dead-zone and the clip if `saturate`) and
+        whether a clip is active."""
+        Va, _ = self._actuate(V)
+        return Va, jnp.any(jnp.abs(V) - self.dead_zone > self.v_max) if self.saturate \
+            else jnp.asarray(False)
+
+    def _actuate(self, V: Pair) -> tuple[Pair, Pair]:
+        """(applied voltages, per wheel whether they no longer follow V): `_model.actuator`."""
         if not self.saturate:
-            return V, jnp.asarray(False)
-        Vc = jnp.clip(V, -self.v_max, self.v_max)
-        return Vc, jnp.any(jnp.abs(V) > self.v_max)
+            return V, jnp.zeros(2, bool)
+        return actuator(V, self.v_max, self.dead_zone)
 
     # ---- the loop ---------------------------------------------------------------------
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
@@ -352,18 +380,29 @@ class ClosedLoop(eqx.Module):
         With the fixed target the loop depends on time only through c(t) and ċ(t), so a batch
         that shares profiles can evaluate them once per profile (`pwapv_jax._evaluate`).
         """
+        return self.field_and_voltage(x, c, c_dot)[0]
+
+    def field_and_voltage(self, x: State, c: ScalarLike, c_dot: ScalarLike
+                          ) -> tuple[State, Pair]:
+        """`field` and the commanded (unclipped) voltages [V_R, V_L] [V] at `x` (zeros below
+        the actuator level): what the exponential integrator (`_integrate`) needs to find
+        the wheels whose voltage is clipped, where the backstepping no longer cancels the
+        motor pole R_a/L_a."""
         p = self.plant
+        none = jnp.zeros(2, x.dtype)  # no voltages below the actuator level
         if self.level == "kinematic":
             x1 = x[:3]
             s_dot = self.s_dot(x1, p.speed, c)
             x1_dot = kinematics(x1, p.speed, self.r_des(x1, c), c, s_dot)
-            return jnp.concatenate([x1_dot, s_dot[None]]) if self.target.designed else x1_dot
+            return (jnp.concatenate([x1_dot, s_dot[None]]) if self.target.designed
+                    else x1_dot), none
         if self.level == "dynamic":
-            return self._x2_dot(self.torque_law(x, c, c_dot), x, c)
+            return self._x2_dot(self.torque_law(x, c, c_dot), x, c), none
         T, u, r = x[:2], x[2], x[3]
-        V, _ = self.applied_voltage(self.voltage_law(x, c, c_dot))
+        V_cmd = self.voltage_law(x, c, c_dot)
+        V, _ = self._actuate(V_cmd)
         T_dot = motor_torque_rates(p, T, V, wheel_rates(p, u, r))
-        return jnp.concatenate([T_dot, self._x2_dot(T, x[2:], c)])
+        return jnp.concatenate([T_dot, self._x2_dot(T, x[2:], c)]), V_cmd
 
     def kinematic_state(self, x: State) -> KinState:
         """[θ, s1, y1] out of a state of this level."""

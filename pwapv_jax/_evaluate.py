@@ -53,7 +53,7 @@ from pwapv_contract import divides
 from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
-from ._integrate import _rk4_step, _rk4_step_at, curvature_at
+from ._integrate import curvature_at, fixed_step, fixed_step_at
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA
 from ._paths import CurvatureProfile
 
@@ -87,6 +87,7 @@ class EvalSettings(eqx.Module):
     - `window`: () the tolerance must hold over [t_final − window, t_final] [s].
     - `n_save` (static): number of metric samples after t = 0.
     - `save_every` (static): RK4 steps between samples (dt_save = save_every·dt).
+    - `method` (static): the fixed-step method, "rk4" or "exp-motor" (`_integrate`).
     - `include_s1` (static): whether s1 must settle too (it cannot shrink on straight segments
       when behind the target; see findings, so the strict definition is a choice); default
       `_metrics.INCLUDE_S1`.
@@ -99,6 +100,7 @@ class EvalSettings(eqx.Module):
     n_save: int = eqx.field(static=True)
     save_every: int = eqx.field(static=True)
     include_s1: bool = eqx.field(static=True, default=INCLUDE_S1)
+    method: str = eqx.field(static=True, default="rk4")
 
     def __check_init__(self):
         for name in ("dt", "theta_tol", "pos_tol", "window"):
@@ -112,7 +114,8 @@ class EvalSettings(eqx.Module):
     @classmethod
     def make(cls, t_final: float, dt: float = 0.05, dt_save: float = 0.5,
              theta_tol: float = THETA_TOL, pos_tol: float = POS_TOL,
-             window: float | None = None, include_s1: bool = INCLUDE_S1) -> EvalSettings:
+             window: float | None = None, include_s1: bool = INCLUDE_S1,
+             method: str = "rk4") -> EvalSettings:
         """Build from seconds, checking that `dt` divides `dt_save` and `dt_save` divides
         `t_final`.
 
@@ -141,7 +144,8 @@ class EvalSettings(eqx.Module):
                              f"{t_final}, found {dt_save}")
         return cls(dt=jnp.asarray(float(dt)), theta_tol=jnp.asarray(float(theta_tol)),
                    pos_tol=jnp.asarray(float(pos_tol)), window=jnp.asarray(float(window)),
-                   n_save=n_save, save_every=save_every, include_s1=bool(include_s1))
+                   n_save=n_save, save_every=save_every, include_s1=bool(include_s1),
+                   method=method)
 
     @property
     def dt_save(self) -> Scalar:
@@ -259,13 +263,15 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: dict, stages, k,
     t = (k + 1) * (se * dt)
     if stages is None:
         t0 = k * (se * dt)
-        x, _ = jax.lax.scan(lambda y, j: (_rk4_step(loop, profile, t0 + j * dt, y, dt), None),
+        x, _ = jax.lax.scan(lambda y, j: (fixed_step(loop, profile, t0 + j * dt, y, dt,
+                                                     settings.method), None),
                             x, jnp.arange(se))
         c_end, rate_end = loop.curvature_at(t, x, profile)
     else:
         # (save_every, 3, 2): the rows t, t + dt/2, t + dt of each step
         steps = stages[2 * np.arange(se)[:, None] + np.arange(3)]
-        x, _ = jax.lax.scan(lambda y, st: (_rk4_step_at(loop, y, dt, st), None), x, steps)
+        x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st, settings.method),
+                                           None), x, steps)
         c_end, rate_end = stages[-1, 0], stages[-1, 1]
     window_start = settings.t_final.astype(dtype) - settings.window.astype(dtype)
     ok, finite, r, T, V, power, region, clipped = _sample(loop, settings, x, c_end, rate_end)

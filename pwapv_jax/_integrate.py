@@ -1,7 +1,21 @@
-"""Integrators for one closed-loop trajectory: diffrax Tsit5 (reference) and RK4 in `lax.scan`.
+"""Integrators for one closed-loop trajectory: diffrax Tsit5 (reference) and two fixed-step
+methods in `lax.scan`, RK4 and the exponential "exp-motor".
 
-Both take a single initial state and profile; batch with `jax.vmap` at the call site. Both
-are jit-compatible; their numbers of steps are static.
+All take a single initial state and profile; batch with `jax.vmap` at the call site. All are
+jit-compatible; their numbers of steps are static.
+
+"exp-motor" is for the actuator level under voltage limits. While a wheel's voltage is
+clipped (or inside a dead band) the applied voltage no longer depends on the commanded one,
+so the backstepping no longer cancels R_a·i and that wheel's torque obeys
+Ṫ = −(R_a/L_a)·T + (K_m/L_a)·(V_applied − K_b·φ̇), linear in T with the pole R_a/L_a = 10⁴ 1/s:
+RK4 would need dt·R_a/L_a ≤ 2.785. The step is the exponential Runge–Kutta method ETDRK4 of
+Cox & Matthews (2002) with the diagonal linear part L = −diag(λ) of
+`ClosedLoop.field_and_pole` at the step's start (λ_j = R_a/L_a on a clipped wheel's torque, 0
+elsewhere): the stiff part is integrated exactly (exp(−λ·dt)) and the rest, N = f − L·x, by
+the method's four stages at RK4's stage times. Where λ = 0 (nothing clipped) the step *is*
+classical RK4, bit for bit up to rounding, so an unsaturated run is unchanged. A wheel that
+enters or leaves the clip within a step costs a local error of order dt there (as a region
+facet already does for RK4), which the measurement in README.md bounds.
 """
 
 import diffrax
@@ -14,7 +28,8 @@ from jaxtyping import Array, Float
 import pwapv_contract as contract
 
 from ._closed_loop import ClosedLoop
-from ._custom_types import FlagPath, InputPath, RegionPath, State, StatePath, Times
+from ._custom_types import FlagPath, InputPath, Pair, RegionPath, State, StatePath, Times
+from ._model import body_accelerations, motor_torque_rates, wheel_rates
 from ._paths import CurvatureProfile
 
 
@@ -105,6 +120,196 @@ def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) ->
     return _rk4(lambda y, row: loop.field(y, row[0], row[1]), x, dt, stages)
 
 
+def _phi(z, k: int):
+    """φ_k(z) = Σ_j z^j/(j+k)! elementwise (φ_1 = (e^z − 1)/z, …), by the series near 0 and
+    the closed form elsewhere (the closed form cancels catastrophically near 0)."""
+    small = jnp.abs(z) < 1.0
+    zs = jnp.where(small, z, 0.0)
+    zb = jnp.where(small, 1.0, z)
+    closed = jnp.exp(zb)
+    term = jnp.ones_like(z)
+    for j in range(k):  # e^z − Σ_{j<k} z^j/j!
+        closed = closed - term
+        term = term * zb / (j + 1)
+    closed = closed / zb ** k
+    series = jnp.zeros_like(z)
+    fact = float(np.prod(np.arange(1, k + 1)))
+    zj = jnp.ones_like(z)
+    for j in range(18):  # |z| < 1: the tail is below 1/(18+k)! < 1e-16
+        series = series + zj / fact
+        zj = zj * zs
+        fact *= j + 1 + k
+    return jnp.where(small, series, closed)
+
+
+def _etd_rk4(fv, x: State, f0: State, lam: State, s0, dt) -> State:
+    """One ETDRK4 step (Cox & Matthews 2002) of ẋ = −λ∘x + N(x), N = f + λ∘x, from offset
+    `s0` [s] over `dt` [s] (may be 0). `fv(y, s)` returns (f(y), ...) at offset s; `f0` is
+    f(x) at s0; λ ≥ 0 (N,) is held over the step. With λ = 0 it is the classical RK4 step."""
+    z = -lam * dt
+    e_half, e_full = jnp.exp(z / 2), jnp.exp(z)
+    q = dt / 2 * _phi(z / 2, 1)
+    p1, p2, p3 = _phi(z, 1), _phi(z, 2), _phi(z, 3)
+    b1 = p1 - 3 * p2 + 4 * p3
+    b23 = 2 * p2 - 4 * p3
+    b4 = 4 * p3 - p2
+
+    def N(y, s):
+        return fv(y, s)[0] + lam * y
+
+    n0 = f0 + lam * x
+    a = e_half * x + q * n0
+    na = N(a, s0 + dt / 2)
+    b = e_half * x + q * na
+    nb = N(b, s0 + dt / 2)
+    c = e_half * a + q * (2 * nb - n0)
+    nc = N(c, s0 + dt)
+    return e_full * x + dt * (b1 * n0 + b23 * (na + nb) + b4 * nc)
+
+
+def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
+    """Per wheel at state `x` (field `f`, commanded voltages `V_cmd`): (the voltage's
+    rate [V/s] under the motor's present Ṫ, the torque rate D [N·m/s] the law commands, the
+    torque where the voltage leaves the clip [N·m] (with D frozen), the clip's steady torque
+    [N·m], clipped, in the dead band)."""
+    p = loop.plant
+    T = x[:2]
+    phi = wheel_rates(p, x[2], x[3])
+    D = motor_torque_rates(p, T, V_cmd, phi)  # the rate if the voltage were not limited
+    side = jnp.sign(V_cmd)
+    edge = loop.v_max + loop.dead_zone  # |V_cmd| beyond it is clipped
+    T_qs = p.K_m / p.R_a * (side * loop.v_max - p.K_b * phi)
+    # V_cmd = R_a·T/K_m + K_b·φ̇ + (L_a/K_m)·D: the torque at which V_cmd = ±edge
+    T_exit = p.K_m / p.R_a * (side * edge - p.K_b * phi - p.L_a / p.K_m * D)
+    clipped = jnp.abs(V_cmd) > edge
+    band = jnp.abs(V_cmd) < loop.dead_zone
+    return p.R_a / p.K_m * f[:2], D, T_exit, T_qs, clipped, band
+
+
+def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
+    """One exp-motor step of `dt` [s] from `x`; `fv(y, s)` returns (field, commanded voltages)
+    at offset s ∈ [0, dt] into the step.
+
+    The step has two parts, split where a wheel's clip is predicted to begin or end (so that
+    neither part meets a switch of the pole):
+
+    1. to τ, with the pole active on the wheels clipped (or in the dead band) at the start;
+       τ is where a clipped wheel whose law pulls it back has relaxed to the clip's edge
+       (exactly: T − T_qs decays as exp(−λ·t)), or 0.9 of the time an unclipped wheel's
+       voltage needs to reach a frozen range at its present rate, else dt;
+    2. from τ to dt, with the pole active where the wheel stays clipped (its law pushes
+       outward), sits in the dead band, or reaches a frozen range within the rest; a wheel
+       that leaves the clip starts it exactly on the clip's edge.
+    """
+    p = loop.plant
+    lam_m = p.R_a / p.L_a
+    pad = jnp.zeros(x.shape[0] - 2, x.dtype)
+    f0, V0 = fv(x, 0.0)
+    v_rate, D, T_exit, T_qs, clipped, band = _motor(loop, x, f0, V0)
+    frozen = clipped | band
+    side = jnp.sign(V0)
+    inward = clipped & (side * D < 0)
+    # the clipped wheel relaxes to T_exit, then leaves the clip
+    ratio = (x[:2] - T_qs) / jnp.where(inward, T_exit - T_qs, 1.0)
+    t_exit = jnp.where(inward & (ratio > 1), jnp.log(jnp.where(ratio > 1, ratio, 2.0)) / lam_m,
+                       0.0)
+    # an unclipped wheel: first time V_cmd + t·rate meets ±edge or ±dead_zone
+    edge = loop.v_max + loop.dead_zone
+    rate = jnp.where(v_rate == 0, 1e-300, v_rate)
+    cands = jnp.stack([(b - V0) / rate for b in (edge, -edge, loop.dead_zone,
+                                                 -loop.dead_zone)])
+    has_dz = loop.dead_zone > 0
+    ok = (cands > 0) & jnp.stack([True, True, has_dz, has_dz])[:, None]
+    t_hit = 0.9 * jnp.min(jnp.where(ok, cands, jnp.inf), axis=0)
+    tau_w = jnp.where(inward, t_exit, jnp.where(frozen, dt, t_hit))
+    tau = jnp.clip(jnp.min(tau_w), 0.0, dt)
+    lam1 = jnp.concatenate([jnp.where(frozen, lam_m, 0.0).astype(x.dtype), pad])
+    x_mid = _etd_rk4(fv, x, f0, jax.lax.stop_gradient(lam1), 0.0, tau)
+
+    def rest(y):
+        f1, V1 = fv(y, tau)
+        v1, D1, _, _, c1, band1 = _motor(loop, y, f1, V1)
+        stays = c1 & (jnp.sign(V1) * D1 > 0)
+        # A wheel that leaves the clip is put exactly on its edge (V_cmd = ±edge; it is
+        # within about |D|/λ of it after part 1), so that the explicit stages of part 2 do
+        # not see the pole; the field follows: Ṫ = D there, and u̇, ṙ are linear in T.
+        leaving = c1 & ~stays
+        dT = jnp.where(leaving, -p.K_m / p.R_a * (V1 - jnp.sign(V1) * edge), 0.0)
+        y = y.at[:2].add(dT)
+        f1 = f1.at[:2].set(jnp.where(leaving, D1, f1[:2]))
+        f1 = f1.at[2:4].add(body_accelerations(p, dT))
+        V1 = jnp.where(leaving, jnp.sign(V1) * edge, V1)
+        c1 = c1 & ~leaving
+        v1 = p.R_a / p.K_m * f1[:2]
+        ahead = V1 + (dt - tau) * v1
+        lo, hi = jnp.minimum(V1, ahead), jnp.maximum(V1, ahead)
+        reaches = ~c1 & ((jnp.maximum(jnp.abs(lo), jnp.abs(hi)) > edge)
+                         | (has_dz & (lo < loop.dead_zone) & (hi > -loop.dead_zone)))
+        stiff = stays | band1 | reaches
+        lam2 = jnp.concatenate([jnp.where(stiff, lam_m, 0.0).astype(y.dtype), pad])
+        return _etd_rk4(fv, y, f1, jax.lax.stop_gradient(lam2), tau, dt - tau)
+
+    return jax.lax.cond(tau < dt, rest, lambda y: y, x_mid)
+
+
+def _row_at(stages, s, dt):
+    """[c, ċ] at offset `s` ∈ [0, dt] into a step from its three stage rows (t, t + dt/2,
+    t + dt): c linear between the rows, ċ the row's at or before s (exact between knots of
+    a piecewise-linear profile, and exactly the rows at s = 0, dt/2, dt)."""
+    half = dt / 2
+    first = s < half
+    w = jnp.where(first, s / half, (s - half) / half)
+    c = jnp.where(first, stages[0, 0] + w * (stages[1, 0] - stages[0, 0]),
+                  stages[1, 0] + w * (stages[2, 0] - stages[1, 0]))
+    rate = jnp.where(first, stages[0, 1], jnp.where(s < dt, stages[1, 1], stages[2, 1]))
+    return c, rate
+
+
+def _exp_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) -> State:
+    """One exp-motor step of `loop`, given [c, ċ] at the stage times t, t + dt/2, t + dt."""
+    return _exp_motor(loop, lambda y, s: loop.field_and_voltage(y, *_row_at(stages, s, dt)),
+                      x, dt)
+
+
+def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt) -> State:
+    """One exp-motor step at time `t` [s] (the curvature read from `profile`)."""
+    return _exp_motor(
+        loop, lambda y, s: loop.field_and_voltage(y, *loop.curvature_at(t + s, y, profile)),
+        x, dt)
+
+
+# The fixed-step methods: name -> (step at [c, ċ] stage rows, step reading the profile).
+FIXED_STEP_METHODS = ("rk4", "exp-motor")
+
+
+def check_fixed_method(method: str, loop) -> None:
+    """**Raises:** `ValueError` unless `method` is a fixed-step method `loop` can use
+    ("exp-motor" needs a `ClosedLoop` at the actuator level: only there is a motor)."""
+    if method not in FIXED_STEP_METHODS:
+        raise ValueError(f"integrator: expected one of {', '.join(FIXED_STEP_METHODS)}, found "
+                         f"{method!r}")
+    if method == "exp-motor" and not (isinstance(loop, ClosedLoop)
+                                      and loop.level == "actuator"):
+        raise ValueError(f"integrator 'exp-motor': expected the PWAPV loop at level "
+                         f"'actuator' (it integrates the motor currents), found "
+                         f"{type(loop).__name__} at level {loop.level!r}")
+
+
+def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
+                  method: str = "rk4") -> State:
+    """One fixed step of `method` ("rk4" or "exp-motor") given [c, ċ] at the stage times."""
+    if method == "exp-motor":
+        return _exp_step_at(loop, x, dt, stages)
+    return _rk4_step_at(loop, x, dt, stages)
+
+
+def fixed_step(loop, profile: CurvatureProfile, t, x, dt, method: str = "rk4") -> State:
+    """One fixed step of `method` ("rk4" or "exp-motor") at time `t` [s] on `profile`."""
+    if method == "exp-motor":
+        return _exp_step(loop, profile, t, x, dt)
+    return _rk4_step(loop, profile, t, x, dt)
+
+
 def _rk4_step(loop, profile: CurvatureProfile, t, x, dt) -> State:
     """One RK4 step of `loop.vector_field(t, x, profile)` (any loop, e.g. the baseline's,
     whose curvature depends on its state)."""
@@ -112,8 +317,8 @@ def _rk4_step(loop, profile: CurvatureProfile, t, x, dt) -> State:
 
 
 def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float, dt: float,
-              n_save: int, save_every: int = 1) -> Trajectory:
-    """Fixed-step classical RK4 in `lax.scan` (the fast path for batches).
+              n_save: int, save_every: int = 1, method: str = "rk4") -> Trajectory:
+    """Fixed-step classical RK4 (or `method`) in `lax.scan` (the fast path for batches).
 
     **Arguments:**
 
@@ -122,11 +327,12 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
     - `n_save` (static): number of samples after the initial one.
     - `save_every` (static): steps between samples; samples are t0 + k·save_every·dt,
       k = 0..n_save.
+    - `method` (static): "rk4" or "exp-motor" (`FIXED_STEP_METHODS`, module docstring).
     """
     def inner(carry, j):
         x, k = carry
         t = t0 + (k * save_every + j) * dt  # from the index, so time does not drift
-        return (_rk4_step(loop, profile, t, x, dt), k), None
+        return (fixed_step(loop, profile, t, x, dt, method), k), None
 
     def outer(x, k):
         (x, _), _ = jax.lax.scan(inner, (x, k), jnp.arange(save_every))
@@ -149,8 +355,8 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
     - `x0`: (3,) kinematic initial error or a full (N,) state (see
       `ClosedLoop.initial_state`).
     - `t_final`: final time [s]; `dt_save`: sampling interval of the output [s].
-    - `method`: "tsit5" (reference, adaptive) or "rk4" (fixed step `dt`, which must divide
-      `dt_save`).
+    - `method`: "tsit5" (reference, adaptive), "rk4" or "exp-motor" (fixed step `dt`, which
+      must divide `dt_save`; "exp-motor" only at the actuator level, module docstring).
     """
     if not t_final > t0:
         raise ValueError(f"simulate: expected t_final > t0 = {t0}, found {t_final}")
@@ -162,14 +368,17 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
         ts = jnp.asarray(np.linspace(t0, t_final, n_save + 1))
         return _reference_jit(loop, profile, x0, ts, rtol=rtol, atol=atol,
                               max_steps=max_steps)
-    if method == "rk4":
-        return _rk4_jit(loop, profile, x0, t0, dt, n_save, contract.save_every(dt, dt_save))
-    raise ValueError(f"simulate: expected method 'tsit5' or 'rk4', found {method!r}")
+    if method in FIXED_STEP_METHODS:
+        check_fixed_method(method, loop)
+        return _rk4_jit(loop, profile, x0, t0, dt, n_save, contract.save_every(dt, dt_save),
+                        method)
+    raise ValueError(f"simulate: expected method 'tsit5', 'rk4' or 'exp-motor', found "
+                     f"{method!r}")
 
 
 @eqx.filter_jit
-def _rk4_jit(loop, profile, x0, t0, dt, n_save, save_every):
-    return solve_rk4(loop, profile, x0, t0, dt, n_save, save_every)
+def _rk4_jit(loop, profile, x0, t0, dt, n_save, save_every, method="rk4"):
+    return solve_rk4(loop, profile, x0, t0, dt, n_save, save_every, method)
 
 
 _reference_jit = eqx.filter_jit(solve_reference)

@@ -116,6 +116,22 @@ def motor_torque_rates(plant: Plant, T: Pair, V: Pair,
     return plant.K_m / plant.L_a * (V - plant.R_a * i - plant.K_b * phi_dot)
 
 
+def actuator(V: Pair, v_max: ScalarLike, dead_zone: ScalarLike) -> tuple[Pair, Pair]:
+    """The voltage the motors see from the commanded `V` [V], and where it stops following V.
+
+    A symmetric dead-zone of width `dead_zone` = d ≥ 0 [V] (no output for |V| ≤ d, then
+    V ∓ d), followed by a clip to ±`v_max` [V] (`jnp.inf`: none).
+
+    **Returns:** (applied voltages (2,), `frozen` (2,) bool: true where dV_applied/dV = 0,
+    i.e. inside the dead band or clipped). There the backstepping no longer cancels the
+    motor's electrical pole −R_a/L_a, which is what makes the loop stiff.
+    """
+    past = V - jnp.clip(V, -dead_zone, dead_zone)  # the dead-zone's output
+    applied = jnp.clip(past, -v_max, v_max)
+    frozen = (jnp.abs(V) < dead_zone) | (jnp.abs(past) > v_max)
+    return applied, frozen
+
+
 def voltage_for(plant: Plant, T: Pair, T_dot: Pair,
                 phi_dot: Pair) -> Pair:
     """Inverse of `motor_torque_rates`: V = (L_a/K_m)·Ṫ + K_b·φ̇ + R_a·i, the form of (5.31)."""

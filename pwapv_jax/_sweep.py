@@ -39,6 +39,7 @@ from pwapv_contract import (
 )
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
+from ._integrate import FIXED_STEP_METHODS
 from ._metrics import INCLUDE_S1
 
 
@@ -63,6 +64,7 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
         "k_vel": ((int, float), None),
         "k_torque": ((int, float), None),
         "law": (str, "pwapv"), "soeanto_k1": ((int, float), 1.0),
+        "integrator": (str, "rk4"), "dead_zone": ((int, float), None),
     },
     "convergence": {
         "theta_tol": ((int, float), 0.05), "pos_tol": ((int, float), 0.02),
@@ -172,6 +174,19 @@ class SweepConfig:
         if s["law"] == "soeanto" and "saturation" in s:
             raise _err("simulation", "saturation", s["saturation"],
                        "no saturation with law = \"soeanto\" (the baseline has no clip)")
+        if s["integrator"] not in FIXED_STEP_METHODS:
+            raise _err("simulation", "integrator", s["integrator"],
+                       f"one of {', '.join(FIXED_STEP_METHODS)}")
+        if s["integrator"] == "exp-motor" and (s["level"], s["law"]) != ("actuator", "pwapv"):
+            raise _err("simulation", "integrator", s["integrator"],
+                       "\"rk4\" unless level = \"actuator\" and law = \"pwapv\" (exp-motor "
+                       "integrates the motor currents of the PWAPV loop)")
+        if "dead_zone" in s:
+            if (s["level"], s["law"]) != ("actuator", "pwapv"):
+                raise _err("simulation", "dead_zone", s["dead_zone"],
+                           "no dead-zone unless level = \"actuator\" and law = \"pwapv\"")
+            if not (math.isfinite(s["dead_zone"]) and s["dead_zone"] >= 0):
+                raise _err("simulation", "dead_zone", s["dead_zone"], "a width >= 0 V")
         if "saturation" in s:
             if s["level"] != "actuator":
                 raise _err("simulation", "saturation", s["saturation"],
@@ -282,13 +297,14 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
 
     s, c, ic, p = cfg.simulation, cfg.convergence, cfg.initial_conditions, cfg.profiles
     plant = Plant.from_artifact(artifact)
-    if "saturation" in s:
+    if ("saturation" in s or s.get("dead_zone")) and s["integrator"] == "rk4":
         limit = RK4_REAL_STABILITY * float(plant.L_a) / float(plant.R_a)
         if s["dt"] > limit:
             raise _err("simulation", "dt", s["dt"], f"dt <= {limit:.3g} s with saturation on "
                        f"(while clipped, the motor pole R_a/L_a = "
                        f"{float(plant.R_a / plant.L_a):.3g} 1/s is not cancelled; RK4 is "
-                       f"stable only for dt·R_a/L_a <= {RK4_REAL_STABILITY})")
+                       f"stable only for dt·R_a/L_a <= {RK4_REAL_STABILITY}; integrator = "
+                       f"\"exp-motor\" is not)")
     if s["law"] == "soeanto":
         # the baseline's own default gains are 1 1/s; ClosedLoop's are the thesis's α/2
         loop = SoeantoLoop.build(plant, k1=s["soeanto_k1"], k_u=s.get("k_vel", 1.0),
@@ -297,9 +313,11 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
     else:
         loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
                                         k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),
-                                        v_max=s.get("saturation"))
+                                        v_max=s.get("saturation"),
+                                        dead_zone=s.get("dead_zone"))
     settings = EvalSettings.make(s["t_final"], s["dt"], s["dt_save"], c["theta_tol"],
-                                 c["pos_tol"], c["window"], c["include_s1"])
+                                 c["pos_tol"], c["window"], c["include_s1"],
+                                 method=s["integrator"])
     ranges = {a: ic[a] for a in ("theta", "s1", "y1", "u", "r") if a in ic}
     if ic["sampling"] == "grid":
         names, pts = ic_grid(ranges, ic["counts"])
