@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -125,3 +126,29 @@ def test_bad_gain_via_cli(tmp_path, profile, capsys):
                "dynamic", "--x0", "0,0,0", "--k-vel", "-1", "--out", str(tmp_path / "t.npz")])
     assert rc == 2
     assert "--k-vel: expected a positive, finite gain [1/s], found -1" in capsys.readouterr().err
+
+
+def test_exp_motor_runs_saturated_at_a_coarse_step(tmp_path, profile, capsys):
+    # the case RK4 fails above: exp-motor integrates the uncancelled motor pole exactly
+    out = tmp_path / "t.npz"
+    rc = main(["simulate", "--controller", CONTROLLER, "--profile", profile, "--level",
+               "actuator", "--x0", "pi/2,0,0", "--t-final", "2", "--integrator", "exp-motor",
+               "--dt", "0.01", "--saturation", "5", "--dead-zone", "0.1", "--out", str(out)])
+    text = capsys.readouterr()
+    assert rc == 0, text.err
+    assert "RK4 needs" not in text.err and "voltage saturation ±5 V: ACTIVE" in text.out
+    d = np.load(out)
+    assert str(d["integrator"]) == "exp-motor" and np.isfinite(d["x"]).all()
+    assert np.abs(d["inputs"]).max() <= 5.0 + 1e-12
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--integrator", "exp-motor"], r"--integrator exp-motor: integrates the motor currents: "
+                                    r"expected --level actuator, found 'dynamic'"),
+    (["--dead-zone", "0.5"], r"--dead-zone: acts on the voltages: expected --level actuator"),
+])
+def test_motor_options_need_the_actuator_level(tmp_path, profile, capsys, extra, message):
+    rc = main(["simulate", "--controller", CONTROLLER, "--profile", profile, "--level",
+               "dynamic", "--x0", "0,0,0", *extra, "--out", str(tmp_path / "t.npz")])
+    assert rc == 2
+    assert re.search(message, capsys.readouterr().err)

@@ -246,6 +246,12 @@ def test_command_errors(setup, capsys):
      r"\[simulation\] dtype = 'float16': expected one of float64, float32"),
     (("dt = 0.05", "dt = 0.05\nsaturation = 5.0"),
      r"saturation = 5.0: expected no saturation unless level = \"actuator\""),
+    (("dt = 0.05", "dt = 0.05\nintegrator = \"euler\""),
+     r"\[simulation\] integrator = 'euler': expected one of rk4, exp-motor"),
+    (("dt = 0.05", "dt = 0.05\nintegrator = \"exp-motor\""),
+     r"integrator = 'exp-motor': expected \"rk4\" unless level = \"actuator\""),
+    (("dt = 0.05", "dt = 0.05\ndead_zone = 0.5"),
+     r"dead_zone = 0.5: expected no dead-zone unless level = \"actuator\""),
     (("seed = 3", "seed = 3\nspeed = 1.0"), r"unknown key \[simulation\] 'speed'"),
     (("seed = 3", "seed = 3\ncpu_devices = 0"),
      r"\[simulation\] cpu_devices = 0: expected \"auto\" or a positive integer"),
@@ -290,6 +296,25 @@ def test_saturation_step_limit_and_bad_toml(tmp_path, setup):
     path.write_text("[simulation\nlevel = 1")
     with pytest.raises(ValueError, match="is not valid TOML"):
         sw.load_sweep_config(path)
+
+
+def test_saturated_example_builds_with_exp_motor(setup):
+    """experiments/sweep-saturated.toml: exp-motor lifts RK4's dt limit; a negative
+    dead-zone is refused."""
+    *_, art, _ = setup
+    cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep-saturated.toml")
+    assert (cfg.simulation["integrator"], cfg.simulation["dt"]) == ("exp-motor", 0.01)
+    problem = sw.build_problem(cfg, art)
+    assert problem.settings.method == "exp-motor" and problem.loop.saturate
+    with pytest.raises(ValueError, match=r"dead_zone = -1.0: expected a width >= 0 V"):
+        sw.SweepConfig.from_dict({**_raw(cfg), "simulation": {**cfg.simulation,
+                                                               "dead_zone": -1.0}})
+
+
+def _raw(cfg):
+    return {k: dict(getattr(cfg, k)) for k in ("simulation", "convergence",
+                                               "initial_conditions", "profiles",
+                                               "validation")}
 
 
 def test_example_config_is_valid():
