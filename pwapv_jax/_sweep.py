@@ -59,6 +59,7 @@ from pwapv_contract import (
 from pwapv_contract._lock import atomic_output, hold_output, temp_path
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
+from ._integrate import FIXED_STEP_METHODS
 from ._metrics import INCLUDE_S1
 from ._paths import MAX_CURVATURE
 
@@ -142,6 +143,10 @@ SCHEMA = Schema("sweep config", {
         "law": declare("string", one_of(LAWS), default="pwapv"),
         "soeanto_k1": declare("number", above(0, "must be a positive gain [1/s]"), default=1.0,
                           unit="1/s", doc="the baseline's k1"),
+        "integrator": declare("string", one_of(FIXED_STEP_METHODS), default="rk4",
+                              doc="the fixed-step method (exp-motor: actuator level, PWAPV)"),
+        "dead_zone": declare("number", Rule(lambda v: v >= 0, "must be a width >= 0 V"),
+                             default=ABSENT, unit="V", doc="the voltages' symmetric dead-zone"),
     },
     "convergence": {
         "theta_tol": declare("number", above(0, "must be a positive, finite tolerance"),
@@ -216,6 +221,13 @@ class SweepConfig:
             raise _err("simulation", "saturation", s["saturation"],
                        "must not be given unless level = \"actuator\" (voltages exist only "
                        "there)")
+        if s["integrator"] == "exp-motor" and (s["level"], s["law"]) != ("actuator", "pwapv"):
+            raise _err("simulation", "integrator", s["integrator"],
+                       "must be \"rk4\" unless level = \"actuator\" and law = \"pwapv\" "
+                       "(exp-motor integrates the motor currents of the PWAPV loop)")
+        if "dead_zone" in s and (s["level"], s["law"]) != ("actuator", "pwapv"):
+            raise _err("simulation", "dead_zone", s["dead_zone"],
+                       "must not be given unless level = \"actuator\" and law = \"pwapv\"")
         if not 0 <= c["window"] <= s["t_final"]:
             raise _err("convergence", "window", c["window"],
                        f"must be a number of seconds in [0, t_final = {s['t_final']}]")
@@ -407,13 +419,14 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
 
     s, c, ic, p = cfg.simulation, cfg.convergence, cfg.initial_conditions, cfg.profiles
     plant = Plant.from_artifact(artifact)
-    if "saturation" in s:
+    if ("saturation" in s or s.get("dead_zone")) and s["integrator"] == "rk4":
         limit = RK4_REAL_STABILITY * float(plant.L_a) / float(plant.R_a)
         if s["dt"] > limit:
             raise _err("simulation", "dt", s["dt"], f"must be <= {limit:.3g} s with saturation on "
                        f"(while clipped, the motor pole R_a/L_a = "
                        f"{float(plant.R_a / plant.L_a):.3g} 1/s is not cancelled; RK4 is "
-                       f"stable only for dt·R_a/L_a <= {RK4_REAL_STABILITY})")
+                       f"stable only for dt·R_a/L_a <= {RK4_REAL_STABILITY}; integrator = "
+                       f"\"exp-motor\" is not)")
     if s["law"] == "soeanto":
         # the baseline's own default gains are 1 1/s; ClosedLoop's are the thesis's α/2
         loop = SoeantoLoop.build(plant, k1=s["soeanto_k1"], k_u=s.get("k_vel", 1.0),
@@ -422,9 +435,11 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
     else:
         loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
                                         k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),
-                                        v_max=s.get("saturation"))
+                                        v_max=s.get("saturation"),
+                                        dead_zone=s.get("dead_zone"))
     settings = EvalSettings.make(s["t_final"], s["dt"], s["dt_save"], c["theta_tol"],
-                                 c["pos_tol"], c["window"], c["include_s1"])
+                                 c["pos_tol"], c["window"], c["include_s1"],
+                                 method=s["integrator"])
     ranges = {a: ic[a] for a in ("theta", "s1", "y1", "u", "r") if a in ic}
     if ic["sampling"] == "grid":
         names, pts = ic_grid(ranges, ic["counts"])
