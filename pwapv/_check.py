@@ -47,6 +47,8 @@ class Mismatch:
     found: Any
 
     def text(self) -> str:
+        if self.claimed is None:  # a stored field that the re-derivation does not reproduce
+            return f"{self.field}: {self.found}"
         return f"{self.field}: the file says {_short(self.claimed)}, the re-check finds " \
                f"{_short(self.found)}"
 
@@ -138,9 +140,10 @@ def compare(art: dict, rc: dict | None) -> list[Mismatch]:
             out.append(Mismatch(f"certificate.checks.{name}.ok", said["ok"], check["ok"]))
     for field, check in rc.get("rederived", {}).items():
         if not check["ok"]:
-            out.append(Mismatch(field, "its stored value",
-                                f"a difference of {_short(check['value'])} from the model "
-                                f"re-derived from path, regions and approximation"))
+            out.append(Mismatch(field, None,
+                                f"differs by {_short(check['value'])} from the value "
+                                f"re-derived from path.speed, regions.edges and "
+                                f"approximation"))
     stored = art["uncertainty"].get("containment")
     if isinstance(stored, dict) and "contained" in stored and "containment" in rc:
         found = rc["containment"].get("contained")
