@@ -158,10 +158,10 @@ TUNE_CAPS = {"heldout.sets": 1000, "refine.steps": 10_000,
 # whose default is the key's.
 SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for section, keys in {
     "base": {
-        "preset": declare("string", one_of(synthesis.PRESETS), field="base_preset", none=True),
-        "config": declare("string", field="base_config", none=True,
+        "preset": declare("string", one_of(synthesis.PRESETS), field="base_preset"),
+        "config": declare("string", field="base_config",
                           doc="the path of a synthesis TOML file"),
-        "formulation": declare("string", one_of(synthesis.FORMULATIONS), none=True)},
+        "formulation": declare("string", one_of(synthesis.FORMULATIONS))},
     "search": {
         "alpha": declare("list", *_INTERVAL, Rule(lambda v: v[0] >= 0, "needs low >= 0 "
                                                                        "(alpha >= 0)"),
@@ -170,7 +170,7 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
         "mu_mode": declare("string", one_of(("shared", "per-region"))),
         "eps": Key("list", (Rule(lambda v: len(v) == 6, "must be a list of 6 intervals "
                                                         "[low, high]"),), each=_LOG_INTERVAL),
-        "tune_eps": declare("bool", none=True),
+        "tune_eps": declare("bool"),
         "sampler_seed": _count(0, "sampler_seed")},
     "objective": {
         "level": declare("string", one_of(LEVELS)),

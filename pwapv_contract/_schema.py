@@ -100,7 +100,6 @@ class Key:
     - `unit`, `doc`: what the value means, for readers of the schema.
     - `each`: rules of every element of a list, whose errors name `<key>[i]`.
     - `field`: the result's attribute where it differs from the key's name.
-    - `none`: whether None is allowed (a default "not given" that the code fills).
     """
 
     kind: str | tuple[str, ...]
@@ -110,7 +109,6 @@ class Key:
     doc: str = ""
     each: tuple[Rule, ...] = ()
     field: str | None = None
-    none: bool = False
 
     def type_text(self) -> str:
         kinds = (self.kind,) if isinstance(self.kind, str) else self.kind
@@ -212,8 +210,6 @@ class Schema:
         """One value checked against its key's type and rules; returns it (an integer as a
         float for a "number" key where `floats`)."""
         k = self.sections[section][name]
-        if value is None and k.none:
-            return value
         if not k.has_type(value):
             self.fail(f"{section}.{name}", value, k.type_text())
         for rule in k.rules:
