@@ -307,7 +307,7 @@ def test_saturated_example_builds_with_exp_motor(setup):
     assert (cfg.simulation["integrator"], cfg.simulation["dt"]) == ("exp-motor", 0.01)
     problem = sw.build_problem(cfg, art)
     assert problem.settings.method == "exp-motor" and problem.loop.saturate
-    with pytest.raises(ValueError, match=r"dead_zone = -1.0: expected a width >= 0 V"):
+    with pytest.raises(ValueError, match=r"dead_zone' = -1.0: must be a width >= 0 V"):
         sw.SweepConfig.from_dict({**_raw(cfg), "simulation": {**cfg.simulation,
                                                                "dead_zone": -1.0}})
 
