@@ -269,12 +269,12 @@ class _Carry(eqx.Module):
 # target c = c(s) depends on the state, and each trajectory reads its own profile (`stages`
 # is then None). `_start`, `_advance` and `_finish` are the per-trajectory parts.
 # Whether block k's first RK4 step is taken out of the step scan, into the computation of
-# sample k (so that XLA computes their common law once). Measured (README, "Evaluation
-# speed"): about 1.3x faster at the actuator level, where the law with its derivatives is most
-# of a step. At the kinematic level it gains little, and the peeled step makes XLA's rounding
-# depend on the chunk's width (one trajectory in 23 differed in the last bit), which would
-# end the byte-identical sweep files across chunk sizes and device counts; the dynamic and
-# actuator levels already differ there at 1e-13 (tests/test_sharding.py).
+# sample k, so that XLA computes their common law once: it saves one law evaluation in
+# 4·save_every + 1 (the time saved was within the shared machine's noise, README "Evaluation
+# speed"). At the kinematic level the peeled step makes XLA's rounding depend on the chunk's
+# width (one trajectory in 23 differed in the last bit), which would end the byte-identical
+# sweep files across chunk sizes and device counts; the dynamic and actuator levels already
+# differ there at 1e-13 (tests/test_sharding.py).
 _PEEL_FIRST_STEP = {"kinematic": False, "dynamic": True, "actuator": True}
 
 
