@@ -371,7 +371,9 @@ def test_tune_killed_parent_only_and_whole_resumes_with_right_counts(tmp_path):
         if t.state.name == "FAIL":
             assert t.user_attrs["failure"].startswith("interrupted")
     # every worker of every run drew with its own seed: no parameters repeat
-    seeds = {t.user_attrs["sampler_seed"] for t in trials}
+    # (a kill between a worker's ask and its seed record leaves one interrupted trial
+    # without the attribute)
+    seeds = {t.user_attrs["sampler_seed"] for t in trials if "sampler_seed" in t.user_attrs}
     assert len(seeds) >= 3
     alphas = [t.params["alpha"] for t in trials if "alpha" in t.params]
     assert len(set(alphas)) == len(alphas)

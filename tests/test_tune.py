@@ -113,14 +113,15 @@ def test_failing_base_config_is_refused_before_any_worker(tmp_path, capsys):
                  str(folder)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err
-    assert "tune config [base]: preset 'foo' is unknown" in err
+    assert "key 'base.preset' = 'foo': allowed: thesis" in err
     assert not folder.exists()
     assert time.perf_counter() - t0 < 10  # no worker start-up (each imports JAX and cvxpy)
 
 
 def test_evaluation_set_errors_are_found_before_any_worker(tmp_path):
     cfg_path = tmp_path / "short.toml"
-    cfg_path.write_text(SMALL.replace("t_final = 10.0", "t_final = 4.0"))
+    cfg_path.write_text(SMALL.replace("t_final = 10.0", "t_final = 4.0")
+                        .replace("window = 5.0", "window = 2.0"))
     with pytest.raises(TuneConfigError, match=r"\[objective\]: the evaluation set cannot be "
                                               r"drawn: .*t_final = 4.0 s is too short"):
         run_study(cfg_path, tmp_path / "s", 1, workers=2)
