@@ -89,6 +89,14 @@ class TuneConfig:
     eps: tuple[tuple[float, float], ...] = ((1e3, 1e8), (1.0, 1e3), (1.0, 1e3), (1.0, 1e4),
                                             (1.0, 1e3), (1e-2, 10.0))
     tune_eps: bool | None = None
+    # The virtual-target search space (base target.mode "soeanto" or "lmi"): [low, high] of
+    # each key searched, None = kept at the base's value (see VT_SEARCH).
+    k1: tuple[float, float] | None = None
+    v_max: tuple[float, float] | None = None
+    relax: tuple[float, float] | None = None
+    slab_multiplier: tuple[float, float] | None = None
+    ellipsoid_multiplier: tuple[float, float] | None = None
+    searched: tuple[str, ...] = ()  # the [search] keys the file names
     level: str = "kinematic"
     t_final: float = 200.0
     dt: float = 0.05
@@ -120,7 +128,9 @@ class TuneConfig:
 _KEYS = {
     "base": {"preset": "base_preset", "config": "base_config", "formulation": "formulation"},
     "search": {"alpha": "alpha", "mu_abs": "mu_abs", "mu_mode": "mu_mode", "eps": "eps",
-               "tune_eps": "tune_eps", "sampler_seed": "sampler_seed"},
+               "tune_eps": "tune_eps", "sampler_seed": "sampler_seed", "k1": "k1",
+               "v_max": "v_max", "relax": "relax", "slab_multiplier": "slab_multiplier",
+               "ellipsoid_multiplier": "ellipsoid_multiplier"},
     "objective": {"level": "level", "t_final": "t_final", "dt": "dt", "dt_save": "dt_save",
                   "theta_tol": "theta_tol", "pos_tol": "pos_tol", "window": "window",
                   "include_s1": "include_s1", "backstepping_gain": "backstepping_gain",
@@ -178,10 +188,12 @@ def tune_config_from_dict(data: dict) -> TuneConfig:
                 _fail(f"{'objective' if s == 'search' else s}.{k}", v,
                       "must be an integer >= " + ("0" if k == "seed" else "1"))
         kw[s] = dataclasses.replace(getattr(TuneConfig, s), **values)
+    if isinstance(data.get("search"), dict):
+        kw["searched"] = tuple(data["search"])
     if "base_config" in kw and "base_preset" not in kw:
         kw["base_preset"] = None
-    cfg = TuneConfig(**{k: tuple(v) if isinstance(v, list) and k != "eps" else v
-                        for k, v in kw.items()})
+    cfg = TuneConfig(**{k: tuple(v) if isinstance(v, list) and k not in ("eps",) + VT_SEARCH
+                        else v for k, v in kw.items()})
     return _validate(cfg)
 
 
@@ -242,9 +254,25 @@ def _validate(cfg: TuneConfig) -> TuneConfig:
         if max(abs(lo), abs(hi)) > state_bound(axis):
             _fail(f"objective.{k}", list(getattr(cfg, k)),
                   f"must lie within {state_bound_text(axis)}")
+    vt = {}
+    for key in VT_SEARCH:
+        if getattr(cfg, key) is not None:
+            lo, hi = vt[key] = _interval(f"search.{key}", getattr(cfg, key),
+                                         positive=key in VT_LOG)
+            if lo < 0:
+                _fail(f"search.{key}", [lo, hi], "needs low >= 0")
+            if key == "relax" and (lo <= 0 or hi > 1):
+                _fail("search.relax", [lo, hi], "must lie in (0, 1]")
     _validate_sizes(cfg)
     _validate_base(cfg)
-    return dataclasses.replace(cfg, alpha=alpha, mu_abs=mu_abs, eps=eps, **ranges)
+    return dataclasses.replace(cfg, alpha=alpha, mu_abs=mu_abs, eps=eps, **ranges, **vt)
+
+
+# The virtual-target search keys (synthesis.VT_TUNABLE holds which mode uses which); those in
+# VT_LOG are positive scales, searched on a log scale. The fixed-target keys of [search].
+VT_SEARCH = ("k1", "v_max", "relax", "slab_multiplier", "ellipsoid_multiplier")
+VT_LOG = ("k1", "v_max", "slab_multiplier")
+FIXED_SEARCH = ("mu_abs", "mu_mode", "eps", "tune_eps")
 
 
 # Upper bounds of the tuning counts: beyond them one study runs for days.
@@ -297,6 +325,17 @@ def _validate_base(cfg: TuneConfig) -> None:
             synthesis.load_config(cfg.base_config)
         except synthesis.ConfigError as err:
             raise TuneConfigError(f"tune config key 'base.config': {err}") from None
+    mode = base_synthesis_config(cfg).target.mode
+    used = synthesis.vt_keys(mode)
+    for key in cfg.searched:
+        if (key in FIXED_SEARCH and mode != "fixed") or (key in VT_SEARCH and key not in used):
+            v = getattr(cfg, key)
+            _fail(f"search.{key}", list(v) if isinstance(v, tuple) else v,
+                  f"is not used by the base's target.mode "
+                  f"= '{mode}' (its search keys: {', '.join(('alpha',) + used)})")
+    if mode != "fixed" and not cfg.include_s1:
+        _fail("objective.include_s1", cfg.include_s1, f"must be true with the base's "
+              f"target.mode = '{mode}' (the designed target regulates s1)")
 
 
 def load_tune_config(path: str | Path) -> TuneConfig:
@@ -362,6 +401,7 @@ class Objective:
         self.base = base_synthesis_config(cfg)
         self.synth = synthesis.Synthesizer(self.base)
         self.M = self.synth.model.M
+        self.vt_keys = synthesis.vt_keys(self.base.target.mode)  # () for the fixed target
         self.tune_eps = (cfg.tune_eps if cfg.tune_eps is not None
                          else self.base.lmi.formulation != "robust")
         self.pairs = eval_pairs(cfg, cfg.search, self.base.path)
@@ -372,6 +412,11 @@ class Objective:
         """Draw (alpha, mu, eps) from the configured search space."""
         cfg = self.cfg
         alpha = trial.suggest_float("alpha", *cfg.alpha)
+        if self.vt_keys:
+            # A virtual-target base: mu and eps are not in its LMIs (synthesis._vt).
+            vt = {k: trial.suggest_float(k, *getattr(cfg, k), log=k in VT_LOG)
+                  for k in self.vt_keys if getattr(cfg, k) is not None}
+            return {"alpha": alpha, "vt": vt, "mu": None, "eps": None}
         if cfg.mu_mode == "shared":
             mu = [-trial.suggest_float("mu_abs", *cfg.mu_abs, log=True)] * self.M
         else:
@@ -391,12 +436,21 @@ class Objective:
         `failure` when there is no usable artifact.
         """
         t0 = time.perf_counter()
-        art = self.synth.run(alpha=params["alpha"], mu=params["mu"], eps=params["eps"])
+        art = self.synth.run(alpha=params["alpha"], mu=params.get("mu"),
+                             eps=params.get("eps"), vt=params.get("vt"))
         c = art["certificate"]
         rec = {"status": c.get("status"), "solved": bool(c.get("solved")),
                "certified": bool(c.get("certified")), "margin": c.get("margin"),
                "max_abs_K": c.get("max_abs_K"), "cond_Q": c.get("cond_Q"),
                "sdp_time_s": time.perf_counter() - t0}
+        if self.vt_keys:
+            # The values the artifact itself records, so a study shows what was designed.
+            par, tgt = art["parameters"], art["target"]
+            rec["artifact_values"] = {
+                "target_mode": tgt["mode"], "formulation": par["formulation"],
+                "alpha": float(par["alpha"]), "k1": tgt.get("k1"), "v_max": tgt.get("v_max"),
+                "relax": float(par["relax"]), "ellipsoid_multiplier": float(par["lam"]),
+                "slab_multiplier": float(np.max(np.asarray(par["tau"], float)))}
         if not rec["solved"]:
             rec["failure"] = f"SDP not solved: {c.get('status')}"
             return None, rec
@@ -985,12 +1039,21 @@ class HeldoutComparison:
 
 
 REFERENCE = "thesis parameters"
+BASE_VT = "base virtual-target design"  # the reference of a virtual-target study
 
 
 def candidate_params(study, objective: Objective) -> list[tuple[str, dict]]:
     """(name, params) of the best trial, the thesis's parameters and, when they differ, the
     base config's own."""
     base = objective.base.lmi
+    if objective.vt_keys:
+        # A virtual-target base: the thesis's (alpha, mu, eps) mean nothing to its LMIs, so
+        # the reference is the base's own design.
+        b = objective.base
+        own = {"alpha": float(base.alpha), "mu": None, "eps": None,
+               "vt": {k: float(getattr(b.target, k, getattr(b.region, k, None)))
+                      for k in objective.vt_keys}}
+        return [("best trial", study.best_trial.user_attrs["params_full"]), (BASE_VT, own)]
     thesis = reference_params(objective.M)
     out = [("best trial", study.best_trial.user_attrs["params_full"]), (REFERENCE, thesis)]
     own = {"alpha": float(base.alpha), "mu": [float(m) for m in base.mu],
@@ -1051,13 +1114,13 @@ def compare_heldout(objective: Objective, candidates: list[tuple[str, dict]]
         measured.append(_measure_candidate(objective, "best trial, refined (optax)",
                                            measured[0].params, refined, dict(refine), joined,
                                            len(sets), levels))
-    ref = next(c for c in measured if c.name == REFERENCE)
+    ref = next(c for c in measured if c.name in (REFERENCE, BASE_VT))
     diffs = {(c.name, level): paired_difference(c.levels[level].per_set,
                                                 ref.levels[level].per_set)
              for c in measured if c is not ref and c.levels and ref.levels for level in levels}
     return HeldoutComparison(tuple(p.seed for p in sets), cfg.heldout.n_ic,
                              cfg.heldout.n_profiles, levels, objective.base.lmi.formulation,
-                             REFERENCE, tuple(measured), diffs, refine,
+                             ref.name, tuple(measured), diffs, refine,
                              "alpha/2" if cfg.backstepping_gain == "alpha/2"
                              else f"{cfg.backstepping_gain:g} 1/s")
 

@@ -50,5 +50,10 @@ from ._lmi import (
     LMISolution as LMISolution,
     synthesis_grid as synthesis_grid,
 )
-from ._synthesize import synthesize as synthesize, Synthesizer as Synthesizer
+from ._synthesize import (
+    synthesize as synthesize,
+    Synthesizer as Synthesizer,
+    vt_keys as vt_keys,
+    VT_TUNABLE as VT_TUNABLE,
+)
 from ._vt import slab_bounds as slab_bounds, speed_range as speed_range, VTProblem as VTProblem

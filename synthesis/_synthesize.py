@@ -26,11 +26,13 @@ class Synthesizer:
       of `run()`; the LMI structure (formulation, grid, limits) is fixed at construction.
 
     `run(alpha=..., mu=..., eps=...)` re-solves through cvxpy Parameters (DPP) and returns an
-    artifact dict; tuning calls it hundreds of times.
+    artifact dict; tuning calls it hundreds of times. With a virtual-target mode,
+    `run(alpha=..., vt={...})` does the same for the VT problem: `vt` may set `VT_TUNABLE`
+    keys (k1 for soeanto, v_max for lmi, relax, slab_multiplier, ellipsoid_multiplier).
     """
 
     def __init__(self, cfg: Config):
-        self.cfg = cfg
+        self.cfg = self.base_cfg = cfg
         t0 = time.perf_counter()
         self.model: PWAModel = build_pwa_model(cfg)
         self.vt: dict | None = None
@@ -57,15 +59,22 @@ class Synthesizer:
                 lmi.gain_max, lmi.q_min)
             self.timings["lmi_build_s"] = time.perf_counter() - t0
 
-    def run(self, alpha: float | None = None, mu=None, eps=None) -> dict:
+    def run(self, alpha: float | None = None, mu=None, eps=None, vt: dict | None = None
+            ) -> dict:
         """Solve Problem 5.1 for (alpha, mu, eps) (defaults from the config) and re-check it.
+
+        `vt`: virtual-target values `{key: value}` (keys of `vt_keys(mode)`), only with a
+        virtual-target mode; a key the mode does not use raises `ConfigError`.
 
         **Returns:** a `pwapv-controller/2` artifact dict. A failed or infeasible solve is
         recorded in `certificate` (`solved: false`, the solver's status), never raised.
         """
         lmi = self.cfg.lmi
         if self.vt is not None:
-            return self._run_vt(alpha)
+            return self._run_vt(alpha, vt or {})
+        if vt:
+            raise _config.ConfigError(f"config key '{next(iter(vt))}' is used only by the "
+                                      f"virtual-target modes, not by target.mode = 'fixed'")
         alpha = lmi.alpha if alpha is None else float(alpha)
         mu = np.broadcast_to(np.asarray(lmi.mu if mu is None else mu, dtype=float),
                              (self.model.M,)).copy()
@@ -83,14 +92,27 @@ class Synthesizer:
             art["certificate"]["recheck_time_s"] = time.perf_counter() - t0
         return art
 
-    def _run_vt(self, alpha: float | None) -> dict:
-        """The virtual-target synthesis: two design stages, then the numpy re-check."""
-        cfg = self.cfg
-        if alpha is not None and float(alpha) != cfg.lmi.alpha:
-            # alpha is a constant of the built problem: a new one needs a new build
-            cfg = cfg.replace(alpha=float(alpha))
-            self.cfg = cfg
-            self.vt_problem = _vt.build_problem(cfg, self.model, self.vt)
+    def _run_vt(self, alpha: float | None, values: dict) -> dict:
+        """The virtual-target synthesis: two design stages, then the numpy re-check.
+
+        The values of `alpha` and `values` are Parameters of the compiled problem
+        (`VTProblem.set_values`): a new value re-solves without a rebuild.
+        """
+        allowed = vt_keys(self.cfg.target.mode)
+        for key in values:
+            if key not in allowed:
+                raise _config.ConfigError(
+                    f"config key '{key}' is not used by target.mode = "
+                    f"'{self.cfg.target.mode}'; allowed: {', '.join(allowed)}")
+        changes = dict(values)
+        if alpha is not None:
+            changes["alpha"] = float(alpha)
+        # Always from the base: a trial's values never leak into the next trial.
+        cfg = self.base_cfg.replace(**changes) if changes else self.base_cfg
+        self.cfg = cfg
+        self.vt = _vt.design_data(cfg, self.model)
+        self.vt_problem.set_values(cfg.lmi.alpha, cfg.target.k1, cfg.target.v_max,
+                                   self.vt["rate_max"], self.vt["tau"], self.vt["lam"])
         r = cfg.region
         t0 = time.perf_counter()
         sol = self.vt_problem.solve(r.tradeoff, r.relax, cfg.lmi.solver, fallback=False,
@@ -238,6 +260,17 @@ class Synthesizer:
         return {"vehicle": dict(vars(cfg.vehicle)), "motor": dict(vars(cfg.motor)),
                 "path": dict(vars(cfg.path)), "config": cfg.to_dict(),
                 "timings": dict(self.timings)}
+
+
+# The virtual-target hyperparameters that `Synthesizer.run(vt=...)` varies without a rebuild,
+# per target mode (see docs: k1 is soeanto's, v_max is lmi's).
+VT_TUNABLE = {"soeanto": ("k1", "relax", "slab_multiplier", "ellipsoid_multiplier"),
+              "lmi": ("v_max", "relax", "slab_multiplier", "ellipsoid_multiplier")}
+
+
+def vt_keys(mode: str) -> tuple[str, ...]:
+    """The `Synthesizer.run(vt=...)` keys of target mode `mode` (none for "fixed")."""
+    return VT_TUNABLE.get(mode, ())
 
 
 def synthesize(cfg: Config) -> dict:

@@ -220,13 +220,24 @@ class VTProblem:
         M, n = model.M, N
         self.M, self.istar, self.model = M, model.istar, model
         self.fixed_margin = float(fixed_margin)
-        self.tau = np.asarray(tau, dtype=float)
         self.box = np.asarray(box, dtype=float)
-        self.s_range = speed_range(model.edges, mode, u, k1, v_max, self.box[S1])
+        self.u = float(u)
         lmi_mode = mode == "lmi"
+        # The hyperparameters a tuning study varies are Parameters of the one compiled problem
+        # (DPP: each enters multiplied by a variable only), so a new value re-solves without a
+        # rebuild: alpha, k1 (soeanto), v_max (lmi, through its bound and the speed range),
+        # the per-slab speed range w = c s_dot, the rate bound and the multipliers tau, lam.
+        self.p_alpha = cp.Parameter(nonneg=True, name="alpha")
+        self.p_k1 = cp.Parameter(nonneg=True, name="k1")
+        self.p_vmax2 = cp.Parameter(nonneg=True, name="v_max_sq")
+        self.p_srange = cp.Parameter((M, 2), name="speed_range")
+        self.p_rate = cp.Parameter(nonneg=True, name="rate_max")
+        self.p_tau = cp.Parameter(M, nonneg=True, name="tau")
+        self.p_lam = cp.Parameter(nonneg=True, name="lam")
+        self.set_values(alpha, k1, v_max, rate_max, tau, lam)
         A_base = np.zeros((n, n))
-        if mode == "soeanto":
-            A_base[S1, S1] = -k1
+        E_S1 = np.zeros((n, n))
+        E_S1[S1, S1] = 1.0  # -k1 s1 in s1' (soeanto)
 
         Q0 = cp.Variable((n, n), symmetric=True, name="Q0")
         Q1 = cp.Variable((n, n), symmetric=True, name="Q1")
@@ -237,8 +248,9 @@ class VTProblem:
         zeta = cp.Variable(name="zeta")
         rbar2 = cp.Variable(name="r_bar_sq")
         t = cp.Variable(name="t")
-        # Z = L Q_ref at every grid point and region: the linearisation point (a Parameter, so
-        # the iteration re-solves without rebuilding); tZZ = tau Z^T Z.
+        # Z = tau L Q_ref at every grid point and region: the linearisation point (a Parameter,
+        # so the iteration re-solves without rebuilding; tau folded in keeps it DPP);
+        # tZZ = tau (L Q_ref)^T (L Q_ref).
         self.Z = {(i, j): cp.Parameter((1, n), name=f"Z_{i}_{j}")
                   for i in range(M) if i != model.istar for j in range(len(self.grid))}
         self.tZZ = {key: cp.Parameter((n, n), symmetric=True, name=f"tZZ_{key[0]}_{key[1]}")
@@ -265,8 +277,8 @@ class VTProblem:
                 cons.append(cp.bmat([[cp.reshape(rbar2, (1, 1), order="C"), Yi], [Yi.T, Q]]) >> 0)
                 if lmi_mode:
                     Yvi = cp.reshape(Yv0[i] + c * Yv1[i], (1, n), order="C")
-                    cons.append(cp.bmat([[np.full((1, 1), v_max ** 2 * (1 - TIGHTEN)), Yvi],
-                                         [Yvi.T, Q]]) >> 0)
+                    cap = cp.reshape(self.p_vmax2 * (1 - TIGHTEN), (1, 1), order="C")
+                    cons.append(cp.bmat([[cap, Yvi], [Yvi.T, Q]]) >> 0)
         self.lmis = []
         for j, c in enumerate(self.grid):
             Q = Q0 + c * Q1
@@ -275,18 +287,24 @@ class VTProblem:
                 Y = cp.reshape(Y0[i] + c * Y1[i], (1, n), order="C")
                 Yv = cp.reshape(Yv0[i] + c * Yv1[i], (1, n), order="C")
                 for vert in vertices(mode):
-                    A = region_matrix(mode, A_base, bounds, u, c, self.s_range[i], i, vert)
-                    AQ = A @ Q + E_THETA @ Y + (E_V @ Yv if lmi_mode else 0)
-                    Om = AQ + AQ.T + alpha * Q - vert["rate"] * rate_max * Q1
+                    # region_matrix at c = 0 without k1: the sector part; w = c s_dot and
+                    # -k1 enter through Parameters (the same A as region_matrix's).
+                    A = region_matrix(mode, A_base, bounds, u, 0.0, np.zeros(2), i, vert)
+                    w = c * self.p_srange[i, int(vert["eta"] > 0)]
+                    AQ = A @ Q + w * (J @ Q) + E_THETA @ Y + (E_V @ Yv if lmi_mode else 0)
+                    if mode == "soeanto":
+                        AQ = AQ - self.p_k1 * (E_S1 @ Q)
+                    Om = AQ + AQ.T + self.p_alpha * Q - vert["rate"] * self.p_rate * Q1
                     if central:
                         lhs = Om
                     else:
-                        ti = float(self.tau[i])
+                        ti = self.p_tau[i]
                         LQ = model.L[i].reshape(1, n) @ Q
-                        W = self.Z[i, j]
-                        Om = Om - lam * Q - ti * (LQ.T @ W + W.T @ LQ) + self.tZZ[i, j]
-                        b = E_THETA * (k0[i] + c * k1v[i]) - ti * model.l[i] * LQ.T
-                        corner = np.full((1, 1), ti * (1 - model.l[i] ** 2) + lam)
+                        W = self.Z[i, j]  # tau_i L Q_ref
+                        Om = Om - self.p_lam * Q - (LQ.T @ W + W.T @ LQ) + self.tZZ[i, j]
+                        b = E_THETA * (k0[i] + c * k1v[i]) - model.l[i] * ti * LQ.T
+                        corner = cp.reshape(ti * (1 - model.l[i] ** 2) + self.p_lam, (1, 1),
+                                            order="C")
                         lhs = cp.bmat([[Om, b], [b.T, corner]])
                     size = lhs.shape[0]
                     cons.append((lhs + lhs.T) / 2 << t * np.eye(size))
@@ -300,12 +318,34 @@ class VTProblem:
         wt, wz, wr = self._weights
         self.problem = cp.Problem(cp.Minimize(wt * t - wz * zeta + wr * rbar2), cons)
 
+    def set_values(self, alpha: float, k1: float | None, v_max: float | None, rate_max: float,
+                   tau, lam: float) -> None:
+        """Set the tunable values of the compiled problem (no rebuild).
+
+        **Arguments:** `alpha` [1/s]; `k1` [1/s] (soeanto, else ignored); `v_max` [m/s] (lmi,
+        else ignored); `rate_max`: |c_dot| bound [1/(m s)] (it depends on k1 or v_max through
+        max |s_dot|, see `design_data`); `tau` (M,) slab multipliers; `lam`: ellipsoid one.
+        The speed range per slab is recomputed from k1 / v_max. The linearisation reference
+        is reset by `solve`.
+        """
+        self.alpha = float(alpha)
+        self.tau = np.asarray(tau, dtype=float)
+        self.s_range = speed_range(self.model.edges, self.mode, self.u, k1, v_max,
+                                   self.box[S1])
+        self.p_alpha.value = self.alpha
+        self.p_k1.value = float(k1) if self.mode == "soeanto" else 0.0
+        self.p_vmax2.value = float(v_max) ** 2 if self.mode == "lmi" else 0.0
+        self.p_srange.value = self.s_range
+        self.p_rate.value = float(rate_max)
+        self.p_tau.value = self.tau
+        self.p_lam.value = float(lam)
+
     def set_reference(self, Q0r: np.ndarray, Q1r: np.ndarray) -> None:
         """Linearise -tau Q L^T L Q at Q_ref(c) = Q0r + c Q1r (both (n, n))."""
         for (i, j), par in self.Z.items():
             c = self.grid[j]
             Z = self.model.L[i].reshape(1, N) @ (Q0r + c * Q1r)
-            par.value = Z
+            par.value = float(self.tau[i]) * Z
             self.tZZ[i, j].value = float(self.tau[i]) * (Z.T @ Z)
 
     def _stage(self, key: str, solver: str) -> tuple[SolveRecord, float]:

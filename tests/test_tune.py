@@ -282,3 +282,71 @@ def test_refine_gradient_matches_finite_differences(synthesized):
     ad = sum(float(jnp.sum(grad[k] * direction[k])) for k in gains)
     assert abs(ad) > 1e-6
     np.testing.assert_allclose(ad, float(fd), rtol=1e-5)
+
+
+VT_BASE = """
+[lmi]
+alpha = 0.02
+grid_points = 3
+[target]
+mode = "soeanto"
+k1 = 0.1
+[region]
+box_theta = 3.1415
+iterations = 4
+sample_points = 5000
+"""
+
+
+def test_small_vt_study_tunes_the_designed_target(tmp_path):
+    """Two trials on a virtual-target base: each trial's artifact is a VT artifact that
+    records the trial's own (alpha, k1, tau), read back from the artifact itself."""
+    base = tmp_path / "vt.toml"
+    base.write_text(VT_BASE)
+    cfg_path = _config(tmp_path, f'[base]\nconfig = "{base}"\n[search]\nalpha = [0.01, 0.03]\n'
+                                 'k1 = [0.05, 0.2]\nslab_multiplier = [0.2, 0.4]\n')
+    study = run_study(cfg_path, tmp_path / "study", 2)
+    done = [t for t in study.trials if t.state.name == "COMPLETE"]
+    assert len(done) == 2
+    seen = []
+    for t in done:
+        assert set(t.params) == {"alpha", "k1", "slab_multiplier"}
+        a = t.user_attrs
+        assert a["solved"] is True, a.get("failure")
+        art = a["artifact_values"]
+        assert art["target_mode"] == "soeanto" and art["formulation"] == "virtual-target"
+        for key in ("alpha", "k1", "slab_multiplier"):
+            assert art[key] == pytest.approx(t.params[key], rel=1e-12), key
+        assert 0.0 <= a["fraction"] <= 1.0
+        seen.append((art["alpha"], art["k1"], art["slab_multiplier"]))
+    assert all(x != y for x, y in zip(*seen, strict=True))
+
+
+VT_REFUSED = [
+    ("thesis-vt", "mu_abs = [1.0, 10.0]", r"'search\.mu_abs' = \[1\.0, 10\.0\]: is not used by "
+                                           r"the base's target\.mode = 'soeanto'"),
+    ("thesis-vt", "tune_eps = true", r"'search\.tune_eps' = True: .*target\.mode = 'soeanto'"),
+    ("thesis-vt", "v_max = [0.01, 0.1]", r"'search\.v_max' = \[0\.01, 0\.1\]: is not used by "
+                                         r"the base's target\.mode = 'soeanto' \(its search "
+                                         r"keys: alpha, k1, relax"),
+    ("thesis-robust", "k1 = [0.05, 0.2]", r"'search\.k1' = \[0\.05, 0\.2\]: is not used by the "
+                                          r"base's target\.mode = 'fixed'"),
+    ("thesis-vt", "relax = [0.5, 1.5]", r"'search\.relax' = \[0\.5, 1\.5\]: must lie in \(0, 1\]"),
+    ("thesis-vt", "k1 = [0.0, 0.2]", r"'search\.k1' = \[0\.0, 0\.2\]: needs low > 0"),
+]
+
+
+@pytest.mark.parametrize("preset,line,match", VT_REFUSED, ids=[m for *_, m in VT_REFUSED])
+def test_vt_search_keys_the_mode_does_not_use_are_refused(preset, line, match):
+    import tomllib
+
+    data = tomllib.loads(f'[base]\npreset = "{preset}"\n[search]\n{line}\n')
+    with pytest.raises(TuneConfigError, match=match):
+        tune_config_from_dict(data)
+
+
+def test_vt_base_needs_s1_in_the_convergence_test():
+    with pytest.raises(TuneConfigError, match=r"objective\.include_s1' = False: must be true "
+                                              r"with the base's target\.mode = 'soeanto'"):
+        tune_config_from_dict({"base": {"preset": "thesis-vt"},
+                               "objective": {"include_s1": False}})
