@@ -925,6 +925,7 @@ def trial_rows(study) -> list[dict]:
             "trial": t.number, "state": t.state.name,
             "score": t.value if t.value is not None else float("nan"),
             "alpha": p.get("alpha"), "mu": p.get("mu"), "eps": p.get("eps"),
+            "vt": p.get("vt"),  # the virtual-target values, None for a fixed-target base
             "fraction": a.get("fraction"), "ci_low": a.get("ci_low"), "ci_high": a.get("ci_high"),
             "ci_text": a.get("ci_text"), "peak_V": a.get("peak_V"),
             "max_abs_K": a.get("max_abs_K"), "certified": a.get("certified"),
@@ -1259,7 +1260,8 @@ def write_trials_csv(rows: list[dict], path: Path) -> None:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["trial"])
         w.writeheader()
         for r in rows:
-            w.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
+            w.writerow({k: json.dumps(v) if isinstance(v, (list, dict)) else v
+                        for k, v in r.items()})
 
 
 def plot_history(rows: list[dict], path: Path) -> None:

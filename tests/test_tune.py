@@ -320,6 +320,17 @@ def test_small_vt_study_tunes_the_designed_target(tmp_path):
         assert 0.0 <= a["fraction"] <= 1.0
         seen.append((art["alpha"], art["k1"], art["slab_multiplier"]))
     assert all(x != y for x, y in zip(*seen, strict=True))
+    # The rows and the held-out reference: the base's own VT design, not the thesis's mu/eps.
+    from pwapv._tune import BASE_VT, candidate_params, Objective, trial_rows
+
+    rows = trial_rows(study)
+    assert [r["vt"] for r in rows] == [{k: t.params[k] for k in ("k1", "slab_multiplier")}
+                                       for t in done]
+    cands = candidate_params(study, Objective(load_tune_config(cfg_path)))
+    assert [name for name, _ in cands] == ["best trial", BASE_VT]
+    assert cands[1][1] == {"alpha": 0.02, "mu": None, "eps": None,
+                           "vt": {"k1": 0.1, "relax": 0.95, "slab_multiplier": 0.3,
+                                  "ellipsoid_multiplier": 0.1}}
 
 
 VT_REFUSED = [
