@@ -333,6 +333,11 @@ def _validate_base(cfg: TuneConfig) -> None:
             _fail(f"search.{key}", list(v) if isinstance(v, tuple) else v,
                   f"is not used by the base's target.mode "
                   f"= '{mode}' (its search keys: {', '.join(('alpha',) + used)})")
+    if mode != "fixed" and cfg.refine_steps > 0:
+        # refine_best (gains, re-check, sampled check of a refined artifact) has not been
+        # tested on the designed target's artifacts: refused rather than trusted.
+        _fail("refine.steps", cfg.refine_steps, f"must be 0 with the base's target.mode = "
+              f"'{mode}' (the optax refinement is checked for the fixed target only)")
     if mode != "fixed" and not cfg.include_s1:
         _fail("objective.include_s1", cfg.include_s1, f"must be true with the base's "
               f"target.mode = '{mode}' (the designed target regulates s1)")

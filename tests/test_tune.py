@@ -356,6 +356,12 @@ def test_vt_search_keys_the_mode_does_not_use_are_refused(preset, line, match):
         tune_config_from_dict(data)
 
 
+def test_vt_base_refuses_the_fixed_target_refinement():
+    with pytest.raises(TuneConfigError, match=r"refine\.steps' = 2: must be 0 with the base's "
+                                              r"target\.mode = 'soeanto'"):
+        tune_config_from_dict({"base": {"preset": "thesis-vt"}, "refine": {"steps": 2}})
+
+
 def test_vt_base_needs_s1_in_the_convergence_test():
     with pytest.raises(TuneConfigError, match=r"objective\.include_s1' = False: must be true "
                                               r"with the base's target\.mode = 'soeanto'"):
