@@ -96,6 +96,14 @@ class TuneConfig:
     eps: tuple[tuple[float, float], ...] = ((1e3, 1e8), (1.0, 1e3), (1.0, 1e3), (1.0, 1e4),
                                             (1.0, 1e3), (1e-2, 10.0))
     tune_eps: bool | None = None
+    # The virtual-target search space (base target.mode "soeanto" or "lmi"): [low, high] of
+    # each key searched, None = kept at the base's value (see VT_SEARCH).
+    k1: tuple[float, float] | None = None
+    v_max: tuple[float, float] | None = None
+    relax: tuple[float, float] | None = None
+    slab_multiplier: tuple[float, float] | None = None
+    ellipsoid_multiplier: tuple[float, float] | None = None
+    searched: tuple[str, ...] = ()  # the [search] keys the file names
     level: str = "kinematic"
     t_final: float = 200.0
     dt: float = 0.05
@@ -146,6 +154,12 @@ def _count(low: int, field: str, *more: Rule, text: str = "") -> Key:
                    field=field)
 
 
+# The virtual-target search keys (synthesis.VT_TUNABLE holds which mode uses which); those in
+# VT_LOG are positive scales, searched on a log scale. The fixed-target keys of [search].
+VT_SEARCH = ("k1", "v_max", "relax", "slab_multiplier", "ellipsoid_multiplier")
+VT_LOG = ("k1", "v_max", "slab_multiplier")
+FIXED_SEARCH = ("mu_abs", "mu_mode", "eps", "tune_eps")
+
 _POSITIVE = above(0, "must be a number > 0")
 _NONNEGATIVE = at_least(0, "must be a number >= 0")
 _PROFILES_PER_SET = at_most(pj.PROFILE_SEED_STRIDE, f"must be <= {pj.PROFILE_SEED_STRIDE} "
@@ -171,6 +185,12 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
         "eps": Key("list", (Rule(lambda v: len(v) == 6, "must be a list of 6 intervals "
                                                         "[low, high]"),), each=_LOG_INTERVAL),
         "tune_eps": declare("bool"),
+        # the virtual-target search space (a base target.mode "soeanto" or "lmi"; VT_SEARCH)
+        **{k: declare("list", *(_LOG_INTERVAL if k in VT_LOG else _INTERVAL),
+                      Rule(lambda v: v[0] >= 0, "needs low >= 0"))
+           for k in VT_SEARCH if k != "relax"},
+        "relax": declare("list", *_INTERVAL, Rule(lambda v: v[0] > 0 and v[1] <= 1,
+                                                  "must lie in (0, 1]")),
         "sampler_seed": _count(0, "sampler_seed")},
     "objective": {
         "level": declare("string", one_of(LEVELS)),
@@ -224,6 +244,8 @@ def tune_config_from_dict(data: dict) -> TuneConfig:
                 kw[target] = value
     for s, values in sets.items():
         kw[s] = dataclasses.replace(getattr(TuneConfig, s), **values)
+    if isinstance(data.get("search"), dict):
+        kw["searched"] = tuple(data["search"])
     if "base_config" in kw and "base_preset" not in kw:
         kw["base_preset"] = None
     cfg = TuneConfig(**kw)
@@ -247,6 +269,27 @@ def _validate(cfg: TuneConfig) -> None:
             synthesis.load_config(cfg.base_config)
         except synthesis.ConfigError as err:
             raise TuneConfigError(f"tune config key 'base.config': {err}") from None
+    _validate_mode(cfg)
+
+
+def _validate_mode(cfg: TuneConfig) -> None:
+    """The search keys, the refinement and the convergence test fit the base's target mode."""
+    mode = base_synthesis_config(cfg).target.mode
+    used = synthesis.vt_keys(mode)
+    for key in cfg.searched:
+        if (key in FIXED_SEARCH and mode != "fixed") or (key in VT_SEARCH and key not in used):
+            v = getattr(cfg, key)
+            _fail(f"search.{key}", list(v) if isinstance(v, tuple) else v,
+                  f"is not used by the base's target.mode "
+                  f"= '{mode}' (its search keys: {', '.join(('alpha',) + used)})")
+    if mode != "fixed" and cfg.refine_steps > 0:
+        # refine_best (gains, re-check, sampled check of a refined artifact) has not been
+        # tested on the designed target's artifacts: refused rather than trusted.
+        _fail("refine.steps", cfg.refine_steps, f"must be 0 with the base's target.mode = "
+              f"'{mode}' (the optax refinement is checked for the fixed target only)")
+    if mode != "fixed" and not cfg.include_s1:
+        _fail("objective.include_s1", cfg.include_s1, f"must be true with the base's "
+              f"target.mode = '{mode}' (the designed target regulates s1)")
 
 
 def _validate_sizes(cfg: TuneConfig) -> None:
@@ -339,6 +382,7 @@ class Objective:
         self.base = base_synthesis_config(cfg)
         self.synth = synthesis.Synthesizer(self.base)
         self.M = self.synth.model.M
+        self.vt_keys = synthesis.vt_keys(self.base.target.mode)  # () for the fixed target
         self.tune_eps = (cfg.tune_eps if cfg.tune_eps is not None
                          else self.base.lmi.formulation != "robust")
         self.pairs = eval_pairs(cfg, cfg.search, self.base.path)
@@ -349,6 +393,11 @@ class Objective:
         """Draw (alpha, mu, eps) from the configured search space."""
         cfg = self.cfg
         alpha = trial.suggest_float("alpha", *cfg.alpha)
+        if self.vt_keys:
+            # A virtual-target base: mu and eps are not in its LMIs (synthesis._vt).
+            vt = {k: trial.suggest_float(k, *getattr(cfg, k), log=k in VT_LOG)
+                  for k in self.vt_keys if getattr(cfg, k) is not None}
+            return {"alpha": alpha, "vt": vt, "mu": None, "eps": None}
         if cfg.mu_mode == "shared":
             mu = [-trial.suggest_float("mu_abs", *cfg.mu_abs, log=True)] * self.M
         else:
@@ -368,12 +417,21 @@ class Objective:
         `failure` when there is no usable artifact.
         """
         t0 = time.perf_counter()
-        art = self.synth.run(alpha=params["alpha"], mu=params["mu"], eps=params["eps"])
+        art = self.synth.run(alpha=params["alpha"], mu=params.get("mu"),
+                             eps=params.get("eps"), vt=params.get("vt"))
         c = art["certificate"]
         rec = {"status": c.get("status"), "solved": bool(c.get("solved")),
                "certified": bool(c.get("certified")), "margin": c.get("margin"),
                "max_abs_K": c.get("max_abs_K"), "cond_Q": c.get("cond_Q"),
                "sdp_time_s": time.perf_counter() - t0}
+        if self.vt_keys:
+            # The values the artifact itself records, so a study shows what was designed.
+            par, tgt = art["parameters"], art["target"]
+            rec["artifact_values"] = {
+                "target_mode": tgt["mode"], "formulation": par["formulation"],
+                "alpha": float(par["alpha"]), "k1": tgt.get("k1"), "v_max": tgt.get("v_max"),
+                "relax": float(par["relax"]), "ellipsoid_multiplier": float(par["lam"]),
+                "slab_multiplier": float(np.max(np.asarray(par["tau"], float)))}
         if not rec["solved"]:
             rec["failure"] = f"SDP not solved: {c.get('status')}"
             return None, rec
@@ -848,6 +906,7 @@ def trial_rows(study) -> list[dict]:
             "trial": t.number, "state": t.state.name,
             "score": t.value if t.value is not None else float("nan"),
             "alpha": p.get("alpha"), "mu": p.get("mu"), "eps": p.get("eps"),
+            "vt": p.get("vt"),  # the virtual-target values, None for a fixed-target base
             "fraction": a.get("fraction"), "ci_low": a.get("ci_low"), "ci_high": a.get("ci_high"),
             "ci_text": a.get("ci_text"), "peak_V": a.get("peak_V"),
             "max_abs_K": a.get("max_abs_K"), "certified": a.get("certified"),
@@ -962,12 +1021,21 @@ class HeldoutComparison:
 
 
 REFERENCE = "thesis parameters"
+BASE_VT = "base virtual-target design"  # the reference of a virtual-target study
 
 
 def candidate_params(study, objective: Objective) -> list[tuple[str, dict]]:
     """(name, params) of the best trial, the thesis's parameters and, when they differ, the
     base config's own."""
     base = objective.base.lmi
+    if objective.vt_keys:
+        # A virtual-target base: the thesis's (alpha, mu, eps) mean nothing to its LMIs, so
+        # the reference is the base's own design.
+        b = objective.base
+        own = {"alpha": float(base.alpha), "mu": None, "eps": None,
+               "vt": {k: float(getattr(b.target, k, getattr(b.region, k, None)))
+                      for k in objective.vt_keys}}
+        return [("best trial", study.best_trial.user_attrs["params_full"]), (BASE_VT, own)]
     thesis = reference_params(objective.M)
     out = [("best trial", study.best_trial.user_attrs["params_full"]), (REFERENCE, thesis)]
     own = {"alpha": float(base.alpha), "mu": [float(m) for m in base.mu],
@@ -1028,13 +1096,13 @@ def compare_heldout(objective: Objective, candidates: list[tuple[str, dict]]
         measured.append(_measure_candidate(objective, "best trial, refined (optax)",
                                            measured[0].params, refined, dict(refine), joined,
                                            len(sets), levels))
-    ref = next(c for c in measured if c.name == REFERENCE)
+    ref = next(c for c in measured if c.name in (REFERENCE, BASE_VT))
     diffs = {(c.name, level): paired_difference(c.levels[level].per_set,
                                                 ref.levels[level].per_set)
              for c in measured if c is not ref and c.levels and ref.levels for level in levels}
     return HeldoutComparison(tuple(p.seed for p in sets), cfg.heldout.n_ic,
                              cfg.heldout.n_profiles, levels, objective.base.lmi.formulation,
-                             REFERENCE, tuple(measured), diffs, refine,
+                             ref.name, tuple(measured), diffs, refine,
                              "alpha/2" if cfg.backstepping_gain == "alpha/2"
                              else f"{cfg.backstepping_gain:g} 1/s")
 
@@ -1173,7 +1241,8 @@ def write_trials_csv(rows: list[dict], path: Path) -> None:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["trial"])
         w.writeheader()
         for r in rows:
-            w.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
+            w.writerow({k: json.dumps(v) if isinstance(v, (list, dict)) else v
+                        for k, v in r.items()})
 
 
 def plot_history(rows: list[dict], path: Path) -> None:
