@@ -250,15 +250,20 @@ def test_exp_motor_meets_stiff_reference_when_saturated(artifact, parts):
     assert err < SAT_TOL, f"scaled state error {err:.3g}"
 
 
-def test_exp_motor_is_rk4_without_limits(parts):
-    """With no voltage limit the exponential step is classical RK4 (to rounding)."""
+def test_exp_motor_is_rk4_where_nothing_clips(parts):
+    """With a limit never reached the exponential step is classical RK4 (to rounding). The
+    same loop structure and sizes as the saturated test above, so its compiled run is
+    reused (only V_max, an array, differs)."""
     ctl, plant = parts
-    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "thesis")
+    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=1e6)
     prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
     x1_0 = jnp.array([1.2, 0.2, -0.3])
-    a = pj.simulate(loop, prof, x1_0, 2.0, dt_save=0.1, method="rk4", dt=0.01)
-    b = pj.simulate(loop, prof, x1_0, 2.0, dt_save=0.1, method="exp-motor", dt=0.01)
-    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=1e-12, atol=1e-12)
+    a = pj.simulate(loop, prof, x1_0, 6.0, dt_save=0.1, method="rk4", dt=0.01)
+    b = pj.simulate(loop, prof, x1_0, 6.0, dt_save=0.1, method="exp-motor", dt=0.01)
+    assert not np.asarray(b.saturated).any()
+    # to rounding: the weights φ1 − 3φ2 + 4φ3 = 1/6 etc. hold to a few ulps, and 600 steps
+    # accumulate them (measured 1.4e-12); a real difference would be O(dt⁴) or larger
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
