@@ -28,6 +28,7 @@ from matplotlib.figure import Figure
 import pwapv_jax as pj
 import synthesis
 from pwapv_contract import save_artifact, save_every, thesis
+from pwapv_contract._lock import hold_output
 
 from ._console import Progress, verbosity_of
 
@@ -706,8 +707,9 @@ def run_reproduce(args: argparse.Namespace) -> int:
     """`pwapv reproduce`: the whole chapter-6 reproduction into `args.out`."""
     out = Path(getattr(args, "out", None) or "reproduce-out")
     out.mkdir(parents=True, exist_ok=True)
-    with Progress("reproduce", "reproduce", len(STAGES), verbosity=verbosity_of(args),
-                  unit="stages") as bar:
+    # one run at a time on a folder: a second gets a one-line "in use" error
+    with hold_output(out), Progress("reproduce", "reproduce", len(STAGES),
+                                    verbosity=verbosity_of(args), unit="stages") as bar:
         rep = reproduce(out, stage=bar.stage)
         bar.stage("figures and report")
         figures = write_figures(out, rep)

@@ -30,7 +30,7 @@ from pwapv_contract import (
 from ._check import trusted_certificate
 from ._console import note, VERBOSE, verbosity_of, warn
 from ._errors import InputError, NotCertified, SolverFailure
-from ._outputs import check_output_file
+from ._outputs import check_output_file, claim_output_file
 
 
 _PI_TERM = re.compile(r"^([+-]?)(\d+(?:\.\d*)?|\.\d+)?\*?pi(?:/(\d+(?:\.\d*)?))?$")
@@ -274,11 +274,14 @@ def run_simulate(args: argparse.Namespace) -> int:
     """
     state_names, input_names = pj.LEVELS[args.level]
     req = check_request(args, state_names)
-    profile, artifact, loop = _load(args, req)
-    traj = _integrate(req, loop, profile)
-    # a designed target adds its arc length s to the state
-    state_names, input_names = loop.state_names, loop.input_names
-    _write(req, traj, state_names, input_names, args.controller)
+    # one run at a time on --out: a second gets a one-line "in use" error, and the check is
+    # repeated under the lock, so a file another run finished meanwhile needs --force
+    with claim_output_file(req.out, force=getattr(args, "force", False), suffix=".npz"):
+        profile, artifact, loop = _load(args, req)
+        traj = _integrate(req, loop, profile)
+        # a designed target adds its arc length s to the state
+        state_names, input_names = loop.state_names, loop.input_names
+        _write(req, traj, state_names, input_names, args.controller)
     lines = report_lines(req, traj, state_names, input_names)
     if verbosity_of(args) >= VERBOSE:
         lines.append(f"  integrator steps: {int(traj.num_steps)}; controller sha256 "

@@ -219,8 +219,9 @@ def holder(tmp_path):
 
 
 def test_two_runs_cannot_share_an_output(tmp_path, holder, capsys):
-    """A second sweep, synthesize or tune on an output another run holds: one line "in use
-    by another run", exit 2, nothing written; after the holder ends, the lock is free."""
+    """A second sweep, synthesize, tune, simulate or reproduce on an output another run holds:
+    one line "in use by another run", exit 2, nothing written; after the holder ends, the
+    lock is free."""
     cfg_path = tmp_path / "sweep.toml"
     cfg_path.write_text(SWEEP)
     out = tmp_path / "busy.nc"
@@ -243,6 +244,19 @@ def test_two_runs_cannot_share_an_output(tmp_path, holder, capsys):
     assert main(["tune", str(tune_cfg), "--trials", "1", "--out", str(study)]) == 2
     assert f"--out '{study}' is in use by another run" in capsys.readouterr().err
     assert list(study.iterdir()) == [study / ".lock"]
+    npz, profile = tmp_path / "run.npz", tmp_path / "profile.json"
+    profile.write_text('{"t": [0.0, 10.0], "c": [0.0, 0.0]}')
+    holder(npz)
+    assert main(["simulate", "--controller", str(CONTROLLER), "--profile", str(profile),
+                 "--x0", "0.5,0,0", "--out", str(npz)]) == 2
+    assert f"--out '{npz}' is in use by another run" in capsys.readouterr().err
+    assert not npz.exists()
+    rep = tmp_path / "rep"
+    rep.mkdir()
+    holder(rep)
+    assert main(["reproduce", "--force", "--out", str(rep)]) == 2  # (non-empty: .lock)
+    assert f"--out '{rep}' is in use by another run" in capsys.readouterr().err
+    assert list(rep.iterdir()) == [rep / ".lock"]
     p.stdin.close()
     p.wait(timeout=30)
     assert not _lock_held(out) and not lock_path(out).exists()
