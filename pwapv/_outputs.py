@@ -54,6 +54,20 @@ def check_output_file(path: str | os.PathLike, *, force: bool = False, option: s
     return out
 
 
+def _creatable_folder(out: Path, option: str) -> Path:
+    """`out`, a folder that does not exist yet, checked creatable: its nearest existing
+    ancestor is a writable folder. **Raises:** `InputError` naming the option and the path."""
+    ancestor = out.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(f"{option} '{out}': '{ancestor}' is not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(f"{option} '{out}': cannot create it, folder '{ancestor}' is not "
+                         f"writable")
+    return out
+
+
 def check_output_folder(path: str | os.PathLike, *, force: bool = False,
                         option: str = "--out") -> Path:
     """Check that `path` can be used as a new output folder, or reused under `--force`.
@@ -77,15 +91,7 @@ def check_output_folder(path: str | os.PathLike, *, force: bool = False,
         if not os.access(out, os.W_OK | os.X_OK):
             raise InputError(f"{option} '{out}': folder is not writable")
         return out
-    ancestor = out.parent
-    while not ancestor.exists() and ancestor != ancestor.parent:
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise InputError(f"{option} '{out}': '{ancestor}' is not a folder")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise InputError(f"{option} '{out}': cannot create it, folder '{ancestor}' is not "
-                         f"writable")
-    return out
+    return _creatable_folder(out, option)
 
 
 @contextlib.contextmanager
@@ -119,12 +125,4 @@ def check_study_folder(path: str | os.PathLike, option: str = "--out") -> Path:
         if not os.access(out, os.W_OK | os.X_OK):
             raise InputError(f"{option} '{out}': folder is not writable")
         return out
-    ancestor = out.parent
-    while not ancestor.exists() and ancestor != ancestor.parent:
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise InputError(f"{option} '{out}': '{ancestor}' is not a folder")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise InputError(f"{option} '{out}': cannot create it, folder '{ancestor}' is not "
-                         f"writable")
-    return out
+    return _creatable_folder(out, option)
