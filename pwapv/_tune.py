@@ -745,7 +745,24 @@ _TOML_KEY = {k.field or key: f"{section}.{key}" for section, keys in SCHEMA.sect
 
 
 def _config_json(cfg: TuneConfig) -> dict:
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+    """The config as stored in `tune_config.json`: its fields, plus `base_values`, the values
+    of the base synthesis config it starts from (so a resume compares the base file's content,
+    not its path: an edited base file would otherwise rank new trials with the old ones)."""
+    out = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    out["base_values"] = json.loads(json.dumps(dataclasses.asdict(base_synthesis_config(cfg)),
+                                               default=str))
+    return out
+
+
+def _difference(key: str, stored: Any, now: Any, cfg: TuneConfig) -> str:
+    """One resume difference, in the config's own key names (the base's values by their
+    synthesis config key, e.g. `path.speed` for the base file's [path] speed)."""
+    if key.startswith("base_values."):
+        base = (f"base.config '{cfg.base_config}'" if cfg.base_config is not None
+                else f"base.preset '{cfg.base_preset}'")
+        return (f"{base} key '{key.removeprefix('base_values.')}': {stored!r} in the study, "
+                f"{now!r} now")
+    return f"{_TOML_KEY.get(key, key)}: {stored!r} in the study, {now!r} now"
 
 
 def check_resume_config(folder: Path, cfg: TuneConfig) -> bool:
@@ -765,7 +782,9 @@ def check_resume_config(folder: Path, cfg: TuneConfig) -> bool:
                               f"({err}); resume with the original folder intact or choose "
                               f"another --out") from None
     old, new = _flat(stored), _flat(_config_json(cfg))
-    diffs = [f"{_TOML_KEY.get(k, k)}: {old.get(k)!r} in the study, {new.get(k)!r} now"
+    if not any(k.startswith("base_values.") for k in old):  # stored before they were recorded
+        new = {k: v for k, v in new.items() if not k.startswith("base_values.")}
+    diffs = [_difference(k, old.get(k), new.get(k), cfg)
              for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
     if diffs:
         raise TuneConfigError(f"--out '{folder}' holds a study started with another config, "

@@ -3,6 +3,7 @@ tests/test_kill.py)."""
 
 import json
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -368,3 +369,33 @@ def test_vt_base_needs_s1_in_the_convergence_test():
                                               r"with the base's target\.mode = 'soeanto'"):
         tune_config_from_dict({"base": {"preset": "thesis-vt"},
                                "objective": {"include_s1": False}})
+
+
+def test_resume_after_the_base_file_changed_is_refused_naming_its_key(tmp_path):
+    """The study stores the base synthesis config's values, so an edited base file (same
+    path) is a different config; the refusal names the base file's key and both values."""
+    import shutil
+
+    from pwapv._tune import _config_json
+
+    base = tmp_path / "base.toml"
+    shutil.copy(Path(__file__).parent.parent / "experiments" / "thesis.toml", base)
+    cfg_path = _config(tmp_path, f'[base]\nconfig = "{base}"\n')
+    folder = tmp_path / "study"
+    folder.mkdir()
+    stored = json.dumps(_config_json(load_tune_config(cfg_path)))
+    (folder / "tune_config.json").write_text(stored)
+    text = base.read_text()
+    assert "speed = 0.1" in text
+    base.write_text(text.replace("speed = 0.1", "speed = 0.2", 1))
+    with pytest.raises(TuneConfigError, match=r"base\.config '.*base\.toml' key 'path\.speed': "
+                                              r"0\.1 in the study, 0\.2 now"):
+        run_study(cfg_path, folder, 1)
+    assert (folder / "tune_config.json").read_text() == stored
+    # a study stored before the base's values were recorded still resumes by its own keys
+    old = json.loads(stored)
+    old.pop("base_values")
+    (folder / "tune_config.json").write_text(json.dumps(old))
+    from pwapv._tune import check_resume_config
+
+    assert check_resume_config(folder, load_tune_config(cfg_path)) is True
