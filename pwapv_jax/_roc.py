@@ -426,6 +426,35 @@ def _certificate_region(artifact: Mapping) -> tuple[str, bool]:
     return "every x (θ ∈ (−π, π], any s1, y1): global", True
 
 
+def certificate_claim(artifact: Mapping, recheck: Mapping | None) -> tuple[str, str, str]:
+    """What may be said of an artifact's certificate: (region, claim, margin text).
+
+    Certified / not certified comes from `recheck` alone (see `report_section`); without a
+    re-check the claim says "not re-checked", never "certified".
+    """
+    cert = artifact.get("certificate", {})
+    where, is_global = _certificate_region(artifact)
+    claimed = bool(cert.get("certified", False))
+    if recheck is None:
+        claim = ("NOT re-checked: the file claims certified, which is not trusted "
+                 "(run `pwapv check`)" if claimed else "NOT certified (the file says so; "
+                 "not re-checked)")
+        margin = cert.get("margin", float("nan"))
+        return where, claim, f"margin {float(margin):+.3e} as stored, not re-checked"
+    mismatches = list(recheck.get("mismatches") or [])
+    certified = bool(recheck.get("certified", False)) and not mismatches
+    failed = [k for k, v in (recheck.get("checks") or {}).items()
+              if isinstance(v, Mapping) and not v.get("ok", True)]
+    if certified:
+        claim = ("certified by the numpy re-check: V̇ ≤ −α·V on the dense ρ grid for "
+                 "abs(ρ̇) ≤ ρ̄, " + ("globally" if is_global else "on the region stated"))
+    else:
+        claim = "NOT certified" + (f" (failed: {', '.join(failed)})" if failed else "")
+        if mismatches:
+            claim += f"; the file's claims do not hold: {', '.join(mismatches)}"
+    return where, claim, f"margin {float(recheck.get('margin', float('nan'))):+.3e} (re-checked)"
+
+
 def report_section(artifact: Mapping, lyapunov, roc: Mapping, *, level: str,
                    ic_box: Mapping[str, Sequence[float]], n_profiles: int,
                    definition: str, recheck: Mapping | None = None) -> str:
@@ -445,31 +474,9 @@ def report_section(artifact: Mapping, lyapunov, roc: Mapping, *, level: str,
       "not re-checked", never "certified". pwapv_jax cannot run the re-check itself (it may
       not import `synthesis`); the application layer does.
     """
-    cert = artifact.get("certificate", {})
     params = artifact.get("parameters", {})
     rho = artifact.get("rho", {})
-    where, is_global = _certificate_region(artifact)
-    claimed = bool(cert.get("certified", False))
-    if recheck is None:
-        certified = False
-        claim = ("NOT re-checked: the file claims certified, which is not trusted "
-                 "(run `pwapv check`)" if claimed else "NOT certified (the file says so; "
-                 "not re-checked)")
-        margin = cert.get("margin", float("nan"))
-        margin_text = f"margin {float(margin):+.3e} as stored, not re-checked"
-    else:
-        mismatches = list(recheck.get("mismatches") or [])
-        certified = bool(recheck.get("certified", False)) and not mismatches
-        failed = [k for k, v in (recheck.get("checks") or {}).items()
-                  if isinstance(v, Mapping) and not v.get("ok", True)]
-        if certified:
-            claim = ("certified by the numpy re-check: V̇ ≤ −α·V on the dense ρ grid for "
-                     "abs(ρ̇) ≤ ρ̄, " + ("globally" if is_global else "on the region stated"))
-        else:
-            claim = "NOT certified" + (f" (failed: {', '.join(failed)})" if failed else "")
-            if mismatches:
-                claim += f"; the file's claims do not hold: {', '.join(mismatches)}"
-        margin_text = f"margin {float(recheck.get('margin', float('nan'))):+.3e} (re-checked)"
+    where, claim, margin_text = certificate_claim(artifact, recheck)
     unfinished = (f"; {roc['unfinished']:,} pairs not computed, left out"
                   if roc.get("unfinished") else "")
     box = ", ".join(f"{a} ∈ [{lo:g}, {hi:g}] {UNITS[a]}" for a, (lo, hi) in ic_box.items())
