@@ -263,7 +263,10 @@ def trusted_certificate(args: argparse.Namespace, command: str, artifact: dict,
 
 
 def run_check(args: argparse.Namespace) -> int:
-    """`pwapv check CONTROLLER [--samples N]`: re-derive and re-check a controller file.
+    """`pwapv check CONTROLLER [--samples N] [--pwq]`: re-derive and re-check a controller file.
+
+    With `--pwq`, also the piecewise-quadratic analysis of the law up to theta = +-pi
+    (`pwq_lines`); then 0 needs both certified.
 
     **Returns:** 0 if certified (the re-check passed and every claim holds), 3 if the file
     honestly says not certified. **Raises:** `ArtifactError` (exit 2) for a file that is not
@@ -285,6 +288,63 @@ def run_check(args: argparse.Namespace) -> int:
     if res.recheck is not None and verbosity_of(args) > 0:
         for name, c in res.recheck["checks"].items():
             lines.append(f"  {'ok  ' if c['ok'] else 'FAIL'} {name}: {_short(c['value'])}")
+    pwq_ok = True
+    if getattr(args, "pwq", False):
+        try:
+            pwq_ok, more = pwq_lines(art, samples, verbose=verbosity_of(args) > 0)
+        except ArtifactError as err:
+            raise ArtifactError(f"{path}: --pwq: {err}") from None
+        lines += more
     for line in lines[:1] if verbosity_of(args) < 0 else lines:
         print(line)
-    return EXIT_OK if res.certified else EXIT_NOT_CERTIFIED
+    return EXIT_OK if res.certified and pwq_ok else EXIT_NOT_CERTIFIED
+
+
+# The points the piecewise-quadratic set must hold besides (+-pi, 0, 0): the issue's targets.
+PWQ_POINTS = ((2.9, 0.0, 0.0), (-2.9, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0),
+              (0.0, 0.0, 1.9), (0.0, 0.0, -1.9))
+
+
+def pwq_lines(art: dict, samples: int | None, verbose: bool = False,
+              grid_points: int | None = None) -> tuple[bool, list[str]]:
+    """`pwapv check --pwq`: the piecewise-quadratic analysis of the file's law up to theta = +-pi.
+
+    Solves `synthesis._pwq.solve_pwq` (Clarabel) for the file's own law and re-checks it in
+    numpy (`pwq_recheck`, `samples` or 10^6 samples) on the file's curvature grid (or
+    `grid_points`). "certified" is printed only where the re-check passed, and always with
+    what it covers (docs/theta-pi.md); the points it names are those the re-check found in D.
+
+    **Returns:** (certified, the lines to print). **Raises:** `ArtifactError` for a file that is
+    not a `soeanto` virtual-target controller.
+    """
+    from synthesis import _pwq
+
+    if art.get("parameters", {}).get("formulation") != "virtual-target":
+        raise ArtifactError(f"parameters.formulation = "
+                            f"{art.get('parameters', {}).get('formulation')!r}: the "
+                            "piecewise-quadratic analysis covers virtual-target controllers only")
+    t0 = time.perf_counter()
+    cert = _pwq.solve_pwq(art, contains=PWQ_POINTS, grid_points=grid_points)
+    rc = _pwq.pwq_recheck(cert, art, sample_points=samples or 1_000_000)
+    head = "  θ₀ = ±π (piecewise-quadratic V, analysis of this law): "
+    if rc["certified"]:
+        e, s = rc["extents"], rc["sampled"]
+        held = ", ".join(name for name, v in rc["holds"].items() if v <= 1.0 + 1e-9)
+        out = [head + "certified for the wrapped law's (Carathéodory) solutions on "
+               "D = {|θ| ≤ π, V ≤ 1} (re-checked: margin "
+               f"{rc['margin']:+.3e} on {rc['dense_points']} curvatures and between; sampled "
+               f"V̇ ≤ −αV: {s['violations']:,} of {s['samples']:,} violated; D holds {held}; "
+               f"extents θ {e[0]:.4f} rad, s1 {e[1]:.3f} m, y1 {e[2]:.3f} m)",
+               "    not for every Filippov solution: (±π, 0, 0) is an equilibrium of the "
+               "Filippov inclusion, and a measurement error can hold the robot there "
+               "(docs/theta-pi.md)"]
+    else:
+        failed = [k for k, v in rc["checks"].items() if not v["ok"]]
+        out = [head + f"NOT certified (failed: {', '.join(failed)}; solver {cert['solver']} "
+               f"{cert['status']}, margin {cert['margin']})"]
+    out.append(f"    solve {cert['solver']} {cert['status']} in {cert['wall_time_s']:.1f} s, "
+               f"re-check {rc['time_s']:.1f} s, total {time.perf_counter() - t0:.1f} s")
+    if verbose:
+        for name, c in rc["checks"].items():
+            out.append(f"    {'ok  ' if c['ok'] else 'FAIL'} {name}: {_short(c['value'])}")
+    return bool(rc["certified"]), out

@@ -263,6 +263,10 @@ def _add_check(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=None,
                    help="samples of the sampled Lyapunov check (default: the file's "
                         "parameters.sample_points, else 100000)")
+    p.add_argument("--pwq", action="store_true",
+                   help="also search and re-check a piecewise-quadratic V for the file's law "
+                        "that reaches theta = +-pi on the path (virtual-target 'soeanto' "
+                        "controllers; docs/theta-pi.md says what it covers and what not)")
     p.set_defaults(handler=_run_check)
 
 

@@ -472,7 +472,10 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
 
     **Returns:** `checks`, `certified`, `gamma`, `margin` (the largest decrease eigenvalue,
     between points included), `extents` (max |theta|, |s1|, |y1| over D on a theta grid),
-    `holds` (V / gamma at the issue's points), `sampled`, `time_s`.
+    `holds` (V / gamma at (+-pi, 0, 0), a few of the issue's points and the certificate's
+    `contains`), `max_V_on_theta_axis` (max V / gamma over
+    (theta, 0, 0), |theta| <= pi: <= 1 means D holds the whole loop s1 = y1 = 0), `sampled`,
+    `time_s`.
     """
     t0 = time.perf_counter()
     checks: dict = {"solved": {"ok": cert.get("Pbar") is not None
@@ -536,27 +539,27 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
     cs = dense
 
     def extreme_rt(i, theta, sign):
+        """The extreme of theta' over the slice, all c: dense points, plus the deviation of
+        K(c) from its chord between them (|K''| h^2/8 |x|, |x| bounded on the slice)."""
         G = _slice(Pb[i], theta)
+        xmax = abs(theta) + sum(max(abs(_ellipse_extreme(G, gamma, e, 0.0, 1.0)),
+                                    abs(_ellipse_extreme(G, gamma, e, 0.0, -1.0)))
+                                for e in np.eye(2))
         vals = []
         for c in cs:
             K, k = law_at(art, c)
             vals.append(_ellipse_extreme(G, gamma, K[i, 1:], K[i, 0] * theta + k[i], sign))
-        return np.asarray(vals)
+        return float(np.nanmax(vals) if sign > 0 else np.nanmin(vals)) \
+            + sign * kpp * h ** 2 / 8 * xmax
 
-    # between curvature points theta' moves by at most |K'' | h^2/8 |x| + (affine part: ends)
-    xmax = 2 * math.pi + 10.0
-    rt_pad = kpp * h ** 2 / 8 * xmax
-    up = float(np.nanmax(extreme_rt(M - 1, math.pi, 1.0))) + rt_pad
-    dn = float(np.nanmin(extreme_rt(0, -math.pi, -1.0))) - rt_pad
+    up = extreme_rt(M - 1, math.pi, 1.0)
+    dn = extreme_rt(0, -math.pi, -1.0)
     checks["faces"] = {"ok": up < 0 < dn, "value": [up, dn]}
     worst_f = np.inf
     for f in range(1, M):
         th = float(edges[f])
         for i in (f - 1, f):
-            if th > 0:
-                worst_f = min(worst_f, -float(np.nanmax(extreme_rt(i, th, 1.0))) - rt_pad)
-            else:
-                worst_f = min(worst_f, float(np.nanmin(extreme_rt(i, th, -1.0))) - rt_pad)
+            worst_f = min(worst_f, -extreme_rt(i, th, 1.0) if th > 0 else extreme_rt(i, th, -1.0))
     checks["facets_transversal"] = {"ok": bool(worst_f > 0), "value": float(worst_f)}
 
     sampled = pwq_samples(cert, art, sample_points, seed, gamma)
@@ -574,9 +577,13 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
                 if np.isfinite(v):
                     ext[0] = max(ext[0], abs(th))
                     ext[1 + j] = max(ext[1 + j], abs(v), abs(v2))
+    axis = max(V_at(i, [th, 0.0, 0.0]) for i in range(M)
+               for th in np.linspace(edges[i], edges[i + 1], 201)) / gamma
     pts = {"(pi, 0, 0)": [math.pi, 0, 0], "(-pi, 0, 0)": [-math.pi, 0, 0],
            "(2.9, 0, 0)": [2.9, 0, 0], "(0, 1, 0)": [0, 1, 0], "(0, 0, 1.9)": [0, 0, 1.9],
            "(pi, 0, 0.5)": [math.pi, 0, 0.5], "(3, 0, 2)": [3.0, 0, 2.0]}
+    for x in cert.get("contains", []):
+        pts.setdefault("(" + ", ".join(f"{v:g}" for v in x) + ")", list(x))
     holds = {}
     for name, x in pts.items():
         i = M - 1 if x[0] == math.pi else int(np.clip(np.searchsorted(edges, x[0], "right") - 1,
@@ -584,5 +591,6 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
         holds[name] = V_at(i, x) / gamma
     return {"checks": checks, "certified": bool(all(v["ok"] for v in checks.values())),
             "gamma": gamma, "margin": float(max(eig.max(), between.max())),
-            "extents": ext.tolist(), "holds": holds, "sampled": sampled,
+            "extents": ext.tolist(), "holds": holds, "max_V_on_theta_axis": axis,
+            "sampled": sampled,
             "dense_points": int(len(dense)), "time_s": time.perf_counter() - t0}

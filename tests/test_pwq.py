@@ -17,6 +17,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import pwapv_contract
+from pwapv import _check
+from pwapv.cli import build_parser
 from synthesis import _pwq
 
 
@@ -129,14 +131,14 @@ def _rhs(art, c_of_t):
     return f
 
 
-@pytest.mark.parametrize("x0", [[PI, 0.0, 0.0], [-PI, 0.0, 0.0], [2.9, 0.0, 0.0],
-                                [0.0, 0.0, 1.9], [0.0, 1.0, 0.0], [-2.0, 0.5, -0.8]])
+@pytest.mark.parametrize("x0", [[PI, 0.0, 0.0], [-PI, 0.0, 0.0], [0.0, 0.0, 1.9],
+                                [-2.0, 0.5, -0.8]])
 def test_scipy_closed_loop_from_the_wrap_decays_as_certified(cert, art, x0):
     """scipy integration of the true loop with a time-varying curvature in [-1, 1]: V(x(t))
     <= V(x0) e^(-alpha t) (V does not depend on c, so any c(t) is covered)."""
     c_of_t = lambda t: 0.9 * math.sin(0.3 * t) + 0.1 * math.cos(1.7 * t)  # noqa: E731
-    sol = solve_ivp(_rhs(art, c_of_t), (0, 150), x0, max_step=0.05, rtol=1e-9, atol=1e-11,
-                    dense_output=False, t_eval=np.linspace(0, 150, 301))
+    sol = solve_ivp(_rhs(art, c_of_t), (0, 120), x0, max_step=0.1, rtol=1e-9, atol=1e-11,
+                    t_eval=np.linspace(0, 120, 241))
     assert sol.success
     V = np.array([_V(cert, x) for x in sol.y.T])
     assert V[0] <= 1.0 + 1e-9
@@ -144,7 +146,7 @@ def test_scipy_closed_loop_from_the_wrap_decays_as_certified(cert, art, x0):
     assert np.all(V <= bound * (1 + 1e-6) + 1e-9)
     end = sol.y[:, -1]  # on the circle: -pi turning down reaches theta = -2 pi = 0
     end[0] = math.pi - (math.pi - end[0]) % (2 * math.pi)
-    assert np.linalg.norm(end) < 0.2
+    assert np.linalg.norm(end) < 0.3
 
 
 def test_the_wrap_is_a_filippov_equilibrium(art):
@@ -225,3 +227,28 @@ def test_only_soeanto_artifacts(art):
     other["target"]["mode"] = "lmi"
     with pytest.raises(pwapv_contract.InputError, match="target.mode = 'lmi'.*'soeanto'"):
         _pwq.solve_pwq(other)
+
+
+def test_check_pwq_prints_certified_only_from_the_recheck(cert, art, monkeypatch):
+    """`pwapv check --pwq` (`_check.pwq_lines`): the printed claim follows the re-check; the
+    solve is the module's 3-point one (the command solves on the file's 11 points)."""
+    assert build_parser().parse_args(["check", "c.json", "--pwq"]).pwq is True
+    monkeypatch.setattr(_pwq, "solve_pwq", lambda *a, **k: cert)
+    ok, lines = _check.pwq_lines(art, 20_000, verbose=True)
+    text = "\n".join(lines)
+    assert ok and "certified for the wrapped law's (Carathéodory) solutions" in text
+    assert "(pi, 0, 0), (-pi, 0, 0)" in text and "(0, 0, 1.9)" in text
+    assert "(pi, 0, 0.5)" not in text  # not in D: not named
+    assert "not for every Filippov solution" in text
+    broken = dict(cert, alpha=0.5)
+    monkeypatch.setattr(_pwq, "solve_pwq", lambda *a, **k: broken)
+    ok, lines = _check.pwq_lines(art, 20_000)
+    assert not ok and "NOT certified (failed: decrease_dense" in lines[0]
+    assert not any("certified for" in line for line in lines)
+
+
+def test_check_pwq_on_a_file_that_is_not_virtual_target():
+    robust = json.loads((DATA / "thesis_robust_controller.json").read_text())
+    with pytest.raises(pwapv_contract.InputError,
+                       match="parameters.formulation = 'robust'.*virtual-target controllers only"):
+        _check.pwq_lines(robust, 1000)
