@@ -289,13 +289,14 @@ def recheck_enclosures(cert: dict, art: dict, points: int = 200001) -> dict:
     """Do the certificate's sin lines and speed range enclose the truth on every slab?
 
     sin(theta) - (m theta + b) is checked on a grid of `points` per slab widened by its
-    Lipschitz bound (1 + |m|) * spacing / 2; the speed range against
-    `synthesis._certificate.vt_speed_range` (its own grid enclosure). Returns per-check
-    {"ok", "value"} with the smallest slack found.
+    Lipschitz bound (1 + |m|) * spacing / 2; the speed range s_dot = u cos(theta) + k1 s1 over
+    the whole slab (theta up to +-pi) and |s1| <= box_s1 likewise (|d cos| <= 1). Returns
+    per-check {"ok", "value"} with the smallest slack found.
     """
-    from ._certificate import vt_speed_range
-
     edges, lines = np.asarray(cert["edges"]), np.asarray(cert["lines"])
+    u, k1 = float(art["path"]["speed"]), float(art["target"]["k1"])
+    s1_bar = float(art["certificate"]["region"]["box"]["s1"])
+    true = np.empty((len(edges) - 1, 2))
     worst = np.inf
     for i in range(len(edges) - 1):
         th = np.linspace(edges[i], edges[i + 1], points)
@@ -310,8 +311,9 @@ def recheck_enclosures(cert: dict, art: dict, points: int = 200001) -> dict:
             lo = np.sin(nz) / nz - m_lo - 0.5 * pad
             hi = m_hi - np.sin(nz) / nz - 0.5 * pad
         worst = min(worst, float(lo.min()), float(hi.min()))
+        cs = np.cos(th)
+        true[i] = (u * (cs.min() - pad) - k1 * s1_bar, u * (cs.max() + pad) + k1 * s1_bar)
     stored = np.asarray(cert["speed"])
-    true = vt_speed_range(art)
     s_slack = float(min((true[:, 0] - stored[:, 0]).min(), (stored[:, 1] - true[:, 1]).min()))
     return {"sin_lines": {"ok": worst >= 0, "value": worst},
             "speed_range": {"ok": s_slack >= 0, "value": s_slack}}
