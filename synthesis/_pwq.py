@@ -421,7 +421,8 @@ def pwq_samples(cert: dict, art: dict, points: int, seed: int = 0, gamma: float 
         d = rng.standard_normal((m, 2))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         rad = np.where(rng.uniform(size=m) < 0.25, 1.0, np.sqrt(rng.uniform(size=m)))
-        Lc = np.linalg.cholesky(Gi * np.maximum(R, 0)[:, None, None])
+        # empty slices (R <= 0) are dropped below; a unit factor keeps the batch factorisable
+        Lc = np.linalg.cholesky(Gi * np.where(R > 0, R, 1.0)[:, None, None])
         p = p0 + np.einsum("nij,nj->ni", Lc, d * rad[:, None])
         x = np.column_stack([th, p])[ok]
         c, reg, P = c[ok], reg[ok], P[ok]
