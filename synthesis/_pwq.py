@@ -25,12 +25,16 @@ the field), so the vertex conditions cover it.
 
 **Conditions** (all linear in (P, g, multipliers); `D3` = blkdiag(I3, 0)):
 
-- decrease: Pbar A + A^T Pbar + alpha Pbar + tau Sigma_i <= t D3 (outer slabs; Sigma_i the
-  S-procedure form of (theta - a)(b - theta) >= 0); the central slab without S-procedure
-  (homogeneous), P A + A^T P + alpha P <= t I3. t < 0 is the margin.
+- decrease: Pbar A + A^T Pbar + alpha Pbar + tau Sigma_i + lam (e4 e4^T - Pbar) <= t I4 on
+  the outer slabs (Sigma_i the S-procedure form of (theta - a)(b - theta) >= 0, tau >= 0 a
+  variable per slab and vertex; lam a fixed multiplier of 1 - V >= 0, so the condition is only
+  needed on D); the central slab without S-procedure (homogeneous), P A + A^T P + alpha P
+  <= t I3. t < 0 is the margin. The multipliers do not depend on c, so the re-check can
+  evaluate the LMIs at any c.
 - positivity: Pbar_i - eps D3 - tau' Sigma_i >= 0 (V >= eps |x|^2 on the slab).
 - box: Pbar_i - e_s e_s^T / box_s1^2 - nu Sigma_i >= 0 (V >= s1^2/box^2, so |s1| <= box_s1
   on D = {V <= 1}, where the speed range holds).
+- points: V(x0) <= 1 - 1e-6 for each of `contains`.
 - reach: V_4(pi, 0, 0) <= 1 and V_4(pi, s1, y1) >= 1 + eps_f (s1^2 + y1^2) (and the same at
   -pi on slab 0): D touches the faces theta = +-pi at (+-pi, 0, 0) only, where the law must
   point inward (r~(pi^-) < 0 < r~(-pi^+); checked, not imposed: it is a property of the law).
