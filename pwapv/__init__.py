@@ -7,6 +7,7 @@ defined once, in `pwapv_contract`.
 """
 
 from pwapv_contract import (
+    Artifact as Artifact,
     artifact_hash as artifact_hash,
     ArtifactError as ArtifactError,
     dumps_artifact as dumps_artifact,

@@ -14,7 +14,6 @@ when `pwapv tune` runs, so its module-level imports of both halves and Optuna co
 from __future__ import annotations
 
 import argparse
-import copy
 import csv
 import dataclasses
 import json
@@ -36,6 +35,7 @@ import pwapv_jax as pj
 import synthesis
 from pwapv_contract import (
     above,
+    Artifact,
     at_least,
     at_most,
     check_memory,
@@ -53,7 +53,6 @@ from pwapv_contract import (
     Schema,
     state_bound,
     state_bound_text,
-    validate_artifact,
     with_defaults,
 )
 from pwapv_contract._lock import atomic_output, hold_output, write_atomic
@@ -436,7 +435,7 @@ class Objective:
             rec["failure"] = f"SDP not solved: {c.get('status')}"
             return None, rec
         try:
-            return validate_artifact(art), rec
+            return Artifact(art), rec
         except ValueError as err:
             rec["failure"] = f"invalid artifact: {err}"
             return None, rec
@@ -525,22 +524,22 @@ def refine_best(objective: Objective, art: dict) -> tuple[dict, dict]:
         loop, profiles.t[:1], profiles.c[:1], objective.pairs.ics[:n], np.zeros(n, dtype=int),
         dt=cfg.dt, n_save=n_save, save_every=save_every, steps=cfg.refine_steps,
         learning_rate=cfg.refine_learning_rate)
-    new = copy.deepcopy(art)
-    c = refined.controller
-    new["decision"]["Y"] = {"c0": np.asarray(c.Y0), "c1": np.asarray(c.Y1)}
-    new["decision"]["k"] = {"c0": np.asarray(c.k0), "c1": np.asarray(c.k1)}
-    new["parameters"]["refined"] = {"steps": cfg.refine_steps,
-                                    "learning_rate": cfg.refine_learning_rate,
-                                    "surrogate_history": history}
-    cert = synthesis.recheck(validate_artifact(new))
-    new["certificate"].update(cert)
-    new["certificate"]["solver_margin"] = None  # the solver never saw these gains
-    new = validate_artifact(new)
+    # A new artifact at each step; `art` itself never changes.
+    base = art if isinstance(art, Artifact) else Artifact(art)
+    unchecked = base.replace(
+        decision={**base["decision"], **refined.controller.to_decision()},
+        parameters={**base["parameters"], "refined": {
+            "steps": cfg.refine_steps, "learning_rate": cfg.refine_learning_rate,
+            "surrogate_history": history}})
+    cert = synthesis.recheck(unchecked)
+    # the solver never saw these gains
+    new = unchecked.replace(certificate={**unchecked["certificate"], **cert,
+                                         "solver_margin": None})
     # The measured side of the certificate: V_dot <= -alpha V sampled on the true loop.
     sampled = pj.check_artifact(new, n_samples=cfg.refine_lyapunov_samples)
-    new["certificate"]["sampled_lyapunov"] = {
+    new = new.replace({"certificate.sampled_lyapunov": {
         "n_checks": sampled.n_checks, "violations": sampled.violations,
-        "fraction": sampled.fraction, "worst_ratio": sampled.worst_ratio}
+        "fraction": sampled.fraction, "worst_ratio": sampled.worst_ratio}})
     return new, {"surrogate_history": history, "certified": cert["certified"],
                  "margin": cert["margin"], "max_abs_K": new["certificate"].get("max_abs_K"),
                  "sampled_violation_fraction": sampled.fraction,

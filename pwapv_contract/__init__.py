@@ -1,25 +1,31 @@
 """The contract layer of pwapv-jax: what both halves agree on, and nothing else.
 
-The `pwapv-controller/2` artifact (format 1 still loads; reading, writing, validation,
-hashing), reading the project's input files, the one way to declare and check a config
-file (`Schema`), and the thesis's numbers. It imports numpy and
+The `pwapv-controller/2` artifact (the frozen, validated `Artifact`; format 1 still loads;
+reading, writing, validation, hashing), reading the project's input files, the one way to
+declare and check a config file (`Schema`), and the thesis's numbers. It imports numpy and
 the standard library only: never cvxpy, never JAX, and never `synthesis`, `pwapv_jax` or
 `pwapv` (the layers above it; `tests/test_layers.py` checks this).
 """
 
 from . import thesis as thesis
 from ._artifact import (
+    Affine as Affine,
+    Artifact as Artifact,
     artifact_hash as artifact_hash,
     ArtifactError as ArtifactError,
     check_controller as check_controller,
     content_digest as content_digest,
+    Decision as Decision,
     dumps_artifact as dumps_artifact,
     FORMAT as FORMAT,
     FORMATS_READ as FORMATS_READ,
     integrity_status as integrity_status,
     load_artifact as load_artifact,
+    Motor as Motor,
+    PathSpec as PathSpec,
     save_artifact as save_artifact,
     validate_artifact as validate_artifact,
+    Vehicle as Vehicle,
 )
 from ._checks import (
     DERIVATIVES as DERIVATIVES,
@@ -29,6 +35,7 @@ from ._checks import (
     save_every as save_every,
 )
 from ._errors import InputError as InputError
+from ._frozen import FrozenDict as FrozenDict, FrozenList as FrozenList
 from ._io import read_config as read_config, read_file as read_file
 from ._limits import (
     check_memory as check_memory,

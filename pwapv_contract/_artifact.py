@@ -10,15 +10,18 @@ documented in `docs/artifact.md`.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from ._errors import InputError
+from ._frozen import freeze, FrozenDict, thaw
 from ._io import read_file
 
 
@@ -93,6 +96,10 @@ def _affine(obj: dict, key: str, path: str, shape: tuple[int, ...],
 def validate_artifact(obj: Any, controller: bool = False) -> dict:
     """Check an artifact already parsed from JSON and return it with arrays as numpy.
 
+    One validator per section, in the order of the format (so the first offending key is
+    the one reported): header, regions, rho, system, approximation, uncertainty, parameters,
+    certificate, decision, target, the physical constants, integrity.
+
     **Arguments:**
 
     - `obj`: the parsed JSON object.
@@ -100,11 +107,38 @@ def validate_artifact(obj: Any, controller: bool = False) -> dict:
       `load_artifact` does.
 
     **Returns:** a new dict of the same layout, in which every array field is an `np.ndarray`
-    of float64 (int for index fields) with the documented shape.
+    of float64 (int for index fields) with the documented shape. (`Artifact` freezes it.)
 
     **Raises:** `ArtifactError` (a `ValueError`) naming the first offending key, the value
     found and what is allowed.
     """
+    out = _header(obj)
+    n, m, M = out["n"], out["m"], out["M"]
+    out["regions"] = _regions(_get(obj, "regions", ""), n, M)
+    out["rho"] = _rho(_get(obj, "rho", ""))
+    out["system"] = _system(_get(obj, "system", ""), n, m, M)
+    out["approximation"] = _approximation(_get(obj, "approximation", ""))
+    out["uncertainty"] = _uncertainty(_get(obj, "uncertainty", ""), n, M)
+    out["parameters"] = _parameters(_get(obj, "parameters", ""), n, M)
+    out["certificate"] = _certificate(_get(obj, "certificate", ""))
+    solved = out["certificate"].get("solved", True)
+    dec = _get(obj, "decision", "")
+    out["decision"] = _decision(dec, n, m, M, solved)
+    out["target"] = _target(obj, n, M, out["decision"], dec, solved)
+    if "region" in out["certificate"]:
+        out["certificate"]["region"] = _region(out["certificate"]["region"], n)
+    out.update(_physical(obj))
+    for key in obj:
+        if key not in out:
+            out[key] = obj[key]
+    out["integrity"] = _integrity(obj)
+    if controller:
+        check_controller(out)
+    return out
+
+
+def _header(obj: Any) -> dict:
+    """`format`, the sizes `n`, `m`, `M` and the state and input names."""
     if not isinstance(obj, dict):
         _fail("<root>", type(obj).__name__, "a JSON object")
     fmt = _get(obj, "format", "")
@@ -116,15 +150,17 @@ def validate_artifact(obj: Any, controller: bool = False) -> dict:
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             _fail(key, value, "a positive integer")
         out[key] = value
-    n, m, M = out["n"], out["m"], out["M"]
-    for key, length in (("state_names", n), ("input_names", m)):
+    for key, length in (("state_names", out["n"]), ("input_names", out["m"])):
         names = _get(obj, key, "")
         if not (isinstance(names, list) and len(names) == length
                 and all(isinstance(s, str) for s in names)):
             _fail(key, names, f"a list of {length} strings")
         out[key] = list(names)
+    return out
 
-    reg = _get(obj, "regions", "")
+
+def _regions(reg: Any, n: int, M: int) -> dict:
+    """`regions`: increasing slab edges, the partitioned state, the central slab, the cover."""
     edges = _array(reg, "edges", "regions", (M + 1,))
     if not np.all(np.diff(edges) > 0):
         _fail("regions.edges", edges.tolist(), "strictly increasing values")
@@ -137,15 +173,12 @@ def validate_artifact(obj: Any, controller: bool = False) -> dict:
         _fail("regions.istar", istar, f"an integer in [0, {M - 1}]")
     if not edges[istar] < 0.0 < edges[istar + 1]:
         _fail("regions.istar", istar, "the index of the region holding 0 strictly inside")
-    out["regions"] = {
-        "edges": edges,
-        "state_index": state_index,
-        "istar": istar,
-        "L": _array(reg, "L", "regions", (M, n)),
-        "l": _array(reg, "l", "regions", (M,)),
-    }
+    return {"edges": edges, "state_index": state_index, "istar": istar,
+            "L": _array(reg, "L", "regions", (M, n)), "l": _array(reg, "l", "regions", (M,))}
 
-    rho = _get(obj, "rho", "")
+
+def _rho(rho: Any) -> dict:
+    """`rho`: the curvature range, its rate bound and the synthesis grid."""
     rmin, rmax = _scalar(rho, "min", "rho"), _scalar(rho, "max", "rho")
     if not rmin < rmax:
         _fail("rho.max", rmax, f"a value greater than rho.min = {rmin}")
@@ -155,99 +188,108 @@ def validate_artifact(obj: Any, controller: bool = False) -> dict:
     grid = np.asarray(_get(rho, "grid", "rho"), dtype=float)
     if grid.ndim != 1 or grid.size < 1:
         _fail("rho.grid", grid.tolist(), "a non-empty list of numbers")
-    out["rho"] = {"min": rmin, "max": rmax, "rate_max": rate, "grid": grid}
+    return {"min": rmin, "max": rmax, "rate_max": rate, "grid": grid}
 
-    sys_ = _get(obj, "system", "")
-    out["system"] = {
-        "A": _affine(sys_, "A", "system", (M, n, n)),
-        "a": _affine(sys_, "a", "system", (M, n)),
-        "B": _affine(sys_, "B", "system", (M, n, m)),
-    }
 
-    approx = _get(obj, "approximation", "")
+def _system(sys_: Any, n: int, m: int, M: int) -> dict:
+    """`system`: the affine A_i, a_i, B_i of every region."""
+    return {"A": _affine(sys_, "A", "system", (M, n, n)),
+            "a": _affine(sys_, "a", "system", (M, n)),
+            "B": _affine(sys_, "B", "system", (M, n, m))}
+
+
+def _approximation(approx: Any) -> dict:
+    """`approximation`: its method (the rest is a record, kept as it is)."""
     method = _get(approx, "method", "approximation")
     if method not in ("fit", "thesis-table"):
         _fail("approximation.method", method, "'fit' or 'thesis-table'")
-    out["approximation"] = dict(approx)
+    return dict(approx)
 
-    unc = _get(obj, "uncertainty", "")
-    out["uncertainty"] = dict(unc)
-    out["uncertainty"]["W_A"] = _array(unc, "W_A", "uncertainty", (M, n, n))
-    out["uncertainty"]["W_a"] = _array(unc, "W_a", "uncertainty", (M, n, n))
 
-    par = _get(obj, "parameters", "")
-    out["parameters"] = dict(par)
-    out["parameters"]["alpha"] = _scalar(par, "alpha", "parameters")
-    out["parameters"]["mu"] = _array(par, "mu", "parameters", (M,))
-    out["parameters"]["eps"] = _array(par, "eps", "parameters", (6,))
-    out["parameters"]["k_lim"] = _scalar(par, "k_lim", "parameters")
-    out["parameters"]["lambda_max"] = _scalar(par, "lambda_max", "parameters")
-    out["parameters"]["Y_lim"] = _array(par, "Y_lim", "parameters", (n,))
+def _uncertainty(unc: Any, n: int, M: int) -> dict:
+    """`uncertainty`: the bounds W_A, W_a (the rest is a record, kept as it is)."""
+    out = dict(unc)
+    out["W_A"] = _array(unc, "W_A", "uncertainty", (M, n, n))
+    out["W_a"] = _array(unc, "W_a", "uncertainty", (M, n, n))
+    return out
+
+
+def _parameters(par: Any, n: int, M: int) -> dict:
+    """`parameters`: the hyperparameters of problem 5.1 that the loop and re-check read."""
+    out = dict(par)
+    out["alpha"] = _scalar(par, "alpha", "parameters")
+    out["mu"] = _array(par, "mu", "parameters", (M,))
+    out["eps"] = _array(par, "eps", "parameters", (6,))
+    out["k_lim"] = _scalar(par, "k_lim", "parameters")
+    out["lambda_max"] = _scalar(par, "lambda_max", "parameters")
+    out["Y_lim"] = _array(par, "Y_lim", "parameters", (n,))
     if not isinstance(_get(par, "formulation", "parameters"), str):
         _fail("parameters.formulation", par["formulation"], "a string")
+    return out
 
-    cert = _get(obj, "certificate", "")
+
+def _certificate(cert: Any) -> dict:
+    """`certificate`: the flags `certified` and `solved` (the rest is checked on use)."""
     certified = _get(cert, "certified", "certificate")
     if not isinstance(certified, bool):
         _fail("certificate.certified", certified, "true or false")
     solved = cert.get("solved", True)
     if not isinstance(solved, bool):
         _fail("certificate.solved", solved, "true or false")
-    out["certificate"] = dict(cert)
+    return dict(cert)
 
-    # A failed synthesis is still a valid record of the outcome; its decision values are NaN.
-    dec = _get(obj, "decision", "")
-    out["decision"] = {
-        "Q": _affine(dec, "Q", "decision", (n, n), finite=solved),
-        "Y": _affine(dec, "Y", "decision", (M, m, n), finite=solved),
-        "k": _affine(dec, "k", "decision", (M, m), finite=solved),
-    }
+
+def _decision(dec: Any, n: int, m: int, M: int, solved: bool) -> dict:
+    """`decision`: Q (symmetric), Y, k and the robust multipliers. A failed synthesis is
+    still a valid record of the outcome; its decision values are NaN."""
+    out = {"Q": _affine(dec, "Q", "decision", (n, n), finite=solved),
+           "Y": _affine(dec, "Y", "decision", (M, m, n), finite=solved),
+           "k": _affine(dec, "k", "decision", (M, m), finite=solved)}
     if solved:
         for c in ("c0", "c1"):
-            Qc = out["decision"]["Q"][c]
+            Qc = out["Q"][c]
             if not np.allclose(Qc, Qc.T, rtol=0, atol=1e-9 * max(1.0, np.abs(Qc).max())):
                 _fail(f"decision.Q.{c}", "a non-symmetric matrix", "a symmetric matrix")
     if "multipliers" in dec:
         mult = _get(dec, "multipliers", "decision")
-        out["decision"]["multipliers"] = {}
+        out["multipliers"] = {}
         for name in ("sigma", "nu"):
             arr = _get(mult, name, "decision.multipliers")
             c0 = np.asarray(_get(arr, "c0", f"decision.multipliers.{name}"), dtype=float)
             if c0.ndim != 2 or c0.shape[0] != M:
                 _fail(f"decision.multipliers.{name}.c0", f"shape {c0.shape}", f"shape ({M}, V)")
-            out["decision"]["multipliers"][name] = _affine(
-                mult, name, "decision.multipliers", c0.shape, finite=solved)
+            out["multipliers"][name] = _affine(mult, name, "decision.multipliers", c0.shape,
+                                               finite=solved)
+    return out
 
-    out["target"] = _target(obj, n, M, out["decision"], dec, solved)
-    if "region" in cert:
-        out["certificate"]["region"] = _region(cert["region"], n)
 
-    for section, keys in (
-        ("vehicle", ("mass", "inertia", "half_track", "wheel_radius")),
-        ("motor", ("K_b", "K_m", "R_a", "L_a")),
-        ("path", ("speed", "curvature_min", "curvature_max", "curvature_rate_max")),
-    ):
+# Which physical constants must be > 0 (strict) or >= 0.
+_PHYSICAL = (
+    ("vehicle", ("mass", "inertia", "half_track", "wheel_radius"),
+     {"mass": True, "inertia": True, "half_track": True, "wheel_radius": True}),
+    ("motor", ("K_b", "K_m", "R_a", "L_a"),
+     {"K_b": False, "K_m": True, "R_a": False, "L_a": True}),
+    ("path", ("speed", "curvature_min", "curvature_max", "curvature_rate_max"),
+     {"speed": True, "curvature_rate_max": False}),
+)
+
+
+def _physical(obj: dict) -> dict:
+    """`vehicle`, `motor` and `path`: finite numbers, the signs they must have, and a
+    curvature range that is not empty."""
+    out = {}
+    for section, keys, _ in _PHYSICAL:
         sec = _get(obj, section, "")
         out[section] = {k: _scalar(sec, k, section) for k in keys}
-    for section, key, lower, strict in (
-        ("vehicle", "mass", 0.0, True), ("vehicle", "inertia", 0.0, True),
-        ("vehicle", "half_track", 0.0, True), ("vehicle", "wheel_radius", 0.0, True),
-        ("motor", "K_b", 0.0, False), ("motor", "K_m", 0.0, True),
-        ("motor", "R_a", 0.0, False), ("motor", "L_a", 0.0, True),
-        ("path", "speed", 0.0, True), ("path", "curvature_rate_max", 0.0, False),
-    ):
-        value = out[section][key]
-        if value < lower or (strict and value == lower):
-            _fail(f"{section}.{key}", value, "a positive number" if strict else "a number >= 0")
+    for section, _, signs in _PHYSICAL:
+        for key, strict in signs.items():
+            value = out[section][key]
+            if value < 0.0 or (strict and value == 0.0):
+                _fail(f"{section}.{key}", value,
+                      "a positive number" if strict else "a number >= 0")
     if not out["path"]["curvature_min"] < out["path"]["curvature_max"]:
         _fail("path.curvature_max", out["path"]["curvature_max"],
               f"a value greater than path.curvature_min = {out['path']['curvature_min']}")
-    for key in obj:
-        if key not in out:
-            out[key] = obj[key]
-    out["integrity"] = _integrity(obj)
-    if controller:
-        check_controller(out)
     return out
 
 
@@ -458,6 +500,8 @@ def _to_jsonable(value: Any) -> Any:
 def dumps_artifact(artifact: dict) -> str:
     """Serialise an artifact (validated first) to JSON text, with a fresh `integrity` field
     (the SHA-256 of its canonical content and the version of pwapv that wrote it)."""
+    if isinstance(artifact, Artifact):
+        return artifact.to_json()  # validated at construction
     stamped = with_integrity(artifact)
     validate_artifact(_from_json(json.loads(json.dumps(_to_jsonable(stamped)))))
     return json.dumps(_to_jsonable(stamped), indent=1)
@@ -477,31 +521,246 @@ def save_artifact(artifact: dict, path: str | Path) -> Path:
     return path
 
 
-def _from_json(obj: Any) -> Any:
+# The keys whose values are names, never numbers: a string "nan" or "inf" there is a name (a
+# state called "inf", a solver status), not a non-finite number written as a string.
+NAME_KEYS = frozenset({
+    "format", "state_names", "input_names", "method", "formulation", "mode", "solver",
+    "status", "scheme", "sha256", "pwapv_version", "name", "names", "label", "preset", "note",
+    "kind",
+})
+_NON_FINITE = ("inf", "-inf", "nan")
+
+
+def _from_json(obj: Any, key: str | None = None) -> Any:
+    """Parsed JSON with the non-finite numbers back as floats: the strings "inf", "-inf",
+    "nan" that `_to_jsonable` writes for them, wherever a number can stand; a value under a
+    key of `NAME_KEYS` (or ending in "_name"/"_names") is a name and stays a string."""
     if isinstance(obj, dict):
-        return {k: _from_json(v) for k, v in obj.items()}
+        return {k: _from_json(v, k) for k, v in obj.items()}
+    names = key is not None and (key in NAME_KEYS or key.endswith(("_name", "_names")))
     if isinstance(obj, list):
-        return [_from_json(v) for v in obj]
-    if obj in ("inf", "-inf", "nan"):
+        return list(obj) if names else [_from_json(v, key) for v in obj]
+    if isinstance(obj, str) and obj in _NON_FINITE and not names:
         return float(obj)
     return obj
 
 
-def load_artifact(path: str | Path) -> dict:
-    """Read and validate a `pwapv-controller/2` (or /1) file.
+def load_artifact(path: str | Path) -> "Artifact":
+    """Read and validate a `pwapv-controller/2` (or /1) file (the same as `Artifact.load`).
 
     **Arguments:**
 
     - `path`: the JSON file written by `pwapv synthesize`.
+
+    **Returns:** the frozen, validated `Artifact`, controller rules included
+    (`check_controller`).
 
     **Raises:** `ArtifactError` with the file name and the offending key.
     """
     path = Path(path)
     obj = read_file(path, "controller artifact", ArtifactError)
     try:
-        return validate_artifact(_from_json(obj), controller=True)
+        return Artifact(_from_json(obj), controller=True)
     except ArtifactError as err:
         raise ArtifactError(f"{path}: {err}") from None
+
+
+class Affine(NamedTuple):
+    """An affine quantity X(rho) = c0 + rho * c1 of the artifact (read-only arrays)."""
+
+    c0: np.ndarray
+    c1: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class Vehicle:
+    """The artifact's `vehicle` (2.13): mass [kg], inertia [kg m^2], half-track c [m],
+    wheel radius [m]."""
+
+    mass: float
+    inertia: float
+    half_track: float
+    wheel_radius: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Motor:
+    """The artifact's `motor` (2.14)-(2.16): back-EMF K_b [V s/rad], torque constant K_m
+    [N m/A], armature resistance R_a [Ohm] and inductance L_a [H]."""
+
+    K_b: float
+    K_m: float
+    R_a: float
+    L_a: float
+
+
+@dataclasses.dataclass(frozen=True)
+class PathSpec:
+    """The artifact's `path`: forward speed u [m/s], curvature range [1/m] and rate bound
+    |c_dot| [1/(m s)] of the design."""
+
+    speed: float
+    curvature_min: float
+    curvature_max: float
+    curvature_rate_max: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Decision:
+    """The artifact's `decision`: Q(rho) (n x n), Y_i(rho) (M x m x n), k_i(rho) (M x m), and
+    Y_v,i(rho) (M x 1 x n, target mode "lmi" only, else None)."""
+
+    Q: Affine
+    Y: Affine
+    k: Affine
+    Y_v: Affine | None = None
+
+
+class Artifact(FrozenDict):
+    """A validated `pwapv-controller` artifact that never changes (docs/artifact.md).
+
+    It is validated once, at construction, by `validate_artifact`, and deeply read-only: it
+    reads as the nested mapping of the format (`art["decision"]["Q"]["c0"]`, with read-only
+    numpy arrays), and every mutation raises `TypeError`. A change makes a new one
+    (`replace`); `to_dict` gives a mutable deep copy. The typed accessors (`version`,
+    `target_mode`, `certified`, `solved`, `integrity_status`, `vehicle`, `motor`, `path`,
+    `decision`) name what consumers read most.
+
+    **Arguments:**
+
+    - `obj`: the parsed JSON object (non-finite numbers as floats: `_from_json`), or an
+      in-memory artifact dict (a synthesis's result), or another `Artifact`.
+    - `controller`: also apply `check_controller` (what cannot be a controller at all), as
+      every loader does; a synthesis's own record of an unsolved or absurd result is kept
+      with the default False.
+
+    **Raises:** `ArtifactError` (a `ValueError`) naming the key, the value and what is
+    allowed.
+    """
+
+    __slots__ = ("_controller",)
+
+    def __init__(self, obj: Any, *, controller: bool = False):
+        dict.__init__(self, freeze(validate_artifact(obj, controller=controller)))
+        self._controller = controller
+
+    def __reduce__(self):
+        return (_rebuild, (dict(self), self._controller))
+
+    @classmethod
+    def from_json(cls, text: str, *, controller: bool = True) -> "Artifact":
+        """Parse and validate artifact JSON text (what `to_json` writes).
+
+        **Raises:** `ArtifactError` for text that is not JSON, or naming the offending key.
+        """
+        try:
+            obj = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ArtifactError(f"controller artifact is not valid JSON: {err}") from None
+        return cls(_from_json(obj), controller=controller)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Artifact":
+        """Read and validate a file (see `load_artifact`)."""
+        return load_artifact(path)
+
+    def to_json(self) -> str:
+        """The JSON text of the file, with a fresh `integrity` field over its content."""
+        return json.dumps(_to_jsonable(with_integrity(self)), indent=1)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the file atomically (see `save_artifact`); returns `path`."""
+        return save_artifact(self, path)
+
+    def to_dict(self) -> dict:
+        """A mutable deep copy (plain dicts and lists, writeable arrays)."""
+        return thaw(self)
+
+    def replace(self, changes: Mapping[str, Any] | None = None, /,
+                **sections: Any) -> "Artifact":
+        """A new, re-validated artifact with some values changed; this one stays as it is.
+
+        **Arguments:**
+
+        - `changes`: values by dotted key, e.g. `{"certificate.solver_margin": None}`; the
+          parent of each key must exist.
+        - `sections`: whole top-level values, e.g. `decision={...}`.
+
+        The new artifact is checked by the same rules (`controller` included) as this one.
+        Its content differs from the one the `integrity` digest was made for, so its
+        integrity status reads "modified after synthesis" until it is saved again.
+        """
+        draft = self.to_dict()
+        for key, value in {**(changes or {}), **sections}.items():
+            *parents, last = key.split(".")
+            node = draft
+            for depth, part in enumerate(parents):
+                if not isinstance(node.get(part), dict):
+                    raise ArtifactError(f"artifact key '{'.'.join(parents[:depth + 1])}' is "
+                                        f"not an object; cannot set '{key}'")
+                node = node[part]
+            node[last] = thaw(value)
+        return Artifact(draft, controller=self._controller)
+
+    @property
+    def version(self) -> str:
+        """The `format` the file was written in, e.g. "pwapv-controller/2"."""
+        return self["format"]
+
+    @property
+    def target_mode(self) -> str:
+        """How the virtual target moves: "fixed" (the thesis), "soeanto" or "lmi"."""
+        return self["target"]["mode"]
+
+    @property
+    def certified(self) -> bool:
+        """The stored claim `certificate.certified` (re-checked by `pwapv check`, never
+        trusted)."""
+        return self["certificate"]["certified"]
+
+    @property
+    def solved(self) -> bool:
+        """False when the synthesis found no gains (decision values NaN)."""
+        return self["certificate"].get("solved", True)
+
+    @property
+    def integrity_status(self) -> str:
+        """"intact", "modified after synthesis" or "absent"."""
+        return integrity_status(self)
+
+    @property
+    def vehicle(self) -> Vehicle:
+        """The vehicle constants (SI units)."""
+        return Vehicle(**self["vehicle"])
+
+    @property
+    def motor(self) -> Motor:
+        """The motor constants (SI units)."""
+        return Motor(**self["motor"])
+
+    @property
+    def path(self) -> PathSpec:
+        """The design's speed and curvature range."""
+        return PathSpec(**self["path"])
+
+    @property
+    def decision(self) -> Decision:
+        """The decision values Q, Y, k (and Y_v in target mode "lmi") as read-only arrays."""
+        dec = self["decision"]
+
+        def affine(name: str) -> Affine:
+            return Affine(dec[name]["c0"], dec[name]["c1"])
+
+        return Decision(affine("Q"), affine("Y"), affine("k"),
+                        affine("Y_v") if "Y_v" in dec else None)
+
+
+def _rebuild(items: dict, controller: bool) -> Artifact:
+    """Unpickling: the items were validated and frozen when the artifact was made."""
+    art = Artifact.__new__(Artifact)
+    dict.__init__(art, items)
+    art._controller = controller
+    return art
 
 
 def artifact_hash(path: str | Path) -> str:

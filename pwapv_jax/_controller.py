@@ -174,8 +174,8 @@ class PWAPVController(eqx.Module):
 
         **Arguments:**
 
-        - `artifact`: the dict returned by `pwapv_contract.load_artifact` or
-          `pwapv_contract.validate_artifact`.
+        - `artifact`: the `pwapv_contract.Artifact` returned by `load_artifact` (or the dict
+          of `pwapv_contract.validate_artifact`). `to_decision` is the inverse.
 
         **Raises:** `ArtifactError` if the decision variables are not finite.
         """
@@ -201,6 +201,21 @@ class PWAPVController(eqx.Module):
             state_index=int(artifact["regions"]["state_index"]),
             wrap=wrap,
         )
+
+    def to_decision(self) -> dict[str, dict[str, np.ndarray]]:
+        """The artifact's `decision` values of these gains: the inverse of `from_artifact`.
+
+        **Returns:** `{"Q": {"c0": Q0, "c1": Q1}, "Y": {"c0": Y0, "c1": Y1},
+        "k": {"c0": k0, "c1": k1}}` as float64 numpy arrays of shapes (n, n), (M, m, n) and
+        (M, m); `from_artifact` of an artifact holding them gives these gains back exactly.
+        Entries of the artifact's decision that the controller does not hold (the robust
+        multipliers, `Y_v`) are not part of it.
+        """
+        def pair(c0, c1):
+            return {"c0": np.asarray(c0, dtype=float), "c1": np.asarray(c1, dtype=float)}
+
+        return {"Q": pair(self.Q0, self.Q1), "Y": pair(self.Y0, self.Y1),
+                "k": pair(self.k0, self.k1)}
 
     def wrap_state(self, x1: KinState) -> KinState:
         """Return x1 with the partitioning angle wrapped into (−π, π] (if `wrap`)."""

@@ -8,7 +8,7 @@ closed loop at rest at x1 = 0 (a_i* + B·k_i* = 0 with k_i*(c) = u·c).
 
 import numpy as np
 
-from pwapv_contract import FORMAT, thesis, validate_artifact
+from pwapv_contract import Artifact, FORMAT, thesis
 
 
 # (6.10): the slab ellipsoids of the thesis partition, |L_i·x + l_i| ≤ 1.
@@ -17,7 +17,7 @@ _l = [3.0, 3.0, 0.0, -3.0, -3.0]
 
 
 def demo_artifact(k_theta: float = 1.0, k_y: float = 5.0, outer_scale: float = 0.8,
-                  q_scale: float = 20.0) -> dict:
+                  q_scale: float = 20.0) -> Artifact:
     """Build and validate the hand-written demo artifact.
 
     **Arguments:**
@@ -27,7 +27,8 @@ def demo_artifact(k_theta: float = 1.0, k_y: float = 5.0, outer_scale: float = 0
     - `q_scale`: overall scale of Q (P1 = Q⁻¹ shrinks as it grows, which weakens the
       backstepping cross terms).
 
-    **Returns:** a validated `pwapv-controller/2` dict (numpy arrays).
+    **Returns:** the frozen, validated `pwapv-controller/2` `Artifact` (read-only numpy
+    arrays).
     """
     u = thesis.SPEED
     M, n, m = 5, 3, 1
@@ -83,4 +84,4 @@ def demo_artifact(k_theta: float = 1.0, k_y: float = 5.0, outer_scale: float = 0
                  "curvature_max": thesis.CURVATURE_MAX,
                  "curvature_rate_max": thesis.CURVATURE_RATE_MAX},
     }
-    return validate_artifact(obj)
+    return Artifact(obj)

@@ -1,12 +1,15 @@
 """The pwapv-controller/2 artifact: round trip, validation errors, and the CLI that writes it."""
 
 import copy
+import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import pwapv
+import pwapv_contract
 from pwapv.cli import main
 from pwapv_contract._artifact import _to_jsonable
 
@@ -33,7 +36,7 @@ def _equal(a, b, path=""):
 def test_round_trip(synthesized, tmp_path, formulation):
     art, _ = synthesized(formulation)
     path = pwapv.save_artifact(art, tmp_path / "c.json")
-    back = pwapv.load_artifact(path)
+    back = pwapv.load_artifact(path).to_dict()  # a mutable copy of the frozen Artifact
     # the file adds the integrity field; everything else reads back exactly
     assert back.pop("integrity")["status"] == "intact"
     direct = pwapv.validate_artifact(json.loads(json.dumps(_to_jsonable(art))))
@@ -124,3 +127,102 @@ def test_cli_reports_unsolved_as_exit_1(tmp_path, capsys):
     assert main(["synthesize", str(cfg), "--out", str(out)]) == 1
     assert "NOT SOLVED" in capsys.readouterr().out
     assert pwapv.load_artifact(out)["certificate"]["solved"] is False
+
+
+# The typed, frozen Artifact (issue 10)
+DEMO = Path(__file__).parent / "data" / "jax_demo_controller.json"
+
+
+def test_artifact_accessors_read_the_file():
+    raw = json.loads(DEMO.read_text())  # the file itself, read independently
+    art = pwapv.load_artifact(DEMO)
+    assert isinstance(art, pwapv.Artifact) and isinstance(art, dict)
+    assert art.version == raw["format"] and art.target_mode == "fixed"
+    assert art.certified is raw["certificate"]["certified"] and art.solved is True
+    assert art.integrity_status == "absent"  # the file has no integrity field
+    assert dataclasses.asdict(art.vehicle) == raw["vehicle"]
+    assert dataclasses.asdict(art.motor) == raw["motor"]
+    assert dataclasses.asdict(art.path) == raw["path"]
+    dec = art.decision
+    for name in ("Q", "Y", "k"):
+        for c in ("c0", "c1"):
+            np.testing.assert_array_equal(getattr(getattr(dec, name), c),
+                                          np.asarray(raw["decision"][name][c], dtype=float))
+    assert dec.Y_v is None
+
+
+MUTATE_FROZEN = [
+    (lambda a: a.__setitem__("format", "x"), TypeError),
+    (lambda a: a.pop("decision"), TypeError),
+    (lambda a: a.update(M=2), TypeError),
+    (lambda a: a["decision"]["Q"].update(c0=None), TypeError),
+    (lambda a: a["regions"].__delitem__("istar"), TypeError),
+    (lambda a: a["state_names"].append("z"), TypeError),
+    (lambda a: a["state_names"].__setitem__(0, "z"), TypeError),
+    (lambda a: a["certificate"].setdefault("certified", True), TypeError),
+    (lambda a: a["decision"]["Y"]["c0"].__setitem__((0, 0, 0), 1.0), ValueError),  # numpy's
+]
+
+
+@pytest.mark.parametrize("mutate,error", MUTATE_FROZEN)
+def test_artifact_is_deeply_read_only(mutate, error):
+    art = pwapv.load_artifact(DEMO)
+    before = art.to_json()
+    with pytest.raises(error, match="read-only"):
+        mutate(art)
+    assert art.to_json() == before
+    assert copy.deepcopy(art) is art  # immutable: a copy is the same value
+
+
+def test_artifact_replace_makes_a_new_validated_one(tmp_path):
+    art = pwapv.load_artifact(pwapv.save_artifact(pwapv.load_artifact(DEMO), tmp_path / "a.json"))
+    assert art.integrity_status == "intact"
+    new = art.replace({"parameters.alpha": 0.02}, certificate={**art["certificate"],
+                                                              "note": "changed"})
+    assert isinstance(new, pwapv.Artifact) and new is not art
+    assert new["parameters"]["alpha"] == 0.02 and new["certificate"]["note"] == "changed"
+    assert art["parameters"]["alpha"] == 0.01 and art["certificate"]["note"] != "changed"
+    assert new.integrity_status == "modified after synthesis"
+    # the same rules as at load (controller rules included), naming the key
+    with pytest.raises(pwapv.ArtifactError, match=r"parameters\.alpha.*decay rate"):
+        art.replace({"parameters.alpha": -1.0})
+    with pytest.raises(pwapv.ArtifactError, match=r"'rho\.min' is not an object"):
+        art.replace({"rho.min.x": 1.0})
+    draft = art.to_dict()  # a mutable deep copy
+    draft["decision"]["Q"]["c0"][0, 0] += 1.0
+    assert art["decision"]["Q"]["c0"][0, 0] == draft["decision"]["Q"]["c0"][0, 0] - 1.0
+
+
+def test_artifact_json_round_trip_and_the_callers_arrays(tmp_path):
+    art = pwapv.load_artifact(DEMO)
+    text = art.to_json()
+    back = pwapv.Artifact.from_json(text)
+    assert back.integrity_status == "intact" and back.to_json() == text
+    assert json.loads(text)["integrity"]["sha256"] == pwapv_contract.content_digest(art)
+    path = back.save(tmp_path / "b.json")
+    assert path.read_text() == text and pwapv.Artifact.load(path).integrity_status == "intact"
+    # building an Artifact copies the arrays: the caller's own stay writeable
+    draft = art.to_dict()
+    frozen = pwapv.Artifact(draft)
+    assert draft["decision"]["Q"]["c0"].flags.writeable
+    assert not frozen["decision"]["Q"]["c0"].flags.writeable
+    with pytest.raises(pwapv.ArtifactError, match="not valid JSON"):
+        pwapv.Artifact.from_json("{nope")
+
+
+def test_from_json_turns_only_numbers_into_nan_and_inf():
+    raw = json.loads(DEMO.read_text())
+    raw["state_names"] = ["nan", "inf", "-inf"]  # names that look like numbers
+    raw["certificate"].update(status="nan", solver="inf", margin="inf", solved=False)
+    raw["decision"]["Q"]["c0"][0][0] = "nan"  # an unsolved synthesis writes NaN gains
+    raw["parameters"]["formulation"] = "inf"
+    art = pwapv.Artifact.from_json(json.dumps(raw), controller=False)
+    assert art["state_names"] == ["nan", "inf", "-inf"]
+    assert art["certificate"]["status"] == "nan" and art["certificate"]["solver"] == "inf"
+    assert art["parameters"]["formulation"] == "inf"
+    assert art["certificate"]["margin"] == float("inf")
+    assert np.isnan(art["decision"]["Q"]["c0"][0, 0])
+    # and the text written back keeps the names as names
+    again = pwapv.Artifact.from_json(art.to_json(), controller=False)
+    assert again["state_names"] == ["nan", "inf", "-inf"] and np.isnan(
+        again["decision"]["Q"]["c0"][0, 0])

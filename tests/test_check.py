@@ -8,7 +8,6 @@ untampered files are the reference: the same commands accept them.
 """
 
 import argparse
-import copy
 import json
 import re
 from pathlib import Path
@@ -244,7 +243,7 @@ def test_report_section_states_certified_only_from_the_recheck():
     assert "E(c) = {xᵀQ(c)⁻¹x ≤ 1} inside abs(θ) ≤ 3.1415 rad" in text
     assert "| region |" in text and "| result |" in text
     # a failed re-check says NOT certified with the failed checks and contradicted claims
-    tampered = copy.deepcopy(art)
+    tampered = art.to_dict()  # the loaded Artifact is read-only
     tampered["decision"]["Y"]["c0"] = -tampered["decision"]["Y"]["c0"]
     tampered["decision"]["Y"]["c1"] = -tampered["decision"]["Y"]["c1"]
     res = _check.check_artifact(tampered, sample_points=int(SAMPLES))

@@ -161,3 +161,22 @@ def test_region_selection_by_where_matches_indexing(ctl):
     idx = jnp.asarray([4, 0, 2, 2, 1])
     got = jax.jit(jax.vmap(_select, (None, 0)))(ctl.Y1, idx)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ctl.Y1)[np.asarray(idx)])
+
+
+def test_to_decision_is_the_exact_inverse_of_from_artifact(artifact, ctl):
+    dec = ctl.to_decision()
+    assert set(dec) == {"Q", "Y", "k"}
+    for name in dec:
+        for c in ("c0", "c1"):
+            assert dec[name][c].dtype == np.float64
+            np.testing.assert_array_equal(dec[name][c], artifact["decision"][name][c])
+    # other gains, put into a new artifact and read back: the same gains, bit for bit
+    other = eqx.tree_at(lambda m: (m.Y0, m.k1), ctl, (ctl.Y0 * 1.5 + 1e-3, ctl.k1 - 0.25))
+    new = artifact.replace(decision={**artifact["decision"], **other.to_decision()})
+    back = pj.PWAPVController.from_artifact(new)
+    for field in ("Q0", "Q1", "Y0", "Y1", "k0", "k1", "edges", "alpha"):
+        np.testing.assert_array_equal(getattr(back, field), getattr(other, field), err_msg=field)
+    assert (back.istar, back.state_index, back.wrap) == (other.istar, other.state_index,
+                                                         other.wrap)
+    # the loaded artifact itself is unchanged
+    np.testing.assert_array_equal(artifact["decision"]["Y"]["c0"], np.asarray(ctl.Y0))
