@@ -1,17 +1,16 @@
 """The command-line conventions (issue 9) and the error tiers (issue 10, item 9): version,
 help, -q/-v, --force, --out checked before the work, --x0 parsing, exit codes, progress."""
 
-import copy
 import io
 import json
 import subprocess
 import sys
-import textwrap
 import types
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _configs import sweep_toml
 
 import pwapv
 from pwapv import _console, _errors
@@ -22,24 +21,7 @@ from pwapv.cli import build_parser, join_dash_values, main
 DATA = Path(__file__).parent / "data"
 CONTROLLER = str(DATA / "jax_demo_controller.json")  # hand-written gains, not certified
 
-SMALL_SWEEP = textwrap.dedent("""
-    [simulation]
-    level = "kinematic"
-    t_final = 20.0
-    dt = 0.05
-    dt_save = 0.5
-    chunk_size = 5
-    [initial_conditions]
-    sampling = "grid"
-    theta = [-2.0, 2.0]
-    s1 = [-0.3, 0.3]
-    y1 = [-0.5, 0.5]
-    counts = { theta = 3, s1 = 2, y1 = 3 }
-    [profiles]
-    kind = "random"
-    count = 2
-    n_pieces = 2
-""")
+SMALL_SWEEP = sweep_toml(seed=None, window=None)
 
 
 @pytest.fixture()
@@ -236,7 +218,7 @@ def fake_synthesis(monkeypatch):
             state["calls"] += 1
 
         def run(self):
-            a = copy.deepcopy(art)
+            a = art.to_dict()  # the loaded Artifact is read-only
             a["certificate"].update(state["certificate"])
             return a
 

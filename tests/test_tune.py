@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _configs import tune_toml
 from scipy import stats
 
 from pwapv._tune import (
@@ -24,18 +25,7 @@ from pwapv._tune import (
 )
 
 
-SMALL = """
-[objective]
-n_ic = 4
-n_profiles = 1
-t_final = 10.0
-dt = 0.1
-dt_save = 1.0
-window = 5.0
-[heldout]
-n_ic = 4
-n_profiles = 1
-"""
+SMALL = tune_toml()
 
 
 def _config(tmp_path, extra="", name="tune.toml"):
