@@ -1,8 +1,9 @@
 """Closed loops against an independent numpy/scipy implementation, and their derivatives.
 
-The reference below is written from the thesis's equations (2.12), (2.13), (5.5), (5.17),
-(5.20) directly in numpy, without using `pwapv_jax` beyond reading the same artifact, and is
-integrated with scipy's DOP853 piece by piece between the profile's knots.
+The reference (`tests/_reference.py`, shared with test_integrate) is written from the thesis's
+equations (2.12), (2.13), (5.5), (5.17), (5.20) directly in numpy, without using `pwapv_jax`
+beyond reading the same artifact, and is integrated with scipy's DOP853 piece by piece between
+the profile's knots.
 """
 
 import math
@@ -13,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
+from _reference import NumpyLoop
 
 import pwapv
 import pwapv_jax as pj
@@ -35,88 +36,6 @@ def artifact():
 @pytest.fixture(scope="module")
 def parts(artifact):
     return pj.PWAPVController.from_artifact(artifact), pj.Plant.from_artifact(artifact)
-
-
-class NumpyLoop:
-    """Kinematic and dynamic closed loops of the thesis, in plain numpy."""
-
-    def __init__(self, art, derivatives="thesis"):
-        d = art["decision"]
-        self.Q0, self.Q1 = d["Q"]["c0"], d["Q"]["c1"]
-        self.Y0, self.Y1 = d["Y"]["c0"], d["Y"]["c1"]
-        self.k0, self.k1 = d["k"]["c0"], d["k"]["c1"]
-        self.edges = art["regions"]["edges"]
-        v, self.speed = art["vehicle"], art["path"]["speed"]
-        self.M, self.I = v["mass"], v["inertia"]
-        self.ch, self.rw = v["half_track"], v["wheel_radius"]
-        self.kv = art["parameters"]["alpha"] / 2
-        self.derivatives = derivatives
-
-    def region(self, theta):
-        w = math.atan2(math.sin(theta), math.cos(theta))
-        if w <= -math.pi + 1e-12:
-            w = math.pi
-        return int(np.sum(self.edges[1:-1] < w)), w
-
-    def law(self, x1, c):
-        i, w = self.region(x1[0])
-        xw = np.array([w, x1[1], x1[2]])
-        Qi = np.linalg.inv(self.Q0 + c * self.Q1)
-        Y = self.Y0[i] + c * self.Y1[i]
-        K = (Y @ Qi)[0]
-        dK = (self.Y1[i] @ Qi - Y @ Qi @ self.Q1 @ Qi)[0]
-        return xw, K, K @ xw + (self.k0[i] + c * self.k1[i])[0], dK @ xw + self.k1[i][0], Qi
-
-    def kin(self, x1, u, r, c):
-        th, s1, y1 = x1
-        sd = self.speed
-        return np.array([r - c * sd, u * math.cos(th) + c * sd * y1 - sd,
-                         u * math.sin(th) - c * sd * s1])
-
-    def torques(self, x2, c, cdot):
-        u, r = x2[0], x2[1]
-        x1 = x2[2:]
-        x1dot = self.kin(x1, u, r, c)
-        xw, K, rd, drd_dc, P = self.law(x1, c)
-        rd_dot = K @ x1dot
-        if self.derivatives == "exact":
-            rd_dot += drd_dc * cdot
-        grad = 2 * P @ xw
-        au = -self.kv * (u - self.speed) - grad[1] * math.cos(x1[0]) - grad[2] * math.sin(x1[0])
-        ar = rd_dot - self.kv * (r - rd) - grad[0]
-        common, diff = self.M * self.rw / 2 * au, self.I * self.rw / (2 * self.ch) * ar
-        return np.array([common + diff, common - diff]), rd
-
-    def rhs(self, level, t, x, prof_t, prof_c):
-        c = np.interp(t, prof_t, prof_c)
-        j = np.searchsorted(prof_t, t, side="right") - 1
-        slopes = np.diff(prof_c) / np.diff(prof_t)
-        cdot = slopes[j] if 0 <= j < slopes.size else 0.0
-        if level == "kinematic":
-            return self.kin(x, self.speed, self.law(x, c)[2], c)
-        T, _ = self.torques(x, c, cdot)
-        udot = (T[0] + T[1]) / (self.M * self.rw)
-        rdot = self.ch * (T[0] - T[1]) / (self.I * self.rw)
-        return np.concatenate([[udot, rdot], self.kin(x[2:], x[0], x[1], c)])
-
-    def solve(self, level, x0, prof_t, prof_c, ts):
-        inner = prof_t[(prof_t > ts[0]) & (prof_t < ts[-1])]
-        bounds = np.concatenate([[ts[0]], inner, [ts[-1]]])
-        out, x = [], np.asarray(x0, float)
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            # One smooth piece of c(t) at a time; time is clamped inside [a, b) so that ċ is
-            # the slope of this piece even at its right end.
-            def f(t, y, a=a, b=b):
-                return self.rhs(level, min(max(t, a), np.nextafter(b, a)), y, prof_t, prof_c)
-
-            sol = solve_ivp(f, (a, b), x, method="DOP853", rtol=1e-11, atol=1e-13,
-                            dense_output=True)
-            assert sol.success, sol.message
-            last = b == bounds[-1]
-            sel = ts[(ts >= a) & ((ts < b) | last)]
-            out.append(sol.sol(sel).T)
-            x = sol.y[:, -1]
-        return np.concatenate(out)
 
 
 PROF_T = np.array([0.0, 4.0, 4.5, 12.0, 13.0, 20.0])

@@ -6,7 +6,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
+from _reference import NumpyLoop
 
 import pwapv
 import pwapv_jax as pj
@@ -101,102 +101,6 @@ def test_reference_batches_with_traced_jump_times(parts):
 
 # ---- exp-motor: the saturated actuator level against an independent stiff reference --------
 
-class NumpyActuator:
-    """The actuator-level loop (2.12), (2.13), (2.16), (5.5), (5.17), (5.31) with `exact`
-    derivatives and a voltage clip, written directly in numpy from the thesis's equations
-    (nothing from `pwapv_jax`). ṙ_des is the analytic derivative of (5.5) along the loop;
-    Ṫ_des is the complex-step derivative of the torque law along the loop (c̈ = 0)."""
-
-    def __init__(self, art, v_max, gain=None):
-        d = art["decision"]
-        self.Q0, self.Q1 = np.asarray(d["Q"]["c0"]), np.asarray(d["Q"]["c1"])
-        self.Y0, self.Y1 = np.asarray(d["Y"]["c0"]), np.asarray(d["Y"]["c1"])
-        self.k0, self.k1 = np.asarray(d["k"]["c0"]), np.asarray(d["k"]["c1"])
-        self.edges = np.asarray(art["regions"]["edges"])
-        v, mo = art["vehicle"], art["motor"]
-        self.M, self.I, self.ch, self.rw = (v["mass"], v["inertia"], v["half_track"],
-                                            v["wheel_radius"])
-        self.Kb, self.Km, self.Ra, self.La = mo["K_b"], mo["K_m"], mo["R_a"], mo["L_a"]
-        self.speed = art["path"]["speed"]
-        self.kv = art["parameters"]["alpha"] / 2 if gain is None else gain
-        self.v_max = v_max
-
-    def _law(self, x1, c, x1dot, cdot):
-        """r_des (5.5) and its derivative along (ẋ1, ċ); complex-safe in x1, c, ẋ1."""
-        th = x1[0]
-        turns = np.round(np.real(th) / (2 * np.pi))
-        w = th - 2 * np.pi * turns
-        if np.real(w) <= -np.pi + 1e-12:
-            w = w + 2 * np.pi
-        i = int(np.sum(self.edges[1:-1] < np.real(w)))
-        xw = np.array([w, x1[1], x1[2]])
-        Qi = np.linalg.inv(self.Q0 + c * self.Q1)
-        Y = self.Y0[i] + c * self.Y1[i]
-        K = (Y @ Qi)[0]
-        dK = (self.Y1[i] @ Qi - Y @ Qi @ self.Q1 @ Qi)[0]
-        rd = K @ xw + self.k0[i][0] + c * self.k1[i][0]
-        return rd, K @ x1dot + (dK @ xw + self.k1[i][0]) * cdot, xw, Qi
-
-    def _kin(self, x1, u, r, c):
-        th, s1, y1 = x1
-        sd = self.speed
-        return np.array([r - c * sd, u * np.cos(th) + c * sd * y1 - sd,
-                         u * np.sin(th) - c * sd * s1])
-
-    def torque_law(self, x2, c, cdot):
-        """T_des (5.17) at x2 = [u, r, θ, s1, y1]."""
-        u, r, x1 = x2[0], x2[1], x2[2:]
-        rd, rd_dot, xw, P = self._law(x1, c, self._kin(x1, u, r, c), cdot)
-        grad = 2 * P @ xw
-        au = -self.kv * (u - self.speed) - grad[1] * np.cos(x1[0]) - grad[2] * np.sin(x1[0])
-        ar = rd_dot - self.kv * (r - rd) - grad[0]
-        common, diff = self.M * self.rw / 2 * au, self.I * self.rw / (2 * self.ch) * ar
-        return np.array([common + diff, common - diff]), rd
-
-    def voltages(self, x, c, cdot):
-        """The commanded voltages (5.31) at x = [T_R, T_L, u, r, θ, s1, y1]."""
-        T, x2 = x[:2], x[2:]
-        u, r = x2[0], x2[1]
-        x2dot = np.concatenate([[(T[0] + T[1]) / (self.M * self.rw),
-                                 self.ch * (T[0] - T[1]) / (self.I * self.rw)],
-                                self._kin(x2[2:], u, r, c)])
-        h = 1e-30
-        Td, rd = self.torque_law(x2, c, cdot)
-        Td_dot = np.imag(self.torque_law(x2 + 1j * h * x2dot, c + 1j * h * cdot, cdot)[0]) / h
-        a = (u - self.speed) / (self.M * self.rw)
-        b = (r - rd) * self.ch / (self.I * self.rw)
-        Tdot_cmd = Td_dot - self.kv * (T - Td) - np.array([a + b, a - b])
-        phi = np.array([u + self.ch * r, u - self.ch * r]) / self.rw
-        return self.La / self.Km * Tdot_cmd + self.Kb * phi + self.Ra * T / self.Km, phi, x2dot
-
-    def rhs(self, t, x, prof_t, prof_c):
-        c = np.interp(t, prof_t, prof_c)
-        j = np.searchsorted(prof_t, t, side="right") - 1
-        slopes = np.diff(prof_c) / np.diff(prof_t)
-        cdot = slopes[j] if 0 <= j < slopes.size else 0.0
-        V, phi, x2dot = self.voltages(x, c, cdot)
-        V = np.clip(V, -self.v_max, self.v_max)
-        Tdot = self.Km / self.La * (V - self.Ra * x[:2] / self.Km - self.Kb * phi)
-        return np.concatenate([Tdot, x2dot])
-
-    def solve(self, x0, prof_t, prof_c, ts):
-        """scipy Radau (stiff), rtol 1e-10, one smooth piece of c(t) at a time."""
-        inner = prof_t[(prof_t > ts[0]) & (prof_t < ts[-1])]
-        bounds = np.concatenate([[ts[0]], inner, [ts[-1]]])
-        out, x = [], np.asarray(x0, float)
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            def f(t, y, a=a, b=b):
-                return self.rhs(min(max(t, a), np.nextafter(b, a)), y, prof_t, prof_c)
-
-            sol = solve_ivp(f, (a, b), x, method="Radau", rtol=1e-10, atol=1e-12,
-                            dense_output=True)
-            assert sol.success, sol.message
-            last = b == bounds[-1]
-            out.append(sol.sol(ts[(ts >= a) & ((ts < b) | last)]).T)
-            x = sol.y[:, -1]
-        return np.concatenate(out)
-
-
 # A profile with a straight start, an arc and a reversal (knots at 1, 1.5, 3, 3.5 s).
 SAT_T = np.array([0.0, 1.0, 1.5, 3.0, 3.5, 6.0])
 SAT_C = np.array([0.0, 0.0, 1.0, 1.0, -1.0, -1.0])
@@ -219,7 +123,7 @@ def test_numpy_actuator_model_matches_field(artifact, parts, v_max):
     """The independent numpy model is the same loop (clipped and free voltages)."""
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=v_max)
-    ref = NumpyActuator(artifact, v_max)
+    ref = NumpyLoop(artifact, "exact", v_max=v_max)
     prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
     rng = np.random.default_rng(1)
     clipped = []
@@ -230,7 +134,8 @@ def test_numpy_actuator_model_matches_field(artifact, parts, v_max):
         V = ref.voltages(x, np.interp(t, SAT_T, SAT_C), 0.0)[0]
         clipped.append(np.abs(V).max() > v_max)
         np.testing.assert_allclose(np.asarray(loop.vector_field(t, jnp.asarray(x), prof)),
-                                   ref.rhs(t, x, SAT_T, SAT_C), rtol=1e-9, atol=1e-9)
+                                   ref.rhs("actuator", t, x, SAT_T, SAT_C), rtol=1e-9,
+                                   atol=1e-9)
     assert any(clipped) == (v_max == SAT_VMAX)
 
 
@@ -241,7 +146,9 @@ def test_exp_motor_meets_stiff_reference_when_saturated(artifact, parts):
     x1_0 = jnp.array([1.2, 0.2, -0.3])
     x0 = np.asarray(loop.initial_state(x1_0, prof))
     ts = np.linspace(0.0, 6.0, 61)
-    expected = NumpyActuator(artifact, SAT_VMAX).solve(x0, SAT_T, SAT_C, ts)
+    # scipy's Radau (stiff), rtol 1e-10, one smooth piece of c(t) at a time
+    expected = NumpyLoop(artifact, "exact", v_max=SAT_VMAX).solve(
+        "actuator", x0, SAT_T, SAT_C, ts, method="Radau", rtol=1e-10, atol=1e-12)
     fast = pj.simulate(loop, prof, x1_0, 6.0, dt_save=0.1, method="exp-motor", dt=0.01)
     assert bool(fast.success) and bool(np.asarray(fast.saturated)[0])
     assert not np.asarray(fast.saturated)[-1]  # it entered and left the clip

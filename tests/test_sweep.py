@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
+from _configs import sweep_toml
 
 import pwapv
 import pwapv_jax as pj
@@ -22,27 +23,7 @@ DATA = Path(__file__).parent / "data"
 CONTROLLER = DATA / "jax_demo_controller.json"
 ROOT = Path(__file__).parent.parent
 
-SMALL = textwrap.dedent("""
-    [simulation]
-    level = "kinematic"
-    t_final = 20.0
-    dt = 0.05
-    dt_save = 0.5
-    chunk_size = 5
-    seed = 3
-    [convergence]
-    window = 5.0
-    [initial_conditions]
-    sampling = "grid"
-    theta = [-2.0, 2.0]
-    s1 = [-0.3, 0.3]
-    y1 = [-0.5, 0.5]
-    counts = { theta = 3, s1 = 2, y1 = 3 }
-    [profiles]
-    kind = "random"
-    count = 2
-    n_pieces = 2
-""")
+SMALL = sweep_toml()
 
 
 @pytest.fixture(scope="module")
