@@ -19,6 +19,7 @@ from pathlib import Path
 import optuna
 import pytest
 import xarray as xr
+from _configs import sweep_toml, tune_toml
 
 import pwapv
 from pwapv.cli import main
@@ -30,27 +31,7 @@ DATA = Path(__file__).parent / "data"
 CONTROLLER = DATA / "jax_demo_controller.json"
 ROOT = Path(__file__).parent.parent
 
-SWEEP = textwrap.dedent("""
-    [simulation]
-    level = "kinematic"
-    t_final = 20.0
-    dt = 0.05
-    dt_save = 0.5
-    chunk_size = 3
-    seed = 5
-    [convergence]
-    window = 5.0
-    [initial_conditions]
-    sampling = "grid"
-    theta = [-2.0, 2.0]
-    s1 = [-0.3, 0.3]
-    y1 = [-0.5, 0.5]
-    counts = { theta = 3, s1 = 2, y1 = 2 }
-    [profiles]
-    kind = "random"
-    count = 2
-    n_pieces = 2
-""")
+SWEEP = sweep_toml(chunk_size=3, seed=5, counts=(3, 2, 2))
 
 
 @pytest.fixture(scope="module")
@@ -263,18 +244,7 @@ def test_two_runs_cannot_share_an_output(tmp_path, holder, capsys):
 
 
 # ---- tune --------------------------------------------------------------------------------
-TUNE = """
-[objective]
-n_ic = 2
-n_profiles = 1
-t_final = 10.0
-dt = 0.1
-dt_save = 1.0
-window = 5.0
-[heldout]
-n_ic = 2
-n_profiles = 1
-"""
+TUNE = tune_toml(n_ic=2)
 
 
 def _study(folder):
