@@ -10,23 +10,15 @@ read-only containers, arrays copied and marked read-only). Best of `--repeat` ru
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
+
+from bench_check import best  # this folder is sys.path[0] of a script run here
 
 import pwapv_contract as pc
 from pwapv_contract._artifact import _from_json
 
 
 DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
-
-
-def best(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:
