@@ -20,7 +20,7 @@ from ._errors import EXIT_CODES_TEXT, EXIT_INTERRUPTED, report_error
 from ._startup import enable_x64
 
 
-JAX_COMMANDS = ("simulate", "reproduce", "sweep", "tune")
+JAX_COMMANDS = ("simulate", "reproduce", "sweep", "tune", "robustness")
 
 EPILOG = "\n\n".join(textwrap.fill(t, 90) for t in (
     EXIT_CODES_TEXT,
@@ -232,6 +232,32 @@ def _run_sweep(args: argparse.Namespace) -> int:
     return run_sweep(args)
 
 
+def _add_robustness(sub: argparse._SubParsersAction) -> None:
+    p = _sub(sub, "robustness", help="degradation curves: one sweep per perturbation level "
+                                     "and controller on the same scenarios, figures and "
+                                     "report.md",
+             description="Run a robustness study (see experiments/robustness.toml): for "
+                         "every axis, level and controller one sweep file in --out, then one "
+                         "figure per axis and report.md with the summary table.")
+    p.add_argument("config", help="robustness TOML file (see experiments/robustness.toml)")
+    p.add_argument("--controller", required=True, action="append",
+                   help="pwapv-controller JSON; repeat it for several controllers")
+    p.add_argument("--baseline", choices=("soeanto",), default=None,
+                   help="also run the Soeanto et al. baseline on the controllers' robot and "
+                        "path, on the same scenarios")
+    p.add_argument("--out", required=True, help="study folder (sweep files, figures, report)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the study in --out: finished sweeps are skipped, a partial "
+                        "one continues")
+    p.set_defaults(handler=_run_robustness)
+
+
+def _run_robustness(args: argparse.Namespace) -> int:
+    from ._robustness import run_robustness
+
+    return run_robustness(args)
+
+
 def _add_tune(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "tune", help="search alpha, mu, eps against the measured converged "
                                "fraction (Optuna, resumable)",
@@ -280,8 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"pwapv {__version__}")
     _verbosity_options(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_tune,
-                _add_check):
+    for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_robustness,
+                _add_tune, _add_check):
         add(sub)
     return parser
 

@@ -32,7 +32,14 @@ import jax.numpy as jnp
 
 from ._closed_loop import backstep_voltages
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
-from ._model import body_accelerations, motor_torque_rates, Plant, torques_for, wheel_rates
+from ._model import (
+    actuator,
+    body_accelerations,
+    motor_torque_rates,
+    Plant,
+    torques_for,
+    wheel_rates,
+)
 from ._paths import CurvatureProfile
 from ._target import Target
 
@@ -48,7 +55,9 @@ class SoeantoLoop(eqx.Module):
     [1/m²] cross-term weight, `k_delta` [1/m] and `theta_a` [rad] approach angle,
     `k_u`, `k_r` [1/s] velocity-error gains, `k_torque` (2,) [1/s] torque-error gains of the
     actuator level; `plant` (its `speed` is u_des and the nominal speed that maps the
-    profile's time to arc length); `level` (static): "dynamic" or "actuator".
+    profile's time to arc length); `level` (static): "dynamic" or "actuator"; `v_max` ()
+    [V] voltage clip and `dead_zone` () [V] dead-zone width of the actuator level, the same
+    actuator model as `ClosedLoop` (`_model.actuator`), applied when `saturate` (static).
     """
 
     plant: Plant
@@ -61,22 +70,46 @@ class SoeantoLoop(eqx.Module):
     k_r: Scalar
     k_torque: Pair
     level: str = eqx.field(static=True, default="dynamic")
-    saturate = False
+    v_max: Scalar = eqx.field(default_factory=lambda: jnp.asarray(jnp.inf))
+    dead_zone: Scalar = eqx.field(default_factory=lambda: jnp.asarray(0.0))
+    saturate: bool = eqx.field(static=True, default=False)
     derivatives = "exact"
 
     def __check_init__(self):
         if self.level not in BASELINE_LEVELS:
             raise ValueError(f"SoeantoLoop.level: expected one of {BASELINE_LEVELS}, found "
                              f"{self.level!r}")
+        for name in ("v_max", "dead_zone"):
+            if jnp.shape(getattr(self, name)) != ():
+                raise ValueError(f"SoeantoLoop.{name}: expected a scalar, found shape "
+                                 f"{jnp.shape(getattr(self, name))}")
 
     @classmethod
     def build(cls, plant: Plant, k1=1.0, k2=1.0, gamma=1.0, k_delta=1.0,
               theta_a=jnp.pi / 4, k_u=1.0, k_r=1.0, k_torque=1.0,
-              level: str = "dynamic") -> "SoeantoLoop":
-        """The typical gains k1 = k2 = γ = k_δ = 1, θ_a = π/4; k_u = k_r = k_T = 1 1/s."""
+              level: str = "dynamic", v_max: float | None = None,
+              dead_zone: float | None = None) -> "SoeantoLoop":
+        """The typical gains k1 = k2 = γ = k_δ = 1, θ_a = π/4; k_u = k_r = k_T = 1 1/s.
+
+        `v_max` [V] (None: no clip) and `dead_zone` [V] (None or 0: none) act on the
+        voltages as in `ClosedLoop.build`. **Raises:** `ValueError` if `v_max` is not
+        positive, `dead_zone` is negative, or either is given below the actuator level.
+        """
+        if v_max is not None and not float(v_max) > 0:
+            raise ValueError(f"SoeantoLoop.build: v_max: expected a positive voltage, found "
+                             f"{v_max}")
+        if dead_zone is not None and not float(dead_zone) >= 0:
+            raise ValueError(f"SoeantoLoop.build: dead_zone: expected a width >= 0 V, found "
+                             f"{dead_zone}")
+        if level != "actuator" and (v_max is not None or dead_zone):
+            raise ValueError(f"SoeantoLoop.build: v_max and dead_zone act on the voltages: "
+                             f"expected level 'actuator', found {level!r}")
         f = lambda v: jnp.asarray(v, dtype=float)
         return cls(plant, f(k1), f(k2), f(gamma), f(k_delta), f(theta_a), f(k_u), f(k_r),
-                   jnp.broadcast_to(f(k_torque), (2,)) * jnp.ones(2), level=level)
+                   jnp.broadcast_to(f(k_torque), (2,)) * jnp.ones(2), level=level,
+                   v_max=f(jnp.inf if v_max is None else v_max),
+                   dead_zone=f(0.0 if dead_zone is None else dead_zone),
+                   saturate=v_max is not None or bool(dead_zone))
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -172,18 +205,34 @@ class SoeantoLoop(eqx.Module):
         return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self.plant.speed,
                                  r - self.r_des(x1, u, c), self.k_torque, u, r)
 
+    def applied_voltage(self, V: Pair) -> tuple[Pair, Flag]:
+        """The voltage the motors see (dead-zone, then clip, if `saturate`) and whether a
+        clip is active: the same actuator and flag as `ClosedLoop.applied_voltage`."""
+        if not self.saturate:
+            return V, jnp.asarray(False)
+        return actuator(V, self.v_max, self.dead_zone)[0], jnp.any(
+            jnp.abs(V) - self.dead_zone > self.v_max)
+
     def field(self, x: State, c: ScalarLike, dc_ds: ScalarLike) -> State:
         """dx/dt given c(s) and c′(s) at the state's s (`curvature_at`)."""
+        return self.field_and_voltage(x, c, dc_ds)[0]
+
+    def field_and_voltage(self, x: State, c: ScalarLike, dc_ds: ScalarLike
+                          ) -> tuple[State, Pair]:
+        """`field` and the commanded (unclipped) voltages [V] (zeros below the actuator
+        level): what the exp-motor integrator (`_integrate`) needs, as for `ClosedLoop`."""
+        none = jnp.zeros(2, x.dtype)
         if self.level == "kinematic":
             x1, u = x[:3], self.plant.speed
             return jnp.concatenate([self.kinematics(x1, u, self.r_des(x1, u, c), c),
-                                    self.target_speed(x1, u)[None]])
+                                    self.target_speed(x1, u)[None]]), none
         if self.level == "dynamic":
-            return self._x2_dot(self.torque_law(x, c, dc_ds), x, c)
+            return self._x2_dot(self.torque_law(x, c, dc_ds), x, c), none
         T, x2 = x[:2], x[2:]
-        V = self.voltage_law(x, c, dc_ds)
+        V_cmd = self.voltage_law(x, c, dc_ds)
+        V, _ = self.applied_voltage(V_cmd)
         T_dot = motor_torque_rates(self.plant, T, V, wheel_rates(self.plant, x2[0], x2[1]))
-        return jnp.concatenate([T_dot, self._x2_dot(T, x2, c)])
+        return jnp.concatenate([T_dot, self._x2_dot(T, x2, c)]), V_cmd
 
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
         """dx/dt (the law is time-invariant; the path is read at the state's s)."""
@@ -191,15 +240,17 @@ class SoeantoLoop(eqx.Module):
 
     def outputs_at(self, x: State, c: ScalarLike, dc_ds: ScalarLike
                    ) -> tuple[Input, Scalar, RegionIndex, Flag]:
-        """(the level's inputs, r_des, region = −1, no saturation) at one state."""
+        """(the level's inputs (applied voltages at the actuator level), r_des, region = −1,
+        voltage-clip flag) at one state."""
         if self.level == "kinematic":
             rd = self.r_des(x[:3], self.plant.speed, c)
             return rd[None], rd, jnp.asarray(-1), jnp.asarray(False)
         x2 = x[2:] if self.level == "actuator" else x
         rd = self.r_des(x2[2:5], x2[0], c)
-        inputs = (self.voltage_law(x, c, dc_ds) if self.level == "actuator"
-                  else self.torque_law(x, c, dc_ds))
-        return inputs, rd, jnp.asarray(-1), jnp.asarray(False)
+        if self.level == "actuator":
+            V, clipped = self.applied_voltage(self.voltage_law(x, c, dc_ds))
+            return V, rd, jnp.asarray(-1), clipped
+        return self.torque_law(x, c, dc_ds), rd, jnp.asarray(-1), jnp.asarray(False)
 
     def outputs(self, t, x: State, profile: CurvatureProfile
                 ) -> tuple[Input, Scalar, RegionIndex, Flag]:

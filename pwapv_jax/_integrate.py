@@ -285,15 +285,18 @@ FIXED_STEP_METHODS = ("rk4", "exp-motor")
 
 def check_fixed_method(method: str, loop) -> None:
     """**Raises:** `ValueError` unless `method` is a fixed-step method `loop` can use
-    ("exp-motor" needs a `ClosedLoop` at the actuator level: only there is a motor)."""
+    ("exp-motor" needs a `ClosedLoop` or `SoeantoLoop` at the actuator level: only there is
+    a motor; both share the voltage layer and the state layout [T_R, T_L, u, r, ...])."""
     if method not in FIXED_STEP_METHODS:
         raise ValueError(f"integrator: expected one of {', '.join(FIXED_STEP_METHODS)}, found "
                          f"{method!r}")
-    if method == "exp-motor" and not (isinstance(loop, ClosedLoop)
+    from ._baseline import SoeantoLoop  # here: _baseline imports _closed_loop, as we do
+
+    if method == "exp-motor" and not (isinstance(loop, (ClosedLoop, SoeantoLoop))
                                       and loop.level == "actuator"):
         raise ValueError(f"integrator 'exp-motor': expected the PWAPV loop at level "
-                         f"'actuator' (it integrates the motor currents), found "
-                         f"{type(loop).__name__} at level {loop.level!r}")
+                         f"'actuator' or the baseline's (SoeantoLoop; it integrates the motor "
+                         f"currents), found {type(loop).__name__} at level {loop.level!r}")
 
 
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],

@@ -144,7 +144,7 @@ SCHEMA = Schema("sweep config", {
         "soeanto_k1": declare("number", above(0, "must be a positive gain [1/s]"), default=1.0,
                           unit="1/s", doc="the baseline's k1"),
         "integrator": declare("string", one_of(FIXED_STEP_METHODS), default="rk4",
-                              doc="the fixed-step method (exp-motor: actuator level, PWAPV)"),
+                              doc="the fixed-step method (exp-motor: actuator level)"),
         "dead_zone": declare("number", Rule(lambda v: v >= 0, "must be a width >= 0 V"),
                              default=ABSENT, unit="V", doc="the voltages' symmetric dead-zone"),
     },
@@ -214,20 +214,19 @@ class SweepConfig:
         if divides(s["dt_save"], s["t_final"]) is None:
             raise _err("simulation", "dt_save", s["dt_save"], f"must be an interval that "
                        f"divides t_final = {s['t_final']}")
-        if s["law"] == "soeanto" and "saturation" in s:
-            raise _err("simulation", "saturation", s["saturation"],
-                       "must not be given with law = \"soeanto\" (the baseline has no clip)")
         if "saturation" in s and s["level"] != "actuator":
             raise _err("simulation", "saturation", s["saturation"],
                        "must not be given unless level = \"actuator\" (voltages exist only "
                        "there)")
-        if s["integrator"] == "exp-motor" and (s["level"], s["law"]) != ("actuator", "pwapv"):
+        # both laws share the voltage layer and the actuator model (issue 13)
+        if s["integrator"] == "exp-motor" and s["level"] != "actuator":
             raise _err("simulation", "integrator", s["integrator"],
-                       "must be \"rk4\" unless level = \"actuator\" and law = \"pwapv\" "
-                       "(exp-motor integrates the motor currents of the PWAPV loop)")
-        if "dead_zone" in s and (s["level"], s["law"]) != ("actuator", "pwapv"):
+                       "must be \"rk4\" unless level = \"actuator\" (exp-motor integrates "
+                       "the motor currents)")
+        if "dead_zone" in s and s["level"] != "actuator":
             raise _err("simulation", "dead_zone", s["dead_zone"],
-                       "must not be given unless level = \"actuator\" and law = \"pwapv\"")
+                       "must not be given unless level = \"actuator\" (voltages exist only "
+                       "there)")
         if not 0 <= c["window"] <= s["t_final"]:
             raise _err("convergence", "window", c["window"],
                        f"must be a number of seconds in [0, t_final = {s['t_final']}]")
@@ -431,7 +430,8 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
         # the baseline's own default gains are 1 1/s; ClosedLoop's are the thesis's α/2
         loop = SoeantoLoop.build(plant, k1=s["soeanto_k1"], k_u=s.get("k_vel", 1.0),
                                  k_r=s.get("k_vel", 1.0), k_torque=s.get("k_torque", 1.0),
-                                 level=s["level"])
+                                 level=s["level"], v_max=s.get("saturation"),
+                                 dead_zone=s.get("dead_zone"))
     else:
         loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
                                         k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),

@@ -173,3 +173,60 @@ def test_evaluate_runs_the_baseline_on_the_same_pairs():
     m = jax.jit(lambda x0, i: pj.trajectory_metrics(loop, profiles[i], x0, settings))(
         jnp.asarray(x0s[4]), pidx[4])
     np.testing.assert_allclose(float(m.peak_V), batch["peak_V"][4], rtol=1e-10)
+
+
+class NumpySoeantoActuator(NumpySoeanto):
+    """`NumpySoeanto` with the actuator of (2.16) behind a dead-zone of width `d` and a clip
+    at ±`v_max` [V] (written again here: no output for |V| ≤ d, then V ∓ d, then the clip)."""
+
+    def __init__(self, prof_t, prof_c, v_max, d=0.0):
+        super().__init__(prof_t, prof_c)
+        self.v_max, self.d = v_max, d
+
+    def rhs(self, x):
+        xdot, V = super().rhs(x)
+        past = np.where(np.abs(V) <= self.d, 0.0, V - self.d * np.sign(V))
+        Va = np.clip(past, -self.v_max, self.v_max)
+        T, u, r = x[:2], x[2], x[3]
+        phi = np.array([u + self.ch * r, u - self.ch * r]) / self.rw
+        xdot[:2] = self.Km / self.La * (Va - self.Ra * T / self.Km - self.Kb * phi)
+        return xdot, Va
+
+
+# The saturated baseline: exp-motor against scipy Radau (rtol 1e-10) on the numpy model
+# above, over 6 s from θ = 2.5 rad. Scaled error as in test_integrate.py. Measured: V_max =
+# 15 V (the clip is active on 42 of the 61 samples and left before the end) 2.3e-4 at
+# dt = 0.01 s (12 V, clipped to the end: 2.8e-4; 8 V: 1.7e-5). With V_max = 8 V and a 0.5 V
+# dead-zone the wheels drop from the clip into the dead band within the first step and stay
+# there (the robot spins on at r = −2.5 rad/s with zero torque): 1.9e-2 at dt = 0.01 s (r is
+# off by 1.3 % from that step on), 1.3e-4 at dt = 0.002 s; RK4 at dt = 1e-4 s agrees with
+# Radau to 5e-7. So the dead-zone case is held to the tolerance at the step that meets it.
+BASE_SAT_TOL = 1e-3
+
+
+@pytest.mark.parametrize("v_max, d, dt", [(15.0, 0.0, 0.01), (8.0, 0.5, 0.002)])
+def test_saturated_baseline_exp_motor_meets_stiff_reference(v_max, d, dt):
+    from scipy.integrate import solve_ivp
+
+    prof = pj.CurvatureProfile(jnp.array([0.0, 40.0]), jnp.array([-1.0, 1.0]))
+    loop = pj.SoeantoLoop.build(pj.Plant.thesis(), level="actuator", v_max=v_max,
+                                dead_zone=d or None)
+    x0 = np.asarray(loop.initial_state(jnp.array([2.5, -0.5, 0.6]), prof))
+    ts = np.linspace(0.0, 6.0, 61)
+    ref = NumpySoeantoActuator(np.asarray(prof.t), np.asarray(prof.c), v_max, d)
+    # the loop's field is the numpy model's, clipped and free
+    for k in (0, 30):
+        np.testing.assert_allclose(np.asarray(loop.field(jnp.asarray(x0) * (1 + 0.01 * k),
+                                                         *loop.curvature(x0[-1], prof))),
+                                   ref.rhs(x0 * (1 + 0.01 * k))[0], rtol=1e-7, atol=1e-7)
+    sol = solve_ivp(lambda t, y: ref.rhs(y)[0], (0.0, 6.0), x0, method="Radau", rtol=1e-10,
+                    atol=1e-12, t_eval=ts)
+    assert sol.success, sol.message
+    fast = pj.simulate(loop, prof, x0, 6.0, dt_save=0.1, method="exp-motor", dt=dt)
+    sat = np.asarray(fast.saturated)
+    # clipped, but not at the end (it left the clip, or sits in the dead band)
+    assert bool(fast.success) and sat.any() and not sat[-1]
+    expected = sol.y.T
+    err = (np.abs(np.asarray(fast.x) - expected) / np.abs(expected).max(axis=0)).max()
+    assert err < BASE_SAT_TOL, f"scaled state error {err:.3g}"
+    assert np.abs(np.asarray(fast.inputs)).max() <= v_max + 1e-12
