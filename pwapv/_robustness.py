@@ -54,8 +54,9 @@ def _fail(name: str, value: Any, rule: str) -> RobustnessConfigError:
 @dataclass(frozen=True)
 class Axis:
     """One perturbation axis: `name` (file and figure names), the sweep config `key`
-    ("section.key") it sets, and its `levels` (the first is the nominal one, the others in
-    order of increasing severity; `OFF` leaves the key unset)."""
+    ("section.key") it sets, and its `levels`: values of that key, of any type it takes (the
+    first is the nominal one, the others in order of increasing severity; `OFF` leaves the
+    key unset)."""
 
     name: str
     key: str
@@ -64,7 +65,9 @@ class Axis:
     def level_text(self, k: int) -> str:
         """Level `k` as text (`off`, or the value as TOML writes it)."""
         v = self.levels[k]
-        return v if isinstance(v, str) else f"{v:g}" if isinstance(v, float) else str(v)
+        if isinstance(v, str):
+            return v
+        return f"{v:g}" if isinstance(v, float) else json.dumps(v, separators=(",", ":"))
 
 
 @dataclass(frozen=True)
@@ -141,10 +144,6 @@ def _parse_axis(i: int, raw: Any, names: set) -> Axis:
     if not isinstance(levels, list) or len(levels) < 2:
         raise _fail(f"{where}.levels", levels, "must be a list of at least 2 levels, the "
                                                "nominal one first")
-    if any(isinstance(v, str) and v != OFF for v in levels) or any(
-            isinstance(v, (list, dict)) for v in levels):
-        raise _fail(f"{where}.levels", levels, f"must hold values of the key, or \"{OFF}\" "
-                                               f"(the key left unset)")
     if len({json.dumps(v) for v in levels}) != len(levels):
         raise _fail(f"{where}.levels", levels, "must not repeat a level")
     return Axis(name, raw["key"], tuple(levels))
@@ -289,27 +288,26 @@ def plan_runs(study: Study, controllers: list[Controller], folder: Path) -> list
 
 
 def check_same_scenarios(runs: list[Run]) -> None:
-    """Refuse a plan whose sweeps would not share their scenarios: every run must have the
-    same initial conditions and profiles (the artifacts' curvature ranges fill the random
-    profiles' defaults, so two artifacts with different paths would not).
+    """Refuse a plan whose sweeps would not share their scenarios: every sweep must have the
+    same initial conditions and profiles (an axis that changes them, or two artifacts whose
+    curvature ranges fill the random profiles' defaults differently, would not).
 
-    **Raises:** `InputError` naming the two controllers and what to set.
+    **Raises:** `InputError` naming the two sweeps and what to set.
     """
     from pwapv_jax._sweep import build_problem
 
     first, ref = None, None
-    for run in {(r.controller.label, r.file): r for r in runs}.values():
-        if first is not None and run.controller.label == first.controller.label:
-            continue
+    for run in {r.file: r for r in runs}.values():
         p = build_problem(run.config, run.controller.artifact)
         got = (np.asarray(p.ic_points), np.asarray(p.profiles.t), np.asarray(p.profiles.c))
         if ref is None:
             first, ref = run, got
         elif any(a.shape != b.shape or not np.array_equal(a, b) for a, b in zip(ref, got)):
-            raise InputError(f"--controller '{run.controller.path}' gives other scenarios "
-                             f"than '{first.controller.path}' (its path's curvature range or "
-                             f"rate differs); set profiles.c_min, c_max and rate_max in the "
-                             f"base sweep so that every controller runs the same profiles")
+            raise InputError(f"the sweep '{run.file.name}' (--controller "
+                             f"'{run.controller.path}') has other initial conditions or "
+                             f"profiles than '{first.file.name}': an axis must not change the "
+                             f"scenarios, and every controller must run the same profiles "
+                             f"(set profiles.c_min, c_max and rate_max in the base sweep)")
 
 
 def file_status(path: Path, cfg, sha: str) -> str:

@@ -180,8 +180,8 @@ BAD = [
     ({"levels": [20.0]}, r"axis\[0\]\.levels' = \[20\.0\]: must be a list of at least 2"),
     ({"levels": ["off", -3.0]}, r"axis 'sat' level -3: .*simulation\.saturation' = -3\.0: "
                                 r"must be a positive, finite voltage"),
-    ({"levels": ["none", 3.0]}, r"levels' = \['none', 3\.0\]: must hold values of the key, "
-                                r"or \"off\""),
+    ({"levels": ["none", 3.0]}, r"axis 'sat' level none: sweep config key "
+                                r"'simulation\.saturation' = 'none': must be a finite number"),
     ({"name": "a b"}, r"axis\[0\]\.name' = 'a b': must be a name"),
     ({"step": 1}, r"axis\[0\]\.step' = 1: is unknown; allowed: name, key, levels"),
 ]
@@ -232,3 +232,12 @@ def test_documented_study_loads():
     assert study.axes[1].levels[0] == "off" and study.threshold == 0.9
     assert study.base["simulation"]["integrator"] == "exp-motor"
     assert math.isclose(study.base["simulation"]["dt"], 0.01)
+
+
+def test_an_axis_that_changes_the_scenarios_is_refused(tmp_path, capsys):
+    cfg = write_study(tmp_path, KINEMATIC, [{"name": "ics", "key": "initial_conditions.y1",
+                                             "levels": [[0.3, 0.3], [0.5, 0.5]]}])
+    out = tmp_path / "study"
+    assert cli.main(["robustness", str(cfg), "--controller", ROBUST, "--out", str(out)]) == 2
+    assert "has other initial conditions or profiles" in capsys.readouterr().err
+    assert not out.exists()
