@@ -37,7 +37,7 @@ import numpy as np
 
 from ._approximation import PWAModel
 from ._bounds import uncertainty_factor
-from ._solve import solve, SolveRecord
+from ._solve import GainSolution, solve
 
 
 def synthesis_grid(rho_min: float, rho_max: float, points: int) -> np.ndarray:
@@ -82,24 +82,16 @@ def coefficients(formulation: str, alpha: float, mu: np.ndarray, eps: np.ndarray
 
 
 @dataclasses.dataclass
-class LMISolution:
+class LMISolution(GainSolution):
     """Decision values and outcome of one solve of Problem 5.1.
 
-    Affine quantities are stored as (value at rho = 0, d/drho): `Q0`, `Q1` (n, n) is the
-    thesis's (Q1bar, Q0bar); `Y0`, `Y1` (M, m, n); `k0`, `k1` (M, m). `multipliers` holds
-    `sigma` and `nu`, each {"c0", "c1"} of shape (M, V) (V rate vertices), for `robust`.
+    The fields of `GainSolution` (`Q0`, `Q1` is the thesis's (Q1bar, Q0bar)), and
+    `formulation`; `multipliers` holds `sigma` and `nu`, each {"c0", "c1"} of shape (M, V)
+    (V rate vertices), for `robust`.
     """
 
     formulation: str
-    Q0: np.ndarray
-    Q1: np.ndarray
-    Y0: np.ndarray
-    Y1: np.ndarray
-    k0: np.ndarray
-    k1: np.ndarray
     multipliers: dict
-    margin: float
-    record: SolveRecord
 
     @property
     def solved(self) -> bool:

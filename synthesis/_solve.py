@@ -7,6 +7,7 @@ import time
 import warnings
 
 import cvxpy as cp
+import numpy as np
 
 
 @dataclasses.dataclass
@@ -34,6 +35,30 @@ class SolveRecord:
             "solve_time_s": self.solve_time_s,
             "attempts": [list(a) for a in self.attempts],
         }
+
+
+@dataclasses.dataclass
+class GainSolution:
+    """What every synthesis solves for: the affine decision values and the outcome.
+
+    Affine quantities are (value at rho = 0, d/drho): `Q0`, `Q1` (n, n); `Y0`, `Y1`
+    (M, m, n); `k0`, `k1` (M, m). `margin`: the solver's t (LMIs <= t I); `record`: the
+    solve. `LMISolution` (problem 5.1) and `VTSolution` (the virtual target) add their own.
+    """
+
+    Q0: np.ndarray
+    Q1: np.ndarray
+    Y0: np.ndarray
+    Y1: np.ndarray
+    k0: np.ndarray
+    k1: np.ndarray
+    margin: float
+    record: SolveRecord
+
+    def decision(self) -> dict:
+        """The artifact's `decision` values Q, Y, k ({"c0", "c1"} each)."""
+        return {"Q": {"c0": self.Q0, "c1": self.Q1}, "Y": {"c0": self.Y0, "c1": self.Y1},
+                "k": {"c0": self.k0, "c1": self.k1}}
 
 
 _OPTIONS = {

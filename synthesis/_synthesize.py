@@ -131,8 +131,7 @@ class Synthesizer:
         cfg, model, vt = self.cfg, self.model, self.vt
         M, n = model.M, _model.N_STATES
         t, r, p = cfg.target, cfg.region, cfg.path
-        decision = {"Q": {"c0": sol.Q0, "c1": sol.Q1}, "Y": {"c0": sol.Y0, "c1": sol.Y1},
-                    "k": {"c0": sol.k0, "c1": sol.k1}}
+        decision = sol.decision()
         if t.mode == "lmi":
             decision["Y_v"] = {"c0": sol.Yv0, "c1": sol.Yv1}
         cert = {"certified": False, "solved": bool(sol.solved), **sol.record.to_dict(),
@@ -195,11 +194,7 @@ class Synthesizer:
                 "k": {"c0": np.full((M, m), nan), "c1": np.full((M, m), nan)},
             }
         else:
-            decision = {
-                "Q": {"c0": sol.Q0, "c1": sol.Q1},
-                "Y": {"c0": sol.Y0, "c1": sol.Y1},
-                "k": {"c0": sol.k0, "c1": sol.k1},
-            }
+            decision = sol.decision()
             if sol.multipliers:
                 decision["multipliers"] = sol.multipliers
         if sol is None:

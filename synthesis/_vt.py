@@ -62,7 +62,7 @@ import cvxpy as cp
 import numpy as np
 
 from ._approximation import PWAModel
-from ._solve import solve, SolveRecord
+from ._solve import GainSolution, solve, SolveRecord
 
 
 N = 3
@@ -157,30 +157,22 @@ def vertices(mode: str) -> list[dict]:
 
 
 @dataclasses.dataclass
-class VTSolution:
+class VTSolution(GainSolution):
     """Decision values and outcome of the virtual-target synthesis.
 
-    Affine quantities are (value at c = 0, d/dc): `Q0`, `Q1` (n, n); `Y0`, `Y1` (M, 1, n);
-    `k0`, `k1` (M, 1); `Yv0`, `Yv1` (M, 1, n) (zero unless mode "lmi"); `multipliers`:
+    The fields of `GainSolution` (affine in c, m = 1), and `Yv0`, `Yv1` (M, 1, n) (zero
+    unless mode "lmi"); `multipliers`:
     {"tau", "nu_y1", "nu_s1"} each {"c0", "c1"} of shape (M, 4) (index `mult` of `vertices`;
     tau is the fixed slab multiplier, the same at every vertex). `zeta`: the region measure
     (Q(c) >= zeta diag(box^2)); `r_bar`: the bound on |K_i(c) x| over E [rad/s].
     `stages`: per stage (and convex-concave iteration) the solver record and objective.
     """
 
-    Q0: np.ndarray
-    Q1: np.ndarray
-    Y0: np.ndarray
-    Y1: np.ndarray
-    k0: np.ndarray
-    k1: np.ndarray
     Yv0: np.ndarray
     Yv1: np.ndarray
     zeta: float
     r_bar: float
-    margin: float
     stages: list
-    record: SolveRecord
 
     @property
     def solved(self) -> bool:
