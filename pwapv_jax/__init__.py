@@ -64,6 +64,10 @@ from ._paths import (
     save_profile as save_profile,
     vehicle_pose as vehicle_pose,
 )
+from ._perturb import (
+    draw_perturbations as draw_perturbations,
+    Perturbation as Perturbation,
+)
 from ._roc import (
     eval_set as eval_set,
     EvalPairs as EvalPairs,

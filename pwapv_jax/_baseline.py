@@ -26,6 +26,8 @@ whose voltages come from the same backstepping layer (5.31) as the PWAPV loops
 same pairs as any PWAPV controller.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -34,6 +36,7 @@ from ._closed_loop import backstep_voltages
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
 from ._model import body_accelerations, motor_torque_rates, Plant, torques_for, wheel_rates
 from ._paths import CurvatureProfile
+from ._perturb import Perturbation
 from ._target import Target
 
 
@@ -48,7 +51,9 @@ class SoeantoLoop(eqx.Module):
     [1/m²] cross-term weight, `k_delta` [1/m] and `theta_a` [rad] approach angle,
     `k_u`, `k_r` [1/s] velocity-error gains, `k_torque` (2,) [1/s] torque-error gains of the
     actuator level; `plant` (its `speed` is u_des and the nominal speed that maps the
-    profile's time to arc length); `level` (static): "dynamic" or "actuator".
+    profile's time to arc length); `level` (static): "dynamic" or "actuator";
+    `perturbation`: a `Perturbation` of the simulated robot or None (as `ClosedLoop`'s: the
+    law keeps `plant`, the dynamics use `true_plant`).
     """
 
     plant: Plant
@@ -61,6 +66,7 @@ class SoeantoLoop(eqx.Module):
     k_r: Scalar
     k_torque: Pair
     level: str = eqx.field(static=True, default="dynamic")
+    perturbation: Perturbation | None = None
     saturate = False
     derivatives = "exact"
 
@@ -77,6 +83,43 @@ class SoeantoLoop(eqx.Module):
         f = lambda v: jnp.asarray(v, dtype=float)
         return cls(plant, f(k1), f(k2), f(gamma), f(k_delta), f(theta_a), f(k_u), f(k_r),
                    jnp.broadcast_to(f(k_torque), (2,)) * jnp.ones(2), level=level)
+
+    def perturbed(self, perturbation: Perturbation | None) -> "SoeantoLoop":
+        """This loop simulating a robot perturbed by `perturbation` (None: the design one)."""
+        return dataclasses.replace(self, perturbation=perturbation)
+
+    @property
+    def true_plant(self) -> Plant:
+        """The simulated robot (`plant` with the perturbation's parameter errors)."""
+        return self.plant if self.perturbation is None else \
+            self.perturbation.true_plant(self.plant)
+
+    def _perturbed_field(self, x: State, c, dc_ds, t) -> State:
+        """`field` of the perturbed robot: the law on `plant`, the dynamics on `true_plant`,
+        the torque limit and disturbance (dynamic, actuator), the slip on ẏ1."""
+        if t is None:
+            raise ValueError("SoeantoLoop.field: a loop with a perturbation needs the time t "
+                             "(the torque disturbance depends on it)")
+        pert, true = self.perturbation, self.true_plant
+        slip = jnp.stack([0.0, 0.0, 1.0]).astype(x.dtype) * pert.slip
+
+        def x2_dot(T_wheel, x2):
+            u, r, x1 = x2[0], x2[1], x2[2:5]
+            return jnp.concatenate([body_accelerations(true, T_wheel),
+                                    self.kinematics(x1, u, r, c) + slip,
+                                    self.target_speed(x1, u)[None]])
+
+        if self.level == "kinematic":
+            x1, u = x[:3], self.plant.speed
+            return jnp.concatenate([self.kinematics(x1, u, self.r_des(x1, u, c), c) + slip,
+                                    self.target_speed(x1, u)[None]])
+        d = pert.torque_disturbance(t)
+        if self.level == "dynamic":
+            return x2_dot(pert.limit(self.torque_law(x, c, dc_ds)) + d, x)
+        T, x2 = x[:2], x[2:]
+        V = self.voltage_law(x, c, dc_ds)
+        T_dot = motor_torque_rates(true, T, V, wheel_rates(true, x2[0], x2[1]))
+        return jnp.concatenate([T_dot, x2_dot(T + d, x2)])
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -172,8 +215,12 @@ class SoeantoLoop(eqx.Module):
         return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self.plant.speed,
                                  r - self.r_des(x1, u, c), self.k_torque, u, r)
 
-    def field(self, x: State, c: ScalarLike, dc_ds: ScalarLike) -> State:
-        """dx/dt given c(s) and c′(s) at the state's s (`curvature_at`)."""
+    def field(self, x: State, c: ScalarLike, dc_ds: ScalarLike,
+              t: ScalarLike | None = None) -> State:
+        """dx/dt given c(s) and c′(s) at the state's s (`curvature_at`); the time `t` [s] is
+        read only with a `perturbation` (which needs it)."""
+        if self.perturbation is not None:
+            return self._perturbed_field(x, c, dc_ds, t)
         if self.level == "kinematic":
             x1, u = x[:3], self.plant.speed
             return jnp.concatenate([self.kinematics(x1, u, self.r_des(x1, u, c), c),
@@ -187,7 +234,7 @@ class SoeantoLoop(eqx.Module):
 
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
         """dx/dt (the law is time-invariant; the path is read at the state's s)."""
-        return self.field(x, *self.curvature_at(t, x, profile))
+        return self.field(x, *self.curvature_at(t, x, profile), t=t)
 
     def outputs_at(self, x: State, c: ScalarLike, dc_ds: ScalarLike
                    ) -> tuple[Input, Scalar, RegionIndex, Flag]:
@@ -197,9 +244,13 @@ class SoeantoLoop(eqx.Module):
             return rd[None], rd, jnp.asarray(-1), jnp.asarray(False)
         x2 = x[2:] if self.level == "actuator" else x
         rd = self.r_des(x2[2:5], x2[0], c)
-        inputs = (self.voltage_law(x, c, dc_ds) if self.level == "actuator"
-                  else self.torque_law(x, c, dc_ds))
-        return inputs, rd, jnp.asarray(-1), jnp.asarray(False)
+        if self.level == "actuator":
+            return self.voltage_law(x, c, dc_ds), rd, jnp.asarray(-1), jnp.asarray(False)
+        T = self.torque_law(x, c, dc_ds)
+        if self.perturbation is None:
+            return T, rd, jnp.asarray(-1), jnp.asarray(False)
+        limit = self.perturbation.torque_limit  # the applied torques, and the limit's flag
+        return self.perturbation.limit(T), rd, jnp.asarray(-1), jnp.any(jnp.abs(T) > limit)
 
     def outputs(self, t, x: State, profile: CurvatureProfile
                 ) -> tuple[Input, Scalar, RegionIndex, Flag]:

@@ -23,6 +23,8 @@ profile (c̈ = 0 between knots because the profile is piecewise linear). With a 
 generic: `jax.jvp` with the gains K_i, k_i (and K_v) held at the current c.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -42,6 +44,7 @@ from ._model import (
     wheel_rates,
 )
 from ._paths import CurvatureProfile
+from ._perturb import Perturbation
 from ._target import Target
 
 
@@ -87,6 +90,9 @@ class ClosedLoop(eqx.Module):
     - `level` (static): "kinematic", "dynamic" or "actuator".
     - `derivatives` (static): "thesis" or "exact".
     - `saturate` (static): clip the voltages to ±`v_max` before they reach the motors.
+    - `perturbation`: a `Perturbation` (`_perturb`) of the simulated robot, or None (default:
+      the robot is the design `plant`, and the code is exactly the unperturbed one). The laws
+      always compute with `plant`; the simulated dynamics use `true_plant`.
     """
 
     controller: PWAPVController
@@ -99,6 +105,7 @@ class ClosedLoop(eqx.Module):
     level: str = eqx.field(static=True, default="kinematic")
     derivatives: str = eqx.field(static=True, default="thesis")
     saturate: bool = eqx.field(static=True, default=False)
+    perturbation: Perturbation | None = None
 
     def __check_init__(self):
         if self.level not in LEVELS:
@@ -180,6 +187,54 @@ class ClosedLoop(eqx.Module):
         return cls.build(PWAPVController.from_artifact(artifact), Plant.from_artifact(artifact),
                          level, derivatives, k_vel, k_torque, v_max,
                          Target.from_artifact(artifact), dead_zone)
+
+    # ---- perturbations -----------------------------------------------------------------
+    def perturbed(self, perturbation: Perturbation | None) -> "ClosedLoop":
+        """This loop simulating a robot perturbed by `perturbation` (one trajectory's values;
+        None: the design robot)."""
+        return dataclasses.replace(self, perturbation=perturbation)
+
+    @property
+    def true_plant(self) -> Plant:
+        """The simulated robot: `plant` with the perturbation's parameter errors (`plant`
+        itself without a perturbation)."""
+        return self.plant if self.perturbation is None else \
+            self.perturbation.true_plant(self.plant)
+
+    def _perturbed_field(self, x: State, c: ScalarLike, c_dot: ScalarLike,
+                         t: ScalarLike | None) -> tuple[State, Pair]:
+        """`field_and_voltage` of the perturbed robot: the laws on the design `plant`, the
+        dynamics on `true_plant`, the torque limit and disturbance, the slip on ẏ1."""
+        if t is None:
+            raise ValueError("ClosedLoop.field: a loop with a perturbation needs the time t "
+                             "(the torque disturbance depends on it)")
+        pert, p, true = self.perturbation, self.plant, self.true_plant
+        slip = jnp.stack([0.0, 0.0, 1.0]).astype(x.dtype) * pert.slip
+        none = jnp.zeros(2, x.dtype)
+        if self.level == "kinematic":
+            x1 = x[:3]
+            s_dot = self.s_dot(x1, p.speed, c)
+            x1_dot = kinematics(x1, p.speed, self.r_des(x1, c), c, s_dot) + slip
+            return (jnp.concatenate([x1_dot, s_dot[None]]) if self.target.designed
+                    else x1_dot), none
+
+        def x2_dot(T_wheel, x2):
+            # the robot's mechanics under the wheel torques T_wheel, and the slip
+            u, r, x1 = x2[0], x2[1], x2[2:5]
+            s_dot = self.s_dot(x1, u, c)
+            parts = [body_accelerations(true, T_wheel), kinematics(x1, u, r, c, s_dot) + slip]
+            if self.target.designed:
+                parts.append(s_dot[None])
+            return jnp.concatenate(parts)
+
+        d = pert.torque_disturbance(t)
+        if self.level == "dynamic":
+            return x2_dot(pert.limit(self.torque_law(x, c, c_dot)) + d, x), none
+        T, u, r = x[:2], x[2], x[3]
+        V_cmd = self.voltage_law(x, c, c_dot)
+        V, _ = self._actuate(V_cmd)
+        T_dot = motor_torque_rates(true, T, V, wheel_rates(true, u, r))
+        return jnp.concatenate([T_dot, x2_dot(T + d, x[2:])]), V_cmd
 
     # ---- layout -----------------------------------------------------------------------
     @property
@@ -370,24 +425,28 @@ class ClosedLoop(eqx.Module):
     # ---- the loop ---------------------------------------------------------------------
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
         """dx/dt of the closed loop at time `t` [s], state `x` (level layout), on `profile`."""
-        return self.field(x, *self.curvature_at(t, x, profile))
+        return self.field(x, *self.curvature_at(t, x, profile), t=t)
 
-    def field(self, x: State, c: ScalarLike, c_dot: ScalarLike) -> State:
+    def field(self, x: State, c: ScalarLike, c_dot: ScalarLike,
+              t: ScalarLike | None = None) -> State:
         """dx/dt at state `x` (level layout) on a path of curvature `c` [1/m] changing at
         `c_dot` (as `curvature_at` gives them: ċ [1/(m·s)], or c′(s) [1/m²] for a designed
         target).
 
         With the fixed target the loop depends on time only through c(t) and ċ(t), so a batch
-        that shares profiles can evaluate them once per profile (`pwapv_jax._evaluate`).
+        that shares profiles can evaluate them once per profile (`pwapv_jax._evaluate`). `t`
+        [s] is read only with a `perturbation` (its torque disturbance), which needs it.
         """
-        return self.field_and_voltage(x, c, c_dot)[0]
+        return self.field_and_voltage(x, c, c_dot, t)[0]
 
-    def field_and_voltage(self, x: State, c: ScalarLike, c_dot: ScalarLike
-                          ) -> tuple[State, Pair]:
+    def field_and_voltage(self, x: State, c: ScalarLike, c_dot: ScalarLike,
+                          t: ScalarLike | None = None) -> tuple[State, Pair]:
         """`field` and the commanded (unclipped) voltages [V_R, V_L] [V] at `x` (zeros below
         the actuator level): what the exponential integrator (`_integrate`) needs to find
         the wheels whose voltage is clipped, where the backstepping no longer cancels the
-        motor pole R_a/L_a."""
+        motor pole R_a/L_a. `t`: as `field`."""
+        if self.perturbation is not None:
+            return self._perturbed_field(x, c, c_dot, t)
         p = self.plant
         none = jnp.zeros(2, x.dtype)  # no voltages below the actuator level
         if self.level == "kinematic":
@@ -410,7 +469,8 @@ class ClosedLoop(eqx.Module):
 
     def outputs(self, t: ScalarLike, x: State, profile: CurvatureProfile
                 ) -> tuple[Input, Scalar, RegionIndex, Flag]:
-        """(inputs at this level, r_des, region index, voltage-clip flag) at one instant."""
+        """(inputs at this level, r_des, region index, clip flag) at one instant: the flag is
+        the voltage clip's at the actuator level, the torque limit's at the dynamic level."""
         return self.outputs_at(x, *self.curvature_at(t, x, profile))
 
     def outputs_at(self, x: State, c: ScalarLike, c_dot: ScalarLike
@@ -422,7 +482,12 @@ class ClosedLoop(eqx.Module):
         if self.level == "kinematic":
             return rd[None], rd, region, jnp.asarray(False)
         if self.level == "dynamic":
-            return self.torque_law(x, c, c_dot), rd, region, jnp.asarray(False)
+            T = self.torque_law(x, c, c_dot)
+            if self.perturbation is None:
+                return T, rd, region, jnp.asarray(False)
+            # the torque limit: the applied torques, and whether a wheel's is clipped
+            limit = self.perturbation.torque_limit
+            return self.perturbation.limit(T), rd, region, jnp.any(jnp.abs(T) > limit)
         V, clipped = self.applied_voltage(self.voltage_law(x, c, c_dot))
         return V, rd, region, clipped
 

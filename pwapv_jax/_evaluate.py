@@ -282,13 +282,21 @@ class _Carry(eqx.Module):
 _PEEL_FIRST_STEP = {"kinematic": False, "dynamic": True, "actuator": True}
 
 
-def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype
-                  ) -> Float[Array, "S 2"]:
+def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype,
+                  timed: bool = False) -> Float[Array, "S 2"]:
     """[c, ċ] at the stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k
-    (k = n_save gives sample n's time t_final as row 0)."""
+    (k = n_save gives sample n's time t_final as row 0); `timed`: rows [c, ċ, t], for a
+    perturbed loop, whose torque disturbance reads the time."""
     half = settings.dt.astype(dtype) / 2
     s = jnp.arange(2 * settings.save_every + 1)
-    return curvature_at(profile, (2 * k * settings.save_every + s).astype(dtype) * half)
+    ts = (2 * k * settings.save_every + s).astype(dtype) * half
+    rows = curvature_at(profile, ts)
+    return jnp.concatenate([rows, ts[:, None]], axis=1) if timed else rows
+
+
+def _timed(loop) -> bool:
+    """Whether `loop` simulates a perturbed robot (its field reads the time)."""
+    return getattr(loop, "perturbation", None) is not None
 
 
 def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: CurvatureProfile
@@ -408,7 +416,8 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
     dtype = carry.x.dtype
 
     def block(c, k):
-        stages = None if loop.target.designed else _block_stages(profile, k, settings, dtype)
+        stages = None if loop.target.designed else _block_stages(profile, k, settings, dtype,
+                                                                 _timed(loop))
         return _advance(loop, settings, c, stages, k, profile), None
 
     carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
@@ -458,29 +467,36 @@ def stack_profiles(profiles: list[CurvatureProfile]) -> ProfileBatch:
 
 
 def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
-              x0s: BatchInit, pidx: BatchIndex) -> Metrics:
+              x0s: BatchInit, pidx: BatchIndex, perts=None) -> Metrics:
     """`trajectory_metrics` of every pair of a chunk, with the stage curvatures of each block
     evaluated once per profile of `profiles` (those the chunk uses) and shared.
 
     The replicated arguments (loop, profiles, settings) come first and the batched ones
-    (x0s, pidx) last: the order `_sharding.shard_batch_fn` takes.
+    (x0s, pidx, and `perts`, a batched `Perturbation` or None) last: the order
+    `_sharding.shard_batch_fn` takes. Each trajectory runs `loop.perturbed(perts[b])`.
     """
     dtype = x0s.dtype
+    timed = perts is not None
+
+    def at(b_pert):  # the loop of one trajectory
+        return loop if b_pert is None else loop.perturbed(b_pert)
 
     def block(carry, k):
         if loop.target.designed:  # c(s) is per trajectory: nothing to share
-            carry = jax.vmap(lambda ci, i: _advance(loop, settings, ci, None, k, profiles[i]))(
-                carry, pidx)
+            carry = jax.vmap(lambda ci, i, q: _advance(at(q), settings, ci, None, k,
+                                                       profiles[i]))(carry, pidx, perts)
             return carry, None
         stages = jax.vmap(lambda t, c: _block_stages(CurvatureProfile(t, c), k, settings,
-                                                     dtype))(profiles.t, profiles.c)
-        carry = jax.vmap(lambda ci, i: _advance(loop, settings, ci, stages[i], k))(carry, pidx)
+                                                     dtype, timed))(profiles.t, profiles.c)
+        carry = jax.vmap(lambda ci, i, q: _advance(at(q), settings, ci, stages[i], k))(
+            carry, pidx, perts)
         return carry, None
 
-    carry = jax.vmap(lambda x0, i: _start(loop, settings, x0, profiles[i]))(x0s, pidx)
+    carry = jax.vmap(lambda x0, i, q: _start(at(q), settings, x0, profiles[i]))(x0s, pidx,
+                                                                                perts)
     carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
-    return jax.vmap(lambda ci, i: _finish(loop, settings, ci, *_end_curvature(
-        loop, settings, ci.x, profiles[i])))(carry, pidx)
+    return jax.vmap(lambda ci, i, q: _finish(at(q), settings, ci, *_end_curvature(
+        at(q), settings, ci.x, profiles[i])))(carry, pidx, perts)
 
 
 # JAX's jit cache (keyed on the static parts: the loop's config, the settings' step counts)
@@ -516,7 +532,7 @@ def cast_tree(tree, dtype):
 def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
              settings: EvalSettings, *, chunk_size: int = 1024, dtype: str = "float64",
              mesh=None, on_chunk: Callable[[int, int, dict], None] | None = None,
-             chunks: list[int] | None = None) -> dict[str, np.ndarray]:
+             chunks: list[int] | None = None, perturbations=None) -> dict[str, np.ndarray]:
     """Evaluate a batch of (initial condition, profile) pairs in fixed-size chunks.
 
     **Arguments:**
@@ -537,6 +553,8 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     - `chunks`: optional list of chunk numbers to compute (resume); the others are left at
       placeholders (NaN; False for the flags; 0 switches) in the returned arrays: only the
       sweep uses it, and it takes the values of the computed chunks through `on_chunk`.
+    - `perturbations`: optional `Perturbation` (`_perturb`) with leaves of leading size B:
+      pair b simulates `loop.perturbed(perturbations[b])`; None (default): the design robot.
 
     **Returns:** dict of numpy arrays of shape (B,), keyed as `METRICS`.
 
@@ -559,13 +577,16 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
         raise ValueError(f"profile_index: expected integers in [0, {n_prof - 1}], found "
                          f"range [{pidx.min()}, {pidx.max()}]")
     B = x0s.shape[0]
+    if perturbations is not None and perturbations.size != B:
+        raise ValueError(f"evaluate: expected perturbations for the B = {B} pairs, found "
+                         f"{perturbations.size}")
     chunk_size = int(chunk_size)
     call_size = chunk_size
     if mesh is not None:  # each call must split evenly; chunk boundaries stay where they are
         n_dev = mesh.devices.size
         call_size = -(-chunk_size // n_dev) * n_dev
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
-    loop_c, prof_c, set_c = cast_tree((loop, profiles, settings), jdt)
+    loop_c, prof_c, set_c, pert_c = cast_tree((loop, profiles, settings, perturbations), jdt)
     if mesh is None:
         fn = _chunk_jit
     else:  # each chunk split over the mesh's devices; the executable is cached by JAX
@@ -595,7 +616,8 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
         ps = jnp.asarray(np.searchsorted(ids, pidx[sel]), dtype=jnp.int32)
         ids = jnp.asarray(np.concatenate([ids, np.full(n_used - ids.size, ids[0])]))
         sub = ProfileBatch(prof_c.t[ids], prof_c.c[ids])
-        m = fn(loop_c, sub, set_c, xs, ps)
+        extra = () if pert_c is None else (jax.tree.map(lambda a: a[sel], pert_c),)
+        m = fn(loop_c, sub, set_c, xs, ps, *extra)
         res = {k: np.asarray(getattr(m, k))[: stop - start] for k in METRICS}
         for k in METRICS:
             out[k][start:stop] = res[k]
@@ -605,12 +627,12 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
 
 
 def validate_dtype(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
-                   settings: EvalSettings, *, subset: int = 64, chunk_size: int = 64
-                   ) -> dict[str, float]:
+                   settings: EvalSettings, *, subset: int = 64, chunk_size: int = 64,
+                   perturbations=None) -> dict[str, float]:
     """Run the first `subset` pairs in float32 and float64 and compare the metrics.
 
     **Arguments:** as `evaluate`; `subset`: number of leading pairs compared; `chunk_size`:
-    trajectories per compiled call.
+    trajectories per compiled call; `perturbations`: as `evaluate`'s (all B pairs).
 
     **Returns:** dict with `n` (pairs compared), `converged_agreement` (fraction of pairs whose
     `converged` flags agree), `failed_agreement`, `max_theta_final_diff` [rad],
@@ -624,8 +646,11 @@ def validate_dtype(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     check_dtype("float64")
     n = min(int(subset), len(x0s))
     xs, ps = np.asarray(x0s)[:n], np.asarray(profile_index)[:n]
-    a = evaluate(loop, profiles, xs, ps, settings, chunk_size=chunk_size, dtype="float64")
-    b = evaluate(loop, profiles, xs, ps, settings, chunk_size=chunk_size, dtype="float32")
+    pert = None if perturbations is None else perturbations[:n]
+    a = evaluate(loop, profiles, xs, ps, settings, chunk_size=chunk_size, dtype="float64",
+                 perturbations=pert)
+    b = evaluate(loop, profiles, xs, ps, settings, chunk_size=chunk_size, dtype="float32",
+                 perturbations=pert)
     both = a["converged"] & b["converged"]
     ok = ~a["failed"] & ~b["failed"]
 

@@ -117,8 +117,14 @@ def _rk4(f, x: State, dt, stages) -> State:
 
 def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) -> State:
     """One RK4 step of `loop.field`, given [c, ċ] at the three stage times (rows): the
-    PWAPV loop depends on time only through them."""
-    return _rk4(lambda y, row: loop.field(y, row[0], row[1]), x, dt, stages)
+    PWAPV loop depends on time only through them (a perturbed loop also on the time itself,
+    which rows of three, [c, ċ, t], carry)."""
+    return _rk4(lambda y, row: loop.field(y, row[0], row[1], *_row_time(row)), x, dt, stages)
+
+
+def _row_time(row) -> tuple:
+    """(t,) from a stage row [c, ċ, t] (perturbed loops), () from [c, ċ]."""
+    return (row[2],) if row.shape[-1] > 2 else ()
 
 
 def _phi(z, k: int):
@@ -172,8 +178,8 @@ def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
     """Per wheel at state `x` (field `f`, commanded voltages `V_cmd`): (the voltage's
     rate [V/s] under the motor's present Ṫ, the torque rate D [N·m/s] the law commands, the
     torque where the voltage leaves the clip [N·m] (with D frozen), the clip's steady torque
-    [N·m], clipped, in the dead band)."""
-    p = loop.plant
+    [N·m], clipped, in the dead band). The motor is the simulated one (`true_plant`)."""
+    p = loop.true_plant
     T = x[:2]
     phi = wheel_rates(p, x[2], x[3])
     D = motor_torque_rates(p, T, V_cmd, phi)  # the rate if the voltage were not limited
@@ -202,8 +208,13 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
        outward), sits in the dead band, or reaches a frozen range within the rest; a wheel
        that leaves the clip starts it exactly on the clip's edge.
     """
-    p = loop.plant
+    p = loop.true_plant
     lam_m = p.R_a / p.L_a
+    # A wheel that follows its voltage has the pole the law leaves uncancelled: the law
+    # feeds R_a·T/K_m forward with the design values, the motor has the true ones, so
+    # Ṫ ∋ −((R_a − R_a'·K_m/K_m')/L_a)·T (' design); 0 without a mismatch.
+    lam_free = 0.0 if loop.perturbation is None else \
+        (p.R_a - loop.plant.R_a * p.K_m / loop.plant.K_m) / p.L_a
     pad = jnp.zeros(x.shape[0] - 2, x.dtype)
     f0, V0 = fv(x, 0.0)
     v_rate, D, T_exit, T_qs, clipped, band = _motor(loop, x, f0, V0)
@@ -224,7 +235,7 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
     t_hit = 0.9 * jnp.min(jnp.where(ok, cands, jnp.inf), axis=0)
     tau_w = jnp.where(inward, t_exit, jnp.where(frozen, dt, t_hit))
     tau = jnp.clip(jnp.min(tau_w), 0.0, dt)
-    lam1 = jnp.concatenate([jnp.where(frozen, lam_m, 0.0).astype(x.dtype), pad])
+    lam1 = jnp.concatenate([jnp.where(frozen, lam_m, lam_free).astype(x.dtype), pad])
     x_mid = _etd_rk4(fv, x, f0, jax.lax.stop_gradient(lam1), 0.0, tau)
 
     def rest(y):
@@ -247,7 +258,7 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
         reaches = ~c1 & ((jnp.maximum(jnp.abs(lo), jnp.abs(hi)) > edge)
                          | (has_dz & (lo < loop.dead_zone) & (hi > -loop.dead_zone)))
         stiff = stays | band1 | reaches
-        lam2 = jnp.concatenate([jnp.where(stiff, lam_m, 0.0).astype(y.dtype), pad])
+        lam2 = jnp.concatenate([jnp.where(stiff, lam_m, lam_free).astype(y.dtype), pad])
         return _etd_rk4(fv, y, f1, jax.lax.stop_gradient(lam2), tau, dt - tau)
 
     return jax.lax.cond(tau < dt, rest, lambda y: y, x_mid)
@@ -263,6 +274,8 @@ def _row_at(stages, s, dt):
     c = jnp.where(first, stages[0, 0] + w * (stages[1, 0] - stages[0, 0]),
                   stages[1, 0] + w * (stages[2, 0] - stages[1, 0]))
     rate = jnp.where(first, stages[0, 1], jnp.where(s < dt, stages[1, 1], stages[2, 1]))
+    if stages.shape[-1] > 2:  # [c, ċ, t] rows: a perturbed loop reads the time too
+        return c, rate, stages[0, 2] + s
     return c, rate
 
 
@@ -275,8 +288,8 @@ def _exp_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) ->
 def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt) -> State:
     """One exp-motor step at time `t` [s] (the curvature read from `profile`)."""
     return _exp_motor(
-        loop, lambda y, s: loop.field_and_voltage(y, *loop.curvature_at(t + s, y, profile)),
-        x, dt)
+        loop, lambda y, s: loop.field_and_voltage(y, *loop.curvature_at(t + s, y, profile),
+                                                  t + s), x, dt)
 
 
 # The fixed-step methods: name -> (step at [c, ċ] stage rows, step reading the profile).

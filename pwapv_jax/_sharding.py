@@ -130,7 +130,7 @@ def shard_batch_fn(fn, mesh: Mesh, n_replicated: int):
 
     def run(*args):
         r, b = args[:n_replicated], args[n_replicated:]
-        for a in b:
+        for a in jax.tree.leaves(b):  # a batched argument may be a pytree (a Perturbation)
             if a.shape[0] % size:
                 raise ValueError(f"shard_batch_fn: batch of {a.shape[0]} does not divide over "
                                  f"{size} devices")

@@ -62,6 +62,12 @@ from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._integrate import FIXED_STEP_METHODS
 from ._metrics import INCLUDE_S1
 from ._paths import MAX_CURVATURE
+from ._perturb import (
+    FIELDS as PERTURBATION_FIELDS,
+    MISMATCH_PARAMS,
+    PARAM_LEVEL,
+    TORQUE_FIELDS,
+)
 
 
 # the law under test: the artifact's PWAPV controller, or the Soeanto baseline on the
@@ -70,6 +76,7 @@ LAWS = ("pwapv", "soeanto")
 SAMPLINGS = ("grid", "sobol")
 PROFILE_KINDS = ("random", "thesis", "constant")
 SHARDING = ("auto", "none")
+MISMATCH_DISTRIBUTIONS = ("fixed", "uniform")
 # One name per quantity: the config's axis names (`[initial_conditions]` keys, `_roc.IC_AXES`),
 # "_0" for the initial value (the file's coordinates), "_final" for the value at t_final.
 IC_COORDS = {"theta": "theta_0", "s1": "s1_0", "y1": "y1_0", "u": "u_0", "r": "r_0"}
@@ -119,6 +126,53 @@ def _curvature(doc: str) -> Key:
     return declare("number", Rule(lambda v: abs(v) <= MAX_CURVATURE, f"must be a curvature "
                               f"within |c| <= {MAX_CURVATURE:g} 1/m"),
                default=ABSENT, unit="1/m", doc=doc)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _relative_error(name: str) -> Key:
+    return declare("number", Rule(lambda v: _finite(v) and -1 < v < 1,
+                                  "must be a relative error in (-1, 1) (with distribution = "
+                                  "\"uniform\": a half-width in [0, 1))"),
+                   default=ABSENT, unit="1", doc=f"the simulated {name}'s relative error")
+
+
+def _per_wheel(test, allowed: str, unit: str, doc: str) -> Key:
+    """A number (both wheels) or [right, left]."""
+    return declare(("number", "list"), Rule(
+        lambda v: (_finite(v) and test(v)) or (isinstance(v, (list, tuple)) and len(v) == 2
+                                               and all(_finite(x) and test(x) for x in v)),
+        f"must be {allowed} [{unit}] or a list [right, left] of two"), default=ABSENT,
+        unit=unit, doc=doc)
+
+
+# Bounds of the disturbance keys: physical ranges far beyond the thesis robot's (its torques
+# are ~1e-2 N·m, its speed 0.1 m/s), so that a typo is refused and any study fits.
+MAX_TORQUE = 1e3
+MAX_FREQUENCY = 1e3
+MAX_SLIP = 10.0
+PERTURBATION_KEYS = {
+    **{name: _relative_error(name) for name in MISMATCH_PARAMS},
+    "distribution": declare("string", one_of(MISMATCH_DISTRIBUTIONS), default=ABSENT,
+                            doc="the mismatch: fixed errors, or uniform half-widths"),
+    "seed": declare("integer", Rule(lambda v: v >= 0, "must be an integer >= 0"),
+                    default=ABSENT, doc="seeds the uniform draws (default 0)"),
+    "torque_bias": _per_wheel(lambda v: abs(v) <= MAX_TORQUE, f"a torque within "
+                              f"±{MAX_TORQUE:g}", "N m", "the disturbance's constant part"),
+    "torque_amplitude": _per_wheel(lambda v: 0 <= v <= MAX_TORQUE, f"an amplitude in "
+                                   f"[0, {MAX_TORQUE:g}]", "N m", "the sinusoid's amplitude"),
+    "torque_frequency": _per_wheel(lambda v: 0 <= v <= MAX_FREQUENCY, f"a frequency in "
+                                   f"[0, {MAX_FREQUENCY:g}]", "Hz", "the sinusoid's frequency"),
+    "torque_phase": _per_wheel(lambda v: abs(v) <= 2 * math.pi, "a phase within ±2π", "rad",
+                               "the sinusoid's phase"),
+    "slip": declare("number", Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
+                                   f"must be a velocity within ±{MAX_SLIP:g} m/s"),
+                    default=ABSENT, unit="m/s", doc="lateral slip velocity added to dy1/dt"),
+    "torque_limit": declare("number", above(0, "must be a positive, finite torque [N m]"),
+                            default=ABSENT, unit="N m", doc="wheel-torque clip (dynamic level)"),
+}
 
 
 SCHEMA = Schema("sweep config", {
@@ -176,6 +230,7 @@ SCHEMA = Schema("sweep config", {
         "curvatures": declare("list", default=ABSENT, unit="1/m", doc="kind constant"),
     },
     "validation": {"float32_subset": declare("integer", _POSITIVE_INT, default=64)},
+    "perturbation": PERTURBATION_KEYS,
 }, SweepInputError, floats=True)
 
 
@@ -197,6 +252,7 @@ class SweepConfig:
     initial_conditions: dict = field(default_factory=dict)
     profiles: dict = field(default_factory=dict)
     validation: dict = field(default_factory=dict)
+    perturbation: dict = field(default_factory=dict)
 
     @classmethod
     def from_dict(cls, raw: dict) -> SweepConfig:
@@ -232,6 +288,7 @@ class SweepConfig:
             raise _err("convergence", "window", c["window"],
                        f"must be a number of seconds in [0, t_final = {s['t_final']}]")
         self._check_ic()
+        self._check_perturbation()
         if p["kind"] == "thesis" and p["count"] != 1:
             raise _err("profiles", "count", p["count"], "must be 1 with kind = \"thesis\"")
         if p["kind"] == "constant":
@@ -245,6 +302,36 @@ class SweepConfig:
                            f"{MAX_CURVATURE:g} 1/m")
         if "c_min" in p and "c_max" in p and not p["c_min"] < p["c_max"]:
             raise _err("profiles", "c_min", p["c_min"], f"must be < c_max = {p['c_max']}")
+
+    def _check_perturbation(self) -> None:
+        """The `[perturbation]` keys against the level (each acts where its quantity exists)
+        and the distribution."""
+        q, level = self.perturbation, self.simulation["level"]
+        order = {"kinematic": 0, "dynamic": 1, "actuator": 2}
+        for name in MISMATCH_PARAMS:
+            if name in q and order[level] < order[PARAM_LEVEL[name]]:
+                where = ("the dynamic and actuator levels (the robot's mechanics)"
+                         if PARAM_LEVEL[name] == "dynamic" else
+                         "level \"actuator\" (the motors)")
+                raise _err("perturbation", name, q[name], f"must not be given at level "
+                           f"\"{level}\": the parameter enters only at {where}")
+            if name in q and q.get("distribution") == "uniform" and not 0 <= q[name] < 1:
+                raise _err("perturbation", name, q[name], "must be a half-width in [0, 1) "
+                           "with distribution = \"uniform\"")
+        for name in TORQUE_FIELDS:
+            if name in q and level == "kinematic":
+                raise _err("perturbation", name, q[name], "must not be given at level "
+                           "\"kinematic\" (no wheel torques there)")
+        if "torque_limit" in q and level != "dynamic":
+            raise _err("perturbation", "torque_limit", q["torque_limit"], "must not be given "
+                       "unless level = \"dynamic\" (the torques are the inputs only there; "
+                       "at the actuator level limit the voltages with simulation.saturation)")
+
+    @property
+    def perturbed(self) -> bool:
+        """Whether `[perturbation]` gives any perturbation (not only its distribution or
+        seed)."""
+        return any(k in self.perturbation for k in PERTURBATION_FIELDS)
 
     def _check_ic(self) -> None:
         level, ic = self.simulation["level"], self.initial_conditions
@@ -280,8 +367,13 @@ class SweepConfig:
                            "balance)")
 
     def to_json(self) -> str:
-        """Canonical JSON of the whole config (stored in the file, compared on resume)."""
-        return json.dumps(asdict(self), sort_keys=True)
+        """Canonical JSON of the whole config (stored in the file, compared on resume); an
+        empty `[perturbation]` is left out, so an unperturbed sweep stores what it always
+        did."""
+        d = asdict(self)
+        if not d["perturbation"]:
+            del d["perturbation"]
+        return json.dumps(d, sort_keys=True)
 
 
     @property
@@ -305,7 +397,11 @@ class SweepConfig:
         """
         s, p = self.simulation, self.profiles
         knots = 2 * p["n_pieces"] if p["kind"] == "random" else 64
-        return {"pairs": BYTES_PER_PAIR * self.n_pairs,
+        # the perturbation values: every field per pair (`_perturb.FIELDS`, the torque
+        # fields twice) while drawn, and the file's variables
+        per_pair = BYTES_PER_PAIR + (2 * 8 * (len(PERTURBATION_FIELDS) + len(TORQUE_FIELDS))
+                                     if self.perturbed else 0)
+        return {"pairs": per_pair * self.n_pairs,
                 "chunk_size": BYTES_PER_CALL_TRAJECTORY * s["chunk_size"],
                 "profiles": 4.0 * 8 * knots * self._n_profiles}
 
@@ -403,6 +499,7 @@ class Problem:
     settings: Any
     profile_ids: np.ndarray
     profile_seeds: np.ndarray
+    perturbations: Any = None  # a batched `Perturbation` over the flat pairs, or None
 
 
 def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
@@ -464,7 +561,38 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
         seeds = np.full(len(p["curvatures"]), -1)
     return Problem(loop=loop, profiles=profiles, ic_names=names, ic_points=pts, x0s=x0s,
                    settings=settings, profile_ids=np.arange(profiles.size),
-                   profile_seeds=seeds)
+                   profile_seeds=seeds,
+                   perturbations=_perturbations(cfg, plant, profiles.size * len(x0s)))
+
+
+def _perturbations(cfg: SweepConfig, plant, n_pairs: int):
+    """The batched `Perturbation` of the flat pairs (profile-major, as `pair_order`), or None
+    without a `[perturbation]`; refuses an RK4 step that the mismatched motor makes unstable.
+    """
+    from ._perturb import draw_perturbations
+
+    q, s = cfg.perturbation, cfg.simulation
+    if not cfg.perturbed:
+        return None
+    mismatch = {k: q[k] for k in MISMATCH_PARAMS if k in q}
+    dist = q.get("distribution", "fixed")
+    if s["level"] == "actuator" and s["integrator"] == "rk4":
+        # The law cancels R_a·i with the design values; with a motor mismatch the pole
+        # (R_a − R_a'·K_m/K_m')/L_a (' design) stays: stiff where positive (where negative
+        # the loop diverges, which the sweep records as failed).
+        def worst(name):
+            e = mismatch.get(name, 0.0)
+            return (-e, e) if dist == "uniform" else (e,)
+        lam = max((1 + eR - (1 + eK)) * float(plant.R_a) / (float(plant.L_a) * (1 + eL))
+                  for eR in worst("R_a") for eK in worst("K_m") for eL in worst("L_a"))
+        if lam > 0 and s["dt"] * lam > RK4_REAL_STABILITY:
+            raise _err("simulation", "dt", s["dt"], f"must be <= {RK4_REAL_STABILITY / lam:.3g} "
+                       f"s with this motor mismatch (the law no longer cancels the pole "
+                       f"R_a/L_a: {lam:.3g} 1/s remains; RK4 is stable only for dt·pole <= "
+                       f"{RK4_REAL_STABILITY}; integrator = \"exp-motor\" is not)")
+    fixed = {k: (tuple(q[k]) if isinstance(q[k], (list, tuple)) else q[k])
+             for k in (*TORQUE_FIELDS, "slip", "torque_limit") if k in q}
+    return draw_perturbations(n_pairs, q.get("seed", 0), mismatch, dist, **fixed)
 
 
 def _versions() -> dict[str, str]:
@@ -568,6 +696,8 @@ def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
         ds[k].encoding.update({"dtype": dtype, "_FillValue": fill})
     for a in problem.ic_names:
         ds[IC_COORDS[a]].attrs.update({"long_name": _IC_LONG_NAMES[a], "units": UNITS[a]})
+    if problem.perturbations is not None:
+        _add_perturbation_vars(ds, cfg, problem.perturbations, P, I)
     fixed = {
         "profile": ("profile id (the index along the profile dimension)", "1"),
         "ic": ("initial-condition id (the index along the ic dimension)", "1"),
@@ -605,6 +735,42 @@ def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
         "float32_validation": json.dumps(f32_report, sort_keys=True) if f32_report else "",
     })
     return ds
+
+
+# (long_name, units) of the perturbation fields (`_perturb.FIELDS`; the torque fields per
+# wheel, suffixes _R and _L)
+_PERTURBATION_ATTRS = {
+    **{k: (f"relative error of the simulated {k.replace('_', ' ')} (true = design x (1 + "
+           f"error))", "1") for k in MISMATCH_PARAMS},
+    "torque_bias": ("constant part of the wheel-torque disturbance", "N m"),
+    "torque_amplitude": ("amplitude of the wheel-torque disturbance's sinusoid", "N m"),
+    "torque_frequency": ("frequency of the wheel-torque disturbance's sinusoid", "Hz"),
+    "torque_phase": ("phase of the wheel-torque disturbance's sinusoid", "rad"),
+    "slip": ("lateral slip velocity added to dy1/dt", "m/s"),
+    "torque_limit": ("limit of each commanded wheel torque (inf: none)", "N m"),
+}
+_WHEEL = {"R": "right", "L": "left"}
+
+
+def _add_perturbation_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
+    """The variables `perturbation_<field>` (dims profile, ic) of the `[perturbation]` keys
+    given, as simulated for each pair (the drawn mismatch errors included)."""
+    rows = pert.as_rows()
+    for key in PERTURBATION_FIELDS:
+        if key not in cfg.perturbation:
+            continue
+        long_name, units = _PERTURBATION_ATTRS[key]
+        names = ([(f"{key}_{w}", f"{long_name}, {_WHEEL[w]} wheel") for w in "RL"]
+                 if key in TORQUE_FIELDS else [(key, long_name)])
+        for name, text in names:
+            var = f"perturbation_{name}"
+            ds[var] = (("profile", "ic"), np.asarray(rows[name], float).reshape(P, I))
+            comment = ("drawn per pair from U[-w, w], w = the config's value, seeded by "
+                       "perturbation.seed" if key in MISMATCH_PARAMS and
+                       cfg.perturbation.get("distribution") == "uniform" else
+                       "the config's value, the same for every pair")
+            ds[var].attrs.update({"long_name": text, "units": units, "comment": comment})
+            ds[var].encoding["_FillValue"] = None  # known for every pair at creation
 
 
 # ---- the file ----------------------------------------------------------------------------
@@ -905,7 +1071,8 @@ def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, 
         if s["dtype"] == "float32":
             f32 = validate_dtype(problem.loop, problem.profiles, flat_x0, pidx,
                                  problem.settings, subset=cfg.validation["float32_subset"],
-                                 chunk_size=min(cfg.validation["float32_subset"], 256))
+                                 chunk_size=min(cfg.validation["float32_subset"], 256),
+                                 perturbations=problem.perturbations)
             if f32["converged_agreement"] < 1.0:
                 warnings.warn(f"float32 and float64 disagree on 'converged' for "
                               f"{100 * (1 - f32['converged_agreement']):.1f} % of the "
@@ -950,7 +1117,7 @@ def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, 
 
             evaluate(problem.loop, problem.profiles, flat_x0, pidx, problem.settings,
                      chunk_size=s["chunk_size"], dtype=s["dtype"], mesh=mesh,
-                     on_chunk=chunk_done, chunks=todo)
+                     on_chunk=chunk_done, chunks=todo, perturbations=problem.perturbations)
     finally:
         if f is not None:
             f.close()
