@@ -26,6 +26,8 @@ whose voltages come from the same backstepping layer (5.31) as the PWAPV loops
 same pairs as any PWAPV controller.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -41,6 +43,7 @@ from ._model import (
     wheel_rates,
 )
 from ._paths import CurvatureProfile
+from ._perturb import Perturbation
 from ._target import Target
 
 
@@ -57,7 +60,9 @@ class SoeantoLoop(eqx.Module):
     actuator level; `plant` (its `speed` is u_des and the nominal speed that maps the
     profile's time to arc length); `level` (static): "dynamic" or "actuator"; `v_max` ()
     [V] voltage clip and `dead_zone` () [V] dead-zone width of the actuator level, the same
-    actuator model as `ClosedLoop` (`_model.actuator`), applied when `saturate` (static).
+    actuator model as `ClosedLoop` (`_model.actuator`), applied when `saturate` (static);
+    `perturbation`: a `Perturbation` of the simulated robot or None (as `ClosedLoop`'s: the
+    law keeps `plant`, the dynamics use `true_plant`).
     """
 
     plant: Plant
@@ -73,6 +78,7 @@ class SoeantoLoop(eqx.Module):
     v_max: Scalar = eqx.field(default_factory=lambda: jnp.asarray(jnp.inf))
     dead_zone: Scalar = eqx.field(default_factory=lambda: jnp.asarray(0.0))
     saturate: bool = eqx.field(static=True, default=False)
+    perturbation: Perturbation | None = None
     derivatives = "exact"
 
     def __check_init__(self):
@@ -110,6 +116,45 @@ class SoeantoLoop(eqx.Module):
                    v_max=f(jnp.inf if v_max is None else v_max),
                    dead_zone=f(0.0 if dead_zone is None else dead_zone),
                    saturate=v_max is not None or bool(dead_zone))
+
+    def perturbed(self, perturbation: Perturbation | None) -> "SoeantoLoop":
+        """This loop simulating a robot perturbed by `perturbation` (None: the design one)."""
+        return dataclasses.replace(self, perturbation=perturbation)
+
+    @property
+    def true_plant(self) -> Plant:
+        """The simulated robot (`plant` with the perturbation's parameter errors)."""
+        return self.plant if self.perturbation is None else \
+            self.perturbation.true_plant(self.plant)
+
+    def _perturbed_field(self, x: State, c, dc_ds, t) -> tuple[State, Pair]:
+        """`field_and_voltage` of the perturbed robot: the law on `plant`, the dynamics on
+        `true_plant`, the torque limit and disturbance (dynamic, actuator), the slip on ẏ1."""
+        if t is None:
+            raise ValueError("SoeantoLoop.field: a loop with a perturbation needs the time t "
+                             "(the torque disturbance depends on it)")
+        pert, true = self.perturbation, self.true_plant
+        slip = jnp.stack([0.0, 0.0, 1.0]).astype(x.dtype) * pert.slip
+
+        def x2_dot(T_wheel, x2):
+            u, r, x1 = x2[0], x2[1], x2[2:5]
+            return jnp.concatenate([body_accelerations(true, T_wheel),
+                                    self.kinematics(x1, u, r, c) + slip,
+                                    self.target_speed(x1, u)[None]])
+
+        none = jnp.zeros(2, x.dtype)
+        if self.level == "kinematic":
+            x1, u = x[:3], self.plant.speed
+            return jnp.concatenate([self.kinematics(x1, u, self.r_des(x1, u, c), c) + slip,
+                                    self.target_speed(x1, u)[None]]), none
+        d = pert.torque_disturbance(t)
+        if self.level == "dynamic":
+            return x2_dot(pert.limit(self.torque_law(x, c, dc_ds)) + d, x), none
+        T, x2 = x[:2], x[2:]
+        V_cmd = self.voltage_law(x, c, dc_ds)
+        V, _ = self.applied_voltage(V_cmd)
+        T_dot = motor_torque_rates(true, T, V, wheel_rates(true, x2[0], x2[1]))
+        return jnp.concatenate([T_dot, x2_dot(T + d, x2)]), V_cmd
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -213,14 +258,18 @@ class SoeantoLoop(eqx.Module):
         return actuator(V, self.v_max, self.dead_zone)[0], jnp.any(
             jnp.abs(V) - self.dead_zone > self.v_max)
 
-    def field(self, x: State, c: ScalarLike, dc_ds: ScalarLike) -> State:
-        """dx/dt given c(s) and c′(s) at the state's s (`curvature_at`)."""
-        return self.field_and_voltage(x, c, dc_ds)[0]
+    def field(self, x: State, c: ScalarLike, dc_ds: ScalarLike,
+              t: ScalarLike | None = None) -> State:
+        """dx/dt given c(s) and c′(s) at the state's s (`curvature_at`); the time `t` [s] is
+        read only with a `perturbation` (which needs it)."""
+        return self.field_and_voltage(x, c, dc_ds, t)[0]
 
-    def field_and_voltage(self, x: State, c: ScalarLike, dc_ds: ScalarLike
-                          ) -> tuple[State, Pair]:
+    def field_and_voltage(self, x: State, c: ScalarLike, dc_ds: ScalarLike,
+                          t: ScalarLike | None = None) -> tuple[State, Pair]:
         """`field` and the commanded (unclipped) voltages [V] (zeros below the actuator
         level): what the exp-motor integrator (`_integrate`) needs, as for `ClosedLoop`."""
+        if self.perturbation is not None:
+            return self._perturbed_field(x, c, dc_ds, t)
         none = jnp.zeros(2, x.dtype)
         if self.level == "kinematic":
             x1, u = x[:3], self.plant.speed
@@ -236,7 +285,7 @@ class SoeantoLoop(eqx.Module):
 
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
         """dx/dt (the law is time-invariant; the path is read at the state's s)."""
-        return self.field(x, *self.curvature_at(t, x, profile))
+        return self.field(x, *self.curvature_at(t, x, profile), t=t)
 
     def outputs_at(self, x: State, c: ScalarLike, dc_ds: ScalarLike
                    ) -> tuple[Input, Scalar, RegionIndex, Flag]:
@@ -250,7 +299,11 @@ class SoeantoLoop(eqx.Module):
         if self.level == "actuator":
             V, clipped = self.applied_voltage(self.voltage_law(x, c, dc_ds))
             return V, rd, jnp.asarray(-1), clipped
-        return self.torque_law(x, c, dc_ds), rd, jnp.asarray(-1), jnp.asarray(False)
+        T = self.torque_law(x, c, dc_ds)
+        if self.perturbation is None:
+            return T, rd, jnp.asarray(-1), jnp.asarray(False)
+        limit = self.perturbation.torque_limit  # the applied torques, and the limit's flag
+        return self.perturbation.limit(T), rd, jnp.asarray(-1), jnp.any(jnp.abs(T) > limit)
 
     def outputs(self, t, x: State, profile: CurvatureProfile
                 ) -> tuple[Input, Scalar, RegionIndex, Flag]:
