@@ -3,7 +3,7 @@ perturbed robot, written here in numpy; the `[perturbation]` keys' errors; the f
 
 The references: the robot (2.12), (2.13), (2.16) with the true parameters p·(1 + e), the
 torque disturbance, the slip and the torque limit, written below from the equations; the PWAPV
-law is `NumpyActuator`'s (tests/test_integrate.py: numpy, `exact` derivatives, design
+law is `NumpyLoop`'s (tests/_reference.py: numpy, `exact` derivatives, design
 parameters), the Soeanto law is the unperturbed JAX loop's (tests/test_baseline.py checks it),
 so what is compared is the perturbed plant. Scaled state error: |x − x_ref| / max_t |x_ref|
 per state, at t_final, with x from the sweep's results file (its `*_final` variables) and the
@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _reference import NumpyLoop
 from scipy.integrate import solve_ivp
-from test_integrate import NumpyActuator
 
 import pwapv
 import pwapv_jax as pj
@@ -165,9 +165,9 @@ class Robot:
 def _laws(art, level, law, c):
     """(law(x, t) of the level, the loop's initial-state builder, target speed or None)."""
     if law == "pwapv":
-        ref = NumpyActuator(art, np.inf)
-        f = {"kinematic": lambda x, t: ref._law(x, c, np.zeros(3), 0.0)[0],
-             "dynamic": lambda x, t: ref.torque_law(x, c, 0.0)[0],
+        ref = NumpyLoop(art, "exact")
+        f = {"kinematic": lambda x, t: ref.law(x, c)[2],
+             "dynamic": lambda x, t: ref.torques(x, c, 0.0)[0],
              "actuator": lambda x, t: ref.voltages(x, c, 0.0)[0]}[level]
         loop = pj.ClosedLoop.from_artifact(art, level, "exact")
         return f, loop, None
@@ -285,7 +285,7 @@ def test_exp_motor_resolves_the_pole_a_motor_mismatch_leaves(art):
     prof = pj.CurvatureProfile(jnp.array([0.0, 3.0]), jnp.array([CURVATURE] * 2))
     x1_0 = jnp.array([0.3, 0.1, -0.2])
     x0 = np.asarray(loop.initial_state(x1_0, prof))
-    ref = NumpyActuator(art, np.inf)
+    ref = NumpyLoop(art, "exact")
     robot = Robot(art, {"R_a": 0.1})
     ts = np.linspace(0.0, 3.0, 31)
     sol = solve_ivp(lambda t, x: robot.rhs(t, x, "actuator",
