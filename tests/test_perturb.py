@@ -276,9 +276,10 @@ def test_each_perturbation_matters(art, level):
 def test_exp_motor_resolves_the_pole_a_motor_mismatch_leaves(art):
     """With R_a 10 % above the design value the law leaves the pole 0.1·R_a/L_a = 10³ 1/s:
     RK4 at dt = 0.01 s is unstable (dt·pole = 10), the exp-motor step (the pole held
-    exactly) stays within EXP_TOL of scipy's Radau (measured 1.5e-3 over 3 s, 3.0e-3 over 6 s: the torques collapse
-    onto the fast pole's slow manifold, T ≈ (L_a/ΔR_a)·Ṫ_cmd, which the explicit stages
-    resolve only to first order); and the sweep refuses rk4 at that step with the bound."""
+    exactly) stays within EXP_TOL of scipy's Radau (measured 1.5e-3 over 3 s, 3.0e-3 over
+    6 s: the torques collapse onto the fast pole's slow manifold, T ≈ (L_a/ΔR_a)·Ṫ_cmd,
+    which the explicit stages resolve only to first order); and the sweep refuses rk4 at
+    that step with the bound."""
     plant = pj.Plant.from_artifact(art)
     loop = pj.ClosedLoop.from_artifact(art, "actuator", "exact").perturbed(
         Perturbation.make(R_a=0.1))
