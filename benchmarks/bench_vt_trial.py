@@ -56,7 +56,7 @@ def main() -> None:
         _, sol_re = solve(fresh)
         t_rebuild = time.perf_counter() - t0
         compiled.set_values(cfg.lmi.alpha, cfg.target.k1, cfg.target.v_max, data["rate_max"],
-                            data["tau"], data["lam"])
+                            data["tau"], data["lam"], cfg.lmi.Y_lim)
         t_par, sol_par = solve(compiled)
         rows.append((t_rebuild, t_par))
         print(f"trial {k} {values}: rebuild {t_rebuild:.2f} s (margin {sol_re.margin:+.2e}), "

@@ -33,7 +33,7 @@ FORMULATIONS = ("thesis", "two-sided", "robust")
 RECOMMENDED = "robust"
 APPROXIMATION_METHODS = ("fit", "thesis-table")
 TARGET_MODES = ("fixed", "soeanto", "lmi")
-TRADEOFFS = ("region-first", "gains-first")
+TRADEOFFS = ("region-first", "gains-first", "margin")
 VT_FORMULATION = "virtual-target"  # parameters.formulation of the new target modes
 
 
@@ -157,10 +157,12 @@ class Region:
     box where every bound used holds; the region E(c) = {x^T Q(c)^-1 x <= 1} lies inside it.
     `contains`: points [theta, s1, y1] that E(c) must hold for every c. `tradeoff`:
     "region-first" (maximise the region, then minimise the gains keeping `relax` of it) or
-    "gains-first" (the reverse). `fixed_margin`: every LMI <= -fixed_margin I in the design
-    stages. `slab_multiplier`, `ellipsoid_multiplier`: the fixed S-procedure multipliers tau of
-    the non-central slabs and lambda of E. `iterations`: convex-concave steps at most.
-    `sample_points`: points of the sampled Lyapunov check, inside E and outside E each.
+    "gains-first" (the reverse), or "margin" (the best-margin solution itself, within the
+    caps `lmi.Y_lim` and `lmi.k_lim`; no region or gains stage). `fixed_margin`: every LMI
+    <= -fixed_margin I in the design stages. `slab_multiplier`, `ellipsoid_multiplier`: the
+    fixed S-procedure multipliers tau of the non-central slabs and lambda of E. `iterations`:
+    convex-concave steps at most. `sample_points`: points of the sampled Lyapunov check,
+    inside E and outside E each.
     """
 
     box_theta: float = 3.1
@@ -475,10 +477,14 @@ def recommended(cfg: Config) -> Config:
 # The recommended virtual-target design (issue 11): Soeanto's target with k1 = 0.1 1/s and
 # LMI-designed steering, alpha = 0.02, an 11-point grid holding c = 0 (the re-check covers the
 # intervals between the points). The region must hold theta0 = +-3.13 rad (99.6 % of pi; the
-# box is |theta| <= 3.1415 < pi), s1 = +-1 m and y1 = +-2 m. `experiments/thesis-vt.toml`
-# writes it out.
+# box is |theta| <= 3.1415 < pi), s1 = +-1 m and y1 = +-2 m. The steering is the best-margin
+# solution (tradeoff "margin") with |Y_theta| <= 3 (K_theta ~ -0.3: the turning acceleration
+# K_theta r~ stays near 1 rad/s^2, i.e. under 20 V on the thesis robot) and slab multiplier
+# tau = 0.1 (0.3 leaves no feasible point under that cap); README, "Virtual target: the
+# design's settling time and voltages". `experiments/thesis-vt.toml` writes it out.
 THESIS_VT = {"mode": "soeanto", "k1": 0.1, "alpha": 0.02, "grid_points": 11,
-             "box_theta": 3.1415,
+             "box_theta": 3.1415, "tradeoff": "margin", "slab_multiplier": 0.1,
+             "Y_lim": (3.0, 20.0, 20.0), "iterations": 3,
              "contains": ((3.13, 0.0, 0.0), (-3.13, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0),
                           (0.0, 0.0, 2.0), (0.0, 0.0, -2.0))}
 

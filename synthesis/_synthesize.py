@@ -112,7 +112,8 @@ class Synthesizer:
         self.cfg = cfg
         self.vt = _vt.design_data(cfg, self.model)
         self.vt_problem.set_values(cfg.lmi.alpha, cfg.target.k1, cfg.target.v_max,
-                                   self.vt["rate_max"], self.vt["tau"], self.vt["lam"])
+                                   self.vt["rate_max"], self.vt["tau"], self.vt["lam"],
+                                   cfg.lmi.Y_lim)
         r = cfg.region
         t0 = time.perf_counter()
         sol = self.vt_problem.solve(r.tradeoff, r.relax, cfg.lmi.solver, fallback=False,

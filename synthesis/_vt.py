@@ -215,7 +215,7 @@ class VTProblem:
     def __init__(self, model: PWAModel, bounds: dict, mode: str, u: float, k1: float | None,
                  v_max: float | None, grid: np.ndarray, rate_max: float, alpha: float,
                  box, contains, fixed_margin: float, k_lim: float, cond_max: float,
-                 tau, lam: float = 0.0):
+                 tau, lam: float = 0.0, Y_lim=None):
         self.mode, self.grid = mode, np.asarray(grid, dtype=float)
         M, n = model.M, N
         self.M, self.istar, self.model = M, model.istar, model
@@ -234,7 +234,8 @@ class VTProblem:
         self.p_rate = cp.Parameter(nonneg=True, name="rate_max")
         self.p_tau = cp.Parameter(M, nonneg=True, name="tau")
         self.p_lam = cp.Parameter(nonneg=True, name="lam")
-        self.set_values(alpha, k1, v_max, rate_max, tau, lam)
+        self.p_Ylim = cp.Parameter(n, nonneg=True, name="Y_lim")
+        self.set_values(alpha, k1, v_max, rate_max, tau, lam, Y_lim)
         A_base = np.zeros((n, n))
         E_S1 = np.zeros((n, n))
         E_S1[S1, S1] = 1.0  # -k1 s1 in s1' (soeanto)
@@ -272,6 +273,11 @@ class VTProblem:
                 col = x0.reshape(n, 1) * (1 + TIGHTEN)
                 cons.append(cp.bmat([[np.ones((1, 1)), col.T], [col, Q]]) >> 0)
             cons += [cp.abs(k0 + c * k1v) <= k_lim]
+            # |Y_i(c)| <= Y_lim elementwise: with Q_theta,theta pinned near box_theta^2 by the
+            # region, Y_theta ~ K_theta Q_theta,theta, so this caps the steering's gain on
+            # theta, hence the turning acceleration K_theta r~ (issue 11). A Parameter, so a
+            # tuning study varies it without a rebuild.
+            cons += [cp.abs(Y0 + c * Y1) <= cp.vstack([self.p_Ylim] * M)]
             for i in range(M):
                 Yi = cp.reshape(Y0[i] + c * Y1[i], (1, n), order="C")
                 cons.append(cp.bmat([[cp.reshape(rbar2, (1, 1), order="C"), Yi], [Yi.T, Q]]) >> 0)
@@ -319,12 +325,13 @@ class VTProblem:
         self.problem = cp.Problem(cp.Minimize(wt * t - wz * zeta + wr * rbar2), cons)
 
     def set_values(self, alpha: float, k1: float | None, v_max: float | None, rate_max: float,
-                   tau, lam: float) -> None:
+                   tau, lam: float, Y_lim=None) -> None:
         """Set the tunable values of the compiled problem (no rebuild).
 
         **Arguments:** `alpha` [1/s]; `k1` [1/s] (soeanto, else ignored); `v_max` [m/s] (lmi,
         else ignored); `rate_max`: |c_dot| bound [1/(m s)] (it depends on k1 or v_max through
         max |s_dot|, see `design_data`); `tau` (M,) slab multipliers; `lam`: ellipsoid one.
+        `Y_lim`: (n,) elementwise bound on Y_i(c), or None for no bound (1e6).
         The speed range per slab is recomputed from k1 / v_max. The linearisation reference
         is reset by `solve`.
         """
@@ -339,6 +346,8 @@ class VTProblem:
         self.p_rate.value = float(rate_max)
         self.p_tau.value = self.tau
         self.p_lam.value = float(lam)
+        self.p_Ylim.value = (np.full(N, 1e6) if Y_lim is None
+                             else np.broadcast_to(np.asarray(Y_lim, dtype=float), (N,)).copy())
 
     def set_reference(self, Q0r: np.ndarray, Q1r: np.ndarray) -> None:
         """Linearise -tau Q L^T L Q at Q_ref(c) = Q0r + c Q1r (both (n, n))."""
@@ -363,7 +372,8 @@ class VTProblem:
               fallback: bool = False, iterations: int = 6) -> VTSolution:
         """Iterate the margin problem, then run the two stages of `tradeoff`.
 
-        **Arguments:** `tradeoff`: "region-first" or "gains-first"; `relax`: in (0, 1], the
+        **Arguments:** `tradeoff`: "region-first", "gains-first" or "margin" (all
+        `iterations` margin steps, no design stage); `relax`: in (0, 1], the
         fraction of the first stage's optimum kept by the second; `fallback`: also try SCS when
         `solver` fails (slow here: minutes); `iterations`: convex-concave steps at most.
 
@@ -381,10 +391,13 @@ class VTProblem:
             if not rec.ok:
                 return self._solution(rec, stages)
             self.set_reference(v["Q0"].value, v["Q1"].value)
-            if val < -2 * self.fixed_margin:
+            if val < -2 * self.fixed_margin and tradeoff != "margin":
                 break
-        if not val < -self.fixed_margin:
-            return self._solution(rec, stages)
+        if not val < -self.fixed_margin or tradeoff == "margin":
+            # "margin": the margin problem's own solution is the design (no region or gains
+            # stage), the steering the best-margin LMIs give within the caps Y_lim, k_lim.
+            # zeta and r_bar are free there, so they are computed from the solution.
+            return self._solution(rec, stages, exact_measures=tradeoff == "margin")
         first, second = (("region", "gains") if tradeoff == "region-first"
                          else ("gains", "region"))
         for name in (first, second):
@@ -399,7 +412,8 @@ class VTProblem:
                 self._r_cap.value = float(v["rbar2"].value) / relax ** 2
         return self._solution(rec, stages)
 
-    def _solution(self, record: SolveRecord, stages: list) -> VTSolution:
+    def _solution(self, record: SolveRecord, stages: list, exact_measures: bool = False
+                  ) -> VTSolution:
         v, M = self._v, self.M
 
         def val(x, shape):
@@ -408,14 +422,27 @@ class VTProblem:
             return np.array(x.value, dtype=float).reshape(shape)
 
         Q0, Q1 = val(v["Q0"], (N, N)), val(v["Q1"], (N, N))
+        Y0, Y1 = val(v["Y0"], (M, 1, N)), val(v["Y1"], (M, 1, N))
         ok = record.ok
+        zeta = float(v["zeta"].value) if ok else float("nan")
+        r_bar = float(np.sqrt(max(v["rbar2"].value, 0.0))) if ok else float("nan")
+        if ok and exact_measures:
+            # Both measures are exact at the two ends of the curvature range: Q >= zeta D and
+            # [[r_bar^2, Y], [Y^T, Q]] >= 0 are affine in c, so they hold in between too.
+            Dm = np.diag(self.box ** -1.0)
+            zeta, r2 = np.inf, 0.0
+            for c in (self.grid[0], self.grid[-1]):
+                Q = (Q0 + Q0.T) / 2 + c * (Q1 + Q1.T) / 2
+                zeta = min(zeta, float(np.linalg.eigvalsh(Dm @ Q @ Dm).min()))
+                for i in range(M):
+                    Yi = Y0[i] + c * Y1[i]
+                    r2 = max(r2, float((Yi @ np.linalg.solve(Q, Yi.T))[0, 0]))
+            r_bar = float(np.sqrt(r2))
         return VTSolution(
-            Q0=(Q0 + Q0.T) / 2, Q1=(Q1 + Q1.T) / 2,
-            Y0=val(v["Y0"], (M, 1, N)), Y1=val(v["Y1"], (M, 1, N)),
+            Q0=(Q0 + Q0.T) / 2, Q1=(Q1 + Q1.T) / 2, Y0=Y0, Y1=Y1,
             k0=val(v["k0"], (M, 1)), k1=val(v["k1"], (M, 1)),
             Yv0=val(v["Yv0"], (M, 1, N)), Yv1=val(v["Yv1"], (M, 1, N)),
-            zeta=float(v["zeta"].value) if ok else float("nan"),
-            r_bar=float(np.sqrt(max(v["rbar2"].value, 0.0))) if ok else float("nan"),
+            zeta=zeta, r_bar=r_bar,
             margin=float(v["t"].value) if ok else float("nan"),
             stages=stages, record=record)
 
@@ -461,4 +488,5 @@ def build_problem(cfg, model: PWAModel, data: dict) -> VTProblem:
     t, r, lmi = cfg.target, cfg.region, cfg.lmi
     return VTProblem(model, data["bounds"], t.mode, cfg.path.speed, t.k1, t.v_max, data["grid"],
                      data["rate_max"], lmi.alpha, data["box"], np.asarray(r.contains, float),
-                     r.fixed_margin, lmi.k_lim, lmi.cond_max, data["tau"], data["lam"])
+                     r.fixed_margin, lmi.k_lim, lmi.cond_max, data["tau"], data["lam"],
+                     Y_lim=lmi.Y_lim)

@@ -264,7 +264,9 @@ def test_solver_failure_is_a_recorded_outcome(monkeypatch, tmp_path):
 
 
 def test_committed_vt_artifact_rechecks_certified():
-    # tests/data/thesis_vt_controller.json: `pwapv synthesize --preset thesis-vt`, for the
+    # tests/data/thesis_vt_controller.json: `pwapv synthesize --preset thesis-vt` before the
+    # steering cap (region-first, k_i at the k_lim bound), kept because it still is a certified
+    # VT artifact for the
     # closed-loop side to test against; re-checked here from its numbers alone.
     from pathlib import Path
 
@@ -273,3 +275,29 @@ def test_committed_vt_artifact_rechecks_certified():
     assert art["format"] == "pwapv-controller/2" and art["target"]["feedforward"] is True
     out = synthesis.vt_recheck(art, sample_points=20000, seed=3)
     assert out["certified"] is True and out["margin_between"] < 0
+
+
+def test_steering_cap_and_exact_measures_of_the_margin_design(vt_art):
+    # The preset caps |Y_i(c)| <= lmi.Y_lim (Y_theta ~ K_theta Q_theta,theta: the turning
+    # acceleration K_theta r~) and keeps the best-margin solution itself (tradeoff "margin"),
+    # whose zeta and r_bar are then computed from it. Checked here independently: the cap on a
+    # dense curvature grid (between the synthesis points too), max |K_i x| over E by sampling
+    # its boundary, and zeta as the least eigenvalue of D^-1/2 Q D^-1/2.
+    p, dec, reg = vt_art["parameters"], vt_art["decision"], vt_art["certificate"]["region"]
+    assert p["tradeoff"] == "margin"
+    y_lim = np.asarray(p["Y_lim"], dtype=float)
+    box = np.array([reg["box"]["theta"], reg["box"]["s1"], reg["box"]["y1"]])
+    rng = np.random.default_rng(11)
+    dirs = rng.standard_normal((3, 4000))
+    dirs /= np.linalg.norm(dirs, axis=0)
+    worst_r, worst_z = 0.0, np.inf
+    for c in np.linspace(-1.0, 1.0, 101):
+        Q = dec["Q"]["c0"] + c * dec["Q"]["c1"]
+        Y = (dec["Y"]["c0"] + c * dec["Y"]["c1"])[:, 0]
+        assert np.all(np.abs(Y) <= y_lim * (1 + 1e-6) + 1e-9), (c, Y)
+        x = np.linalg.cholesky(Q) @ dirs  # the boundary of E(c)
+        K = np.linalg.solve(Q, Y.T).T  # K_i = Y_i Q^-1 (Q symmetric)
+        worst_r = max(worst_r, float(np.abs(K @ x).max()))
+        worst_z = min(worst_z, float(np.linalg.eigvalsh(Q / np.outer(box, box)).min()))
+    assert worst_r <= reg["r_bar"] * (1 + 1e-6) and worst_r >= 0.98 * reg["r_bar"]
+    assert worst_z == pytest.approx(reg["zeta"], rel=1e-6)
