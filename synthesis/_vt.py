@@ -45,12 +45,14 @@ the exact term. Every matrix is a polynomial of degree <= 2 in c.
 **Side conditions,** all affine in c, so imposing them at c_min and c_max makes them hold for
 every c in between: each required point x0 in E ([[1, x0^T], [x0, Q(c)]] >= 0); the steering
 bound K Q K^T <= r_bar^2 ([[r_bar^2, Y], [Y^T, Q]] >= 0, so |K_i x| <= r_bar on E); |v| <= v_bar
-on E (mode lmi); kappa I <= Q <= cond_max kappa I; |k_i| <= k_lim; k_i* = 0 (equilibrium).
+on E (mode lmi); kappa I <= Q <= cond_max kappa I; |k_i| <= k_lim; |Y_i| <= Y_lim elementwise
+(the cap on the steering: Y_theta ~ K_theta Q_theta,theta); k_i* = 0 (equilibrium).
 
 **Stages.** The margin problem (every LMI <= t I, minimise t) is iterated until t < 0; then
 `region.tradeoff` = "region-first" maximises the region (Q >= zeta diag(box^2)) at the fixed
 margin, then minimises r_bar keeping zeta >= relax zeta*; "gains-first" minimises r_bar first,
-then maximises zeta with r_bar <= r_bar* / relax. One compiled cvxpy problem serves every stage
+then maximises zeta with r_bar <= r_bar* / relax; "margin" keeps the margin problem's own
+solution (all its iterations, no design stage). One compiled cvxpy problem serves every stage
 (weights and caps are Parameters).
 """
 
@@ -209,7 +211,8 @@ class VTProblem:
     - `alpha`: decay rate [1/s]; `box`: (3,) half-widths of theta [rad], s1, y1 [m];
       `contains`: (P, 3) points E must hold; `fixed_margin`: every LMI <= -fixed_margin I in
       the design stages; `k_lim`: |k_i(c)| bound [rad/s]; `cond_max`: bound on cond Q(c);
-      `tau`: (M,) slab multipliers (the central one unused); `lam`: ellipsoid multiplier.
+      `tau`: (M,) slab multipliers (the central one unused); `lam`: ellipsoid multiplier;
+      `Y_lim`: (n,) elementwise cap on Y_i(c), or None for none.
     """
 
     def __init__(self, model: PWAModel, bounds: dict, mode: str, u: float, k1: float | None,
