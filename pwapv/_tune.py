@@ -1118,15 +1118,21 @@ def _fmt(v, spec=".3g") -> str:
 def render_top_trials(rows: list[dict], top: int = 10) -> str:
     """Markdown table of the `top` best-scoring completed trials on the search set."""
     done = sorted((r for r in rows if r["state"] == "COMPLETE"), key=lambda r: -r["score"])
+    # A virtual-target study searches k1 / v_max / tau / lambda / relax: one more column.
+    vt = any(r.get("vt") for r in done)
     lines = ["| trial | score | alpha [1/s] | mu | converged [95 % CI] | interval | peak V [V] |"
-             " max abs K | certified | failure |", "|---|---|---|---|---|---|---|---|---|---|"]
+             " max abs K | certified | failure |" + (" VT values |" if vt else ""),
+             "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if vt else "")]
     for r in done[:top]:
         frac = (f"{r['fraction']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
                 if r["fraction"] is not None else "-")
         mu = r["mu"][0] if r["mu"] and len(set(r["mu"])) == 1 else r["mu"]
+        extra = (" " + ", ".join(f"{k} = {_fmt(v)}" for k, v in (r.get("vt") or {}).items())
+                 + " |") if vt else ""
         lines.append(f"| {r['trial']} | {r['score']:.4f} | {_fmt(r['alpha'])} | {_fmt(mu)} | "
                      f"{frac} | {r['ci_text'] or '-'} | {_fmt(r['peak_V'])} | "
-                     f"{_fmt(r['max_abs_K'])} | {r['certified']} | {r['failure'] or ''} |")
+                     f"{_fmt(r['max_abs_K'])} | {r['certified']} | {r['failure'] or ''} |"
+                     + extra)
     return "\n".join(lines)
 
 

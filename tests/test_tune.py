@@ -368,3 +368,16 @@ def test_vt_base_needs_s1_in_the_convergence_test():
                                               r"with the base's target\.mode = 'soeanto'"):
         tune_config_from_dict({"base": {"preset": "thesis-vt"},
                                "objective": {"include_s1": False}})
+
+
+def test_top_trials_table_has_the_vt_values_only_for_a_vt_study():
+    from pwapv._tune import render_top_trials
+
+    row = {"state": "COMPLETE", "score": 0.5, "trial": 3, "alpha": 0.02, "mu": None,
+           "fraction": 0.9, "ci_low": 0.8, "ci_high": 0.95, "ci_text": "Wilson", "peak_V": 10.0,
+           "max_abs_K": 0.3, "certified": True, "failure": None}
+    vt = render_top_trials([{**row, "vt": {"k1": 0.12, "slab_multiplier": 0.07}}]).splitlines()
+    assert vt[0].endswith("| VT values |") and vt[1].count("|") == vt[0].count("|")
+    assert vt[2].endswith("| k1 = 0.12, slab_multiplier = 0.07 |")
+    fixed = render_top_trials([{**row, "vt": None}]).splitlines()
+    assert "VT values" not in fixed[0] and fixed[2].count("|") == fixed[0].count("|")
