@@ -479,9 +479,9 @@ def recommended(cfg: Config) -> Config:
 # intervals between the points). The region must hold theta0 = +-3.13 rad (99.6 % of pi; the
 # box is |theta| <= 3.1415 < pi), s1 = +-1 m and y1 = +-2 m. The steering is the best-margin
 # solution (tradeoff "margin") with |Y_theta| <= 3 (K_theta ~ -0.3: the turning acceleration
-# K_theta r~ stays near 1 rad/s^2, i.e. under 20 V on the thesis robot) and slab multiplier
-# tau = 0.1 (0.3 leaves no feasible point under that cap); README, "Virtual target: the
-# design's settling time and voltages". `experiments/thesis-vt.toml` writes it out.
+# K_theta r~ stays under 1 rad/s^2, i.e. under 20 V on the thesis robot) and slab multiplier
+# tau = 0.1 (0.3 leaves no feasible point under that cap); README, "The design's settling
+# time and voltages". `experiments/thesis-vt.toml` writes it out.
 THESIS_VT = {"mode": "soeanto", "k1": 0.1, "alpha": 0.02, "grid_points": 11,
              "box_theta": 3.1415, "tradeoff": "margin", "slab_multiplier": 0.1,
              "Y_lim": (3.0, 20.0, 20.0), "iterations": 3,
