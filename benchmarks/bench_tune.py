@@ -1,46 +1,124 @@
-"""Tuning throughput: trials (SDP re-solve + 1024-trajectory evaluation) per 10 minutes.
+"""Tuning throughput: trials (SDP re-solve + closed-loop evaluation) per 10 minutes.
 
-Run: python benchmarks/bench_tune.py [--trials 100] [--workers 2]
+Run: python benchmarks/bench_tune.py [--trials 100] [--workers 2] [--n-ic 1024] [--n-profiles 8]
 
-Target (issue 5): at least 100 trials, each a DPP re-solve of Problem 5.1 plus a
-1024-trajectory closed-loop evaluation (experiments/tune.toml: 64 initial conditions x 16
-profiles, kinematic level, 200 s at dt = 0.05), within 10 min on 2 cores. The wall time
-includes start-up: each worker builds the SDP and compiles the evaluator once.
+Target (issue 14): at least 100 trials within 10 min on 2 cores, each a DPP re-solve of
+Problem 5.1 plus a closed-loop evaluation of 8 profiles x 1024 initial conditions (8192
+trajectories, kinematic level, 200 s at dt = 0.05 as in experiments/tune.toml). The
+benchmark runs `experiments/tune.toml` (or `--config`) with `objective.n_ic` and
+`objective.n_profiles` replaced by `--n-ic` and `--n-profiles` (a copy in a temporary
+folder; `--n-ic 64 --n-profiles 16` is the shipped config's 1024 trajectories of issue 5).
+The wall time includes start-up: each worker builds the SDP and compiles the evaluator once.
+
+Besides the wall time it prints where a worker's time goes: start-up (spawn, imports, SDP
+build, evaluation set) until its first trial starts; per trial the SDP re-solve with the
+numpy re-check and the evaluation (the first trial's evaluation includes the compilation,
+reported apart); and the gap between one trial's end and the next one's start (Optuna's
+journal storage and the TPE sampler).
 """
 
 from __future__ import annotations
 
 import argparse
+import re
+import resource
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
 
+def override_objective(text: str, values: dict[str, int]) -> str:
+    """`text` (a tune TOML) with the keys `values` of its [objective] table set.
+
+    **Raises:** `ValueError` if a key is not in that table (the copy would silently differ).
+    """
+    parts = re.split(r"(?m)^(?=\[)", text)
+    for i, part in enumerate(parts):
+        if part.startswith("[objective]"):
+            for key, value in values.items():
+                part, n = re.subn(rf"(?m)^{key}\s*=\s*[^#\n]*", f"{key} = {value} ", part)
+                if n != 1:
+                    raise ValueError(f"bench_tune: key 'objective.{key}' not found once in "
+                                     f"the config's [objective] table (found {n} times)")
+            parts[i] = part
+            return "".join(parts)
+    raise ValueError("bench_tune: the config has no [objective] table")
+
+
+def _worker_profile(trials, t0: float) -> dict[str, list[float]]:
+    """Per-worker start-up [s] (run start to first trial start) and gaps between trials [s]."""
+    by_worker: dict = {}
+    for t in trials:
+        if t.datetime_start is not None and t.datetime_complete is not None:
+            by_worker.setdefault(t.user_attrs.get("sampler_seed"), []).append(t)
+    startup, gaps, first_eval = [], [], []
+    for ts in by_worker.values():
+        ts.sort(key=lambda t: t.datetime_start)
+        startup.append(ts[0].datetime_start.timestamp() - t0)
+        first_eval.append(ts[0].user_attrs.get("eval_time_s", float("nan")))
+        gaps += [(b.datetime_start - a.datetime_complete).total_seconds()
+                 for a, b in zip(ts, ts[1:])]
+    return {"startup": startup, "gaps": gaps, "first_eval": first_eval,
+            "per_worker": [len(ts) for ts in by_worker.values()]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--n-ic", type=int, default=1024, help="objective.n_ic (default 1024)")
+    ap.add_argument("--n-profiles", type=int, default=8,
+                    help="objective.n_profiles (default 8)")
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="objective.chunk_size (default: the config's)")
     ap.add_argument("--config", default=str(Path(__file__).parents[1] / "experiments" /
                                             "tune.toml"))
     args = ap.parse_args()
+    from pwapv._startup import enable_x64
     from pwapv._tune import run_study
 
+    enable_x64()  # as `pwapv tune` does: the parent draws the evaluation set to check it
+
+    values = {"n_ic": args.n_ic, "n_profiles": args.n_profiles}
+    if args.chunk is not None:
+        values["chunk_size"] = args.chunk
     with tempfile.TemporaryDirectory() as tmp:
+        config = Path(tmp) / "tune.toml"
+        config.write_text(override_objective(Path(args.config).read_text(), values))
+        t_wall = time.time()
         t0 = time.perf_counter()
-        study = run_study(args.config, Path(tmp) / "study", args.trials, args.workers)
+        study = run_study(config, Path(tmp) / "study", args.trials, args.workers)
         wall = time.perf_counter() - t0
+        # CPU seconds of this process and its (joined) workers: on a machine shared with
+        # other jobs the wall time depends on their load, this much less so.
+        cpu = sum(getattr(resource.getrusage(who), f) for who in
+                  (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN) for f in ("ru_utime",
+                                                                             "ru_stime"))
         trials = [t for t in study.trials if t.state.name in ("COMPLETE", "FAIL")]
     sdp = [t.user_attrs.get("sdp_time_s", float("nan")) for t in trials]
     ev = [t.user_attrs["eval_time_s"] for t in trials if "eval_time_s" in t.user_attrs]
     n = trials[0].user_attrs.get("n", 0) if trials else 0
+    prof = _worker_profile(trials, t_wall)
+    med = statistics.median
+    print(f"\nconfig {args.config} with objective n_ic = {args.n_ic}, n_profiles = "
+          f"{args.n_profiles}" + (f", chunk_size = {args.chunk}" if args.chunk else "") + "\n")
     print("| measurement | value | target |")
     print("|---|---|---|")
     print(f"| {len(trials)} trials, {args.workers} workers, wall time [s] | {wall:.1f} | <= 600 |")
-    print(f"| trajectories per trial | {n} | 1024 |")
-    print(f"| median SDP re-solve + numpy re-check per trial [s] | {statistics.median(sdp):.3f} |"
-          " |")
-    print(f"| median evaluation per trial [s] | {statistics.median(ev):.3f} | |")
+    print(f"| CPU time of the run and its workers [s] (2 cores x 600 s = 1200 s) | {cpu:.1f} | "
+          "<= 1200 |")
+    print(f"| trajectories per trial | {n} | {8 * 1024} |")
+    print(f"| median SDP re-solve + numpy re-check per trial [s] | {med(sdp):.3f} | |")
+    print(f"| median evaluation per trial [s] | {med(ev):.3f} | |")
+    print(f"| first evaluation of each worker, compilation included [s] | "
+          f"{', '.join(f'{v:.1f}' for v in prof['first_eval'])} | |")
+    print(f"| start-up of each worker until its first trial [s] | "
+          f"{', '.join(f'{v:.1f}' for v in prof['startup'])} | |")
+    if prof["gaps"]:
+        print(f"| median gap between a worker's trials (Optuna storage + sampler) [s] | "
+              f"{med(prof['gaps']):.3f} (max {max(prof['gaps']):.2f}) | |")
+    print(f"| trials per worker | {', '.join(map(str, prof['per_worker']))} | |")
     failed = sum(t.state.name == "FAIL" or "failure" in t.user_attrs for t in trials)
     print(f"| failed trials | {failed} | |")
 

@@ -1,0 +1,164 @@
+"""What limits one actuator-level RK4 step on a CPU: its HLO, its bytes and a roofline.
+
+    python benchmarks/bench_step.py                  # chunks 256, 1024, 4096; 400 steps
+    python benchmarks/bench_step.py --chunks 1024 --steps 200 --reps 2   # quicker
+
+Prints, for float64 and float32, on ONE JAX device (about one core):
+
+1. **The compiled step.** One vmapped RK4 step of the actuator-level closed loop (the demo
+   controller of `bench_evaluate.py`, backstepping gains 1 1/s, dt 0.02 s) over a chunk,
+   compiled by XLA: the number of fused kernels in its entry computation
+   (`compile().as_text()`), the other instructions, and XLA's cost analysis per trajectory
+   (flops, bytes accessed: every kernel's operands and results).
+2. **Its speed.** A bare `lax.scan` of `--steps` such steps, per chunk size and dtype,
+   interleaved, best of `--reps`: trajectory-steps per second of wall time and per second of
+   the process's CPU time (on a machine shared with other jobs the CPU time is the steadier
+   figure), with the achieved FLOP/s and bytes/s.
+3. **The roofline.** On the same device, the fused-elementwise ceiling of `bench_evaluate.py`
+   (a jitted Horner polynomial of degree 64 over 2^22 values: 128 flops per element in one
+   loop) and a streaming a·x + y over 2^24 values, in both dtypes.
+
+The speed needed for issue 14's 200x at dt 0.02 follows from bench_evaluate's scipy rate
+(4.49 trajectories/s in the README): 898 trajectories/s x 10,000 steps = 9.0 M
+trajectory-steps/s on 2 devices.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import pwapv  # noqa: E402
+import pwapv_jax as pj  # noqa: E402
+from pwapv_jax import _evaluate as ev  # noqa: E402
+
+
+DT = 0.02
+
+
+def compiled_step(loop, xs, stages, dt):
+    """(fusions, other instructions, flops per trajectory, bytes per trajectory) of one
+    vmapped step over the batch `xs`."""
+    step = jax.jit(jax.vmap(lambda x: ev.fixed_step_at(loop, x, dt, stages, "rk4")))
+    compiled = step.lower(xs).compile()
+    text = compiled.as_text()
+    entry = text[text.index("ENTRY"):]
+    entry = entry[: entry.index("\n}")]
+    instr = [ln for ln in entry.splitlines() if " = " in ln]
+    fusions = sum(bool(re.search(r" fusion\(", ln)) for ln in instr)
+    other = sum(not re.search(r" (fusion|parameter|constant|bitcast)\(", ln) for ln in instr)
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    m = xs.shape[0]
+    return fusions, other, cost["flops"] / m, cost["bytes accessed"] / m
+
+
+def timed(fn, *args):
+    """(wall seconds, CPU seconds of this process) of one call."""
+    t, c = time.perf_counter(), time.process_time()
+    jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t, time.process_time() - c
+
+
+def ceilings(dtype, reps):
+    """(Horner GFLOP/s, a·x + y GB/s) on the default device, best of `reps`."""
+    coeffs = [1.0 / (k + 1) for k in range(64)]
+
+    @jax.jit
+    def horner(x):
+        y = jnp.zeros_like(x)
+        for a in coeffs:
+            y = y * x + a
+        return y
+
+    axpy = jax.jit(lambda a, x, y: a * x + y)
+    x = jnp.linspace(0.0, 1.0, 1 << 22, dtype=dtype)
+    u, v = (jnp.linspace(0.0, 1.0, 1 << 24, dtype=dtype),
+            jnp.linspace(1.0, 2.0, 1 << 24, dtype=dtype))
+    two = jnp.asarray(2.0, dtype)
+    timed(horner, x), timed(axpy, two, u, v)
+    t_h = min(timed(horner, x)[0] for _ in range(reps))
+    t_a = min(timed(axpy, two, u, v)[0] for _ in range(reps))
+    return 128 * x.size / t_h / 1e9, 3 * u.dtype.itemsize * u.size / t_a / 1e9
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--chunks", type=int, nargs="+", default=[256, 1024, 4096])
+    ap.add_argument("--steps", type=int, default=400, help="RK4 steps per timed scan")
+    ap.add_argument("--reps", type=int, default=3)
+    args = ap.parse_args(argv)
+    art = pwapv.load_artifact(Path(__file__).resolve().parent.parent / "tests" / "data"
+                              / "jax_demo_controller.json")
+    ctl, plant = pj.PWAPVController.from_artifact(art), pj.Plant.from_artifact(art)
+    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "thesis", k_vel=1.0, k_torque=1.0)
+    prof = pj.thesis_profile()
+    settings = ev.EvalSettings.make(200.0, DT, 0.5)
+    rng = np.random.default_rng(0)
+    x0s = rng.uniform([-0.5, -0.2, -0.2], [0.5, 0.2, 0.2], (max(args.chunks), 3))
+    cases = {}
+    for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+        lp = ev.cast_tree(loop, dtype)
+        xs = jax.vmap(lambda x0, lp=lp: ev.full_initial_state(lp, x0, prof))(
+            jnp.asarray(x0s, dtype))
+        stages = ev._block_stages(prof, 0, settings, dtype)[:3].astype(dtype)
+        dt = jnp.asarray(DT, dtype)
+        hlo = {m: compiled_step(lp, xs[:m], stages, dt) for m in args.chunks}
+        step = jax.vmap(lambda x, lp=lp, st=stages, dt=dt: ev.fixed_step_at(lp, x, dt, st,
+                                                                           "rk4"))
+        run = jax.jit(lambda x, step=step: jax.lax.scan(lambda y, _: (step(y), None), x,
+                                                        None, length=args.steps)[0])
+        cases[name] = (hlo, run, {m: xs[:m] for m in args.chunks})
+    best = {}
+    for name, (_, run, batches) in cases.items():  # compile
+        for m, xs in batches.items():
+            timed(run, xs)
+    for _ in range(args.reps):
+        for name, (_, run, batches) in cases.items():
+            for m, xs in batches.items():
+                w, c = timed(run, xs)
+                old = best.get((name, m), (math.inf, math.inf))
+                best[(name, m)] = (min(old[0], w), min(old[1], c))
+    dev = jax.devices()[0]
+    print(f"\nMachine: {dev.platform} ({dev.device_kind}), {os.cpu_count()} CPU cores visible, "
+          f"1 JAX device; jax {jax.__version__}; load average {os.getloadavg()[0]:.1f} "
+          f"(shared machine: compare ratios within this run)\n")
+    print("| dtype | chunk | fused kernels per step | other instructions | flops per "
+          "trajectory-step | bytes accessed per trajectory-step |")
+    print("|---|---|---|---|---|---|")
+    for name, (hlo, _, _) in cases.items():
+        for m, h in hlo.items():
+            print(f"| {name} | {m} | {h[0]} | {h[1]} | {h[2]:.0f} | {h[3]:.0f} |")
+    print("\n| dtype | chunk | M trajectory-steps/s (wall) | M trajectory-steps per CPU s | "
+          "GFLOP/s (wall) | GB/s accessed (wall) | µs per kernel (wall) |")
+    print("|---|---|---|---|---|---|---|")
+    for (name, m), (w, c) in best.items():
+        hlo = cases[name][0][m]
+        rate = m * args.steps / w
+        print(f"| {name} | {m} | {rate / 1e6:.2f} | {m * args.steps / c / 1e6:.2f} | "
+              f"{rate * hlo[2] / 1e9:.2f} | {rate * hlo[3] / 1e9:.2f} | "
+              f"{w / args.steps / hlo[0] * 1e6:.1f} |")
+    print("\n| dtype | Horner ceiling GFLOP/s (1 device) | a*x+y GB/s (1 device) |")
+    print("|---|---|---|")
+    for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+        f, b = ceilings(dtype, args.reps)
+        print(f"| {name} | {f:.2f} | {b:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
