@@ -2,6 +2,7 @@
 
     python benchmarks/bench_step.py                  # chunks 256, 1024, 4096; 400 steps
     python benchmarks/bench_step.py --chunks 1024 --steps 200 --reps 2   # quicker
+    python benchmarks/bench_step.py --variants     # + layout, unrolling, fewer kernels
 
 Prints, for float64 and float32, on ONE JAX device (about one core):
 
@@ -14,7 +15,12 @@ Prints, for float64 and float32, on ONE JAX device (about one core):
    interleaved, best of `--reps`: trajectory-steps per second of wall time and per second of
    the process's CPU time (on a machine shared with other jobs the CPU time is the steadier
    figure), with the achieved FLOP/s and bytes/s.
-3. **The roofline.** On the same device, the fused-elementwise ceiling of `bench_evaluate.py`
+3. **Variants** (`--variants`, float64, the first chunk size), timed interleaved with the
+   current step: the batch as (7, B) (struct of arrays); the step scan with `unroll=2` and
+   `unroll=4`; and `PWAPVController.wrap_state` / `region` patched (here only) to use
+   `jnp.where` and unrolled adds instead of `.at[].set` and `jnp.sum`, with the largest state
+   difference against the current step after the scan.
+4. **The roofline.** On the same device, the fused-elementwise ceiling of `bench_evaluate.py`
    (a jitted Horner polynomial of degree 64 over 2^22 values: 128 flops per element in one
    loop) and a streaming a·x + y over 2^24 values, in both dtypes.
 
@@ -44,17 +50,16 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import pwapv  # noqa: E402
 import pwapv_jax as pj  # noqa: E402
-from pwapv_jax import _evaluate as ev  # noqa: E402
+from pwapv_jax import _controller, _evaluate as ev  # noqa: E402
 
 
 DT = 0.02
 
 
-def compiled_step(loop, xs, stages, dt):
-    """(fusions, other instructions, flops per trajectory, bytes per trajectory) of one
-    vmapped step over the batch `xs`."""
-    step = jax.jit(jax.vmap(lambda x: ev.fixed_step_at(loop, x, dt, stages, "rk4")))
-    compiled = step.lower(xs).compile()
+def compiled_step(step, xs):
+    """(fusions, other instructions, flops per trajectory, bytes per trajectory) of the
+    batched step `step` compiled for the batch `xs` (trajectories along its largest axis)."""
+    compiled = jax.jit(step).lower(xs).compile()
     text = compiled.as_text()
     entry = text[text.index("ENTRY"):]
     entry = entry[: entry.index("\n}")]
@@ -63,7 +68,7 @@ def compiled_step(loop, xs, stages, dt):
     other = sum(not re.search(r" (fusion|parameter|constant|bitcast)\(", ln) for ln in instr)
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    m = xs.shape[0]
+    m = max(xs.shape)
     return fusions, other, cost["flops"] / m, cost["bytes accessed"] / m
 
 
@@ -96,11 +101,37 @@ def ceilings(dtype, reps):
     return 128 * x.size / t_h / 1e9, 3 * u.dtype.itemsize * u.size / t_a / 1e9
 
 
+def _wrap_state_where(self, x1):
+    """`PWAPVController.wrap_state` with `jnp.where` over the indices instead of `.at[].set`."""
+    if not self.wrap:
+        return x1
+    i = self.state_index
+    return jnp.where(jnp.arange(x1.shape[0]) == i, _controller.wrap_angle(x1[i]), x1)
+
+
+def _region_unrolled(self, x1):
+    """`PWAPVController.region` with the facet count as unrolled adds instead of `jnp.sum`."""
+    z = self.wrap_state(x1)[self.state_index]
+    n = jnp.zeros((), jnp.int32)
+    for e in self.edges[1:-1]:
+        n = n + (e < z).astype(jnp.int32)
+    return jnp.clip(n, 0, self.M - 1)
+
+
+# The variants of `--variants` (float64, the first chunk size), each against "current":
+# the batch as (7, B) (struct of arrays, vmap over axis 1); the step scan unrolled 2 and 4
+# times; and the controller's wrap and region without `.at[].set` and `jnp.sum`.
+VARIANTS = ("soa", "unroll2", "unroll4", "where-region")
+_PATCH = {"where-region": {"wrap_state": _wrap_state_where, "region": _region_unrolled}}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--chunks", type=int, nargs="+", default=[256, 1024, 4096])
     ap.add_argument("--steps", type=int, default=400, help="RK4 steps per timed scan")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--variants", action="store_true",
+                    help=f"also time the variants {', '.join(VARIANTS)} (float64)")
     args = ap.parse_args(argv)
     art = pwapv.load_artifact(Path(__file__).resolve().parent.parent / "tests" / "data"
                               / "jax_demo_controller.json")
@@ -110,48 +141,67 @@ def main(argv=None) -> int:
     settings = ev.EvalSettings.make(200.0, DT, 0.5)
     rng = np.random.default_rng(0)
     x0s = rng.uniform([-0.5, -0.2, -0.2], [0.5, 0.2, 0.2], (max(args.chunks), 3))
+    original = {k: getattr(pj.PWAPVController, k) for k in ("wrap_state", "region")}
+
+    def patched(variant):
+        for k, f in original.items():
+            setattr(pj.PWAPVController, k, _PATCH.get(variant, {}).get(k, f))
+
+    # case (variant, dtype name, chunk) -> (compiled-step figures, jitted scan, batch)
     cases = {}
-    for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+    todo = [("current", name, m) for name in ("float64", "float32") for m in args.chunks]
+    if args.variants:
+        todo += [(v, "float64", args.chunks[0]) for v in VARIANTS]
+    for variant, name, m in todo:
+        patched(variant)
+        dtype = jnp.float64 if name == "float64" else jnp.float32
         lp = ev.cast_tree(loop, dtype)
         xs = jax.vmap(lambda x0, lp=lp: ev.full_initial_state(lp, x0, prof))(
-            jnp.asarray(x0s, dtype))
+            jnp.asarray(x0s[:m], dtype))
         stages = ev._block_stages(prof, 0, settings, dtype)[:3].astype(dtype)
         dt = jnp.asarray(DT, dtype)
-        hlo = {m: compiled_step(lp, xs[:m], stages, dt) for m in args.chunks}
-        step = jax.vmap(lambda x, lp=lp, st=stages, dt=dt: ev.fixed_step_at(lp, x, dt, st,
-                                                                           "rk4"))
-        run = jax.jit(lambda x, step=step: jax.lax.scan(lambda y, _: (step(y), None), x,
-                                                        None, length=args.steps)[0])
-        cases[name] = (hlo, run, {m: xs[:m] for m in args.chunks})
+        axis = 1 if variant == "soa" else 0
+        unroll = {"unroll2": 2, "unroll4": 4}.get(variant, 1)
+        one = jax.vmap(lambda x, lp=lp, st=stages, dt=dt: ev.fixed_step_at(lp, x, dt, st, "rk4"),
+                       in_axes=axis, out_axes=axis)
+        if axis:
+            xs = jnp.asarray(xs.T)
+        hlo = compiled_step(one, xs)
+        run = jax.jit(lambda x, one=one, u=unroll: jax.lax.scan(
+            lambda y, _: (one(y), None), x, None, length=args.steps, unroll=u)[0])
+        out = run(xs)  # compile; the state after the steps, to compare variants
+        cases[(variant, name, m)] = (hlo, run, xs, np.asarray(out.T if axis else out))
+    patched("current")
     best = {}
-    for name, (_, run, batches) in cases.items():  # compile
-        for m, xs in batches.items():
-            timed(run, xs)
     for _ in range(args.reps):
-        for name, (_, run, batches) in cases.items():
-            for m, xs in batches.items():
-                w, c = timed(run, xs)
-                old = best.get((name, m), (math.inf, math.inf))
-                best[(name, m)] = (min(old[0], w), min(old[1], c))
+        for key, (_, run, xs, _) in cases.items():
+            patched(key[0])
+            w, c = timed(run, xs)
+            old = best.get(key, (math.inf, math.inf))
+            best[key] = (min(old[0], w), min(old[1], c))
+    patched("current")
     dev = jax.devices()[0]
     print(f"\nMachine: {dev.platform} ({dev.device_kind}), {os.cpu_count()} CPU cores visible, "
           f"1 JAX device; jax {jax.__version__}; load average {os.getloadavg()[0]:.1f} "
-          f"(shared machine: compare ratios within this run)\n")
-    print("| dtype | chunk | fused kernels per step | other instructions | flops per "
+          f"(shared machine: compare ratios within this run); {args.steps} steps per scan, "
+          f"best of {args.reps}\n")
+    print("| variant | dtype | chunk | fused kernels per step | other instructions | flops per "
           "trajectory-step | bytes accessed per trajectory-step |")
-    print("|---|---|---|---|---|---|")
-    for name, (hlo, _, _) in cases.items():
-        for m, h in hlo.items():
-            print(f"| {name} | {m} | {h[0]} | {h[1]} | {h[2]:.0f} | {h[3]:.0f} |")
-    print("\n| dtype | chunk | M trajectory-steps/s (wall) | M trajectory-steps per CPU s | "
-          "GFLOP/s (wall) | GB/s accessed (wall) | µs per kernel (wall) |")
     print("|---|---|---|---|---|---|---|")
-    for (name, m), (w, c) in best.items():
-        hlo = cases[name][0][m]
+    for (variant, name, m), (h, _, _, _) in cases.items():
+        print(f"| {variant} | {name} | {m} | {h[0]} | {h[1]} | {h[2]:.0f} | {h[3]:.0f} |")
+    print("\n| variant | dtype | chunk | M trajectory-steps/s (wall) | M trajectory-steps per CPU "
+          "s | GFLOP/s (wall) | GB/s accessed (wall) | µs per kernel (wall) | max abs state "
+          "difference to current |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for key, (w, c) in best.items():
+        variant, name, m = key
+        h, _, _, out = cases[key]
+        ref = cases[("current", name, m)][3]
         rate = m * args.steps / w
-        print(f"| {name} | {m} | {rate / 1e6:.2f} | {m * args.steps / c / 1e6:.2f} | "
-              f"{rate * hlo[2] / 1e9:.2f} | {rate * hlo[3] / 1e9:.2f} | "
-              f"{w / args.steps / hlo[0] * 1e6:.1f} |")
+        print(f"| {variant} | {name} | {m} | {rate / 1e6:.2f} | {m * args.steps / c / 1e6:.2f} | "
+              f"{rate * h[2] / 1e9:.2f} | {rate * h[3] / 1e9:.2f} | "
+              f"{w / args.steps / h[0] * 1e6:.1f} | {np.abs(out - ref).max():.1e} |")
     print("\n| dtype | Horner ceiling GFLOP/s (1 device) | a*x+y GB/s (1 device) |")
     print("|---|---|---|")
     for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
