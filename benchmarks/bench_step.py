@@ -17,9 +17,9 @@ Prints, for float64 and float32, on ONE JAX device (about one core):
    figure), with the achieved FLOP/s and bytes/s.
 3. **Variants** (`--variants`, float64, the first chunk size), timed interleaved with the
    current step: the batch as (7, B) (struct of arrays); the step scan with `unroll=2` and
-   `unroll=4`; and `PWAPVController.wrap_state` / `region` patched (here only) to use
-   `jnp.where` and unrolled adds instead of `.at[].set` and `jnp.sum`, with the largest state
-   difference against the current step after the scan.
+   `unroll=4`; and `PWAPVController.wrap_state` / `region` patched (here only) back to
+   their form before issue 14 (`.at[].set` and `jnp.sum` instead of `jnp.where` and unrolled
+   adds), with the largest state difference against the current step after the scan.
 4. **The roofline.** On the same device, the fused-elementwise ceiling of `bench_evaluate.py`
    (a jitted Horner polynomial of degree 64 over 2^22 values: 128 flops per element in one
    loop) and a streaming a·x + y over 2^24 values, in both dtypes.
@@ -101,28 +101,24 @@ def ceilings(dtype, reps):
     return 128 * x.size / t_h / 1e9, 3 * u.dtype.itemsize * u.size / t_a / 1e9
 
 
-def _wrap_state_where(self, x1):
-    """`PWAPVController.wrap_state` with `jnp.where` over the indices instead of `.at[].set`."""
+def _wrap_state_at_set(self, x1):
+    """`PWAPVController.wrap_state` as it was before issue 14: `.at[].set`."""
     if not self.wrap:
         return x1
-    i = self.state_index
-    return jnp.where(jnp.arange(x1.shape[0]) == i, _controller.wrap_angle(x1[i]), x1)
+    return x1.at[self.state_index].set(_controller.wrap_angle(x1[self.state_index]))
 
 
-def _region_unrolled(self, x1):
-    """`PWAPVController.region` with the facet count as unrolled adds instead of `jnp.sum`."""
+def _region_sum(self, x1):
+    """`PWAPVController.region` as it was before issue 14: the facet count by `jnp.sum`."""
     z = self.wrap_state(x1)[self.state_index]
-    n = jnp.zeros((), jnp.int32)
-    for e in self.edges[1:-1]:
-        n = n + (e < z).astype(jnp.int32)
-    return jnp.clip(n, 0, self.M - 1)
+    return jnp.clip(jnp.sum(self.edges[1:-1] < z), 0, self.M - 1)
 
 
 # The variants of `--variants` (float64, the first chunk size), each against "current":
 # the batch as (7, B) (struct of arrays, vmap over axis 1); the step scan unrolled 2 and 4
-# times; and the controller's wrap and region without `.at[].set` and `jnp.sum`.
-VARIANTS = ("soa", "unroll2", "unroll4", "where-region")
-_PATCH = {"where-region": {"wrap_state": _wrap_state_where, "region": _region_unrolled}}
+# times; and the controller's wrap and region as they were before (`.at[].set`, `jnp.sum`).
+VARIANTS = ("soa", "unroll2", "unroll4", "at-set-sum")
+_PATCH = {"at-set-sum": {"wrap_state": _wrap_state_at_set, "region": _region_sum}}
 
 
 def main(argv=None) -> int:

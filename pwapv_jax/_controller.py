@@ -206,15 +206,22 @@ class PWAPVController(eqx.Module):
         """Return x1 with the partitioning angle wrapped into (−π, π] (if `wrap`)."""
         if not self.wrap:
             return x1
-        return x1.at[self.state_index].set(wrap_angle(x1[self.state_index]))
+        # A `where` over the indices rather than `.at[].set`: under vmap on a CPU the scatter
+        # lowers to dynamic-update-slice kernels that end XLA's fusions (benchmarks/bench_step.py)
+        i = self.state_index
+        return jnp.where(jnp.arange(x1.shape[0]) == i, wrap_angle(x1[i]), x1)
 
     def region(self, x1: KinState) -> RegionIndex:
         """Index (0-based) of the region holding x1; x1 is wrapped first."""
         z = self.wrap_state(x1)[self.state_index]
         # The number of interior facets strictly below z: a point exactly on a facet belongs
         # to the region on its left, so θ = π (the wrap's image of ±π) is in the last region.
-        # Counting is elementwise, far cheaper under vmap than a binary search.
-        return jnp.clip(jnp.sum(self.edges[1:-1] < z), 0, self.M - 1)
+        # Counting is elementwise, far cheaper under vmap than a binary search; unrolled adds
+        # rather than `jnp.sum`, whose reduction would end a fused kernel (bench_step.py).
+        n = jnp.zeros((), jnp.sum(jnp.zeros(1, bool)).dtype)  # jnp.sum's integer type
+        for e in self.edges[1:-1]:
+            n = n + (e < z).astype(n.dtype)
+        return jnp.clip(n, 0, self.M - 1)
 
     def Q(self, c: ScalarLike) -> Matrix:
         """Q(c) = Q0 + c·Q1 (n, n)."""

@@ -161,3 +161,21 @@ def test_region_selection_by_where_matches_indexing(ctl):
     idx = jnp.asarray([4, 0, 2, 2, 1])
     got = jax.jit(jax.vmap(_select, (None, 0)))(ctl.Y1, idx)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ctl.Y1)[np.asarray(idx)])
+
+
+def test_region_and_wrap_compile_without_scatter_or_reduction(artifact, ctl):
+    # Under vmap a scatter (.at[].set) lowers to dynamic-update-slice kernels and jnp.sum to
+    # a reduction; both end XLA's fused kernels of the RK4 step (benchmarks/bench_step.py).
+    x1s = jnp.asarray(np.random.default_rng(0).uniform(-7.0, 7.0, (64, 3)))
+    for fn in (ctl.wrap_state, ctl.region):
+        hlo = jax.jit(jax.vmap(fn)).lower(x1s).compile().as_text()
+        assert "dynamic-update-slice" not in hlo and " reduce(" not in hlo, fn.__name__
+    # and the same values as the numpy reference, for a batch of angles
+    regions = np.asarray(jax.jit(jax.vmap(ctl.region))(x1s))
+    want = [_np_region(artifact, float(t))[0] for t in np.asarray(x1s)[:, 0]]
+    np.testing.assert_array_equal(regions, want)
+    assert regions.dtype == np.asarray(jnp.sum(jnp.zeros(2, bool))).dtype
+    wrapped = np.asarray(jax.jit(jax.vmap(ctl.wrap_state))(x1s))
+    np.testing.assert_allclose(wrapped[:, 0], [_np_region(artifact, float(t))[1]
+                                               for t in np.asarray(x1s)[:, 0]], atol=1e-12)
+    np.testing.assert_array_equal(wrapped[:, 1:], np.asarray(x1s)[:, 1:])
