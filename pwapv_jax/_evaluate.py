@@ -1,7 +1,7 @@
 """Batched closed-loop evaluation: per-trajectory metrics, vmapped in fixed-size chunks.
 
-One trajectory is simulated by fixed-step RK4 in `lax.scan` (the fast path of
-`../shared/design/findings.md`); its metrics are accumulated while it runs, so nothing of the
+One trajectory is simulated by fixed-step RK4 in `lax.scan` (the fast path; diffrax is the
+reference, `_integrate.solve_reference`); its metrics are accumulated while it runs, so nothing of the
 size of the trajectory is kept. `trajectory_metrics` handles ONE (initial condition, profile)
 pair; `evaluate` vmaps it over fixed-size chunks, padding the last chunk by repeating a valid
 member, so that one compiled executable serves every chunk.
