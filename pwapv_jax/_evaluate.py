@@ -1,10 +1,10 @@
 """Batched closed-loop evaluation: per-trajectory metrics, vmapped in fixed-size chunks.
 
 One trajectory is simulated by fixed-step RK4 in `lax.scan` (the fast path; diffrax is the
-reference, `_integrate.solve_reference`); its metrics are accumulated while it runs, so nothing of the
-size of the trajectory is kept. `trajectory_metrics` handles ONE (initial condition, profile)
-pair; `evaluate` vmaps it over fixed-size chunks, padding the last chunk by repeating a valid
-member, so that one compiled executable serves every chunk.
+reference, `_integrate.solve_reference`); its metrics are accumulated while it runs, so
+nothing of the size of the trajectory is kept. `trajectory_metrics` handles ONE (initial
+condition, profile) pair; `evaluate` vmaps it over fixed-size chunks, padding the last chunk
+by repeating a valid member, so that one compiled executable serves every chunk.
 
 Speed (measured, see README): the loop depends on time only through the curvature, so a chunk
 evaluates [c, ċ] at each block's RK4 stage times once per profile it uses and shares them
