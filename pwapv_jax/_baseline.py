@@ -37,6 +37,7 @@ from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, Sca
 from ._model import (
     actuator,
     body_accelerations,
+    check_actuator_options,
     motor_torque_rates,
     Plant,
     torques_for,
@@ -101,15 +102,7 @@ class SoeantoLoop(eqx.Module):
         voltages as in `ClosedLoop.build`. **Raises:** `ValueError` if `v_max` is not
         positive, `dead_zone` is negative, or either is given below the actuator level.
         """
-        if v_max is not None and not float(v_max) > 0:
-            raise ValueError(f"SoeantoLoop.build: v_max: expected a positive voltage, found "
-                             f"{v_max}")
-        if dead_zone is not None and not float(dead_zone) >= 0:
-            raise ValueError(f"SoeantoLoop.build: dead_zone: expected a width >= 0 V, found "
-                             f"{dead_zone}")
-        if level != "actuator" and (v_max is not None or dead_zone):
-            raise ValueError(f"SoeantoLoop.build: v_max and dead_zone act on the voltages: "
-                             f"expected level 'actuator', found {level!r}")
+        check_actuator_options("SoeantoLoop.build", level, v_max, dead_zone)
         f = lambda v: jnp.asarray(v, dtype=float)
         return cls(plant, f(k1), f(k2), f(gamma), f(k_delta), f(theta_a), f(k_u), f(k_r),
                    jnp.broadcast_to(f(k_torque), (2,)) * jnp.ones(2), level=level,

@@ -36,6 +36,7 @@ from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, Sca
 from ._model import (
     actuator,
     body_accelerations,
+    check_actuator_options,
     kinematics,
     motor_torque_rates,
     Plant,
@@ -150,15 +151,7 @@ class ClosedLoop(eqx.Module):
         **Raises:** `ValueError` if `v_max` is not positive or `dead_zone` is negative, or
         either is given below the actuator level.
         """
-        if v_max is not None and not float(v_max) > 0:
-            raise ValueError(f"ClosedLoop.build: v_max: expected a positive voltage, found "
-                             f"{v_max}")
-        if dead_zone is not None and not float(dead_zone) >= 0:
-            raise ValueError(f"ClosedLoop.build: dead_zone: expected a width >= 0 V, found "
-                             f"{dead_zone}")
-        if level != "actuator" and (v_max is not None or dead_zone):
-            raise ValueError(f"ClosedLoop.build: v_max and dead_zone act on the voltages: "
-                             f"expected level 'actuator', found {level!r}")
+        check_actuator_options("ClosedLoop.build", level, v_max, dead_zone)
         half_alpha = controller.alpha / 2
 
         def gain(g):

@@ -132,6 +132,22 @@ def actuator(V: Pair, v_max: ScalarLike, dead_zone: ScalarLike) -> tuple[Pair, P
     return applied, frozen
 
 
+def check_actuator_options(who: str, level: str, v_max, dead_zone) -> None:
+    """Check a loop's voltage clip `v_max` [V] (None: none) and `dead_zone` [V] (None or 0:
+    none) before it is built; `who` names the builder in the message.
+
+    **Raises:** `ValueError` if `v_max` is not positive, `dead_zone` is negative, or either
+    is given below the actuator level.
+    """
+    if v_max is not None and not float(v_max) > 0:
+        raise ValueError(f"{who}: v_max: expected a positive voltage, found {v_max}")
+    if dead_zone is not None and not float(dead_zone) >= 0:
+        raise ValueError(f"{who}: dead_zone: expected a width >= 0 V, found {dead_zone}")
+    if level != "actuator" and (v_max is not None or dead_zone):
+        raise ValueError(f"{who}: v_max and dead_zone act on the voltages: expected level "
+                         f"'actuator', found {level!r}")
+
+
 def voltage_for(plant: Plant, T: Pair, T_dot: Pair,
                 phi_dot: Pair) -> Pair:
     """Inverse of `motor_torque_rates`: V = (L_a/K_m)·Ṫ + K_b·φ̇ + R_a·i, the form of (5.31)."""
