@@ -55,6 +55,8 @@ from scipy.integrate import solve_ivp  # noqa: E402
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from _ceilings import axpy_gbps, horner_gflops  # noqa: E402
+
 import pwapv  # noqa: E402
 import pwapv_jax as pj  # noqa: E402
 from pwapv_jax import _evaluate as ev  # noqa: E402
@@ -170,29 +172,6 @@ def timed(fn, *args):
     return out, time.perf_counter() - t
 
 
-def elementwise_ceiling(mesh, n=1 << 22, degree=64):
-    """GFLOP/s of one fused elementwise loop (Horner, `degree` FMAs = 2·degree flops)."""
-    coeffs = [1.0 / (k + 1) for k in range(degree)]
-
-    @jax.jit
-    def horner(x):
-        y = jnp.zeros_like(x)
-        for a in coeffs:
-            y = y * x + a
-        return y
-
-    x = jnp.linspace(0.0, 1.0, n)
-    if mesh is not None:  # the machine's ceiling: every device runs its share
-        x = jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(
-            mesh.axis_names[0])))
-    horner(x).block_until_ready()
-    best = math.inf
-    for _ in range(5):
-        _, dt = timed(horner, x)
-        best = min(best, dt)
-    return 2 * degree * n / best / 1e9
-
-
 # Datasheet peaks (FP64 vector FLOP/s without tensor cores, FP32, memory bandwidth), by a
 # substring of `jax.Device.device_kind`; NVIDIA's published figures.
 PEAKS = {
@@ -209,16 +188,6 @@ def gpus() -> list:
         return jax.devices("gpu")
     except RuntimeError:
         return []
-
-
-def bandwidth_ceiling(n=1 << 26):
-    """GB/s of one streaming a·x + y over `n` doubles (2 reads and 1 write per element)."""
-    x = jnp.linspace(0.0, 1.0, n)
-    y = jnp.linspace(1.0, 2.0, n)
-    axpy = jax.jit(lambda a, x, y: a * x + y)
-    axpy(2.0, x, y).block_until_ready()
-    best = min(timed(axpy, 2.0, x, y)[1] for _ in range(5))
-    return 3 * 8 * n / best / 1e9
 
 
 def counted_cost(loop, settings, prof, batch, x0s, m):
@@ -263,8 +232,8 @@ def scale_run(args, loop, prof, x0s, machine):
     total = [args.n * (step[i] * n_steps + sample[i] * (settings.n_save + 1))
              + n_chunks * table[i] * settings.n_save for i in range(2)]
     flops, nbytes = total[0] / t_run, total[1] / t_run
-    f_ceiling = elementwise_ceiling(None) * 1e9
-    b_ceiling = bandwidth_ceiling() * 1e9
+    f_ceiling = horner_gflops() * 1e9
+    b_ceiling = axpy_gbps(n=1 << 26) * 1e9
     rows = [
         (f"actuator level, {args.n:,} trajectories x 200 s, RK4 dt {args.dt:g} s, float64, "
          f"chunks of {args.chunk:,} on {dev.platform} ({dev.device_kind})",
@@ -469,7 +438,7 @@ def main(argv=None):
     n_chunks = -(-args.n // args.chunk)
     flops = (args.n * (step * n_steps + sample * (settings.n_save + 1))
              + n_chunks * table * settings.n_save)
-    ceiling = elementwise_ceiling(mesh)
+    ceiling = horner_gflops(mesh=mesh)
     achieved = flops / jax_time / 1e9
     rows.append((f"achieved FLOP/s of that run on {n_dev} devices (XLA cost analysis / time)",
                  f"{achieved:.2f} GFLOP/s",

@@ -48,6 +48,8 @@ import numpy as np  # noqa: E402
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from _ceilings import axpy_gbps, horner_gflops  # noqa: E402
+
 import pwapv  # noqa: E402
 import pwapv_jax as pj  # noqa: E402
 from pwapv_jax import _controller, _evaluate as ev  # noqa: E402
@@ -77,28 +79,6 @@ def timed(fn, *args):
     t, c = time.perf_counter(), time.process_time()
     jax.block_until_ready(fn(*args))
     return time.perf_counter() - t, time.process_time() - c
-
-
-def ceilings(dtype, reps):
-    """(Horner GFLOP/s, a·x + y GB/s) on the default device, best of `reps`."""
-    coeffs = [1.0 / (k + 1) for k in range(64)]
-
-    @jax.jit
-    def horner(x):
-        y = jnp.zeros_like(x)
-        for a in coeffs:
-            y = y * x + a
-        return y
-
-    axpy = jax.jit(lambda a, x, y: a * x + y)
-    x = jnp.linspace(0.0, 1.0, 1 << 22, dtype=dtype)
-    u, v = (jnp.linspace(0.0, 1.0, 1 << 24, dtype=dtype),
-            jnp.linspace(1.0, 2.0, 1 << 24, dtype=dtype))
-    two = jnp.asarray(2.0, dtype)
-    timed(horner, x), timed(axpy, two, u, v)
-    t_h = min(timed(horner, x)[0] for _ in range(reps))
-    t_a = min(timed(axpy, two, u, v)[0] for _ in range(reps))
-    return 128 * x.size / t_h / 1e9, 3 * u.dtype.itemsize * u.size / t_a / 1e9
 
 
 def _wrap_state_at_set(self, x1):
@@ -201,7 +181,7 @@ def main(argv=None) -> int:
     print("\n| dtype | Horner ceiling GFLOP/s (1 device) | a*x+y GB/s (1 device) |")
     print("|---|---|---|")
     for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
-        f, b = ceilings(dtype, args.reps)
+        f, b = horner_gflops(dtype=dtype, reps=args.reps), axpy_gbps(dtype=dtype, reps=args.reps)
         print(f"| {name} | {f:.2f} | {b:.2f} |")
     return 0
 

@@ -1,6 +1,7 @@
 """Tuning throughput: trials (SDP re-solve + closed-loop evaluation) per 10 minutes.
 
 Run: python benchmarks/bench_tune.py [--trials 100] [--workers 2] [--n-ic 1024] [--n-profiles 8]
+     [--dtype float32]
 
 Target (issue 14): at least 100 trials within 10 min on 2 cores, each a DPP re-solve of
 Problem 5.1 plus a closed-loop evaluation of 8 profiles x 1024 initial conditions (8192
@@ -72,6 +73,8 @@ def main() -> None:
                     help="objective.n_profiles (default 8)")
     ap.add_argument("--chunk", type=int, default=None,
                     help="objective.chunk_size (default: the config's)")
+    ap.add_argument("--dtype", choices=("float64", "float32"), default=None,
+                    help="objective.dtype (default: the config's)")
     ap.add_argument("--config", default=str(Path(__file__).parents[1] / "experiments" /
                                             "tune.toml"))
     args = ap.parse_args()
@@ -83,6 +86,8 @@ def main() -> None:
     values = {"n_ic": args.n_ic, "n_profiles": args.n_profiles}
     if args.chunk is not None:
         values["chunk_size"] = args.chunk
+    if args.dtype is not None:
+        values["dtype"] = f'"{args.dtype}"'
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "tune.toml"
         config.write_text(override_objective(Path(args.config).read_text(), values))
@@ -102,7 +107,8 @@ def main() -> None:
     prof = _worker_profile(trials, t_wall)
     med = statistics.median
     print(f"\nconfig {args.config} with objective n_ic = {args.n_ic}, n_profiles = "
-          f"{args.n_profiles}" + (f", chunk_size = {args.chunk}" if args.chunk else "") + "\n")
+          f"{args.n_profiles}" + (f", chunk_size = {args.chunk}" if args.chunk else "")
+          + (f", dtype = {args.dtype}" if args.dtype else "") + "\n")
     print("| measurement | value | target |")
     print("|---|---|---|")
     print(f"| {len(trials)} trials, {args.workers} workers, wall time [s] | {wall:.1f} | <= 600 |")
@@ -121,6 +127,12 @@ def main() -> None:
     print(f"| trials per worker | {', '.join(map(str, prof['per_worker']))} | |")
     failed = sum(t.state.name == "FAIL" or "failure" in t.user_attrs for t in trials)
     print(f"| failed trials | {failed} | |")
+    for t in trials:
+        c = t.user_attrs.get("f32_check")
+        if c:
+            print(f"| float32 check, trial {t.number}: converged agreement on {int(c['n'])} "
+                  f"pairs; max settling difference [s] | {c['converged_agreement']:.4f}; "
+                  f"{c['max_settling_time_diff']:.3g} | |")
 
 
 if __name__ == "__main__":

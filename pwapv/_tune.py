@@ -67,6 +67,7 @@ STUDY_NAME = "pwapv-tune"
 FAILURE_SCORE = -1.0  # below any real score (a converged fraction minus penalties >= -1 - ...)
 MIN_IMPORTANCE_TRIALS = 20
 MIN_HELDOUT_SETS = 8  # a paired t-interval over fewer sets is too wide to decide anything
+F32_CHECK_PAIRS = 256  # pairs of a float32 search compared against float64 (`check_float32`)
 
 
 class TuneConfigError(ConfigInputError):
@@ -116,6 +117,8 @@ class TuneConfig:
     s1_range: tuple[float, float] = (-1.0, 1.0)
     y1_range: tuple[float, float] = (-1.0, 1.0)
     chunk_size: int = 1024
+    # The search's evaluation precision; the held-out verdict always runs in float64.
+    dtype: str = "float64"
     search: EvalSet = EvalSet()
     heldout: EvalSet = EvalSet(seed=1)
     heldout_sets: int = 8
@@ -203,6 +206,7 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
             'must be a number > 0 [1/s] or "alpha/2"')),
         **{f"{axis}_range": _range(axis) for axis in ("theta", "s1", "y1")},
         "chunk_size": _count(1, "chunk_size"),
+        "dtype": declare("string", one_of(pj.DTYPES)),
         "n_ic": _count(1, "search.n_ic"),
         "n_profiles": _count(1, "search.n_profiles", _PROFILES_PER_SET),
         "seed": _count(0, "search.seed"),
@@ -387,6 +391,7 @@ class Objective:
         self.pairs = eval_pairs(cfg, cfg.search, self.base.path)
         self.settings = pj.EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol,
                                              cfg.pos_tol, cfg.window, cfg.include_s1)
+        self.f32_check: dict | None = None  # set by the first float32 trial (`measure`)
 
     def suggest(self, trial) -> dict:
         """Draw (alpha, mu, eps) from the configured search space."""
@@ -440,9 +445,10 @@ class Objective:
             rec["failure"] = f"invalid artifact: {err}"
             return None, rec
 
-    def evaluate(self, art: dict, pairs: pj.EvalPairs | None = None, level: str | None = None
-                 ) -> dict:
-        """Measure one artifact's closed loop on a set (default: the search set and level).
+    def evaluate(self, art: dict, pairs: pj.EvalPairs | None = None, level: str | None = None,
+                 dtype: str = "float64") -> dict:
+        """Measure one artifact's closed loop on a set (default: the search set and level),
+        in `dtype` ("float64", or "float32": `objective.dtype` of the search).
 
         **Returns:** the converged fraction with its interval over profiles (`fraction`,
         `ci_low`, `ci_high`, `ci_text`), `converged` and `n` pairs, `failed`, `peak_V` [V],
@@ -454,7 +460,7 @@ class Objective:
             loop = self.loop(art, level or self.cfg.level)
             t1 = time.perf_counter()
             m = pj.evaluate(loop, pairs.profiles, pairs.x0s, pairs.profile_index,
-                            self.settings, chunk_size=self.cfg.chunk_size)
+                            self.settings, chunk_size=self.cfg.chunk_size, dtype=dtype)
             elapsed = time.perf_counter() - t1
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as err:
             return {"failure": f"evaluation failed: {type(err).__name__}: {err}"}
@@ -477,12 +483,27 @@ class Objective:
         return pj.ClosedLoop.from_artifact(art, level, k_vel=gain, k_torque=gain)
 
     def measure(self, params: dict) -> dict:
-        """Synthesize with `params` and evaluate on the search set: the trial's record."""
+        """Synthesize with `params` and evaluate on the search set in `objective.dtype`: the
+        trial's record. With float32, the worker's first evaluated trial also records
+        `f32_check` (`check_float32`)."""
         art, rec = self.synthesize(params)
         if art is not None:
-            rec.update(self.evaluate(art))
+            rec.update(self.evaluate(art, dtype=self.cfg.dtype))
             rec.pop("outcomes", None)
+            if (self.cfg.dtype == "float32" and self.f32_check is None
+                    and "failure" not in rec):
+                self.f32_check = rec["f32_check"] = self.check_float32(art)
         return rec
+
+    def check_float32(self, art) -> dict:
+        """`validate_dtype` on the first `F32_CHECK_PAIRS` pairs of the search set, at the
+        search's level: the float32 metrics against float64 (converged agreement, largest
+        final-state and settling differences)."""
+        n = min(F32_CHECK_PAIRS, len(self.pairs.x0s))
+        out = pj.validate_dtype(self.loop(art, self.cfg.level), self.pairs.profiles,
+                                self.pairs.x0s, self.pairs.profile_index, self.settings,
+                                subset=n, chunk_size=n)
+        return {k: float(v) for k, v in out.items()}
 
     def score(self, rec: dict) -> float:
         """Converged fraction minus the configured penalties (FAILURE_SCORE on failure)."""
@@ -929,6 +950,7 @@ def trial_rows(study) -> list[dict]:
             "ci_text": a.get("ci_text"), "peak_V": a.get("peak_V"),
             "max_abs_K": a.get("max_abs_K"), "certified": a.get("certified"),
             "margin": a.get("margin"), "failure": a.get("failure", ""),
+            "f32_check": a.get("f32_check"),  # a float32 search's check (first trials)
         })
     return rows
 
@@ -1232,12 +1254,29 @@ def render_report(rows: list[dict], comp: HeldoutComparison | None, cfg: TuneCon
              f"## Top trials (search set: {cfg.search.n_ic} initial conditions x "
              f"{cfg.search.n_profiles} profiles, seed {cfg.search.seed}, level {cfg.level})", "",
              render_top_trials(rows, top), ""]
+    if cfg.dtype == "float32":
+        lines += [render_f32_checks(rows), ""]
     if comp is not None:
         lines += render_heldout(comp) + [""]
         if comp.refine is not None:
             lines += render_refine(comp.refine, cfg.refine_steps)
     lines += ["![history](history.png)", "", "![importance](importance.png)", ""]
     return "\n".join(lines)
+
+
+def render_f32_checks(rows: list[dict]) -> str:
+    """The float32 search's checks against float64, one sentence per checked trial."""
+    checks = [(r["trial"], r["f32_check"]) for r in rows if r.get("f32_check")]
+    head = ("The search evaluated its trials in float32 (`objective.dtype`); the held-out "
+            "comparison runs in float64.")
+    if not checks:
+        return head + " No trial recorded a float32 check (none was evaluated)."
+    parts = [f"trial {n}: converged flags agree on {c['converged_agreement']:.4f} of "
+             f"{int(c['n'])} pairs, final |theta| differs by at most "
+             f"{c['max_theta_final_diff']:.2e} rad and settling by "
+             f"{c['max_settling_time_diff']:.3g} s" for n, c in checks]
+    return head + " Float32 against float64 on the search set's first pairs: " + \
+        "; ".join(parts) + "."
 
 
 def comparison_summary(comp: HeldoutComparison | None) -> dict:

@@ -17,6 +17,7 @@ from ._closed_loop import ClosedLoop as ClosedLoop, DERIVATIVES as DERIVATIVES, 
 from ._controller import PWAPVController as PWAPVController, wrap_angle as wrap_angle
 from ._demo import demo_artifact as demo_artifact
 from ._evaluate import (
+    DTYPES as DTYPES,
     EvalSettings as EvalSettings,
     evaluate as evaluate,
     METRICS as METRICS,

@@ -80,6 +80,30 @@ def test_small_study_completes_with_outputs(tmp_path):
     assert "bootstrap CI over 8 profiles" in report or "Wilson CI over 8 profiles" in report
 
 
+def test_float32_search_is_checked_against_float64(tmp_path):
+    """objective.dtype = "float32": a trial's fraction is the float32 evaluation's, the first
+    trial records the float32-vs-float64 agreement, and report.md states both."""
+    from pwapv._tune import Objective, render_report, trial_rows
+
+    cfg_path = tmp_path / "tune.toml"
+    cfg_path.write_text(SMALL.replace("[objective]\n", '[objective]\ndtype = "float32"\n'))
+    cfg = load_tune_config(cfg_path)
+    assert cfg.dtype == "float32"
+    study = run_study(cfg_path, tmp_path / "study", 2)
+    first, second = sorted(study.trials, key=lambda t: t.number)
+    check = first.user_attrs["f32_check"]
+    assert "f32_check" not in second.user_attrs  # once per worker
+    obj = Objective(cfg)
+    art, _ = obj.synthesize(first.user_attrs["params_full"])
+    r32, r64 = obj.evaluate(art, dtype="float32"), obj.evaluate(art, dtype="float64")
+    assert first.user_attrs["fraction"] == r32["fraction"]
+    assert check["n"] == r32["outcomes"].size == 4
+    assert check["converged_agreement"] == np.mean(r32["outcomes"] == r64["outcomes"])
+    report = render_report(trial_rows(study), None, cfg)
+    assert "evaluated its trials in float32" in report
+    assert f"trial {first.number}: converged flags agree on" in report
+
+
 def test_infeasible_trials_are_recorded_as_failures(tmp_path):
     base = tmp_path / "base.toml"
     # |k_i*(c)| = u |c| = 0.1 cannot be below k_lim = 0.05: every SDP is infeasible.
@@ -184,6 +208,7 @@ BAD = [
     ({"search": {"eps": [[1, 2]] * 5}}, r"search\.eps.*6 intervals"),
     ({"objective": {"level": "wheel"}}, r"objective\.level' = 'wheel'"),
     ({"objective": {"n_ic": 0}}, r"objective\.n_ic' = 0"),
+    ({"objective": {"dtype": "float16"}}, r"objective\.dtype' = 'float16'.*float64, float32"),
     ({"objective": {"dt": -1.0}}, r"dt' = -1\.0: must be a number > 0"),
     ({"objective": {"colour": 1}}, r"'objective\.colour' is unknown"),
     ({"base": {"preset": "thesis", "config": "x.toml"}}, r"exactly one of"),
