@@ -16,17 +16,24 @@ build, evaluation set) until its first trial starts; per trial the SDP re-solve 
 numpy re-check and the evaluation (the first trial's evaluation includes the compilation,
 reported apart); and the gap between one trial's end and the next one's start (Optuna's
 journal storage and the TPE sampler).
+
+`--eval-variants 1024 4096` times instead one trial's evaluation (the base design on the
+search set) at each chunk size in float64 and float32, interleaved round by round in one
+process, so that the ratios are comparable on a loaded machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import resource
 import statistics
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 
 def override_objective(text: str, values: dict[str, int]) -> str:
@@ -64,6 +71,50 @@ def _worker_profile(trials, t0: float) -> dict[str, list[float]]:
             "per_worker": [len(ts) for ts in by_worker.values()]}
 
 
+def eval_variants(config: Path, chunks: list[int], reps: int) -> None:
+    """Time one trial's evaluation (the search set of `config`, the base design) for each
+    (chunk size, dtype), interleaved round by round in one process, and print the best time of
+    `reps` rounds and its ratio to (first chunk, float64)."""
+    import dataclasses
+
+    from pwapv._tune import load_tune_config, Objective
+
+    cfg = load_tune_config(config)
+    variants = [(c, d) for c in chunks for d in ("float64", "float32")]
+    objs = {v: Objective(dataclasses.replace(cfg, chunk_size=v[0])) for v in variants}
+    first = objs[variants[0]]
+    params = first.suggest(_FixedTrial(first))
+    art, rec = first.synthesize(params)
+    if art is None:
+        raise SystemExit(f"bench_tune: the base design failed: {rec.get('failure')}")
+    best = {v: float("inf") for v in variants}
+    agree = {}
+    for _ in range(reps + 1):  # the first round compiles
+        for v in variants:
+            r = objs[v].evaluate(art, dtype=v[1])
+            best[v] = min(best[v], r["eval_time_s"])
+            agree.setdefault(v, r["outcomes"])
+    ref = agree[variants[0]]
+    print(f"\none trial's evaluation, {ref.size} trajectories, best of {reps} interleaved "
+          "rounds (after one compiling round)\n")
+    print("| chunk size | dtype | evaluation [s] | speed-up vs first row | converged flags "
+          "equal to the first row's |")
+    print("|---|---|---|---|---|")
+    for v in variants:
+        print(f"| {v[0]} | {v[1]} | {best[v]:.3f} | {best[variants[0]] / best[v]:.2f} | "
+              f"{np.mean(agree[v] == ref):.4f} |")
+
+
+class _FixedTrial:
+    """An Optuna-like trial that returns the middle (log-middle) of each searched interval."""
+
+    def __init__(self, objective):
+        self.objective = objective
+
+    def suggest_float(self, name, low, high, log=False):
+        return math.sqrt(low * high) if log else 0.5 * (low + high)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=100)
@@ -77,6 +128,10 @@ def main() -> None:
                     help="objective.dtype (default: the config's)")
     ap.add_argument("--config", default=str(Path(__file__).parents[1] / "experiments" /
                                             "tune.toml"))
+    ap.add_argument("--eval-variants", type=int, nargs="+", metavar="CHUNK", default=None,
+                    help="instead of a study: time one trial's evaluation at these chunk "
+                         "sizes, float64 and float32, interleaved (e.g. 1024 4096)")
+    ap.add_argument("--reps", type=int, default=3, help="rounds of --eval-variants")
     args = ap.parse_args()
     from pwapv._startup import enable_x64
     from pwapv._tune import run_study
@@ -91,6 +146,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "tune.toml"
         config.write_text(override_objective(Path(args.config).read_text(), values))
+        if args.eval_variants:
+            return eval_variants(config, args.eval_variants, args.reps)
         t_wall = time.time()
         t0 = time.perf_counter()
         study = run_study(config, Path(tmp) / "study", args.trials, args.workers)
