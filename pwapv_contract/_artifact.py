@@ -14,7 +14,7 @@ import dataclasses
 import hashlib
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -112,13 +112,15 @@ def validate_artifact(obj: Any, controller: bool = False) -> dict:
     **Raises:** `ArtifactError` (a `ValueError`) naming the first offending key, the value
     found and what is allowed.
     """
+    if isinstance(obj, FrozenDict):
+        obj = thaw(obj)  # an Artifact given again: the result is a plain, mutable dict
     out = _header(obj)
     n, m, M = out["n"], out["m"], out["M"]
     out["regions"] = _regions(_get(obj, "regions", ""), n, M)
     out["rho"] = _rho(_get(obj, "rho", ""))
     out["system"] = _system(_get(obj, "system", ""), n, m, M)
     out["approximation"] = _approximation(_get(obj, "approximation", ""))
-    out["uncertainty"] = _uncertainty(_get(obj, "uncertainty", ""), n, M)
+    out["uncertainty"] = _uncertainty(_get(obj, "uncertainty", ""), n, M, _solved_claim(obj))
     out["parameters"] = _parameters(_get(obj, "parameters", ""), n, M)
     out["certificate"] = _certificate(_get(obj, "certificate", ""))
     solved = out["certificate"].get("solved", True)
@@ -206,11 +208,19 @@ def _approximation(approx: Any) -> dict:
     return dict(approx)
 
 
-def _uncertainty(unc: Any, n: int, M: int) -> dict:
-    """`uncertainty`: the bounds W_A, W_a (the rest is a record, kept as it is)."""
+def _solved_claim(obj: dict) -> bool:
+    """`certificate.solved` as claimed, read ahead of the certificate's own check (which
+    reports a malformed value): True unless it is exactly False."""
+    cert = obj.get("certificate")
+    return not (isinstance(cert, dict) and cert.get("solved", True) is False)
+
+
+def _uncertainty(unc: Any, n: int, M: int, solved: bool = True) -> dict:
+    """`uncertainty`: the bounds W_A, W_a (the rest is a record, kept as it is). An unsolved
+    synthesis may record NaN bounds (problem 3.2 failed), as its decision values are NaN."""
     out = dict(unc)
-    out["W_A"] = _array(unc, "W_A", "uncertainty", (M, n, n))
-    out["W_a"] = _array(unc, "W_a", "uncertainty", (M, n, n))
+    out["W_A"] = _array(unc, "W_A", "uncertainty", (M, n, n), finite=solved)
+    out["W_a"] = _array(unc, "W_a", "uncertainty", (M, n, n), finite=solved)
     return out
 
 
@@ -502,9 +512,9 @@ def dumps_artifact(artifact: dict) -> str:
     (the SHA-256 of its canonical content and the version of pwapv that wrote it)."""
     if isinstance(artifact, Artifact):
         return artifact.to_json()  # validated at construction
-    stamped = with_integrity(artifact)
-    validate_artifact(_from_json(json.loads(json.dumps(_to_jsonable(stamped)))))
-    return json.dumps(_to_jsonable(stamped), indent=1)
+    text = json.dumps(_to_jsonable(with_integrity(artifact)), indent=1)
+    validate_artifact(_from_json(json.loads(text)))  # what a reader of the file will see
+    return text
 
 
 def save_artifact(artifact: dict, path: str | Path) -> Path:
@@ -641,8 +651,41 @@ class Artifact(FrozenDict):
     __slots__ = ("_controller",)
 
     def __init__(self, obj: Any, *, controller: bool = False):
-        dict.__init__(self, freeze(validate_artifact(obj, controller=controller)))
+        if isinstance(obj, Artifact):
+            # validated when it was made: only the controller rules can be new
+            if controller and not obj._controller:
+                check_controller(obj)
+            dict.__init__(self, obj)  # its values are frozen already
+            controller = controller or obj._controller
+        else:
+            dict.__init__(self, freeze(validate_artifact(obj, controller=controller)))
         self._controller = controller
+
+    @classmethod
+    def from_synthesis(cls, draft: Mapping[str, Any],
+                       certify: Callable[[dict], Mapping[str, Any]] | None = None
+                       ) -> "Artifact":
+        """A synthesis's artifact, validated once: the draft in full, then the certificate
+        that `certify` computes from the validated form.
+
+        **Arguments:**
+
+        - `draft`: the artifact dict the synthesizer built (its `certificate` holds the
+          solver's record; `certified` False).
+        - `certify`: called with the validated (plain, mutable) dict when the draft is solved;
+          returns the whole new `certificate` section (the numpy re-check's outcome merged
+          in). Only that section is checked again (`certified`, `solved`, `region`).
+
+        **Returns:** the frozen `Artifact` (without the controller rules: a synthesis records
+        whatever its solver returned). **Raises:** `ArtifactError` naming the key.
+        """
+        valid = validate_artifact(draft)
+        if certify is not None and valid["certificate"].get("solved", True):
+            cert = _certificate(dict(certify(valid)))
+            if "region" in cert:
+                cert["region"] = _region(cert["region"], valid["n"])
+            valid["certificate"] = cert
+        return _rebuild(freeze(valid), False)
 
     def __reduce__(self):
         return (_rebuild, (dict(self), self._controller))
@@ -756,7 +799,7 @@ class Artifact(FrozenDict):
 
 
 def _rebuild(items: dict, controller: bool) -> Artifact:
-    """Unpickling: the items were validated and frozen when the artifact was made."""
+    """An `Artifact` of items already validated and frozen (unpickling, `from_synthesis`)."""
     art = Artifact.__new__(Artifact)
     dict.__init__(art, items)
     art._controller = controller

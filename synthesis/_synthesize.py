@@ -26,7 +26,7 @@ class Synthesizer:
       of `run()`; the LMI structure (formulation, grid, limits) is fixed at construction.
 
     `run(alpha=..., mu=..., eps=...)` re-solves through cvxpy Parameters (DPP) and returns an
-    artifact dict; tuning calls it hundreds of times. With a virtual-target mode,
+    `Artifact`; tuning calls it hundreds of times. With a virtual-target mode,
     `run(alpha=..., vt={...})` does the same for the VT problem: `vt` may set `VT_TUNABLE`
     keys (k1 for soeanto, v_max for lmi, relax, slab_multiplier, ellipsoid_multiplier).
     """
@@ -60,14 +60,15 @@ class Synthesizer:
             self.timings["lmi_build_s"] = time.perf_counter() - t0
 
     def run(self, alpha: float | None = None, mu=None, eps=None, vt: dict | None = None
-            ) -> dict:
+            ) -> pwapv_contract.Artifact:
         """Solve Problem 5.1 for (alpha, mu, eps) (defaults from the config) and re-check it.
 
         `vt`: virtual-target values `{key: value}` (keys of `vt_keys(mode)`), only with a
         virtual-target mode; a key the mode does not use raises `ConfigError`.
 
-        **Returns:** a `pwapv-controller/2` artifact dict. A failed or infeasible solve is
-        recorded in `certificate` (`solved: false`, the solver's status), never raised.
+        **Returns:** the `pwapv-controller/2` `Artifact`, validated once here (frozen; not
+        held to the controller rules). A failed or infeasible solve is recorded in
+        `certificate` (`solved: false`, the solver's status), never raised.
         """
         lmi = self.cfg.lmi
         if self.vt is not None:
@@ -83,16 +84,17 @@ class Synthesizer:
             sol = None
         else:
             sol = self.problem.solve(alpha, mu, eps, lmi.solver)
-        art = self._artifact(alpha, mu, eps, sol)
-        if sol is not None and sol.solved:
+        def certify(valid: dict) -> dict:
             t0 = time.perf_counter()
-            check = recheck(pwapv_contract.validate_artifact(art), lmi.dense_factor,
+            check = recheck(valid, lmi.dense_factor,
                             containment=self.bounds.containment)  # computed just now
-            art["certificate"].update(check)
-            art["certificate"]["recheck_time_s"] = time.perf_counter() - t0
-        return art
+            return {**valid["certificate"], **check,
+                    "recheck_time_s": time.perf_counter() - t0}
 
-    def _run_vt(self, alpha: float | None, values: dict) -> dict:
+        return pwapv_contract.Artifact.from_synthesis(
+            self._artifact(alpha, mu, eps, sol), certify if sol is not None else None)
+
+    def _run_vt(self, alpha: float | None, values: dict) -> pwapv_contract.Artifact:
         """The virtual-target synthesis: two design stages, then the numpy re-check.
 
         The values of `alpha` and `values` are Parameters of the compiled problem
@@ -119,14 +121,15 @@ class Synthesizer:
         sol = self.vt_problem.solve(r.tradeoff, r.relax, cfg.lmi.solver, fallback=False,
                                     iterations=r.iterations)
         self.timings["lmi_solve_s"] = time.perf_counter() - t0
-        art = self._vt_artifact(sol)
-        if sol.solved:
+        def certify(valid: dict) -> dict:
             t0 = time.perf_counter()
-            check = recheck(pwapv_contract.validate_artifact(art), cfg.lmi.dense_factor)
-            art["certificate"]["region"].update(check.pop("region", {}))
-            art["certificate"].update(check)
-            art["certificate"]["recheck_time_s"] = time.perf_counter() - t0
-        return art
+            check = recheck(valid, cfg.lmi.dense_factor)
+            cert = {**valid["certificate"], **check}
+            cert["region"] = {**valid["certificate"]["region"], **check.get("region", {})}
+            cert["recheck_time_s"] = time.perf_counter() - t0
+            return cert
+
+        return pwapv_contract.Artifact.from_synthesis(self._vt_artifact(sol), certify)
 
     def _vt_artifact(self, sol) -> dict:
         cfg, model, vt = self.cfg, self.model, self.vt
@@ -269,8 +272,8 @@ def vt_keys(mode: str) -> tuple[str, ...]:
     return VT_TUNABLE.get(mode, ())
 
 
-def synthesize(cfg: Config) -> dict:
-    """Run the whole synthesis for one configuration and return the artifact dict.
+def synthesize(cfg: Config) -> pwapv_contract.Artifact:
+    """Run the whole synthesis for one configuration and return the (frozen) `Artifact`.
 
     Never raises on an infeasible LMI or a solver failure: see `certificate.solved`,
     `certificate.status` and `certificate.certified` in the result.
