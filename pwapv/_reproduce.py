@@ -157,6 +157,24 @@ def reproduce(out: Path, stage=lambda name: None) -> Reproduction:
 
     profile = pj.thesis_profile()
     x0s = pj.THESIS_X0S
+    runs = _closed_loop_runs(synthesized, profile, x0s, log)
+    exact, reference = _particular_case(runs, profile, x0s, log)
+
+    stage("Soeanto baseline")
+    base_loop = pj.SoeantoLoop.build(pj.Plant.thesis(), level="actuator")
+    baseline = Run("Soeanto et al.", base_loop, _timed(
+        log, "Soeanto baseline, 5 actuator-level trajectories", _simulate, base_loop, x0s,
+        profile))
+    stage(STAGES[-2])
+    roc = _roc(synthesized, base_loop, log)
+    return Reproduction(synthesized, runs, exact, reference, baseline, profile, roc, log,
+                        time.perf_counter() - start)
+
+
+def _closed_loop_runs(synthesized: dict[str, Synthesized], profile, x0s,
+                      log: list[str]) -> list[Run]:
+    """The usable controllers from the 5 initial conditions `x0s` at the actuator level: the
+    fixed-target ones with both gain choices, the designed target with exact derivatives."""
     runs = []
     for label in ("recommended", "virtual-target", "thesis"):
         s = synthesized[label]
@@ -174,34 +192,32 @@ def reproduce(out: Path, stage=lambda name: None) -> Reproduction:
             traj = _timed(log, f"'{name}': 5 actuator-level trajectories (RK4, dt = {DT} s, "
                                f"{T_FINAL:g} s)", _simulate, loop, x0s, profile)
             runs.append(Run(name, loop, traj, s.artifact))
+    return runs
 
-    exact = reference = None
-    if runs:
-        art, gain = runs[0].artifact, next(iter(GAINS.values()))
-        loop = _loop(art, "exact", gain)
-        exact = Run(runs[0].name, loop, _timed(
-            log, f"'{runs[0].name}' particular case with exact derivatives", _simulate, loop,
-            x0s[:1], profile), art)
-        try:
-            t0 = time.perf_counter()
-            # the particular case once more with the adaptive reference (may stall on facets)
-            reference = pj.simulate(_loop(art, gain=gain), profile, jnp.asarray(x0s[0]),
-                                    T_FINAL, dt_save=1.0, max_steps=100_000)
-            log.append(f"Tsit5 reference of the particular case: success = "
-                       f"{bool(reference.success)}, {int(reference.num_steps)} steps, "
-                       f"{time.perf_counter() - t0:.1f} s")
-        except Exception as err:  # pragma: no cover - diagnostic only
-            log.append(f"Tsit5 reference failed: {err!r}")
 
-    stage("Soeanto baseline")
-    base_loop = pj.SoeantoLoop.build(pj.Plant.thesis(), level="actuator")
-    baseline = Run("Soeanto et al.", base_loop, _timed(
-        log, "Soeanto baseline, 5 actuator-level trajectories", _simulate, base_loop, x0s,
-        profile))
-    stage(STAGES[-2])
-    roc = _roc(synthesized, base_loop, log)
-    return Reproduction(synthesized, runs, exact, reference, baseline, profile, roc, log,
-                        time.perf_counter() - start)
+def _particular_case(runs: list[Run], profile, x0s, log: list[str]):
+    """The first run's particular case (x0s[0]) with exact derivatives (a `Run`) and with
+    the adaptive Tsit5 reference (a `Trajectory`, None if it failed); (None, None) when no
+    controller ran."""
+    if not runs:
+        return None, None
+    art, gain = runs[0].artifact, next(iter(GAINS.values()))
+    loop = _loop(art, "exact", gain)
+    exact = Run(runs[0].name, loop, _timed(
+        log, f"'{runs[0].name}' particular case with exact derivatives", _simulate, loop,
+        x0s[:1], profile), art)
+    reference = None
+    try:
+        t0 = time.perf_counter()
+        # the particular case once more with the adaptive reference (may stall on facets)
+        reference = pj.simulate(_loop(art, gain=gain), profile, jnp.asarray(x0s[0]),
+                                T_FINAL, dt_save=1.0, max_steps=100_000)
+        log.append(f"Tsit5 reference of the particular case: success = "
+                   f"{bool(reference.success)}, {int(reference.num_steps)} steps, "
+                   f"{time.perf_counter() - t0:.1f} s")
+    except Exception as err:  # pragma: no cover - diagnostic only
+        log.append(f"Tsit5 reference failed: {err!r}")
+    return exact, reference
 
 
 def _roc(synthesized: dict[str, Synthesized], base_loop, log: list[str]) -> dict[str, dict]:
@@ -464,7 +480,8 @@ def render_report(rep: Reproduction, figures: list[str]) -> str:
         lines += _extra_lines(rep)
     lines += _baseline_lines(rep)
     lines += ["## Settling criterion", "",
-              "Settled once |θ| ≤ 0.05 rad, |s1| ≤ 0.02 m and |y1| ≤ 0.02 m hold until the end "
+              f"Settled once |θ| ≤ {pj.SETTLE_THETA:g} rad, |s1| ≤ {pj.SETTLE_POS:g} m and "
+              f"|y1| ≤ {pj.SETTLE_POS:g} m hold until the end "
               "(the second column drops s1: with u = ṡ on a straight line ṡ1 = u(cos θ − 1) ≤ 0, "
               "so a robot behind its target cannot catch up at the kinematic level).", "",
               "## Figures", ""] + [f"- `{f}`" for f in figures] + [

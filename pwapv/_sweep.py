@@ -72,28 +72,9 @@ def run_sweep(args: argparse.Namespace) -> int:
     **Raises:** `InputError` / `ValueError` subclasses (exit 2) for bad configs, files or
     controllers, before anything slow; `NotCertified` (exit 3) under `require_certified`.
     """
-    cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
-    cfg.check_size(limit_value(getattr(args, "max_memory", None), "--max-memory",
-                               DEFAULT_MAX_MEMORY_GB),
-                   limit_value(getattr(args, "max_steps", None), "--max-steps",
-                               DEFAULT_MAX_STEPS, integer=True))
-    if getattr(args, "baseline", None):
-        # through the config, so the file records it and --resume checks it
-        raw = json.loads(cfg.to_json())
-        cfg = pj.SweepConfig.from_dict({**raw, "simulation": {**raw["simulation"],
-                                                              "law": args.baseline}})
+    cfg = _config(args)
     out = _check_out(args)
-    artifact = load_artifact(args.controller)
-    sha = artifact_hash(args.controller)
-    if cfg.simulation["law"] == "pwapv" and not trusted_certificate(args, "sweep", artifact,
-                                                                     args.controller):
-        text = "the controller artifact is not certified (certificate.certified = false)"
-        if getattr(args, "require_certified", False):
-            raise NotCertified(f"--controller '{args.controller}': {text}, and "
-                               f"--require-certified was given")
-        note(args, "sweep", text)
-    for problem in cfg.design_problems(artifact["path"]):  # the words simulate uses
-        warn(f"the profiles' {problem}; the controller's design does not cover it")
+    artifact, sha = _controller(args, cfg)
     cpu = cfg.simulation["cpu_devices"]
     if cfg.simulation["sharding"] == "auto":  # before JAX starts: one CPU device per core
         pj.split_host_cpu(None if cpu == "auto" else cpu)
@@ -118,8 +99,48 @@ def run_sweep(args: argparse.Namespace) -> int:
     if jax.process_index() != 0:
         return 0
     ds = pj.open_sweep(out, complete=True)
-    s = pj.summary(ds["converged"].values, ds["failed"].values)
-    print(f"pwapv sweep: wrote {out}: {s['trials']:,} pairs, converged {s['converged']:,} "
-          f"({s['interval'].describe(percent=True)}), failed {s['failed']}")
-    print(f"  converged = {pj.sweep_definition_text(cfg)}")
+    for line in outcome_lines(out, cfg, pj.summary(ds["converged"].values, ds["failed"].values)):
+        print(line)
     return 0
+
+
+def _config(args: argparse.Namespace) -> pj.SweepConfig:
+    """The sweep config of `args.config`, its size checked against the limits and
+    `--baseline` applied. **Raises:** `InputError` subclasses naming the key or option."""
+    cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
+    cfg.check_size(limit_value(getattr(args, "max_memory", None), "--max-memory",
+                               DEFAULT_MAX_MEMORY_GB),
+                   limit_value(getattr(args, "max_steps", None), "--max-steps",
+                               DEFAULT_MAX_STEPS, integer=True))
+    if getattr(args, "baseline", None):
+        # through the config, so the file records it and --resume checks it
+        raw = json.loads(cfg.to_json())
+        cfg = pj.SweepConfig.from_dict({**raw, "simulation": {**raw["simulation"],
+                                                              "law": args.baseline}})
+    return cfg
+
+
+def _controller(args: argparse.Namespace, cfg: pj.SweepConfig):
+    """The `--controller` artifact and its file's SHA-256, with a note (or `NotCertified`
+    under `--require-certified`) when it is not certified and warnings where the profiles
+    leave its design."""
+    artifact = load_artifact(args.controller)
+    sha = artifact_hash(args.controller)
+    if cfg.simulation["law"] == "pwapv" and not trusted_certificate(args, "sweep", artifact,
+                                                                     args.controller):
+        text = "the controller artifact is not certified (certificate.certified = false)"
+        if getattr(args, "require_certified", False):
+            raise NotCertified(f"--controller '{args.controller}': {text}, and "
+                               f"--require-certified was given")
+        note(args, "sweep", text)
+    for problem in cfg.design_problems(artifact["path"]):  # the words simulate uses
+        warn(f"the profiles' {problem}; the controller's design does not cover it")
+    return artifact, sha
+
+
+def outcome_lines(out: Path, cfg: pj.SweepConfig, s: dict) -> list[str]:
+    """The closing lines of `pwapv sweep`: what was written, the converged count with its
+    interval (`s` = `pj.summary`'s dict) and the definition of converged."""
+    return [f"pwapv sweep: wrote {out}: {s['trials']:,} pairs, converged {s['converged']:,} "
+            f"({s['interval'].describe(percent=True)}), failed {s['failed']}",
+            f"  converged = {pj.sweep_definition_text(cfg)}"]

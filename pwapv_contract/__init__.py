@@ -24,6 +24,7 @@ from ._artifact import (
     Motor as Motor,
     PathSpec as PathSpec,
     save_artifact as save_artifact,
+    TARGET_MODES as TARGET_MODES,
     validate_artifact as validate_artifact,
     Vehicle as Vehicle,
 )
@@ -45,6 +46,7 @@ from ._limits import (
     limit_value as limit_value,
     state_bound as state_bound,
     state_bound_text as state_bound_text,
+    STATE_UNITS as STATE_UNITS,
 )
 from ._schema import (
     above as above,

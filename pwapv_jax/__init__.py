@@ -42,6 +42,8 @@ from ._metrics import (
     gain_usability as gain_usability,
     INCLUDE_S1 as INCLUDE_S1,
     peaks as peaks,
+    SETTLE_POS as SETTLE_POS,
+    SETTLE_THETA as SETTLE_THETA,
     settling_time as settling_time,
 )
 from ._model import (

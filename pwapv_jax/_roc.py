@@ -15,12 +15,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pwapv_contract import STATE_UNITS
+
 from ._evaluate import ProfileBatch, stack_profiles
 from ._paths import random_profile
 
 
 IC_AXES = ("theta", "s1", "y1", "u", "r")  # u, r: optional higher-level states [m/s, rad/s]
-UNITS = {"theta": "rad", "s1": "m", "y1": "m", "u": "m/s", "r": "rad/s"}
+UNITS = {a: STATE_UNITS[a] for a in IC_AXES}
 
 
 PROFILE_SEED_STRIDE = 1 << 16  # profile seeds of evaluation set s: s·stride + j, j < stride
@@ -367,50 +369,74 @@ def plot_maps(ic: Mapping[str, np.ndarray], converged: np.ndarray,
 
     at = {"theta": 0.0, "s1": 0.0, **(at or {})}
     slab = slab or {}
+    maps = roc_maps(converged, settling_time, len(ic["theta"]))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    # float with NaN for pairs not computed (an interrupted sweep), which are left out
-    conv = np.asarray(converged, float).reshape(-1, len(ic["theta"]))
-    st = np.asarray(settling_time, float).reshape(conv.shape)
-    n_prof = conv.shape[0]
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns stay NaN
-        frac = np.nanmean(conv, axis=0)
-        med = np.nanmedian(np.where(conv == 1, st, np.nan), axis=0)
-    never = frac == 0
-    # the fraction over P profiles takes P + 1 values: one colour each
-    frac_cmap = plt.get_cmap("RdYlGn", n_prof + 1)
     paths = []
-    for xa, fixed, name in (("theta", "s1", "roc_theta_y1.png"), ("s1", "theta",
-                                                                   "roc_s1_y1.png")):
-        mask = _slice_mask(np.asarray(ic[fixed]), at[fixed], slab.get(fixed))
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
-        xs, ys = np.asarray(ic[xa])[mask], np.asarray(ic["y1"])[mask]
-        for ax, val, label, cmap, lim in (
-                (axes[0], frac[mask], f"converged fraction over {n_prof} profiles", frac_cmap,
-                 (-0.5 / n_prof, 1 + 0.5 / n_prof)),
-                (axes[1], med[mask], "median settling time of converged pairs [s]",
-                 "viridis", (None, None))):
-            ax.set_facecolor("0.85")  # grey: no value (not computed, or never converged)
-            sc = ax.scatter(xs, ys, c=val, cmap=cmap, vmin=lim[0], vmax=lim[1], s=36,
-                            marker="s", edgecolors="none")
-            fig.colorbar(sc, ax=ax, label=label)
-            ax.set_xlabel(f"{xa}_0 [{UNITS[xa]}]")
-            ax.set_ylabel("y1_0 [m]")
-        nv = never[mask]
-        if nv.any():  # shown, not dropped: the settling panel has no value for them
-            axes[1].scatter(xs[nv], ys[nv], marker="x", c="k", s=20,
-                            label=f"never converged ({int(nv.sum())})")
-            axes[1].legend(fontsize=8, loc="upper right")
-        where = (f"{fixed}_0 = {np.asarray(ic[fixed])[mask][0]:+.3g}" if slab.get(fixed) is None
-                 and mask.any() else f"|{fixed}_0 − {at[fixed]:g}| ≤ {slab.get(fixed)}")
-        fig.suptitle(f"{title} region of convergence, {where} ({int(mask.sum())} ICs × "
-                     f"{conv.shape[0]} profiles)".strip())
+    for xa, fixed, name in (("theta", "s1", "roc_theta_y1.png"),
+                            ("s1", "theta", "roc_s1_y1.png")):
+        fig = _map_figure(plt, maps, ic, xa, fixed, at, slab.get(fixed), title)
         path = out_dir / name
         fig.savefig(path, dpi=110)
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+class RocMaps(NamedTuple):
+    """What the ROC maps show, per initial condition (I,): the converged fraction over the
+    `n_prof` profiles, the median settling time [s] of the converged pairs (NaN: none) and
+    whether no profile converged."""
+
+    frac: np.ndarray
+    median_settling: np.ndarray
+    never: np.ndarray
+    n_prof: int
+
+
+def roc_maps(converged: np.ndarray, settling_time: np.ndarray, n_ic: int) -> RocMaps:
+    """The values of `plot_maps`: `converged`, `settling_time` are (P, I) (or flat P·I),
+    NaN for pairs not computed (an interrupted sweep), which are left out."""
+    conv = np.asarray(converged, float).reshape(-1, n_ic)
+    st = np.asarray(settling_time, float).reshape(conv.shape)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns stay NaN
+        frac = np.nanmean(conv, axis=0)
+        med = np.nanmedian(np.where(conv == 1, st, np.nan), axis=0)
+    return RocMaps(frac, med, frac == 0, conv.shape[0])
+
+
+def _map_figure(plt, maps: RocMaps, ic: Mapping[str, np.ndarray], xa: str, fixed: str,
+                at: Mapping[str, float], slab: float | None, title: str):
+    """One ROC slice (axis `xa` × y1_0 at `fixed` ≈ at[fixed]) as a figure of two panels:
+    the converged fraction and the median settling time. Rendering only."""
+    n_prof = maps.n_prof
+    # the fraction over P profiles takes P + 1 values: one colour each
+    frac_cmap = plt.get_cmap("RdYlGn", n_prof + 1)
+    mask = _slice_mask(np.asarray(ic[fixed]), at[fixed], slab)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    xs, ys = np.asarray(ic[xa])[mask], np.asarray(ic["y1"])[mask]
+    for ax, val, label, cmap, lim in (
+            (axes[0], maps.frac[mask], f"converged fraction over {n_prof} profiles", frac_cmap,
+             (-0.5 / n_prof, 1 + 0.5 / n_prof)),
+            (axes[1], maps.median_settling[mask], "median settling time of converged pairs [s]",
+             "viridis", (None, None))):
+        ax.set_facecolor("0.85")  # grey: no value (not computed, or never converged)
+        sc = ax.scatter(xs, ys, c=val, cmap=cmap, vmin=lim[0], vmax=lim[1], s=36,
+                        marker="s", edgecolors="none")
+        fig.colorbar(sc, ax=ax, label=label)
+        ax.set_xlabel(f"{xa}_0 [{UNITS[xa]}]")
+        ax.set_ylabel("y1_0 [m]")
+    nv = maps.never[mask]
+    if nv.any():  # shown, not dropped: the settling panel has no value for them
+        axes[1].scatter(xs[nv], ys[nv], marker="x", c="k", s=20,
+                        label=f"never converged ({int(nv.sum())})")
+        axes[1].legend(fontsize=8, loc="upper right")
+    where = (f"{fixed}_0 = {np.asarray(ic[fixed])[mask][0]:+.3g}" if slab is None
+             and mask.any() else f"|{fixed}_0 − {at[fixed]:g}| ≤ {slab}")
+    fig.suptitle(f"{title} region of convergence, {where} ({int(mask.sum())} ICs × "
+                 f"{n_prof} profiles)".strip())
+    return fig
 
 
 def _certificate_region(artifact: Mapping) -> tuple[str, bool]:

@@ -671,12 +671,8 @@ def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
     """
     import xarray as xr
 
-    from ._roc import UNITS
-
     P, I = problem.profiles.size, len(problem.x0s)
-    level = cfg.simulation["level"]
-    chunk = cfg.simulation["chunk_size"]
-    n_chunks = -(-P * I // chunk)
+    n_chunks = -(-P * I // cfg.simulation["chunk_size"])
     data = {k: (("profile", "ic"), np.full((P, I), np.nan)) for k in METRICS}
     data["profile_t"] = (("profile", "knot"), np.asarray(problem.profiles.t))
     data["profile_c"] = (("profile", "knot"), np.asarray(problem.profiles.c))
@@ -686,6 +682,19 @@ def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
     for k, a in enumerate(problem.ic_names):
         coords[IC_COORDS[a]] = ("ic", problem.ic_points[:, k])
     ds = xr.Dataset(data, coords=coords)
+    if problem.perturbations is not None:
+        _add_perturbation_vars(ds, cfg, problem.perturbations, P, I)
+    _describe(ds, cfg, problem.ic_names, artifact_sha, f32_report)
+    return ds
+
+
+def _describe(ds, cfg: SweepConfig, ic_names, artifact_sha: str,
+              f32_report: dict | None) -> None:
+    """The text of the sweep file, set on `ds` in place: every variable's long name, units
+    and netCDF encoding, and the global attributes (config, definitions, provenance)."""
+    from ._roc import UNITS
+
+    level = cfg.simulation["level"]
     for k in METRICS:
         long_name, units, extra = _METRIC_ATTRS[k]
         if k == "energy":
@@ -694,10 +703,8 @@ def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
         ds[k].attrs.update({"long_name": long_name, "units": units, **extra})
         dtype, fill = _ENCODING.get(k, ("float64", np.nan))
         ds[k].encoding.update({"dtype": dtype, "_FillValue": fill})
-    for a in problem.ic_names:
+    for a in ic_names:
         ds[IC_COORDS[a]].attrs.update({"long_name": _IC_LONG_NAMES[a], "units": UNITS[a]})
-    if problem.perturbations is not None:
-        _add_perturbation_vars(ds, cfg, problem.perturbations, P, I)
     fixed = {
         "profile": ("profile id (the index along the profile dimension)", "1"),
         "ic": ("initial-condition id (the index along the ic dimension)", "1"),
@@ -731,7 +738,7 @@ def empty_dataset(cfg: SweepConfig, problem: Problem, artifact_sha: str,
         "t_final": float(cfg.simulation["t_final"]),
         "pair_order": "profile-major: flat pair index = profile * n_ic + ic; chunk j holds "
                       "flat pairs [j*chunk_size, (j+1)*chunk_size)",
-        "chunk_size": int(chunk),
+        "chunk_size": int(cfg.simulation["chunk_size"]),
         "float32_validation": json.dumps(f32_report, sort_keys=True) if f32_report else "",
     })
     return ds
@@ -1036,10 +1043,11 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
 
 def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, mesh,
                   on_note, writer) -> None:
-    """`sweep` with the output lock held (by the writing process)."""
+    """`sweep` with the output lock held (by the writing process): plan, find what `out`
+    holds, create it afresh if needed, run the chunks not done, mark it complete."""
     import jax
 
-    from ._evaluate import check_dtype, evaluate, validate_dtype
+    from ._evaluate import check_dtype
     from ._sharding import make_mesh
 
     s = cfg.simulation
@@ -1060,66 +1068,88 @@ def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, 
             warnings.warn(note, UserWarning, stacklevel=3)
         else:
             on_note(note)
-    if jax.process_count() > 1:  # pragma: no cover - tested in a subprocess pair
-        from jax.experimental import multihost_utils
-
-        # every process has read the old file before process 0 replaces it
-        multihost_utils.sync_global_devices("pwapv sweep: state read")
+    _sync("pwapv sweep: state read")  # every process has read the old file before it goes
     if done is None:
         done = np.zeros(n_chunks, bool)
-        f32 = None
-        if s["dtype"] == "float32":
-            f32 = validate_dtype(problem.loop, problem.profiles, flat_x0, pidx,
-                                 problem.settings, subset=cfg.validation["float32_subset"],
-                                 chunk_size=min(cfg.validation["float32_subset"], 256),
-                                 perturbations=problem.perturbations)
-            if f32["converged_agreement"] < 1.0:
-                warnings.warn(f"float32 and float64 disagree on 'converged' for "
-                              f"{100 * (1 - f32['converged_agreement']):.1f} % of the "
-                              f"validation subset; consider dtype = \"float64\"",
-                              UserWarning, stacklevel=3)
+        f32 = _float32_report(cfg, problem, flat_x0, pidx)
         if writer:
             out.unlink(missing_ok=True)  # a header-less file found by --resume
             temp_path(out).unlink(missing_ok=True)  # a leftover of a stopped creation
             _create(out, empty_dataset(cfg, problem, artifact_sha, f32))
-    if jax.process_count() > 1:  # pragma: no cover - tested in a subprocess pair
-        from jax.experimental import multihost_utils
-
-        # nobody reads the file once process 0 opens it for writing (HDF5 locks it)
-        multihost_utils.sync_global_devices("pwapv sweep: file ready")
+    _sync("pwapv sweep: file ready")  # nobody reads the file once process 0 opens it (HDF5)
     _pause("renamed")
     f = SweepFile(out, I, s["chunk_size"]) if writer else None
     try:
-        todo = [j for j in range(len(done)) if not done[j]]
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        total = P * I
-        finished = int(sum(min(s["chunk_size"], total - j * s["chunk_size"])
-                           for j in range(len(done)) if done[j]))
-        with Progress(TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), _traj_rate_column(),
-                      TextColumn("ETA"), TimeRemainingColumn(), TimeElapsedColumn(),
-                      disable=not progress, transient=False) as bar:
-            task = bar.add_task("sweep", total=total, completed=finished)
-
-            def chunk_done(j, start, values):
-                if f is not None:
-                    f.write_chunk(j, start, values)
-                bar.advance(task, len(values["failed"]))
-                if on_chunk is not None:
-                    on_chunk(j)
-
-            evaluate(problem.loop, problem.profiles, flat_x0, pidx, problem.settings,
-                     chunk_size=s["chunk_size"], dtype=s["dtype"], mesh=mesh,
-                     on_chunk=chunk_done, chunks=todo, perturbations=problem.perturbations)
+        _run_chunks(cfg, problem, flat_x0, pidx, done, mesh, f, progress, on_chunk)
     finally:
         if f is not None:
             f.close()
     if writer:
         _mark_complete(out)
+
+
+def _sync(stage: str) -> None:
+    """All processes of a multi-process run meet here (nothing to do in one process)."""
+    import jax
+
+    if jax.process_count() > 1:  # pragma: no cover - tested in a subprocess pair
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(stage)
+
+
+def _float32_report(cfg: SweepConfig, problem: Problem, flat_x0: np.ndarray,
+                    pidx: np.ndarray) -> dict | None:
+    """`validate_dtype`'s float32-against-float64 report on the validation subset (None for a
+    float64 sweep); a `UserWarning` when they disagree on 'converged'."""
+    from ._evaluate import validate_dtype
+
+    if cfg.simulation["dtype"] != "float32":
+        return None
+    f32 = validate_dtype(problem.loop, problem.profiles, flat_x0, pidx, problem.settings,
+                         subset=cfg.validation["float32_subset"],
+                         chunk_size=min(cfg.validation["float32_subset"], 256),
+                         perturbations=problem.perturbations)
+    if f32["converged_agreement"] < 1.0:
+        warnings.warn(f"float32 and float64 disagree on 'converged' for "
+                      f"{100 * (1 - f32['converged_agreement']):.1f} % of the "
+                      f"validation subset; consider dtype = \"float64\"",
+                      UserWarning, stacklevel=4)
+    return f32
+
+
+def _run_chunks(cfg: SweepConfig, problem: Problem, flat_x0: np.ndarray, pidx: np.ndarray,
+                done: np.ndarray, mesh, f: SweepFile | None, progress: bool, on_chunk) -> None:
+    """Evaluate the chunks not `done`, each written to `f` (None: not the writer) as it
+    finishes, under a rich progress bar (trajectories/s, ETA) when `progress`."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from ._evaluate import evaluate
+
+    s = cfg.simulation
+    todo = [j for j in range(len(done)) if not done[j]]
+    total = len(flat_x0)
+    finished = int(sum(min(s["chunk_size"], total - j * s["chunk_size"])
+                       for j in range(len(done)) if done[j]))
+    with Progress(TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), _traj_rate_column(),
+                  TextColumn("ETA"), TimeRemainingColumn(), TimeElapsedColumn(),
+                  disable=not progress, transient=False) as bar:
+        task = bar.add_task("sweep", total=total, completed=finished)
+
+        def chunk_done(j, start, values):
+            if f is not None:
+                f.write_chunk(j, start, values)
+            bar.advance(task, len(values["failed"]))
+            if on_chunk is not None:
+                on_chunk(j)
+
+        evaluate(problem.loop, problem.profiles, flat_x0, pidx, problem.settings,
+                 chunk_size=s["chunk_size"], dtype=s["dtype"], mesh=mesh,
+                 on_chunk=chunk_done, chunks=todo, perturbations=problem.perturbations)

@@ -103,6 +103,18 @@ def test_initial_condition_designs():
         roc.to_state_x0(("theta", "s1", "y1", "u", "r"), np.zeros((2, 5)), "kinematic")
 
 
+def test_roc_maps_values_by_hand():
+    # 3 profiles x 2 ICs; NaN = not computed (left out). IC 0: converged in 2 of the 2
+    # computed profiles at 10 and 30 s; IC 1: converged in none of 3.
+    conv = np.array([[1.0, 0.0], [np.nan, 0.0], [1.0, 0.0]])
+    st = np.array([[10.0, np.nan], [np.nan, np.nan], [30.0, 5.0]])
+    maps = roc.roc_maps(conv, st, 2)
+    np.testing.assert_array_equal(maps.frac, [1.0, 0.0])
+    np.testing.assert_array_equal(maps.median_settling, [20.0, np.nan])  # 5 s: not converged
+    np.testing.assert_array_equal(maps.never, [False, True])
+    assert maps.n_prof == 3
+    assert roc.roc_maps(conv.ravel(), st.ravel(), 2).frac.tolist() == [1.0, 0.0]  # flat P*I
+
 def test_maps_and_report_section(robust, tmp_path):
     art, ctl = robust
     names, pts = roc.ic_grid({"theta": [-3, 3], "s1": [-1, 1], "y1": [-1, 1]},
