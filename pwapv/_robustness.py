@@ -381,16 +381,25 @@ class Cell:
 
 @dataclass(frozen=True)
 class Kept:
-    """The summary of one (controller, axis): the nominal fraction, `through` (the most
-    severe level up to which every level keeps >= threshold x nominal: a level's text,
-    "none" or "all levels", or "undefined" when the nominal fraction is 0 or NaN), and
-    `breaks` (the first level below, or None)."""
+    """The summary of one (controller, axis): the nominal fraction, and two readings of
+    "keeps >= threshold x nominal".
+
+    - Point estimates: `through` (the most severe level up to which every level's fraction
+      >= threshold x the nominal fraction: a level's text, "none" or "all levels", or
+      "undefined" when the nominal fraction is 0 or NaN) and `breaks` (the first level
+      below, or None).
+    - Intervals (`interval_verdict`): `shown_through` (the most severe level up to which
+      every level is shown to keep; same texts) and `shown_below` (the first level shown to
+      be below, or None).
+    """
 
     controller: str
     axis: str
     nominal: float
     through: str
     breaks: str | None
+    shown_through: str = "undefined"
+    shown_below: str | None = None
 
 
 @dataclass(frozen=True)
@@ -442,14 +451,54 @@ def kept_through(axis: Axis, fractions: list[float], threshold: float
     return "all levels", None
 
 
+KEEPS, BELOW, UNDECIDED = "keeps", "below", "undecided"
+
+
+def interval_verdict(level: Cell, nominal: Cell, threshold: float) -> str:
+    """Whether a level's converged fraction keeps >= threshold x the nominal one, read from
+    both intervals (each the cell's [`low`, `high`]):
+
+    - "keeps" when even the level's lower end is >= threshold x the nominal's upper end;
+    - "below" when even the level's upper end is < threshold x the nominal's lower end;
+    - "undecided" otherwise (the intervals allow both; NaN ends give "undecided").
+
+    Two separate intervals are compared, not an interval of the ratio, and the levels share
+    their seeded pairs: so the verdicts are conservative (a verdict other than "undecided"
+    is a difference larger than either interval's own width allows).
+    """
+    if level.low >= threshold * nominal.high:
+        return KEEPS
+    if level.high < threshold * nominal.low:
+        return BELOW
+    return UNDECIDED
+
+
+def shown_through(axis: Axis, verdicts: list[str], nominal: float) -> tuple[str, str | None]:
+    """(`shown_through`, `shown_below`) of `Kept` from the `interval_verdict`s of an axis's
+    levels after the nominal one: the most severe level up to which every level "keeps"
+    ("none", "all levels", or "undefined" when the `nominal` fraction is 0 or NaN), and the
+    first level "below" (None if none is)."""
+    if not (nominal > 0):
+        return "undefined", None
+    below = next((axis.level_text(k) for k, v in enumerate(verdicts, 1) if v == BELOW), None)
+    for k, v in enumerate(verdicts, 1):
+        if v != KEEPS:
+            return ("none" if k == 1 else axis.level_text(k - 1)), below
+    return "all levels", below
+
+
 def summarize(result: StudyResult) -> StudyResult:
-    """`result` with its summary: for each controller and axis, `kept_through`."""
+    """`result` with its summary: for each controller and axis, `kept_through` on the point
+    estimates and `shown_through` on the intervals."""
     kept = []
     for c in result.controllers:
         for axis in result.axes:
-            fr = [result.cell(axis.name, k, c).fraction for k in range(len(axis.levels))]
+            cells = [result.cell(axis.name, k, c) for k in range(len(axis.levels))]
+            fr = [x.fraction for x in cells]
             through, breaks = kept_through(axis, fr, result.threshold)
-            kept.append(Kept(c, axis.name, fr[0], through, breaks))
+            verdicts = [interval_verdict(x, cells[0], result.threshold) for x in cells[1:]]
+            kept.append(Kept(c, axis.name, fr[0], through, breaks,
+                             *shown_through(axis, verdicts, fr[0])))
     return StudyResult(result.axes, result.controllers, result.cells, result.threshold,
                        tuple(kept))
 
@@ -479,16 +528,19 @@ def axis_table(result: StudyResult, axis: Axis) -> str:
     """The Markdown table of one axis: a row per (level, controller)."""
     rows = [f"| {axis.key} | controller | converged [95 % CI] | of nominal | failed | "
             f"median settling [s] | peak abs V median / p99 [V] | peak abs V ≤ "
-            f"{V_CLAIM:g} V |", "|---|---|---|---|---|---|---|---|"]
+            f"{V_CLAIM:g} V | intervals |", "|---|---|---|---|---|---|---|---|---|"]
     for k in range(len(axis.levels)):
         for c in result.controllers:
             x = result.cell(axis.name, k, c)
-            nom = result.cell(axis.name, 0, c).fraction
+            nominal = result.cell(axis.name, 0, c)
+            nom = nominal.fraction
             share = x.fraction / nom if nom > 0 else math.nan
+            verdict = ("nominal" if k == 0 else "—" if not nom > 0 else
+                       interval_verdict(x, nominal, result.threshold))
             rows.append(f"| {x.level} | {c} | {x.fraction:.3f} [{x.low:.3f}, {x.high:.3f}] "
                         f"| {_f(share, '.2f')} | {x.failed} | {_f(x.settling_median, '.1f')} "
                         f"| {_f(x.v_median, '.3g')} / {_f(x.v_p99, '.3g')} | "
-                        f"{_f(x.v_share, '.3f')} |")
+                        f"{_f(x.v_share, '.3f')} | {verdict} |")
     return "\n".join(rows)
 
 
@@ -497,11 +549,13 @@ def summary_table(result: StudyResult) -> str:
     >= threshold of the nominal converged fraction."""
     pct = f"{100 * result.threshold:g} %"
     rows = [f"| controller | axis (key) | nominal converged | keeps ≥ {pct} of nominal "
-            f"through | first level below |", "|---|---|---|---|---|"]
+            f"through | first level below | intervals: shown to keep through | intervals: "
+            f"first level shown below |", "|---|---|---|---|---|---|---|"]
     keys = {a.name: a.key for a in result.axes}
     for x in result.kept:
         rows.append(f"| {x.controller} | {x.axis} ({keys[x.axis]}) | {x.nominal:.3f} | "
-                    f"{x.through} | {x.breaks or '—'} |")
+                    f"{x.through} | {x.breaks or '—'} | {x.shown_through} | "
+                    f"{x.shown_below or '—'} |")
     return "\n".join(rows)
 
 
@@ -513,7 +567,13 @@ def render_report(result: StudyResult, figures: dict[str, str], header: str) -> 
              f"of the same controller's nominal fraction (the axis's first level). \"keeps "
              f"through\" is the most severe level up to which every level keeps; \"none\": "
              f"already the first level after the nominal one does not; \"all levels\": "
-             f"every level does; \"undefined\": the nominal fraction is 0.\n",
+             f"every level does; \"undefined\": the nominal fraction is 0. The point "
+             f"estimates ignore the intervals; the last two columns read the intervals "
+             f"instead: a level is shown to keep when its interval's lower end is at least "
+             f"{pct} of the nominal interval's upper end, and shown below when its upper end "
+             f"is under {pct} of the nominal's lower end; otherwise the intervals do not "
+             f"decide (\"undecided\" in the axis tables). Two separate intervals are "
+             f"compared, so these verdicts are conservative.\n",
              summary_table(result) + "\n"]
     for axis in result.axes:
         parts += [f"## Axis `{axis.name}` ({axis.key})\n",

@@ -1,5 +1,6 @@
 """`pwapv robustness`: the study command, its files, its summary logic, resume and errors."""
 
+import dataclasses
 import json
 import math
 import re
@@ -15,6 +16,7 @@ from pwapv import cli
 from pwapv._robustness import (
     Axis,
     Cell,
+    interval_verdict,
     kept_through,
     load_study,
     render_report,
@@ -119,6 +121,43 @@ def test_summary_against_hand_computed_fractions():
     assert "| 12 | a | 0.449 [0.349, 0.549] | 0.90 |" in report  # 0.449 / 0.5 = 0.898
     # another threshold moves the breakdown: at 0.95, b breaks at 12 V (0.75 < 0.76)
     assert kept_through(axis, [0.8, 0.9, 0.75, 0.73], 0.95) == ("20", "12")
+
+
+def test_interval_rule_against_hand_computed_intervals():
+    axis = Axis("sat", "simulation.saturation", ("off", 20.0, 12.0, 8.0))
+    # (fraction, low, high) per level, nominal first; threshold 0.9
+    given = {
+        # nominal [0.7, 0.9]: keeps needs low >= 0.81, below needs high < 0.63
+        "a": [(0.8, 0.7, 0.9), (0.88, 0.82, 0.95), (0.6, 0.5, 0.7), (0.45, 0.3, 0.6)],
+        # 4 profiles: nominal [0.75, 1]; 0.95 keeps by point, the intervals cannot decide
+        "b": [(1.0, 0.75, 1.0), (0.95, 0.7, 1.0), (0.95, 0.7, 1.0), (0.9, 0.6, 1.0)],
+        # every level shown to keep: low >= 0.9 x 0.5 = 0.45
+        "c": [(0.45, 0.4, 0.5), (0.5, 0.46, 0.54), (0.5, 0.47, 0.53), (0.48, 0.45, 0.51)],
+        "d": [(0.0, 0.0, 0.2)] * 4,  # nothing converges nominally
+    }
+    cells = tuple(Cell(axis.name, k, axis.level_text(k), c, f"{c}.nc", f, lo, hi, "hand",
+                       100, 0, 10.0, 5.0, 9.0, 0.5)
+                  for c, rows in given.items() for k, (f, lo, hi) in enumerate(rows))
+    result = summarize(StudyResult((axis,), tuple(given), cells, 0.9))
+    got = {k.controller: (k.through, k.breaks, k.shown_through, k.shown_below)
+           for k in result.kept}
+    assert got == {"a": ("20", "12", "20", "8"),            # point breaks at 12 (0.6 < 0.72)
+                   "b": ("all levels", None, "none", None),
+                   "c": ("all levels", None, "all levels", None),
+                   "d": ("undefined", None, "undefined", None)}
+    verdicts = [interval_verdict(result.cell("sat", k, "a"), result.cell("sat", 0, "a"), 0.9)
+                for k in (1, 2, 3)]
+    assert verdicts == ["keeps", "undecided", "below"]
+    table = summary_table(result)
+    assert "| a | sat (simulation.saturation) | 0.800 | 20 | 12 | 20 | 8 |" in table
+    assert "| b | sat (simulation.saturation) | 1.000 | all levels | — | none | — |" in table
+    report = render_report(result, {"sat": "fig_sat.png"}, "hand-made")
+    for level, verdict in (("off", "nominal"), ("20", "keeps"), ("12", "undecided"),
+                           ("8", "below")):
+        assert re.search(rf"\| {level} \| a \| .* \| {verdict} \|", report), (level, verdict)
+    # NaN interval ends decide nothing
+    nan = dataclasses.replace(result.cell("sat", 1, "a"), low=math.nan, high=math.nan)
+    assert interval_verdict(nan, result.cell("sat", 0, "a"), 0.9) == "undecided"
 
 
 def test_resume_after_an_interruption_skips_finished_sweeps(tmp_path, capsys, monkeypatch):
