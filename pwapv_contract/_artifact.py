@@ -38,7 +38,6 @@ ABSURD_ENTRY = 1e6
 ALPHA_RANGE = (0.0, 1.0)
 # The integrity field: what it covers and which scheme wrote it (docs/artifact.md).
 INTEGRITY_SCHEME = "sha256/canonical-1"
-INTEGRITY = ("intact", "modified after synthesis", "absent")
 
 
 class ArtifactError(InputError):

@@ -19,13 +19,10 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from pwapv_contract import ArtifactError
+from pwapv_contract import ArtifactError, TARGET_MODES
 
 from ._controller import _mm, _select, PWAPVController
 from ._custom_types import KinState, RegionIndex, RegionMatrices, Scalar, ScalarLike
-
-
-TARGET_MODES = ("fixed", "soeanto", "lmi")
 
 
 class Target(eqx.Module):

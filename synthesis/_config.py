@@ -23,6 +23,7 @@ from pwapv_contract import (
     read_config,
     Rule,
     Schema,
+    TARGET_MODES,
     thesis,
     with_defaults,
     within,
@@ -32,7 +33,6 @@ from pwapv_contract import (
 FORMULATIONS = ("thesis", "two-sided", "robust")
 RECOMMENDED = "robust"
 APPROXIMATION_METHODS = ("fit", "thesis-table")
-TARGET_MODES = ("fixed", "soeanto", "lmi")
 TRADEOFFS = ("region-first", "gains-first", "margin")
 VT_FORMULATION = "virtual-target"  # parameters.formulation of the new target modes
 
