@@ -44,7 +44,7 @@ from ._model import (
     wheel_rates,
 )
 from ._paths import CurvatureProfile
-from ._perturb import Perturbation
+from ._perturb import Perturbation, perturbed_field
 from ._target import Target
 
 
@@ -121,33 +121,24 @@ class SoeantoLoop(eqx.Module):
             self.perturbation.true_plant(self.plant)
 
     def _perturbed_field(self, x: State, c, dc_ds, t) -> tuple[State, Pair]:
-        """`field_and_voltage` of the perturbed robot: the law on `plant`, the dynamics on
-        `true_plant`, the torque limit and disturbance (dynamic, actuator), the slip on ẏ1."""
+        """`field_and_voltage` of the perturbed robot: the law on `plant` at the measured
+        state (or the held command), the dynamics on `true_plant`, the torque limit and
+        disturbance (dynamic, actuator), the slip on ẏ1 (`_perturb.perturbed_field`)."""
         if t is None:
             raise ValueError("SoeantoLoop.field: a loop with a perturbation needs the time t "
                              "(the torque disturbance depends on it)")
-        pert, true = self.perturbation, self.true_plant
-        slip = jnp.stack([0.0, 0.0, 1.0]).astype(x.dtype) * pert.slip
+        return perturbed_field(self, x, c, dc_ds, t)
 
-        def x2_dot(T_wheel, x2):
-            u, r, x1 = x2[0], x2[1], x2[2:5]
-            return jnp.concatenate([body_accelerations(true, T_wheel),
-                                    self.kinematics(x1, u, r, c) + slip,
-                                    self.target_speed(x1, u)[None]])
-
-        none = jnp.zeros(2, x.dtype)
+    def _command(self, xm: State, c: ScalarLike, dc_ds: ScalarLike) -> tuple[Input, Scalar]:
+        """(the level's law output at the measured state `xm`; the target's speed ṡ)."""
+        x1 = self.kinematic_state(xm)
         if self.level == "kinematic":
-            x1, u = x[:3], self.plant.speed
-            return jnp.concatenate([self.kinematics(x1, u, self.r_des(x1, u, c), c) + slip,
-                                    self.target_speed(x1, u)[None]]), none
-        d = pert.torque_disturbance(t)
+            u = self.plant.speed
+            return self.r_des(x1, u, c)[None], self.target_speed(x1, u)
+        s_dot = self.target_speed(x1, xm[self.n_state - 6])
         if self.level == "dynamic":
-            return x2_dot(pert.limit(self.torque_law(x, c, dc_ds)) + d, x), none
-        T, x2 = x[:2], x[2:]
-        V_cmd = self.voltage_law(x, c, dc_ds)
-        V, _ = self.applied_voltage(V_cmd)
-        T_dot = motor_torque_rates(true, T, V, wheel_rates(true, x2[0], x2[1]))
-        return jnp.concatenate([T_dot, x2_dot(T + d, x2)]), V_cmd
+            return self.torque_law(xm, c, dc_ds), s_dot
+        return self.voltage_law(xm, c, dc_ds), s_dot
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -284,15 +275,21 @@ class SoeantoLoop(eqx.Module):
                    ) -> tuple[Input, Scalar, RegionIndex, Flag]:
         """(the level's inputs (applied voltages at the actuator level), r_des, region = −1,
         voltage-clip flag) at one state."""
+        pert = self.perturbation
+        if pert is not None and pert.sampled:
+            x = pert.measure(x)  # what the law reads; under a hold the command is held
+        held = pert.command()[0] if pert is not None and pert.digital else None
         if self.level == "kinematic":
             rd = self.r_des(x[:3], self.plant.speed, c)
-            return rd[None], rd, jnp.asarray(-1), jnp.asarray(False)
+            return (rd[None] if held is None else held), rd, jnp.asarray(-1), \
+                jnp.asarray(False)
         x2 = x[2:] if self.level == "actuator" else x
         rd = self.r_des(x2[2:5], x2[0], c)
         if self.level == "actuator":
-            V, clipped = self.applied_voltage(self.voltage_law(x, c, dc_ds))
+            V, clipped = self.applied_voltage(self.voltage_law(x, c, dc_ds) if held is None
+                                              else held)
             return V, rd, jnp.asarray(-1), clipped
-        T = self.torque_law(x, c, dc_ds)
+        T = self.torque_law(x, c, dc_ds) if held is None else held
         if self.perturbation is None:
             return T, rd, jnp.asarray(-1), jnp.asarray(False)
         limit = self.perturbation.torque_limit  # the applied torques, and the limit's flag

@@ -45,7 +45,7 @@ from ._model import (
     wheel_rates,
 )
 from ._paths import CurvatureProfile
-from ._perturb import Perturbation
+from ._perturb import Perturbation, perturbed_field
 from ._target import Target
 
 
@@ -196,38 +196,24 @@ class ClosedLoop(eqx.Module):
 
     def _perturbed_field(self, x: State, c: ScalarLike, c_dot: ScalarLike,
                          t: ScalarLike | None) -> tuple[State, Pair]:
-        """`field_and_voltage` of the perturbed robot: the laws on the design `plant`, the
-        dynamics on `true_plant`, the torque limit and disturbance, the slip on ẏ1."""
+        """`field_and_voltage` of the perturbed robot: the laws on the design `plant` at the
+        measured state (or the held command), the dynamics on `true_plant`, the torque limit
+        and disturbance, the slip on ẏ1 (`_perturb.perturbed_field`)."""
         if t is None:
             raise ValueError("ClosedLoop.field: a loop with a perturbation needs the time t "
                              "(the torque disturbance depends on it)")
-        pert, p, true = self.perturbation, self.plant, self.true_plant
-        slip = jnp.stack([0.0, 0.0, 1.0]).astype(x.dtype) * pert.slip
-        none = jnp.zeros(2, x.dtype)
+        return perturbed_field(self, x, c, c_dot, t)
+
+    def _command(self, xm: State, c: ScalarLike, c_dot: ScalarLike) -> tuple[Input, Scalar]:
+        """(the level's law output at the measured state `xm`: r_des (1,), the torques or
+        the unclipped voltages (2,); the target's speed ṡ [m/s] there)."""
+        x1 = self.kinematic_state(xm)
         if self.level == "kinematic":
-            x1 = x[:3]
-            s_dot = self.s_dot(x1, p.speed, c)
-            x1_dot = kinematics(x1, p.speed, self.r_des(x1, c), c, s_dot) + slip
-            return (jnp.concatenate([x1_dot, s_dot[None]]) if self.target.designed
-                    else x1_dot), none
-
-        def x2_dot(T_wheel, x2):
-            # the robot's mechanics under the wheel torques T_wheel, and the slip
-            u, r, x1 = x2[0], x2[1], x2[2:5]
-            s_dot = self.s_dot(x1, u, c)
-            parts = [body_accelerations(true, T_wheel), kinematics(x1, u, r, c, s_dot) + slip]
-            if self.target.designed:
-                parts.append(s_dot[None])
-            return jnp.concatenate(parts)
-
-        d = pert.torque_disturbance(t)
+            return self.r_des(x1, c)[None], self.s_dot(x1, self.plant.speed, c)
+        s_dot = self.s_dot(x1, xm[self._kin - 2], c)
         if self.level == "dynamic":
-            return x2_dot(pert.limit(self.torque_law(x, c, c_dot)) + d, x), none
-        T, u, r = x[:2], x[2], x[3]
-        V_cmd = self.voltage_law(x, c, c_dot)
-        V, _ = self._actuate(V_cmd)
-        T_dot = motor_torque_rates(true, T, V, wheel_rates(true, u, r))
-        return jnp.concatenate([T_dot, x2_dot(T + d, x[2:])]), V_cmd
+            return self.torque_law(xm, c, c_dot), s_dot
+        return self.voltage_law(xm, c, c_dot), s_dot
 
     # ---- layout -----------------------------------------------------------------------
     @property
@@ -469,19 +455,24 @@ class ClosedLoop(eqx.Module):
     def outputs_at(self, x: State, c: ScalarLike, c_dot: ScalarLike
                    ) -> tuple[Input, Scalar, RegionIndex, Flag]:
         """`outputs` at curvature `c` [1/m] and rate `c_dot` [1/(m·s)] instead of a time."""
+        pert = self.perturbation
+        if pert is not None and pert.sampled:
+            x = pert.measure(x)  # what the laws read; under a hold the command is held
         x1 = self.kinematic_state(x)
         rd = self.r_des(x1, c)
         region = self.controller.region(x1)
+        held = pert.command()[0] if pert is not None and pert.digital else None
         if self.level == "kinematic":
-            return rd[None], rd, region, jnp.asarray(False)
+            return (rd[None] if held is None else held), rd, region, jnp.asarray(False)
         if self.level == "dynamic":
-            T = self.torque_law(x, c, c_dot)
+            T = self.torque_law(x, c, c_dot) if held is None else held
             if self.perturbation is None:
                 return T, rd, region, jnp.asarray(False)
             # the torque limit: the applied torques, and whether a wheel's is clipped
             limit = self.perturbation.torque_limit
             return self.perturbation.limit(T), rd, region, jnp.any(jnp.abs(T) > limit)
-        V, clipped = self.applied_voltage(self.voltage_law(x, c, c_dot))
+        V, clipped = self.applied_voltage(self.voltage_law(x, c, c_dot) if held is None
+                                          else held)
         return V, rd, region, clipped
 
     def initial_state(self, x0: State, profile: CurvatureProfile, t0: ScalarLike = 0.0

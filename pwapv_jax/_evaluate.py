@@ -53,7 +53,7 @@ from pwapv_contract import divides
 from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
-from ._integrate import curvature_at, fixed_step, fixed_step_at
+from ._integrate import at_sample, curvature_at, fixed_step, fixed_step_at, held_steps, sampled
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA
 from ._paths import CurvatureProfile
 
@@ -309,7 +309,8 @@ def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: Curvatu
     # region: any value of the right type (sample 0 counts no switch); any loop (the
     # baseline's too) gives its type through `outputs_at`
     c0, rate0 = loop.curvature_at(zero, x0, profile)
-    region = jnp.zeros((), jax.eval_shape(loop.outputs_at, x0, c0, rate0)[2].dtype)
+    probe = at_sample(loop, x0, zero, settings.dt, c0, rate0)[0] if sampled(loop) else loop
+    region = jnp.zeros((), jax.eval_shape(probe.outputs_at, x0, c0, rate0)[2].dtype)
     return _Carry(x=x0, region=region, power=zero,
                   finite=jnp.asarray(True), last_bad=jnp.asarray(-1), window_ok=jnp.asarray(True),
                   peak_r=low, peak_T=low, peak_V=low, energy=zero,
@@ -345,6 +346,21 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
     dtype = x.dtype
     dt = settings.dt.astype(dtype)
     se = settings.save_every
+    if sampled(loop):  # noise or a zero-order hold: samples held over the steps
+        js = k * se + jnp.arange(se)
+        if stages is None:
+            data = js.astype(dtype) * dt  # the steps' start times
+            step = lambda lp, y, t: fixed_step(lp, profile, t, y, dt, settings.method)  # noqa: E731
+            row = lambda y, t: (*loop.curvature_at(t, y, profile), t)  # noqa: E731
+        else:  # rows t, t + dt/2, t + dt of each step, [c, ċ, t]
+            data = stages[2 * np.arange(se)[:, None] + np.arange(3)]
+            step = lambda lp, y, st: fixed_step_at(lp, y, dt, st, settings.method)  # noqa: E731
+            row = lambda y, st: (st[0, 0], st[0, 1], st[0, 2])  # noqa: E731
+        c0, rate0, t0 = row(x, jax.tree.map(lambda a: a[0], data))
+        lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
+        c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
+        x = held_steps(loop, x, dt, js, data, step, row)
+        return eqx.tree_at(lambda cc: cc.x, c, x)
     if stages is None:
         t0 = k * (se * dt)
         c0, rate0 = loop.curvature_at(t0, x, profile)
@@ -368,6 +384,9 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
 def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry, c_end, rate_end) -> Metrics:
     """The `Metrics` of a carry after the last block, with sample n taken at curvature
     `c_end` and rate `rate_end` (those at t_final)."""
+    if sampled(loop):  # the samples a step from t_final would hold
+        t_end = settings.t_final.astype(c.x.dtype)
+        loop = at_sample(loop, c.x, t_end, settings.dt.astype(c.x.dtype), c_end, rate_end)[0]
     c = _take(settings, c, _sample(loop, settings, c.x, c_end, rate_end), settings.n_save)
     dtype = c.x.dtype
     n = settings.n_save

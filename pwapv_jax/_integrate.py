@@ -18,6 +18,8 @@ enters or leaves the clip within a step costs a local error of order dt there (a
 facet already does for RK4), which the measurement in README.md bounds.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -30,6 +32,7 @@ from ._closed_loop import ClosedLoop
 from ._custom_types import FlagPath, InputPath, Pair, RegionPath, State, StatePath, Times
 from ._model import body_accelerations, motor_torque_rates, wheel_rates
 from ._paths import CurvatureProfile
+from ._perturb import check_sampling
 
 
 class Trajectory(eqx.Module):
@@ -60,8 +63,14 @@ class Trajectory(eqx.Module):
 
 
 def _with_outputs(loop: ClosedLoop, profile: CurvatureProfile, ts: Times, xs: StatePath,
-                  num_steps, success) -> Trajectory:
-    inputs, rd, region, sat = jax.vmap(lambda t, x: loop.outputs(t, x, profile))(ts, xs)
+                  num_steps, success, dt=None) -> Trajectory:
+    def outputs(t, x):
+        if dt is not None and sampled(loop):  # the samples the step from t holds
+            c, rate = loop.curvature_at(t, x, profile)
+            return at_sample(loop, x, t, dt, c, rate)[0].outputs(t, x, profile)
+        return loop.outputs(t, x, profile)
+
+    inputs, rd, region, sat = jax.vmap(outputs)(ts, xs)
     success = jnp.logical_and(success, jnp.all(jnp.isfinite(xs)))
     return Trajectory(t=ts, x=xs, inputs=inputs, r_des=rd, region=region, saturated=sat,
                       c=jax.vmap(profile)(ts), num_steps=jnp.asarray(num_steps),
@@ -103,6 +112,54 @@ def solve_reference(loop: ClosedLoop, profile: CurvatureProfile, x0: State, ts: 
 def curvature_at(profile: CurvatureProfile, ts: Times) -> Float[Array, "T 2"]:
     """(T, 2): the curvature c [1/m] and its rate ċ [1/(m·s)] of `profile` at times `ts`."""
     return jnp.stack([jax.vmap(profile)(ts), jax.vmap(profile.rate)(ts)], axis=-1)
+
+
+def sampled(loop) -> bool:
+    """Whether `loop`'s laws read samples held over steps (noise or a zero-order hold)."""
+    pert = getattr(loop, "perturbation", None)
+    return pert is not None and pert.sampled
+
+
+def at_sample(loop, x: State, t, dt, c, c_dot, j=0, held=None):
+    """(`loop` for the fixed step of `dt` [s] that starts at time `t` [s] (step number `j`)
+    from state `x`, the held command): the noise sample of the step, and under a
+    zero-order hold the command, recomputed from the measured state at a control instant
+    (j a multiple of control_period/dt; always when `held` is None) and else `held`.
+
+    `c`, `c_dot`: the curvature and its rate at `t` (as `curvature_at`). The command is
+    (the law output, the target's speed ṡ), (p + 1,).
+    """
+    pert = loop.perturbation.at_step(t, dt, loop.state_names)
+    lp = loop.perturbed(pert)
+    if not pert.digital:
+        return lp, held
+    command, s_dot = lp._command(pert.measure(x), c, c_dot)
+    new = jnp.concatenate([command, s_dot[None]]).astype(x.dtype)
+    if held is not None:
+        m = jnp.round(pert.control_period / dt).astype(jnp.int32)
+        new = jnp.where(j % m == 0, new, held)
+    return loop.perturbed(dataclasses.replace(pert, held_command=new)), new
+
+
+def held_steps(loop, x: State, dt, js, data, step, row):
+    """Fixed steps of a sampled loop (`sampled`) in `lax.scan`, holding its samples.
+
+    **Arguments:** `x` the state; `dt` [s] the step; `js` (n,) the steps' numbers (from
+    t = 0: a control instant is a multiple of control_period/dt; the first must be one);
+    `data`: per-step inputs (leading axis n) given to `step(lp, y, d)` (one step of the loop
+    `lp` that holds the step's samples) and `row(y, d)` (the step's start: (c, ċ, t)).
+    """
+    h0 = jnp.zeros(len(loop.input_names) + 1, x.dtype)
+
+    def body(carry, jd):
+        y, h = carry
+        j, d = jd
+        c, rate, t = row(y, d)
+        lp, h = at_sample(loop, y, t, dt, c, rate, j, h)
+        return (step(lp, y, d), h), None
+
+    (x, _), _ = jax.lax.scan(body, (x, h0), (js, data))
+    return x
 
 
 def _rk4(f, x: State, dt, stages) -> State:
@@ -210,6 +267,12 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
     """
     p = loop.true_plant
     lam_m = p.R_a / p.L_a
+    if loop.perturbation is not None and loop.perturbation.digital:
+        # A held voltage: the applied one is constant over the step, so both torques have
+        # the motor's pole exactly (no clip switches inside a step); ETDRK4 holds it.
+        lam = jnp.concatenate([jnp.full(2, lam_m, x.dtype), jnp.zeros(x.shape[0] - 2,
+                                                                      x.dtype)])
+        return _etd_rk4(fv, x, fv(x, 0.0)[0], jax.lax.stop_gradient(lam), 0.0, dt)
     # A wheel that follows its voltage has the pole the law leaves uncancelled: the law
     # feeds R_a·T/K_m forward with the design values, the motor has the true ones, so
     # Ṫ ∋ −((R_a − R_a'·K_m/K_m')/L_a)·T (' design); 0 without a mismatch.
@@ -352,13 +415,20 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
         return (fixed_step(loop, profile, t, x, dt, method), k), None
 
     def outer(x, k):
+        if sampled(loop):  # noise and held commands: held over the steps they cover
+            js = k * save_every + jnp.arange(save_every)
+            ts = t0 + js * dt
+            x = held_steps(loop, x, dt, js, ts,
+                           lambda lp, y, t: fixed_step(lp, profile, t, y, dt, method),
+                           lambda y, t: (*loop.curvature_at(t, y, profile), t))
+            return x, x
         (x, _), _ = jax.lax.scan(inner, (x, k), jnp.arange(save_every))
         return x, x
 
     _, xs = jax.lax.scan(outer, x0, jnp.arange(n_save))
     xs = jnp.concatenate([x0[None], xs])
     ts = t0 + jnp.arange(n_save + 1) * (save_every * dt)
-    return _with_outputs(loop, profile, ts, xs, n_save * save_every, True)
+    return _with_outputs(loop, profile, ts, xs, n_save * save_every, True, dt)
 
 
 def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
@@ -381,6 +451,12 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
         raise ValueError(f"simulate: expected dt_save > 0, found {dt_save}")
     x0 = loop.initial_state(x0, profile, t0)
     n_save = max(1, int(round((t_final - t0) / dt_save)))
+    if sampled(loop):
+        if method not in FIXED_STEP_METHODS:
+            raise ValueError(f"simulate: a loop with measurement noise or digital control "
+                             f"holds samples over fixed steps: expected method 'rk4' or "
+                             f"'exp-motor', found {method!r}")
+        check_sampling(loop.perturbation, dt, dt_save)
     if method == "tsit5":
         ts = jnp.asarray(np.linspace(t0, t_final, n_save + 1))
         return _reference_jit(loop, profile, x0, ts, rtol=rtol, atol=atol,

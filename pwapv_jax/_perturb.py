@@ -11,7 +11,23 @@ simulated:
   φ_j) [N·m] added to the torque that drives wheel j (after the torque limit at the dynamic
   level; beside the motor torque at the actuator level), j = R, L;
 - **lateral slip** (every level): a velocity v_slip [m/s] added to ẏ1;
-- **torque limit** (dynamic level): each commanded wheel torque clipped to ±T_max [N·m].
+- **torque limit** (dynamic level): each commanded wheel torque clipped to ±T_max [N·m];
+- **measurement noise**: the laws read x + n instead of the true state x (the plant
+  integrates x, the metrics read x): n is Gaussian with a stated standard deviation per
+  channel (θ, s1, y1, u, r, T_R, T_L; never the target's s, a controller state), drawn at
+  the instants k/f_n and held until the next (sample-and-hold). The draw of sample k is
+  `normal(fold_in(key, k))` with the trajectory's key: no table, reproducible;
+- **digital control** (zero-order hold): the law's output (r at the kinematic level, the
+  wheel torques at the dynamic, the voltages at the actuator level) is computed at
+  t_k = k/f_c from the measured state and held until t_{k+1}; so is the designed target's
+  speed ṡ (s moves at the held speed between samples; with the fixed target the path point
+  moves at u_des, which no controller computes).
+
+Noise and control are sampled on the fixed steps: their periods are multiples of the step dt,
+and a step that starts at t reads the sample whose interval holds [t, t + dt] (indexed by the
+step's start time, not by a stage's: RK4's stage at t + dt would otherwise see the next
+sample). `_integrate.held_steps` holds them over the steps; the adaptive reference (diffrax)
+cannot and refuses such a loop.
 
 A sweep holds one `Perturbation` per trajectory (its leaves with a leading batch axis, built by
 `draw_perturbations`), vmapped beside the initial conditions (`evaluate(perturbations=...)`);
@@ -21,12 +37,16 @@ loop without a perturbation (`perturbation = None`, the default) runs exactly to
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, UInt32
 
-from ._custom_types import Pair, Scalar, ScalarLike
-from ._model import Plant
+from ._custom_types import Pair, Scalar, ScalarLike, State
+from ._model import body_accelerations, kinematics, motor_torque_rates, Plant, wheel_rates
 
 
 # The plant parameters that a mismatch may change (the `Plant` fields and the sweep keys).
@@ -40,6 +60,12 @@ PARAM_LEVEL = {"mass": "dynamic", "inertia": "dynamic", "wheel_radius": "dynamic
 TORQUE_FIELDS = ("torque_bias", "torque_amplitude", "torque_frequency", "torque_phase")
 # Field order of `as_rows` / the results file's variables.
 FIELDS = (*MISMATCH_PARAMS, *TORQUE_FIELDS, "slip", "torque_limit")
+# The measured channels that may carry noise, in the order of `Perturbation.noise_std` (the
+# state names of `ClosedLoop.state_names`; the target's s is never noisy).
+NOISE_CHANNELS = ("theta", "s1", "y1", "u", "r", "T_R", "T_L")
+# The sampling fields (per trajectory, not in the results file's per-pair variables: only
+# `noise_key` differs between pairs, and it is fold_in(PRNGKey(seed), flat pair index)).
+SAMPLING_FIELDS = ("noise_std", "noise_period", "control_period", "noise_key")
 
 
 class Perturbation(eqx.Module):
@@ -56,6 +82,14 @@ class Perturbation(eqx.Module):
     - `slip`: () lateral slip velocity [m/s] added to ẏ1.
     - `torque_limit`: () T_max [N·m]; each wheel's commanded torque is clipped to ±T_max at the
       dynamic level (`inf`: no limit).
+    - `noise_std`: (7,) standard deviations of the noise on `NOISE_CHANNELS` [rad, m, m, m/s,
+      rad/s, N·m, N·m]; `noise_period`: () hold time 1/f_n [s] of a noise sample;
+      `control_period`: () 1/f_c [s] of the zero-order hold; `noise_key`: (2,) uint32, the
+      trajectory's `jax.random` key of the noise.
+    - `noisy`, `digital` (static): whether the noise, the zero-order hold, is on.
+    - `held_noise`: (N,) the noise of the present step in the state layout, and
+      `held_command`: (p + 1,) the held law output and target speed ṡ (None until
+      `_integrate.held_steps` sets them for one step).
     """
 
     mass: Scalar
@@ -72,23 +106,43 @@ class Perturbation(eqx.Module):
     torque_phase: Pair
     slip: Scalar
     torque_limit: Scalar
+    noise_std: Float[Array, "*B 7"] = eqx.field(default_factory=lambda: jnp.zeros(7))
+    noise_period: Scalar = eqx.field(default_factory=lambda: jnp.asarray(jnp.inf))
+    control_period: Scalar = eqx.field(default_factory=lambda: jnp.asarray(0.0))
+    noise_key: UInt32[Array, "*B 2"] = eqx.field(
+        default_factory=lambda: jnp.zeros(2, jnp.uint32))
+    noisy: bool = eqx.field(static=True, default=False)
+    digital: bool = eqx.field(static=True, default=False)
+    held_noise: State | None = None
+    held_command: Float[Array, " q"] | None = None
 
     def __check_init__(self):
         lead = jnp.shape(self.mass)
-        for name in FIELDS:
-            want = (*lead, 2) if name in TORQUE_FIELDS else lead
+        for name in (*FIELDS, *SAMPLING_FIELDS):
+            want = (*lead, 2) if name in (*TORQUE_FIELDS, "noise_key") else \
+                (*lead, 7) if name == "noise_std" else lead
             if jnp.shape(getattr(self, name)) != want:
                 raise ValueError(f"Perturbation.{name}: expected shape {want}, found "
                                  f"{jnp.shape(getattr(self, name))}")
 
     @classmethod
-    def make(cls, **values) -> Perturbation:
+    def make(cls, noise: dict[str, float] | None = None, noise_rate: float | None = None,
+             control_rate: float | None = None, noise_seed: int = 0,
+             **values) -> Perturbation:
         """One trajectory's perturbation from keyword values (floats, or pairs for the torque
         fields; a single number means both wheels); every field not given is "none" (0, and
         `inf` for `torque_limit`).
 
-        **Raises:** `ValueError` for an unknown name or a relative error <= −1.
+        `noise`: {channel: standard deviation} for some of `NOISE_CHANNELS`, held for
+        1/`noise_rate` [Hz] each, drawn from the key `PRNGKey(noise_seed)`; `control_rate`
+        f_c [Hz]: the law under a zero-order hold (None: continuous).
+
+        **Raises:** `ValueError` for an unknown name, a relative error <= −1, a negative
+        standard deviation, noise without a positive `noise_rate`, or a rate <= 0.
         """
+        sampling = _sampling(1, noise, noise_rate, control_rate,
+                             jax.random.PRNGKey(int(noise_seed))[None])
+        sampling = {k: (v[0] if k in SAMPLING_FIELDS else v) for k, v in sampling.items()}
         unknown = sorted(set(values) - set(FIELDS))
         if unknown:
             raise ValueError(f"Perturbation.make: unknown field(s) {unknown}; expected some of "
@@ -103,7 +157,7 @@ class Perturbation(eqx.Module):
                 raise ValueError(f"Perturbation.make: {name}: expected a relative error > -1 "
                                  f"(the parameter stays positive), found {float(a)}")
             out[name] = a
-        return cls(**out)
+        return cls(**out, **sampling)
 
     @property
     def size(self) -> int | None:
@@ -113,7 +167,55 @@ class Perturbation(eqx.Module):
 
     def __getitem__(self, i) -> Perturbation:
         """Trajectory `i` (or an index array) of a batch."""
-        return Perturbation(**{k: getattr(self, k)[i] for k in FIELDS})
+        return Perturbation(**{k: getattr(self, k)[i] for k in (*FIELDS, *SAMPLING_FIELDS)},
+                            noisy=self.noisy, digital=self.digital)
+
+    @property
+    def sampled(self) -> bool:
+        """Whether the laws read samples held over steps (noise or a zero-order hold)."""
+        return self.noisy or self.digital
+
+    def at_step(self, t: ScalarLike, dt: ScalarLike, names: tuple[str, ...]) -> Perturbation:
+        """These values with `held_noise` set for the fixed step that starts at `t` [s]
+        (step `dt` [s]; `names`: the loop's state names, the layout of the noise).
+
+        The sample is k = ⌊(t + dt/2)/T_n⌋: the interval [k·T_n, (k + 1)·T_n) that holds
+        the whole step (T_n a multiple of dt), whatever stage of the step reads it.
+        """
+        if not self.noisy:
+            return self
+        dtype = jnp.result_type(self.noise_std)
+        k = jnp.floor((t + dt / 2) / self.noise_period).astype(jnp.int32)
+        z = jax.random.normal(jax.random.fold_in(self.noise_key, k), (len(names),), dtype)
+        std = jnp.stack([self.noise_std[NOISE_CHANNELS.index(n)] if n in NOISE_CHANNELS
+                         else jnp.zeros((), dtype) for n in names])
+        return dataclasses.replace(self, held_noise=std * z)
+
+    def measure(self, x: State) -> State:
+        """The state the laws read: x + the held noise (x itself without noise).
+
+        **Raises:** `ValueError` if the noise is on but no sample is held (the loop is
+        integrated by an adaptive method, which cannot hold one over a step).
+        """
+        if not self.noisy:
+            return x
+        if self.held_noise is None:
+            raise ValueError("a loop with measurement noise needs a fixed-step integrator "
+                             "(method 'rk4' or 'exp-motor'), which holds each noise sample "
+                             "over whole steps; found none held (an adaptive method?)")
+        return x + self.held_noise.astype(x.dtype)
+
+    def command(self) -> tuple[Array, Scalar]:
+        """(the held law output (p,), the held target speed ṡ [m/s]).
+
+        **Raises:** `ValueError` if the zero-order hold is on but nothing is held (an adaptive
+        integrator).
+        """
+        if self.held_command is None:
+            raise ValueError("a loop with digital control (control_rate) needs a fixed-step "
+                             "integrator (method 'rk4' or 'exp-motor'), which holds the "
+                             "command; found none held (an adaptive method?)")
+        return self.held_command[:-1], self.held_command[-1]
 
     def true_plant(self, design: Plant) -> Plant:
         """The simulated plant: `design` with each parameter scaled by (1 + its error); the
@@ -143,8 +245,112 @@ class Perturbation(eqx.Module):
         return out
 
 
+def _sampling(n: int, noise, noise_rate, control_rate, keys) -> dict:
+    """The `SAMPLING_FIELDS` (leading size n) and static flags of `Perturbation`."""
+    noise = dict(noise or {})
+    unknown = sorted(set(noise) - set(NOISE_CHANNELS))
+    if unknown:
+        raise ValueError(f"Perturbation: noise: unknown channel(s) {unknown}; expected some "
+                         f"of {', '.join(NOISE_CHANNELS)}")
+    for name, v in noise.items():
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"Perturbation: noise {name}: expected a standard deviation >= 0, "
+                             f"found {v}")
+    for name, v in (("noise_rate", noise_rate), ("control_rate", control_rate)):
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise ValueError(f"Perturbation: {name}: expected a positive rate [Hz], found {v}")
+    noisy = any(v > 0 for v in noise.values())
+    if noisy and noise_rate is None:
+        raise ValueError("Perturbation: noise: expected a noise_rate [Hz] (the samples are "
+                         "held for 1/noise_rate), found none")
+    std = np.array([float(noise.get(k, 0.0)) for k in NOISE_CHANNELS])
+    return {"noise_std": jnp.asarray(np.broadcast_to(std, (n, 7)).copy()),
+            "noise_period": jnp.full(n, np.inf if noise_rate is None else 1.0 / noise_rate),
+            "control_period": jnp.full(n, 0.0 if control_rate is None else 1.0 / control_rate),
+            "noise_key": jnp.asarray(keys, jnp.uint32),
+            "noisy": noisy, "digital": control_rate is not None}
+
+
+def check_sampling(pert: Perturbation, dt: float, dt_save: float) -> None:
+    """Check that the noise's hold time and the control period of one trajectory's (or a
+    batch's, all equal) `pert` are multiples of the step `dt` [s], and that the control
+    period divides `dt_save` [s] (each metric sample is a control instant).
+
+    **Raises:** `ValueError` naming the rate, its period and the rule.
+    """
+    from pwapv_contract import divides
+
+    for on, name, period in ((pert.noisy, "noise_rate", pert.noise_period),
+                             (pert.digital, "control_rate", pert.control_period)):
+        if not on:
+            continue
+        T = float(np.ravel(np.asarray(period))[0])
+        if divides(dt, T) is None:
+            raise ValueError(f"{name} = {1 / T:g} Hz: expected a period 1/{name} = {T:g} s "
+                             f"that is a multiple of the step dt = {dt:g} s")
+        if name == "control_rate" and divides(T, dt_save) is None:
+            raise ValueError(f"{name} = {1 / T:g} Hz: expected a period 1/{name} = {T:g} s "
+                             f"that divides dt_save = {dt_save:g} s (each metric sample is a "
+                             f"control instant)")
+
+
+def noise_keys(seed: int, n: int, start: int = 0) -> UInt32[Array, "n 2"]:
+    """The noise keys of trajectories start..start + n − 1: fold_in(PRNGKey(seed), index)."""
+    base = jax.random.PRNGKey(int(seed))
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + n))
+
+
+def plant_field(loop, x: State, command, s_dot: ScalarLike, c: ScalarLike,
+                t: ScalarLike) -> tuple[State, Pair]:
+    """dx/dt of the perturbed robot under the law's output `command` (r (1,), the commanded
+    torques or voltages (2,)), the target moving at `s_dot` [m/s], on curvature `c` [1/m]
+    at time `t` [s]; and the commanded voltages (zeros below the actuator level).
+
+    The plant side that `ClosedLoop` and `SoeantoLoop` share (the laws differ, the robot
+    does not): the true parameters, the torque limit (dynamic level) and disturbance, the
+    actuator (dead-zone and clip, `loop.applied_voltage`), the slip on ẏ1. `loop` gives the
+    level, the `perturbation`, `true_plant`, the path speed (`plant.speed`) and whether the
+    target's s is a state (`target.designed`).
+    """
+    pert, true = loop.perturbation, loop.true_plant
+    slip = jnp.stack([0.0, 0.0, 1.0]).astype(x.dtype) * pert.slip
+    s_dot = jnp.asarray(s_dot, x.dtype)
+    tail = [s_dot[None]] if loop.target.designed else []
+    none = jnp.zeros(2, x.dtype)
+    if loop.level == "kinematic":
+        x1_dot = kinematics(x[:3], loop.plant.speed, command[0], c, s_dot) + slip
+        return jnp.concatenate([x1_dot, *tail]), none
+
+    def x2_dot(T_wheel, x2):
+        # the robot's mechanics under the wheel torques T_wheel, and the slip
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        return jnp.concatenate([body_accelerations(true, T_wheel),
+                                kinematics(x1, u, r, c, s_dot) + slip, *tail])
+
+    d = pert.torque_disturbance(t)
+    if loop.level == "dynamic":
+        return x2_dot(pert.limit(command) + d, x), none
+    T, u, r = x[:2], x[2], x[3]
+    V, _ = loop.applied_voltage(command)
+    T_dot = motor_torque_rates(true, T, V, wheel_rates(true, u, r))
+    return jnp.concatenate([T_dot, x2_dot(T + d, x[2:])]), command
+
+
+def perturbed_field(loop, x: State, c: ScalarLike, c_dot: ScalarLike,
+                    t: ScalarLike) -> tuple[State, Pair]:
+    """`field_and_voltage` of a perturbed loop: the law (`loop._command`) at the measured
+    state, or the held command under a zero-order hold, then `plant_field`."""
+    pert = loop.perturbation
+    if pert.digital:
+        command, s_dot = pert.command()
+    else:
+        command, s_dot = loop._command(pert.measure(x), c, c_dot)
+    return plant_field(loop, x, command, s_dot, c, t)
+
+
 def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distribution: str,
-                       **fixed) -> Perturbation:
+                       noise: dict[str, float] | None = None, noise_rate: float | None = None,
+                       control_rate: float | None = None, **fixed) -> Perturbation:
     """A batch of `n` trajectories' perturbations.
 
     **Arguments:**
@@ -154,6 +360,8 @@ def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distributi
       "fixed" the value is every trajectory's relative error, with "uniform" it is the
       half-width w of the uniform distribution U[−w, w] from which each trajectory's error is
       drawn independently (parameters in `MISMATCH_PARAMS` order, then trajectories).
+    - `noise`, `noise_rate`, `control_rate`: as `Perturbation.make`; trajectory b's noise
+      key is fold_in(PRNGKey(seed), b) (`noise_keys`).
     - `fixed`: the other `Perturbation` fields, the same for every trajectory.
 
     **Returns:** a `Perturbation` with leaves of leading size `n`.
@@ -178,4 +386,6 @@ def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distributi
     for name in (*TORQUE_FIELDS, "slip", "torque_limit"):
         a = np.asarray(getattr(one, name))
         values[name] = np.broadcast_to(a, (n, *a.shape)).copy()
-    return Perturbation(**{k: jnp.asarray(v, dtype=float) for k, v in values.items()})
+    return Perturbation(**{k: jnp.asarray(v, dtype=float) for k, v in values.items()},
+                        **_sampling(n, noise, noise_rate, control_rate,
+                                    noise_keys(seed, n)))

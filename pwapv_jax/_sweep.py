@@ -153,12 +153,16 @@ def _per_wheel(test, allowed: str, unit: str, doc: str) -> Key:
 MAX_TORQUE = 1e3
 MAX_FREQUENCY = 1e3
 MAX_SLIP = 10.0
+# The noise keys noise_<channel> and their units; "torque" is both wheels' (T_R, T_L).
+NOISE_KEYS = {"theta": "rad", "s1": "m", "y1": "m", "u": "m/s", "r": "rad/s", "torque": "N m"}
+# The keys of the noise and the zero-order hold (`Perturbation.noise_std` and the rates).
+SAMPLING_KEYS = (*(f"noise_{ch}" for ch in NOISE_KEYS), "noise_rate", "control_rate")
 PERTURBATION_KEYS = {
     **{name: _relative_error(name) for name in MISMATCH_PARAMS},
     "distribution": declare("string", one_of(MISMATCH_DISTRIBUTIONS), default=ABSENT,
                             doc="the mismatch: fixed errors, or uniform half-widths"),
     "seed": declare("integer", Rule(lambda v: v >= 0, "must be an integer >= 0"),
-                    default=ABSENT, doc="seeds the uniform draws (default 0)"),
+                    default=ABSENT, doc="seeds the uniform draws and the noise (default 0)"),
     "torque_bias": _per_wheel(lambda v: abs(v) <= MAX_TORQUE, f"a torque within "
                               f"±{MAX_TORQUE:g}", "N m", "the disturbance's constant part"),
     "torque_amplitude": _per_wheel(lambda v: 0 <= v <= MAX_TORQUE, f"an amplitude in "
@@ -172,6 +176,14 @@ PERTURBATION_KEYS = {
                     default=ABSENT, unit="m/s", doc="lateral slip velocity added to dy1/dt"),
     "torque_limit": declare("number", above(0, "must be a positive, finite torque [N m]"),
                             default=ABSENT, unit="N m", doc="wheel-torque clip (dynamic level)"),
+    **{f"noise_{ch}": declare("number", Rule(lambda v: _finite(v) and v >= 0, f"must be a "
+                                             f"standard deviation >= 0 [{unit}]"),
+                              default=ABSENT, unit=unit, doc=f"measurement noise on {ch}")
+       for ch, unit in NOISE_KEYS.items()},
+    "noise_rate": declare("number", above(0, "must be a positive, finite rate [Hz]"),
+                          default=ABSENT, unit="Hz", doc="noise samples per second (held)"),
+    "control_rate": declare("number", above(0, "must be a positive, finite rate [Hz]"),
+                            default=ABSENT, unit="Hz", doc="the law's sample rate (ZOH)"),
 }
 
 
@@ -325,12 +337,43 @@ class SweepConfig:
             raise _err("perturbation", "torque_limit", q["torque_limit"], "must not be given "
                        "unless level = \"dynamic\" (the torques are the inputs only there; "
                        "at the actuator level limit the voltages with simulation.saturation)")
+        self._check_sampling()
+
+    def _check_sampling(self) -> None:
+        """The noise and zero-order-hold keys: each channel where it is a state, a rate with
+        the noise, periods on the step grid (issue 13)."""
+        q, s = self.perturbation, self.simulation
+        level = s["level"]
+        for ch, where in (("u", "kinematic"), ("r", "kinematic")):
+            if f"noise_{ch}" in q and level == where:
+                raise _err("perturbation", f"noise_{ch}", q[f"noise_{ch}"], "must not be "
+                           "given at level \"kinematic\" (u and r are not states there)")
+        if "noise_torque" in q and level != "actuator":
+            raise _err("perturbation", "noise_torque", q["noise_torque"], "must not be given "
+                       "unless level = \"actuator\" (the torques are states only there)")
+        noise = [f"noise_{ch}" for ch in NOISE_KEYS if f"noise_{ch}" in q]
+        if noise and "noise_rate" not in q:
+            raise _err("perturbation", noise[0], q[noise[0]], "needs perturbation.noise_rate "
+                       "[Hz] (each noise sample is held for 1/noise_rate)")
+        for key in ("noise_rate", "control_rate"):
+            if key not in q:
+                continue
+            period = 1.0 / q[key]
+            if divides(s["dt"], period) is None:
+                raise _err("perturbation", key, q[key], f"must be a rate whose period 1/{key} "
+                           f"= {period:.6g} s is a multiple of simulation.dt = {s['dt']}")
+            if key == "control_rate" and divides(period, s["dt_save"]) is None:
+                raise _err("perturbation", key, q[key], f"must be a rate whose period 1/{key} "
+                           f"= {period:.6g} s divides simulation.dt_save = {s['dt_save']} "
+                           f"(each metric sample is a control instant)")
 
     @property
     def perturbed(self) -> bool:
         """Whether `[perturbation]` gives any perturbation (not only its distribution or
         seed)."""
-        return any(k in self.perturbation for k in PERTURBATION_FIELDS)
+        # noise_rate alone (a study's base, its noise axis "off") perturbs nothing
+        return any(k in self.perturbation for k in (*PERTURBATION_FIELDS, *SAMPLING_KEYS)
+                   if k != "noise_rate")
 
     def _check_ic(self) -> None:
         level, ic = self.simulation["level"], self.initial_conditions
@@ -590,9 +633,25 @@ def _perturbations(cfg: SweepConfig, plant, n_pairs: int):
                        f"s with this motor mismatch (the law no longer cancels the pole "
                        f"R_a/L_a: {lam:.3g} 1/s remains; RK4 is stable only for dt·pole <= "
                        f"{RK4_REAL_STABILITY}; integrator = \"exp-motor\" is not)")
+    if "control_rate" in q and s["level"] == "actuator" and s["integrator"] == "rk4":
+        # a held voltage leaves the motor pole R_a/L_a wholly uncancelled
+        lam = float(plant.R_a) * (1 + mismatch.get("R_a", 0.0)) / (
+            float(plant.L_a) * (1 + mismatch.get("L_a", 0.0)))
+        if s["dt"] * lam > RK4_REAL_STABILITY:
+            raise _err("simulation", "dt", s["dt"], f"must be <= {RK4_REAL_STABILITY / lam:.3g} "
+                       f"s with perturbation.control_rate at level \"actuator\" (a held "
+                       f"voltage leaves the motor pole R_a/L_a = {lam:.3g} 1/s uncancelled; "
+                       f"integrator = \"exp-motor\" integrates it exactly)")
     fixed = {k: (tuple(q[k]) if isinstance(q[k], (list, tuple)) else q[k])
              for k in (*TORQUE_FIELDS, "slip", "torque_limit") if k in q}
-    return draw_perturbations(n_pairs, q.get("seed", 0), mismatch, dist, **fixed)
+    # noise_torque is both wheels'; the sweep's seed seeds the noise too (per pair)
+    noise = {("T_R" if ch == "torque" else ch): q[f"noise_{ch}"] for ch in NOISE_KEYS
+             if f"noise_{ch}" in q}
+    if "noise_torque" in q:
+        noise["T_L"] = q["noise_torque"]
+    return draw_perturbations(n_pairs, q.get("seed", 0), mismatch, dist, noise=noise,
+                              noise_rate=q.get("noise_rate"),
+                              control_rate=q.get("control_rate"), **fixed)
 
 
 def _versions() -> dict[str, str]:

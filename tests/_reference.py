@@ -133,3 +133,39 @@ class NumpyLoop:
             out.append(sol.sol(ts[(ts >= a) & ((ts < b) | last)]).T)
             x = sol.y[:, -1]
         return np.concatenate(out)
+
+
+def solve_held(plant, law, x0, t_final, *, noise=None, noise_period=np.inf,
+               control_period=None, method="DOP853", rtol=1e-11, atol=1e-13):
+    """A sampled loop integrated by scipy's DOP853 interval by interval (issue 13).
+
+    **Arguments:** `plant(t, x, command)`: the robot's ẋ under a command; `law(x_meas, t)`:
+    the command from a measured state; `noise(k)`: the noise of hold interval k (in the state
+    layout; None: none), held on [k·noise_period, (k + 1)·noise_period); `control_period`:
+    the law is evaluated at multiples of it (from the measured state then) and held until the
+    next (None: it is evaluated continuously at the measured state). The intervals are cut
+    at every multiple of either period, so that each piece has a smooth right-hand side.
+
+    **Returns:** (the state at `t_final`, the largest |x| per state at the pieces' ends).
+    """
+    cuts = [0.0, t_final]
+    for T in (noise_period, control_period):
+        if T is not None and np.isfinite(T):
+            cuts += list(np.arange(1, int(round(t_final / T))) * T)
+    cuts = np.unique(np.round(cuts, 12))
+    x = np.asarray(x0, float)
+    held, scale = None, np.abs(x)
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        n = np.zeros_like(x) if noise is None else noise(int(np.floor(a / noise_period + 1e-9)))
+        if control_period is not None:
+            k = a / control_period
+            if abs(k - round(k)) < 1e-9:
+                held = law(x + n, a)
+            f = lambda t, y, h=held: plant(t, y, h)  # noqa: E731
+        else:
+            f = lambda t, y, n=n: plant(t, y, law(y + n, t))  # noqa: E731
+        sol = solve_ivp(f, (a, b), x, method=method, rtol=rtol, atol=atol)
+        assert sol.success, sol.message
+        x = sol.y[:, -1]
+        scale = np.maximum(scale, np.abs(x))
+    return x, scale

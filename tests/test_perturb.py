@@ -10,6 +10,7 @@ per state, at t_final, with x from the sweep's results file (its `*_final` varia
 perturbation values read back from the same file (so the records are checked too).
 """
 
+import dataclasses
 import textwrap
 from pathlib import Path
 
@@ -401,8 +402,7 @@ def test_virtual_target_loop_takes_the_perturbation(art):
     np.testing.assert_allclose(pert[2:], base[2:] + np.array([0, 0, 0.003, 0]), atol=1e-15)
     kin = pj.ClosedLoop.from_artifact(vt, "kinematic")
     pairs = draw_perturbations(2, 3, {}, "fixed", slip=0.002)
-    pairs = Perturbation(**{**{k: getattr(pairs, k) for k in pj._perturb.FIELDS},
-                            "slip": jnp.array([0.002, -0.004])})
+    pairs = dataclasses.replace(pairs, slip=jnp.array([0.002, -0.004]))
     x0s = np.array([[0.2, 0.1, -0.1], [-0.1, 0.0, 0.15]])
     settings = pj.EvalSettings.make(4.0, 0.05, 0.5, window=1.0)
     m = pj.evaluate(kin, pj.stack_profiles([prof]), x0s, np.zeros(2, int), settings,

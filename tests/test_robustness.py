@@ -228,7 +228,8 @@ def test_bad_controller_and_folder_in_use(tmp_path, capsys):
 
 def test_documented_study_loads():
     study = load_study(Path(__file__).parent.parent / "experiments" / "robustness.toml")
-    assert [a.key for a in study.axes] == ["simulation.saturation", "simulation.dead_zone"]
+    assert [a.key for a in study.axes] == ["simulation.saturation", "simulation.dead_zone",
+                                           "perturbation.control_rate"]
     assert study.axes[1].levels[0] == "off" and study.threshold == 0.9
     assert study.base["simulation"]["integrator"] == "exp-motor"
     assert math.isclose(study.base["simulation"]["dt"], 0.01)

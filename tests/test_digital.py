@@ -1,0 +1,314 @@
+"""Measurement noise and digital control (zero-order hold) of issue 13, against an
+independent scipy simulation that integrates interval by interval with the held values.
+
+The references: `_reference.solve_held` (scipy DOP853 between the sample instants) on the
+numpy loop `NumpyLoop` (PWAPV law, design robot) or on a numpy robot under the Soeanto law
+(the JAX baseline's law, which tests/test_baseline.py checks: here what is compared is the
+holding and the plant). The noise of hold interval k is re-derived from its specification:
+std ∘ normal(fold_in(fold_in(PRNGKey(seed), pair), k)). Scaled state error:
+|x − x_ref| / max |x_ref| per state at t_final.
+"""
+
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import tomllib
+from _reference import NumpyLoop, solve_held
+
+import pwapv
+import pwapv_jax as pj
+from pwapv_jax import _sweep as sw
+from pwapv_jax._perturb import draw_perturbations, NOISE_CHANNELS, Perturbation
+
+
+DATA = Path(__file__).parent / "data"
+CONTROLLER = DATA / "jax_demo_controller.json"
+C = 0.5  # constant curvature: no knot inside the horizon
+T_FINAL = 4.0
+DT = 0.01
+# RK4 at dt = 0.01 s inside each hold interval (smooth there) against DOP853 at rtol 1e-11:
+# the issue's bound
+TOL = 1e-6
+NOISE = {"theta": 0.02, "s1": 0.01, "y1": 0.01, "u": 0.002, "r": 0.01}
+X1_0 = np.array([0.3, 0.1, -0.2])
+
+
+@pytest.fixture(scope="module")
+def art():
+    return pwapv.load_artifact(CONTROLLER)
+
+
+def _noise_of(names, noise, seed, pair=0):
+    """noise(k) of the specification, in the state layout `names`."""
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), pair)
+    std = np.array([noise.get(n, 0.0) for n in names])
+    return lambda k: std * np.asarray(jax.random.normal(jax.random.fold_in(key, k),
+                                                        (len(names),)))
+
+
+def _numpy_plant(ref, level):
+    """plant(t, x, command) of the design robot under the level's command (numpy)."""
+    if level == "kinematic":
+        return lambda t, x, r: ref.kin(x, ref.speed, r, C)
+    if level == "dynamic":
+        return lambda t, x, T: ref.body(T, x, C)
+
+    def actuator(t, x, V):
+        u, r = x[2], x[3]
+        phi = np.array([u + ref.ch * r, u - ref.ch * r]) / ref.rw
+        T_dot = ref.Km / ref.La * (V - ref.Ra * x[:2] / ref.Km - ref.Kb * phi)
+        return np.concatenate([T_dot, ref.body(x[:2], x[2:], C)[:2],
+                               ref.kin(x[4:], u, r, C)])
+    return actuator
+
+
+def _numpy_law(ref, level):
+    return {"kinematic": lambda x, t: ref.law(x, C)[2],
+            "dynamic": lambda x, t: ref.torques(x, C, 0.0)[0],
+            "actuator": lambda x, t: ref.voltages(x, C, 0.0)[0]}[level]
+
+
+CASES = [  # (level, noise, noise rate, control rate, seed)
+    ("kinematic", NOISE, 10.0, None, 3),
+    ("kinematic", {}, None, 20.0, 0),
+    ("kinematic", NOISE, 10.0, 20.0, 4),
+    ("dynamic", NOISE, 25.0, None, 5),
+    ("dynamic", NOISE, 10.0, 20.0, 6),
+]
+
+
+@pytest.mark.parametrize("level, noise, f_n, f_c, seed", CASES)
+def test_held_noise_and_command_match_scipy(art, level, noise, f_n, f_c, seed):
+    loop = pj.ClosedLoop.from_artifact(art, level, "exact")
+    pert = Perturbation.make(noise={k: v for k, v in noise.items() if k in loop.state_names},
+                             noise_rate=f_n, control_rate=f_c, noise_seed=seed)
+    prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
+    x0 = np.asarray(loop.initial_state(jnp.asarray(X1_0), prof))
+    tr = pj.simulate(loop.perturbed(pert), prof, x0, T_FINAL, dt_save=0.5, method="rk4",
+                     dt=DT)
+    ref = NumpyLoop(art, "exact")
+    # Perturbation.make's key is PRNGKey(seed) itself (trajectory "0" of no batch)
+    key = jax.random.PRNGKey(seed)
+    std = np.array([noise.get(n, 0.0) for n in loop.state_names])
+    nz = (lambda k: std * np.asarray(jax.random.normal(jax.random.fold_in(key, k),
+                                                       (len(std),)))) if noise else None
+    x_ref, scale = solve_held(_numpy_plant(ref, level), _numpy_law(ref, level), x0, T_FINAL,
+                              noise=nz, noise_period=1 / f_n if f_n else np.inf,
+                              control_period=None if f_c is None else 1 / f_c)
+    err = np.abs(np.asarray(tr.x)[-1] - x_ref) / scale
+    print(f"{level} noise {bool(noise)} f_c {f_c}: scaled error {err.max():.3g}")
+    assert err.max() < TOL
+    # the perturbation matters: far from the continuous, noise-free loop
+    x_cont, _ = solve_held(_numpy_plant(ref, level), _numpy_law(ref, level), x0, T_FINAL)
+    assert (np.abs(x_cont - x_ref) / scale).max() > 100 * TOL
+
+
+def test_soeanto_and_sweep_path_hold_the_same_samples(art):
+    """The baseline at the dynamic level under noise and a hold: scipy on a numpy robot with
+    the baseline's law; and `evaluate` (the sweep's block path, per-pair keys) equals
+    `simulate` (solve_rk4) of each pair's loop."""
+    plant = pj.Plant.from_artifact(art)
+    loop = pj.SoeantoLoop.build(plant, level="dynamic")
+    ref = NumpyLoop(art, "exact")
+    torques = jax.jit(lambda x: loop.torque_law(x, C, 0.0))
+    k1 = float(loop.k1)
+
+    def robot(t, x, T):
+        u, r, x1 = x[0], x[1], x[2:5]
+        sd = u * np.cos(x1[0]) + k1 * x1[1]
+        th, s1, y1 = x1
+        return np.array([(T[0] + T[1]) / (ref.M * ref.rw),
+                         ref.ch * (T[0] - T[1]) / (ref.I * ref.rw), r - C * sd,
+                         u * np.cos(th) + C * sd * y1 - sd,
+                         u * np.sin(th) - C * sd * s1, sd])
+
+    # the hold holds ṡ too: the plant's target moves at the held speed
+    def robot_held(t, x, h):
+        f = robot(t, x, h[:2])
+        sd, (u, r, th, s1, y1) = h[2], x[:5]
+        f[2:] = [r - C * sd, u * np.cos(th) + C * sd * y1 - sd, u * np.sin(th) - C * sd * s1, sd]
+        return f
+
+    def law(xm, t):
+        u, x1 = xm[0], xm[2:5]
+        return np.append(np.asarray(torques(jnp.asarray(xm))), u * np.cos(x1[0]) + k1 * x1[1])
+
+    prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
+    pairs = draw_perturbations(2, 11, {}, "fixed", noise=NOISE, noise_rate=10.0,
+                               control_rate=20.0)
+    x0s = np.array([[0.3, 0.1, -0.2], [-0.2, 0.05, 0.1]])
+    settings = pj.EvalSettings.make(T_FINAL, DT, 0.5, window=1.0)
+    m = pj.evaluate(loop, pj.stack_profiles([prof]), x0s, np.zeros(2, int), settings,
+                    chunk_size=2, perturbations=pairs)
+    for b in range(2):
+        lp = loop.perturbed(pairs[b])
+        x0 = np.asarray(loop.initial_state(jnp.asarray(x0s[b]), prof))
+        tr = pj.simulate(lp, prof, x0, T_FINAL, dt_save=0.5, method="rk4", dt=DT)
+        got = np.asarray(tr.x)[-1]
+        np.testing.assert_allclose([m["theta_final"][b], m["s1_final"][b], m["y1_final"][b]],
+                                   got[2:5], atol=1e-12)
+        nz = _noise_of(loop.state_names, NOISE, 11, b)
+        x_ref, scale = solve_held(robot_held, law, x0, T_FINAL, noise=nz, noise_period=0.1,
+                                  control_period=0.05)
+        err = np.abs(got - x_ref) / scale
+        print(f"soeanto pair {b}: scaled error {err.max():.3g}")
+        assert err.max() < TOL
+
+
+def test_noise_is_seeded_and_has_its_statistics():
+    """Same key, same samples; another key, others; over 4000 intervals each channel's
+    mean is 0 ± 4σ/√n and its standard deviation σ ± 4σ/√(2n) (normal: the sample
+    standard deviation's own deviation is σ/√(2n)); a sample is held for exactly 1/f_n:
+    equal at every step start inside its interval, new at the next."""
+    names = ("u", "r", "theta", "s1", "y1", "s")
+    noise = {"theta": 0.02, "s1": 0.01, "y1": 0.03, "u": 0.002, "r": 0.05}
+    a = Perturbation.make(noise=noise, noise_rate=10.0, noise_seed=1)
+    b = Perturbation.make(noise=noise, noise_rate=10.0, noise_seed=1)
+    other = Perturbation.make(noise=noise, noise_rate=10.0, noise_seed=2)
+    dt, n = 0.01, 4000
+    draw = jax.jit(jax.vmap(lambda p, t: p.at_step(t, dt, names).held_noise, (None, 0)))
+    starts = jnp.arange(n) * 0.1  # one step start per interval
+    za, zb, zo = (np.asarray(draw(p, starts)) for p in (a, b, other))
+    np.testing.assert_array_equal(za, zb)
+    assert not np.allclose(za, zo)
+    std = np.array([noise.get(k, 0.0) for k in names])
+    assert np.all(za[:, -1] == 0)  # the target's s is a controller state: never noisy
+    for j in range(5):
+        assert abs(za[:, j].mean()) < 4 * std[j] / np.sqrt(n)
+        assert abs(za[:, j].std() - std[j]) < 4 * std[j] / np.sqrt(2 * n)
+    # hold: the ten step starts k·0.1 + i·0.01 (i = 0..9) read sample k; i = 10 reads k + 1
+    ts = (jnp.arange(50)[:, None] * 0.1 + jnp.arange(11)[None] * dt).ravel()
+    z = np.asarray(draw(a, ts)).reshape(50, 11, -1)
+    np.testing.assert_array_equal(z[:, :10], np.broadcast_to(z[:, :1], z[:, :10].shape))
+    np.testing.assert_array_equal(z[:-1, 10], z[1:, 0])
+    assert np.all(np.abs(z[:-1, 10] - z[:-1, 0])[:, :5] > 0)
+    assert set(NOISE_CHANNELS) >= set(noise)
+
+
+def test_hold_at_the_step_rate_is_the_continuous_law_to_first_order(art):
+    """With f_c = 1/dt the command is held over each step: RK4 then sees a forward-Euler
+    law, which differs from the continuous loop by O(dt): the difference halves with dt."""
+    loop = pj.ClosedLoop.from_artifact(art, "kinematic", "exact")
+    prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
+    diffs = []
+    for dt in (0.02, 0.01):
+        held = loop.perturbed(Perturbation.make(control_rate=1 / dt))
+        a = pj.simulate(held, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
+                        dt=dt)
+        b = pj.simulate(loop, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
+                        dt=dt)
+        diffs.append(np.abs(np.asarray(a.x) - np.asarray(b.x)).max()
+                     / np.abs(np.asarray(b.x)).max())
+    print(f"ZOH at f_c = 1/dt against the continuous law: {diffs}")
+    assert diffs[0] < 0.05
+    assert 1.7 < diffs[0] / diffs[1] < 2.3
+
+
+BASE = """
+    [simulation]
+    level = "{level}"
+    t_final = 4.0
+    dt = 0.01
+    dt_save = 0.5
+    [convergence]
+    window = 1.0
+    [initial_conditions]
+    theta = [-0.4, 0.3]
+    s1 = [0.1, 0.1]
+    y1 = [-0.2, -0.2]
+    counts = {{ theta = 2, s1 = 1, y1 = 1 }}
+    [profiles]
+    kind = "constant"
+    curvatures = [0.5]
+    [perturbation]
+"""
+BAD = [
+    ("kinematic", "noise_theta = -0.1\nnoise_rate = 10.0",
+     r"'perturbation.noise_theta' = -0.1: must be a standard deviation >= 0 \[rad\]"),
+    ("kinematic", "noise_theta = 0.1", r"'perturbation.noise_theta' = 0.1: needs "
+                                       r"perturbation.noise_rate"),
+    ("kinematic", "noise_u = 0.01\nnoise_rate = 10.0", r"'perturbation.noise_u' = 0.01: must "
+                                                       r"not be given at level \"kinematic\""),
+    ("dynamic", "noise_torque = 0.01\nnoise_rate = 10.0",
+     r"'perturbation.noise_torque' = 0.01: must not be given unless level = \"actuator\""),
+    ("kinematic", "noise_y1 = 0.01\nnoise_rate = 30.0", r"'perturbation.noise_rate' = 30.0: "
+     r"must be a rate whose period 1/noise_rate = 0.0333333 s is a multiple of "
+     r"simulation.dt = 0.01"),
+    ("dynamic", "control_rate = 0.0", r"'perturbation.control_rate' = 0.0: must be a "
+                                      r"positive, finite rate \[Hz\]"),
+    ("dynamic", "control_rate = 5.0", r"'perturbation.control_rate' = 5.0: must be a rate "
+     r"whose period 1/control_rate = 0.2 s divides simulation.dt_save = 0.5"),
+    ("dynamic", "control_rate = 300.0", r"'perturbation.control_rate' = 300.0: must be a "
+     r"rate whose period 1/control_rate = 0.00333333 s is a multiple of simulation.dt"),
+]
+
+
+@pytest.mark.parametrize("level, line, message", BAD)
+def test_bad_sampling_values_have_one_line_errors(level, line, message):
+    text = textwrap.dedent(BASE.format(level=level)) + line + "\n"
+    with pytest.raises(sw.SweepInputError, match=message) as err:
+        sw.SweepConfig.from_dict(tomllib.loads(text))
+    assert "\n" not in str(err.value)
+
+
+def test_held_actuator_needs_exp_motor_or_a_tiny_step(art):
+    text = textwrap.dedent(BASE.format(level="actuator")) + "control_rate = 20.0\n"
+    with pytest.raises(sw.SweepInputError, match=r"'simulation.dt' = 0.01: must be <= "
+                                                 r"0.000278 s with perturbation.control_rate"):
+        sw.build_problem(sw.SweepConfig.from_dict(tomllib.loads(text)), art)
+
+
+def test_adaptive_and_off_grid_runs_are_refused(art):
+    loop = pj.ClosedLoop.from_artifact(art, "kinematic").perturbed(
+        Perturbation.make(noise={"theta": 0.01}, noise_rate=10.0))
+    prof = pj.CurvatureProfile(jnp.array([0.0, 2.0]), jnp.array([C, C]))
+    with pytest.raises(ValueError, match="holds samples over fixed steps: expected method "
+                                         "'rk4' or 'exp-motor', found 'tsit5'"):
+        pj.simulate(loop, prof, X1_0, 2.0)
+    with pytest.raises(ValueError, match=r"noise_rate = 10 Hz: expected a period "
+                                         r"1/noise_rate = 0.1 s that is a multiple of the "
+                                         r"step dt = 0.03 s"):
+        pj.simulate(loop, prof, X1_0, 2.0, dt_save=0.3, method="rk4", dt=0.03)
+    with pytest.raises(ValueError, match="needs a fixed-step integrator"):
+        loop.field(jnp.zeros(3), C, 0.0, t=0.0)
+    with pytest.raises(ValueError, match="expected a noise_rate"):
+        Perturbation.make(noise={"theta": 0.01})
+    with pytest.raises(ValueError, match=r"unknown channel\(s\) \['psi'\]"):
+        Perturbation.make(noise={"psi": 0.01}, noise_rate=1.0)
+
+
+def test_sweep_keys_reach_the_loop(tmp_path, art):
+    """A kinematic sweep with noise and a hold: its `*_final` equal `simulate` of each pair's
+    loop with the noise of the specification (pair b: fold_in(PRNGKey(seed), b)), and the
+    file stores the keys in its config, with no per-pair variable."""
+    text = textwrap.dedent(BASE.format(level="kinematic")) + textwrap.dedent("""
+        noise_theta = 0.02
+        noise_y1 = 0.01
+        noise_rate = 20.0
+        control_rate = 10.0
+        seed = 9
+        """)
+    (tmp_path / "c.toml").write_text(text)
+    cfg = sw.load_sweep_config(tmp_path / "c.toml")
+    out = sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "n.nc", progress=False)
+    ds = pj.open_sweep(out, complete=True)
+    assert not [k for k in ds.data_vars if k.startswith("perturbation_")]
+    assert '"control_rate": 10.0' in ds.attrs["config"]
+    loop = pj.ClosedLoop.from_artifact(art, "kinematic")
+    prof = pj.CurvatureProfile(jnp.array([0.0, 4.0]), jnp.array([0.5, 0.5]))
+    std = {"theta": 0.02, "y1": 0.01}
+    for b in range(2):
+        key = jax.random.fold_in(jax.random.PRNGKey(9), b)
+        pert = Perturbation.make(noise=std, noise_rate=20.0, control_rate=10.0)
+        pert = pert.__class__(**{**{k: getattr(pert, k) for k in pert.__dataclass_fields__},
+                                 "noise_key": key})
+        x0 = [float(ds[f"{a}_0"].values[b]) for a in ("theta", "s1", "y1")]
+        tr = pj.simulate(loop.perturbed(pert), prof, jnp.asarray(x0), 4.0, dt_save=0.5,
+                         method="rk4", dt=0.01)
+        np.testing.assert_allclose([ds[f"{a}_final"].values[0, b] for a in ("theta", "s1",
+                                                                             "y1")],
+                                   np.asarray(tr.x)[-1], atol=1e-12)
