@@ -114,6 +114,19 @@ class SoeantoLoop(eqx.Module):
         """This loop simulating a robot perturbed by `perturbation` (None: the design one)."""
         return dataclasses.replace(self, perturbation=perturbation)
 
+    def at_time(self, t: ScalarLike) -> "SoeantoLoop":
+        """This loop with the speed profile's u_des, u̇_des set at time `t` [s] (as
+        `ClosedLoop.at_time`)."""
+        if self.perturbation is None or not self.perturbation.varying_speed:
+            return self
+        return self.perturbed(self.perturbation.at_time(t))
+
+    def _speed(self) -> tuple[Scalar, Scalar, bool]:
+        """(u_des [m/s], u̇_des [m/s²], whether it varies), as `ClosedLoop._speed`."""
+        if self.perturbation is None:
+            return self.plant.speed, 0.0, False
+        return self.perturbation.speed(self.plant.speed)
+
     @property
     def true_plant(self) -> Plant:
         """The simulated robot (`plant` with the perturbation's parameter errors)."""
@@ -133,7 +146,7 @@ class SoeantoLoop(eqx.Module):
         """(the level's law output at the measured state `xm`; the target's speed ṡ)."""
         x1 = self.kinematic_state(xm)
         if self.level == "kinematic":
-            u = self.plant.speed
+            u = self._speed()[0]
             return self.r_des(x1, u, c)[None], self.target_speed(x1, u)
         s_dot = self.target_speed(x1, xm[self.n_state - 6])
         if self.level == "dynamic":
@@ -212,7 +225,10 @@ class SoeantoLoop(eqx.Module):
         u, r, x1 = x2[0], x2[1], x2[2:5]
         sd = self.target_speed(x1, u)
         x1_dot = self.kinematics(x1, u, r, c)
-        a_u = -self.k_u * (u - self.plant.speed)
+        u_des, u_des_dot, varying = self._speed()
+        a_u = -self.k_u * (u - u_des)
+        if varying:  # the speed profile's feed-forward
+            a_u = a_u + u_des_dot
         rd, rd_dot = jax.jvp(self.r_des, (x1, u, c), (x1_dot, a_u, dc_ds * sd))
         theta_err = x1[0] - self.delta(x1[2])
         a_r = rd_dot - self.k_r * (r - rd) - theta_err / self.gamma
@@ -229,9 +245,17 @@ class SoeantoLoop(eqx.Module):
         u, r, x1 = x2[0], x2[1], x2[2:5]
         x2_dot = self._x2_dot(T, x2, c)
         # dc/ds is piecewise constant along the path: held, with ċ = c′(s)·ṡ
-        T_des, T_des_dot = jax.jvp(lambda x, cc: self.torque_law(x, cc, dc_ds), (x2, c),
-                                   (x2_dot, dc_ds * x2_dot[-1]))
-        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self.plant.speed,
+        if self._speed()[2]:  # u_des moves at u̇_des (ü_des = 0: piecewise linear)
+            sp = self.perturbation.speed_now.astype(x2.dtype)
+            with_sp = lambda q: self.perturbed(dataclasses.replace(  # noqa: E731
+                self.perturbation, speed_now=q))
+            T_des, T_des_dot = jax.jvp(
+                lambda x, cc, q: with_sp(q).torque_law(x, cc, dc_ds), (x2, c, sp),
+                (x2_dot, dc_ds * x2_dot[-1], jnp.stack([sp[1], 0.0 * sp[1]])))
+        else:
+            T_des, T_des_dot = jax.jvp(lambda x, cc: self.torque_law(x, cc, dc_ds), (x2, c),
+                                       (x2_dot, dc_ds * x2_dot[-1]))
+        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self._speed()[0],
                                  r - self.r_des(x1, u, c), self.k_torque, u, r)
 
     def applied_voltage(self, V: Pair) -> tuple[Pair, Flag]:
@@ -280,7 +304,7 @@ class SoeantoLoop(eqx.Module):
             x = pert.measure(x)  # what the law reads; under a hold the command is held
         held = pert.command()[0] if pert is not None and pert.digital else None
         if self.level == "kinematic":
-            rd = self.r_des(x[:3], self.plant.speed, c)
+            rd = self.r_des(x[:3], self._speed()[0], c)
             return (rd[None] if held is None else held), rd, jnp.asarray(-1), \
                 jnp.asarray(False)
         x2 = x[2:] if self.level == "actuator" else x
@@ -312,8 +336,10 @@ class SoeantoLoop(eqx.Module):
         s0 = self.plant.speed * t0
         if self.level == "kinematic":
             return jnp.concatenate([x0, jnp.stack([s0])])
+        if self.perturbation is not None and self.perturbation.varying_speed:
+            self = self.at_time(t0)  # noqa: PLW0642 - u starts at u_des(t0)
         c, dc_ds = self.curvature(s0, profile)
-        u = self.plant.speed
+        u = self._speed()[0]
         x2 = jnp.concatenate([jnp.stack([u, self.r_des(x0, u, c)]), x0, jnp.stack([s0])])
         if self.level == "dynamic":
             return x2

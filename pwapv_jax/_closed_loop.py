@@ -187,6 +187,20 @@ class ClosedLoop(eqx.Module):
         None: the design robot)."""
         return dataclasses.replace(self, perturbation=perturbation)
 
+    def at_time(self, t: ScalarLike) -> "ClosedLoop":
+        """This loop with its perturbation's time-dependent law inputs (the speed profile's
+        u_des, u̇_des) set at time `t` [s]; itself without them."""
+        if self.perturbation is None or not self.perturbation.varying_speed:
+            return self
+        return self.perturbed(self.perturbation.at_time(t))
+
+    def _speed(self) -> tuple[Scalar, Scalar, bool]:
+        """(u_des [m/s], u̇_des [m/s²], whether it varies): the path speed and 0 unless a
+        speed profile is on (`Perturbation.speed`)."""
+        if self.perturbation is None:
+            return self.plant.speed, 0.0, False
+        return self.perturbation.speed(self.plant.speed)
+
     @property
     def true_plant(self) -> Plant:
         """The simulated robot: `plant` with the perturbation's parameter errors (`plant`
@@ -209,7 +223,7 @@ class ClosedLoop(eqx.Module):
         the unclipped voltages (2,); the target's speed ṡ [m/s] there)."""
         x1 = self.kinematic_state(xm)
         if self.level == "kinematic":
-            return self.r_des(x1, c)[None], self.s_dot(x1, self.plant.speed, c)
+            return self.r_des(x1, c)[None], self.s_dot(x1, self._speed()[0], c)
         s_dot = self.s_dot(x1, xm[self._kin - 2], c)
         if self.level == "dynamic":
             return self.torque_law(xm, c, c_dot), s_dot
@@ -240,7 +254,7 @@ class ClosedLoop(eqx.Module):
     # ---- the target and the path ------------------------------------------------------
     def s_dot(self, x1: KinState, u: ScalarLike, c: ScalarLike) -> Scalar:
         """The target's speed ṡ [m/s] at error x1, robot speed `u` [m/s], curvature `c`."""
-        return self.target.speed(self.controller, x1, u, c, self.plant.speed)
+        return self.target.speed(self.controller, x1, u, c, self._speed()[0])
 
     def curvature(self, s: ScalarLike, profile: CurvatureProfile) -> tuple[Scalar, Scalar]:
         """c(s) [1/m] and c′(s) [1/m²] at arc length `s` [m]: the profile's time axis scaled
@@ -279,8 +293,8 @@ class ClosedLoop(eqx.Module):
         r = self.controller(x1, cg)[0]
         if not self.target.designed:
             return r
-        return r + c * self.target.speed(self.controller, x1, self.plant.speed, cg,
-                                         self.plant.speed)
+        u_des = self._speed()[0]
+        return r + c * self.target.speed(self.controller, x1, u_des, cg, u_des)
 
     def r_des_dot(self, x1: KinState, x1_dot: KinState, c: ScalarLike,
                   c_dot: ScalarLike) -> Scalar:
@@ -293,6 +307,9 @@ class ClosedLoop(eqx.Module):
         c = jnp.asarray(c, dtype=x1.dtype)
         _, rd_dot = jax.jvp(lambda x, cc: self.r_des(x, cc, frozen), (x1, c),
                             (x1_dot, jnp.asarray(c_dot, dtype=x1.dtype)))
+        _, u_des_dot, varying = self._speed()
+        if varying:  # the feed-forward c·ṡ(x1, u_des): ∂/∂u_des = c·∂ṡ/∂u
+            rd_dot = rd_dot + c * self.target.speed_du(x1) * u_des_dot
         return rd_dot
 
     def _grad_V1(self, x1: KinState, c: ScalarLike) -> KinState:
@@ -315,7 +332,10 @@ class ClosedLoop(eqx.Module):
         rd = self.r_des(x1, c, frozen)
         rd_dot = self.r_des_dot(x1, x1_dot, c, self._c_dot(c_dot, s_dot))
         grad = self._grad_V1(x1, c)
-        a_u = -self.k_vel[0] * (u - self.plant.speed) - _mm(grad, self._g_u(x1, c))  # u̇_des = 0
+        u_des, u_des_dot, varying = self._speed()
+        a_u = -self.k_vel[0] * (u - u_des) - _mm(grad, self._g_u(x1, c))  # u̇_des = 0 ...
+        if varying:  # ... unless a speed profile is on: its feed-forward
+            a_u = a_u + u_des_dot
         a_r = rd_dot - self.k_vel[1] * (r - rd) - grad[0]  # g_r = [1, 0, 0]
         return torques_for(self.plant, jnp.stack([a_u, a_r]))
 
@@ -324,7 +344,7 @@ class ClosedLoop(eqx.Module):
         """Ṫ_des by (5.35)–(5.37) in the form of (6.29), K_i held constant."""
         u, x1 = x2[0], x2[2:]
         u_dot, r_dot, x1_dot = x2_dot[0], x2_dot[1], x2_dot[2:]
-        s_dot = self.plant.speed
+        s_dot, s_ddot, varying = self._speed()  # the fixed target: ṡ = u_des
         theta, s1, y1 = x1[0], x1[1], x1[2]
         th_d, s1_d, y1_d = x1_dot[0], x1_dot[1], x1_dot[2]
         ctl = self.controller
@@ -338,8 +358,10 @@ class ClosedLoop(eqx.Module):
             u_dot * jnp.sin(theta) + u * jnp.cos(theta) * th_d - c_dot * s_dot * s1
             - c * s_dot * s1_d,
         ])
+        if varying:  # the s̈ = u̇_des terms of a speed profile
+            x1_ddot = x1_ddot + s_ddot * jnp.stack([-c, c * y1 - 1.0, -c * s1])
         rd_ddot = _mm(K, x1_ddot)
-        xi_u_dot = u_dot  # u̇_des = 0
+        xi_u_dot = u_dot - s_ddot if varying else u_dot  # u̇_des (0 without a profile)
         xi_r_dot = r_dot - _mm(K, x1_dot)  # ṙ_des of (5.20)
         xw = ctl.wrap_state(x1)
         P = ctl.P1(c)
@@ -366,8 +388,16 @@ class ClosedLoop(eqx.Module):
         tangent = (self._c_dot(rate, self.s_dot(x2[2:5], x2[0], c))
                    if self.target.designed else rate)
         frozen = self.derivatives == "thesis"
+        if self._speed()[2]:  # u_des moves at u̇_des (ü_des = 0: piecewise linear)
+            sp = self.perturbation.speed_now.astype(dtype)
+            return jax.jvp(lambda x, cc, q: self._with_speed(q).torque_law(x, cc, rate, frozen),
+                           (x2, c, sp), (x2_dot, tangent, jnp.stack([sp[1], 0.0 * sp[1]])))
         return jax.jvp(lambda x, cc: self.torque_law(x, cc, rate, frozen), (x2, c),
                        (x2_dot, tangent))
+
+    def _with_speed(self, speed_now) -> "ClosedLoop":
+        """This loop reading [u_des, u̇_des] = `speed_now` (differentiated through)."""
+        return self.perturbed(dataclasses.replace(self.perturbation, speed_now=speed_now))
 
     # ---- layer 3: voltages ------------------------------------------------------------
     def voltage_law(self, x3: State, c: ScalarLike, c_dot: ScalarLike) -> Pair:
@@ -376,7 +406,7 @@ class ClosedLoop(eqx.Module):
         u, r, x1 = x2[0], x2[1], x2[2:5]
         x2_dot = self._x2_dot(T, x2, c)
         T_des, T_des_dot = self.torque_law_and_dot(x2, x2_dot, c, c_dot)
-        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self.plant.speed,
+        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self._speed()[0],
                                  r - self.r_des(x1, c), self.k_torque, u, r)
 
     def _x2_dot(self, T: Pair, x2: State, c: ScalarLike) -> State:
@@ -496,8 +526,10 @@ class ClosedLoop(eqx.Module):
               else x0[:0])
         if self.level == "kinematic":
             return jnp.concatenate([x0, s0])
+        if self.perturbation is not None and self.perturbation.varying_speed:
+            self = self.at_time(t0)  # noqa: PLW0642 - u starts at u_des(t0)
         c, c_dot = self.curvature_at(t0, jnp.concatenate([x0, s0]), profile)
-        x2 = jnp.concatenate([jnp.stack([self.plant.speed, self.r_des(x0, c)]), x0, s0])
+        x2 = jnp.concatenate([jnp.stack([self._speed()[0], self.r_des(x0, c)]), x0, s0])
         if self.level == "dynamic":
             return x2
         return jnp.concatenate([self.torque_law(x2, c, c_dot), x2])

@@ -190,6 +190,7 @@ def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -
     the ROC can also range over the velocity states.
     """
     if loop.level == "actuator" and x0.shape == (5,):
+        loop = loop.at_time(0.0)  # a speed profile's u_des(0) (else the loop itself)
         if loop.target.designed:  # the target starts at s = 0
             x0 = jnp.concatenate([x0, jnp.zeros(1, x0.dtype)])
         c, c_dot = loop.curvature_at(0.0, x0, profile)

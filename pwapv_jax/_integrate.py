@@ -122,14 +122,15 @@ def sampled(loop) -> bool:
 
 def at_sample(loop, x: State, t, dt, c, c_dot, j=0, held=None):
     """(`loop` for the fixed step of `dt` [s] that starts at time `t` [s] (step number `j`)
-    from state `x`, the held command): the noise sample of the step, and under a
+    from state `x`, the held command): the noise sample of the step, the speed profile's
+    u_des(t) (for what the loop outputs at t; each stage sets its own), and under a
     zero-order hold the command, recomputed from the measured state at a control instant
     (j a multiple of control_period/dt; always when `held` is None) and else `held`.
 
     `c`, `c_dot`: the curvature and its rate at `t` (as `curvature_at`). The command is
     (the law output, the target's speed ṡ), (p + 1,).
     """
-    pert = loop.perturbation.at_step(t, dt, loop.state_names)
+    pert = loop.perturbation.at_step(t, dt, loop.state_names).at_time(t)
     lp = loop.perturbed(pert)
     if not pert.digital:
         return lp, held

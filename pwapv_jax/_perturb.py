@@ -23,6 +23,14 @@ simulated:
   speed ṡ (s moves at the held speed between samples; with the fixed target the path point
   moves at u_des, which no controller computes).
 
+- **speed profile** u_des(t): a piecewise-linear desired speed (knots `speed_t`, `speed_u`)
+  instead of the constant `plant.speed`: the kinematic level's robot moves at u_des(t), the
+  dynamic and actuator backstepping track u_des with u̇_des as feed-forward (and its
+  derivative along the loop), the fixed target moves at ṡ = u_des(t), a designed target's
+  feed-forward reads u_des(t). The path stays the profile's c(t) for the fixed target (its
+  geometry then changes with the speed) and c(s) = profile(s/plant.speed) for a designed
+  one (the same path at any speed).
+
 Noise and control are sampled on the fixed steps: their periods are multiples of the step dt,
 and a step that starts at t reads the sample whose interval holds [t, t + dt] (indexed by the
 step's start time, not by a stage's: RK4's stage at t + dt would otherwise see the next
@@ -66,6 +74,8 @@ NOISE_CHANNELS = ("theta", "s1", "y1", "u", "r", "T_R", "T_L")
 # The sampling fields (per trajectory, not in the results file's per-pair variables: only
 # `noise_key` differs between pairs, and it is fold_in(PRNGKey(seed), flat pair index)).
 SAMPLING_FIELDS = ("noise_std", "noise_period", "control_period", "noise_key")
+# The speed profile's knots (per trajectory: `speed_u` is recorded per pair).
+SPEED_FIELDS = ("speed_t", "speed_u")
 
 
 class Perturbation(eqx.Module):
@@ -86,7 +96,13 @@ class Perturbation(eqx.Module):
       rad/s, N·m, N·m]; `noise_period`: () hold time 1/f_n [s] of a noise sample;
       `control_period`: () 1/f_c [s] of the zero-order hold; `noise_key`: (2,) uint32, the
       trajectory's `jax.random` key of the noise.
-    - `noisy`, `digital` (static): whether the noise, the zero-order hold, is on.
+    - `speed_t`, `speed_u`: (K,) knots [s], [m/s] of the piecewise-linear u_des(t) (held
+      at the end values outside them); used when `varying_speed`.
+    - `noisy`, `digital`, `varying_speed` (static): whether the noise, the zero-order hold,
+      the speed profile is on.
+    - `speed_now`: (2,) [u_des, u̇_des] at the present time (None until `at_time`);
+      `speed_step`: () the midpoint [s] of the present fixed step (None: none), which picks
+      the profile's piece for every stage of the step (as the noise's sample).
     - `held_noise`: (N,) the noise of the present step in the state layout, and
       `held_command`: (p + 1,) the held law output and target speed ṡ (None until
       `_integrate.held_steps` sets them for one step).
@@ -111,10 +127,15 @@ class Perturbation(eqx.Module):
     control_period: Scalar = eqx.field(default_factory=lambda: jnp.asarray(0.0))
     noise_key: UInt32[Array, "*B 2"] = eqx.field(
         default_factory=lambda: jnp.zeros(2, jnp.uint32))
+    speed_t: Float[Array, "*B K"] = eqx.field(default_factory=lambda: jnp.array([0.0, 1.0]))
+    speed_u: Float[Array, "*B K"] = eqx.field(default_factory=lambda: jnp.zeros(2))
     noisy: bool = eqx.field(static=True, default=False)
     digital: bool = eqx.field(static=True, default=False)
+    varying_speed: bool = eqx.field(static=True, default=False)
     held_noise: State | None = None
     held_command: Float[Array, " q"] | None = None
+    speed_now: Pair | None = None
+    speed_step: Scalar | None = None
 
     def __check_init__(self):
         lead = jnp.shape(self.mass)
@@ -124,18 +145,23 @@ class Perturbation(eqx.Module):
             if jnp.shape(getattr(self, name)) != want:
                 raise ValueError(f"Perturbation.{name}: expected shape {want}, found "
                                  f"{jnp.shape(getattr(self, name))}")
+        st, su = jnp.shape(self.speed_t), jnp.shape(self.speed_u)
+        if st != su or st[:-1] != lead or st[-1:] < (2,):
+            raise ValueError(f"Perturbation.speed_t, speed_u: expected two arrays of shape "
+                             f"{(*lead, 'K')} with K >= 2, found {st} and {su}")
 
     @classmethod
     def make(cls, noise: dict[str, float] | None = None, noise_rate: float | None = None,
              control_rate: float | None = None, noise_seed: int = 0,
-             **values) -> Perturbation:
+             speed: tuple | None = None, **values) -> Perturbation:
         """One trajectory's perturbation from keyword values (floats, or pairs for the torque
         fields; a single number means both wheels); every field not given is "none" (0, and
         `inf` for `torque_limit`).
 
         `noise`: {channel: standard deviation} for some of `NOISE_CHANNELS`, held for
         1/`noise_rate` [Hz] each, drawn from the key `PRNGKey(noise_seed)`; `control_rate`
-        f_c [Hz]: the law under a zero-order hold (None: continuous).
+        f_c [Hz]: the law under a zero-order hold (None: continuous). `speed`: (knot times
+        [s], speeds [m/s]) of a piecewise-linear u_des(t) (None: the constant path speed).
 
         **Raises:** `ValueError` for an unknown name, a relative error <= −1, a negative
         standard deviation, noise without a positive `noise_rate`, or a rate <= 0.
@@ -157,6 +183,11 @@ class Perturbation(eqx.Module):
                 raise ValueError(f"Perturbation.make: {name}: expected a relative error > -1 "
                                  f"(the parameter stays positive), found {float(a)}")
             out[name] = a
+        if speed is not None:
+            st, su = (np.asarray(a, float) for a in speed)
+            _check_speed_knots(st, su)
+            sampling.update(speed_t=jnp.asarray(st), speed_u=jnp.asarray(su),
+                            varying_speed=True)
         return cls(**out, **sampling)
 
     @property
@@ -167,13 +198,49 @@ class Perturbation(eqx.Module):
 
     def __getitem__(self, i) -> Perturbation:
         """Trajectory `i` (or an index array) of a batch."""
-        return Perturbation(**{k: getattr(self, k)[i] for k in (*FIELDS, *SAMPLING_FIELDS)},
-                            noisy=self.noisy, digital=self.digital)
+        return Perturbation(**{k: getattr(self, k)[i] for k in (*FIELDS, *SAMPLING_FIELDS,
+                                                                *SPEED_FIELDS)},
+                            noisy=self.noisy, digital=self.digital,
+                            varying_speed=self.varying_speed)
 
     @property
     def sampled(self) -> bool:
-        """Whether the laws read samples held over steps (noise or a zero-order hold)."""
-        return self.noisy or self.digital
+        """Whether the loop is stepped by `_integrate.held_steps`: noise or a zero-order hold
+        (samples held over steps), or a speed profile (the metrics' inputs read the time)."""
+        return self.noisy or self.digital or self.varying_speed
+
+    def speed_at(self, t: ScalarLike) -> Pair:
+        """[u_des, u̇_des] [m/s, m/s²] at time `t` [s]: linear between the knots, constant
+        outside them. The piece is the one that holds t, [t_j, t_{j+1}), or, within a fixed
+        step (`speed_step` set), the one that holds the step's midpoint, so that a stage at
+        the step's end on a knot does not see the next piece's slope (a jump of u̇_des,
+        which the dynamic levels feed forward)."""
+        ts, us = self.speed_t, self.speed_u
+        at = t if self.speed_step is None else self.speed_step
+        j = jnp.clip(jnp.searchsorted(ts, at, side="right") - 1, 0, ts.shape[-1] - 2)
+        slope = (us[j + 1] - us[j]) / (ts[j + 1] - ts[j])
+        inside = (at >= ts[0]) & (at < ts[-1])
+        u = jnp.where(inside, us[j] + slope * (t - ts[j]), jnp.interp(at, ts, us))
+        return jnp.stack([u, jnp.where(inside, slope, 0.0)])
+
+    def at_time(self, t: ScalarLike) -> Perturbation:
+        """These values with `speed_now` set at time `t` [s] (themselves without a profile)."""
+        if not self.varying_speed:
+            return self
+        return dataclasses.replace(self, speed_now=self.speed_at(t))
+
+    def speed(self, design: ScalarLike) -> tuple[Scalar, Scalar, bool]:
+        """(u_des [m/s], u̇_des [m/s²], whether it varies): `speed_now`, or (`design`, 0)
+        without a profile.
+
+        **Raises:** `ValueError` with a profile but no time set (`at_time`).
+        """
+        if not self.varying_speed:
+            return design, 0.0, False
+        if self.speed_now is None:
+            raise ValueError("a loop with a speed profile needs the time: set it with "
+                             "loop.at_time(t) (the integrators and evaluate do)")
+        return self.speed_now[0], self.speed_now[1], True
 
     def at_step(self, t: ScalarLike, dt: ScalarLike, names: tuple[str, ...]) -> Perturbation:
         """These values with `held_noise` set for the fixed step that starts at `t` [s]
@@ -182,6 +249,8 @@ class Perturbation(eqx.Module):
         The sample is k = ⌊(t + dt/2)/T_n⌋: the interval [k·T_n, (k + 1)·T_n) that holds
         the whole step (T_n a multiple of dt), whatever stage of the step reads it.
         """
+        if self.varying_speed:  # every stage of the step reads the step's piece of u_des
+            self = dataclasses.replace(self, speed_step=t + dt / 2)  # noqa: PLW0642
         if not self.noisy:
             return self
         dtype = jnp.result_type(self.noise_std)
@@ -271,6 +340,37 @@ def _sampling(n: int, noise, noise_rate, control_rate, keys) -> dict:
             "noisy": noisy, "digital": control_rate is not None}
 
 
+def _check_speed_knots(st, su) -> None:
+    if st.ndim != 1 or st.shape != su.shape or st.size < 2 or not np.all(np.diff(st) > 0):
+        raise ValueError(f"Perturbation: speed: expected knot times (K,), K >= 2, increasing, "
+                         f"and speeds of the same shape, found shapes {st.shape}, {su.shape}")
+    if not (np.all(np.isfinite(su)) and np.all(su > 0)):
+        raise ValueError(f"Perturbation: speed: expected positive, finite speeds [m/s], found "
+                         f"{su.tolist()}")
+
+
+def random_speed_profiles(n: int, seed: int, t_final: float, u_min: float, u_max: float,
+                          rate: float, pieces: int) -> tuple[np.ndarray, np.ndarray]:
+    """`n` seeded random piecewise-linear speed profiles on [0, `t_final`] [s].
+
+    Knots at t_j = j·t_final/pieces, j = 0..pieces; u_0 ~ U[u_min, u_max], then
+    u_{j+1} = clip(u_j + w_j·rate·Δt, u_min, u_max), w_j ~ U[−1, 1], so that every speed is
+    in [u_min, u_max] [m/s] and every slope within ±`rate` [m/s²]. The draws come from
+    `numpy.random.default_rng([seed, 1])` (a stream apart from the mismatch's), trajectory
+    by trajectory.
+
+    **Returns:** (knot times (pieces + 1,), speeds (n, pieces + 1)).
+    """
+    rng = np.random.default_rng([int(seed), 1])
+    ts = np.linspace(0.0, float(t_final), int(pieces) + 1)
+    us = np.empty((n, ts.size))
+    us[:, 0] = rng.uniform(u_min, u_max, size=n)
+    step = rate * (ts[1] - ts[0])
+    for j in range(1, ts.size):
+        us[:, j] = np.clip(us[:, j - 1] + rng.uniform(-1.0, 1.0, size=n) * step, u_min, u_max)
+    return ts, us
+
+
 def check_sampling(pert: Perturbation, dt: float, dt_save: float) -> None:
     """Check that the noise's hold time and the control period of one trajectory's (or a
     batch's, all equal) `pert` are multiples of the step `dt` [s], and that the control
@@ -314,11 +414,13 @@ def plant_field(loop, x: State, command, s_dot: ScalarLike, c: ScalarLike,
     """
     pert, true = loop.perturbation, loop.true_plant
     slip = jnp.stack([0.0, 0.0, 1.0]).astype(x.dtype) * pert.slip
-    s_dot = jnp.asarray(s_dot, x.dtype)
+    u_des = pert.speed(loop.plant.speed)[0]
+    # the fixed target is no controller's: it moves at u_des(t), held or not
+    s_dot = jnp.asarray(s_dot if loop.target.designed else u_des, x.dtype)
     tail = [s_dot[None]] if loop.target.designed else []
     none = jnp.zeros(2, x.dtype)
     if loop.level == "kinematic":
-        x1_dot = kinematics(x[:3], loop.plant.speed, command[0], c, s_dot) + slip
+        x1_dot = kinematics(x[:3], u_des, command[0], c, s_dot) + slip
         return jnp.concatenate([x1_dot, *tail]), none
 
     def x2_dot(T_wheel, x2):
@@ -340,6 +442,7 @@ def perturbed_field(loop, x: State, c: ScalarLike, c_dot: ScalarLike,
                     t: ScalarLike) -> tuple[State, Pair]:
     """`field_and_voltage` of a perturbed loop: the law (`loop._command`) at the measured
     state, or the held command under a zero-order hold, then `plant_field`."""
+    loop = loop.at_time(t)
     pert = loop.perturbation
     if pert.digital:
         command, s_dot = pert.command()
@@ -350,7 +453,8 @@ def perturbed_field(loop, x: State, c: ScalarLike, c_dot: ScalarLike,
 
 def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distribution: str,
                        noise: dict[str, float] | None = None, noise_rate: float | None = None,
-                       control_rate: float | None = None, **fixed) -> Perturbation:
+                       control_rate: float | None = None, speed=None,
+                       **fixed) -> Perturbation:
     """A batch of `n` trajectories' perturbations.
 
     **Arguments:**
@@ -362,6 +466,8 @@ def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distributi
       drawn independently (parameters in `MISMATCH_PARAMS` order, then trajectories).
     - `noise`, `noise_rate`, `control_rate`: as `Perturbation.make`; trajectory b's noise
       key is fold_in(PRNGKey(seed), b) (`noise_keys`).
+    - `speed`: None, or (knot times (K,), speeds (n, K)) of each trajectory's u_des(t)
+      (`random_speed_profiles`).
     - `fixed`: the other `Perturbation` fields, the same for every trajectory.
 
     **Returns:** a `Perturbation` with leaves of leading size `n`.
@@ -386,6 +492,16 @@ def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distributi
     for name in (*TORQUE_FIELDS, "slip", "torque_limit"):
         a = np.asarray(getattr(one, name))
         values[name] = np.broadcast_to(a, (n, *a.shape)).copy()
+    extra = {}
+    if speed is not None:
+        st, su = np.asarray(speed[0], float), np.asarray(speed[1], float)
+        for b in range(n):
+            _check_speed_knots(st, su[b])
+        extra = {"speed_t": jnp.asarray(np.broadcast_to(st, su.shape).copy()),
+                 "speed_u": jnp.asarray(su), "varying_speed": True}
+    else:
+        extra = {"speed_t": jnp.asarray(np.tile([0.0, 1.0], (n, 1))),
+                 "speed_u": jnp.zeros((n, 2))}
     return Perturbation(**{k: jnp.asarray(v, dtype=float) for k, v in values.items()},
                         **_sampling(n, noise, noise_rate, control_rate,
-                                    noise_keys(seed, n)))
+                                    noise_keys(seed, n)), **extra)

@@ -153,6 +153,9 @@ def _per_wheel(test, allowed: str, unit: str, doc: str) -> Key:
 MAX_TORQUE = 1e3
 MAX_FREQUENCY = 1e3
 MAX_SLIP = 10.0
+MAX_SPEED = 10.0  # [m/s]: the thesis robot's path speed is 0.1 m/s
+MAX_SPEED_RATE = 100.0  # [m/s²]
+SPEED_KEYS = ("speed_min", "speed_max", "speed_rate", "speed_pieces")
 # The noise keys noise_<channel> and their units; "torque" is both wheels' (T_R, T_L).
 NOISE_KEYS = {"theta": "rad", "s1": "m", "y1": "m", "u": "m/s", "r": "rad/s", "torque": "N m"}
 # The keys of the noise and the zero-order hold (`Perturbation.noise_std` and the rates).
@@ -184,6 +187,19 @@ PERTURBATION_KEYS = {
                           default=ABSENT, unit="Hz", doc="noise samples per second (held)"),
     "control_rate": declare("number", above(0, "must be a positive, finite rate [Hz]"),
                             default=ABSENT, unit="Hz", doc="the law's sample rate (ZOH)"),
+    "speed_min": declare("number", Rule(lambda v: _finite(v) and 0 < v <= MAX_SPEED,
+                                        f"must be a speed in (0, {MAX_SPEED:g}] m/s"),
+                         default=ABSENT, unit="m/s", doc="the speed profile's lowest u_des"),
+    "speed_max": declare("number", Rule(lambda v: _finite(v) and 0 < v <= MAX_SPEED,
+                                        f"must be a speed in (0, {MAX_SPEED:g}] m/s"),
+                         default=ABSENT, unit="m/s", doc="the speed profile's highest u_des"),
+    "speed_rate": declare("number", Rule(lambda v: _finite(v) and 0 <= v <= MAX_SPEED_RATE,
+                                         f"must be a rate bound in [0, {MAX_SPEED_RATE:g}] "
+                                         "m/s2"),
+                          default=ABSENT, unit="m/s2", doc="the bound on |du_des/dt|"),
+    "speed_pieces": declare("integer", Rule(lambda v: 1 <= v <= MAX_PIECES,
+                                            f"must be an integer in [1, {MAX_PIECES}]"),
+                            default=ABSENT, doc="linear pieces of u_des(t) (default 6)"),
 }
 
 
@@ -338,6 +354,16 @@ class SweepConfig:
                        "unless level = \"dynamic\" (the torques are the inputs only there; "
                        "at the actuator level limit the voltages with simulation.saturation)")
         self._check_sampling()
+        given = [k for k in SPEED_KEYS if k in q]
+        if given:
+            for k in ("speed_min", "speed_max", "speed_rate"):
+                if k not in q:
+                    raise _err("perturbation", given[0], q[given[0]], "needs perturbation."
+                               "speed_min, speed_max and speed_rate (a speed profile within "
+                               f"[speed_min, speed_max], |du/dt| <= speed_rate); {k} is missing")
+            if not q["speed_min"] <= q["speed_max"]:
+                raise _err("perturbation", "speed_min", q["speed_min"], f"must be <= "
+                           f"speed_max = {q['speed_max']}")
 
     def _check_sampling(self) -> None:
         """The noise and zero-order-hold keys: each channel where it is a state, a rate with
@@ -372,8 +398,8 @@ class SweepConfig:
         """Whether `[perturbation]` gives any perturbation (not only its distribution or
         seed)."""
         # noise_rate alone (a study's base, its noise axis "off") perturbs nothing
-        return any(k in self.perturbation for k in (*PERTURBATION_FIELDS, *SAMPLING_KEYS)
-                   if k != "noise_rate")
+        return any(k in self.perturbation for k in (*PERTURBATION_FIELDS, *SAMPLING_KEYS,
+                                                    *SPEED_KEYS) if k != "noise_rate")
 
     def _check_ic(self) -> None:
         level, ic = self.simulation["level"], self.initial_conditions
@@ -649,9 +675,16 @@ def _perturbations(cfg: SweepConfig, plant, n_pairs: int):
              if f"noise_{ch}" in q}
     if "noise_torque" in q:
         noise["T_L"] = q["noise_torque"]
+    speed = None
+    if "speed_min" in q:  # a seeded random u_des(t) per pair
+        from ._perturb import random_speed_profiles
+
+        speed = random_speed_profiles(n_pairs, q.get("seed", 0), s["t_final"], q["speed_min"],
+                                      q["speed_max"], q["speed_rate"],
+                                      q.get("speed_pieces", 6))
     return draw_perturbations(n_pairs, q.get("seed", 0), mismatch, dist, noise=noise,
                               noise_rate=q.get("noise_rate"),
-                              control_rate=q.get("control_rate"), **fixed)
+                              control_rate=q.get("control_rate"), speed=speed, **fixed)
 
 
 def _versions() -> dict[str, str]:
@@ -830,6 +863,18 @@ def _add_perturbation_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
                        "the config's value, the same for every pair")
             ds[var].attrs.update({"long_name": text, "units": units, "comment": comment})
             ds[var].encoding["_FillValue"] = None  # known for every pair at creation
+    if pert.varying_speed:  # the speed profile u_des(t) of each pair, at its knots
+        ds["perturbation_speed_t"] = (("speed_knot",), np.asarray(pert.speed_t[0], float))
+        ds["perturbation_speed_u"] = (("profile", "ic", "speed_knot"), np.asarray(
+            pert.speed_u, float).reshape(P, I, -1))
+        ds["perturbation_speed_t"].attrs.update({"long_name": "knot times of the desired "
+                                                 "speed profile u_des(t)", "units": "s"})
+        ds["perturbation_speed_u"].attrs.update({
+            "long_name": "desired speed u_des at the knots (linear between them)",
+            "units": "m/s", "comment": "drawn per pair (perturbation.speed_min, speed_max, "
+            "speed_rate, speed_pieces), seeded by perturbation.seed"})
+        for var in ("perturbation_speed_t", "perturbation_speed_u"):
+            ds[var].encoding["_FillValue"] = None
 
 
 # ---- the file ----------------------------------------------------------------------------

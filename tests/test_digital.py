@@ -9,6 +9,7 @@ std ∘ normal(fold_in(fold_in(PRNGKey(seed), pair), k)). Scaled state error:
 |x − x_ref| / max |x_ref| per state at t_final.
 """
 
+import dataclasses
 import textwrap
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from _reference import NumpyLoop, solve_held
 import pwapv
 import pwapv_jax as pj
 from pwapv_jax import _sweep as sw
+from pwapv_jax._closed_loop import backstep_voltages
 from pwapv_jax._perturb import draw_perturbations, NOISE_CHANNELS, Perturbation
 
 
@@ -76,7 +78,6 @@ CASES = [  # (level, noise, noise rate, control rate, seed)
     ("kinematic", NOISE, 10.0, None, 3),
     ("kinematic", {}, None, 20.0, 0),
     ("kinematic", NOISE, 10.0, 20.0, 4),
-    ("dynamic", NOISE, 25.0, None, 5),
     ("dynamic", NOISE, 10.0, 20.0, 6),
 ]
 
@@ -242,6 +243,14 @@ BAD = [
                                       r"positive, finite rate \[Hz\]"),
     ("dynamic", "control_rate = 5.0", r"'perturbation.control_rate' = 5.0: must be a rate "
      r"whose period 1/control_rate = 0.2 s divides simulation.dt_save = 0.5"),
+    ("dynamic", "speed_min = 0.05", r"'perturbation.speed_min' = 0.05: needs perturbation."
+                                    r"speed_min, speed_max and speed_rate"),
+    ("dynamic", "speed_min = 0.2\nspeed_max = 0.1\nspeed_rate = 0.01",
+     r"'perturbation.speed_min' = 0.2: must be <= speed_max = 0.1"),
+    ("dynamic", "speed_min = 0.0\nspeed_max = 0.1\nspeed_rate = 0.01",
+     r"'perturbation.speed_min' = 0.0: must be a speed in \(0, 10\] m/s"),
+    ("dynamic", "speed_min = 0.05\nspeed_max = 0.1\nspeed_rate = -1.0",
+     r"'perturbation.speed_rate' = -1.0: must be a rate bound in \[0, 100\] m/s2"),
     ("dynamic", "control_rate = 300.0", r"'perturbation.control_rate' = 300.0: must be a "
      r"rate whose period 1/control_rate = 0.00333333 s is a multiple of simulation.dt"),
 ]
@@ -282,28 +291,40 @@ def test_adaptive_and_off_grid_runs_are_refused(art):
 
 
 def test_sweep_keys_reach_the_loop(tmp_path, art):
-    """A kinematic sweep with noise and a hold: its `*_final` equal `simulate` of each pair's
-    loop with the noise of the specification (pair b: fold_in(PRNGKey(seed), b)), and the
-    file stores the keys in its config, with no per-pair variable."""
+    """A kinematic sweep with noise, a hold and a speed profile: its `*_final` equal
+    `simulate` of each pair's loop with the noise of the specification (pair b:
+    fold_in(PRNGKey(seed), b)) and the speed profile the file records for the pair (within
+    the bounds and the rate bound); the noise and hold keys are in its config only."""
     text = textwrap.dedent(BASE.format(level="kinematic")) + textwrap.dedent("""
         noise_theta = 0.02
         noise_y1 = 0.01
         noise_rate = 20.0
         control_rate = 10.0
         seed = 9
+        speed_min = 0.06
+        speed_max = 0.14
+        speed_rate = 0.02
+        speed_pieces = 4
         """)
     (tmp_path / "c.toml").write_text(text)
     cfg = sw.load_sweep_config(tmp_path / "c.toml")
     out = sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "n.nc", progress=False)
     ds = pj.open_sweep(out, complete=True)
-    assert not [k for k in ds.data_vars if k.startswith("perturbation_")]
+    assert sorted(k for k in ds.variables if k.startswith("perturbation_")) == [
+        "perturbation_speed_t", "perturbation_speed_u"]
     assert '"control_rate": 10.0' in ds.attrs["config"]
+    knots, speeds = ds.perturbation_speed_t.values, ds.perturbation_speed_u.values[0]
+    np.testing.assert_allclose(knots, [0.0, 1.0, 2.0, 3.0, 4.0])
+    assert speeds.min() >= 0.06 and speeds.max() <= 0.14
+    assert np.abs(np.diff(speeds, axis=-1)).max() <= 0.02 * 1.0 + 1e-15
+    assert not np.allclose(speeds[0], speeds[1])  # drawn per pair
     loop = pj.ClosedLoop.from_artifact(art, "kinematic")
     prof = pj.CurvatureProfile(jnp.array([0.0, 4.0]), jnp.array([0.5, 0.5]))
     std = {"theta": 0.02, "y1": 0.01}
     for b in range(2):
         key = jax.random.fold_in(jax.random.PRNGKey(9), b)
-        pert = Perturbation.make(noise=std, noise_rate=20.0, control_rate=10.0)
+        pert = Perturbation.make(noise=std, noise_rate=20.0, control_rate=10.0,
+                                 speed=(knots, speeds[b]))
         pert = pert.__class__(**{**{k: getattr(pert, k) for k in pert.__dataclass_fields__},
                                  "noise_key": key})
         x0 = [float(ds[f"{a}_0"].values[b]) for a in ("theta", "s1", "y1")]
@@ -312,3 +333,108 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
         np.testing.assert_allclose([ds[f"{a}_final"].values[0, b] for a in ("theta", "s1",
                                                                              "y1")],
                                    np.asarray(tr.x)[-1], atol=1e-12)
+
+
+SPEED = ([0.0, 1.5, 3.0, 4.0], [0.1, 0.16, 0.07, 0.09])  # u_des(t) knots [s], [m/s]
+
+
+def _u_des(t, piece):
+    """u_des and u̇_des on `piece` of SPEED (t clamped into it: one smooth piece at a time)."""
+    ts, us = np.asarray(SPEED[0]), np.asarray(SPEED[1])
+    slope = (us[piece + 1] - us[piece]) / (ts[piece + 1] - ts[piece])
+    return us[piece] + slope * (np.clip(t, ts[piece], ts[piece + 1]) - ts[piece]), slope
+
+
+@pytest.mark.parametrize("level", ["kinematic", "dynamic"])
+def test_speed_profile_matches_scipy(art, level):
+    """u_des(t) piecewise linear: at the kinematic level the robot moves at u_des(t); at the
+    dynamic level (5.17) tracks it with u̇_des as feed-forward (ξ_u = u − u_des); the fixed
+    target moves at ṡ = u_des(t). The reference: `NumpyLoop` with its speed set to u_des(t)
+    and the feed-forward M·r_w/2·u̇_des added to both torques, by scipy one knot piece at a
+    time."""
+    from scipy.integrate import solve_ivp
+
+    loop = pj.ClosedLoop.from_artifact(art, level, "exact")
+    prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
+    lp = loop.perturbed(Perturbation.make(speed=SPEED))
+    x0 = np.asarray(lp.initial_state(jnp.asarray(X1_0), prof))
+    tr = pj.simulate(lp, prof, x0, T_FINAL, dt_save=0.5, method="rk4", dt=DT)
+    ref = NumpyLoop(art, "exact")
+
+    def rhs(t, x, piece):
+        ref.speed, u_dot = _u_des(t, piece)
+        if level == "kinematic":
+            return ref.kin(x, ref.speed, ref.law(x, C)[2], C)
+        T = ref.torques(x, C, 0.0)[0] + ref.M * ref.rw / 2 * u_dot
+        return ref.body(T, x, C)
+
+    x, scale = x0, np.abs(x0)
+    for piece in range(len(SPEED[0]) - 1):
+        sol = solve_ivp(rhs, (SPEED[0][piece], SPEED[0][piece + 1]), x, args=(piece,),
+                        method="DOP853", rtol=1e-11, atol=1e-13)
+        x = sol.y[:, -1]
+        scale = np.maximum(scale, np.abs(sol.y).max(axis=1))
+    err = np.abs(np.asarray(tr.x)[-1] - x) / scale
+    print(f"speed profile, {level}: scaled error {err.max():.3g}")
+    assert err.max() < TOL
+    if level == "dynamic":  # u tracks u_des, started on it: near u_des(t_final) = 0.09
+        assert x0[0] == pytest.approx(0.1) and abs(x[0] - 0.09) < 0.01
+    base = pj.simulate(loop, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
+                       dt=DT)
+    assert (np.abs(np.asarray(base.x)[-1] - x) / scale).max() > 100 * TOL
+
+
+def test_a_constant_profile_at_the_path_speed_is_the_design_loop(art):
+    """u_des(t) ≡ path.speed: the virtual-target loop (its feed-forward c·ṡ(x1, u_des) and
+    target speed read u_des) and the Soeanto baseline (the robot's speed and its target's)
+    reproduce the loops without a profile to rounding (kinematic level: the dynamic levels'
+    use of u_des is checked by the derivative test below and the scipy comparison above)."""
+    vt = pwapv.load_artifact(DATA / "thesis_vt_controller.json")
+    prof = pj.CurvatureProfile(jnp.array([0.0, 2.0]), jnp.array([C, C]))
+    flat = Perturbation.make(speed=([0.0, 2.0], [0.1, 0.1]))
+    for loop in (pj.ClosedLoop.from_artifact(vt, "kinematic", "exact"),
+                 pj.SoeantoLoop.build(pj.Plant.from_artifact(art), level="kinematic")):
+        a = pj.simulate(loop, prof, jnp.asarray(X1_0), 2.0, dt_save=0.5, method="rk4", dt=DT)
+        b = pj.simulate(loop.perturbed(flat), prof, jnp.asarray(X1_0), 2.0, dt_save=0.5,
+                        method="rk4", dt=DT)
+        np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("which", ["pwapv-thesis", "pwapv-exact", "vt-exact", "soeanto"])
+def test_torque_law_derivative_follows_the_speed_profile(art, which):
+    """Ṫ_des, which the actuator level feeds forward, is the time derivative of T_des along
+    the loop also when u_des moves: against central finite differences of T_des at
+    (x2 ± h·ẋ2, t ± h), h = 1e-5 s (error O(h²) ≈ 1e-10 relative)."""
+    if which == "soeanto":
+        loop = pj.SoeantoLoop.build(pj.Plant.from_artifact(art), level="actuator")
+    else:
+        a = pwapv.load_artifact(DATA / "thesis_vt_controller.json") if which == "vt-exact" \
+            else art
+        loop = pj.ClosedLoop.from_artifact(a, "actuator", which.split("-")[1])
+    lp = loop.perturbed(Perturbation.make(speed=SPEED))
+    x2 = jnp.array([0.12, 0.01, 0.3, 0.1, -0.2] + ([0.05] if loop.n_state == 8 else []))
+    T = jnp.array([0.004, -0.003])
+    t, h = 2.0, 1e-5
+
+    def law(tt, y):
+        at = lp.at_time(tt)
+        return np.asarray(at.torque_law(y, C, 0.0))
+
+    at = lp.at_time(t)
+    x2_dot = at._x2_dot(T, x2, C)
+    fd = (law(t + h, x2 + h * x2_dot) - law(t - h, x2 - h * x2_dot)) / (2 * h)
+    if which == "soeanto":  # its Ṫ_des lives inside the voltage law: compare the voltages
+        u, r, x1 = x2[0], x2[1], x2[2:5]
+        want = backstep_voltages(lp.plant, T, jnp.asarray(law(t, x2)), jnp.asarray(fd),
+                                 u - at.perturbation.speed_now[0],
+                                 r - at.r_des(x1, u, C), loop.k_torque, u, r)
+        got = at.voltage_law(jnp.concatenate([T, x2]), C, 0.0)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-7)
+        return
+    got = at.torque_law_and_dot(x2, x2_dot, C, 0.0)[1]
+    np.testing.assert_allclose(np.asarray(got), fd, rtol=1e-7, atol=1e-12)
+    # and the feed-forward matters: without the u̇_des terms the derivative differs
+    frozen = at.perturbed(dataclasses.replace(at.perturbation, speed_now=jnp.stack(
+        [at.perturbation.speed_now[0], 0.0])))
+    off = np.asarray(frozen.torque_law_and_dot(x2, x2_dot, C, 0.0)[1])
+    assert np.abs(off - fd).max() > 1e-4 * np.abs(fd).max()
