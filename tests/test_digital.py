@@ -438,3 +438,40 @@ def test_torque_law_derivative_follows_the_speed_profile(art, which):
         [at.perturbation.speed_now[0], 0.0])))
     off = np.asarray(frozen.torque_law_and_dot(x2, x2_dot, C, 0.0)[1])
     assert np.abs(off - fd).max() > 1e-4 * np.abs(fd).max()
+
+
+def test_virtual_target_holds_its_speed(art):
+    """The virtual-target artifact's kinematic loop under noise and a hold: the held command
+    is [r, ṡ] (the target moves at the held speed), against scipy on a numpy robot with the
+    loop's own law as the law (what is compared is the holding and the plant); and the
+    sweep's block path (`evaluate`) equals `simulate`."""
+    vt = pwapv.load_artifact(DATA / "thesis_vt_controller.json")
+    loop = pj.ClosedLoop.from_artifact(vt, "kinematic", "exact")
+    prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
+    pairs = draw_perturbations(1, 2, {}, "fixed", noise={"theta": 0.02, "y1": 0.01},
+                               noise_rate=10.0, control_rate=20.0)
+    lp = loop.perturbed(pairs[0])
+    x0 = np.asarray(loop.initial_state(jnp.asarray(X1_0), prof))
+    tr = pj.simulate(lp, prof, x0, T_FINAL, dt_save=0.5, method="rk4", dt=DT)
+    command = jax.jit(lambda x: jnp.concatenate(list(
+        (lambda r, sd: (r, sd[None]))(*loop._command(x, C, 0.0)))))
+    u = float(loop.plant.speed)
+
+    def robot(t, x, h):
+        th, s1, y1 = x[:3]
+        r, sd = h
+        return np.array([r - C * sd, u * np.cos(th) + C * sd * y1 - sd,
+                         u * np.sin(th) - C * sd * s1, sd])
+
+    x_ref, scale = solve_held(robot, lambda xm, t: np.asarray(command(jnp.asarray(xm))), x0,
+                              T_FINAL, noise=_noise_of(loop.state_names, {"theta": 0.02,
+                                                                          "y1": 0.01}, 2, 0),
+                              noise_period=0.1, control_period=0.05)
+    err = np.abs(np.asarray(tr.x)[-1] - x_ref) / scale
+    print(f"virtual target, kinematic, noise + ZOH: scaled error {err.max():.3g}")
+    assert err.max() < TOL
+    settings = pj.EvalSettings.make(T_FINAL, DT, 0.5, window=1.0)
+    m = pj.evaluate(loop, pj.stack_profiles([prof]), X1_0[None], np.zeros(1, int), settings,
+                    chunk_size=1, perturbations=pairs)
+    np.testing.assert_allclose([m["theta_final"][0], m["s1_final"][0], m["y1_final"][0]],
+                               np.asarray(tr.x)[-1, :3], atol=1e-12)
