@@ -475,3 +475,67 @@ def test_virtual_target_holds_its_speed(art):
                     chunk_size=1, perturbations=pairs)
     np.testing.assert_allclose([m["theta_final"][0], m["s1_final"][0], m["y1_final"][0]],
                                np.asarray(tr.x)[-1, :3], atol=1e-12)
+
+
+def test_robustness_study_takes_a_noise_axis(tmp_path, capsys):
+    """`pwapv robustness` with an axis over perturbation.noise_theta ("off" first: the base's
+    noise_rate alone perturbs nothing) and a hold in the base: each level is its own sweep,
+    and the noisy one ends elsewhere."""
+    from pwapv import cli
+
+    study = tmp_path / "study.toml"
+    study.write_text(textwrap.dedent("""
+        [base.simulation]
+        level = "kinematic"
+        t_final = 4.0
+        dt = 0.05
+        dt_save = 0.5
+        chunk_size = 2
+        sharding = "none"
+        [base.convergence]
+        window = 1.0
+        [base.initial_conditions]
+        sampling = "grid"
+        theta = [-0.5, 0.4]
+        s1 = [0.1, 0.1]
+        y1 = [0.2, 0.2]
+        counts = { theta = 2, s1 = 1, y1 = 1 }
+        [base.profiles]
+        kind = "constant"
+        curvatures = [0.5]
+        [base.perturbation]
+        noise_rate = 10.0
+        [[axis]]
+        name = "noise"
+        key = "perturbation.noise_theta"
+        levels = ["off", 0.05]
+        """))
+    out = tmp_path / "out"
+    ctl = str(DATA / "thesis_robust_controller.json")
+    assert cli.main(["robustness", str(study), "--controller", ctl, "--out", str(out)]) == 0
+    assert "2 sweeps ran" in capsys.readouterr().out
+    files = sorted(out.glob("*.nc"))
+    assert len(files) == 2
+    finals = [pj.open_sweep(f, complete=True).theta_final.values for f in files]
+    assert np.abs(finals[0] - finals[1]).max() > 1e-4
+
+
+def test_sweep_noise_keys_map_to_the_channels(art):
+    """noise_torque is each wheel's torque (T_R, T_L), and every key lands on its channel
+    (`NOISE_CHANNELS` order); the seed gives pair b the key fold_in(PRNGKey(seed), b)."""
+    text = textwrap.dedent(BASE.format(level="actuator")) + textwrap.dedent("""
+        noise_theta = 0.01
+        noise_u = 0.002
+        noise_torque = 0.003
+        noise_rate = 10.0
+        seed = 4
+        """).replace('level = "actuator"', 'level = "actuator"\nintegrator = "exp-motor"')
+    problem = sw.build_problem(sw.SweepConfig.from_dict(tomllib.loads(text)), art)
+    pert = problem.perturbations
+    want = np.array([0.01, 0, 0, 0.002, 0, 0.003, 0.003])
+    np.testing.assert_array_equal(np.asarray(pert.noise_std), np.broadcast_to(want, (2, 7)))
+    assert pert.noisy and not pert.digital and not pert.varying_speed
+    np.testing.assert_allclose(np.asarray(pert.noise_period), 0.1)
+    np.testing.assert_array_equal(np.asarray(pert.noise_key[1]), np.asarray(
+        jax.random.fold_in(jax.random.PRNGKey(4), 1)))
+    assert list(NOISE_CHANNELS) == ["theta", "s1", "y1", "u", "r", "T_R", "T_L"]
