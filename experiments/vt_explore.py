@@ -2,12 +2,13 @@
 
     python experiments/vt_explore.py NAME '{"Y_lim": "[3.0, 20.0, 20.0]", "slab_multiplier": 0.1,
         "tradeoff": "\\"margin\\"", "sample_points": 20000}' [--sim '{"k_vel": 3.0}'] [--baseline]
-        [--controller vt.json] [--levels actuator]
+        [--controller vt.json] [--levels actuator] [--seed 6000 --n 32 --count 32]
 
 Writes experiments/thesis-vt.toml with the given keys replaced (TOML text values) to
 OUT/NAME/cfg.toml, runs `pwapv synthesize` on it (or takes --controller), then `pwapv sweep`
 with experiments/sweep-vt*.toml re-seeded to 5000 (8 Sobol initial conditions x 16 random
-profiles, seeds 5000-5015), and prints one JSON line: certified, converged fraction, median
+profiles, seeds 5000-5015; --seed, --n and --count choose another set: session 6 used seed
+6000, 32 x 32), and prints one JSON line: certified, converged fraction, median
 settling and the peak |V| median / max / fraction <= 20 V per level and law. OUT is
 $VT_EXPLORE_OUT or /tmp/vtx. The README's exploration table of "The design's settling time and
 voltages" comes from these runs, made while the files said k_vel = 1 and before thesis-vt.toml
@@ -114,6 +115,9 @@ if __name__ == "__main__":
     ap.add_argument("--baseline", action="store_true")
     ap.add_argument("--controller", default=None)
     ap.add_argument("--levels", default="kinematic,actuator")
+    ap.add_argument("--seed", type=int, default=5000, help="Sobol and first profile seed")
+    ap.add_argument("--n", type=int, default=8, help="initial conditions per profile")
+    ap.add_argument("--count", type=int, default=16, help="random profiles")
     a = ap.parse_args()
-    run(a.name, json.loads(a.over), levels=tuple(a.levels.split(",")), sim_over=json.loads(a.sim),
-        baseline=a.baseline, controller=a.controller)
+    run(a.name, json.loads(a.over), levels=tuple(a.levels.split(",")), seed=a.seed, n=a.n,
+        count=a.count, sim_over=json.loads(a.sim), baseline=a.baseline, controller=a.controller)
