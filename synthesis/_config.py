@@ -478,13 +478,15 @@ def recommended(cfg: Config) -> Config:
 # LMI-designed steering, alpha = 0.02, an 11-point grid holding c = 0 (the re-check covers the
 # intervals between the points). The region must hold theta0 = +-3.13 rad (99.6 % of pi; the
 # box is |theta| <= 3.1415 < pi), s1 = +-1 m and y1 = +-2 m. The steering is the best-margin
-# solution (tradeoff "margin") with |Y_theta| <= 3 (K_theta ~ -0.3: the turning acceleration
-# K_theta r~ stays under 1 rad/s^2, i.e. under 20 V on the thesis robot) and slab multiplier
-# tau = 0.1 (0.3 leaves no feasible point under that cap); README, "The design's settling
-# time and voltages". `experiments/thesis-vt.toml` writes it out.
+# solution (tradeoff "margin") with |Y_theta| <= 2.375 (K_theta ~ -0.25: the turning
+# acceleration K_theta r~ stays under 1 rad/s^2, i.e. under 20 V on the thesis robot; 3 before
+# session 6, too fast a steering once the backstepping adds its -dV1/dtheta term) and
+# slab multiplier tau = 0.1 (0.3 leaves no feasible point under a cap of 3); README, "The
+# design's settling time and voltages" and "The steering cap against actuator-level settling".
+# `experiments/thesis-vt.toml` writes it out.
 THESIS_VT = {"mode": "soeanto", "k1": 0.1, "alpha": 0.02, "grid_points": 11,
              "box_theta": 3.1415, "tradeoff": "margin", "slab_multiplier": 0.1,
-             "Y_lim": (3.0, 20.0, 20.0), "iterations": 3,
+             "Y_lim": (2.375, 20.0, 20.0), "iterations": 3,
              "contains": ((3.13, 0.0, 0.0), (-3.13, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0),
                           (0.0, 0.0, 2.0), (0.0, 0.0, -2.0))}
 
