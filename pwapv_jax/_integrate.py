@@ -251,6 +251,33 @@ def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
     return p.R_a / p.K_m * f[:2], D, T_exit, T_qs, clipped, band
 
 
+def _held_voltage_step(p, fv, x: State, dt) -> State:
+    """One step of `dt` [s] under a held voltage (zero-order hold): the applied voltage is
+    constant over the step, so both torques have the motor's pole λ = R_a/L_a exactly.
+
+    After each new voltage the torques relax to it within ~1/λ = 10⁻⁴ s, and u̇, ṙ are
+    linear in them: stage-based quadrature of that transient would cost O(dt) per sample.
+    So the step runs in the variables ũ = u + a·(T_R + T_L)/λ, r̃ = r + b·(T_R − T_L)/λ
+    (a = 1/(M·r_w), b = c/(I·r_w), `body_accelerations`), whose rates a·(Ṫ_R + Ṫ_L + λ·…)/λ
+    hold no fast transient, by ETDRK4 with λ on the torques (`p`: the simulated plant)."""
+    lam_m = p.R_a / p.L_a
+    a, b = 1.0 / (p.mass * p.wheel_radius), p.half_track / (p.inertia * p.wheel_radius)
+
+    def shift(y, sign):  # x -> z (sign +1) or z -> x (sign −1): T is the same in both
+        T = y[:2]
+        return y.at[2].add(sign * a * (T[0] + T[1]) / lam_m).at[3].add(
+            sign * b * (T[0] - T[1]) / lam_m)
+
+    def fz(z, s):  # the field in z: dz/dt = J·f(x(z))
+        f, V = fv(shift(z, -1.0), s)
+        return shift(f, 1.0), V
+
+    lam = jnp.concatenate([jnp.full(2, lam_m, x.dtype), jnp.zeros(x.shape[0] - 2, x.dtype)])
+    z = shift(x, 1.0)
+    z = _etd_rk4(fz, z, fz(z, 0.0)[0], jax.lax.stop_gradient(lam), 0.0, dt)
+    return shift(z, -1.0)
+
+
 def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
     """One exp-motor step of `dt` [s] from `x`; `fv(y, s)` returns (field, commanded voltages)
     at offset s ∈ [0, dt] into the step.
@@ -269,11 +296,7 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
     p = loop.true_plant
     lam_m = p.R_a / p.L_a
     if loop.perturbation is not None and loop.perturbation.digital:
-        # A held voltage: the applied one is constant over the step, so both torques have
-        # the motor's pole exactly (no clip switches inside a step); ETDRK4 holds it.
-        lam = jnp.concatenate([jnp.full(2, lam_m, x.dtype), jnp.zeros(x.shape[0] - 2,
-                                                                      x.dtype)])
-        return _etd_rk4(fv, x, fv(x, 0.0)[0], jax.lax.stop_gradient(lam), 0.0, dt)
+        return _held_voltage_step(p, fv, x, dt)
     # A wheel that follows its voltage has the pole the law leaves uncancelled: the law
     # feeds R_a·T/K_m forward with the design values, the motor has the true ones, so
     # Ṫ ∋ −((R_a − R_a'·K_m/K_m')/L_a)·T (' design); 0 without a mismatch.

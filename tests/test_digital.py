@@ -539,3 +539,23 @@ def test_sweep_noise_keys_map_to_the_channels(art):
     np.testing.assert_array_equal(np.asarray(pert.noise_key[1]), np.asarray(
         jax.random.fold_in(jax.random.PRNGKey(4), 1)))
     assert list(NOISE_CHANNELS) == ["theta", "s1", "y1", "u", "r", "T_R", "T_L"]
+
+
+def test_held_voltages_match_radau(art):
+    """The actuator level under a hold of the voltages (exp-motor at dt = 0.01 s, 2 s): the
+    motor pole R_a/L_a = 10⁴ 1/s is wholly uncancelled, each new voltage starts a 10⁻⁴ s
+    torque transient; against scipy's Radau (rtol 1e-10) on the numpy loop, interval by
+    interval. Measured 5.1e-9 at 100 Hz (before the step's change of variables, 4.1e-5)."""
+    loop = pj.ClosedLoop.from_artifact(art, "actuator", "exact")
+    prof = pj.CurvatureProfile(jnp.array([0.0, 2.0]), jnp.array([C, C]))
+    ref = NumpyLoop(art, "exact")
+    x0 = np.asarray(loop.initial_state(jnp.asarray(X1_0), prof))
+    for f_c in (100.0, 20.0):
+        tr = pj.simulate(loop.perturbed(Perturbation.make(control_rate=f_c)), prof, x0, 2.0,
+                         dt_save=0.5, method="exp-motor", dt=DT)
+        x_ref, scale = solve_held(_numpy_plant(ref, "actuator"), _numpy_law(ref, "actuator"),
+                                  x0, 2.0, control_period=1 / f_c, method="Radau",
+                                  rtol=1e-10, atol=1e-13)
+        err = np.abs(np.asarray(tr.x)[-1] - x_ref) / scale
+        print(f"actuator, ZOH at {f_c:g} Hz, exp-motor: scaled error {err.max():.3g}")
+        assert err.max() < TOL
