@@ -56,6 +56,7 @@ from ._custom_types import Scalar, State
 from ._integrate import at_sample, curvature_at, fixed_step, fixed_step_at, held_steps, sampled
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA
 from ._paths import CurvatureProfile
+from ._perturb import check_sampling
 
 
 # Shape aliases of this module (B = batch size, d = width of the given initial conditions).
@@ -600,6 +601,9 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     if perturbations is not None and perturbations.size != B:
         raise ValueError(f"evaluate: expected perturbations for the B = {B} pairs, found "
                          f"{perturbations.size}")
+    if perturbations is not None and B and (perturbations.noisy or perturbations.digital):
+        # held samples: periods on the step grid, each metric sample a control instant
+        check_sampling(perturbations[0], float(settings.dt), float(settings.dt_save))
     chunk_size = int(chunk_size)
     call_size = chunk_size
     if mesh is not None:  # each call must split evenly; chunk boundaries stay where they are

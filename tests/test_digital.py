@@ -284,6 +284,11 @@ def test_adaptive_and_off_grid_runs_are_refused(art):
         pj.simulate(loop, prof, X1_0, 2.0, dt_save=0.3, method="rk4", dt=0.03)
     with pytest.raises(ValueError, match="needs a fixed-step integrator"):
         loop.field(jnp.zeros(3), C, 0.0, t=0.0)
+    pairs = draw_perturbations(1, 0, {}, "fixed", control_rate=5.0)
+    with pytest.raises(ValueError, match=r"control_rate = 5 Hz: expected a period "
+                                         r"1/control_rate = 0.2 s that divides dt_save = 0.5"):
+        pj.evaluate(loop, pj.stack_profiles([prof]), X1_0[None], np.zeros(1, int),
+                    pj.EvalSettings.make(2.0, 0.05, 0.5, window=1.0), perturbations=pairs)
     with pytest.raises(ValueError, match="expected a noise_rate"):
         Perturbation.make(noise={"theta": 0.01})
     with pytest.raises(ValueError, match=r"unknown channel\(s\) \['psi'\]"):
