@@ -178,6 +178,9 @@ def _laws(art, level, law, c):
             lambda x1, u: u * np.cos(x1[0]) + float(loop.k1) * x1[1])
 
 
+CURVATURE_PROFILE = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([CURVATURE] * 2))
+
+
 def _reference(art, level, law, values, x1_0):
     """(final state, per-state scale) of scipy's DOP853 on the numpy robot."""
     f, loop, target = _laws(art, level, law, CURVATURE)
@@ -251,6 +254,17 @@ def test_sweep_matches_scipy_on_the_perturbed_robot(tmp_path, art, case):
         print(f"{case} pair {i}: scaled error {err.max():.3g}")
         tol = LIMIT_TOL if case == "dynamic-limit" else TOL
         assert err.max() < tol, f"pair {i}: scaled error {err.max():.3g}"
+        if case == "dynamic-limit":
+            # The perturbed model itself, integrated adaptively (Tsit5; the kinks as steps it
+            # shrinks at), meets the issue's 1e-6: the RK4 sweep's 4.7e-5 is its step's error.
+            pert = pj.Perturbation.make(torque_limit=values["torque_limit"],
+                                        slip=values["slip"])
+            traj = pj.simulate(loop.perturbed(pert), CURVATURE_PROFILE, jnp.asarray(x1_0),
+                               T_FINAL, dt_save=T_FINAL, rtol=1e-11, atol=1e-13)
+            x_ad = np.asarray(traj.x[-1])
+            err_ad = np.abs(x_ad - x_ref) / scale
+            print(f"{case} pair {i}: Tsit5 scaled error {err_ad.max():.3g}")
+            assert err_ad.max() < TOL, f"pair {i}: Tsit5 scaled error {err_ad.max():.3g}"
     if case == "dynamic-limit":  # the limit was active, then released, on every pair
         assert (ds.saturation_time.values > 0).all()
         assert (ds.saturation_time.values < T_FINAL / 2).all()
