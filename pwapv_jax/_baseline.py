@@ -32,6 +32,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from pwapv_contract import LEVELS
+
 from ._closed_loop import backstep_voltages
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
 from ._model import (
@@ -46,9 +48,6 @@ from ._model import (
 from ._paths import CurvatureProfile
 from ._perturb import Perturbation, perturbed_field
 from ._target import Target
-
-
-BASELINE_LEVELS = ("kinematic", "dynamic", "actuator")
 
 
 class SoeantoLoop(eqx.Module):
@@ -83,8 +82,8 @@ class SoeantoLoop(eqx.Module):
     derivatives = "exact"
 
     def __check_init__(self):
-        if self.level not in BASELINE_LEVELS:
-            raise ValueError(f"SoeantoLoop.level: expected one of {BASELINE_LEVELS}, found "
+        if self.level not in LEVELS:
+            raise ValueError(f"SoeantoLoop.level: expected one of {LEVELS}, found "
                              f"{self.level!r}")
         for name in ("v_max", "dead_zone"):
             if jnp.shape(getattr(self, name)) != ():

@@ -11,11 +11,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pwapv", "pwapv_jax", "synthesis", "pwapv_contract")
 # Known and left: "module:NAME" -> why it is not yet one definition.
-KNOWN = {
-    "pwapv_jax/_baseline.py:BASELINE_LEVELS":
-        "= pwapv_contract.LEVELS; _baseline.py was being edited by another session (issue 10 "
-        "session 6 left it for the merge)",
-}
+KNOWN: dict[str, str] = {}  # place -> why it may repeat a collection (none today)
 
 
 def _collections(tree: ast.Module, where: str):
