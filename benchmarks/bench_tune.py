@@ -81,8 +81,9 @@ def eval_variants(config: Path, chunks: list[int], reps: int) -> None:
 
     cfg = load_tune_config(config)
     variants = [(c, d) for c in chunks for d in ("float64", "float32")]
-    objs = {v: Objective(dataclasses.replace(cfg, chunk_size=v[0])) for v in variants}
-    first = objs[variants[0]]
+    # one objective (SDP build, evaluation set) per chunk size: the dtype is an argument
+    objs = {c: Objective(dataclasses.replace(cfg, chunk_size=c)) for c in chunks}
+    first = objs[chunks[0]]
     params = first.suggest(_FixedTrial(first))
     art, rec = first.synthesize(params)
     if art is None:
@@ -91,7 +92,7 @@ def eval_variants(config: Path, chunks: list[int], reps: int) -> None:
     agree = {}
     for _ in range(reps + 1):  # the first round compiles
         for v in variants:
-            r = objs[v].evaluate(art, dtype=v[1])
+            r = objs[v[0]].evaluate(art, dtype=v[1])
             best[v] = min(best[v], r["eval_time_s"])
             agree.setdefault(v, r["outcomes"])
     ref = agree[variants[0]]

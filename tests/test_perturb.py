@@ -184,8 +184,7 @@ CURVATURE_PROFILE = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([CU
 def _reference(art, level, law, values, x1_0):
     """(final state, per-state scale) of scipy's DOP853 on the numpy robot."""
     f, loop, target = _laws(art, level, law, CURVATURE)
-    prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([CURVATURE] * 2))
-    x0 = np.asarray(loop.initial_state(jnp.asarray(x1_0), prof))
+    x0 = np.asarray(loop.initial_state(jnp.asarray(x1_0), CURVATURE_PROFILE))
     robot = Robot(art, values)
     # The torque limit's kinks (|T_law| = T_max) are events: the reference restarts there,
     # so that each piece is smooth.
