@@ -30,7 +30,6 @@ def row(name: str, art: dict) -> str:
 
 
 def closed_loop_rows(cases, n_ic: int = 64, n_profiles: int = 4) -> list[str]:
-    import pwapv
     import pwapv_jax as pj
 
     base = synthesis.preset("thesis").path
@@ -42,7 +41,7 @@ def closed_loop_rows(cases, n_ic: int = 64, n_profiles: int = 4) -> list[str]:
     rows = ["| formulation | level | converged [95 % CI] | interval | failed | median peak V |"
             " max peak V |", "|---|---|---|---|---|---|---|"]
     for name, cfg in cases:
-        art = pwapv.validate_artifact(synthesis.synthesize(cfg))
+        art = synthesis.synthesize(cfg)  # the frozen Artifact, validated once by the run
         for level in ("kinematic", "actuator"):
             # Backstepping error gains of 1 1/s (findings): the thesis's alpha/2 = 0.005 1/s
             # leaves the velocity errors a 200 s time constant.

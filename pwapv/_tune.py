@@ -53,6 +53,7 @@ from pwapv_contract import (
     Schema,
     state_bound,
     state_bound_text,
+    thesis,
     with_defaults,
 )
 from pwapv_contract._lock import atomic_output, hold_output, write_atomic
@@ -108,9 +109,9 @@ class TuneConfig:
     t_final: float = 200.0
     dt: float = 0.05
     dt_save: float = 1.0
-    theta_tol: float = 0.05
-    pos_tol: float = 0.02
-    window: float = 20.0
+    theta_tol: float = pj.SETTLE_THETA
+    pos_tol: float = pj.SETTLE_POS
+    window: float = pj.SETTLE_WINDOW
     include_s1: bool = pj.INCLUDE_S1
     backstepping_gain: float | str = 1.0
     theta_range: tuple[float, float] = (-math.pi, math.pi)
@@ -122,7 +123,7 @@ class TuneConfig:
     search: EvalSet = EvalSet()
     heldout: EvalSet = EvalSet(seed=1)
     heldout_sets: int = 8
-    v_limit: float = 20.0
+    v_limit: float = thesis.V_CLAIM
     w_voltage: float = 0.0
     w_gain: float = 0.0
     w_margin: float = 0.0

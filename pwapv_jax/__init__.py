@@ -45,6 +45,7 @@ from ._metrics import (
     peaks as peaks,
     SETTLE_POS as SETTLE_POS,
     SETTLE_THETA as SETTLE_THETA,
+    SETTLE_WINDOW as SETTLE_WINDOW,
     settling_time as settling_time,
 )
 from ._model import (

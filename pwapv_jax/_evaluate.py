@@ -46,7 +46,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from pwapv_contract import divides
 
@@ -54,7 +54,7 @@ from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
 from ._integrate import at_sample, curvature_at, fixed_step, fixed_step_at, held_steps, sampled
-from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA
+from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
 from ._paths import CurvatureProfile
 from ._perturb import check_sampling
 
@@ -62,8 +62,6 @@ from ._perturb import check_sampling
 # Shape aliases of this module (B = batch size, d = width of the given initial conditions).
 BatchInit = Float[Array, "B d"]
 BatchIndex = Int[Array, " B"]
-BatchFloat = Float[Array, " B"]
-BatchFlag = Bool[Array, " B"]
 
 METRICS = ("failed", "converged", "settling_time", "theta_final", "s1_final", "y1_final",
            "peak_r", "peak_T", "peak_V", "energy", "switches", "saturation_time")
@@ -73,9 +71,6 @@ ENERGY_UNITS = {"kinematic": "rad2 s-1", "dynamic": "N2 m2 s", "actuator": "V2 s
 
 # Default convergence definition: the settling tolerance of `_metrics` (|θ| ≤ 0.05 rad,
 # |s1|, |y1| ≤ 0.02 m), held over the last 20 s of the horizon.
-THETA_TOL = SETTLE_THETA
-POS_TOL = SETTLE_POS
-WINDOW = 20.0
 
 
 class EvalSettings(eqx.Module):
@@ -114,7 +109,7 @@ class EvalSettings(eqx.Module):
 
     @classmethod
     def make(cls, t_final: float, dt: float = 0.05, dt_save: float = 0.5,
-             theta_tol: float = THETA_TOL, pos_tol: float = POS_TOL,
+             theta_tol: float = SETTLE_THETA, pos_tol: float = SETTLE_POS,
              window: float | None = None, include_s1: bool = INCLUDE_S1,
              method: str = "rk4") -> EvalSettings:
         """Build from seconds, checking that `dt` divides `dt_save` and `dt_save` divides
@@ -131,7 +126,7 @@ class EvalSettings(eqx.Module):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number, found {value}")
         if window is None:
-            window = min(WINDOW, t_final)
+            window = min(SETTLE_WINDOW, t_final)
         if not (math.isfinite(window) and 0 <= window <= t_final):
             raise ValueError(f"window: expected 0 <= window <= t_final = {t_final}, found "
                              f"{window}")

@@ -7,6 +7,9 @@ import numpy as np
 # the end of the horizon.
 SETTLE_THETA = 0.05
 SETTLE_POS = 0.02
+# The default convergence window: the tolerances must hold over the last 20 s of the horizon
+# (`EvalSettings`, the sweep's and the tuner's `window`).
+SETTLE_WINDOW = 20.0
 # The one default of "does s1 count" for every convergence and settling test
 # (`settling_time`, `EvalSettings`, the sweep's `[convergence] include_s1`): the strict,
 # full-state definition. With the fixed-speed target s1 cannot be reduced on straight

@@ -60,7 +60,7 @@ from pwapv_contract._lock import atomic_output, hold_output, temp_path
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._integrate import FIXED_STEP_METHODS
-from ._metrics import INCLUDE_S1
+from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
 from ._paths import MAX_CURVATURE
 from ._perturb import (
     FIELDS as PERTURBATION_FIELDS,
@@ -232,10 +232,10 @@ SCHEMA = Schema("sweep config", {
     },
     "convergence": {
         "theta_tol": declare("number", above(0, "must be a positive, finite tolerance"),
-                         default=0.05, unit="rad"),
+                         default=SETTLE_THETA, unit="rad"),
         "pos_tol": declare("number", above(0, "must be a positive, finite tolerance"),
-                       default=0.02, unit="m"),
-        "window": declare("number", default=20.0, unit="s", doc="in [0, t_final]"),
+                       default=SETTLE_POS, unit="m"),
+        "window": declare("number", default=SETTLE_WINDOW, unit="s", doc="in [0, t_final]"),
         "include_s1": declare("bool", default=INCLUDE_S1),
     },
     "initial_conditions": {

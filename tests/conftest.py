@@ -22,8 +22,8 @@ def synthesized():
 
     Returns a function `get(formulation) -> (artifact, Synthesizer)`.
     """
-    import pwapv
     import synthesis
+    from pwapv_contract._frozen import thaw
 
     cache = {}
 
@@ -33,7 +33,8 @@ def synthesized():
             cfg = synthesis.recommended(cfg) if formulation == "robust" else cfg.replace(
                 formulation=formulation)
             s = synthesis.Synthesizer(cfg)
-            art = pwapv.validate_artifact(s.run())
+            # A mutable plain copy: tests deep-copy and edit it (the run validated it once).
+            art = thaw(s.run())
             cache[formulation] = (art, s)
         return cache[formulation]
 
