@@ -69,3 +69,26 @@ def test_the_scan_finds_a_copy():
     assert list(duplicated_facts({"a.py": units, "b.py": units}).values()) == [
         ["a.py:U", "b.py:U"]]
     assert duplicated_facts({"a.py": a}) == {}
+
+
+# Named numbers with one home: these defaults must refer to it (a Name or an attribute such
+# as `pj.SETTLE_WINDOW`), never repeat the number as a literal.
+NAMED_DEFAULTS = {
+    "pwapv/_tune.py": ("theta_tol", "pos_tol", "window", "v_limit"),
+}
+
+
+def _literal_defaults(text: str, names: tuple[str, ...]) -> list[str]:
+    """The `names` among annotated assignments anywhere in `text` whose value is a number."""
+    return [node.target.id for node in ast.walk(ast.parse(text))
+            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+            and node.target.id in names and isinstance(node.value, ast.Constant)
+            and isinstance(node.value.value, (int, float))]
+
+
+def test_the_convergence_and_voltage_defaults_name_their_home():
+    found = {path: _literal_defaults((ROOT / path).read_text(), names)
+             for path, names in NAMED_DEFAULTS.items()}
+    assert not any(found.values()), f"numbers repeated instead of imported: {found}"
+    assert _literal_defaults("class C:\n    window: float = 20.0\n", ("window",)) == ["window"]
+    assert _literal_defaults("class C:\n    window: float = W\n", ("window",)) == []
