@@ -1,25 +1,25 @@
-"""What limits one actuator-level RK4 step on a CPU: its HLO, its bytes and a roofline.
+"""What limits one RK4 step on a CPU: its HLO, its bytes and a roofline.
 
-    python benchmarks/bench_step.py                  # chunks 256, 1024, 4096; 400 steps
-    python benchmarks/bench_step.py --chunks 1024 --steps 200 --reps 2   # quicker
-    python benchmarks/bench_step.py --variants     # + layout, unrolling, fewer kernels
+    python benchmarks/bench_step.py                       # actuator level, chunks 256 1024 4096
+    python benchmarks/bench_step.py --before 416dc33      # + the step of that git revision
+    python benchmarks/bench_step.py --level kinematic --chunks 1024 --before 416dc33
 
 Prints, for float64 and float32, on ONE JAX device (about one core):
 
-1. **The compiled step.** One vmapped RK4 step of the actuator-level closed loop (the demo
-   controller of `bench_evaluate.py`, backstepping gains 1 1/s, dt 0.02 s) over a chunk,
-   compiled by XLA: the number of fused kernels in its entry computation
-   (`compile().as_text()`), the other instructions, and XLA's cost analysis per trajectory
-   (flops, bytes accessed: every kernel's operands and results).
-2. **Its speed.** A bare `lax.scan` of `--steps` such steps, per chunk size and dtype,
-   interleaved, best of `--reps`: trajectory-steps per second of wall time and per second of
-   the process's CPU time (on a machine shared with other jobs the CPU time is the steadier
-   figure), with the achieved FLOP/s and bytes/s.
-3. **Variants** (`--variants`, float64, the first chunk size), timed interleaved with the
-   current step: the batch as (7, B) (struct of arrays); the step scan with `unroll=2` and
-   `unroll=4`; and `PWAPVController.wrap_state` / `region` patched (here only) back to
-   their form before issue 14 (`.at[].set` and `jnp.sum` instead of `jnp.where` and unrolled
-   adds), with the largest state difference against the current step after the scan.
+1. **The compiled step.** One vmapped RK4 step of the closed loop at `--level` (the demo
+   controller of `bench_evaluate.py`, backstepping gains 1 1/s, dt 0.02 s) over a chunk, as
+   the evaluator runs it: the stage curvatures [c, ċ] are a per-trajectory argument (in
+   `evaluate` each trajectory reads its profile's row), not constants XLA could fold. The
+   number of fused kernels in its entry computation (`compile().as_text()`), the other
+   instructions, and XLA's cost analysis per trajectory (flops, bytes accessed: every
+   kernel's operands and results).
+2. **Its speed.** A bare `lax.scan` of `--steps` such steps (the state carried as the
+   evaluator's block scan carries it), per chunk size and dtype, interleaved, best of
+   `--reps`: trajectory-steps per second of wall time and per second of the process's CPU
+   time (on a machine shared with other jobs the CPU time is the steadier figure), with the
+   achieved FLOP/s and bytes/s, and the largest relative state difference against "now".
+3. **Before** (`--before REV`): the same for `pwapv_jax` as of git revision REV (extracted
+   into a temporary directory and imported as `pwapv_jax_before`), interleaved with "now".
 4. **The roofline.** On the same device, the fused-elementwise ceiling of `bench_evaluate.py`
    (a jitted Horner polynomial of degree 64 over 2^22 values: 128 flops per element in one
    loop) and a streaming a·x + y over 2^24 values, in both dtypes.
@@ -52,16 +52,17 @@ from _ceilings import axpy_gbps, horner_gflops  # noqa: E402
 
 import pwapv  # noqa: E402
 import pwapv_jax as pj  # noqa: E402
-from pwapv_jax import _controller, _evaluate as ev  # noqa: E402
+from pwapv_jax import _evaluate as ev  # noqa: E402
 
 
 DT = 0.02
 
 
-def compiled_step(step, xs):
+def compiled_step(step, xs, *rest):
     """(fusions, other instructions, flops per trajectory, bytes per trajectory) of the
-    batched step `step` compiled for the batch `xs` (trajectories along its largest axis)."""
-    compiled = jax.jit(step).lower(xs).compile()
+    batched step `step` compiled for the batch `xs` (trajectories along its first axis) and
+    the further batched arguments `rest`."""
+    compiled = jax.jit(step).lower(xs, *rest).compile()
     text = compiled.as_text()
     entry = text[text.index("ENTRY"):]
     entry = entry[: entry.index("\n}")]
@@ -70,7 +71,7 @@ def compiled_step(step, xs):
     other = sum(not re.search(r" (fusion|parameter|constant|bitcast)\(", ln) for ln in instr)
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    m = max(xs.shape)
+    m = xs.shape[0]
     return fusions, other, cost["flops"] / m, cost["bytes accessed"] / m
 
 
@@ -81,103 +82,121 @@ def timed(fn, *args):
     return time.perf_counter() - t, time.process_time() - c
 
 
-def _wrap_state_at_set(self, x1):
-    """`PWAPVController.wrap_state` as it was before issue 14: `.at[].set`."""
-    if not self.wrap:
-        return x1
-    return x1.at[self.state_index].set(_controller.wrap_angle(x1[self.state_index]))
+def package_at(rev: str):
+    """`pwapv_jax` as of git revision `rev`, imported as `pwapv_jax_before` from a temporary
+    directory (its imports are relative, apart from `pwapv_contract`)."""
+    import importlib
+    import subprocess
+    import tempfile
+
+    root = Path(__file__).resolve().parent.parent
+    tmp = Path(tempfile.mkdtemp(prefix="bench_step_"))
+    tar = subprocess.run(["git", "archive", rev, "pwapv_jax"], cwd=root, capture_output=True,
+                         check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tmp)], input=tar, check=True)
+    (tmp / "pwapv_jax").rename(tmp / "pwapv_jax_before")
+    sys.path.insert(0, str(tmp))
+    return importlib.import_module("pwapv_jax_before")
 
 
-def _region_sum(self, x1):
-    """`PWAPVController.region` as it was before issue 14: the facet count by `jnp.sum`."""
-    z = self.wrap_state(x1)[self.state_index]
-    return jnp.clip(jnp.sum(self.edges[1:-1] < z), 0, self.M - 1)
+def step_of(mod, loop, dt):
+    """(unpack, step, pack) of one trajectory's RK4 step as `mod`'s evaluator runs it: the
+    `_evaluate._Step` where the package has one, else `_integrate._rk4_step_at` on the
+    array."""
+    ev_mod = importlib_module(mod, "_evaluate")
+    if hasattr(ev_mod, "_Step"):
+        s = ev_mod._Step(loop, dt, "rk4")
+        return s.unpack, s, s.pack
+    integ = importlib_module(mod, "_integrate")
+    return (lambda x: x), (lambda x, st: integ._rk4_step_at(loop, x, dt, st)), (lambda x: x)
 
 
-# The variants of `--variants` (float64, the first chunk size), each against "current":
-# the batch as (7, B) (struct of arrays, vmap over axis 1); the step scan unrolled 2 and 4
-# times; and the controller's wrap and region as they were before (`.at[].set`, `jnp.sum`).
-VARIANTS = ("soa", "unroll2", "unroll4", "at-set-sum")
-_PATCH = {"at-set-sum": {"wrap_state": _wrap_state_at_set, "region": _region_sum}}
+def importlib_module(mod, name):
+    import importlib
+
+    return importlib.import_module(f"{mod.__name__}.{name}")
+
+
+def build_loop(mod, art, level):
+    ctl, plant = mod.PWAPVController.from_artifact(art), mod.Plant.from_artifact(art)
+    kw = {} if level == "kinematic" else {"k_vel": 1.0, "k_torque": 1.0}
+    return mod.ClosedLoop.build(ctl, plant, level, "thesis", **kw)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--level", choices=("actuator", "kinematic"), default="actuator")
     ap.add_argument("--chunks", type=int, nargs="+", default=[256, 1024, 4096])
     ap.add_argument("--steps", type=int, default=400, help="RK4 steps per timed scan")
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--variants", action="store_true",
-                    help=f"also time the variants {', '.join(VARIANTS)} (float64)")
+    ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
+    ap.add_argument("--before", metavar="REV", help="also time the step of git revision REV")
+    ap.add_argument("--no-roofline", action="store_true")
     args = ap.parse_args(argv)
     art = pwapv.load_artifact(Path(__file__).resolve().parent.parent / "tests" / "data"
                               / "jax_demo_controller.json")
-    ctl, plant = pj.PWAPVController.from_artifact(art), pj.Plant.from_artifact(art)
-    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "thesis", k_vel=1.0, k_torque=1.0)
     prof = pj.thesis_profile()
     settings = ev.EvalSettings.make(200.0, DT, 0.5)
     rng = np.random.default_rng(0)
     x0s = rng.uniform([-0.5, -0.2, -0.2], [0.5, 0.2, 0.2], (max(args.chunks), 3))
-    original = {k: getattr(pj.PWAPVController, k) for k in ("wrap_state", "region")}
-
-    def patched(variant):
-        for k, f in original.items():
-            setattr(pj.PWAPVController, k, _PATCH.get(variant, {}).get(k, f))
-
-    # case (variant, dtype name, chunk) -> (compiled-step figures, jitted scan, batch)
+    mods = {"now": pj}
+    if args.before:
+        mods[f"before ({args.before})"] = package_at(args.before)
+    # case (variant, dtype name, chunk) -> (compiled-step figures, jitted scan, args, out)
     cases = {}
-    todo = [("current", name, m) for name in ("float64", "float32") for m in args.chunks]
-    if args.variants:
-        todo += [(v, "float64", args.chunks[0]) for v in VARIANTS]
-    for variant, name, m in todo:
-        patched(variant)
+    for name in args.dtypes:
         dtype = jnp.float64 if name == "float64" else jnp.float32
-        lp = ev.cast_tree(loop, dtype)
-        xs = jax.vmap(lambda x0, lp=lp: ev.full_initial_state(lp, x0, prof))(
-            jnp.asarray(x0s[:m], dtype))
-        stages = ev._block_stages(prof, 0, settings, dtype)[:3].astype(dtype)
-        dt = jnp.asarray(DT, dtype)
-        axis = 1 if variant == "soa" else 0
-        unroll = {"unroll2": 2, "unroll4": 4}.get(variant, 1)
-        one = jax.vmap(lambda x, lp=lp, st=stages, dt=dt: ev.fixed_step_at(lp, x, dt, st, "rk4"),
-                       in_axes=axis, out_axes=axis)
-        if axis:
-            xs = jnp.asarray(xs.T)
-        hlo = compiled_step(one, xs)
-        run = jax.jit(lambda x, one=one, u=unroll: jax.lax.scan(
-            lambda y, _: (one(y), None), x, None, length=args.steps, unroll=u)[0])
-        out = run(xs)  # compile; the state after the steps, to compare variants
-        cases[(variant, name, m)] = (hlo, run, xs, np.asarray(out.T if axis else out))
-    patched("current")
+        for m in args.chunks:
+            for variant, mod in mods.items():
+                lp = ev.cast_tree(build_loop(mod, art, args.level), dtype)
+                xs = jax.vmap(lambda x0, lp=lp: ev.full_initial_state(lp, x0, prof))(
+                    jnp.asarray(x0s[:m], dtype))
+                # per trajectory, as `evaluate` gives each its profile's rows
+                stages = jnp.broadcast_to(ev._block_stages(prof, 3, settings, dtype)[:3],
+                                          (m, 3, 2)).astype(dtype) + 0
+                unpack, step, pack = step_of(mod, lp, jnp.asarray(DT, dtype))
+                one = jax.vmap(lambda x, st, u=unpack, s=step, p=pack: p(s(u(x), st)))
+                hlo = compiled_step(one, xs, stages)
+
+                def scan(x, st, u=unpack, s=step, p=pack):
+                    def body(y, _):
+                        return s(y, st), None
+                    return p(jax.lax.scan(body, u(x), None, length=args.steps)[0])
+
+                run = jax.jit(jax.vmap(scan))
+                out = run(xs, stages)  # compile; the state after the steps
+                cases[(variant, name, m)] = (hlo, run, (xs, stages), np.asarray(out))
     best = {}
     for _ in range(args.reps):
-        for key, (_, run, xs, _) in cases.items():
-            patched(key[0])
-            w, c = timed(run, xs)
+        for key, (_, run, a, _) in cases.items():
+            w, c = timed(run, *a)
             old = best.get(key, (math.inf, math.inf))
             best[key] = (min(old[0], w), min(old[1], c))
-    patched("current")
     dev = jax.devices()[0]
     print(f"\nMachine: {dev.platform} ({dev.device_kind}), {os.cpu_count()} CPU cores visible, "
           f"1 JAX device; jax {jax.__version__}; load average {os.getloadavg()[0]:.1f} "
-          f"(shared machine: compare ratios within this run); {args.steps} steps per scan, "
-          f"best of {args.reps}\n")
+          f"(shared machine: compare ratios within this run); level {args.level}; "
+          f"{args.steps} steps per scan, best of {args.reps}\n")
     print("| variant | dtype | chunk | fused kernels per step | other instructions | flops per "
           "trajectory-step | bytes accessed per trajectory-step |")
     print("|---|---|---|---|---|---|---|")
     for (variant, name, m), (h, _, _, _) in cases.items():
         print(f"| {variant} | {name} | {m} | {h[0]} | {h[1]} | {h[2]:.0f} | {h[3]:.0f} |")
     print("\n| variant | dtype | chunk | M trajectory-steps/s (wall) | M trajectory-steps per CPU "
-          "s | GFLOP/s (wall) | GB/s accessed (wall) | µs per kernel (wall) | max abs state "
-          "difference to current |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "s | GFLOP/s (wall) | GB/s accessed (wall) | max state difference to now (per "
+          "component, relative to its largest value) |")
+    print("|---|---|---|---|---|---|---|---|")
     for key, (w, c) in best.items():
         variant, name, m = key
         h, _, _, out = cases[key]
-        ref = cases[("current", name, m)][3]
+        ref = cases[("now", name, m)][3]
+        # per state component, relative to its largest magnitude in the batch
+        rel = np.abs(out - ref).max(axis=0) / np.maximum(np.abs(ref).max(axis=0), 1e-300)
         rate = m * args.steps / w
         print(f"| {variant} | {name} | {m} | {rate / 1e6:.2f} | {m * args.steps / c / 1e6:.2f} | "
-              f"{rate * h[2] / 1e9:.2f} | {rate * h[3] / 1e9:.2f} | "
-              f"{w / args.steps / h[0] * 1e6:.1f} | {np.abs(out - ref).max():.1e} |")
+              f"{rate * h[2] / 1e9:.2f} | {rate * h[3] / 1e9:.2f} | {np.nanmax(rel):.1e} |")
+    if args.no_roofline:
+        return 0
     print("\n| dtype | Horner ceiling GFLOP/s (1 device) | a*x+y GB/s (1 device) |")
     print("|---|---|---|")
     for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
