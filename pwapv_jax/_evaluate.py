@@ -380,11 +380,19 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
     return eqx.tree_at(lambda cc: cc.x, c, x)
 
 
+# The levels whose RK4 block carries the state as a tuple (`_Step`). At the kinematic level
+# the tuple carry measured 2x slower than stepping the (3,) array (whose field is the same
+# `field_parts`, stacked once per stage), though it compiles to fewer bytes: README "What
+# limits one RK4 step" (benchmarks/bench_step.py --level kinematic).
+_CARRY_PARTS = ("dynamic", "actuator")
+
+
 class _Step:
     """One fixed step of `dt` on [c, ċ] stage rows, on the state as the step carries it:
     `unpack` the (N,) state before the block's steps, `pack` it after.
 
-    For the RK4 method of an unperturbed `ClosedLoop` the state is a tuple of scalars through
+    For the RK4 method of an unperturbed `ClosedLoop` (dynamic and actuator levels,
+    `_CARRY_PARTS`) the state is a tuple of scalars through
     the whole block, and each stage is `ClosedLoop.field_parts` with the RK4 combination
     per component: no concatenate or slice of a per-trajectory vector ends XLA's fused
     kernels inside the block's steps (README "What limits one RK4 step"). The numbers are
@@ -394,7 +402,7 @@ class _Step:
     def __init__(self, loop, dt, method: str):
         self.loop, self.dt, self.method = loop, dt, method
         self.parts = (method == "rk4" and isinstance(loop, ClosedLoop)
-                      and loop.perturbation is None)
+                      and loop.perturbation is None and loop.level in _CARRY_PARTS)
 
     def unpack(self, x: State):
         return tuple(x[i] for i in range(x.shape[0])) if self.parts else x
