@@ -368,7 +368,7 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
     else:
         c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
         peel = _PEEL_FIRST_STEP[loop.level]
-        step = _step_fn(loop, dt, settings.method)
+        step = _Step(loop, dt, settings.method)
         y = step.unpack(x)
         if peel:  # the first step beside the sample: its first stage is the sample's law
             y = step(y, stages[:3])
@@ -400,17 +400,21 @@ class _Step:
     """
 
     def __init__(self, loop, dt, method: str):
+        """`loop` steps by `method` ("rk4" or "exp-motor") over `dt` [s]."""
         self.loop, self.dt, self.method = loop, dt, method
         self.parts = (method == "rk4" and isinstance(loop, ClosedLoop)
                       and loop.perturbation is None and loop.level in _CARRY_PARTS)
 
     def unpack(self, x: State):
+        """The carried form of the (N,) state `x`."""
         return tuple(x[i] for i in range(x.shape[0])) if self.parts else x
 
     def pack(self, y) -> State:
+        """The (N,) state of the carried form `y`."""
         return jnp.stack(y) if self.parts else y
 
     def __call__(self, y, stages):
+        """One step from the carried `y`, given [c, ċ] at t, t + dt/2, t + dt (rows)."""
         if not self.parts:
             return fixed_step_at(self.loop, y, self.dt, stages, self.method)
         dt = self.dt
@@ -427,11 +431,6 @@ class _Step:
         k4 = f(ax(y, dt, k3), stages[2])
         return tuple(a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
                      for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True))
-
-
-def _step_fn(loop, dt, method: str) -> _Step:
-    """The `_Step` of `loop` (see there)."""
-    return _Step(loop, dt, method)
 
 
 def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry, c_end, rate_end) -> Metrics:
