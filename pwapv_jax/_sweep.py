@@ -65,6 +65,7 @@ from ._paths import MAX_CURVATURE
 from ._perturb import (
     FIELDS as PERTURBATION_FIELDS,
     MISMATCH_PARAMS,
+    NOISE_CHANNELS,
     PARAM_LEVEL,
     TORQUE_FIELDS,
 )
@@ -466,8 +467,10 @@ class SweepConfig:
         s, p = self.simulation, self.profiles
         knots = 2 * p["n_pieces"] if p["kind"] == "random" else 64
         # the perturbation values: every field per pair (`_perturb.FIELDS`, the torque
-        # fields twice) while drawn, and the file's variables
-        per_pair = BYTES_PER_PAIR + (2 * 8 * (len(PERTURBATION_FIELDS) + len(TORQUE_FIELDS))
+        # fields twice; the noise's standard deviations and both rates) while drawn, and
+        # the file's variables
+        per_pair = BYTES_PER_PAIR + (2 * 8 * (len(PERTURBATION_FIELDS) + len(TORQUE_FIELDS)
+                                              + len(NOISE_CHANNELS) + 2)
                                      if self.perturbed else 0)
         return {"pairs": per_pair * self.n_pairs,
                 "chunk_size": BYTES_PER_CALL_TRAJECTORY * s["chunk_size"],
@@ -870,6 +873,7 @@ def _add_perturbation_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
                        "the config's value, the same for every pair")
             ds[var].attrs.update({"long_name": text, "units": units, "comment": comment})
             ds[var].encoding["_FillValue"] = None  # known for every pair at creation
+    _add_sampling_vars(ds, cfg, pert, P, I)
     if pert.varying_speed:  # the speed profile u_des(t) of each pair, at its knots
         ds["perturbation_speed_t"] = (("speed_knot",), np.asarray(pert.speed_t[0], float))
         ds["perturbation_speed_u"] = (("profile", "ic", "speed_knot"), np.asarray(
@@ -882,6 +886,39 @@ def _add_perturbation_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
             "speed_rate, speed_pieces), seeded by perturbation.seed"})
         for var in ("perturbation_speed_t", "perturbation_speed_u"):
             ds[var].encoding["_FillValue"] = None
+
+
+def _add_sampling_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
+    """The variables of the noise and zero-order-hold keys given (dims profile, ic), as each
+    pair ran: `perturbation_noise_<channel>` (the standard deviation; `noise_torque` as
+    `_R`, `_L` on the channels T_R, T_L), `perturbation_noise_rate` (with noise on) and
+    `perturbation_control_rate` (with the hold on) [Hz], read from the pairs' own
+    `Perturbation` arrays (1/period for the rates), so a study's levels are in each file."""
+    q = cfg.perturbation
+    std = np.asarray(pert.noise_std, float)
+    out = []
+    for ch, units in NOISE_KEYS.items():
+        if f"noise_{ch}" not in q:
+            continue
+        text = f"standard deviation of the measurement noise on {ch} (what the laws read)"
+        if ch == "torque":
+            out += [(f"noise_torque_{w}", std[:, NOISE_CHANNELS.index(f"T_{w}")],
+                     f"{text}, {_WHEEL[w]} wheel", units) for w in "RL"]
+        else:
+            out.append((f"noise_{ch}", std[:, NOISE_CHANNELS.index(ch)], text, units))
+    if pert.noisy:
+        out.append(("noise_rate", 1.0 / np.asarray(pert.noise_period, float),
+                    "noise samples per second (each held for 1/noise_rate)", "Hz"))
+    if pert.digital:
+        out.append(("control_rate", 1.0 / np.asarray(pert.control_period, float),
+                    "control rate of the zero-order hold (the law's output held for "
+                    "1/control_rate)", "Hz"))
+    for name, values, text, units in out:
+        var = f"perturbation_{name}"
+        ds[var] = (("profile", "ic"), values.reshape(P, I))
+        ds[var].attrs.update({"long_name": text, "units": units,
+                              "comment": "the config's value, the same for every pair"})
+        ds[var].encoding["_FillValue"] = None  # known for every pair at creation
 
 
 # ---- the file ----------------------------------------------------------------------------

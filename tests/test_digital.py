@@ -215,6 +215,8 @@ BASE = """
     t_final = 4.0
     dt = 0.01
     dt_save = 0.5
+    chunk_size = 2
+    sharding = "none"
     [convergence]
     window = 1.0
     [initial_conditions]
@@ -298,8 +300,9 @@ def test_adaptive_and_off_grid_runs_are_refused(art):
 def test_sweep_keys_reach_the_loop(tmp_path, art):
     """A kinematic sweep with noise, a hold and a speed profile: its `*_final` equal
     `simulate` of each pair's loop with the noise of the specification (pair b:
-    fold_in(PRNGKey(seed), b)) and the speed profile the file records for the pair (within
-    the bounds and the rate bound); the noise and hold keys are in its config only."""
+    fold_in(PRNGKey(seed), b)), the noise and hold and the speed profile the file records
+    for the pair (within the bounds and the rate bound): the recorded values are those the
+    pairs ran with."""
     text = textwrap.dedent(BASE.format(level="kinematic")) + textwrap.dedent("""
         noise_theta = 0.02
         noise_y1 = 0.01
@@ -316,8 +319,13 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
     out = sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "n.nc", progress=False)
     ds = pj.open_sweep(out, complete=True)
     assert sorted(k for k in ds.variables if k.startswith("perturbation_")) == [
-        "perturbation_speed_t", "perturbation_speed_u"]
+        "perturbation_control_rate", "perturbation_noise_rate", "perturbation_noise_theta",
+        "perturbation_noise_y1", "perturbation_speed_t", "perturbation_speed_u"]
     assert '"control_rate": 10.0' in ds.attrs["config"]
+    for var, units in (("noise_theta", "rad"), ("noise_y1", "m"), ("noise_rate", "Hz"),
+                       ("control_rate", "Hz")):
+        assert ds[f"perturbation_{var}"].dims == ("profile", "ic")
+        assert ds[f"perturbation_{var}"].attrs["units"] == units
     knots, speeds = ds.perturbation_speed_t.values, ds.perturbation_speed_u.values[0]
     np.testing.assert_allclose(knots, [0.0, 1.0, 2.0, 3.0, 4.0])
     assert speeds.min() >= 0.06 and speeds.max() <= 0.14
@@ -325,11 +333,17 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
     assert not np.allclose(speeds[0], speeds[1])  # drawn per pair
     loop = pj.ClosedLoop.from_artifact(art, "kinematic")
     prof = pj.CurvatureProfile(jnp.array([0.0, 4.0]), jnp.array([0.5, 0.5]))
-    std = {"theta": 0.02, "y1": 0.01}
     for b in range(2):
         key = jax.random.fold_in(jax.random.PRNGKey(9), b)
-        pert = Perturbation.make(noise=std, noise_rate=20.0, control_rate=10.0,
-                                 speed=(knots, speeds[b]))
+        # the pair's loop from the values its file records (the config's: 0.02 rad, 0.01 m,
+        # 20 Hz, 10 Hz); a wrong record would end elsewhere
+        rec = {k: float(ds[f"perturbation_{k}"].values[0, b]) for k in
+               ("noise_theta", "noise_y1", "noise_rate", "control_rate")}
+        assert rec == {"noise_theta": 0.02, "noise_y1": 0.01, "noise_rate": 20.0,
+                       "control_rate": 10.0}
+        pert = Perturbation.make(noise={"theta": rec["noise_theta"], "y1": rec["noise_y1"]},
+                                 noise_rate=rec["noise_rate"],
+                                 control_rate=rec["control_rate"], speed=(knots, speeds[b]))
         pert = pert.__class__(**{**{k: getattr(pert, k) for k in pert.__dataclass_fields__},
                                  "noise_key": key})
         x0 = [float(ds[f"{a}_0"].values[b]) for a in ("theta", "s1", "y1")]
@@ -521,8 +535,14 @@ def test_robustness_study_takes_a_noise_axis(tmp_path, capsys):
     assert "2 sweeps ran" in capsys.readouterr().out
     files = sorted(out.glob("*.nc"))
     assert len(files) == 2
-    finals = [pj.open_sweep(f, complete=True).theta_final.values for f in files]
+    sets = {f.name: pj.open_sweep(f, complete=True) for f in files}
+    finals = [ds.theta_final.values for ds in sets.values()]
     assert np.abs(finals[0] - finals[1]).max() > 1e-4
+    # each file records the level its pairs ran with (the design robot: no variable)
+    assert "perturbation_noise_theta" not in sets["thesis_robust_controller__noise=off.nc"]
+    noisy = sets["thesis_robust_controller__noise=0.05.nc"]
+    np.testing.assert_array_equal(noisy.perturbation_noise_theta.values, 0.05)
+    np.testing.assert_array_equal(noisy.perturbation_noise_rate.values, 10.0)
 
 
 def test_sweep_noise_keys_map_to_the_channels(art):
@@ -544,6 +564,19 @@ def test_sweep_noise_keys_map_to_the_channels(art):
     np.testing.assert_array_equal(np.asarray(pert.noise_key[1]), np.asarray(
         jax.random.fold_in(jax.random.PRNGKey(4), 1)))
     assert list(NOISE_CHANNELS) == ["theta", "s1", "y1", "u", "r", "T_R", "T_L"]
+    # the results file records each key per pair from these arrays (torque per wheel)
+    import xarray as xr
+
+    ds = xr.Dataset(coords={"profile": [0], "ic": [0, 1]})
+    sw._add_sampling_vars(ds, sw.SweepConfig.from_dict(tomllib.loads(text)), pert, 1, 2)
+    assert sorted(ds.data_vars) == ["perturbation_noise_rate", "perturbation_noise_theta",
+                                    "perturbation_noise_torque_L", "perturbation_noise_torque_R",
+                                    "perturbation_noise_u"]
+    for var, ch in (("noise_theta", "theta"), ("noise_u", "u"), ("noise_torque_R", "T_R"),
+                    ("noise_torque_L", "T_L")):
+        np.testing.assert_array_equal(ds[f"perturbation_{var}"].values[0],
+                                      np.asarray(pert.noise_std)[:, NOISE_CHANNELS.index(ch)])
+    np.testing.assert_allclose(ds.perturbation_noise_rate.values, 10.0, rtol=1e-15)
 
 
 def test_held_voltages_match_radau(art):
@@ -564,3 +597,29 @@ def test_held_voltages_match_radau(art):
         err = np.abs(np.asarray(tr.x)[-1] - x_ref) / scale
         print(f"actuator, ZOH at {f_c:g} Hz, exp-motor: scaled error {err.max():.3g}")
         assert err.max() < TOL
+
+
+def test_noise_and_hold_levels_share_one_executable(tmp_path, art, count_traces):
+    """The noise's standard deviations and period and the control period are arrays of the
+    pairs' `Perturbation`, not constants of the compiled loop: sweeps at other noise levels
+    (other channels too) and other control rates trace the chunk function once; only the
+    switches (noise on/off, hold on/off) are static. The values still reach the loop: the
+    sweeps end differently."""
+    def run(name, lines):
+        text = textwrap.dedent(BASE.format(level="kinematic")).replace(
+            "chunk_size = 2", "chunk_size = 3") + textwrap.dedent(lines)
+        cfg = sw.SweepConfig.from_dict(tomllib.loads(text))
+        out = sw.sweep(cfg, art, "0" * 64, tmp_path / f"{name}.nc", progress=False)
+        return pj.open_sweep(out, complete=True).theta_final.values
+
+    levels = [("a", "noise_theta = 0.01\nnoise_rate = 10.0\ncontrol_rate = 20.0\n"),
+              ("b", "noise_theta = 0.05\nnoise_rate = 20.0\ncontrol_rate = 10.0\n"),
+              ("c", "noise_y1 = 0.02\nnoise_rate = 10.0\ncontrol_rate = 4.0\n")]
+    finals = []
+    with count_traces("_chunk_fn") as traces:
+        for name, lines in levels:
+            finals.append(run(name, lines))
+    # chunk_size 3 is this test's alone: the first sweep traces, the others reuse it
+    assert len(traces) == 1
+    assert np.abs(finals[0] - finals[1]).max() > 1e-4
+    assert np.abs(finals[1] - finals[2]).max() > 1e-4
