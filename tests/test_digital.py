@@ -173,7 +173,12 @@ def test_noise_is_seeded_and_has_its_statistics():
     dt, n = 0.01, 4000
     draw = jax.jit(jax.vmap(lambda p, t: p.at_step(t, dt, names).held_noise, (None, 0)))
     starts = jnp.arange(n) * 0.1  # one step start per interval
-    za, zb, zo = (np.asarray(draw(p, starts)) for p in (a, b, other))
+    # hold: the ten step starts k·0.1 + i·0.01 (i = 0..9) read sample k; i = 10 reads k + 1
+    ts = (jnp.arange(50)[:, None] * 0.1 + jnp.arange(11)[None] * dt).ravel()
+    # one call (one compile) per perturbation for both sets of times
+    za, zb, zo = (np.asarray(draw(p, jnp.concatenate([starts, ts]))) for p in (a, b, other))
+    z = za[n:].reshape(50, 11, -1)
+    za, zb, zo = za[:n], zb[:n], zo[:n]
     np.testing.assert_array_equal(za, zb)
     assert not np.allclose(za, zo)
     std = np.array([noise.get(k, 0.0) for k in names])
@@ -181,33 +186,30 @@ def test_noise_is_seeded_and_has_its_statistics():
     for j in range(5):
         assert abs(za[:, j].mean()) < 4 * std[j] / np.sqrt(n)
         assert abs(za[:, j].std() - std[j]) < 4 * std[j] / np.sqrt(2 * n)
-    # hold: the ten step starts k·0.1 + i·0.01 (i = 0..9) read sample k; i = 10 reads k + 1
-    ts = (jnp.arange(50)[:, None] * 0.1 + jnp.arange(11)[None] * dt).ravel()
-    z = np.asarray(draw(a, ts)).reshape(50, 11, -1)
     np.testing.assert_array_equal(z[:, :10], np.broadcast_to(z[:, :1], z[:, :10].shape))
     np.testing.assert_array_equal(z[:-1, 10], z[1:, 0])
     assert np.all(np.abs(z[:-1, 10] - z[:-1, 0])[:, :5] > 0)
     assert set(NOISE_CHANNELS) >= set(noise)
 
 
-def test_hold_at_the_step_rate_is_the_continuous_law_to_first_order(art):
-    """With f_c = 1/dt the command is held over each step: RK4 then sees a forward-Euler
-    law, which differs from the continuous loop by O(dt): the difference halves with dt."""
+def test_hold_is_the_continuous_law_to_first_order_in_its_period(art):
+    """A zero-order hold of period T_c differs from the continuous loop by O(T_c): at
+    dt = 0.01 s with f_c = 1/dt (held over each step: RK4 then sees a forward-Euler law) and
+    f_c = 1/(2·dt) the difference halves with T_c. (The continuous loop and both holds share
+    one step, so the two held runs share one compiled loop: the period is an array.)"""
     loop = pj.ClosedLoop.from_artifact(art, "kinematic", "exact")
     prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
+    b = np.asarray(pj.simulate(loop, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5,
+                               method="rk4", dt=DT).x)
     diffs = []
-    for dt in (0.02, 0.01):
-        held = loop.perturbed(Perturbation.make(control_rate=1 / dt))
+    for period in (2 * DT, DT):
+        held = loop.perturbed(Perturbation.make(control_rate=1 / period))
         a = pj.simulate(held, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
-                        dt=dt)
-        b = pj.simulate(loop, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
-                        dt=dt)
-        diffs.append(np.abs(np.asarray(a.x) - np.asarray(b.x)).max()
-                     / np.abs(np.asarray(b.x)).max())
-    print(f"ZOH at f_c = 1/dt against the continuous law: {diffs}")
+                        dt=DT)
+        diffs.append(np.abs(np.asarray(a.x) - b).max() / np.abs(b).max())
+    print(f"ZOH at T_c = 0.02, 0.01 s against the continuous law: {diffs}")
     assert diffs[0] < 0.05
     assert 1.7 < diffs[0] / diffs[1] < 2.3
-
 
 BASE = """
     [simulation]
@@ -398,9 +400,19 @@ def test_speed_profile_matches_scipy(art, level):
     assert err.max() < TOL
     if level == "dynamic":  # u tracks u_des, started on it: near u_des(t_final) = 0.09
         assert x0[0] == pytest.approx(0.1) and abs(x[0] - 0.09) < 0.01
-    base = pj.simulate(loop, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
-                       dt=DT)
-    assert (np.abs(np.asarray(base.x)[-1] - x) / scale).max() > 100 * TOL
+    # the profile matters: far from the loop at the design speed (from the same x0:
+    # u_des(0) is the path speed), by the same scipy reference without the profile
+    design = NumpyLoop(art, "exact")
+
+    def rhs_design(t, x):
+        if level == "kinematic":
+            return design.kin(x, design.speed, design.law(x, C)[2], C)
+        return design.body(design.torques(x, C, 0.0)[0], x, C)
+
+    assert x0[-3:] == pytest.approx(X1_0) and design.speed == pytest.approx(SPEED[1][0])
+    base = solve_ivp(rhs_design, (0.0, T_FINAL), x0, method="DOP853", rtol=1e-11,
+                     atol=1e-13).y[:, -1]
+    assert (np.abs(base - x) / scale).max() > 100 * TOL
 
 
 def test_a_constant_profile_at_the_path_speed_is_the_design_loop(art):
@@ -496,10 +508,16 @@ def test_virtual_target_holds_its_speed(art):
                                np.asarray(tr.x)[-1, :3], atol=1e-12)
 
 
-def test_robustness_study_takes_a_noise_axis(tmp_path, capsys):
+def test_robustness_study_takes_a_noise_axis(tmp_path, capsys, count_traces):
     """`pwapv robustness` with an axis over perturbation.noise_theta ("off" first: the base's
-    noise_rate alone perturbs nothing) and a hold in the base: each level is its own sweep,
-    and the noisy one ends elsewhere."""
+    noise_rate alone perturbs nothing) and one over the control rate, a hold in the base:
+    each level is its own sweep, the noisy ones end elsewhere, and each file records the
+    level its pairs ran with.
+
+    The noise's standard deviation and the control period are arrays of the pairs'
+    `Perturbation`, not constants of the compiled loop: the four sweeps trace the chunk
+    function twice, once per switch setting (hold on: noise off, noise on); the other
+    noise level and control rate reuse those executables."""
     from pwapv import cli
 
     study = tmp_path / "study.toml"
@@ -509,7 +527,7 @@ def test_robustness_study_takes_a_noise_axis(tmp_path, capsys):
         t_final = 4.0
         dt = 0.05
         dt_save = 0.5
-        chunk_size = 2
+        chunk_size = 3
         sharding = "none"
         [base.convergence]
         window = 1.0
@@ -524,25 +542,38 @@ def test_robustness_study_takes_a_noise_axis(tmp_path, capsys):
         curvatures = [0.5]
         [base.perturbation]
         noise_rate = 10.0
+        control_rate = 20.0
         [[axis]]
         name = "noise"
         key = "perturbation.noise_theta"
-        levels = ["off", 0.05]
+        levels = ["off", 0.01, 0.05]
+        [[axis]]
+        name = "hold"
+        key = "perturbation.control_rate"
+        levels = [20.0, 10.0]
         """))
     out = tmp_path / "out"
     ctl = str(DATA / "thesis_robust_controller.json")
-    assert cli.main(["robustness", str(study), "--controller", ctl, "--out", str(out)]) == 0
-    assert "2 sweeps ran" in capsys.readouterr().out
-    files = sorted(out.glob("*.nc"))
-    assert len(files) == 2
-    sets = {f.name: pj.open_sweep(f, complete=True) for f in files}
-    finals = [ds.theta_final.values for ds in sets.values()]
-    assert np.abs(finals[0] - finals[1]).max() > 1e-4
-    # each file records the level its pairs ran with (the design robot: no variable)
-    assert "perturbation_noise_theta" not in sets["thesis_robust_controller__noise=off.nc"]
-    noisy = sets["thesis_robust_controller__noise=0.05.nc"]
-    np.testing.assert_array_equal(noisy.perturbation_noise_theta.values, 0.05)
-    np.testing.assert_array_equal(noisy.perturbation_noise_rate.values, 10.0)
+    # chunk_size 3 (2 pairs, padded) is this test's alone: no other test's executable serves
+    with count_traces("_chunk_fn") as traces:
+        assert cli.main(["robustness", str(study), "--controller", ctl, "--out",
+                         str(out)]) == 0
+    assert len(traces) == 2
+    assert "4 sweeps ran" in capsys.readouterr().out
+    sets = {f.name.split("__")[1][:-3]: pj.open_sweep(f, complete=True)
+            for f in sorted(out.glob("*.nc"))}
+    assert sorted(sets) == ["hold=10", "noise=0.01", "noise=0.05", "noise=off"]
+    finals = {k: ds.theta_final.values for k, ds in sets.items()}
+    for a, b in (("noise=off", "noise=0.01"), ("noise=0.01", "noise=0.05"),
+                 ("noise=off", "hold=10")):
+        assert np.abs(finals[a] - finals[b]).max() > 1e-4
+    # each file records the level its pairs ran with (noise off: no noise variable)
+    assert "perturbation_noise_theta" not in sets["noise=off"]
+    for k, std in (("noise=0.01", 0.01), ("noise=0.05", 0.05)):
+        np.testing.assert_array_equal(sets[k].perturbation_noise_theta.values, std)
+        np.testing.assert_array_equal(sets[k].perturbation_noise_rate.values, 10.0)
+    for k, f_c in (("noise=off", 20.0), ("noise=0.05", 20.0), ("hold=10", 10.0)):
+        np.testing.assert_array_equal(sets[k].perturbation_control_rate.values, f_c)
 
 
 def test_sweep_noise_keys_map_to_the_channels(art):
@@ -580,46 +611,24 @@ def test_sweep_noise_keys_map_to_the_channels(art):
 
 
 def test_held_voltages_match_radau(art):
-    """The actuator level under a hold of the voltages (exp-motor at dt = 0.01 s, 2 s): the
+    """The actuator level under a hold of the voltages (exp-motor at dt = 0.01 s, 1 s): the
     motor pole R_a/L_a = 10⁴ 1/s is wholly uncancelled, each new voltage starts a 10⁻⁴ s
     torque transient; against scipy's Radau (rtol 1e-10) on the numpy loop, interval by
-    interval. Measured 5.1e-9 at 100 Hz (before the step's change of variables, 4.1e-5)."""
+    interval. Measured 5.1e-9 at 100 Hz over 2 s (before the step's change of variables,
+    4.1e-5); the horizon is 1 s since, to halve the reference's time (Radau: 18 s for the
+    2 s of both rates on the loaded machine)."""
     loop = pj.ClosedLoop.from_artifact(art, "actuator", "exact")
-    prof = pj.CurvatureProfile(jnp.array([0.0, 2.0]), jnp.array([C, C]))
+    horizon = 1.0
+    prof = pj.CurvatureProfile(jnp.array([0.0, horizon]), jnp.array([C, C]))
     ref = NumpyLoop(art, "exact")
     x0 = np.asarray(loop.initial_state(jnp.asarray(X1_0), prof))
     for f_c in (100.0, 20.0):
-        tr = pj.simulate(loop.perturbed(Perturbation.make(control_rate=f_c)), prof, x0, 2.0,
+        tr = pj.simulate(loop.perturbed(Perturbation.make(control_rate=f_c)), prof, x0, horizon,
                          dt_save=0.5, method="exp-motor", dt=DT)
         x_ref, scale = solve_held(_numpy_plant(ref, "actuator"), _numpy_law(ref, "actuator"),
-                                  x0, 2.0, control_period=1 / f_c, method="Radau",
+                                  x0, horizon, control_period=1 / f_c, method="Radau",
                                   rtol=1e-10, atol=1e-13)
         err = np.abs(np.asarray(tr.x)[-1] - x_ref) / scale
         print(f"actuator, ZOH at {f_c:g} Hz, exp-motor: scaled error {err.max():.3g}")
         assert err.max() < TOL
 
-
-def test_noise_and_hold_levels_share_one_executable(tmp_path, art, count_traces):
-    """The noise's standard deviations and period and the control period are arrays of the
-    pairs' `Perturbation`, not constants of the compiled loop: sweeps at other noise levels
-    (other channels too) and other control rates trace the chunk function once; only the
-    switches (noise on/off, hold on/off) are static. The values still reach the loop: the
-    sweeps end differently."""
-    def run(name, lines):
-        text = textwrap.dedent(BASE.format(level="kinematic")).replace(
-            "chunk_size = 2", "chunk_size = 3") + textwrap.dedent(lines)
-        cfg = sw.SweepConfig.from_dict(tomllib.loads(text))
-        out = sw.sweep(cfg, art, "0" * 64, tmp_path / f"{name}.nc", progress=False)
-        return pj.open_sweep(out, complete=True).theta_final.values
-
-    levels = [("a", "noise_theta = 0.01\nnoise_rate = 10.0\ncontrol_rate = 20.0\n"),
-              ("b", "noise_theta = 0.05\nnoise_rate = 20.0\ncontrol_rate = 10.0\n"),
-              ("c", "noise_y1 = 0.02\nnoise_rate = 10.0\ncontrol_rate = 4.0\n")]
-    finals = []
-    with count_traces("_chunk_fn") as traces:
-        for name, lines in levels:
-            finals.append(run(name, lines))
-    # chunk_size 3 is this test's alone: the first sweep traces, the others reuse it
-    assert len(traces) == 1
-    assert np.abs(finals[0] - finals[1]).max() > 1e-4
-    assert np.abs(finals[1] - finals[2]).max() > 1e-4

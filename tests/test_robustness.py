@@ -281,3 +281,18 @@ def test_an_axis_that_changes_the_scenarios_is_refused(tmp_path, capsys):
     assert cli.main(["robustness", str(cfg), "--controller", ROBUST, "--out", str(out)]) == 2
     assert "has other initial conditions or profiles" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name, level, keys", [
+    ("robustness-plant2.toml", "actuator", ["perturbation.inertia", "perturbation.half_track",
+                                            "perturbation.K_b", "perturbation.L_a"]),
+    ("robustness-torque.toml", "dynamic", ["perturbation.torque_limit"]),
+])
+def test_shipped_plant_studies_load(name, level, keys):
+    """The shipped studies of the remaining perturbation keys: every level a valid sweep
+    config (`load_study` builds each), the nominal level "off" (the design robot), and the
+    torque limit at the dynamic level, the only one it exists at."""
+    study = load_study(Path(__file__).parent.parent / "experiments" / name)
+    assert [a.key for a in study.axes] == keys
+    assert all(a.levels[0] == "off" for a in study.axes)
+    assert study.base["simulation"]["level"] == level
