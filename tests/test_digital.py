@@ -356,6 +356,43 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
                                    np.asarray(tr.x)[-1], atol=1e-12)
 
 
+
+def test_noisy_sweep_resumes_to_an_identical_file(tmp_path, art):
+    """A sweep with noise, a hold and a speed profile (the per-pair variables of all three),
+    interrupted after its first chunk and resumed, is byte for byte the uninterrupted one
+    (the variables are written whole at creation; only the chunks' values follow). Four
+    pairs in chunks of two: the executable of `test_sweep_keys_reach_the_loop`."""
+    text = textwrap.dedent(BASE.format(level="kinematic")).replace(
+        "counts = { theta = 2,", "counts = { theta = 4,") + textwrap.dedent("""
+        noise_theta = 0.02
+        noise_rate = 20.0
+        control_rate = 10.0
+        seed = 3
+        speed_min = 0.06
+        speed_max = 0.14
+        speed_rate = 0.02
+        speed_pieces = 4
+        """)
+    cfg = sw.SweepConfig.from_dict(tomllib.loads(text))
+    sha = pwapv.artifact_hash(CONTROLLER)
+    full = sw.sweep(cfg, art, sha, tmp_path / "full.nc", progress=False)
+    out = tmp_path / "part.nc"
+
+    def stop(j):
+        if j == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sw.sweep(cfg, art, sha, out, progress=False, on_chunk=stop)
+    seen = []
+    sw.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
+    assert seen == [1]
+    assert out.read_bytes() == Path(full).read_bytes()
+    ds = pj.open_sweep(out, complete=True)
+    np.testing.assert_array_equal(ds.perturbation_noise_theta.values, 0.02)
+    np.testing.assert_array_equal(ds.perturbation_control_rate.values, 10.0)
+
+
 SPEED = ([0.0, 1.5, 3.0, 4.0], [0.1, 0.16, 0.07, 0.09])  # u_des(t) knots [s], [m/s]
 
 
