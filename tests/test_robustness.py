@@ -284,15 +284,20 @@ def test_an_axis_that_changes_the_scenarios_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("name, level, keys", [
-    ("robustness-plant2.toml", "actuator", ["perturbation.inertia", "perturbation.half_track",
-                                            "perturbation.K_b", "perturbation.L_a"]),
+    ("robustness-plant2.toml", "actuator", [f"perturbation.{k}" for k in (
+        "inertia", "inertia", "half_track", "half_track", "K_b", "K_b", "L_a", "L_a")]),
     ("robustness-torque.toml", "dynamic", ["perturbation.torque_limit"]),
 ])
 def test_shipped_plant_studies_load(name, level, keys):
     """The shipped studies of the remaining perturbation keys: every level a valid sweep
     config (`load_study` builds each), the nominal level "off" (the design robot), and the
-    torque limit at the dynamic level, the only one it exists at."""
+    torque limit at the dynamic level, the only one it exists at; an axis per sign (its
+    levels one-signed, monotone in size), so that "keeps through" reads along one direction."""
     study = load_study(Path(__file__).parent.parent / "experiments" / name)
     assert [a.key for a in study.axes] == keys
     assert all(a.levels[0] == "off" for a in study.axes)
+    for a in study.axes:
+        sizes = np.abs(a.levels[1:])
+        assert len(set(np.sign(a.levels[1:]))) == 1
+        assert len(set(np.sign(np.diff(sizes)))) <= 1 and np.all(np.diff(sizes) != 0)
     assert study.base["simulation"]["level"] == level
