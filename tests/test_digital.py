@@ -173,7 +173,12 @@ def test_noise_is_seeded_and_has_its_statistics():
     dt, n = 0.01, 4000
     draw = jax.jit(jax.vmap(lambda p, t: p.at_step(t, dt, names).held_noise, (None, 0)))
     starts = jnp.arange(n) * 0.1  # one step start per interval
-    za, zb, zo = (np.asarray(draw(p, starts)) for p in (a, b, other))
+    # hold: the ten step starts k·0.1 + i·0.01 (i = 0..9) read sample k; i = 10 reads k + 1
+    ts = (jnp.arange(50)[:, None] * 0.1 + jnp.arange(11)[None] * dt).ravel()
+    # one call (one compile) per perturbation for both sets of times
+    za, zb, zo = (np.asarray(draw(p, jnp.concatenate([starts, ts]))) for p in (a, b, other))
+    z = za[n:].reshape(50, 11, -1)
+    za, zb, zo = za[:n], zb[:n], zo[:n]
     np.testing.assert_array_equal(za, zb)
     assert not np.allclose(za, zo)
     std = np.array([noise.get(k, 0.0) for k in names])
@@ -181,33 +186,30 @@ def test_noise_is_seeded_and_has_its_statistics():
     for j in range(5):
         assert abs(za[:, j].mean()) < 4 * std[j] / np.sqrt(n)
         assert abs(za[:, j].std() - std[j]) < 4 * std[j] / np.sqrt(2 * n)
-    # hold: the ten step starts k·0.1 + i·0.01 (i = 0..9) read sample k; i = 10 reads k + 1
-    ts = (jnp.arange(50)[:, None] * 0.1 + jnp.arange(11)[None] * dt).ravel()
-    z = np.asarray(draw(a, ts)).reshape(50, 11, -1)
     np.testing.assert_array_equal(z[:, :10], np.broadcast_to(z[:, :1], z[:, :10].shape))
     np.testing.assert_array_equal(z[:-1, 10], z[1:, 0])
     assert np.all(np.abs(z[:-1, 10] - z[:-1, 0])[:, :5] > 0)
     assert set(NOISE_CHANNELS) >= set(noise)
 
 
-def test_hold_at_the_step_rate_is_the_continuous_law_to_first_order(art):
-    """With f_c = 1/dt the command is held over each step: RK4 then sees a forward-Euler
-    law, which differs from the continuous loop by O(dt): the difference halves with dt."""
+def test_hold_is_the_continuous_law_to_first_order_in_its_period(art):
+    """A zero-order hold of period T_c differs from the continuous loop by O(T_c): at
+    dt = 0.01 s with f_c = 1/dt (held over each step: RK4 then sees a forward-Euler law) and
+    f_c = 1/(2·dt) the difference halves with T_c. (The continuous loop and both holds share
+    one step, so the two held runs share one compiled loop: the period is an array.)"""
     loop = pj.ClosedLoop.from_artifact(art, "kinematic", "exact")
     prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
+    b = np.asarray(pj.simulate(loop, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5,
+                               method="rk4", dt=DT).x)
     diffs = []
-    for dt in (0.02, 0.01):
-        held = loop.perturbed(Perturbation.make(control_rate=1 / dt))
+    for period in (2 * DT, DT):
+        held = loop.perturbed(Perturbation.make(control_rate=1 / period))
         a = pj.simulate(held, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
-                        dt=dt)
-        b = pj.simulate(loop, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
-                        dt=dt)
-        diffs.append(np.abs(np.asarray(a.x) - np.asarray(b.x)).max()
-                     / np.abs(np.asarray(b.x)).max())
-    print(f"ZOH at f_c = 1/dt against the continuous law: {diffs}")
+                        dt=DT)
+        diffs.append(np.abs(np.asarray(a.x) - b).max() / np.abs(b).max())
+    print(f"ZOH at T_c = 0.02, 0.01 s against the continuous law: {diffs}")
     assert diffs[0] < 0.05
     assert 1.7 < diffs[0] / diffs[1] < 2.3
-
 
 BASE = """
     [simulation]
@@ -215,6 +217,8 @@ BASE = """
     t_final = 4.0
     dt = 0.01
     dt_save = 0.5
+    chunk_size = 2
+    sharding = "none"
     [convergence]
     window = 1.0
     [initial_conditions]
@@ -298,8 +302,9 @@ def test_adaptive_and_off_grid_runs_are_refused(art):
 def test_sweep_keys_reach_the_loop(tmp_path, art):
     """A kinematic sweep with noise, a hold and a speed profile: its `*_final` equal
     `simulate` of each pair's loop with the noise of the specification (pair b:
-    fold_in(PRNGKey(seed), b)) and the speed profile the file records for the pair (within
-    the bounds and the rate bound); the noise and hold keys are in its config only."""
+    fold_in(PRNGKey(seed), b)), the noise and hold and the speed profile the file records
+    for the pair (within the bounds and the rate bound): the recorded values are those the
+    pairs ran with."""
     text = textwrap.dedent(BASE.format(level="kinematic")) + textwrap.dedent("""
         noise_theta = 0.02
         noise_y1 = 0.01
@@ -316,8 +321,13 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
     out = sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "n.nc", progress=False)
     ds = pj.open_sweep(out, complete=True)
     assert sorted(k for k in ds.variables if k.startswith("perturbation_")) == [
-        "perturbation_speed_t", "perturbation_speed_u"]
+        "perturbation_control_rate", "perturbation_noise_rate", "perturbation_noise_theta",
+        "perturbation_noise_y1", "perturbation_speed_t", "perturbation_speed_u"]
     assert '"control_rate": 10.0' in ds.attrs["config"]
+    for var, units in (("noise_theta", "rad"), ("noise_y1", "m"), ("noise_rate", "Hz"),
+                       ("control_rate", "Hz")):
+        assert ds[f"perturbation_{var}"].dims == ("profile", "ic")
+        assert ds[f"perturbation_{var}"].attrs["units"] == units
     knots, speeds = ds.perturbation_speed_t.values, ds.perturbation_speed_u.values[0]
     np.testing.assert_allclose(knots, [0.0, 1.0, 2.0, 3.0, 4.0])
     assert speeds.min() >= 0.06 and speeds.max() <= 0.14
@@ -325,11 +335,17 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
     assert not np.allclose(speeds[0], speeds[1])  # drawn per pair
     loop = pj.ClosedLoop.from_artifact(art, "kinematic")
     prof = pj.CurvatureProfile(jnp.array([0.0, 4.0]), jnp.array([0.5, 0.5]))
-    std = {"theta": 0.02, "y1": 0.01}
     for b in range(2):
         key = jax.random.fold_in(jax.random.PRNGKey(9), b)
-        pert = Perturbation.make(noise=std, noise_rate=20.0, control_rate=10.0,
-                                 speed=(knots, speeds[b]))
+        # the pair's loop from the values its file records (the config's: 0.02 rad, 0.01 m,
+        # 20 Hz, 10 Hz); a wrong record would end elsewhere
+        rec = {k: float(ds[f"perturbation_{k}"].values[0, b]) for k in
+               ("noise_theta", "noise_y1", "noise_rate", "control_rate")}
+        assert rec == {"noise_theta": 0.02, "noise_y1": 0.01, "noise_rate": 20.0,
+                       "control_rate": 10.0}
+        pert = Perturbation.make(noise={"theta": rec["noise_theta"], "y1": rec["noise_y1"]},
+                                 noise_rate=rec["noise_rate"],
+                                 control_rate=rec["control_rate"], speed=(knots, speeds[b]))
         pert = pert.__class__(**{**{k: getattr(pert, k) for k in pert.__dataclass_fields__},
                                  "noise_key": key})
         x0 = [float(ds[f"{a}_0"].values[b]) for a in ("theta", "s1", "y1")]
@@ -338,6 +354,43 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
         np.testing.assert_allclose([ds[f"{a}_final"].values[0, b] for a in ("theta", "s1",
                                                                              "y1")],
                                    np.asarray(tr.x)[-1], atol=1e-12)
+
+
+
+def test_noisy_sweep_resumes_to_an_identical_file(tmp_path, art):
+    """A sweep with noise, a hold and a speed profile (the per-pair variables of all three),
+    interrupted after its first chunk and resumed, is byte for byte the uninterrupted one
+    (the variables are written whole at creation; only the chunks' values follow). Four
+    pairs in chunks of two: the executable of `test_sweep_keys_reach_the_loop`."""
+    text = textwrap.dedent(BASE.format(level="kinematic")).replace(
+        "counts = { theta = 2,", "counts = { theta = 4,") + textwrap.dedent("""
+        noise_theta = 0.02
+        noise_rate = 20.0
+        control_rate = 10.0
+        seed = 3
+        speed_min = 0.06
+        speed_max = 0.14
+        speed_rate = 0.02
+        speed_pieces = 4
+        """)
+    cfg = sw.SweepConfig.from_dict(tomllib.loads(text))
+    sha = pwapv.artifact_hash(CONTROLLER)
+    full = sw.sweep(cfg, art, sha, tmp_path / "full.nc", progress=False)
+    out = tmp_path / "part.nc"
+
+    def stop(j):
+        if j == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sw.sweep(cfg, art, sha, out, progress=False, on_chunk=stop)
+    seen = []
+    sw.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
+    assert seen == [1]
+    assert out.read_bytes() == Path(full).read_bytes()
+    ds = pj.open_sweep(out, complete=True)
+    np.testing.assert_array_equal(ds.perturbation_noise_theta.values, 0.02)
+    np.testing.assert_array_equal(ds.perturbation_control_rate.values, 10.0)
 
 
 SPEED = ([0.0, 1.5, 3.0, 4.0], [0.1, 0.16, 0.07, 0.09])  # u_des(t) knots [s], [m/s]
@@ -384,9 +437,19 @@ def test_speed_profile_matches_scipy(art, level):
     assert err.max() < TOL
     if level == "dynamic":  # u tracks u_des, started on it: near u_des(t_final) = 0.09
         assert x0[0] == pytest.approx(0.1) and abs(x[0] - 0.09) < 0.01
-    base = pj.simulate(loop, prof, jnp.asarray(X1_0), T_FINAL, dt_save=0.5, method="rk4",
-                       dt=DT)
-    assert (np.abs(np.asarray(base.x)[-1] - x) / scale).max() > 100 * TOL
+    # the profile matters: far from the loop at the design speed (from the same x0:
+    # u_des(0) is the path speed), by the same scipy reference without the profile
+    design = NumpyLoop(art, "exact")
+
+    def rhs_design(t, x):
+        if level == "kinematic":
+            return design.kin(x, design.speed, design.law(x, C)[2], C)
+        return design.body(design.torques(x, C, 0.0)[0], x, C)
+
+    assert x0[-3:] == pytest.approx(X1_0) and design.speed == pytest.approx(SPEED[1][0])
+    base = solve_ivp(rhs_design, (0.0, T_FINAL), x0, method="DOP853", rtol=1e-11,
+                     atol=1e-13).y[:, -1]
+    assert (np.abs(base - x) / scale).max() > 100 * TOL
 
 
 def test_a_constant_profile_at_the_path_speed_is_the_design_loop(art):
@@ -482,10 +545,16 @@ def test_virtual_target_holds_its_speed(art):
                                np.asarray(tr.x)[-1, :3], atol=1e-12)
 
 
-def test_robustness_study_takes_a_noise_axis(tmp_path, capsys):
+def test_robustness_study_takes_a_noise_axis(tmp_path, capsys, count_traces):
     """`pwapv robustness` with an axis over perturbation.noise_theta ("off" first: the base's
-    noise_rate alone perturbs nothing) and a hold in the base: each level is its own sweep,
-    and the noisy one ends elsewhere."""
+    noise_rate alone perturbs nothing) and one over the control rate, a hold in the base:
+    each level is its own sweep, the noisy ones end elsewhere, and each file records the
+    level its pairs ran with.
+
+    The noise's standard deviation and the control period are arrays of the pairs'
+    `Perturbation`, not constants of the compiled loop: the four sweeps trace the chunk
+    function twice, once per switch setting (hold on: noise off, noise on); the other
+    noise level and control rate reuse those executables."""
     from pwapv import cli
 
     study = tmp_path / "study.toml"
@@ -495,7 +564,7 @@ def test_robustness_study_takes_a_noise_axis(tmp_path, capsys):
         t_final = 4.0
         dt = 0.05
         dt_save = 0.5
-        chunk_size = 2
+        chunk_size = 3
         sharding = "none"
         [base.convergence]
         window = 1.0
@@ -510,19 +579,38 @@ def test_robustness_study_takes_a_noise_axis(tmp_path, capsys):
         curvatures = [0.5]
         [base.perturbation]
         noise_rate = 10.0
+        control_rate = 20.0
         [[axis]]
         name = "noise"
         key = "perturbation.noise_theta"
-        levels = ["off", 0.05]
+        levels = ["off", 0.01, 0.05]
+        [[axis]]
+        name = "hold"
+        key = "perturbation.control_rate"
+        levels = [20.0, 10.0]
         """))
     out = tmp_path / "out"
     ctl = str(DATA / "thesis_robust_controller.json")
-    assert cli.main(["robustness", str(study), "--controller", ctl, "--out", str(out)]) == 0
-    assert "2 sweeps ran" in capsys.readouterr().out
-    files = sorted(out.glob("*.nc"))
-    assert len(files) == 2
-    finals = [pj.open_sweep(f, complete=True).theta_final.values for f in files]
-    assert np.abs(finals[0] - finals[1]).max() > 1e-4
+    # chunk_size 3 (2 pairs, padded) is this test's alone: no other test's executable serves
+    with count_traces("_chunk_fn") as traces:
+        assert cli.main(["robustness", str(study), "--controller", ctl, "--out",
+                         str(out)]) == 0
+    assert len(traces) == 2
+    assert "4 sweeps ran" in capsys.readouterr().out
+    sets = {f.name.split("__")[1][:-3]: pj.open_sweep(f, complete=True)
+            for f in sorted(out.glob("*.nc"))}
+    assert sorted(sets) == ["hold=10", "noise=0.01", "noise=0.05", "noise=off"]
+    finals = {k: ds.theta_final.values for k, ds in sets.items()}
+    for a, b in (("noise=off", "noise=0.01"), ("noise=0.01", "noise=0.05"),
+                 ("noise=off", "hold=10")):
+        assert np.abs(finals[a] - finals[b]).max() > 1e-4
+    # each file records the level its pairs ran with (noise off: no noise variable)
+    assert "perturbation_noise_theta" not in sets["noise=off"]
+    for k, std in (("noise=0.01", 0.01), ("noise=0.05", 0.05)):
+        np.testing.assert_array_equal(sets[k].perturbation_noise_theta.values, std)
+        np.testing.assert_array_equal(sets[k].perturbation_noise_rate.values, 10.0)
+    for k, f_c in (("noise=off", 20.0), ("noise=0.05", 20.0), ("hold=10", 10.0)):
+        np.testing.assert_array_equal(sets[k].perturbation_control_rate.values, f_c)
 
 
 def test_sweep_noise_keys_map_to_the_channels(art):
@@ -544,23 +632,40 @@ def test_sweep_noise_keys_map_to_the_channels(art):
     np.testing.assert_array_equal(np.asarray(pert.noise_key[1]), np.asarray(
         jax.random.fold_in(jax.random.PRNGKey(4), 1)))
     assert list(NOISE_CHANNELS) == ["theta", "s1", "y1", "u", "r", "T_R", "T_L"]
+    # the results file records each key per pair from these arrays (torque per wheel)
+    import xarray as xr
+
+    ds = xr.Dataset(coords={"profile": [0], "ic": [0, 1]})
+    sw._add_sampling_vars(ds, sw.SweepConfig.from_dict(tomllib.loads(text)), pert, 1, 2)
+    assert sorted(ds.data_vars) == ["perturbation_noise_rate", "perturbation_noise_theta",
+                                    "perturbation_noise_torque_L", "perturbation_noise_torque_R",
+                                    "perturbation_noise_u"]
+    for var, ch in (("noise_theta", "theta"), ("noise_u", "u"), ("noise_torque_R", "T_R"),
+                    ("noise_torque_L", "T_L")):
+        np.testing.assert_array_equal(ds[f"perturbation_{var}"].values[0],
+                                      np.asarray(pert.noise_std)[:, NOISE_CHANNELS.index(ch)])
+    np.testing.assert_allclose(ds.perturbation_noise_rate.values, 10.0, rtol=1e-15)
 
 
 def test_held_voltages_match_radau(art):
-    """The actuator level under a hold of the voltages (exp-motor at dt = 0.01 s, 2 s): the
+    """The actuator level under a hold of the voltages (exp-motor at dt = 0.01 s, 1 s): the
     motor pole R_a/L_a = 10⁴ 1/s is wholly uncancelled, each new voltage starts a 10⁻⁴ s
     torque transient; against scipy's Radau (rtol 1e-10) on the numpy loop, interval by
-    interval. Measured 5.1e-9 at 100 Hz (before the step's change of variables, 4.1e-5)."""
+    interval. Measured 5.1e-9 at 100 Hz over 2 s (before the step's change of variables,
+    4.1e-5); the horizon is 1 s since, to halve the reference's time (Radau: 18 s for the
+    2 s of both rates on the loaded machine)."""
     loop = pj.ClosedLoop.from_artifact(art, "actuator", "exact")
-    prof = pj.CurvatureProfile(jnp.array([0.0, 2.0]), jnp.array([C, C]))
+    horizon = 1.0
+    prof = pj.CurvatureProfile(jnp.array([0.0, horizon]), jnp.array([C, C]))
     ref = NumpyLoop(art, "exact")
     x0 = np.asarray(loop.initial_state(jnp.asarray(X1_0), prof))
     for f_c in (100.0, 20.0):
-        tr = pj.simulate(loop.perturbed(Perturbation.make(control_rate=f_c)), prof, x0, 2.0,
+        tr = pj.simulate(loop.perturbed(Perturbation.make(control_rate=f_c)), prof, x0, horizon,
                          dt_save=0.5, method="exp-motor", dt=DT)
         x_ref, scale = solve_held(_numpy_plant(ref, "actuator"), _numpy_law(ref, "actuator"),
-                                  x0, 2.0, control_period=1 / f_c, method="Radau",
+                                  x0, horizon, control_period=1 / f_c, method="Radau",
                                   rtol=1e-10, atol=1e-13)
         err = np.abs(np.asarray(tr.x)[-1] - x_ref) / scale
         print(f"actuator, ZOH at {f_c:g} Hz, exp-motor: scaled error {err.max():.3g}")
         assert err.max() < TOL
+
