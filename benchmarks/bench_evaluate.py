@@ -60,6 +60,7 @@ from _ceilings import axpy_gbps, horner_gflops  # noqa: E402
 import pwapv  # noqa: E402
 import pwapv_jax as pj  # noqa: E402
 from pwapv_jax import _evaluate as ev  # noqa: E402
+from pwapv_jax import _integrate  # noqa: E402
 
 
 # One JAX CPU device per core, before JAX starts (`pwapv sweep` does the same by default):
@@ -205,8 +206,8 @@ def counted_cost(loop, settings, prof, batch, x0s, m):
     xs = jax.vmap(lambda x0: ev.full_initial_state(loop, x0, prof))(jnp.asarray(x0s[:m]))
     stages = jnp.broadcast_to(ev._block_stages(prof, 0, settings, jnp.float64),
                               (m, 2 * settings.save_every + 1, 2))
-    one = ev._Step(loop, settings.dt, "rk4")  # the step as the evaluator's block runs it
-    step = cost_of(jax.vmap(lambda x, st: one.pack(one(one.unpack(x), st[:3]))), xs, stages)
+    step = cost_of(jax.vmap(lambda x, st: _integrate._rk4_step_at(loop, x, settings.dt, st[:3])),
+                   xs, stages)
     sample = cost_of(jax.vmap(lambda x, st: ev._sample(loop, settings, x, st[0, 0],
                                                        st[0, 1])), xs, stages)
     table = cost_of(lambda pb: jax.vmap(lambda t, c: ev._block_stages(

@@ -14,7 +14,9 @@ Prints, for float64 and float32, on ONE JAX device (about one core):
    instructions, and XLA's cost analysis per trajectory (flops, bytes accessed: every
    kernel's operands and results).
 2. **Its speed.** A bare `lax.scan` of `--steps` such steps (the state carried as the
-   evaluator's block scan carries it), per chunk size and dtype, interleaved, best of
+   evaluator's block scan carries it, new stage rows at every step: rows held over the scan
+   would let XLA hoist the curvature-only part of the law out of the loop, which
+   `evaluate` cannot), per chunk size and dtype, interleaved, best of
    `--reps`: trajectory-steps per second of wall time and per second of the process's CPU
    time (on a machine shared with other jobs the CPU time is the steadier figure), with the
    achieved FLOP/s and bytes/s, and the largest relative state difference against "now".
@@ -151,19 +153,26 @@ def main(argv=None) -> int:
                 lp = ev.cast_tree(build_loop(mod, art, args.level), dtype)
                 xs = jax.vmap(lambda x0, lp=lp: ev.full_initial_state(lp, x0, prof))(
                     jnp.asarray(x0s[:m], dtype))
-                # per trajectory, as `evaluate` gives each its profile's rows
-                stages = jnp.broadcast_to(ev._block_stages(prof, 3, settings, dtype)[:3],
-                                          (m, 3, 2)).astype(dtype) + 0
+                # per trajectory, as `evaluate` gives each its profile's rows, and new rows
+                # at every step (rows held over the scan would let XLA hoist the c-only
+                # part of the law out of the loop, which `evaluate` cannot)
+                se = settings.save_every
+                rows = jnp.concatenate([
+                    ev._block_stages(prof, k, settings, dtype)[2 * np.arange(se)[:, None]
+                                                                + np.arange(3)]
+                    for k in range(-(-args.steps // se))])[:args.steps]  # (steps, 3, 2)
+                seq = jnp.broadcast_to(rows[:, None], (args.steps, m, 3, 2)).astype(dtype) + 0
                 unpack, step, pack = step_of(mod, lp, jnp.asarray(DT, dtype))
                 one = jax.vmap(lambda x, st, u=unpack, s=step, p=pack: p(s(u(x), st)))
-                hlo = compiled_step(one, xs, stages)
+                hlo = compiled_step(one, xs, seq[0])
 
-                def scan(x, st, u=unpack, s=step, p=pack):
-                    def body(y, _):
+                def scan(x, sts, u=unpack, s=step, p=pack):
+                    def body(y, st):
                         return s(y, st), None
-                    return p(jax.lax.scan(body, u(x), None, length=args.steps)[0])
+                    return p(jax.lax.scan(body, u(x), sts)[0])
 
-                run = jax.jit(jax.vmap(scan))
+                run = jax.jit(jax.vmap(scan, in_axes=(0, 1)))
+                stages = seq
                 out = run(xs, stages)  # compile; the state after the steps
                 cases[(variant, name, m)] = (hlo, run, (xs, stages), np.asarray(out))
     best = {}

@@ -31,18 +31,18 @@ import jax.numpy as jnp
 
 import pwapv_contract as contract
 
-from ._controller import _dot, _mv, _tup, PWAPVController
+from ._controller import _mm, PWAPVController
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
 from ._model import (
     actuator,
-    body_accelerations_parts,
+    body_accelerations,
     check_actuator_options,
-    kinematics_parts,
+    kinematics,
     motor_torque_rates,
     Plant,
-    torques_for_parts,
+    torques_for,
     voltage_for,
-    wheel_rates_parts,
+    wheel_rates,
 )
 from ._paths import CurvatureProfile
 from ._perturb import Perturbation, perturbed_field
@@ -66,23 +66,12 @@ def backstep_voltages(plant: Plant, T: Pair, T_des: Pair, T_des_dot: Pair, xi_u:
     The coupling is (∂V2/∂x2)ᵀ·g_T with V2 = V1 + (ξ_u² + ξ_r²)/2, i.e. ∂V2/∂x2 = 2·P2·(x2 −
     x2_des) as printed in (5.31)–(5.32): it cancels the cross term that the torque errors add
     to V̇2. **Arguments:** `T`, `T_des`, `T_des_dot` [N·m, N·m/s]; `xi_u` = u − u_des [m/s],
-    `xi_r` = r − r_des [rad/s]; `k_torque` (2,) [1/s]; `u`, `r` the robot's speeds. `T`,
-    `T_des`, `T_des_dot` as (2,) arrays give a (2,) array, as tuples of scalars a tuple.
+    `xi_r` = r − r_des [rad/s]; `k_torque` (2,) [1/s]; `u`, `r` the robot's speeds.
     """
-    V = backstep_voltages_parts(plant, _tup(T), _tup(T_des), _tup(T_des_dot), xi_u, xi_r,
-                                k_torque, u, r)
-    return V if isinstance(T, tuple) else jnp.stack(V)
-
-
-def backstep_voltages_parts(plant: Plant, T: tuple, T_des: tuple, T_des_dot: tuple, xi_u,
-                            xi_r, k_torque: Pair, u, r) -> tuple:
-    """`backstep_voltages` on tuples of scalars (per wheel), as a tuple (V_R, V_L)."""
     a = xi_u / (plant.mass * plant.wheel_radius)
     b = xi_r * plant.half_track / (plant.inertia * plant.wheel_radius)
-    coupling = (a + b, a - b)
-    T_dot_cmd = tuple(T_des_dot[j] - k_torque[j] * (T[j] - T_des[j]) - coupling[j]
-                      for j in range(2))
-    return voltage_for(plant, T, T_dot_cmd, wheel_rates_parts(plant, u, r))
+    T_dot_cmd = T_des_dot - k_torque * (T - T_des) - jnp.stack([a + b, a - b])
+    return voltage_for(plant, T, T_dot_cmd, wheel_rates(plant, u, r))
 
 
 class ClosedLoop(eqx.Module):
@@ -285,29 +274,23 @@ class ClosedLoop(eqx.Module):
         """ċ [1/(m·s)] from `curvature_at`'s rate: ċ itself, or c′(s)·ṡ."""
         return rate * s_dot if self.target.designed else rate
 
-    # ---- the law on tuples of scalars ---------------------------------------------------
-    # Every law below works on states given as tuples of scalars (`_tup`): under `vmap` each
-    # entry is one (B,) array, so the field of an RK4 stage has no concatenate, slice or
-    # scatter of a per-trajectory vector, which would end XLA's fused kernels
-    # (benchmarks/bench_step.py, README "What limits one RK4 step"). The public methods
-    # taking and returning arrays are these laws with the state unpacked and stacked.
-    def _g_u(self, x1, c: ScalarLike) -> tuple:
-        """∂ẋ1/∂u, the direction in which a speed error moves the kinematic errors (tuple)."""
+    def _g_u(self, x1: KinState, c: ScalarLike) -> KinState:
+        """∂ẋ1/∂u, the direction in which a speed error moves the kinematic errors."""
         theta, s1, y1 = x1[0], x1[1], x1[2]
         su = self.target.speed_du(x1)
-        return (-c * su, jnp.cos(theta) + (c * y1 - 1.0) * su, jnp.sin(theta) - c * s1 * su)
+        return jnp.stack([-c * su, jnp.cos(theta) + (c * y1 - 1.0) * su,
+                          jnp.sin(theta) - c * s1 * su])
 
     # ---- layer 1: steering ------------------------------------------------------------
     def r_des(self, x1: KinState, c: ScalarLike, frozen: bool = False) -> Scalar:
         """The stabilising function r_des(x1, c) [rad/s], (5.5), plus the curvature
-        feed-forward c·σ(x1, u_des) for a designed target; `x1` an array or a tuple.
+        feed-forward c·σ(x1, u_des) for a designed target.
 
         `frozen`: hold the gains at the current c under differentiation (the thesis's
         approximation, used for a designed target in `thesis` mode).
         """
-        x1 = _tup(x1)
         cg = jax.lax.stop_gradient(c) if frozen else c
-        r = self.controller.law_parts(x1, cg)[0]
+        r = self.controller(x1, cg)[0]
         if not self.target.designed:
             return r
         u_des = self._speed()[0]
@@ -315,29 +298,24 @@ class ClosedLoop(eqx.Module):
 
     def r_des_dot(self, x1: KinState, x1_dot: KinState, c: ScalarLike,
                   c_dot: ScalarLike) -> Scalar:
-        """ṙ_des along the loop: (5.20) in `thesis` mode, the exact derivative in `exact`
-        (`x1`, `x1_dot` arrays or tuples)."""
-        x1, x1_dot = _tup(x1), _tup(x1_dot)
-        ctl = self.controller
+        """ṙ_des along the loop: (5.20) in `thesis` mode, the exact derivative in `exact`."""
         if self.derivatives == "thesis" and not self.target.designed:
             # K_i held constant (5.20); held under differentiation too, as (5.35) does
-            K, _ = ctl.gains_parts(jax.lax.stop_gradient(c), ctl.region_parts(x1))
-            return _dot(K[0], x1_dot)
+            K, _ = self.controller.gains(jax.lax.stop_gradient(c), self.controller.region(x1))
+            return _mm(K, x1_dot)[0]
         frozen = self.derivatives == "thesis"
-        dtype = jnp.result_type(*x1)
-        c = jnp.asarray(c, dtype=dtype)
+        c = jnp.asarray(c, dtype=x1.dtype)
         _, rd_dot = jax.jvp(lambda x, cc: self.r_des(x, cc, frozen), (x1, c),
-                            (x1_dot, jnp.asarray(c_dot, dtype=dtype)))
+                            (x1_dot, jnp.asarray(c_dot, dtype=x1.dtype)))
         _, u_des_dot, varying = self._speed()
         if varying:  # the feed-forward c·ṡ(x1, u_des): ∂/∂u_des = c·∂ṡ/∂u
             rd_dot = rd_dot + c * self.target.speed_du(x1) * u_des_dot
         return rd_dot
 
-    def _grad_V1(self, x1, c: ScalarLike) -> tuple:
-        """(∂V1/∂x1)ᵀ = 2·P1(c)·x1 (x1 wrapped), a tuple."""
-        ctl = self.controller
-        xw = ctl.wrap_parts(_tup(x1))
-        return tuple(2.0 * v for v in _mv(ctl.P1_parts(c), xw))
+    def _grad_V1(self, x1: KinState, c: ScalarLike) -> KinState:
+        """(∂V1/∂x1)ᵀ = 2·P1(c)·x1 (x1 wrapped)."""
+        xw = self.controller.wrap_state(x1)
+        return 2.0 * _mm(self.controller.P1(c), xw)
 
     # ---- layer 2: torques -------------------------------------------------------------
     def torque_law(self, x2: State, c: ScalarLike, c_dot: ScalarLike,
@@ -347,81 +325,62 @@ class ClosedLoop(eqx.Module):
         `c_dot` is `curvature_at`'s rate (ċ, or c′(s) for a designed target); `frozen` holds
         the gains at the current c under differentiation (`torque_law_and_dot`).
         """
-        return jnp.stack(self.torque_law_parts(_tup(x2), c, c_dot, frozen))
-
-    def torque_law_parts(self, x2: tuple, c: ScalarLike, c_dot: ScalarLike,
-                         frozen: bool = False) -> tuple:
-        """`torque_law` of a tuple of scalars, as a tuple (T_R, T_L)."""
         u, r, x1 = x2[0], x2[1], x2[2:5]
         cg = jax.lax.stop_gradient(c) if frozen else c
         s_dot = self.s_dot(x1, u, cg)
-        x1_dot = kinematics_parts(x1, u, r, c, s_dot)
+        x1_dot = kinematics(x1, u, r, c, s_dot)
         rd = self.r_des(x1, c, frozen)
         rd_dot = self.r_des_dot(x1, x1_dot, c, self._c_dot(c_dot, s_dot))
         grad = self._grad_V1(x1, c)
         u_des, u_des_dot, varying = self._speed()
-        a_u = -self.k_vel[0] * (u - u_des) - _dot(grad, self._g_u(x1, c))  # u̇_des = 0 ...
+        a_u = -self.k_vel[0] * (u - u_des) - _mm(grad, self._g_u(x1, c))  # u̇_des = 0 ...
         if varying:  # ... unless a speed profile is on: its feed-forward
             a_u = a_u + u_des_dot
         a_r = rd_dot - self.k_vel[1] * (r - rd) - grad[0]  # g_r = [1, 0, 0]
-        return torques_for_parts(self.plant, (a_u, a_r))
+        return torques_for(self.plant, jnp.stack([a_u, a_r]))
 
     def _torque_law_dot_thesis(self, x2: State, x2_dot: State, c: ScalarLike,
                                c_dot: ScalarLike) -> Pair:
-        """Ṫ_des by (5.35)–(5.37) in the form of (6.29), K_i held constant (arrays)."""
-        return jnp.stack(self._torque_law_dot_thesis_parts(_tup(x2), _tup(x2_dot), c, c_dot))
-
-    def _torque_law_dot_thesis_parts(self, x2: tuple, x2_dot: tuple, c: ScalarLike,
-                                     c_dot: ScalarLike) -> tuple:
-        """`_torque_law_dot_thesis` on tuples of scalars, as a tuple."""
+        """Ṫ_des by (5.35)–(5.37) in the form of (6.29), K_i held constant."""
         u, x1 = x2[0], x2[2:]
         u_dot, r_dot, x1_dot = x2_dot[0], x2_dot[1], x2_dot[2:]
         s_dot, s_ddot, varying = self._speed()  # the fixed target: ṡ = u_des
         theta, s1, y1 = x1[0], x1[1], x1[2]
         th_d, s1_d, y1_d = x1_dot[0], x1_dot[1], x1_dot[2]
         ctl = self.controller
-        K, _ = ctl.gains_parts(c, ctl.region_parts(x1[:3]))
+        K, _ = ctl.gains(c, ctl.region(x1))
         K = K[0]
         # ẍ1: d/dt of (5.14) along the loop, with u̇, ṙ from the actual torques.
-        x1_ddot = (
+        x1_ddot = jnp.stack([
             r_dot - c_dot * s_dot,
             u_dot * jnp.cos(theta) - u * jnp.sin(theta) * th_d + c_dot * s_dot * y1
             + c * s_dot * y1_d,
             u_dot * jnp.sin(theta) + u * jnp.cos(theta) * th_d - c_dot * s_dot * s1
             - c * s_dot * s1_d,
-        )
+        ])
         if varying:  # the s̈ = u̇_des terms of a speed profile
-            x1_ddot = tuple(a + s_ddot * b for a, b in zip(x1_ddot, (-c, c * y1 - 1.0,
-                                                                     -c * s1), strict=True))
-        rd_ddot = _dot(K, x1_ddot)
+            x1_ddot = x1_ddot + s_ddot * jnp.stack([-c, c * y1 - 1.0, -c * s1])
+        rd_ddot = _mm(K, x1_ddot)
         xi_u_dot = u_dot - s_ddot if varying else u_dot  # u̇_des (0 without a profile)
-        xi_r_dot = r_dot - _dot(K, x1_dot)  # ṙ_des of (5.20)
-        xw = ctl.wrap_parts(x1[:3])
-        P = ctl.P1_parts(c)
-        grad = tuple(2.0 * v for v in _mv(P, xw))
+        xi_r_dot = r_dot - _mm(K, x1_dot)  # ṙ_des of (5.20)
+        xw = ctl.wrap_state(x1)
+        P = ctl.P1(c)
+        grad = 2.0 * _mm(P, xw)
         # (5.36); dP1/dc·xw = −P1·Q1·(P1·xw) by matrix-vector products
-        PQg = _mv(P, _mv(ctl.Q1, grad))
-        Pxd = _mv(P, x1_dot[:3])
-        grad_dot = tuple(-c_dot * a + 2.0 * b for a, b in zip(PQg, Pxd, strict=True))
-        g_u = (0.0 * theta, jnp.cos(theta), jnp.sin(theta))
-        g_u_dot = (0.0 * theta, -th_d * jnp.sin(theta), th_d * jnp.cos(theta))
-        d_u = -self.k_vel[0] * xi_u_dot - _dot(grad_dot, g_u) - _dot(grad, g_u_dot)  # ü_des = 0
+        grad_dot = -c_dot * _mm(P, _mm(ctl.Q1, grad)) + 2.0 * _mm(P, x1_dot)
+        g_u = jnp.stack([0.0 * theta, jnp.cos(theta), jnp.sin(theta)])
+        g_u_dot = jnp.stack([0.0 * theta, -th_d * jnp.sin(theta), th_d * jnp.cos(theta)])
+        d_u = -self.k_vel[0] * xi_u_dot - _mm(grad_dot, g_u) - _mm(grad, g_u_dot)  # ü_des = 0
         d_r = rd_ddot - self.k_vel[1] * xi_r_dot - grad_dot[0]  # d/dt g_r = 0
-        return torques_for_parts(self.plant, (d_u, d_r))
+        return torques_for(self.plant, jnp.stack([d_u, d_r]))
 
     def torque_law_and_dot(self, x2: State, x2_dot: State, c: ScalarLike,
                            c_dot: ScalarLike) -> tuple[Pair, Pair]:
         """T_des and its time derivative Ṫ_des along the loop (thesis or exact)."""
-        T_des, T_des_dot = self.torque_law_and_dot_parts(_tup(x2), _tup(x2_dot), c, c_dot)
-        return jnp.stack(T_des), jnp.stack(T_des_dot)
-
-    def torque_law_and_dot_parts(self, x2: tuple, x2_dot: tuple, c: ScalarLike,
-                                 c_dot: ScalarLike) -> tuple[tuple, tuple]:
-        """`torque_law_and_dot` on tuples of scalars, as tuples."""
         if self.derivatives == "thesis" and not self.target.designed:
-            return (self.torque_law_parts(x2, c, c_dot),
-                    self._torque_law_dot_thesis_parts(x2, x2_dot, c, c_dot))
-        dtype = jnp.result_type(*x2)
+            return (self.torque_law(x2, c, c_dot),
+                    self._torque_law_dot_thesis(x2, x2_dot, c, c_dot))
+        dtype = x2.dtype
         c = jnp.asarray(c, dtype=dtype)
         rate = jnp.asarray(c_dot, dtype=dtype)
         # c̈ = 0 on a piecewise-linear profile, so ċ is held while differentiating; with a
@@ -431,10 +390,9 @@ class ClosedLoop(eqx.Module):
         frozen = self.derivatives == "thesis"
         if self._speed()[2]:  # u_des moves at u̇_des (ü_des = 0: piecewise linear)
             sp = self.perturbation.speed_now.astype(dtype)
-            return jax.jvp(lambda x, cc, q: self._with_speed(q).torque_law_parts(x, cc, rate,
-                                                                                 frozen),
+            return jax.jvp(lambda x, cc, q: self._with_speed(q).torque_law(x, cc, rate, frozen),
                            (x2, c, sp), (x2_dot, tangent, jnp.stack([sp[1], 0.0 * sp[1]])))
-        return jax.jvp(lambda x, cc: self.torque_law_parts(x, cc, rate, frozen), (x2, c),
+        return jax.jvp(lambda x, cc: self.torque_law(x, cc, rate, frozen), (x2, c),
                        (x2_dot, tangent))
 
     def _with_speed(self, speed_now) -> "ClosedLoop":
@@ -444,27 +402,21 @@ class ClosedLoop(eqx.Module):
     # ---- layer 3: voltages ------------------------------------------------------------
     def voltage_law(self, x3: State, c: ScalarLike, c_dot: ScalarLike) -> Pair:
         """Voltages [V_R, V_L] [V] of (5.31) at x3 = [T_R, T_L, u, r, θ, s1, y1], unclipped."""
-        return jnp.stack(self.voltage_law_parts(_tup(x3), c, c_dot))
-
-    def voltage_law_parts(self, x3: tuple, c: ScalarLike, c_dot: ScalarLike) -> tuple:
-        """`voltage_law` of a tuple of scalars, as a tuple (V_R, V_L)."""
         T, x2 = x3[:2], x3[2:]
         u, r, x1 = x2[0], x2[1], x2[2:5]
-        x2_dot = self._x2_dot_parts(T, x2, c)
-        T_des, T_des_dot = self.torque_law_and_dot_parts(x2, x2_dot, c, c_dot)
-        return backstep_voltages_parts(self.plant, T, T_des, T_des_dot, u - self._speed()[0],
-                                       r - self.r_des(x1, c), self.k_torque, u, r)
+        x2_dot = self._x2_dot(T, x2, c)
+        T_des, T_des_dot = self.torque_law_and_dot(x2, x2_dot, c, c_dot)
+        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self._speed()[0],
+                                 r - self.r_des(x1, c), self.k_torque, u, r)
 
     def _x2_dot(self, T: Pair, x2: State, c: ScalarLike) -> State:
-        """d/dt of x2 = [u, r, θ, s1, y1 (, s)] under the torques `T` (arrays)."""
-        return jnp.stack(self._x2_dot_parts(_tup(T), _tup(x2), c))
-
-    def _x2_dot_parts(self, T: tuple, x2: tuple, c: ScalarLike) -> tuple:
-        """`_x2_dot` on tuples of scalars, as a tuple."""
+        """d/dt of x2 = [u, r, θ, s1, y1 (, s)] under the torques `T`."""
         u, r, x1 = x2[0], x2[1], x2[2:5]
         s_dot = self.s_dot(x1, u, c)
-        parts = body_accelerations_parts(self.plant, T) + kinematics_parts(x1, u, r, c, s_dot)
-        return parts + (s_dot,) if self.target.designed else parts
+        parts = [body_accelerations(self.plant, T), kinematics(x1, u, r, c, s_dot)]
+        if self.target.designed:
+            parts.append(s_dot[None])
+        return jnp.concatenate(parts)
 
     def applied_voltage(self, V: Pair) -> tuple[Pair, Flag]:
         """The voltage the motors see (through the dead-zone and the clip if `saturate`) and
@@ -476,7 +428,7 @@ class ClosedLoop(eqx.Module):
     def _actuate(self, V: Pair) -> tuple[Pair, Pair]:
         """(applied voltages, per wheel whether they no longer follow V): `_model.actuator`."""
         if not self.saturate:
-            return V, ((False, False) if isinstance(V, tuple) else jnp.zeros(2, bool))
+            return V, jnp.zeros(2, bool)
         return actuator(V, self.v_max, self.dead_zone)
 
     # ---- the loop ---------------------------------------------------------------------
@@ -504,31 +456,21 @@ class ClosedLoop(eqx.Module):
         motor pole R_a/L_a. `t`: as `field`."""
         if self.perturbation is not None:
             return self._perturbed_field(x, c, c_dot, t)
-        f, V = self.field_parts(_tup(x), c, c_dot)
-        return jnp.stack(f), (jnp.stack(V) if V else jnp.zeros(2, x.dtype))
-
-    def field_parts(self, x: tuple, c: ScalarLike, c_dot: ScalarLike
-                    ) -> tuple[tuple, tuple]:
-        """`field_and_voltage` of the design robot (no `perturbation`) on a state given as a
-        tuple of scalars: (the field, a tuple; the commanded voltages, a tuple, empty below
-        the actuator level). What `field_and_voltage` and the evaluator's RK4 step
-        (`_evaluate`) compute."""
-        if self.perturbation is not None:
-            raise ValueError("ClosedLoop.field_parts: expected a loop without a "
-                             "perturbation (use field_and_voltage)")
         p = self.plant
+        none = jnp.zeros(2, x.dtype)  # no voltages below the actuator level
         if self.level == "kinematic":
             x1 = x[:3]
             s_dot = self.s_dot(x1, p.speed, c)
-            x1_dot = kinematics_parts(x1, p.speed, self.r_des(x1, c), c, s_dot)
-            return (x1_dot + (s_dot,) if self.target.designed else x1_dot), ()
+            x1_dot = kinematics(x1, p.speed, self.r_des(x1, c), c, s_dot)
+            return (jnp.concatenate([x1_dot, s_dot[None]]) if self.target.designed
+                    else x1_dot), none
         if self.level == "dynamic":
-            return self._x2_dot_parts(self.torque_law_parts(x, c, c_dot), x, c), ()
+            return self._x2_dot(self.torque_law(x, c, c_dot), x, c), none
         T, u, r = x[:2], x[2], x[3]
-        V_cmd = self.voltage_law_parts(x, c, c_dot)
+        V_cmd = self.voltage_law(x, c, c_dot)
         V, _ = self._actuate(V_cmd)
-        T_dot = motor_torque_rates(p, T, V, wheel_rates_parts(p, u, r))
-        return T_dot + self._x2_dot_parts(T, x[2:], c), V_cmd
+        T_dot = motor_torque_rates(p, T, V, wheel_rates(p, u, r))
+        return jnp.concatenate([T_dot, self._x2_dot(T, x[2:], c)]), V_cmd
 
     def kinematic_state(self, x: State) -> KinState:
         """[θ, s1, y1] out of a state of this level."""

@@ -93,52 +93,6 @@ def _select(table: jax.Array, i) -> jax.Array:
     return out
 
 
-def _tup(x) -> tuple:
-    """The entries of a small 1-D array `x` as a tuple of scalars (a tuple is returned as is).
-
-    The closed loop's fused form works on such tuples: under `vmap` each entry is one array
-    of the batch, and no concatenate, slice or scatter ends XLA's fusions inside an RK4
-    stage (benchmarks/bench_step.py).
-    """
-    return x if isinstance(x, tuple) else tuple(x[i] for i in range(x.shape[0]))
-
-
-def _dot(a, b):
-    """Σ_j a_j·b_j of two sequences of scalars, summed left to right as `_mm` does."""
-    out = a[0] * b[0]
-    for j in range(1, len(a)):
-        out = out + a[j] * b[j]
-    return out
-
-
-def _mv(A, x) -> tuple:
-    """A·x for a matrix `A` (rows: sequences of scalars, or a constant 2-D array) and a
-    sequence `x` of scalars, as a tuple; the same sums as `_mm`."""
-    return tuple(_dot(A[i], x) for i in range(len(A)))
-
-
-def _inv_parts(Q) -> tuple:
-    """`_inv` of a matrix given as rows of scalars, as rows (tuples) of scalars: the same
-    operations as `_inv` for n = 3, a LAPACK inverse otherwise."""
-    if len(Q) != 3:
-        P = jnp.linalg.inv(jnp.stack([jnp.stack(row) for row in Q]))
-        return tuple(_tup(P[i]) for i in range(P.shape[0]))
-    (a, b, c), (d, e, f), (g, h, i) = Q
-    co = ((e * i - f * h, c * h - b * i, b * f - c * e),
-          (f * g - d * i, a * i - c * g, c * d - a * f),
-          (d * h - e * g, b * g - a * h, a * e - b * d))
-    det = a * co[0][0] + b * co[1][0] + c * co[2][0]
-    # one division and nine products: XLA does not repeat a division in each kernel that
-    # reads it (an "expensive" op), so nine divisions would be nine kernels per curvature
-    inv_det = 1.0 / det
-    return tuple(tuple(v * inv_det for v in row) for row in co)
-
-
-def _stack2(rows) -> jax.Array:
-    """Rows of scalars as a 2-D array."""
-    return jnp.stack([jnp.stack(row) for row in rows])
-
-
 def _shape_error(name: str, expected: tuple, found: tuple) -> ValueError:
     return ValueError(f"PWAPVController.{name}: expected shape {expected}, found {found}")
 
@@ -274,18 +228,7 @@ class PWAPVController(eqx.Module):
 
     def region(self, x1: KinState) -> RegionIndex:
         """Index (0-based) of the region holding x1; x1 is wrapped first."""
-        return self.region_parts(_tup(x1))
-
-    def wrap_parts(self, x1: tuple) -> tuple:
-        """`wrap_state` of a tuple of scalars, as a tuple."""
-        if not self.wrap:
-            return tuple(x1)
-        i = self.state_index
-        return tuple(wrap_angle(v) if j == i else v for j, v in enumerate(x1))
-
-    def region_parts(self, x1: tuple) -> RegionIndex:
-        """`region` of a tuple of scalars."""
-        z = self.wrap_parts(x1)[self.state_index]
+        z = self.wrap_state(x1)[self.state_index]
         # The number of interior facets strictly below z: a point exactly on a facet belongs
         # to the region on its left, so θ = π (the wrap's image of ±π) is in the last region.
         # Counting is elementwise, far cheaper under vmap than a binary search; unrolled adds
@@ -295,40 +238,13 @@ class PWAPVController(eqx.Module):
             n = n + (e < z).astype(n.dtype)
         return jnp.clip(n, 0, self.M - 1)
 
-    def Q_parts(self, c: ScalarLike) -> tuple:
-        """Q(c) as rows of scalars."""
-        n = self.n
-        return tuple(tuple(self.Q0[a, b] + c * self.Q1[a, b] for b in range(n))
-                     for a in range(n))
-
-    def P1_parts(self, c: ScalarLike) -> tuple:
-        """P1(c) = Q(c)⁻¹ as rows of scalars."""
-        return _inv_parts(self.Q_parts(c))
-
-    def gains_parts(self, c: ScalarLike, i: RegionIndex) -> tuple[tuple, tuple]:
-        """`gains` as (rows of K, entries of k), tuples of scalars."""
-        m, n = self.m, self.n
-        Y = tuple(tuple(_select(self.Y0[:, a, b], i) + c * _select(self.Y1[:, a, b], i)
-                        for b in range(n)) for a in range(m))
-        P = self.P1_parts(c)
-        K = tuple(tuple(_dot(Y[a], tuple(P[j][b] for j in range(n))) for b in range(n))
-                  for a in range(m))
-        k = tuple(_select(self.k0[:, a], i) + c * _select(self.k1[:, a], i) for a in range(m))
-        return K, k
-
-    def law_parts(self, x1: tuple, c: ScalarLike) -> tuple:
-        """`__call__` of a tuple of scalars, as a tuple (m entries)."""
-        xw = self.wrap_parts(x1)
-        K, k = self.gains_parts(c, self.region_parts(x1))
-        return tuple(_dot(K[a], xw) + k[a] for a in range(self.m))
-
     def Q(self, c: ScalarLike) -> Matrix:
         """Q(c) = Q0 + c·Q1 (n, n)."""
         return self.Q0 + c * self.Q1
 
     def P1(self, c: ScalarLike) -> Matrix:
         """Lyapunov matrix P1(c) = Q(c)⁻¹ (n, n)."""
-        return _stack2(self.P1_parts(c))
+        return _inv(self.Q(c))
 
     def dP1_dc(self, c: ScalarLike) -> Matrix:
         """dP1/dc = −P1·Q1·P1 (n, n), as in (6.30)."""
@@ -337,8 +253,10 @@ class PWAPVController(eqx.Module):
 
     def gains(self, c: ScalarLike, i: RegionIndex) -> tuple[Gain, KinInput]:
         """K_i(c) = Y_i(c)·Q(c)⁻¹ (m, n) and k_i(c) (m,) of region `i` at curvature `c` [1/m]."""
-        K, k = self.gains_parts(c, i)
-        return _stack2(K), jnp.stack(k)
+        Y = _select(self.Y0, i) + c * _select(self.Y1, i)
+        K = _mm(Y, _inv(self.Q(c)))
+        k = _select(self.k0, i) + c * _select(self.k1, i)
+        return K, k
 
     def __call__(self, x1: KinState, c: ScalarLike) -> KinInput:
         """The stabilising function r_des = K_i(c)·x1 + k_i(c) (m,), with x1 wrapped.
@@ -348,7 +266,9 @@ class PWAPVController(eqx.Module):
         - `x1`: (n,) kinematic error [θ rad, s1 m, y1 m].
         - `c`: path curvature [1/m].
         """
-        return jnp.stack(self.law_parts(_tup(x1), c))
+        xw = self.wrap_state(x1)
+        K, k = self.gains(c, self.region(x1))
+        return _mm(K, xw) + k
 
     def lyapunov(self, x1: KinState, c: ScalarLike) -> Scalar:
         """V1 = x1ᵀ·P1(c)·x1 with x1 wrapped."""

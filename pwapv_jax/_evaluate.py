@@ -368,69 +368,14 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
     else:
         c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
         peel = _PEEL_FIRST_STEP[loop.level]
-        step = _Step(loop, dt, settings.method)
-        y = step.unpack(x)
         if peel:  # the first step beside the sample: its first stage is the sample's law
-            y = step(y, stages[:3])
+            x = fixed_step_at(loop, x, dt, stages[:3], settings.method)
         # rows t, t + dt/2, t + dt of each (further) step
         steps = stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)]
         if steps.shape[0]:
-            y, _ = jax.lax.scan(lambda yy, st: (step(yy, st), None), y, steps)
-        x = step.pack(y)
+            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st,
+                                                            settings.method), None), x, steps)
     return eqx.tree_at(lambda cc: cc.x, c, x)
-
-
-# The levels whose RK4 block carries the state as a tuple (`_Step`). At the kinematic level
-# the tuple carry measured 2x slower than stepping the (3,) array (whose field is the same
-# `field_parts`, stacked once per stage), though it compiles to fewer bytes: README "What
-# limits one RK4 step" (benchmarks/bench_step.py --level kinematic).
-_CARRY_PARTS = ("dynamic", "actuator")
-
-
-class _Step:
-    """One fixed step of `dt` on [c, ċ] stage rows, on the state as the step carries it:
-    `unpack` the (N,) state before the block's steps, `pack` it after.
-
-    For the RK4 method of an unperturbed `ClosedLoop` (dynamic and actuator levels,
-    `_CARRY_PARTS`) the state is a tuple of scalars through
-    the whole block, and each stage is `ClosedLoop.field_parts` with the RK4 combination
-    per component: no concatenate or slice of a per-trajectory vector ends XLA's fused
-    kernels inside the block's steps (README "What limits one RK4 step"). The numbers are
-    those of `fixed_step_at` up to rounding. Any other loop or method steps the array.
-    """
-
-    def __init__(self, loop, dt, method: str):
-        """`loop` steps by `method` ("rk4" or "exp-motor") over `dt` [s]."""
-        self.loop, self.dt, self.method = loop, dt, method
-        self.parts = (method == "rk4" and isinstance(loop, ClosedLoop)
-                      and loop.perturbation is None and loop.level in _CARRY_PARTS)
-
-    def unpack(self, x: State):
-        """The carried form of the (N,) state `x`."""
-        return tuple(x[i] for i in range(x.shape[0])) if self.parts else x
-
-    def pack(self, y) -> State:
-        """The (N,) state of the carried form `y`."""
-        return jnp.stack(y) if self.parts else y
-
-    def __call__(self, y, stages):
-        """One step from the carried `y`, given [c, ċ] at t, t + dt/2, t + dt (rows)."""
-        if not self.parts:
-            return fixed_step_at(self.loop, y, self.dt, stages, self.method)
-        dt = self.dt
-
-        def f(z, row):
-            return self.loop.field_parts(z, row[0], row[1])[0]
-
-        def ax(z, h, k):  # z + h·k per component, as `_integrate._rk4` on arrays
-            return tuple(a + h * b for a, b in zip(z, k, strict=True))
-
-        k1 = f(y, stages[0])
-        k2 = f(ax(y, dt / 2, k1), stages[1])
-        k3 = f(ax(y, dt / 2, k2), stages[1])
-        k4 = f(ax(y, dt, k3), stages[2])
-        return tuple(a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
-                     for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True))
 
 
 def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry, c_end, rate_end) -> Metrics:

@@ -79,16 +79,12 @@ def kinematics(x1: KinState, u: ScalarLike, r: ScalarLike, c: ScalarLike,
 
     **Returns:** (3,) dx1/dt.
     """
-    return jnp.stack(kinematics_parts(x1, u, r, c, s_dot))
-
-
-def kinematics_parts(x1, u, r, c, s_dot) -> tuple:
-    """`kinematics` on a sequence [θ, s1, y1] (a tuple of scalars, or an array), as a tuple
-    of the three rates: the closed loop's fused form (`ClosedLoop.field_parts`)."""
     theta, s1, y1 = x1[0], x1[1], x1[2]
-    return (r - c * s_dot,
-            u * jnp.cos(theta) + c * s_dot * y1 - s_dot,
-            u * jnp.sin(theta) - c * s_dot * s1)
+    return jnp.stack([
+        r - c * s_dot,
+        u * jnp.cos(theta) + c * s_dot * y1 - s_dot,
+        u * jnp.sin(theta) - c * s_dot * s1,
+    ])
 
 
 def wheel_rates(plant: Plant, u: ScalarLike, r: ScalarLike) -> Pair:
@@ -96,45 +92,26 @@ def wheel_rates(plant: Plant, u: ScalarLike, r: ScalarLike) -> Pair:
     return jnp.stack([u + plant.half_track * r, u - plant.half_track * r]) / plant.wheel_radius
 
 
-def wheel_rates_parts(plant: Plant, u: ScalarLike, r: ScalarLike) -> tuple:
-    """`wheel_rates` as a tuple (φ̇_R, φ̇_L) of scalars (the same operations)."""
-    return ((u + plant.half_track * r) / plant.wheel_radius,
-            (u - plant.half_track * r) / plant.wheel_radius)
-
-
 def body_accelerations(plant: Plant, T: Pair) -> Pair:
     """[u̇ m/s², ṙ rad/s²] from the wheel torques T = [T_R, T_L] [N·m], (2.13)."""
-    return jnp.stack(body_accelerations_parts(plant, T))
-
-
-def body_accelerations_parts(plant: Plant, T) -> tuple:
-    """`body_accelerations` of a sequence (T_R, T_L), as a tuple (u̇, ṙ)."""
     u_dot = (T[0] + T[1]) / (plant.mass * plant.wheel_radius)
     r_dot = plant.half_track * (T[0] - T[1]) / (plant.inertia * plant.wheel_radius)
-    return u_dot, r_dot
+    return jnp.stack([u_dot, r_dot])
 
 
 def torques_for(plant: Plant, accel: Pair) -> Pair:
     """Inverse of `body_accelerations`: the torques [T_R, T_L] that give [u̇, ṙ]."""
-    return jnp.stack(torques_for_parts(plant, accel))
-
-
-def torques_for_parts(plant: Plant, accel) -> tuple:
-    """`torques_for` of a sequence (u̇, ṙ), as a tuple (T_R, T_L)."""
     common = 0.5 * plant.mass * plant.wheel_radius * accel[0]
     diff = 0.5 * plant.inertia * plant.wheel_radius / plant.half_track * accel[1]
-    return common + diff, common - diff
+    return jnp.stack([common + diff, common - diff])
 
 
 def motor_torque_rates(plant: Plant, T: Pair, V: Pair,
                        phi_dot: Pair) -> Pair:
     """dT/dt of both DC motors (2.16), with the current i = T/K_m (2.15).
 
-    **Arguments:** `T` torques [N·m], `V` applied voltages [V], `phi_dot` wheel speeds [rad/s]
-    (arrays, or tuples of scalars: then a tuple, per wheel).
+    **Arguments:** `T` torques [N·m], `V` applied voltages [V], `phi_dot` wheel speeds [rad/s].
     """
-    if isinstance(T, tuple):
-        return tuple(motor_torque_rates(plant, *w) for w in zip(T, V, phi_dot, strict=True))
     i = T / plant.K_m
     return plant.K_m / plant.L_a * (V - plant.R_a * i - plant.K_b * phi_dot)
 
@@ -147,12 +124,8 @@ def actuator(V: Pair, v_max: ScalarLike, dead_zone: ScalarLike) -> tuple[Pair, P
 
     **Returns:** (applied voltages (2,), `frozen` (2,) bool: true where dV_applied/dV = 0,
     i.e. inside the dead band or clipped). There the backstepping no longer cancels the
-    motor's electrical pole −R_a/L_a, which is what makes the loop stiff. A tuple `V` gives
-    tuples (per wheel).
+    motor's electrical pole −R_a/L_a, which is what makes the loop stiff.
     """
-    if isinstance(V, tuple):
-        out = [actuator(v, v_max, dead_zone) for v in V]
-        return tuple(a for a, _ in out), tuple(f for _, f in out)
     past = V - jnp.clip(V, -dead_zone, dead_zone)  # the dead-zone's output
     applied = jnp.clip(past, -v_max, v_max)
     frozen = (jnp.abs(V) < dead_zone) | (jnp.abs(past) > v_max)
@@ -177,9 +150,6 @@ def check_actuator_options(who: str, level: str, v_max, dead_zone) -> None:
 
 def voltage_for(plant: Plant, T: Pair, T_dot: Pair,
                 phi_dot: Pair) -> Pair:
-    """Inverse of `motor_torque_rates`: V = (L_a/K_m)·Ṫ + K_b·φ̇ + R_a·i, the form of (5.31)
-    (arrays, or tuples of scalars: then a tuple, per wheel)."""
-    if isinstance(T, tuple):
-        return tuple(voltage_for(plant, *w) for w in zip(T, T_dot, phi_dot, strict=True))
+    """Inverse of `motor_torque_rates`: V = (L_a/K_m)·Ṫ + K_b·φ̇ + R_a·i, the form of (5.31)."""
     return plant.L_a / plant.K_m * T_dot + plant.K_b * phi_dot + plant.R_a * T / plant.K_m
 

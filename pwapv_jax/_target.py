@@ -21,7 +21,7 @@ import numpy as np
 
 from pwapv_contract import ArtifactError, TARGET_MODES
 
-from ._controller import _dot, _select, _tup, PWAPVController
+from ._controller import _mm, _select, PWAPVController
 from ._custom_types import KinState, RegionIndex, RegionMatrices, Scalar, ScalarLike
 
 
@@ -90,32 +90,21 @@ class Target(eqx.Module):
         return self.mode != "fixed"
 
     def v(self, ctl: PWAPVController, x1: KinState, c: ScalarLike, i: RegionIndex) -> Scalar:
-        """The target's extra speed v = K_v,i(c)·x1 [m/s] of mode `lmi` (x1 wrapped; an
-        array or a tuple of scalars)."""
-        n = len(self.Yv0[0, 0])
-        Yv = tuple(_select(self.Yv0[:, 0, b], i) + c * _select(self.Yv1[:, 0, b], i)
-                   for b in range(n))
-        P = ctl.P1_parts(c)
-        YvP = tuple(_dot(Yv, tuple(P[j][b] for j in range(n))) for b in range(n))
-        return _dot(YvP, ctl.wrap_parts(_tup(x1)))
+        """The target's extra speed v = K_v,i(c)·x1 [m/s] of mode `lmi` (x1 wrapped)."""
+        Yv = _select(self.Yv0, i) + c * _select(self.Yv1, i)
+        return _mm(_mm(Yv, ctl.P1(c)), ctl.wrap_state(x1))[0]
 
     def speed(self, ctl: PWAPVController, x1: KinState, u: ScalarLike, c: ScalarLike,
               u_des: ScalarLike) -> Scalar:
-        """ṡ [m/s] at error x1 (an array or a tuple of scalars), robot speed `u` [m/s],
-        curvature `c` [1/m]."""
+        """ṡ [m/s] at error x1, robot speed `u` [m/s], curvature `c` [1/m]."""
         if self.mode == "soeanto":
             return u * jnp.cos(x1[0]) + self.k1 * x1[1]
         if self.mode == "lmi":
-            return u + self.v(ctl, x1, c, ctl.region_parts(_tup(x1)))
-        return jnp.asarray(u_des, dtype=_dtype(x1))
+            return u + self.v(ctl, x1, c, ctl.region(x1))
+        return jnp.asarray(u_des, dtype=jnp.result_type(x1))
 
     def speed_du(self, x1: KinState) -> Scalar:
         """∂ṡ/∂u: how the target's speed follows the robot's (cos θ, 1 or 0)."""
         if self.mode == "soeanto":
             return jnp.cos(x1[0])
-        return jnp.asarray(1.0 if self.mode == "lmi" else 0.0, dtype=_dtype(x1))
-
-
-def _dtype(x1):
-    """The result dtype of a state given as an array or a tuple of scalars."""
-    return jnp.result_type(*x1) if isinstance(x1, tuple) else jnp.result_type(x1)
+        return jnp.asarray(1.0 if self.mode == "lmi" else 0.0, dtype=jnp.result_type(x1))
