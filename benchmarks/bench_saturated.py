@@ -17,7 +17,9 @@ straight start, an arc and a reversal (knots at 1, 1.5, 3, 3.5 s).
   worst trajectory.
 - **Speed:** trajectories/s of the jitted, vmapped batch (`_integrate.solve_rk4` with the
   method), timed on a second call after compiling; both methods on the same batch, in the
-  same process, one after the other.
+  same process, one after the other. exp-motor runs with `batch_axis` (its branches taken
+  for the whole batch: `_integrate._exp_motor`), and once at dt = 0.01 s without it (the
+  per-trajectory branches, which vmap turns into selects that compute every case).
 """
 
 import argparse
@@ -74,12 +76,15 @@ def reference(loop, prof, x0s, t_final):
     return np.stack([np.asarray(y) for y, _ in out])
 
 
-def fixed(loop, prof, x0s, t_final, dt, method):
-    """(states (N, T, n), seconds of the second call) of the vmapped fixed-step batch."""
+def fixed(loop, prof, x0s, t_final, dt, method, batch=True):
+    """(states (N, T, n), seconds of the second call) of the vmapped fixed-step batch;
+    `batch`: exp-motor branches for the whole batch (`batch_axis`), else per trajectory
+    (under vmap both sides of each branch are then computed for every member)."""
     n_save = int(round(t_final / DT_SAVE))
     every = contract.save_every(dt, DT_SAVE)
+    axis = "batch" if batch else None
     run = eqx.filter_jit(jax.vmap(lambda x: _integrate.solve_rk4(
-        loop, prof, x, 0.0, dt, n_save, every, method).x))
+        loop, prof, x, 0.0, dt, n_save, every, method, batch_axis=axis).x, axis_name=axis))
     run(x0s).block_until_ready()
     t0 = time.perf_counter()
     xs = run(x0s).block_until_ready()
@@ -108,11 +113,13 @@ def main() -> None:
     ref = reference(loop, prof, x0s, t_final)
     t_ref = time.perf_counter() - t0
     rows = []
-    for method, dt in (("exp-motor", 0.02), ("exp-motor", 0.01), ("rk4", 2.5e-4),
-                       ("rk4", 2e-4)):
-        xs, secs = fixed(loop, prof, x0s, t_final, dt, method)
+    for method, dt, batch in (("exp-motor", 0.02, True), ("exp-motor", 0.01, True),
+                              ("exp-motor", 0.005, True), ("exp-motor", 0.01, False),
+                              ("rk4", 2.5e-4, True), ("rk4", 2e-4, True)):
+        xs, secs = fixed(loop, prof, x0s, t_final, dt, method, batch)
         err = scaled_error(xs, ref) if np.all(np.isfinite(xs)) else float("inf")
-        rows.append((method, dt, err, n / secs, secs))
+        name = method if batch or method == "rk4" else f"{method} (per-trajectory branches)"
+        rows.append((name, dt, err, n / secs, secs))
     base = next(r for r in rows if r[:2] == ("rk4", 2e-4))[3]
     print(f"saturated actuator level, V_max = {args.v_max:g} V, N = {n}, {t_final:g} s, "
           f"{jax.devices()[0].platform}; reference Kvaerno5 rtol 1e-10 ({t_ref:.1f} s)\n")

@@ -163,10 +163,11 @@ def held_steps(loop, x: State, dt, js, data, step, row):
     return x
 
 
-def _rk4(f, x: State, dt, stages) -> State:
+def _rk4(f, x: State, dt, stages, k1=None) -> State:
     """One classical RK4 step of `f(x, stage)` from `x`; `stages[0]`, `stages[1]`,
-    `stages[2]` describe the stage times t, t + dt/2 and t + dt."""
-    k1 = f(x, stages[0])
+    `stages[2]` describe the stage times t, t + dt/2 and t + dt; `k1`: f at the first, if
+    known."""
+    k1 = f(x, stages[0]) if k1 is None else k1
     k2 = f(x + dt / 2 * k1, stages[1])
     k3 = f(x + dt / 2 * k2, stages[1])
     k4 = f(x + dt * k3, stages[2])
@@ -176,8 +177,15 @@ def _rk4(f, x: State, dt, stages) -> State:
 def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) -> State:
     """One RK4 step of `loop.field`, given [c, ċ] at the three stage times (rows): the
     PWAPV loop depends on time only through them (a perturbed loop also on the time itself,
-    which rows of three, [c, ċ, t], carry)."""
-    return _rk4(lambda y, row: loop.field(y, row[0], row[1], *_row_time(row)), x, dt, stages)
+    which rows of three, [c, ċ, t], carry).
+
+    The last stage (at t + dt) takes ċ of the midpoint row: the slope of the piece the step
+    ends in. A knot of c(t) at the step's end is where ċ jumps, and the row at t + dt holds
+    the next piece's slope, which the step does not cover (an error of order dt·|jump|
+    per knot)."""
+    end = stages[2].at[1].set(stages[1, 1])
+    return _rk4(lambda y, row: loop.field(y, row[0], row[1], *_row_time(row)), x, dt,
+                (stages[0], stages[1], end))
 
 
 def _row_time(row) -> tuple:
@@ -207,10 +215,14 @@ def _phi(z, k: int):
     return jnp.where(small, series, closed)
 
 
-def _etd_rk4(fv, x: State, f0: State, lam: State, s0, dt) -> State:
+def _etd_rk4(fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False):
     """One ETDRK4 step (Cox & Matthews 2002) of ẋ = −λ∘x + N(x), N = f + λ∘x, from offset
     `s0` [s] over `dt` [s] (may be 0). `fv(y, s)` returns (f(y), ...) at offset s; `f0` is
-    f(x) at s0; λ ≥ 0 (N,) is held over the step. With λ = 0 it is the classical RK4 step."""
+    f(x) at s0 (`fv(y, s, sr)`: ċ at offset sr); λ ≥ 0 (N,) is held over the step. Where
+    λ_j = 0 the entry is computed by the classical RK4 formulas themselves (`_rk4`), so
+    that a trajectory's step does not depend on whether another member of its batch made
+    the step exponential. `last_voltage`: also return fv's second output at the last stage
+    (the end of the step, to second order)."""
     z = -lam * dt
     e_half, e_full = jnp.exp(z / 2), jnp.exp(z)
     q = dt / 2 * _phi(z / 2, 1)
@@ -218,18 +230,22 @@ def _etd_rk4(fv, x: State, f0: State, lam: State, s0, dt) -> State:
     b1 = p1 - 3 * p2 + 4 * p3
     b23 = 2 * p2 - 4 * p3
     b4 = 4 * p3 - p2
+    free = lam == 0  # e_half = 1 and q = dt/2 exactly there: a and b are RK4's stages
 
-    def N(y, s):
-        return fv(y, s)[0] + lam * y
+    def N(y, s, sr=None):
+        f, v = fv(y, s, sr)
+        return f + lam * y, v
 
     n0 = f0 + lam * x
     a = e_half * x + q * n0
-    na = N(a, s0 + dt / 2)
+    na = N(a, s0 + dt / 2)[0]
     b = e_half * x + q * na
-    nb = N(b, s0 + dt / 2)
-    c = e_half * a + q * (2 * nb - n0)
-    nc = N(c, s0 + dt)
-    return e_full * x + dt * (b1 * n0 + b23 * (na + nb) + b4 * nc)
+    nb = N(b, s0 + dt / 2)[0]
+    c = jnp.where(free, x + dt * nb, e_half * a + q * (2 * nb - n0))
+    nc, v = N(c, s0 + dt, s0 + dt / 2)  # ċ of the piece the step ends in (`_rk4_step_at`)
+    y = jnp.where(free, x + dt / 6 * (n0 + 2 * na + 2 * nb + nc),
+                  e_full * x + dt * (b1 * n0 + b23 * (na + nb) + b4 * nc))
+    return (y, v) if last_voltage else y
 
 
 def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
@@ -251,6 +267,34 @@ def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
     return p.R_a / p.K_m * f[:2], D, T_exit, T_qs, clipped, band
 
 
+def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False):
+    """`_etd_rk4` with the body rates shifted by the torques whose pole is active (`p`: the
+    simulated plant): ũ = u + a·Σ_j T_j/λ_j, r̃ = r + b·Σ_j ±T_j/λ_j over the wheels with
+    λ_j > 0 (a = 1/(M·r_w), b = c/(I·r_w), `body_accelerations`).
+
+    u̇ and ṙ are linear in the torques, so a torque relaxing at λ = 10⁴ 1/s (a clip that
+    begins with the torque far from the clip's steady value, a trajectory that starts
+    clipped) is a fast transient in them that explicit stages integrate with an error of
+    order the step; the rates of ũ, r̃ hold none (`_held_voltage_step`). Where λ = 0 the
+    shift is 0 and the step is `_etd_rk4`'s (RK4's) to the bit."""
+    lam_T = lam[:2]
+    w = jnp.where(lam_T > 0, 1.0 / jnp.where(lam_T > 0, lam_T, 1.0), 0.0)
+    a, b = 1.0 / (p.mass * p.wheel_radius), p.half_track / (p.inertia * p.wheel_radius)
+
+    def shift(y, sign):  # x -> z (sign +1) or z -> x (sign −1): T is the same in both
+        wT = w * y[:2]
+        return y.at[2].add(sign * a * (wT[0] + wT[1])).at[3].add(sign * b * (wT[0] - wT[1]))
+
+    def fz(z, s, sr=None):  # the field in z: dz/dt = J·f(x(z))
+        f, V = fv(shift(z, -1.0), s, sr)
+        return shift(f, 1.0), V
+
+    out = _etd_rk4(fz, shift(x, 1.0), shift(f0, 1.0), lam, s0, dt, last_voltage)
+    if last_voltage:
+        return shift(out[0], -1.0), out[1]
+    return shift(out, -1.0)
+
+
 def _held_voltage_step(p, fv, x: State, dt) -> State:
     """One step of `dt` [s] under a held voltage (zero-order hold): the applied voltage is
     constant over the step, so both torques have the motor's pole λ = R_a/L_a exactly.
@@ -268,8 +312,8 @@ def _held_voltage_step(p, fv, x: State, dt) -> State:
         return y.at[2].add(sign * a * (T[0] + T[1]) / lam_m).at[3].add(
             sign * b * (T[0] - T[1]) / lam_m)
 
-    def fz(z, s):  # the field in z: dz/dt = J·f(x(z))
-        f, V = fv(shift(z, -1.0), s)
+    def fz(z, s, sr=None):  # the field in z: dz/dt = J·f(x(z))
+        f, V = fv(shift(z, -1.0), s, sr)
         return shift(f, 1.0), V
 
     lam = jnp.concatenate([jnp.full(2, lam_m, x.dtype), jnp.zeros(x.shape[0] - 2, x.dtype)])
@@ -278,37 +322,32 @@ def _held_voltage_step(p, fv, x: State, dt) -> State:
     return shift(z, -1.0)
 
 
-def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
-    """One exp-motor step of `dt` [s] from `x`; `fv(y, s)` returns (field, commanded voltages)
-    at offset s ∈ [0, dt] into the step.
+def _lam_free(loop):
+    """The pole [1/s] of a wheel that follows its voltage: the law feeds R_a·T/K_m forward
+    with the design values, the motor has the true ones, so Ṫ ∋ −((R_a − R_a'·K_m/K_m')/L_a)·T
+    (' design); 0 without a mismatch."""
+    p = loop.true_plant
+    if loop.perturbation is None:
+        return 0.0
+    return (p.R_a - loop.plant.R_a * p.K_m / loop.plant.K_m) / p.L_a
 
-    The step has two parts, split where a wheel's clip is predicted to begin or end (so that
-    neither part meets a switch of the pole):
 
-    1. to τ, with the pole active on the wheels clipped (or in the dead band) at the start;
-       τ is where a clipped wheel whose law pulls it back has relaxed to the clip's edge
-       (exactly: T − T_qs decays as exp(−λ·t)), or 0.9 of the time an unclipped wheel's
-       voltage needs to reach a frozen range at its present rate, else dt;
-    2. from τ to dt, with the pole active where the wheel stays clipped (its law pushes
-       outward), sits in the dead band, or reaches a frozen range within the rest; a wheel
-       that leaves the clip starts it exactly on the clip's edge.
-    """
+def _predict(loop: ClosedLoop, x: State, f0: State, V0: Pair):
+    """At the start `x` of a step (field `f0`, commanded voltages `V0`): ((2,) per wheel the
+    predicted time [s] to its next switch of the pole (inf: none predicted), (N,) the pole
+    λ held until then: R_a/L_a on a clipped wheel's torque or one in the dead band,
+    `_lam_free` on a free wheel's, 0 elsewhere, (2,) whether the wheel is clipped and its
+    law pulls it back, so that its time is the exact relaxation to the clip's edge).
+
+    A clipped wheel whose law pulls it back relaxes exactly (T − T_qs decays as exp(−λ·t))
+    to the torque where its voltage leaves the clip (with the law's Ṫ frozen); one whose law
+    pushes outward stays (inf); an unclipped wheel reaches a frozen range at the time its
+    voltage needs at its present rate."""
     p = loop.true_plant
     lam_m = p.R_a / p.L_a
-    if loop.perturbation is not None and loop.perturbation.digital:
-        return _held_voltage_step(p, fv, x, dt)
-    # A wheel that follows its voltage has the pole the law leaves uncancelled: the law
-    # feeds R_a·T/K_m forward with the design values, the motor has the true ones, so
-    # Ṫ ∋ −((R_a − R_a'·K_m/K_m')/L_a)·T (' design); 0 without a mismatch.
-    lam_free = 0.0 if loop.perturbation is None else \
-        (p.R_a - loop.plant.R_a * p.K_m / loop.plant.K_m) / p.L_a
-    pad = jnp.zeros(x.shape[0] - 2, x.dtype)
-    f0, V0 = fv(x, 0.0)
     v_rate, D, T_exit, T_qs, clipped, band = _motor(loop, x, f0, V0)
     frozen = clipped | band
-    side = jnp.sign(V0)
-    inward = clipped & (side * D < 0)
-    # the clipped wheel relaxes to T_exit, then leaves the clip
+    inward = clipped & (jnp.sign(V0) * D < 0)
     ratio = (x[:2] - T_qs) / jnp.where(inward, T_exit - T_qs, 1.0)
     t_exit = jnp.where(inward & (ratio > 1), jnp.log(jnp.where(ratio > 1, ratio, 2.0)) / lam_m,
                        0.0)
@@ -319,11 +358,122 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
                                                  -loop.dead_zone)])
     has_dz = loop.dead_zone > 0
     ok = (cands > 0) & jnp.stack([True, True, has_dz, has_dz])[:, None]
-    t_hit = 0.9 * jnp.min(jnp.where(ok, cands, jnp.inf), axis=0)
-    tau_w = jnp.where(inward, t_exit, jnp.where(frozen, dt, t_hit))
-    tau = jnp.clip(jnp.min(tau_w), 0.0, dt)
-    lam1 = jnp.concatenate([jnp.where(frozen, lam_m, lam_free).astype(x.dtype), pad])
-    x_mid = _etd_rk4(fv, x, f0, jax.lax.stop_gradient(lam1), 0.0, tau)
+    t_hit = jnp.min(jnp.where(ok, cands, jnp.inf), axis=0)
+    t_switch = jnp.where(inward, t_exit, jnp.where(frozen, jnp.inf, t_hit))
+    pad = jnp.zeros(x.shape[0] - 2, x.dtype)
+    lam = jnp.concatenate([jnp.where(frozen, lam_m, _lam_free(loop)).astype(x.dtype), pad])
+    return t_switch, lam, inward
+
+
+def _any(pred, batch_axis):
+    """`pred` or, under `jax.vmap(..., axis_name=batch_axis)`, whether it holds for any
+    member of the batch: an unbatched predicate, so that a `lax.cond` on it stays a branch
+    (on a batched one vmap computes both sides for every member)."""
+    if batch_axis is None:
+        return pred
+    return jax.lax.psum(pred.astype(jnp.int32), batch_axis) > 0
+
+
+# Sub-steps of a step in which a switch of the pole is predicted or the PWAPV region changes
+# (`_exp_motor`), and the horizon (in steps) within which a predicted switch counts.
+SWITCH_SUBSTEPS = 4
+SWITCH_HORIZON = 2.0
+
+
+def _region(loop, x: State):
+    """The PWAPV region the law reads at `x` (the measured state under noise); 0 for a loop
+    without regions (the baseline's)."""
+    if not isinstance(loop, ClosedLoop):
+        return jnp.zeros((), jnp.int32)
+    pert = loop.perturbation
+    if pert is not None and pert.sampled:
+        x = pert.measure(x)
+    return loop.controller.region(loop.kinematic_state(x))
+
+
+def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
+    """One exp-motor step of `dt` [s] from `x`; `fv(y, s, sr=None)` returns (field,
+    commanded voltages) at offset s ∈ [0, dt] into the step (ċ at offset sr).
+
+    The field jumps where the PWAPV region changes and the motor's pole switches where a
+    wheel's clip begins or ends; a step across either costs a local error of the order of
+    the step. So the step is first taken whole: classical RK4 if no wheel's pole is active,
+    else one ETDRK4 step with the poles at the start (`_predict`). Where the region at its
+    end differs from the start's, or a switch of the pole is predicted within
+    `SWITCH_HORIZON` steps, it is taken again in `SWITCH_SUBSTEPS` sub-steps, each split
+    where its switch is predicted (`_exp_two_part`), so that the error is made on a
+    sub-step.
+
+    Each case computes the same numbers as the one before where it does not apply (ETDRK4 is
+    RK4 where λ = 0; the sub-stepped case keeps the whole step where nothing switches), so
+    that under `jax.vmap(..., axis_name=batch_axis)` the branches can be taken for the
+    whole batch (`_any`): a step pays for ETDRK4 only when some member has a pole active,
+    and for the sub-steps only when some member switches.
+    """
+    p = loop.true_plant
+    if loop.perturbation is not None and loop.perturbation.digital:
+        return _held_voltage_step(p, fv, x, dt)
+    f0, V0 = fv(x, 0.0)
+    t_switch, lam, _ = _predict(loop, x, f0, V0)
+    lam = jax.lax.stop_gradient(lam)
+
+    def single(_):
+        return _etd_shifted(p, fv, x, f0, lam, 0.0, dt, last_voltage=True)
+
+    def rk4(_):  # `_rk4` with the stages (offset, offset of ċ) of `_rk4_step_at`
+        k2 = fv(x + dt / 2 * f0, dt / 2, dt / 2)[0]
+        k3 = fv(x + dt / 2 * k2, dt / 2, dt / 2)[0]
+        k4, v = fv(x + dt * k3, dt, dt / 2)
+        return x + dt / 6 * (f0 + 2 * k2 + 2 * k3 + k4), v
+
+    whole, V_end = jax.lax.cond(_any(jnp.any(lam != 0), batch_axis), single, rk4, None)
+
+    def frozen(V):  # clipped or in the dead band (`_motor`)
+        return (jnp.abs(V) > loop.v_max + loop.dead_zone) | (jnp.abs(V) < loop.dead_zone)
+
+    # a switch predicted, or seen at the last stage (a clip whose law turns it back within
+    # the step is not predicted), or a new region at the end
+    redo = ((jnp.min(t_switch) < SWITCH_HORIZON * dt) | jnp.any(frozen(V_end) != frozen(V0))
+            | (_region(loop, whole) != _region(loop, x)))
+
+    def substeps(_):
+        h = dt / SWITCH_SUBSTEPS
+
+        def sub(y, j):
+            s0 = j * h
+
+            def g(yy, s, sr=None):
+                return fv(yy, s0 + s, None if sr is None else s0 + sr)
+
+            f, V = g(y, 0.0)
+            return _exp_two_part(loop, g, y, f, V, h), None
+
+        y, _ = jax.lax.scan(sub, x, jnp.arange(SWITCH_SUBSTEPS, dtype=x.dtype))
+        return jnp.where(redo, y, whole)
+
+    return jax.lax.cond(_any(redo, batch_axis), substeps, lambda _: whole, None)
+
+
+def _exp_two_part(loop: ClosedLoop, fv, x: State, f0: State, V0: Pair, dt) -> State:
+    """One step of `dt` [s] in two parts, split where a wheel's clip is predicted to begin or
+    end (so that neither part meets a switch of the pole); `f0`, `V0`: `fv(x, 0)`.
+
+    1. to τ, with the pole active on the wheels clipped (or in the dead band) at the start;
+       τ is where a clipped wheel whose law pulls it back has relaxed to the clip's edge
+       (exactly: T − T_qs decays as exp(−λ·t)), or 0.9 of the time an unclipped wheel's
+       voltage needs to reach a frozen range at its present rate, else dt;
+    2. from τ to dt, with the pole active where the wheel stays clipped (its law pushes
+       outward), sits in the dead band, or reaches a frozen range within the rest; a wheel
+       that leaves the clip starts it exactly on the clip's edge.
+    """
+    p = loop.true_plant
+    lam_m, lam_free = p.R_a / p.L_a, _lam_free(loop)
+    edge = loop.v_max + loop.dead_zone
+    has_dz = loop.dead_zone > 0
+    pad = jnp.zeros(x.shape[0] - 2, x.dtype)
+    t_switch, lam1, inward = _predict(loop, x, f0, V0)
+    tau = jnp.clip(jnp.min(jnp.where(inward, t_switch, 0.9 * t_switch)), 0.0, dt)
+    x_mid = _etd_shifted(p, fv, x, f0, jax.lax.stop_gradient(lam1), 0.0, tau)
 
     def rest(y):
         f1, V1 = fv(y, tau)
@@ -346,37 +496,52 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt) -> State:
                          | (has_dz & (lo < loop.dead_zone) & (hi > -loop.dead_zone)))
         stiff = stays | band1 | reaches
         lam2 = jnp.concatenate([jnp.where(stiff, lam_m, lam_free).astype(y.dtype), pad])
-        return _etd_rk4(fv, y, f1, jax.lax.stop_gradient(lam2), tau, dt - tau)
+        return _etd_shifted(p, fv, y, f1, jax.lax.stop_gradient(lam2), tau, dt - tau)
 
     return jax.lax.cond(tau < dt, rest, lambda y: y, x_mid)
 
 
 def _row_at(stages, s, dt):
     """[c, ċ] at offset `s` ∈ [0, dt] into a step from its three stage rows (t, t + dt/2,
-    t + dt): c linear between the rows, ċ the row's at or before s (exact between knots of
-    a piecewise-linear profile, and exactly the rows at s = 0, dt/2, dt)."""
+    t + dt): c linear between the rows, ċ the row's at or before s, and at s = dt the
+    midpoint row's (the slope of the piece the step ends in, `_rk4_step_at`): exact between
+    knots of a piecewise-linear profile."""
     half = dt / 2
     first = s < half
     w = jnp.where(first, s / half, (s - half) / half)
     c = jnp.where(first, stages[0, 0] + w * (stages[1, 0] - stages[0, 0]),
                   stages[1, 0] + w * (stages[2, 0] - stages[1, 0]))
-    rate = jnp.where(first, stages[0, 1], jnp.where(s < dt, stages[1, 1], stages[2, 1]))
+    rate = jnp.where(first, stages[0, 1], stages[1, 1])
     if stages.shape[-1] > 2:  # [c, ċ, t] rows: a perturbed loop reads the time too
         return c, rate, stages[0, 2] + s
     return c, rate
 
 
-def _exp_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) -> State:
-    """One exp-motor step of `loop`, given [c, ċ] at the stage times t, t + dt/2, t + dt."""
-    return _exp_motor(loop, lambda y, s: loop.field_and_voltage(y, *_row_at(stages, s, dt)),
-                      x, dt)
-
-
-def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt) -> State:
-    """One exp-motor step at time `t` [s] (the curvature read from `profile`)."""
+def _exp_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
+                 batch_axis=None) -> State:
+    """One exp-motor step of `loop`, given [c, ċ] at the stage times t, t + dt/2, t + dt
+    (`_row_at`: the rows hold no knot inside the step, so the rate time is not needed)."""
     return _exp_motor(
-        loop, lambda y, s: loop.field_and_voltage(y, *loop.curvature_at(t + s, y, profile),
-                                                  t + s), x, dt)
+        loop, lambda y, s, sr=None: loop.field_and_voltage(y, *_row_at(stages, s, dt)),
+        x, dt, batch_axis)
+
+
+def _fixed_target(loop) -> bool:
+    """Whether `loop` reads c(t) of the time (the PWAPV loop with the fixed target), so that
+    a stage can take ċ of another time than c (`_rk4_step_at`)."""
+    return isinstance(loop, ClosedLoop) and not loop.target.designed
+
+
+def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=None) -> State:
+    """One exp-motor step at time `t` [s] (the curvature read from `profile`); `fv(y, s, sr)`
+    takes ċ at offset `sr` (the stage at a (part-)step's end: its midpoint, `_rk4_step_at`)."""
+    def fv(y, s, sr=None):
+        c, rate = loop.curvature_at(t + s, y, profile)
+        if sr is not None and _fixed_target(loop):
+            rate = profile.rate(t + sr)
+        return loop.field_and_voltage(y, c, rate, t + s)
+
+    return _exp_motor(loop, fv, x, dt, batch_axis)
 
 
 # The fixed-step methods: name -> (step at [c, ċ] stage rows, step reading the profile).
@@ -400,28 +565,40 @@ def check_fixed_method(method: str, loop) -> None:
 
 
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
-                  method: str = "rk4") -> State:
-    """One fixed step of `method` ("rk4" or "exp-motor") given [c, ċ] at the stage times."""
+                  method: str = "rk4", batch_axis: str | None = None) -> State:
+    """One fixed step of `method` ("rk4" or "exp-motor") given [c, ċ] at the stage times.
+
+    `batch_axis`: the `axis_name` of the `jax.vmap` over trajectories this step runs under,
+    if any; exp-motor then branches for the whole batch (`_exp_motor`), with the same
+    result for each trajectory up to rounding."""
     if method == "exp-motor":
-        return _exp_step_at(loop, x, dt, stages)
+        return _exp_step_at(loop, x, dt, stages, batch_axis)
     return _rk4_step_at(loop, x, dt, stages)
 
 
-def fixed_step(loop, profile: CurvatureProfile, t, x, dt, method: str = "rk4") -> State:
-    """One fixed step of `method` ("rk4" or "exp-motor") at time `t` [s] on `profile`."""
+def fixed_step(loop, profile: CurvatureProfile, t, x, dt, method: str = "rk4",
+               batch_axis: str | None = None) -> State:
+    """One fixed step of `method` ("rk4" or "exp-motor") at time `t` [s] on `profile`
+    (`batch_axis`: as `fixed_step_at`)."""
     if method == "exp-motor":
-        return _exp_step(loop, profile, t, x, dt)
+        return _exp_step(loop, profile, t, x, dt, batch_axis)
     return _rk4_step(loop, profile, t, x, dt)
 
 
 def _rk4_step(loop, profile: CurvatureProfile, t, x, dt) -> State:
     """One RK4 step of `loop.vector_field(t, x, profile)` (any loop, e.g. the baseline's,
-    whose curvature depends on its state)."""
+    whose curvature depends on its state); with c(t) of the time, that of `_rk4_step_at`
+    on the profile's rows at t, t + dt/2, t + dt."""
+    if _fixed_target(loop):
+        ts = jnp.stack([t, t + dt / 2, t + dt])
+        rows = jnp.concatenate([curvature_at(profile, ts), ts[:, None]], axis=1)
+        return _rk4_step_at(loop, x, dt, rows)
     return _rk4(lambda y, s: loop.vector_field(s, y, profile), x, dt, (t, t + dt / 2, t + dt))
 
 
 def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float, dt: float,
-              n_save: int, save_every: int = 1, method: str = "rk4") -> Trajectory:
+              n_save: int, save_every: int = 1, method: str = "rk4",
+              batch_axis: str | None = None) -> Trajectory:
     """Fixed-step classical RK4 (or `method`) in `lax.scan` (the fast path for batches).
 
     **Arguments:**
@@ -432,18 +609,22 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
     - `save_every` (static): steps between samples; samples are t0 + k·save_every·dt,
       k = 0..n_save.
     - `method` (static): "rk4" or "exp-motor" (`FIXED_STEP_METHODS`, module docstring).
+    - `batch_axis` (static): the `axis_name` of a `jax.vmap` over trajectories this runs
+      under (`fixed_step_at`): with it a batch of exp-motor runs pays for the sub-steps of
+      a switching step only in the steps where some member switches.
     """
     def inner(carry, j):
         x, k = carry
         t = t0 + (k * save_every + j) * dt  # from the index, so time does not drift
-        return (fixed_step(loop, profile, t, x, dt, method), k), None
+        return (fixed_step(loop, profile, t, x, dt, method, batch_axis), k), None
 
     def outer(x, k):
         if sampled(loop):  # noise and held commands: held over the steps they cover
             js = k * save_every + jnp.arange(save_every)
             ts = t0 + js * dt
             x = held_steps(loop, x, dt, js, ts,
-                           lambda lp, y, t: fixed_step(lp, profile, t, y, dt, method),
+                           lambda lp, y, t: fixed_step(lp, profile, t, y, dt, method,
+                                                       batch_axis),
                            lambda y, t: (*loop.curvature_at(t, y, profile), t))
             return x, x
         (x, _), _ = jax.lax.scan(inner, (x, k), jnp.arange(save_every))

@@ -158,19 +158,40 @@ def test_exp_motor_meets_stiff_reference_when_saturated(artifact, parts):
 
 
 def test_exp_motor_is_rk4_where_nothing_clips(parts):
-    """With a limit never reached the exponential step is classical RK4 (to rounding). The
-    same loop structure and sizes as the saturated test above, so its compiled run is
-    reused (only V_max, an array, differs)."""
+    """With a limit never reached the exponential step is classical RK4 (to rounding) in
+    every step that stays in one PWAPV region; a step across a region facet is taken again
+    in sub-steps (`_exp_motor`), and there it is closer to RK4 at the sub-step than to RK4
+    at the step. Checked step by step along the RK4 trajectory."""
+    import jax
+
+    from pwapv_jax._integrate import fixed_step, SWITCH_SUBSTEPS
+
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=1e6)
     prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
-    x1_0 = jnp.array([1.2, 0.2, -0.3])
-    a = pj.simulate(loop, prof, x1_0, 6.0, dt_save=0.1, method="rk4", dt=0.01)
-    b = pj.simulate(loop, prof, x1_0, 6.0, dt_save=0.1, method="exp-motor", dt=0.01)
-    assert not np.asarray(b.saturated).any()
-    # to rounding: the weights φ1 − 3φ2 + 4φ3 = 1/6 etc. hold to a few ulps, and 600 steps
-    # accumulate them (measured 1.4e-12); a real difference would be O(dt⁴) or larger
-    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-10)
+    dt = 0.01
+    a = pj.simulate(loop, prof, jnp.array([1.2, 0.2, -0.3]), 6.0, dt_save=dt, method="rk4",
+                    dt=dt)
+    ts, xs = a.t[:-1], a.x[:-1]
+
+    def both(t, x):
+        fine = x
+        for j in range(SWITCH_SUBSTEPS):  # RK4 at the sub-step
+            fine = fixed_step(loop, prof, t + j * dt / SWITCH_SUBSTEPS, fine,
+                              dt / SWITCH_SUBSTEPS, "rk4")
+        return (fixed_step(loop, prof, t, x, dt, "exp-motor"),
+                fixed_step(loop, prof, t, x, dt, "rk4"), fine)
+
+    e, r, fine = (np.asarray(v) for v in jax.jit(jax.vmap(both))(ts, xs))
+    region = np.asarray(a.region)
+    assert not np.asarray(a.saturated).any()
+    same = region[:-1] == region[1:]
+    assert same.sum() > 0.9 * len(same) and (~same).sum() >= 1
+    # to rounding: the same formulas (`_etd_rk4` takes RK4's where λ = 0)
+    np.testing.assert_allclose(e[same], r[same], rtol=0, atol=1e-12)
+    # across a facet: the sub-stepped result, nearer RK4 at dt/SWITCH_SUBSTEPS than RK4 at dt
+    far = np.abs(e[~same] - fine[~same]).max(axis=1)
+    assert np.all(far < 0.5 * np.abs(r[~same] - fine[~same]).max(axis=1))
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
