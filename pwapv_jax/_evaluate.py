@@ -335,10 +335,11 @@ def _take(settings: EvalSettings, c: _Carry, s: _Sample, k) -> _Carry:
 
 
 def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
-             profile: CurvatureProfile | None = None) -> _Carry:
+             profile: CurvatureProfile | None = None, batch_axis: str | None = None
+             ) -> _Carry:
     """Block k: sample k at the block's start, then save_every RK4 steps on the block's
     `stages` (S, 2); with a designed target `stages` is None and the steps read `profile` at
-    the state's s."""
+    the state's s. `batch_axis`: the vmap's axis name over the chunk (`fixed_step_at`)."""
     x = c.x
     dtype = x.dtype
     dt = settings.dt.astype(dtype)
@@ -347,11 +348,11 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
         js = k * se + jnp.arange(se)
         if stages is None:
             data = js.astype(dtype) * dt  # the steps' start times
-            step = lambda lp, y, t: fixed_step(lp, profile, t, y, dt, settings.method)  # noqa: E731
+            step = lambda lp, y, t: fixed_step(lp, profile, t, y, dt, settings.method, batch_axis)  # noqa: E501, E731
             row = lambda y, t: (*loop.curvature_at(t, y, profile), t)  # noqa: E731
         else:  # rows t, t + dt/2, t + dt of each step, [c, ċ, t]
             data = stages[2 * np.arange(se)[:, None] + np.arange(3)]
-            step = lambda lp, y, st: fixed_step_at(lp, y, dt, st, settings.method)  # noqa: E731
+            step = lambda lp, y, st: fixed_step_at(lp, y, dt, st, settings.method, batch_axis)  # noqa: E501, E731
             row = lambda y, st: (st[0, 0], st[0, 1], st[0, 2])  # noqa: E731
         c0, rate0, t0 = row(x, jax.tree.map(lambda a: a[0], data))
         lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
@@ -363,18 +364,18 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
         c0, rate0 = loop.curvature_at(t0, x, profile)
         c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
         x, _ = jax.lax.scan(lambda y, j: (fixed_step(loop, profile, t0 + j * dt, y, dt,
-                                                     settings.method), None),
+                                                     settings.method, batch_axis), None),
                             x, jnp.arange(se))
     else:
         c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
         peel = _PEEL_FIRST_STEP[loop.level]
         if peel:  # the first step beside the sample: its first stage is the sample's law
-            x = fixed_step_at(loop, x, dt, stages[:3], settings.method)
+            x = fixed_step_at(loop, x, dt, stages[:3], settings.method, batch_axis)
         # rows t, t + dt/2, t + dt of each (further) step
         steps = stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)]
         if steps.shape[0]:
-            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st,
-                                                            settings.method), None), x, steps)
+            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st, settings.method,
+                                                            batch_axis), None), x, steps)
     return eqx.tree_at(lambda cc: cc.x, c, x)
 
 
@@ -482,6 +483,11 @@ def stack_profiles(profiles: list[CurvatureProfile]) -> ProfileBatch:
                         jnp.stack([jnp.asarray(p.c) for p in profiles]))
 
 
+# The axis name of the vmap over a chunk's trajectories: exp-motor branches for the chunk
+# (`_integrate._exp_motor`), each trajectory's result the same as alone up to rounding.
+_CHUNK = "chunk"
+
+
 def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
               x0s: BatchInit, pidx: BatchIndex, perts=None) -> Metrics:
     """`trajectory_metrics` of every pair of a chunk, with the stage curvatures of each block
@@ -500,12 +506,14 @@ def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
     def block(carry, k):
         if loop.target.designed:  # c(s) is per trajectory: nothing to share
             carry = jax.vmap(lambda ci, i, q: _advance(at(q), settings, ci, None, k,
-                                                       profiles[i]))(carry, pidx, perts)
+                                                       profiles[i], _CHUNK),
+                             axis_name=_CHUNK)(carry, pidx, perts)
             return carry, None
         stages = jax.vmap(lambda t, c: _block_stages(CurvatureProfile(t, c), k, settings,
                                                      dtype, timed))(profiles.t, profiles.c)
-        carry = jax.vmap(lambda ci, i, q: _advance(at(q), settings, ci, stages[i], k))(
-            carry, pidx, perts)
+        carry = jax.vmap(lambda ci, i, q: _advance(at(q), settings, ci, stages[i], k,
+                                                   batch_axis=_CHUNK),
+                         axis_name=_CHUNK)(carry, pidx, perts)
         return carry, None
 
     carry = jax.vmap(lambda x0, i, q: _start(at(q), settings, x0, profiles[i]))(x0s, pidx,

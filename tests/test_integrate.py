@@ -232,3 +232,30 @@ def test_exp_motor_needs_the_actuator_level(parts):
         pj.ClosedLoop.build(ctl, plant, "actuator", dead_zone=-1.0)
     with pytest.raises(ValueError, match=r"v_max and dead_zone act on the voltages"):
         pj.ClosedLoop.build(ctl, plant, "dynamic", v_max=5.0)
+
+
+def test_exp_motor_batch_meets_stiff_reference_and_runs_as_alone(artifact, parts):
+    """A batch of saturated trajectories at dt = 0.01 s, its branches taken for the whole
+    batch (`batch_axis`), against scipy Radau on the numpy model (≤ 1e-3 scaled), and each
+    member the same as when it runs alone (≤ 1e-12)."""
+    import jax
+
+    from pwapv_jax._integrate import solve_rk4
+
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=SAT_VMAX)
+    prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
+    x0s = jnp.stack([loop.initial_state(jnp.asarray(x), prof) for x in
+                     ([-1.0, 0.1, 0.2], [1.4, -0.2, 0.1], [0.9, 0.3, -0.2])])
+    run = jax.jit(jax.vmap(lambda x: solve_rk4(loop, prof, x, 0.0, 0.01, 60, 10, "exp-motor",
+                                               batch_axis="b").x, axis_name="b"))
+    batch = np.asarray(run(x0s))
+    ts = np.linspace(0.0, 6.0, 61)
+    ref = NumpyLoop(artifact, "exact", v_max=SAT_VMAX)
+    for k in range(len(x0s)):
+        alone = np.asarray(run(x0s[k:k + 1]))[0]
+        np.testing.assert_allclose(batch[k], alone, rtol=0, atol=1e-12)
+        expected = ref.solve("actuator", np.asarray(x0s[k]), SAT_T, SAT_C, ts, method="Radau",
+                             rtol=1e-10, atol=1e-12)
+        err = (np.abs(batch[k] - expected) / np.abs(expected).max(axis=0)).max()
+        assert err < SAT_TOL, f"trajectory {k}: scaled state error {err:.3g}"
