@@ -183,9 +183,11 @@ def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) ->
     ends in. A knot of c(t) at the step's end is where ċ jumps, and the row at t + dt holds
     the next piece's slope, which the step does not cover (an error of order dt·|jump|
     per knot)."""
-    end = stages[2].at[1].set(stages[1, 1])
-    return _rk4(lambda y, row: loop.field(y, row[0], row[1], *_row_time(row)), x, dt,
-                (stages[0], stages[1], end))
+    def f(y, st):  # st: (row of c and t, row of ċ)
+        return loop.field(y, st[0][0], st[1][1], *_row_time(st[0]))
+
+    return _rk4(f, x, dt, ((stages[0], stages[0]), (stages[1], stages[1]),
+                           (stages[2], stages[1])))
 
 
 def _row_time(row) -> tuple:
