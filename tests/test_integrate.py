@@ -158,19 +158,40 @@ def test_exp_motor_meets_stiff_reference_when_saturated(artifact, parts):
 
 
 def test_exp_motor_is_rk4_where_nothing_clips(parts):
-    """With a limit never reached the exponential step is classical RK4 (to rounding). The
-    same loop structure and sizes as the saturated test above, so its compiled run is
-    reused (only V_max, an array, differs)."""
+    """With a limit never reached the exponential step is classical RK4 (to rounding) in
+    every step that stays in one PWAPV region; a step across a region facet is taken again
+    in sub-steps (`_exp_motor`), and there it is closer to RK4 at the sub-step than to RK4
+    at the step. Checked step by step along the RK4 trajectory."""
+    import jax
+
+    from pwapv_jax._integrate import fixed_step, SWITCH_SUBSTEPS
+
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=1e6)
     prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
-    x1_0 = jnp.array([1.2, 0.2, -0.3])
-    a = pj.simulate(loop, prof, x1_0, 6.0, dt_save=0.1, method="rk4", dt=0.01)
-    b = pj.simulate(loop, prof, x1_0, 6.0, dt_save=0.1, method="exp-motor", dt=0.01)
-    assert not np.asarray(b.saturated).any()
-    # to rounding: the weights φ1 − 3φ2 + 4φ3 = 1/6 etc. hold to a few ulps, and 600 steps
-    # accumulate them (measured 1.4e-12); a real difference would be O(dt⁴) or larger
-    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-10)
+    dt = 0.01
+    a = pj.simulate(loop, prof, jnp.array([1.2, 0.2, -0.3]), 6.0, dt_save=dt, method="rk4",
+                    dt=dt)
+    ts, xs = a.t[:-1], a.x[:-1]
+
+    def both(t, x):
+        fine = x
+        for j in range(SWITCH_SUBSTEPS):  # RK4 at the sub-step
+            fine = fixed_step(loop, prof, t + j * dt / SWITCH_SUBSTEPS, fine,
+                              dt / SWITCH_SUBSTEPS, "rk4")
+        return (fixed_step(loop, prof, t, x, dt, "exp-motor"),
+                fixed_step(loop, prof, t, x, dt, "rk4"), fine)
+
+    e, r, fine = (np.asarray(v) for v in jax.jit(jax.vmap(both))(ts, xs))
+    region = np.asarray(a.region)
+    assert not np.asarray(a.saturated).any()
+    same = region[:-1] == region[1:]
+    assert same.sum() > 0.9 * len(same) and (~same).sum() >= 1
+    # to rounding: the same formulas (`_etd_rk4` takes RK4's where λ = 0)
+    np.testing.assert_allclose(e[same], r[same], rtol=0, atol=1e-12)
+    # across a facet: the sub-stepped result, nearer RK4 at dt/SWITCH_SUBSTEPS than RK4 at dt
+    far = np.abs(e[~same] - fine[~same]).max(axis=1)
+    assert np.all(far < 0.5 * np.abs(r[~same] - fine[~same]).max(axis=1))
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
@@ -211,3 +232,30 @@ def test_exp_motor_needs_the_actuator_level(parts):
         pj.ClosedLoop.build(ctl, plant, "actuator", dead_zone=-1.0)
     with pytest.raises(ValueError, match=r"v_max and dead_zone act on the voltages"):
         pj.ClosedLoop.build(ctl, plant, "dynamic", v_max=5.0)
+
+
+def test_exp_motor_batch_meets_stiff_reference_and_runs_as_alone(artifact, parts):
+    """A batch of saturated trajectories at dt = 0.01 s, its branches taken for the whole
+    batch (`batch_axis`), against scipy Radau on the numpy model (≤ 1e-3 scaled), and each
+    member the same as when it runs alone (≤ 1e-12)."""
+    import jax
+
+    from pwapv_jax._integrate import solve_rk4
+
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=SAT_VMAX)
+    prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
+    x0s = jnp.stack([loop.initial_state(jnp.asarray(x), prof) for x in
+                     ([-1.0, 0.1, 0.2], [1.4, -0.2, 0.1], [0.9, 0.3, -0.2])])
+    run = jax.jit(jax.vmap(lambda x: solve_rk4(loop, prof, x, 0.0, 0.01, 60, 10, "exp-motor",
+                                               batch_axis="b").x, axis_name="b"))
+    batch = np.asarray(run(x0s))
+    ts = np.linspace(0.0, 6.0, 61)
+    ref = NumpyLoop(artifact, "exact", v_max=SAT_VMAX)
+    for k in range(len(x0s)):
+        alone = np.asarray(run(x0s[k:k + 1]))[0]
+        np.testing.assert_allclose(batch[k], alone, rtol=0, atol=1e-12)
+        expected = ref.solve("actuator", np.asarray(x0s[k]), SAT_T, SAT_C, ts, method="Radau",
+                             rtol=1e-10, atol=1e-12)
+        err = (np.abs(batch[k] - expected) / np.abs(expected).max(axis=0)).max()
+        assert err < SAT_TOL, f"trajectory {k}: scaled state error {err:.3g}"
