@@ -59,8 +59,10 @@ from _ceilings import axpy_gbps, horner_gflops  # noqa: E402
 
 import pwapv  # noqa: E402
 import pwapv_jax as pj  # noqa: E402
-from pwapv_jax import _evaluate as ev  # noqa: E402
-from pwapv_jax import _integrate  # noqa: E402
+from pwapv_jax import (
+    _evaluate as ev,  # noqa: E402
+    _integrate,  # noqa: E402
+)
 
 
 # One JAX CPU device per core, before JAX starts (`pwapv sweep` does the same by default):
