@@ -182,14 +182,19 @@ def test_plain_jit_vmap_agree(parts):
     jitted = np.stack([np.asarray(jax.jit(run)(x0)) for x0 in x0s])
     batched = np.asarray(jax.jit(jax.vmap(run))(x0s))
     np.testing.assert_allclose(batched, jitted, rtol=1e-12, atol=1e-12)
-    # one RK4 step by hand from the eager field, against the jitted scan
+    # one RK4 step by hand from the eager field, against the jitted scan. The step ends on
+    # the knot at t = 4, so it integrates the piece [3.9, 4]: its last stage takes c(4) with
+    # that piece's slope ċ (the left limit), not the next piece's.
     h, x, t = 0.1, np.asarray(x0s[0]), 3.9
     with jax.disable_jit():
         f = lambda t, x: np.asarray(loop.vector_field(t, jnp.asarray(x), prof))
         k1 = f(t, x)
         k2 = f(t + h / 2, x + h / 2 * k1)
         k3 = f(t + h / 2, x + h / 2 * k2)
-        k4 = f(t + h, x + h * k3)
+        x4 = jnp.asarray(x + h * k3)
+        c4 = np.interp(t + h, np.asarray(prof.t), np.asarray(prof.c))
+        slope = (c4 - np.interp(t, np.asarray(prof.t), np.asarray(prof.c))) / h
+        k4 = np.asarray(loop.field(x4, c4, slope, t=t + h))
     step = jax.jit(lambda x: pj.solve_rk4(loop, prof, x, 3.9, 0.1, 1, 1).x)(x0s[0])
     np.testing.assert_allclose(np.asarray(step)[1], x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4),
                                rtol=1e-12, atol=1e-12)
