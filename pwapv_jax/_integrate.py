@@ -163,11 +163,10 @@ def held_steps(loop, x: State, dt, js, data, step, row):
     return x
 
 
-def _rk4(f, x: State, dt, stages, k1=None) -> State:
+def _rk4(f, x: State, dt, stages) -> State:
     """One classical RK4 step of `f(x, stage)` from `x`; `stages[0]`, `stages[1]`,
-    `stages[2]` describe the stage times t, t + dt/2 and t + dt; `k1`: f at the first, if
-    known."""
-    k1 = f(x, stages[0]) if k1 is None else k1
+    `stages[2]` describe the stage times t, t + dt/2 and t + dt."""
+    k1 = f(x, stages[0])
     k2 = f(x + dt / 2 * k1, stages[1])
     k3 = f(x + dt / 2 * k2, stages[1])
     k4 = f(x + dt * k3, stages[2])
