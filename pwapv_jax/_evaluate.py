@@ -499,6 +499,7 @@ def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
     """
     dtype = x0s.dtype
     timed = perts is not None
+    shared = profiles.size == 1
 
     def at(b_pert):  # the loop of one trajectory
         return loop if b_pert is None else loop.perturbed(b_pert)
@@ -511,6 +512,11 @@ def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
             return carry, None
         stages = jax.vmap(lambda t, c: _block_stages(CurvatureProfile(t, c), k, settings,
                                                      dtype, timed))(profiles.t, profiles.c)
+        if shared:  # one profile: its rows enter unbatched (see `_chunk_fn`'s docstring)
+            carry = jax.vmap(lambda ci, q: _advance(at(q), settings, ci, stages[0], k,
+                                                    batch_axis=_CHUNK),
+                             axis_name=_CHUNK)(carry, perts)
+            return carry, None
         carry = jax.vmap(lambda ci, i, q: _advance(at(q), settings, ci, stages[i], k,
                                                    batch_axis=_CHUNK),
                          axis_name=_CHUNK)(carry, pidx, perts)
