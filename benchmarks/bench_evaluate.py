@@ -17,7 +17,9 @@ the scale measurement only (section 4); `--scale-only` runs that section on any 
    *Matched accuracy*: both are compared with a tight diffrax Tsit5 reference (rtol 1e-10) on
    that subset; the error is the max over the subset and over t = 0, 1, ..., 200 s of the
    kinematic error |x1_method(t) − x1_ref(t)|∞ [rad or m]. LSODA gets the loosest tolerance
-   (from a ladder 1e-3, 3e-4, 1e-4, ... 1e-9, atol = rtol/100) whose error is no larger than RK4's.
+   (from a ladder 1e-3, 3e-4, 1e-4, ... 1e-11, atol = rtol/100) whose error is no larger than
+   RK4's. LSODA is restarted at each knot of c(t), where ċ jumps (each piece integrated on
+   its own, with its own slope), as RK4 splits its step there.
    Initial errors are drawn near the path (|θ0| ≤ 0.5, |s1_0|, |y1_0| ≤ 0.2), where the loop
    converges and the comparison means something.
 2. **Against the machine.** FLOP/s of the compiled chunk from XLA's cost analysis
@@ -71,6 +73,9 @@ N_CPU_DEVICES = pj.split_host_cpu()
 
 
 T_FINAL = 200.0
+# LSODA's tolerances, loosest first: it gets the first whose error is no larger than RK4's.
+LADDER = (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9,
+          3e-10, 1e-10, 3e-11, 1e-11)
 K_BS = 1.0
 
 
@@ -93,11 +98,30 @@ class NumpyLoop:
         self.pt, self.pc = np.asarray(profile.t), np.asarray(profile.c)
         self.slopes = np.diff(self.pc) / np.diff(self.pt)
 
-    def curv(self, t):
-        j = np.searchsorted(self.pt, t, side="right") - 1
+    def curv(self, t, piece=None):
+        """c(t) and ċ(t); `piece`: the index of the piece whose slope ċ is (so that an
+        integration over one piece never reads the next one's slope at its end)."""
+        j = np.searchsorted(self.pt, t, side="right") - 1 if piece is None else piece
         rate = self.slopes[min(max(j, 0), len(self.slopes) - 1)] if 0 <= j < len(
             self.slopes) else 0.0
         return np.interp(t, self.pt, self.pc), rate
+
+    def solve(self, x0, t_final, t_eval, tol):
+        """LSODA from 0 to `t_final`, restarted at every knot of c(t) (where ċ jumps, which
+        an integrator that steps over it pays for in rejected steps), the values at
+        `t_eval` (T, N). rtol = `tol`, atol = tol/100."""
+        edges = np.concatenate([[0.0], self.pt[(self.pt > 0) & (self.pt < t_final)],
+                                [t_final]])
+        out, x = np.empty((len(t_eval), len(x0))), np.asarray(x0, float)
+        for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+            last = j == len(edges) - 2
+            sel = (t_eval >= a) & ((t_eval < b) | (last & (t_eval <= b)))
+            piece = np.searchsorted(self.pt, a, side="right") - 1
+            sol = solve_ivp(lambda t, y: self.f(t, y, piece), (a, b), x, method="LSODA",
+                            rtol=tol, atol=tol * 1e-2, t_eval=np.append(t_eval[sel], b))
+            out[sel] = sol.y.T[:-1]
+            x = sol.y[:, -1]
+        return out
 
     def kin(self, x1, u, r, c):
         th, s1, y1 = x1
@@ -129,8 +153,8 @@ class NumpyLoop:
         return np.array([(T[0] + T[1]) / (self.M * self.rw),
                          self.c * (T[0] - T[1]) / (self.I * self.rw)])
 
-    def f(self, t, x):
-        c, cd = self.curv(t)
+    def f(self, t, x, piece=None):
+        c, cd = self.curv(t, piece)
         T, u, r, x1 = x[:2], x[2], x[3], x[4:]
         th = x1[0]
         sd = self.sd
@@ -388,15 +412,14 @@ def main(argv=None):
         refs.append(np.asarray(ref.x))
         rk4_err = max(rk4_err, float(np.abs(np.asarray(fast.x) - refs[-1])[:, -3:].max()))
     chosen = None
-    for tol in (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 1e-8, 1e-9):
+    for tol in LADDER:
         err, spent = 0.0, 0.0
         for b in range(sub):
             x = np.asarray(loop.initial_state(jnp.asarray(x0s[b]), prof))
             t0 = time.perf_counter()
-            sol = solve_ivp(nl.f, (0.0, T_FINAL), x, method="LSODA", rtol=tol, atol=tol * 1e-2,
-                            t_eval=t_eval)
+            ys = nl.solve(x, T_FINAL, t_eval, tol)
             spent += time.perf_counter() - t0
-            err = max(err, float(np.abs(sol.y.T - refs[b])[:, -3:].max()))
+            err = max(err, float(np.abs(ys - refs[b])[:, -3:].max()))
         chosen = (tol, err, spent)
         if err <= rk4_err:
             break
@@ -427,8 +450,12 @@ def main(argv=None):
                  f"{sub} of the N (one process)", f"{scipy_rate:,.2f} traj/s",
                  f"{lsoda_time / sub:.2f} s per trajectory; max kinematic error "
                  f"{lsoda_err:.2e}"))
+    matched = lsoda_err <= rk4_err
     rows.append(("speed-up at matched accuracy (JAX on all devices / the scipy loop)",
-                 f"{jax_rate / scipy_rate:,.0f}x", "target >= 100x"))
+                 f"{jax_rate / scipy_rate:,.0f}x",
+                 "target >= 100x; >= 200x at dt = 0.02 s (issue 14)" if matched else
+                 "NOT matched: LSODA's tightest tolerance is less accurate than RK4, so this "
+                 "is a lower bound"))
     if mesh is not None:
         rows.append((f"speed-up per core (JAX on 1 device / the scipy loop; a scipy loop "
                      f"spread over {n_dev} processes would be at most {n_dev}x faster)",

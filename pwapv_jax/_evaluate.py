@@ -53,7 +53,15 @@ from pwapv_contract import divides
 from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
-from ._integrate import at_sample, curvature_at, fixed_step, fixed_step_at, held_steps, sampled
+from ._integrate import (
+    at_sample,
+    curvature_at,
+    fixed_step,
+    fixed_step_at,
+    held_steps,
+    sampled,
+    step_knots,
+)
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
 from ._paths import CurvatureProfile
 from ._perturb import check_sampling
@@ -291,6 +299,15 @@ def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype,
     return jnp.concatenate([rows, ts[:, None]], axis=1) if timed else rows
 
 
+def _block_knots(profile: CurvatureProfile, k, settings: EvalSettings, dtype
+                 ) -> Float[Array, "n 4"]:
+    """`step_knots` of block k's save_every steps (their starts are the even rows of
+    `_block_stages`, computed with the same rounding)."""
+    half = settings.dt.astype(dtype) / 2
+    ts = (2 * k * settings.save_every + 2 * jnp.arange(settings.save_every)).astype(dtype) * half
+    return step_knots(profile, ts, settings.dt.astype(dtype))
+
+
 def _timed(loop) -> bool:
     """Whether `loop` simulates a perturbed robot (its field reads the time)."""
     return getattr(loop, "perturbation", None) is not None
@@ -335,11 +352,12 @@ def _take(settings: EvalSettings, c: _Carry, s: _Sample, k) -> _Carry:
 
 
 def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
-             profile: CurvatureProfile | None = None, batch_axis: str | None = None
-             ) -> _Carry:
+             profile: CurvatureProfile | None = None, batch_axis: str | None = None,
+             knots=None) -> _Carry:
     """Block k: sample k at the block's start, then save_every RK4 steps on the block's
-    `stages` (S, 2); with a designed target `stages` is None and the steps read `profile` at
-    the state's s. `batch_axis`: the vmap's axis name over the chunk (`fixed_step_at`)."""
+    `stages` (S, 2) and `knots` (save_every, 4) (`_block_stages`, `_block_knots`); with a
+    designed target `stages` is None and the steps read `profile` at the state's s.
+    `batch_axis`: the vmap's axis name over the chunk (`fixed_step_at`)."""
     x = c.x
     dtype = x.dtype
     dt = settings.dt.astype(dtype)
@@ -350,10 +368,10 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
             data = js.astype(dtype) * dt  # the steps' start times
             step = lambda lp, y, t: fixed_step(lp, profile, t, y, dt, settings.method, batch_axis)  # noqa: E501, E731
             row = lambda y, t: (*loop.curvature_at(t, y, profile), t)  # noqa: E731
-        else:  # rows t, t + dt/2, t + dt of each step, [c, ċ, t]
-            data = stages[2 * np.arange(se)[:, None] + np.arange(3)]
-            step = lambda lp, y, st: fixed_step_at(lp, y, dt, st, settings.method, batch_axis)  # noqa: E501, E731
-            row = lambda y, st: (st[0, 0], st[0, 1], st[0, 2])  # noqa: E731
+        else:  # rows t, t + dt/2, t + dt of each step, [c, ċ, t], and its knot
+            data = (stages[2 * np.arange(se)[:, None] + np.arange(3)], knots)
+            step = lambda lp, y, st: fixed_step_at(lp, y, dt, st[0], settings.method, batch_axis, st[1])  # noqa: E501, E731
+            row = lambda y, st: (st[0][0, 0], st[0][0, 1], st[0][0, 2])  # noqa: E731
         c0, rate0, t0 = row(x, jax.tree.map(lambda a: a[0], data))
         lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
         c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
@@ -370,12 +388,14 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
         c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
         peel = _PEEL_FIRST_STEP[loop.level]
         if peel:  # the first step beside the sample: its first stage is the sample's law
-            x = fixed_step_at(loop, x, dt, stages[:3], settings.method, batch_axis)
-        # rows t, t + dt/2, t + dt of each (further) step
-        steps = stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)]
-        if steps.shape[0]:
-            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st, settings.method,
-                                                            batch_axis), None), x, steps)
+            x = fixed_step_at(loop, x, dt, stages[:3], settings.method, batch_axis, knots[0])
+        # rows t, t + dt/2, t + dt of each (further) step, and its knot
+        steps = (stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)],
+                 knots[int(peel):])
+        if steps[0].shape[0]:
+            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st[0],
+                                                            settings.method, batch_axis,
+                                                            st[1]), None), x, steps)
     return eqx.tree_at(lambda cc: cc.x, c, x)
 
 
@@ -433,9 +453,11 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
     dtype = carry.x.dtype
 
     def block(c, k):
-        stages = None if loop.target.designed else _block_stages(profile, k, settings, dtype,
-                                                                 _timed(loop))
-        return _advance(loop, settings, c, stages, k, profile), None
+        if loop.target.designed:
+            return _advance(loop, settings, c, None, k, profile), None
+        return _advance(loop, settings, c, _block_stages(profile, k, settings, dtype,
+                                                         _timed(loop)), k, profile,
+                        knots=_block_knots(profile, k, settings, dtype)), None
 
     carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
     return _finish(loop, settings, carry, *_end_curvature(loop, settings, carry.x, profile))
@@ -496,6 +518,14 @@ def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
     The replicated arguments (loop, profiles, settings) come first and the batched ones
     (x0s, pidx, and `perts`, a batched `Perturbation` or None) last: the order
     `_sharding.shard_batch_fn` takes. Each trajectory runs `loop.perturbed(perts[b])`.
+
+    A chunk whose pairs all use one profile (`profiles` of size 1: the sweep's, the tuner's
+    and the benchmarks' pair orders, profile-major, give that whenever the chunk size
+    divides the number of initial conditions) gives the law its stage rows unbatched, so
+    that the curvature-only part of the law (Q(c)⁻¹, dP1/dc) is computed once for the chunk
+    instead of once per trajectory (measured 15 % less time at the actuator level, 22 % at
+    the kinematic level, README "Evaluation speed"). The two forms agree to rounding, not
+    bit for bit.
     """
     dtype = x0s.dtype
     timed = perts is not None
@@ -510,15 +540,16 @@ def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
                                                        profiles[i], _CHUNK),
                              axis_name=_CHUNK)(carry, pidx, perts)
             return carry, None
-        stages = jax.vmap(lambda t, c: _block_stages(CurvatureProfile(t, c), k, settings,
-                                                     dtype, timed))(profiles.t, profiles.c)
+        stages, knots = jax.vmap(lambda t, c: (
+            _block_stages(CurvatureProfile(t, c), k, settings, dtype, timed),
+            _block_knots(CurvatureProfile(t, c), k, settings, dtype)))(profiles.t, profiles.c)
         if shared:  # one profile: its rows enter unbatched (see `_chunk_fn`'s docstring)
             carry = jax.vmap(lambda ci, q: _advance(at(q), settings, ci, stages[0], k,
-                                                    batch_axis=_CHUNK),
+                                                    batch_axis=_CHUNK, knots=knots[0]),
                              axis_name=_CHUNK)(carry, perts)
             return carry, None
         carry = jax.vmap(lambda ci, i, q: _advance(at(q), settings, ci, stages[i], k,
-                                                   batch_axis=_CHUNK),
+                                                   batch_axis=_CHUNK, knots=knots[i]),
                          axis_name=_CHUNK)(carry, pidx, perts)
         return carry, None
 
@@ -571,8 +602,8 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     - `x0s`: (B, d) initial conditions (d = 3, 5 at the actuator level, or the full state).
     - `profile_index`: (B,) integers in [0, P): the profile of each pair.
     - `settings`: `EvalSettings`.
-    - `chunk_size`: trajectories per compiled call; the last chunk is padded by repeating the
-      batch's first pair, so every chunk has the same shape and one executable serves all.
+    - `chunk_size`: trajectories per compiled call; the last chunk is padded by repeating its
+      first pair, so every chunk has the same shape and one executable serves all.
       With a `mesh` each call is padded up to a multiple of the number of devices (the chunk
       boundaries, hence the results file's chunks, do not depend on the device count).
     - `dtype`: "float64" (default) or "float32" (validate it with `validate_dtype`).
@@ -631,10 +662,12 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     # Each call carries only the profiles its pairs use, padded to the largest count over ALL
     # chunks (so that one executable serves every chunk, and a resumed run is the same
     # computation as an uninterrupted one).
+    # Padded with the chunk's first pair (a valid member, with a profile the chunk already
+    # uses: a chunk of one profile stays one, whatever the device count).
     sels = [np.where(np.arange(j * chunk_size, j * chunk_size + call_size)
                      < min((j + 1) * chunk_size, B),
-                     np.arange(j * chunk_size, j * chunk_size + call_size), 0)
-            for j in range(n_chunks)]  # pad with the first pair (a valid member)
+                     np.arange(j * chunk_size, j * chunk_size + call_size), j * chunk_size)
+            for j in range(n_chunks)]
     used = [np.unique(pidx[sel]) for sel in sels]
     n_used = max((u.size for u in used), default=1)
     out = {k: np.full(B, np.nan) for k in METRICS}

@@ -163,30 +163,102 @@ def held_steps(loop, x: State, dt, js, data, step, row):
     return x
 
 
-def _rk4(f, x: State, dt, stages) -> State:
+def _rk4(f, x: State, dt, stages, k1: State | None = None) -> State:
     """One classical RK4 step of `f(x, stage)` from `x`; `stages[0]`, `stages[1]`,
-    `stages[2]` describe the stage times t, t + dt/2 and t + dt."""
-    k1 = f(x, stages[0])
+    `stages[2]` describe the stage times t, t + dt/2 and t + dt; `k1`: f(x, stages[0]) if
+    already computed."""
+    k1 = f(x, stages[0]) if k1 is None else k1
     k2 = f(x + dt / 2 * k1, stages[1])
     k3 = f(x + dt / 2 * k2, stages[1])
     k4 = f(x + dt * k3, stages[2])
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) -> State:
+def step_knots(profile: CurvatureProfile, ts: Times, dt) -> Float[Array, "T 4"]:
+    """(T, 4): the first knot of `profile` inside each fixed step [t, t + dt] that starts at
+    a time of `ts` [s] (more than 1e-9·dt from its ends), as [τ, c, ċ, t_k]: its offset
+    τ ∈ (0, dt) from the step's start [s], the curvature there [1/m], the slope of the piece
+    after it [1/(m·s)] and its time [s]; τ = dt (and the row of t + dt) where the step holds
+    no knot."""
+    ts = jnp.asarray(ts)
+    knots = profile.t.astype(ts.dtype)
+    # A knot within 1e-9·dt of the step's ends is on the grid (the step times' rounding):
+    # stepping over that much of the next piece costs nothing measurable.
+    eps = 1e-9 * dt
+    inside = (knots > ts[:, None] + eps) & (knots < ts[:, None] + dt - eps)
+    has = jnp.any(inside, axis=1)
+    t_k = jnp.where(has, jnp.min(jnp.where(inside, knots, jnp.inf), axis=1), ts + dt)
+    tau = jnp.where(has, t_k - ts, dt)
+    return jnp.concatenate([tau[:, None], curvature_at(profile, t_k), t_k[:, None]], axis=1)
+
+
+def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
+                 knot: Float[Array, " 4"] | None = None, batch_axis: str | None = None
+                 ) -> State:
     """One RK4 step of `loop.field`, given [c, ċ] at the three stage times (rows): the
     PWAPV loop depends on time only through them (a perturbed loop also on the time itself,
     which rows of three, [c, ċ, t], carry).
 
     The last stage (at t + dt) takes ċ of the midpoint row: the slope of the piece the step
     ends in. A knot of c(t) at the step's end is where ċ jumps, and the row at t + dt holds
-    the next piece's slope, which the step does not cover (an error of order dt·|jump|
-    per knot)."""
+    the next piece's slope, which the step does not cover. `knot`: the step's row of
+    `step_knots`; a step with a knot inside is split there (`_split_at_knot`).
+    """
     def f(y, st):  # st: (row of c and t, row of ċ)
         return loop.field(y, st[0][0], st[1][1], *_row_time(st[0]))
 
-    return _rk4(f, x, dt, ((stages[0], stages[0]), (stages[1], stages[1]),
-                           (stages[2], stages[1])))
+    k1 = f(x, (stages[0], stages[0]))  # shared by both branches (and with a sample's law)
+
+    def step_on(y, h, rows, first=False):
+        return _rk4(f, y, h, ((rows[0], rows[0]), (rows[1], rows[1]), (rows[2], rows[1])),
+                    k1 if first else None)
+
+    return _split_at_knot(step_on, x, dt, stages, knot, batch_axis)
+
+
+def _split_at_knot(step_on, x: State, dt, stages, knot, batch_axis) -> State:
+    """`step_on(x, dt, stages, first=True)`, one fixed step on its three stage rows, split in
+    two where `knot` (the step's row of `step_knots`, or None) lies inside it: [t, t + τ] on
+    the piece before the knot and [t + τ, t + dt] on the piece after, each with its own rows.
+
+    Across a knot ċ jumps (and c has a kink), and one step over it costs a local error of
+    order dt·|jump| (measured: it was the whole of RK4's error at dt = 0.02 s in the
+    README's benchmark). The whole step is always computed; only a step with a knot pays
+    for the split as well (`lax.cond`; under `jax.vmap(..., axis_name=batch_axis)` for the
+    whole batch, `_any`), and a trajectory without a knot in the step keeps the whole
+    step's numbers exactly. A second knot inside
+    the same step is not split (c is taken linear after the first). `first=True` marks the
+    call that starts at `x` on `stages[0]`.
+    """
+    whole = step_on(x, dt, stages, first=True)
+    if knot is None:
+        return whole
+    has = knot[0] < dt
+    # a member without a knot takes a harmless split (then discarded), never one of length 0
+    tau = jnp.where(has, knot[0], dt / 2)
+
+    def split(_):
+        def row(c, rate, t):  # a stage row in the layout of `stages`
+            return jnp.stack([c, rate, t][: stages.shape[-1]])
+
+        timed = stages.shape[-1] > 2
+        t0, t1 = (stages[0, 2], stages[2, 2]) if timed else (0.0, 0.0)
+        c0, rate_a = stages[0, 0], stages[0, 1]
+        c_k, rate_b = knot[1], knot[2]
+        c_k = jnp.where(has, c_k, c0 + rate_a * tau)
+        t_k = t0 + tau if not timed else jnp.where(has, knot[3], t0 + tau)
+        rest = dt - tau
+        before = jnp.stack([stages[0], row(c0 + rate_a * tau / 2, rate_a, t0 + tau / 2),
+                            row(c_k, rate_a, t_k)])
+        after = jnp.stack([row(c_k, rate_b, t_k),
+                           row(c_k + rate_b * rest / 2, rate_b, t_k + rest / 2),
+                           row(stages[2, 0], rate_b, t1)])
+        return step_on(step_on(x, tau, before, first=True), rest, after)
+
+    # the whole step is computed outside the branch, so that a trajectory without a knot
+    # gets the same numbers (bit for bit) whether or not another member's step was split
+    split_or_whole = jax.lax.cond(_any(has, batch_axis), split, lambda _: whole, None)
+    return jnp.where(has, split_or_whole, whole)
 
 
 def _row_time(row) -> tuple:
@@ -519,12 +591,16 @@ def _row_at(stages, s, dt):
 
 
 def _exp_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
-                 batch_axis=None) -> State:
+                 batch_axis=None, knot: Float[Array, " 4"] | None = None) -> State:
     """One exp-motor step of `loop`, given [c, ċ] at the stage times t, t + dt/2, t + dt
-    (`_row_at`: the rows hold no knot inside the step, so the rate time is not needed)."""
-    return _exp_motor(
-        loop, lambda y, s, sr=None: loop.field_and_voltage(y, *_row_at(stages, s, dt)),
-        x, dt, batch_axis)
+    (`_row_at`: the rows of a (part-)step hold no knot inside it, so the rate time is not
+    needed), split at a knot inside the step (`_split_at_knot`)."""
+    def step_on(y, h, rows, first=False):
+        return _exp_motor(
+            loop, lambda yy, s, sr=None: loop.field_and_voltage(yy, *_row_at(rows, s, h)),
+            y, h, batch_axis)
+
+    return _split_at_knot(step_on, x, dt, stages, knot, batch_axis)
 
 
 def _fixed_target(loop) -> bool:
@@ -535,7 +611,13 @@ def _fixed_target(loop) -> bool:
 
 def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=None) -> State:
     """One exp-motor step at time `t` [s] (the curvature read from `profile`); `fv(y, s, sr)`
-    takes ċ at offset `sr` (the stage at a (part-)step's end: its midpoint, `_rk4_step_at`)."""
+    takes ċ at offset `sr` (the stage at a (part-)step's end: its midpoint, `_rk4_step_at`).
+    With c(t) of the time, that of `_exp_step_at` on the profile's rows, split at a knot."""
+    if _fixed_target(loop):
+        ts = jnp.stack([t, t + dt / 2, t + dt])
+        rows = jnp.concatenate([curvature_at(profile, ts), ts[:, None]], axis=1)
+        return _exp_step_at(loop, x, dt, rows, batch_axis, step_knots(profile, ts[:1], dt)[0])
+
     def fv(y, s, sr=None):
         c, rate = loop.curvature_at(t + s, y, profile)
         if sr is not None and _fixed_target(loop):
@@ -566,15 +648,18 @@ def check_fixed_method(method: str, loop) -> None:
 
 
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
-                  method: str = "rk4", batch_axis: str | None = None) -> State:
+                  method: str = "rk4", batch_axis: str | None = None,
+                  knot: Float[Array, " 4"] | None = None) -> State:
     """One fixed step of `method` ("rk4" or "exp-motor") given [c, ċ] at the stage times.
 
     `batch_axis`: the `axis_name` of the `jax.vmap` over trajectories this step runs under,
-    if any; exp-motor then branches for the whole batch (`_exp_motor`), with the same
-    result for each trajectory up to rounding."""
+    if any; the branches of a step (exp-motor's, RK4's split at a knot) are then taken for
+    the whole batch (`_exp_motor`, `_rk4_step_at`), with the same result for each trajectory
+    up to rounding. `knot`: the step's row of `step_knots` (both methods split the step
+    there, `_split_at_knot`)."""
     if method == "exp-motor":
-        return _exp_step_at(loop, x, dt, stages, batch_axis)
-    return _rk4_step_at(loop, x, dt, stages)
+        return _exp_step_at(loop, x, dt, stages, batch_axis, knot)
+    return _rk4_step_at(loop, x, dt, stages, knot, batch_axis)
 
 
 def fixed_step(loop, profile: CurvatureProfile, t, x, dt, method: str = "rk4",
@@ -583,17 +668,17 @@ def fixed_step(loop, profile: CurvatureProfile, t, x, dt, method: str = "rk4",
     (`batch_axis`: as `fixed_step_at`)."""
     if method == "exp-motor":
         return _exp_step(loop, profile, t, x, dt, batch_axis)
-    return _rk4_step(loop, profile, t, x, dt)
+    return _rk4_step(loop, profile, t, x, dt, batch_axis)
 
 
-def _rk4_step(loop, profile: CurvatureProfile, t, x, dt) -> State:
+def _rk4_step(loop, profile: CurvatureProfile, t, x, dt, batch_axis=None) -> State:
     """One RK4 step of `loop.vector_field(t, x, profile)` (any loop, e.g. the baseline's,
     whose curvature depends on its state); with c(t) of the time, that of `_rk4_step_at`
-    on the profile's rows at t, t + dt/2, t + dt."""
+    on the profile's rows at t, t + dt/2, t + dt, split at a knot inside the step."""
     if _fixed_target(loop):
         ts = jnp.stack([t, t + dt / 2, t + dt])
         rows = jnp.concatenate([curvature_at(profile, ts), ts[:, None]], axis=1)
-        return _rk4_step_at(loop, x, dt, rows)
+        return _rk4_step_at(loop, x, dt, rows, step_knots(profile, ts[:1], dt)[0], batch_axis)
     return _rk4(lambda y, s: loop.vector_field(s, y, profile), x, dt, (t, t + dt / 2, t + dt))
 
 

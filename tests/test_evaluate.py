@@ -94,16 +94,19 @@ def test_batched_equals_per_trajectory(parts, profiles, level, v_max, t_final, d
         assert np.all(got["peak_V"] <= v_max + 1e-12)
 
 
+@pytest.mark.parametrize("n_prof", [3, 1])
 @pytest.mark.parametrize("level", ["kinematic", "actuator"])
-def test_shared_curvature_tables_equal_the_single_trajectory_function(parts, profiles, level):
-    """`evaluate` evaluates c(t) once per profile of a chunk; `trajectory_metrics` once per
+def test_shared_curvature_tables_equal_the_single_trajectory_function(parts, profiles, level,
+                                                                      n_prof):
+    """`evaluate` evaluates c(t) once per profile of a chunk (and with one profile in the
+    chunk gives the law its rows unbatched, `_chunk_fn`); `trajectory_metrics` once per
     trajectory: the same numbers."""
     import jax
 
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, level, k_vel=1.0, k_torque=1.0)
     settings = ev.EvalSettings.make(20.0, 0.05, 0.5, window=5.0)
-    x0s, pidx = _pairs(9, seed=4)
+    x0s, pidx = _pairs(9, seed=4, n_prof=n_prof)
     batch = ev.stack_profiles(profiles)
     got = ev.evaluate(loop, batch, x0s, pidx, settings, chunk_size=4)
     one = jax.jit(jax.vmap(lambda x0, i: ev.trajectory_metrics(loop, batch[i], x0, settings)))
@@ -114,7 +117,7 @@ def test_shared_curvature_tables_equal_the_single_trajectory_function(parts, pro
         np.testing.assert_allclose(got[key], want[key], rtol=1e-9, atol=1e-12, err_msg=key)
     for key in ("failed", "converged", "switches"):
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
-    assert len(np.unique(pidx)) == 3 and got["switches"].max() >= 1
+    assert len(np.unique(pidx)) == n_prof and got["switches"].max() >= 1
 
 
 def test_chunking_and_padding_change_nothing(parts, profiles):

@@ -62,6 +62,37 @@ def test_rk4_is_fourth_order_on_smooth_loop(parts):
     assert 10 < errs[0] / errs[1] < 24, errs  # 2⁴ = 16
 
 
+@pytest.mark.parametrize("level", ["kinematic", "actuator"])
+def test_rk4_stays_fourth_order_across_knots_inside_steps(parts, level):
+    """Knots of c(t) off the step grid: c has a kink there and ċ (which the dynamic and
+    actuator laws read) a jump. RK4 splits a step at a knot (`_rk4_step_at`), so the error
+    still falls as dt⁴; one step over the knot would cost an error of order dt (measured
+    before the split: halving dt cut the actuator-level error by 1.0 to 2)."""
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, level, "thesis", k_vel=1.0, k_torque=1.0)
+    # ramps between arcs, every knot strictly inside a step of 0.1, 0.05 and 0.025 s
+    knots = np.array([0.0, 2.013, 3.0071, 7.2213, 8.4117, 14.0])
+    prof = pj.CurvatureProfile(jnp.asarray(knots), jnp.array([0.0, 0.0, 0.8, 0.8, -0.3, -0.3]))
+    x0 = jnp.array([0.3, 0.1, -0.1])
+    ts = jnp.linspace(0.0, 12.0, 13)
+    full = loop.initial_state(x0, prof)
+    ref = pj.solve_reference(loop, prof, full, ts, rtol=1e-12, atol=1e-14, max_steps=400_000)
+    errs = []
+    for dt in (0.1, 0.05):
+        out = pj.solve_rk4(loop, prof, full, 0.0, dt, 12, int(round(1.0 / dt)))
+        errs.append(np.abs(np.asarray(out.x) - np.asarray(ref.x)).max())
+    assert 10 < errs[0] / errs[1] < 24, errs  # 2⁴ = 16
+    # and the same step from the evaluator's stage tables: the batch of one profile
+    settings = pj.EvalSettings.make(12.0, 0.05, 1.0, window=1.0)
+    got = pj.evaluate(loop, pj.stack_profiles([prof]), np.asarray(x0)[None], np.zeros(1, int),
+                      settings, chunk_size=1)
+    one = pj.solve_rk4(loop, prof, full, 0.0, 0.05, 12, 20)
+    x1 = np.asarray(loop.kinematic_state(one.x[-1]))
+    np.testing.assert_allclose([got["theta_final"][0], got["s1_final"][0], got["y1_final"][0]],
+                               [np.pi - np.mod(np.pi - x1[0], 2 * np.pi), x1[1], x1[2]],
+                               rtol=0, atol=1e-12)
+
+
 def test_reference_reports_exhausted_budget(parts):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
