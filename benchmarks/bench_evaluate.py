@@ -112,15 +112,15 @@ class NumpyLoop:
         `t_eval` (T, N). rtol = `tol`, atol = tol/100."""
         edges = np.concatenate([[0.0], self.pt[(self.pt > 0) & (self.pt < t_final)],
                                 [t_final]])
-        out, x = np.empty((len(t_eval), len(x0))), np.asarray(x0, float)
-        for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
-            last = j == len(edges) - 2
-            sel = (t_eval >= a) & ((t_eval < b) | (last & (t_eval <= b)))
+        out, x = np.full((len(t_eval), len(x0)), np.nan), np.asarray(x0, float)
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (t_eval >= a) & (t_eval < b)
             piece = np.searchsorted(self.pt, a, side="right") - 1
             sol = solve_ivp(lambda t, y: self.f(t, y, piece), (a, b), x, method="LSODA",
                             rtol=tol, atol=tol * 1e-2, t_eval=np.append(t_eval[sel], b))
             out[sel] = sol.y.T[:-1]
             x = sol.y[:, -1]
+        out[t_eval == t_final] = x
         return out
 
     def kin(self, x1, u, r, c):

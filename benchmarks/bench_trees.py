@@ -46,7 +46,7 @@ for _ in range(reps):
     t0 = time.process_time()
     run()
     best = min(best, time.process_time() - t0)
-print(f"{best:.4f} {np.nansum(out['energy']):.15e}")
+print(f"{best:.4f} {np.nansum(out['energy']):.15e} {root}")
 """
 
 
@@ -74,13 +74,17 @@ def main(argv=None):
     for r in range(args.rounds):
         for t in trees:
             env = {**os.environ, "PYTHONPATH": str(t), "JAX_PLATFORMS": "cpu"}
+            # run in the tree: `python -c` puts the working directory first on sys.path
             out = subprocess.run([sys.executable, "-c", CHILD, args.level, str(args.dt),
                                   str(args.n), str(args.t), str(args.reps), args.dtype],
-                                 env=env, capture_output=True, text=True)
+                                 env=env, capture_output=True, text=True, cwd=t)
             if out.returncode != 0:
                 print(out.stderr[-2000:], file=sys.stderr)
                 return 1
-            cpu, e = out.stdout.split()[-2:]
+            cpu, e, used = out.stdout.split()[-3:]
+            if Path(used).resolve() != t:
+                print(f"tree {t}: its child imported pwapv_jax from {used}", file=sys.stderr)
+                return 1
             best[t] = min(best[t], float(cpu))
             energy[t] = e
             print(f"round {r + 1}: {t} {float(cpu):.3f} CPU s", flush=True)

@@ -54,6 +54,7 @@ from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
 from ._integrate import (
+    _any,
     at_sample,
     curvature_at,
     fixed_step,
@@ -357,45 +358,88 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
     """Block k: sample k at the block's start, then save_every RK4 steps on the block's
     `stages` (S, 2) and `knots` (save_every, 4) (`_block_stages`, `_block_knots`); with a
     designed target `stages` is None and the steps read `profile` at the state's s.
-    `batch_axis`: the vmap's axis name over the chunk (`fixed_step_at`)."""
+    `batch_axis`: the vmap's axis name over the chunk (`fixed_step_at`).
+
+    A block with a knot of c(t) inside one of its steps runs the steps that split there
+    (`_integrate._split_at_knot`); the others, nearly all, run steps without that branch:
+    a `lax.cond` per step cost about 20 % of the kinematic level's time, one per block
+    costs nothing measurable (README "RK4 across the knots of c(t)"). Under the chunk's
+    `vmap` the choice is made for the chunk (`_integrate._any`)."""
+    if stages is None:
+        return _designed_block(loop, settings, c, k, profile, batch_axis)
+    if knots is None:
+        return _block(loop, settings, c, stages, k, batch_axis, None)
+    dt = settings.dt.astype(c.x.dtype)
+    has = _any(jnp.any(knots[:, 0] < dt), batch_axis)
+    return jax.lax.cond(has, lambda cc: _block(loop, settings, cc, stages, k, batch_axis, knots),
+                        lambda cc: _block(loop, settings, cc, stages, k, batch_axis, None), c)
+
+
+def _block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k, batch_axis,
+           knots) -> _Carry:
+    """`_advance` of a loop that reads c(t) of the time; `knots` None: no step splits."""
+    x = c.x
+    dtype = x.dtype
+    dt = settings.dt.astype(dtype)
+    se = settings.save_every
+
+    def knot(j):  # the knot row of step j, or None
+        return None if knots is None else knots[j]
+
+    if sampled(loop):  # noise or a zero-order hold: samples held over the steps
+        js = k * se + jnp.arange(se)
+        # rows t, t + dt/2, t + dt of each step, [c, ċ, t], and its knot
+        data = (stages[2 * np.arange(se)[:, None] + np.arange(3)],
+                jnp.zeros((se, 0), dtype) if knots is None else knots)
+        step = lambda lp, y, st: fixed_step_at(lp, y, dt, st[0], settings.method, batch_axis,  # noqa: E731
+                                               None if knots is None else st[1])
+        row = lambda y, st: (st[0][0, 0], st[0][0, 1], st[0][0, 2])  # noqa: E731
+        c0, rate0, t0 = row(x, jax.tree.map(lambda a: a[0], data))
+        lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
+        c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
+        x = held_steps(loop, x, dt, js, data, step, row)
+        return eqx.tree_at(lambda cc: cc.x, c, x)
+    c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
+    peel = _PEEL_FIRST_STEP[loop.level]
+    if peel:  # the first step beside the sample: its first stage is the sample's law
+        x = fixed_step_at(loop, x, dt, stages[:3], settings.method, batch_axis, knot(0))
+    # rows t, t + dt/2, t + dt of each (further) step, and its knot
+    rows = stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)]
+    if rows.shape[0]:
+        if knots is None:
+            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st, settings.method,
+                                                            batch_axis), None), x, rows)
+        else:
+            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st[0],
+                                                            settings.method, batch_axis,
+                                                            st[1]), None),
+                                x, (rows, knots[int(peel):]))
+    return eqx.tree_at(lambda cc: cc.x, c, x)
+
+
+def _designed_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k,
+                    profile: CurvatureProfile, batch_axis) -> _Carry:
+    """`_advance` with a designed target: c = c(s) of the state, read from `profile`."""
     x = c.x
     dtype = x.dtype
     dt = settings.dt.astype(dtype)
     se = settings.save_every
     if sampled(loop):  # noise or a zero-order hold: samples held over the steps
         js = k * se + jnp.arange(se)
-        if stages is None:
-            data = js.astype(dtype) * dt  # the steps' start times
-            step = lambda lp, y, t: fixed_step(lp, profile, t, y, dt, settings.method, batch_axis)  # noqa: E501, E731
-            row = lambda y, t: (*loop.curvature_at(t, y, profile), t)  # noqa: E731
-        else:  # rows t, t + dt/2, t + dt of each step, [c, ċ, t], and its knot
-            data = (stages[2 * np.arange(se)[:, None] + np.arange(3)], knots)
-            step = lambda lp, y, st: fixed_step_at(lp, y, dt, st[0], settings.method, batch_axis, st[1])  # noqa: E501, E731
-            row = lambda y, st: (st[0][0, 0], st[0][0, 1], st[0][0, 2])  # noqa: E731
-        c0, rate0, t0 = row(x, jax.tree.map(lambda a: a[0], data))
+        data = js.astype(dtype) * dt  # the steps' start times
+        step = lambda lp, y, t: fixed_step(lp, profile, t, y, dt, settings.method, batch_axis)  # noqa: E501, E731
+        row = lambda y, t: (*loop.curvature_at(t, y, profile), t)  # noqa: E731
+        c0, rate0, t0 = row(x, data[0])
         lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
         c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
         x = held_steps(loop, x, dt, js, data, step, row)
         return eqx.tree_at(lambda cc: cc.x, c, x)
-    if stages is None:
-        t0 = k * (se * dt)
-        c0, rate0 = loop.curvature_at(t0, x, profile)
-        c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
-        x, _ = jax.lax.scan(lambda y, j: (fixed_step(loop, profile, t0 + j * dt, y, dt,
-                                                     settings.method, batch_axis), None),
-                            x, jnp.arange(se))
-    else:
-        c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
-        peel = _PEEL_FIRST_STEP[loop.level]
-        if peel:  # the first step beside the sample: its first stage is the sample's law
-            x = fixed_step_at(loop, x, dt, stages[:3], settings.method, batch_axis, knots[0])
-        # rows t, t + dt/2, t + dt of each (further) step, and its knot
-        steps = (stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)],
-                 knots[int(peel):])
-        if steps[0].shape[0]:
-            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st[0],
-                                                            settings.method, batch_axis,
-                                                            st[1]), None), x, steps)
+    t0 = k * (se * dt)
+    c0, rate0 = loop.curvature_at(t0, x, profile)
+    c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
+    x, _ = jax.lax.scan(lambda y, j: (fixed_step(loop, profile, t0 + j * dt, y, dt,
+                                                 settings.method, batch_axis), None),
+                        x, jnp.arange(se))
     return eqx.tree_at(lambda cc: cc.x, c, x)
 
 

@@ -697,7 +697,11 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
     - `method` (static): "rk4" or "exp-motor" (`FIXED_STEP_METHODS`, module docstring).
     - `batch_axis` (static): the `axis_name` of a `jax.vmap` over trajectories this runs
       under (`fixed_step_at`): with it a batch of exp-motor runs pays for the sub-steps of
-      a switching step only in the steps where some member switches.
+      a switching step only in the steps where some member switches, and a batch over
+      several profiles pays for a step's split at a knot of c(t) only in the steps where
+      some member's profile has one. Without it, under a `vmap` over profiles, every step
+      computes the split too (about 3× the work); over initial conditions on one profile
+      it makes no difference.
     """
     def inner(carry, j):
         x, k = carry

@@ -15,10 +15,11 @@ import pwapv_jax as pj
 DATA = Path(__file__).parent / "data"
 # RK4 at dt = 0.01 s against Tsit5 at rtol = 1e-9, atol = 1e-11, over the first 70 s of the
 # thesis scenario from θ = π (θ sweeps from π to 0 across four facets; the first arc, the
-# second arc's start and their ramps). Each facet crossing and each knot costs RK4 a local
-# error of order dt·|jump of the field|, so the agreement is first order there, not fourth.
-# Measured with the demo controller: 3.1e-4 (kinematic), 3.0e-4 (dynamic), 1.3e-4
-# (actuator), the same over the full 250 s.
+# second arc's start and their ramps). Each facet crossing costs RK4 a local error of order
+# dt·|jump of the field|, so the agreement is first order there, not fourth (a knot of c(t)
+# inside a step no longer does: the step is split there, `_integrate._split_at_knot`).
+# Measured with the demo controller before that split: 3.1e-4 (kinematic), 3.0e-4
+# (dynamic), 1.3e-4 (actuator), the same over the full 250 s.
 # The tolerance is on every state, absolute, in the level's units (rad, m, m/s, rad/s, N·m).
 RK4_DT = 0.01
 AGREE_TOL = {"kinematic": 2e-3, "dynamic": 2e-3, "actuator": 2e-3}
