@@ -609,14 +609,14 @@ def _fixed_target(loop) -> bool:
     return isinstance(loop, ClosedLoop) and not loop.target.designed
 
 
-def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=None) -> State:
+def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=None,
+              split=True) -> State:
     """One exp-motor step at time `t` [s] (the curvature read from `profile`); `fv(y, s, sr)`
     takes ċ at offset `sr` (the stage at a (part-)step's end: its midpoint, `_rk4_step_at`).
     With c(t) of the time, that of `_exp_step_at` on the profile's rows, split at a knot."""
     if _fixed_target(loop):
-        ts = jnp.stack([t, t + dt / 2, t + dt])
-        rows = jnp.concatenate([curvature_at(profile, ts), ts[:, None]], axis=1)
-        return _exp_step_at(loop, x, dt, rows, batch_axis, step_knots(profile, ts[:1], dt)[0])
+        rows, knot = _rows_and_knot(profile, t, dt, split)
+        return _exp_step_at(loop, x, dt, rows, batch_axis, knot)
 
     def fv(y, s, sr=None):
         c, rate = loop.curvature_at(t + s, y, profile)
@@ -663,22 +663,30 @@ def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
 
 
 def fixed_step(loop, profile: CurvatureProfile, t, x, dt, method: str = "rk4",
-               batch_axis: str | None = None) -> State:
+               batch_axis: str | None = None, split: bool = True) -> State:
     """One fixed step of `method` ("rk4" or "exp-motor") at time `t` [s] on `profile`
-    (`batch_axis`: as `fixed_step_at`)."""
+    (`batch_axis`: as `fixed_step_at`; `split` (static): split the step at a knot of c(t)
+    inside it, `_split_at_knot`; False for a step known to hold none)."""
     if method == "exp-motor":
-        return _exp_step(loop, profile, t, x, dt, batch_axis)
-    return _rk4_step(loop, profile, t, x, dt, batch_axis)
+        return _exp_step(loop, profile, t, x, dt, batch_axis, split)
+    return _rk4_step(loop, profile, t, x, dt, batch_axis, split)
 
 
-def _rk4_step(loop, profile: CurvatureProfile, t, x, dt, batch_axis=None) -> State:
+def _rows_and_knot(profile: CurvatureProfile, t, dt, split: bool):
+    """The stage rows [c, ċ, t] at t, t + dt/2, t + dt of a step from `t`, and its knot
+    row (`step_knots`; None unless `split`)."""
+    ts = jnp.stack([t, t + dt / 2, t + dt])
+    rows = jnp.concatenate([curvature_at(profile, ts), ts[:, None]], axis=1)
+    return rows, (step_knots(profile, ts[:1], dt)[0] if split else None)
+
+
+def _rk4_step(loop, profile: CurvatureProfile, t, x, dt, batch_axis=None, split=True) -> State:
     """One RK4 step of `loop.vector_field(t, x, profile)` (any loop, e.g. the baseline's,
     whose curvature depends on its state); with c(t) of the time, that of `_rk4_step_at`
     on the profile's rows at t, t + dt/2, t + dt, split at a knot inside the step."""
     if _fixed_target(loop):
-        ts = jnp.stack([t, t + dt / 2, t + dt])
-        rows = jnp.concatenate([curvature_at(profile, ts), ts[:, None]], axis=1)
-        return _rk4_step_at(loop, x, dt, rows, step_knots(profile, ts[:1], dt)[0], batch_axis)
+        rows, knot = _rows_and_knot(profile, t, dt, split)
+        return _rk4_step_at(loop, x, dt, rows, knot, batch_axis)
     return _rk4(lambda y, s: loop.vector_field(s, y, profile), x, dt, (t, t + dt / 2, t + dt))
 
 
@@ -703,10 +711,22 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
       computes the split too (about 3× the work); over initial conditions on one profile
       it makes no difference.
     """
-    def inner(carry, j):
+    def inner(carry, j, split=True):
         x, k = carry
         t = t0 + (k * save_every + j) * dt  # from the index, so time does not drift
-        return (fixed_step(loop, profile, t, x, dt, method, batch_axis), k), None
+        return (fixed_step(loop, profile, t, x, dt, method, batch_axis, split), k), None
+
+    def steps(x, k):
+        if not _fixed_target(loop):
+            return jax.lax.scan(inner, (x, k), jnp.arange(save_every))[0][0]
+        # one branch per block, not per step, on whether a step splits at a knot
+        # (`_evaluate._advance`)
+        ts = t0 + (k * save_every + jnp.arange(save_every)) * dt
+        has = _any(jnp.any(step_knots(profile, ts, dt)[:, 0] < dt), batch_axis)
+        return jax.lax.cond(
+            has, lambda y: jax.lax.scan(inner, (y, k), jnp.arange(save_every))[0][0],
+            lambda y: jax.lax.scan(lambda cj, j: inner(cj, j, False), (y, k),
+                                   jnp.arange(save_every))[0][0], x)
 
     def outer(x, k):
         if sampled(loop):  # noise and held commands: held over the steps they cover
@@ -717,7 +737,7 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
                                                        batch_axis),
                            lambda y, t: (*loop.curvature_at(t, y, profile), t))
             return x, x
-        (x, _), _ = jax.lax.scan(inner, (x, k), jnp.arange(save_every))
+        x = steps(x, k)
         return x, x
 
     _, xs = jax.lax.scan(outer, x0, jnp.arange(n_save))
