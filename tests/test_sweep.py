@@ -60,7 +60,10 @@ def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
     assert {"theta_0", "s1_0", "y1_0"} <= set(ds.coords)
     np.testing.assert_array_equal(np.unique(ds["theta_0"].values), [-2.0, 0.0, 2.0])
     np.testing.assert_array_equal(np.unique(ds["s1_0"].values), [-0.3, 0.3])
-    # independent: the same pairs through evaluate directly, one pair per profile row
+    # independent: the same pairs through evaluate directly, one pair per profile row. The
+    # sweep's chunks of 5 straddle the two profiles, these chunks of 18 hold one each, and
+    # a chunk of one profile gives the law its rows unbatched (`_evaluate._chunk_fn`): the
+    # same numbers to rounding, not bit for bit.
     problem = sw.build_problem(cfg, art)
     loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
                                pj.Plant.from_artifact(art), "kinematic")
@@ -68,7 +71,11 @@ def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
         got = ev.evaluate(loop, problem.profiles, problem.x0s, np.full(18, p),
                           problem.settings, chunk_size=18)
         for k in ev.METRICS:
-            np.testing.assert_array_equal(ds[k].values[p], got[k], err_msg=k)
+            if k in ("failed", "converged", "switches"):
+                np.testing.assert_array_equal(ds[k].values[p], got[k], err_msg=k)
+            else:
+                np.testing.assert_allclose(ds[k].values[p], got[k], rtol=1e-12, atol=1e-14,
+                                           err_msg=k)
         np.testing.assert_array_equal(ds["profile_c"].values[p],
                                       np.asarray(problem.profiles.c[p]))
     # flags and counts decode to floats, so that an unfinished pair can be NaN
