@@ -54,13 +54,13 @@ from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
 from ._integrate import (
-    _any,
     at_sample,
     curvature_at,
     fixed_step,
     fixed_step_at,
     held_steps,
     sampled,
+    split_at_knots,
     step_knots,
 )
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
@@ -288,25 +288,30 @@ class _Carry(eqx.Module):
 _PEEL_FIRST_STEP = {"kinematic": False, "dynamic": True, "actuator": True}
 
 
+def _block_times(k, settings: EvalSettings, dtype):
+    """The stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k [s]: the
+    steps' starts are the even ones (one formula, so that the stage rows and the knot rows
+    round the times alike)."""
+    half = settings.dt.astype(dtype) / 2
+    return (2 * k * settings.save_every + jnp.arange(2 * settings.save_every + 1)
+            ).astype(dtype) * half
+
+
 def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype,
                   timed: bool = False) -> Float[Array, "S 2"]:
-    """[c, ċ] at the stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k
-    (k = n_save gives sample n's time t_final as row 0); `timed`: rows [c, ċ, t], for a
-    perturbed loop, whose torque disturbance reads the time."""
-    half = settings.dt.astype(dtype) / 2
-    s = jnp.arange(2 * settings.save_every + 1)
-    ts = (2 * k * settings.save_every + s).astype(dtype) * half
+    """[c, ċ] at the stage times of block k (`_block_times`; k = n_save gives sample n's
+    time t_final as row 0); `timed`: rows [c, ċ, t], for a perturbed loop, whose torque
+    disturbance reads the time."""
+    ts = _block_times(k, settings, dtype)
     rows = curvature_at(profile, ts)
     return jnp.concatenate([rows, ts[:, None]], axis=1) if timed else rows
 
 
 def _block_knots(profile: CurvatureProfile, k, settings: EvalSettings, dtype
                  ) -> Float[Array, "n 4"]:
-    """`step_knots` of block k's save_every steps (their starts are the even rows of
-    `_block_stages`, computed with the same rounding)."""
-    half = settings.dt.astype(dtype) / 2
-    ts = (2 * k * settings.save_every + 2 * jnp.arange(settings.save_every)).astype(dtype) * half
-    return step_knots(profile, ts, settings.dt.astype(dtype))
+    """`step_knots` of block k's save_every steps."""
+    return step_knots(profile, _block_times(k, settings, dtype)[:-1:2],
+                      settings.dt.astype(dtype))
 
 
 def _timed(loop) -> bool:
@@ -356,90 +361,68 @@ def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
              profile: CurvatureProfile | None = None, batch_axis: str | None = None,
              knots=None) -> _Carry:
     """Block k: sample k at the block's start, then save_every RK4 steps on the block's
-    `stages` (S, 2) and `knots` (save_every, 4) (`_block_stages`, `_block_knots`); with a
-    designed target `stages` is None and the steps read `profile` at the state's s.
-    `batch_axis`: the vmap's axis name over the chunk (`fixed_step_at`).
+    `stages` (S, 2) and `knots` (save_every, 4) (`_block_stages`, `_block_knots`; None: no
+    step splits at a knot); with a designed target `stages` is None and the steps read
+    `profile` at the state's s. `batch_axis`: the vmap's axis name over the chunk
+    (`fixed_step_at`).
 
-    A block with a knot of c(t) inside one of its steps runs the steps that split there
-    (`_integrate._split_at_knot`); the others, nearly all, run steps without that branch:
-    a `lax.cond` per step cost about 20 % of the kinematic level's time, one per block
-    costs nothing measurable (README "RK4 across the knots of c(t)"). Under the chunk's
-    `vmap` the choice is made for the chunk (`_integrate._any`)."""
-    if stages is None:
-        return _designed_block(loop, settings, c, k, profile, batch_axis)
+    A block with a knot of c(t) inside one of its steps runs the steps that split there;
+    the others, nearly all, run steps without that branch (`_integrate.split_at_knots`: a
+    `lax.cond` per step cost about 20 % of the kinematic level's time, one per block
+    nothing measurable; README "RK4 across the knots of c(t)")."""
+    dtype = c.x.dtype
+    dt = settings.dt.astype(dtype)
+    se = settings.save_every
+    method = settings.method
+    if stages is None:  # each step reads c(s) of its state: data are the steps' start times
+        def step_on_profile(lp, y, t):
+            return fixed_step(lp, profile, t, y, dt, method, batch_axis)
+
+        def row_of_state(y, t):
+            return (*loop.curvature_at(t, y, profile), t)
+
+        return _run_block(loop, settings, c, k, (k * se + jnp.arange(se)).astype(dtype) * dt,
+                          step_on_profile, row_of_state, False)
+    # data: the rows t, t + dt/2, t + dt of each step ([c, ċ] or [c, ċ, t]) and its knot row
+    rows = stages[2 * np.arange(se)[:, None] + np.arange(3)]
+
+    def row(y, d):
+        st = d[0][0]
+        return st[0], st[1], (st[2] if st.shape[-1] > 2 else None)
+
+    def step(lp, y, d):
+        return fixed_step_at(lp, y, dt, d[0], method, batch_axis, d[1])
+
+    def run(cc, split):
+        return _run_block(loop, settings, cc, k, (rows, knots if split else None), step, row,
+                          _PEEL_FIRST_STEP[loop.level])
+
     if knots is None:
-        return _block(loop, settings, c, stages, k, batch_axis, None)
-    dt = settings.dt.astype(c.x.dtype)
-    has = _any(jnp.any(knots[:, 0] < dt), batch_axis)
-    return jax.lax.cond(has, lambda cc: _block(loop, settings, cc, stages, k, batch_axis, knots),
-                        lambda cc: _block(loop, settings, cc, stages, k, batch_axis, None), c)
+        return run(c, False)
+    return split_at_knots(knots, dt, batch_axis, run, c)
 
 
-def _block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k, batch_axis,
-           knots) -> _Carry:
-    """`_advance` of a loop that reads c(t) of the time; `knots` None: no step splits."""
+def _run_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k, data, step, row,
+               peel: bool) -> _Carry:
+    """`_advance`'s block k: sample k, then the steps `step(lp, y, d)` (one step of the loop
+    `lp` from state y) over `data` (leading axis save_every); `row(y, d)`: (c, ċ, t) at the
+    step's start; `peel` (static): the first step taken beside the sample
+    (`_PEEL_FIRST_STEP`)."""
     x = c.x
-    dtype = x.dtype
-    dt = settings.dt.astype(dtype)
-    se = settings.save_every
-
-    def knot(j):  # the knot row of step j, or None
-        return None if knots is None else knots[j]
-
+    dt = settings.dt.astype(x.dtype)
+    first = jax.tree.map(lambda a: a[0], data)
+    c0, rate0, t0 = row(x, first)
     if sampled(loop):  # noise or a zero-order hold: samples held over the steps
-        js = k * se + jnp.arange(se)
-        # rows t, t + dt/2, t + dt of each step, [c, ċ, t], and its knot
-        data = (stages[2 * np.arange(se)[:, None] + np.arange(3)],
-                jnp.zeros((se, 0), dtype) if knots is None else knots)
-        step = lambda lp, y, st: fixed_step_at(lp, y, dt, st[0], settings.method, batch_axis,  # noqa: E731
-                                               None if knots is None else st[1])
-        row = lambda y, st: (st[0][0, 0], st[0][0, 1], st[0][0, 2])  # noqa: E731
-        c0, rate0, t0 = row(x, jax.tree.map(lambda a: a[0], data))
         lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
         c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
-        x = held_steps(loop, x, dt, js, data, step, row)
-        return eqx.tree_at(lambda cc: cc.x, c, x)
-    c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
-    peel = _PEEL_FIRST_STEP[loop.level]
-    if peel:  # the first step beside the sample: its first stage is the sample's law
-        x = fixed_step_at(loop, x, dt, stages[:3], settings.method, batch_axis, knot(0))
-    # rows t, t + dt/2, t + dt of each (further) step, and its knot
-    rows = stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)]
-    if rows.shape[0]:
-        if knots is None:
-            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st, settings.method,
-                                                            batch_axis), None), x, rows)
-        else:
-            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st[0],
-                                                            settings.method, batch_axis,
-                                                            st[1]), None),
-                                x, (rows, knots[int(peel):]))
-    return eqx.tree_at(lambda cc: cc.x, c, x)
-
-
-def _designed_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k,
-                    profile: CurvatureProfile, batch_axis) -> _Carry:
-    """`_advance` with a designed target: c = c(s) of the state, read from `profile`."""
-    x = c.x
-    dtype = x.dtype
-    dt = settings.dt.astype(dtype)
-    se = settings.save_every
-    if sampled(loop):  # noise or a zero-order hold: samples held over the steps
-        js = k * se + jnp.arange(se)
-        data = js.astype(dtype) * dt  # the steps' start times
-        step = lambda lp, y, t: fixed_step(lp, profile, t, y, dt, settings.method, batch_axis)  # noqa: E501, E731
-        row = lambda y, t: (*loop.curvature_at(t, y, profile), t)  # noqa: E731
-        c0, rate0, t0 = row(x, data[0])
-        lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
-        c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
-        x = held_steps(loop, x, dt, js, data, step, row)
-        return eqx.tree_at(lambda cc: cc.x, c, x)
-    t0 = k * (se * dt)
-    c0, rate0 = loop.curvature_at(t0, x, profile)
+        js = k * settings.save_every + jnp.arange(settings.save_every)
+        return eqx.tree_at(lambda cc: cc.x, c, held_steps(loop, x, dt, js, data, step, row))
     c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
-    x, _ = jax.lax.scan(lambda y, j: (fixed_step(loop, profile, t0 + j * dt, y, dt,
-                                                 settings.method, batch_axis), None),
-                        x, jnp.arange(se))
+    if peel:  # the first step beside the sample: its first stage is the sample's law
+        x = step(loop, x, first)
+        data = jax.tree.map(lambda a: a[1:], data)
+    if settings.save_every > int(peel):
+        x, _ = jax.lax.scan(lambda y, d: (step(loop, y, d), None), x, data)
     return eqx.tree_at(lambda cc: cc.x, c, x)
 
 

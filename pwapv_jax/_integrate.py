@@ -447,6 +447,15 @@ def _any(pred, batch_axis):
     return jax.lax.psum(pred.astype(jnp.int32), batch_axis) > 0
 
 
+def split_at_knots(knots: Float[Array, "n 4"], dt, batch_axis, run, operand):
+    """`run(operand, True)` if one of a block of steps holds a knot of c(t) inside it
+    (`knots`: their rows of `step_knots`; under the vmap `batch_axis`: any member's),
+    else `run(operand, False)`: the steps split at a knot (`_split_at_knot`) only in the
+    blocks that have one, one `lax.cond` per block (per step it cost about 20 %)."""
+    has = _any(jnp.any(knots[:, 0] < dt), batch_axis)
+    return jax.lax.cond(has, lambda o: run(o, True), lambda o: run(o, False), operand)
+
+
 # Sub-steps of a step in which a switch of the pole is predicted or the PWAPV region changes
 # (`_exp_motor`), and the horizon (in steps) within which a predicted switch counts.
 SWITCH_SUBSTEPS = 4
@@ -717,16 +726,14 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
         return (fixed_step(loop, profile, t, x, dt, method, batch_axis, split), k), None
 
     def steps(x, k):
-        if not _fixed_target(loop):
-            return jax.lax.scan(inner, (x, k), jnp.arange(save_every))[0][0]
-        # one branch per block, not per step, on whether a step splits at a knot
-        # (`_evaluate._advance`)
+        def run(y, split):
+            return jax.lax.scan(lambda cj, j: inner(cj, j, split), (y, k),
+                                jnp.arange(save_every))[0][0]
+
+        if not _fixed_target(loop):  # its steps read c(s) of the state: no known knots
+            return run(x, True)
         ts = t0 + (k * save_every + jnp.arange(save_every)) * dt
-        has = _any(jnp.any(step_knots(profile, ts, dt)[:, 0] < dt), batch_axis)
-        return jax.lax.cond(
-            has, lambda y: jax.lax.scan(inner, (y, k), jnp.arange(save_every))[0][0],
-            lambda y: jax.lax.scan(lambda cj, j: inner(cj, j, False), (y, k),
-                                   jnp.arange(save_every))[0][0], x)
+        return split_at_knots(step_knots(profile, ts, dt), dt, batch_axis, run, x)
 
     def outer(x, k):
         if sampled(loop):  # noise and held commands: held over the steps they cover
