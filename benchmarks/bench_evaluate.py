@@ -10,7 +10,8 @@ gpu` without a GPU stops at once with a message saying so (exit code 2). On a GP
 the scale measurement only (section 4); `--scale-only` runs that section on any device.
 
 1. **Against scipy.** Trajectories/s of the batched actuator-level simulation (JAX, RK4 in
-   `lax.scan`, vmapped, chunks of `--chunk`) against a loop of
+   `lax.scan`, vmapped, chunks of `--chunk`; `--also dopri8:0.25` adds the 8th-order method
+   at that step, measured the same way in the same run) against a loop of
    `scipy.integrate.solve_ivp(method="LSODA")` over the same closed loop, written here in
    numpy (and checked against the JAX vector field). N = 4096 initial conditions, 200 s.
    scipy is timed on a subset (`--scipy-n`) and its per-trajectory rate is reported.
@@ -218,8 +219,9 @@ def gpus() -> list:
 
 
 def counted_cost(loop, settings, prof, batch, x0s, m):
-    """(flops, bytes) per trajectory of one RK4 step and one metric sample, and per chunk
-    of one block's curvature table, by XLA's cost analysis on `m` trajectories.
+    """(flops, bytes) per trajectory of one fixed step (`settings.method`) and one metric
+    sample, and per chunk of one block's curvature table, by XLA's cost analysis on `m`
+    trajectories.
 
     XLA's cost analysis counts a while loop's body once, so the pieces that the chunk repeats
     are counted on their own; inputs are built outside the counted code.
@@ -232,8 +234,8 @@ def counted_cost(loop, settings, prof, batch, x0s, m):
     xs = jax.vmap(lambda x0: ev.full_initial_state(loop, x0, prof))(jnp.asarray(x0s[:m]))
     stages = jnp.broadcast_to(ev._block_stages(prof, 0, settings, jnp.float64),
                               (m, 2 * settings.save_every + 1, 2))
-    step = cost_of(jax.vmap(lambda x, st: _integrate._rk4_step_at(loop, x, settings.dt, st[:3])),
-                   xs, stages)
+    step = cost_of(jax.vmap(lambda x, st: _integrate.fixed_step_at(loop, x, settings.dt, st[:3],
+                                                                   settings.method)), xs, stages)
     sample = cost_of(jax.vmap(lambda x, st: ev._sample(loop, settings, x, st[0, 0],
                                                        st[0, 1])), xs, stages)
     table = cost_of(lambda pb: jax.vmap(lambda t, c: ev._block_stages(
@@ -336,6 +338,102 @@ def before_after(rev, loop, prof, x0s, args, reps=3):
     ]
 
 
+def method_and_step(text: str):
+    """("dopri8", 0.25) from "dopri8:0.25" (`--also`)."""
+    method, _, dt = text.partition(":")
+    try:
+        step = float(dt)
+    except ValueError:
+        step = math.nan
+    if method not in ("rk4", "dopri8") or not (math.isfinite(step) and step > 0):
+        raise argparse.ArgumentTypeError(f"expected METHOD:DT with METHOD rk4 or dopri8 and "
+                                         f"DT > 0 [s], found {text!r}")
+    return method, step
+
+
+def against_scipy(args, loop, prof, x0s, nl, mesh, method, dt):
+    """Rows of sections 1 and 2 for the fixed-step `method` at step `dt` [s]: its error on
+    the subset, LSODA at matched accuracy, the batched JAX rate (sharded and on one device),
+    and its FLOP/s against the Horner ceiling."""
+    name = {"rk4": "RK4", "dopri8": "dopri8"}[method]
+    sub = args.scipy_n
+    refs, fixed_err = [], 0.0
+    t_eval = np.linspace(0.0, T_FINAL, 201)
+    for b in range(sub):
+        ref = pj.simulate(loop, prof, jnp.asarray(x0s[b]), T_FINAL, dt_save=1.0,
+                          rtol=1e-10, atol=1e-12, max_steps=2_000_000)
+        fast = pj.simulate(loop, prof, jnp.asarray(x0s[b]), T_FINAL, dt_save=1.0,
+                           method=method, dt=dt)
+        refs.append(np.asarray(ref.x))
+        fixed_err = max(fixed_err, float(np.abs(np.asarray(fast.x) - refs[-1])[:, -3:].max()))
+    chosen = None
+    for tol in LADDER:
+        err, spent = 0.0, 0.0
+        for b in range(sub):
+            x = np.asarray(loop.initial_state(jnp.asarray(x0s[b]), prof))
+            t0 = time.perf_counter()
+            ys = nl.solve(x, T_FINAL, t_eval, tol)
+            spent += time.perf_counter() - t0
+            err = max(err, float(np.abs(ys - refs[b])[:, -3:].max()))
+        chosen = (tol, err, spent)
+        if err <= fixed_err:
+            break
+    tol, lsoda_err, lsoda_time = chosen
+    scipy_rate = sub / lsoda_time
+
+    settings = ev.EvalSettings.make(T_FINAL, dt, 0.5, method=method)
+    batch = ev.stack_profiles([prof])
+    pidx = np.zeros(args.n, int)
+
+    def run_jax(m):
+        ev.evaluate(loop, batch, x0s[: args.chunk], pidx[: args.chunk], settings,
+                    chunk_size=args.chunk, mesh=m)  # compile
+        return timed(lambda: ev.evaluate(loop, batch, x0s, pidx, settings,
+                                         chunk_size=args.chunk, mesh=m))[1]
+
+    jax_time = run_jax(mesh)
+    one_time = run_jax(None) if mesh is not None else jax_time
+    jax_rate, one_rate = args.n / jax_time, args.n / one_time
+    n_dev = len(jax.devices())
+    rows = [(f"actuator level, JAX {name} dt = {dt:g} s, chunks of {args.chunk} sharded "
+             f"over {n_dev} CPU devices, N = {args.n}, 200 s", f"{jax_rate:,.1f} traj/s",
+             f"{jax_time:.1f} s; max kinematic error {fixed_err:.2e}")]
+    if mesh is not None:
+        rows.append((f"actuator level, {name} dt = {dt:g} s on 1 device (about one core)",
+                     f"{one_rate:,.1f} traj/s", f"{one_time:.1f} s"))
+    rows.append((f"actuator level, scipy LSODA (rtol {tol:g}, atol {tol * 1e-2:g}), loop over "
+                 f"{sub} of the N (one process)", f"{scipy_rate:,.2f} traj/s",
+                 f"{lsoda_time / sub:.2f} s per trajectory; max kinematic error "
+                 f"{lsoda_err:.2e}"))
+    matched = lsoda_err <= fixed_err
+    rows.append((f"{name} dt = {dt:g} s: speed-up at matched accuracy (JAX on all devices / "
+                 f"the scipy loop)", f"{jax_rate / scipy_rate:,.0f}x",
+                 "target >= 100x; >= 200x at dt = 0.02 s (issue 14)" if matched else
+                 f"NOT matched: LSODA's tightest tolerance is less accurate than {name}, so "
+                 f"this is a lower bound"))
+    if mesh is not None:
+        rows.append((f"speed-up per core (JAX on 1 device / the scipy loop; a scipy loop "
+                     f"spread over {n_dev} processes would be at most {n_dev}x faster)",
+                     f"{one_rate / scipy_rate:,.0f}x", ""))
+
+    # FLOP/s of the batched run above, against the machine
+    step, sample, table = counted_cost(loop, settings, prof, batch, x0s, args.chunk)
+    step, sample, table = step[0], sample[0], table[0]
+    n_steps = settings.n_save * settings.save_every
+    n_chunks = -(-args.n // args.chunk)
+    flops = (args.n * (step * n_steps + sample * (settings.n_save + 1))
+             + n_chunks * table * settings.n_save)
+    ceiling = horner_gflops(mesh=mesh)
+    achieved = flops / jax_time / 1e9
+    rows.append((f"achieved FLOP/s of that run on {n_dev} devices (XLA cost analysis / time)",
+                 f"{achieved:.2f} GFLOP/s",
+                 f"{flops:.3g} flops: {step:.0f} per {name} step and trajectory x {n_steps} "
+                 f"steps x {args.n} trajectories, plus samples"))
+    rows.append((f"fused-elementwise ceiling (Horner deg 64, 2^22 f64, over {n_dev} devices)",
+                 f"{ceiling:.2f} GFLOP/s", f"achieved = {100 * achieved / ceiling:.1f} % of it"))
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
@@ -346,6 +444,9 @@ def main(argv=None):
     ap.add_argument("--chunk", type=int, default=None,
                     help="actuator-level chunk size (default 1024; 2^17 on a GPU)")
     ap.add_argument("--dt", type=float, default=0.05, help="RK4 step at the actuator level")
+    ap.add_argument("--also", metavar="METHOD:DT", type=method_and_step, nargs="*", default=[],
+                    help="also measure section 1 and 2 with these fixed-step methods and steps "
+                         "in the same run, e.g. dopri8:0.25")
     ap.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto",
                     help="gpu: the scale run of 1e6 trajectories (section 4); auto: gpu if "
                          "JAX sees one")
@@ -400,82 +501,8 @@ def main(argv=None):
         want = np.asarray(loop.vector_field(t, jnp.asarray(x), prof))
         np.testing.assert_allclose(nl.f(t, x), want, rtol=1e-9, atol=1e-12)
 
-    # -- accuracy on the subset, against diffrax Tsit5 at rtol 1e-10
-    sub = args.scipy_n
-    refs, rk4_err = [], 0.0
-    t_eval = np.linspace(0.0, T_FINAL, 201)
-    for b in range(sub):
-        ref = pj.simulate(loop, prof, jnp.asarray(x0s[b]), T_FINAL, dt_save=1.0,
-                          rtol=1e-10, atol=1e-12, max_steps=2_000_000)
-        fast = pj.simulate(loop, prof, jnp.asarray(x0s[b]), T_FINAL, dt_save=1.0,
-                           method="rk4", dt=args.dt)
-        refs.append(np.asarray(ref.x))
-        rk4_err = max(rk4_err, float(np.abs(np.asarray(fast.x) - refs[-1])[:, -3:].max()))
-    chosen = None
-    for tol in LADDER:
-        err, spent = 0.0, 0.0
-        for b in range(sub):
-            x = np.asarray(loop.initial_state(jnp.asarray(x0s[b]), prof))
-            t0 = time.perf_counter()
-            ys = nl.solve(x, T_FINAL, t_eval, tol)
-            spent += time.perf_counter() - t0
-            err = max(err, float(np.abs(ys - refs[b])[:, -3:].max()))
-        chosen = (tol, err, spent)
-        if err <= rk4_err:
-            break
-    tol, lsoda_err, lsoda_time = chosen
-    scipy_rate = sub / lsoda_time
-
-    # -- JAX batched, actuator level
-    settings = ev.EvalSettings.make(T_FINAL, args.dt, 0.5)
-    batch = ev.stack_profiles([prof])
-    pidx = np.zeros(args.n, int)
-    def run_jax(m):
-        ev.evaluate(loop, batch, x0s[: args.chunk], pidx[: args.chunk], settings,
-                    chunk_size=args.chunk, mesh=m)  # compile
-        return timed(lambda: ev.evaluate(loop, batch, x0s, pidx, settings,
-                                         chunk_size=args.chunk, mesh=m))[1]
-
-    jax_time = run_jax(mesh)
-    one_time = run_jax(None) if mesh is not None else jax_time
-    jax_rate, one_rate = args.n / jax_time, args.n / one_time
-    n_dev = len(jax.devices())
-    rows.append((f"actuator level, JAX RK4 dt = {args.dt:g} s, chunks of {args.chunk} sharded "
-                 f"over {n_dev} CPU devices, N = {args.n}, 200 s", f"{jax_rate:,.1f} traj/s",
-                 f"{jax_time:.1f} s; max kinematic error {rk4_err:.2e}"))
-    if mesh is not None:
-        rows.append(("actuator level, the same on 1 device (about one core)",
-                     f"{one_rate:,.1f} traj/s", f"{one_time:.1f} s"))
-    rows.append((f"actuator level, scipy LSODA (rtol {tol:g}, atol {tol * 1e-2:g}), loop over "
-                 f"{sub} of the N (one process)", f"{scipy_rate:,.2f} traj/s",
-                 f"{lsoda_time / sub:.2f} s per trajectory; max kinematic error "
-                 f"{lsoda_err:.2e}"))
-    matched = lsoda_err <= rk4_err
-    rows.append(("speed-up at matched accuracy (JAX on all devices / the scipy loop)",
-                 f"{jax_rate / scipy_rate:,.0f}x",
-                 "target >= 100x; >= 200x at dt = 0.02 s (issue 14)" if matched else
-                 "NOT matched: LSODA's tightest tolerance is less accurate than RK4, so this "
-                 "is a lower bound"))
-    if mesh is not None:
-        rows.append((f"speed-up per core (JAX on 1 device / the scipy loop; a scipy loop "
-                     f"spread over {n_dev} processes would be at most {n_dev}x faster)",
-                     f"{one_rate / scipy_rate:,.0f}x", ""))
-
-    # -- FLOP/s of the batched run above, against the machine
-    step, sample, table = counted_cost(loop, settings, prof, batch, x0s, args.chunk)
-    step, sample, table = step[0], sample[0], table[0]
-    n_steps = settings.n_save * settings.save_every
-    n_chunks = -(-args.n // args.chunk)
-    flops = (args.n * (step * n_steps + sample * (settings.n_save + 1))
-             + n_chunks * table * settings.n_save)
-    ceiling = horner_gflops(mesh=mesh)
-    achieved = flops / jax_time / 1e9
-    rows.append((f"achieved FLOP/s of that run on {n_dev} devices (XLA cost analysis / time)",
-                 f"{achieved:.2f} GFLOP/s",
-                 f"{flops:.3g} flops: {step:.0f} per RK4 step and trajectory x {n_steps} "
-                 f"steps x {args.n} trajectories, plus samples"))
-    rows.append((f"fused-elementwise ceiling (Horner deg 64, 2^22 f64, over {n_dev} devices)",
-                 f"{ceiling:.2f} GFLOP/s", f"achieved = {100 * achieved / ceiling:.1f} % of it"))
+    for method, dt in [("rk4", args.dt), *args.also]:
+        rows.extend(against_scipy(args, loop, prof, x0s, nl, mesh, method, dt))
 
     # -- large kinematic run
     kin = pj.ClosedLoop.build(ctl, plant, "kinematic")

@@ -22,7 +22,6 @@ from pwapv_contract import (
     divides,
     limit_value,
     load_artifact,
-    RK4_REAL_STABILITY,
     state_bound,
     state_bound_text,
 )
@@ -142,9 +141,9 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
     check_memory(samples * BYTES_PER_SAMPLE, f"--t-final {t_final:g} s / --dt-save "
                  f"{dt_save:g} s = {samples:.3g} output samples", max_memory,
                  hint="raise --dt-save or shorten --t-final")
-    if (getattr(args, "integrator", None) or "tsit5") == "rk4":
+    if (getattr(args, "integrator", None) or "tsit5") != "tsit5":
         if divides(dt, dt_save) is None:  # checked here too, so that it fails before loading
-            raise InputError(f"--dt: expected an RK4 step that divides --dt-save = "
+            raise InputError(f"--dt: expected a fixed step that divides --dt-save = "
                              f"{dt_save:g} s, found {dt:g} s")
         check_steps(t_final / dt, f"--t-final {t_final:g} s / --dt {dt:g} s", max_steps,
                     hint="raise --dt or shorten --t-final")
@@ -194,13 +193,16 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
     except ArtifactError as err:  # the loader checks the format; this, the numbers
         raise ArtifactError(f"--controller '{args.controller}': {err}") from None
     plant = loop.plant
-    if loop.saturate and req.integrator == "rk4":  # --saturation or --dead-zone
+    if loop.saturate and req.integrator in ("rk4", "dopri8"):  # --saturation or --dead-zone
         # While a voltage is clipped, R_a·i is no longer cancelled: the electrical pole
-        # −R_a/L_a returns, and explicit RK4 is stable only for dt·R_a/L_a ≤ 2.785.
+        # −R_a/L_a returns, and an explicit method is stable only for dt·R_a/L_a within its
+        # real stability interval (2.785 for RK4).
         pole = float(plant.R_a / plant.L_a)
-        if req.dt * pole > RK4_REAL_STABILITY:
+        bound = pj.real_stability(req.integrator)
+        if req.dt * pole > bound:
             warn(f"with --saturation the motor pole −R_a/L_a = {-pole:.3g} 1/s is not "
-                 f"cancelled while clipping; RK4 needs dt < {RK4_REAL_STABILITY / pole:.2g} s "
+                 f"cancelled while clipping; {req.integrator.upper()} needs dt < "
+                 f"{bound / pole:.2g} s "
                  f"(dt = {req.dt:g}); consider --integrator exp-motor")
     return profile, artifact, loop
 
@@ -211,7 +213,7 @@ def _integrate(req: SimulateRequest, loop, profile):
     traj = pj.simulate(loop, profile, jnp.asarray(req.x0), req.t_final,
                        dt_save=req.dt_save, method=req.integrator, dt=req.dt)
     if not bool(traj.success):
-        why = ("non-finite state" if req.integrator == "rk4" else
+        why = ("non-finite state" if req.integrator != "tsit5" else
                "step budget exhausted, typically because the state slides along a region "
                "facet, where the discontinuous field makes adaptive steps collapse, or a "
                "non-finite state")
@@ -264,7 +266,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     **Arguments** (from the parser): `controller` artifact path, `profile` JSON path, `level`,
     `x0`, `t_final` [s], `derivatives`, `out` npz path (must end in .npz), and optionally
     `force` (overwrite `out`), `require_certified`, `saturation` [V], `dead_zone` [V],
-    `integrator` ("tsit5", "rk4" or "exp-motor"), `dt` [s] (fixed step), `dt_save` [s],
+    `integrator` ("tsit5", "rk4", "exp-motor" or "dopri8"), `dt` [s] (fixed step), `dt_save` [s],
     `k_vel` and `k_torque` [1/s] (backstepping gains; None means the thesis's α/2),
     `verbosity` (-1, 0, 1).
 

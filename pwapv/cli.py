@@ -168,11 +168,14 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dead-zone", type=float, default=None, metavar="VOLTS",
                    help="symmetric dead-zone of width VOLTS on each motor voltage: no output "
                         "for |V| <= VOLTS, then V -/+ VOLTS (actuator level; off by default)")
-    p.add_argument("--integrator", choices=("tsit5", "rk4", "exp-motor"), default="tsit5",
-                   help="adaptive diffrax Tsit5 (reference), fixed-step RK4, or fixed-step "
+    p.add_argument("--integrator", choices=("tsit5", "rk4", "exp-motor", "dopri8"),
+                   default="tsit5",
+                   help="adaptive diffrax Tsit5 (reference), fixed-step RK4, fixed-step "
                         "exp-motor (actuator level: exact motor pole while a voltage is "
-                        "clipped, so dt = 0.01 s works with --saturation)")
-    p.add_argument("--dt", type=float, default=0.01, help="fixed step [s] (rk4, exp-motor)")
+                        "clipped, so dt = 0.01 s works with --saturation), or fixed-step "
+                        "8th-order dopri8 (13 field evaluations a step, for large steps)")
+    p.add_argument("--dt", type=float, default=0.01,
+                   help="fixed step [s] (rk4, exp-motor, dopri8)")
     p.add_argument("--dt-save", type=float, default=0.1,
                    help="sampling interval of the output [s]")
     p.add_argument("--k-vel", type=float, default=None, metavar="GAIN",

@@ -58,6 +58,7 @@ from ._integrate import (
     curvature_at,
     fixed_step,
     fixed_step_at,
+    FIXED_STEP_METHODS,
     held_steps,
     sampled,
     split_at_knots,
@@ -92,7 +93,8 @@ class EvalSettings(eqx.Module):
     - `window`: () the tolerance must hold over [t_final − window, t_final] [s].
     - `n_save` (static): number of metric samples after t = 0.
     - `save_every` (static): RK4 steps between samples (dt_save = save_every·dt).
-    - `method` (static): the fixed-step method, "rk4" or "exp-motor" (`_integrate`).
+    - `method` (static): the fixed-step method, "rk4", "exp-motor" or "dopri8"
+      (`_integrate.FIXED_STEP_METHODS`).
     - `include_s1` (static): whether s1 must settle too (it cannot shrink on straight segments
       when behind the target; see findings, so the strict definition is a choice); default
       `_metrics.INCLUDE_S1`.
@@ -112,6 +114,9 @@ class EvalSettings(eqx.Module):
             if jnp.shape(getattr(self, name)) != ():
                 raise ValueError(f"EvalSettings.{name}: expected a scalar, found shape "
                                  f"{jnp.shape(getattr(self, name))}")
+        if self.method not in FIXED_STEP_METHODS:
+            raise ValueError(f"EvalSettings.method: expected one of "
+                             f"{', '.join(FIXED_STEP_METHODS)}, found {self.method!r}")
         if self.n_save < 1 or self.save_every < 1:
             raise ValueError(f"EvalSettings: expected n_save >= 1 and save_every >= 1, found "
                              f"{self.n_save} and {self.save_every}")

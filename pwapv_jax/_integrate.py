@@ -1,5 +1,11 @@
-"""Integrators for one closed-loop trajectory: diffrax Tsit5 (reference) and two fixed-step
-methods in `lax.scan`, RK4 and the exponential "exp-motor".
+"""Integrators for one closed-loop trajectory: diffrax Tsit5 (reference) and three fixed-step
+methods in `lax.scan`, RK4, the exponential "exp-motor" and the 8th-order "dopri8".
+
+"dopri8" is the 8th-order solution of Prince & Dormand's RK8(7)13M (diffrax's `Dopri8`
+tableau) at a fixed step: 13 field evaluations a step against RK4's 4, for a step several
+times larger at the same error where the field is smooth between knots of c(t) (README
+"Evaluation speed"). Like RK4 it splits a step at a knot (`_split_at_knot`); region facets
+and voltage clips still cost it an error of order dt.
 
 All take a single initial state and profile; batch with `jax.vmap` at the call site. All are
 jit-compatible; their numbers of steps are static.
@@ -19,6 +25,8 @@ facet already does for RK4), which the measurement in README.md bounds.
 """
 
 import dataclasses
+import functools
+import math
 
 import equinox as eqx
 import jax
@@ -190,6 +198,94 @@ def step_knots(profile: CurvatureProfile, ts: Times, dt) -> Float[Array, "T 4"]:
     t_k = jnp.where(has, jnp.min(jnp.where(inside, knots, jnp.inf), axis=1), ts + dt)
     tau = jnp.where(has, t_k - ts, dt)
     return jnp.concatenate([tau[:, None], curvature_at(profile, t_k), t_k[:, None]], axis=1)
+
+
+@functools.cache
+def _tableau(method: str) -> tuple:
+    """(c, a, b) of the explicit Runge–Kutta `method`, as Python floats (trace-time
+    constants), with the stages no output needs dropped (None): "rk4" the classical method,
+    "dopri8" the 8th-order solution of Prince & Dormand's RK8(7)13M (1981) as diffrax's
+    `Dopri8` holds it (its 14th stage, the first of the next step, is not needed: 13 field
+    evaluations per step)."""
+    if method == "rk4":
+        c, a, b = (0.0, 0.5, 0.5, 1.0), ((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)), (1, 2, 2, 1)
+        return c, a, tuple(w / 6 for w in b)
+    import diffrax  # only when used: it adds seconds to `import pwapv_jax`
+
+    tab = diffrax.Dopri8.tableau
+    c = (0.0, *map(float, tab.c))
+    a = [tuple(map(float, row)) for row in tab.a_lower]
+    b = tuple(map(float, tab.b_sol))
+    need = [bj != 0 for bj in b]
+    for i in range(len(c) - 1, 0, -1):  # a stage is needed if an output or a needed stage reads it
+        if need[i]:
+            for j, aij in enumerate(a[i - 1]):
+                need[j] = need[j] or aij != 0
+    return c, tuple(row if need[i + 1] else None for i, row in enumerate(a)), b
+
+
+def real_stability(method: str) -> float:
+    """The real stability interval of the explicit `method` ("rk4", "dopri8"): the largest
+    x such that |R(−y)| ≤ 1 for all y in [0, x], R(z) = 1 + z·bᵀ(I − zA)⁻¹1 its stability
+    function, to 4 significant figures rounded down (2.785 for RK4; a real pole λ needs
+    dt·λ ≤ x)."""
+    c, a, b = _tableau(method)
+    s = len(c)
+    A = np.zeros((s, s))
+    for i, row in enumerate(a):
+        if row is not None:
+            A[i + 1, : len(row)] = row
+    ys = np.linspace(0.0, 20.0, 200_001)[1:]
+    # explicit: (I − zA)⁻¹1 = Σ_k (zA)^k 1, finite (A is strictly lower triangular)
+    terms, v = [], np.ones(s)
+    for _ in range(s):
+        terms.append(np.asarray(b) @ v)
+        v = A @ v
+    R = 1.0 + sum(t * (-ys) ** (k + 1) for k, t in enumerate(terms))
+    bad = np.abs(R) > 1.0 + 1e-12
+    edge = float(ys[np.argmax(bad) - 1] if bad.any() else ys[-1])
+    # 4 significant figures, rounded down (inside the interval): 2.785 for RK4
+    scale = 10.0 ** (math.floor(math.log10(edge)) - 3)
+    return math.floor(edge / scale) * scale
+
+
+def _explicit_rk(f, x: State, h, method: str, k1: State | None = None) -> State:
+    """One step of the explicit Runge–Kutta `method` (`_tableau`) of `f(y, θ)`, the field at
+    the fraction θ ∈ [0, 1] of the step, from `x` over `h` [s]; `k1`: f(x, 0) if computed."""
+    c, a, b = _tableau(method)
+    ks = [f(x, 0.0) if k1 is None else k1]
+    for i in range(1, len(c)):
+        row = a[i - 1]
+        if row is None:  # no output reads this stage
+            ks.append(None)
+            continue
+        incr = sum(aij * ks[j] for j, aij in enumerate(row) if aij != 0)
+        ks.append(f(x + h * incr, c[i]))
+    return x + h * sum(bj * ks[j] for j, bj in enumerate(b) if bj != 0)
+
+
+def _tableau_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
+                     knot: Float[Array, " 4"] | None, batch_axis: str | None,
+                     method: str) -> State:
+    """One step of the explicit `method` ("dopri8") of `loop.field`, on the stage rows of
+    `_rk4_step_at`: between knots c(t) is linear, so c at a stage is the row at t plus the
+    step's slope (the midpoint row's ċ) times the stage's offset; the first stage reads the
+    row at t itself (as RK4's, and as a metric sample at t: XLA computes the law once for
+    both). Split at a knot inside the step (`_split_at_knot`)."""
+    timed = stages.shape[-1] > 2
+
+    def step_on(y, h, rows, first=False):
+        c0, slope = rows[0, 0], rows[1, 1]
+
+        def f(yy, theta):
+            if theta == 0.0:
+                return loop.field(yy, c0, rows[0, 1], *_row_time(rows[0]))
+            return loop.field(yy, c0 + (theta * h) * slope, slope,
+                              *((rows[0, 2] + theta * h,) if timed else ()))
+
+        return _explicit_rk(f, y, h, method)
+
+    return _split_at_knot(step_on, x, dt, stages, knot, batch_axis)
 
 
 def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
@@ -637,7 +733,7 @@ def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=
 
 
 # The fixed-step methods: name -> (step at [c, ċ] stage rows, step reading the profile).
-FIXED_STEP_METHODS = ("rk4", "exp-motor")
+FIXED_STEP_METHODS = ("rk4", "exp-motor", "dopri8")
 
 
 def check_fixed_method(method: str, loop) -> None:
@@ -659,7 +755,7 @@ def check_fixed_method(method: str, loop) -> None:
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
                   method: str = "rk4", batch_axis: str | None = None,
                   knot: Float[Array, " 4"] | None = None) -> State:
-    """One fixed step of `method` ("rk4" or "exp-motor") given [c, ċ] at the stage times.
+    """One fixed step of `method` ("rk4", "exp-motor" or "dopri8") given [c, ċ] at the stage times.
 
     `batch_axis`: the `axis_name` of the `jax.vmap` over trajectories this step runs under,
     if any; the branches of a step (exp-motor's, RK4's split at a knot) are then taken for
@@ -668,17 +764,19 @@ def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
     there, `_split_at_knot`)."""
     if method == "exp-motor":
         return _exp_step_at(loop, x, dt, stages, batch_axis, knot)
-    return _rk4_step_at(loop, x, dt, stages, knot, batch_axis)
+    if method == "rk4":
+        return _rk4_step_at(loop, x, dt, stages, knot, batch_axis)
+    return _tableau_step_at(loop, x, dt, stages, knot, batch_axis, method)
 
 
 def fixed_step(loop, profile: CurvatureProfile, t, x, dt, method: str = "rk4",
                batch_axis: str | None = None, split: bool = True) -> State:
-    """One fixed step of `method` ("rk4" or "exp-motor") at time `t` [s] on `profile`
+    """One fixed step of `method` ("rk4", "exp-motor" or "dopri8") at time `t` [s] on `profile`
     (`batch_axis`: as `fixed_step_at`; `split` (static): split the step at a knot of c(t)
     inside it, `_split_at_knot`; False for a step known to hold none)."""
     if method == "exp-motor":
         return _exp_step(loop, profile, t, x, dt, batch_axis, split)
-    return _rk4_step(loop, profile, t, x, dt, batch_axis, split)
+    return _rk4_step(loop, profile, t, x, dt, batch_axis, split, method)
 
 
 def _rows_and_knot(profile: CurvatureProfile, t, dt, split: bool):
@@ -689,14 +787,19 @@ def _rows_and_knot(profile: CurvatureProfile, t, dt, split: bool):
     return rows, (step_knots(profile, ts[:1], dt)[0] if split else None)
 
 
-def _rk4_step(loop, profile: CurvatureProfile, t, x, dt, batch_axis=None, split=True) -> State:
-    """One RK4 step of `loop.vector_field(t, x, profile)` (any loop, e.g. the baseline's,
-    whose curvature depends on its state); with c(t) of the time, that of `_rk4_step_at`
-    on the profile's rows at t, t + dt/2, t + dt, split at a knot inside the step."""
+def _rk4_step(loop, profile: CurvatureProfile, t, x, dt, batch_axis=None, split=True,
+              method: str = "rk4") -> State:
+    """One step of the explicit `method` ("rk4", "dopri8") of `loop.vector_field(t, x,
+    profile)` (any loop, e.g. the baseline's, whose curvature depends on its state); with
+    c(t) of the time, that of `fixed_step_at` on the profile's rows at t, t + dt/2, t + dt,
+    split at a knot inside the step."""
     if _fixed_target(loop):
         rows, knot = _rows_and_knot(profile, t, dt, split)
-        return _rk4_step_at(loop, x, dt, rows, knot, batch_axis)
-    return _rk4(lambda y, s: loop.vector_field(s, y, profile), x, dt, (t, t + dt / 2, t + dt))
+        return fixed_step_at(loop, x, dt, rows, method, batch_axis, knot)
+    if method == "rk4":
+        return _rk4(lambda y, s: loop.vector_field(s, y, profile), x, dt,
+                    (t, t + dt / 2, t + dt))
+    return _explicit_rk(lambda y, th: loop.vector_field(t + th * dt, y, profile), x, dt, method)
 
 
 def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float, dt: float,
@@ -711,7 +814,8 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
     - `n_save` (static): number of samples after the initial one.
     - `save_every` (static): steps between samples; samples are t0 + k·save_every·dt,
       k = 0..n_save.
-    - `method` (static): "rk4" or "exp-motor" (`FIXED_STEP_METHODS`, module docstring).
+    - `method` (static): "rk4", "exp-motor" or "dopri8" (`FIXED_STEP_METHODS`, module
+      docstring).
     - `batch_axis` (static): the `axis_name` of a `jax.vmap` over trajectories this runs
       under (`fixed_step_at`): with it a batch of exp-motor runs pays for the sub-steps of
       a switching step only in the steps where some member switches, and a batch over
@@ -764,8 +868,9 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
     - `x0`: (3,) kinematic initial error or a full (N,) state (see
       `ClosedLoop.initial_state`).
     - `t_final`: final time [s]; `dt_save`: sampling interval of the output [s].
-    - `method`: "tsit5" (reference, adaptive), "rk4" or "exp-motor" (fixed step `dt`, which
-      must divide `dt_save`; "exp-motor" only at the actuator level, module docstring).
+    - `method`: "tsit5" (reference, adaptive), "rk4", "exp-motor" or "dopri8" (fixed step
+      `dt`, which must divide `dt_save`; "exp-motor" only at the actuator level, module
+      docstring).
     """
     if not t_final > t0:
         raise ValueError(f"simulate: expected t_final > t0 = {t0}, found {t_final}")
@@ -776,8 +881,8 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
     if sampled(loop):
         if method not in FIXED_STEP_METHODS:
             raise ValueError(f"simulate: a loop with measurement noise or digital control "
-                             f"holds samples over fixed steps: expected method 'rk4' or "
-                             f"'exp-motor', found {method!r}")
+                             f"holds samples over fixed steps: expected method 'rk4', 'exp-motor' "
+                             f"or 'dopri8', found {method!r}")
         check_sampling(loop.perturbation, dt, dt_save)
     if method == "tsit5":
         ts = jnp.asarray(np.linspace(t0, t_final, n_save + 1))
@@ -787,7 +892,7 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
         check_fixed_method(method, loop)
         return _rk4_jit(loop, profile, x0, t0, dt, n_save, contract.save_every(dt, dt_save),
                         method)
-    raise ValueError(f"simulate: expected method 'tsit5', 'rk4' or 'exp-motor', found "
+    raise ValueError(f"simulate: expected method 'tsit5', 'rk4', 'exp-motor' or 'dopri8', found "
                      f"{method!r}")
 
 

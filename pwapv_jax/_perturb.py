@@ -270,8 +270,8 @@ class Perturbation(eqx.Module):
             return x
         if self.held_noise is None:
             raise ValueError("a loop with measurement noise needs a fixed-step integrator "
-                             "(method 'rk4' or 'exp-motor'), which holds each noise sample "
-                             "over whole steps; found none held (an adaptive method?)")
+                             "(method 'rk4', 'exp-motor' or 'dopri8'), which holds each noise "
+                             "sample over whole steps; found none held (an adaptive method?)")
         return x + self.held_noise.astype(x.dtype)
 
     def command(self) -> tuple[Array, Scalar]:
@@ -282,7 +282,7 @@ class Perturbation(eqx.Module):
         """
         if self.held_command is None:
             raise ValueError("a loop with digital control (control_rate) needs a fixed-step "
-                             "integrator (method 'rk4' or 'exp-motor'), which holds the "
+                             "integrator (method 'rk4', 'exp-motor' or 'dopri8'), which holds the "
                              "command; found none held (an adaptive method?)")
         return self.held_command[:-1], self.held_command[-1]
 

@@ -50,7 +50,6 @@ from pwapv_contract import (
     one_of,
     read_config,
     REQUIRED,
-    RK4_REAL_STABILITY,
     Rule,
     Schema,
     state_bound,
@@ -59,7 +58,7 @@ from pwapv_contract import (
 from pwapv_contract._lock import atomic_output, hold_output, temp_path
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
-from ._integrate import FIXED_STEP_METHODS
+from ._integrate import FIXED_STEP_METHODS, real_stability
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
 from ._paths import MAX_CURVATURE
 from ._perturb import (
@@ -227,7 +226,8 @@ SCHEMA = Schema("sweep config", {
         "soeanto_k1": declare("number", above(0, "must be a positive gain [1/s]"), default=1.0,
                           unit="1/s", doc="the baseline's k1"),
         "integrator": declare("string", one_of(FIXED_STEP_METHODS), default="rk4",
-                              doc="the fixed-step method (exp-motor: actuator level)"),
+                              doc="the fixed-step method (exp-motor: actuator level; dopri8: 8th "
+                                  "order, 13 evaluations a step)"),
         "dead_zone": declare("number", Rule(lambda v: v >= 0, "must be a width >= 0 V"),
                              default=ABSENT, unit="V", doc="the voltages' symmetric dead-zone"),
     },
@@ -306,8 +306,8 @@ class SweepConfig:
         # both laws share the voltage layer and the actuator model (issue 13)
         if s["integrator"] == "exp-motor" and s["level"] != "actuator":
             raise _err("simulation", "integrator", s["integrator"],
-                       "must be \"rk4\" unless level = \"actuator\" (exp-motor integrates "
-                       "the motor currents)")
+                       "must be \"rk4\" or \"dopri8\" unless level = \"actuator\" "
+                       "(exp-motor integrates the motor currents)")
         if "dead_zone" in s and s["level"] != "actuator":
             raise _err("simulation", "dead_zone", s["dead_zone"],
                        "must not be given unless level = \"actuator\" (voltages exist only "
@@ -587,14 +587,15 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
 
     s, c, ic, p = cfg.simulation, cfg.convergence, cfg.initial_conditions, cfg.profiles
     plant = Plant.from_artifact(artifact)
-    if ("saturation" in s or s.get("dead_zone")) and s["integrator"] == "rk4":
-        limit = RK4_REAL_STABILITY * float(plant.L_a) / float(plant.R_a)
+    if ("saturation" in s or s.get("dead_zone")) and s["integrator"] != "exp-motor":
+        bound = real_stability(s["integrator"])
+        limit = bound * float(plant.L_a) / float(plant.R_a)
         if s["dt"] > limit:
             raise _err("simulation", "dt", s["dt"], f"must be <= {limit:.3g} s with saturation on "
                        f"(while clipped, the motor pole R_a/L_a = "
-                       f"{float(plant.R_a / plant.L_a):.3g} 1/s is not cancelled; RK4 is "
-                       f"stable only for dt·R_a/L_a <= {RK4_REAL_STABILITY}; integrator = "
-                       f"\"exp-motor\" is not)")
+                       f"{float(plant.R_a / plant.L_a):.3g} 1/s is not cancelled; "
+                       f"{s['integrator'].upper()} is stable only for dt·R_a/L_a <= {bound:.4g}; "
+                       f"integrator = \"exp-motor\" is not)")
     if s["law"] == "soeanto":
         # the baseline's own default gains are 1 1/s; ClosedLoop's are the thesis's α/2
         loop = SoeantoLoop.build(plant, k1=s["soeanto_k1"], k_u=s.get("k_vel", 1.0),
@@ -648,7 +649,9 @@ def _perturbations(cfg: SweepConfig, plant, n_pairs: int):
         return None
     mismatch = {k: q[k] for k in MISMATCH_PARAMS if k in q}
     dist = q.get("distribution", "fixed")
-    if s["level"] == "actuator" and s["integrator"] == "rk4":
+    explicit = s["integrator"] != "exp-motor"
+    bound = real_stability(s["integrator"]) if explicit else None
+    if s["level"] == "actuator" and explicit:
         # The law cancels R_a·i with the design values; with a motor mismatch the pole
         # (R_a − R_a'·K_m/K_m')/L_a (' design) stays: stiff where positive (where negative
         # the loop diverges, which the sweep records as failed).
@@ -657,17 +660,17 @@ def _perturbations(cfg: SweepConfig, plant, n_pairs: int):
             return (-e, e) if dist == "uniform" else (e,)
         lam = max((1 + eR - (1 + eK)) * float(plant.R_a) / (float(plant.L_a) * (1 + eL))
                   for eR in worst("R_a") for eK in worst("K_m") for eL in worst("L_a"))
-        if lam > 0 and s["dt"] * lam > RK4_REAL_STABILITY:
-            raise _err("simulation", "dt", s["dt"], f"must be <= {RK4_REAL_STABILITY / lam:.3g} "
+        if lam > 0 and s["dt"] * lam > bound:
+            raise _err("simulation", "dt", s["dt"], f"must be <= {bound / lam:.3g} "
                        f"s with this motor mismatch (the law no longer cancels the pole "
-                       f"R_a/L_a: {lam:.3g} 1/s remains; RK4 is stable only for dt·pole <= "
-                       f"{RK4_REAL_STABILITY}; integrator = \"exp-motor\" is not)")
-    if "control_rate" in q and s["level"] == "actuator" and s["integrator"] == "rk4":
+                       f"R_a/L_a: {lam:.3g} 1/s remains; {s['integrator'].upper()} is stable only "
+                       f"for dt·pole <= {bound:.4g}; integrator = \"exp-motor\" is not)")
+    if "control_rate" in q and s["level"] == "actuator" and explicit:
         # a held voltage leaves the motor pole R_a/L_a wholly uncancelled
         lam = float(plant.R_a) * (1 + mismatch.get("R_a", 0.0)) / (
             float(plant.L_a) * (1 + mismatch.get("L_a", 0.0)))
-        if s["dt"] * lam > RK4_REAL_STABILITY:
-            raise _err("simulation", "dt", s["dt"], f"must be <= {RK4_REAL_STABILITY / lam:.3g} "
+        if s["dt"] * lam > bound:
+            raise _err("simulation", "dt", s["dt"], f"must be <= {bound / lam:.3g} "
                        f"s with perturbation.control_rate at level \"actuator\" (a held "
                        f"voltage leaves the motor pole R_a/L_a = {lam:.3g} 1/s uncancelled; "
                        f"integrator = \"exp-motor\" integrates it exactly)")

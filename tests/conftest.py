@@ -16,6 +16,17 @@ except ImportError:  # pragma: no cover
 import pytest  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_code():
+    """Drop JAX's compiled executables after each test module. The suite compiles some
+    hundreds of them; kept for the whole session, the process grew past 10 GB and XLA's
+    compiler aborted (twice, at the same late test, tests/test_target.py; this machine's
+    vm.max_map_count is 65530). No test relies on an executable compiled by another module."""
+    yield
+    if "jax" in globals():
+        jax.clear_caches()
+
+
 @pytest.fixture(scope="session")
 def synthesized():
     """One synthesized artifact per formulation on the thesis data, built on first use.

@@ -68,7 +68,7 @@ def test_help_shows_defaults_choices_and_exit_codes(capsys):
     assert "-q, --quiet" in top and "-v, --verbose" in top
     assert main(["simulate", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "--dt DT fixed step [s] (rk4, exp-motor) (default: 0.01)" in text
+    assert "--dt DT fixed step [s] (rk4, exp-motor, dopri8) (default: 0.01)" in text
     assert "{kinematic,dynamic,actuator}" in text and "(default: kinematic)" in text
     assert "(default: None)" not in text and "(default: False)" not in text
 

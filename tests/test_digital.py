@@ -280,7 +280,7 @@ def test_adaptive_and_off_grid_runs_are_refused(art):
         Perturbation.make(noise={"theta": 0.01}, noise_rate=10.0))
     prof = pj.CurvatureProfile(jnp.array([0.0, 2.0]), jnp.array([C, C]))
     with pytest.raises(ValueError, match="holds samples over fixed steps: expected method "
-                                         "'rk4' or 'exp-motor', found 'tsit5'"):
+                                         "'rk4', 'exp-motor' or 'dopri8', found 'tsit5'"):
         pj.simulate(loop, prof, X1_0, 2.0)
     with pytest.raises(ValueError, match=r"noise_rate = 10 Hz: expected a period "
                                          r"1/noise_rate = 0.1 s that is a multiple of the "

@@ -1,5 +1,6 @@
-"""The fast fixed-step paths (RK4, exp-motor) against the diffrax Tsit5 reference and, for the
-saturated actuator level, against an independent numpy model integrated by scipy's Radau."""
+"""The fast fixed-step paths (RK4, exp-motor, dopri8) against the diffrax Tsit5 reference and,
+for the saturated actuator level, against an independent numpy model integrated by scipy's
+Radau."""
 
 from pathlib import Path
 
@@ -63,35 +64,90 @@ def test_rk4_is_fourth_order_on_smooth_loop(parts):
     assert 10 < errs[0] / errs[1] < 24, errs  # 2⁴ = 16
 
 
+# (method, the two steps [s], the error ratio's bounds): 2⁴ = 16 for RK4, 2⁸ = 256 for dopri8
+# (measured 630 at the actuator level: dt = 1 s is not yet asymptotic; above 2⁷ either way)
+ORDER_CASES = {"rk4": ((0.1, 0.05), 10, 24), "dopri8": ((1.0, 0.5), 120, 1000)}
+
+
+@pytest.mark.parametrize("method", ["rk4", "dopri8"])
 @pytest.mark.parametrize("level", ["kinematic", "actuator"])
-def test_rk4_stays_fourth_order_across_knots_inside_steps(parts, level):
+def test_fixed_steps_keep_their_order_across_knots_inside_steps(parts, level, method):
     """Knots of c(t) off the step grid: c has a kink there and ċ (which the dynamic and
-    actuator laws read) a jump. RK4 splits a step at a knot (`_rk4_step_at`), so the error
-    still falls as dt⁴; one step over the knot would cost an error of order dt (measured
-    before the split: halving dt cut the actuator-level error by 1.0 to 2)."""
+    actuator laws read) a jump. RK4 and dopri8 split a step at a knot (`_split_at_knot`), so
+    the error still falls as dt⁴ (dt⁸); one step over the knot would cost an error of order
+    dt (measured before the split: halving dt cut RK4's actuator-level error by 1.0 to 2)."""
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, level, "thesis", k_vel=1.0, k_torque=1.0)
-    # ramps between arcs, every knot strictly inside a step of 0.1, 0.05 and 0.025 s
+    # ramps between arcs, every knot strictly inside a step of 1, 0.5, 0.1, 0.05 and 0.025 s
     knots = np.array([0.0, 2.013, 3.0071, 7.2213, 8.4117, 14.0])
     prof = pj.CurvatureProfile(jnp.asarray(knots), jnp.array([0.0, 0.0, 0.8, 0.8, -0.3, -0.3]))
     x0 = jnp.array([0.3, 0.1, -0.1])
     ts = jnp.linspace(0.0, 12.0, 13)
     full = loop.initial_state(x0, prof)
     ref = pj.solve_reference(loop, prof, full, ts, rtol=1e-12, atol=1e-14, max_steps=400_000)
+    (dt1, dt2), lo, hi = ORDER_CASES[method]
     errs = []
-    for dt in (0.1, 0.05):
-        out = pj.solve_rk4(loop, prof, full, 0.0, dt, 12, int(round(1.0 / dt)))
+    for dt in (dt1, dt2):
+        out = pj.solve_rk4(loop, prof, full, 0.0, dt, 12, int(round(1.0 / dt)), method)
         errs.append(np.abs(np.asarray(out.x) - np.asarray(ref.x)).max())
-    assert 10 < errs[0] / errs[1] < 24, errs  # 2⁴ = 16
+    assert lo < errs[0] / errs[1] < hi, errs
     # and the same step from the evaluator's stage tables: the batch of one profile
-    settings = pj.EvalSettings.make(12.0, 0.05, 1.0, window=1.0)
+    settings = pj.EvalSettings.make(12.0, dt2, 1.0, window=1.0, method=method)
     got = pj.evaluate(loop, pj.stack_profiles([prof]), np.asarray(x0)[None], np.zeros(1, int),
                       settings, chunk_size=1)
-    one = pj.solve_rk4(loop, prof, full, 0.0, 0.05, 12, 20)
+    one = pj.solve_rk4(loop, prof, full, 0.0, dt2, 12, int(round(1.0 / dt2)), method)
     x1 = np.asarray(loop.kinematic_state(one.x[-1]))
     np.testing.assert_allclose([got["theta_final"][0], got["s1_final"][0], got["y1_final"][0]],
                                [np.pi - np.mod(np.pi - x1[0], 2 * np.pi), x1[1], x1[2]],
                                rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("level", ["kinematic", "actuator"])
+def test_dopri8_is_diffrax_dopri8_at_a_fixed_step(parts, level):
+    """On a profile without knots, dopri8 is diffrax's own Dopri8 stepped on the same grid
+    (`StepTo`; its stepping code, not ours), to rounding."""
+    import diffrax
+
+    ctl, plant = parts
+    loop = pj.ClosedLoop.build(ctl, plant, level, "thesis", k_vel=1.0, k_torque=1.0)
+    prof = pj.CurvatureProfile(jnp.array([0.0, 30.0]), jnp.array([0.3, 0.3]))
+    full = loop.initial_state(jnp.array([0.4, -0.2, 0.1]), prof)
+    ours = pj.solve_rk4(loop, prof, full, 0.0, 0.5, 20, 2, "dopri8")
+    theirs = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, y, args: loop.vector_field(t, y, args)), diffrax.Dopri8(),
+        t0=0.0, t1=20.0, dt0=None, y0=full, args=prof,
+        saveat=diffrax.SaveAt(ts=jnp.arange(21.0)),
+        stepsize_controller=diffrax.StepTo(ts=jnp.arange(41.0) * 0.5), max_steps=64)
+    # rounding only: measured 3.3e-12 of each component's scale at the actuator level after
+    # 40 steps (a wrong stage would differ by about the method's error, 4e-8 at this step on
+    # the benchmark's thesis runs)
+    scale = np.abs(np.asarray(theirs.ys)).max(axis=0) + 1e-3
+    np.testing.assert_allclose(np.asarray(ours.x) / scale, np.asarray(theirs.ys) / scale,
+                               rtol=0, atol=1e-10)
+
+
+def test_real_stability_and_order_of_the_tableaus():
+    """RK4's real stability interval is the known 2.785 (contract); the stability function
+    of dopri8 agrees with exp(z) through z⁸ (an 8th-order method)."""
+    from math import factorial
+
+    from pwapv_contract import RK4_REAL_STABILITY
+    from pwapv_jax._integrate import _tableau
+
+    assert abs(pj.real_stability("rk4") - RK4_REAL_STABILITY) < 1e-3
+    c, a, b = _tableau("dopri8")
+    s = len(c)
+    A = np.zeros((s, s))
+    for i, row in enumerate(a):
+        if row is not None:
+            A[i + 1, : len(row)] = row
+    v, coeffs = np.ones(s), []
+    for _ in range(9):
+        coeffs.append(np.asarray(b) @ v)  # bᵀA^k1: the coefficient of z^(k+1)
+        v = A @ v
+    np.testing.assert_allclose(coeffs[:8], [1 / factorial(k + 1) for k in range(8)],
+                               rtol=1e-12)
+    assert 3 < pj.real_stability("dopri8") < 7
 
 
 def test_reference_reports_exhausted_budget(parts):
@@ -291,3 +347,9 @@ def test_exp_motor_batch_meets_stiff_reference_and_runs_as_alone(artifact, parts
                              rtol=1e-10, atol=1e-12)
         err = (np.abs(batch[k] - expected) / np.abs(expected).max(axis=0)).max()
         assert err < SAT_TOL, f"trajectory {k}: scaled state error {err:.3g}"
+
+
+def test_eval_settings_name_the_fixed_step_methods():
+    with pytest.raises(ValueError, match=r"EvalSettings\.method: expected one of rk4, "
+                                         r"exp-motor, dopri8, found 'euler'"):
+        pj.EvalSettings.make(10.0, 0.05, 0.5, method="euler")
