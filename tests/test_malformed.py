@@ -290,7 +290,7 @@ CASES: list[Case] = [
     M("dt-nan", 2, r"--dt: expected a positive, finite step \[s\], found nan", "--dt", "nan"),
     M("dt-inf", 2, r"--dt: expected a positive, finite step", "--dt", "inf"),
     M("dt-negative", 2, r"--dt: expected a positive, finite step", "--dt", "-1e-3"),
-    M("dt-not-dividing", 2, r"--dt: expected an RK4 step that divides --dt-save = 0\.1 s, "
+    M("dt-not-dividing", 2, r"--dt: expected a fixed step that divides --dt-save = 0\.1 s, "
       r"found 0\.03 s", "--dt", "0.03"),
     M("dt-1e-12", 2, r"--dt 1e-12 s gives 1e\+12 integration steps", "--dt", "1e-12",
       "--dt-save", "0.1"),
