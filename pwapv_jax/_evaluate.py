@@ -53,7 +53,17 @@ from pwapv_contract import divides
 from ._closed_loop import ClosedLoop
 from ._controller import wrap_angle
 from ._custom_types import Scalar, State
-from ._integrate import at_sample, curvature_at, fixed_step, fixed_step_at, held_steps, sampled
+from ._integrate import (
+    at_sample,
+    curvature_at,
+    fixed_step,
+    fixed_step_at,
+    FIXED_STEP_METHODS,
+    held_steps,
+    sampled,
+    split_at_knots,
+    step_knots,
+)
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
 from ._paths import CurvatureProfile
 from ._perturb import check_sampling
@@ -83,7 +93,8 @@ class EvalSettings(eqx.Module):
     - `window`: () the tolerance must hold over [t_final − window, t_final] [s].
     - `n_save` (static): number of metric samples after t = 0.
     - `save_every` (static): RK4 steps between samples (dt_save = save_every·dt).
-    - `method` (static): the fixed-step method, "rk4" or "exp-motor" (`_integrate`).
+    - `method` (static): the fixed-step method, "rk4", "exp-motor" or "dopri8"
+      (`_integrate.FIXED_STEP_METHODS`).
     - `include_s1` (static): whether s1 must settle too (it cannot shrink on straight segments
       when behind the target; see findings, so the strict definition is a choice); default
       `_metrics.INCLUDE_S1`.
@@ -103,6 +114,9 @@ class EvalSettings(eqx.Module):
             if jnp.shape(getattr(self, name)) != ():
                 raise ValueError(f"EvalSettings.{name}: expected a scalar, found shape "
                                  f"{jnp.shape(getattr(self, name))}")
+        if self.method not in FIXED_STEP_METHODS:
+            raise ValueError(f"EvalSettings.method: expected one of "
+                             f"{', '.join(FIXED_STEP_METHODS)}, found {self.method!r}")
         if self.n_save < 1 or self.save_every < 1:
             raise ValueError(f"EvalSettings: expected n_save >= 1 and save_every >= 1, found "
                              f"{self.n_save} and {self.save_every}")
@@ -279,16 +293,30 @@ class _Carry(eqx.Module):
 _PEEL_FIRST_STEP = {"kinematic": False, "dynamic": True, "actuator": True}
 
 
+def _block_times(k, settings: EvalSettings, dtype):
+    """The stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k [s]: the
+    steps' starts are the even ones (one formula, so that the stage rows and the knot rows
+    round the times alike)."""
+    half = settings.dt.astype(dtype) / 2
+    return (2 * k * settings.save_every + jnp.arange(2 * settings.save_every + 1)
+            ).astype(dtype) * half
+
+
 def _block_stages(profile: CurvatureProfile, k, settings: EvalSettings, dtype,
                   timed: bool = False) -> Float[Array, "S 2"]:
-    """[c, ċ] at the stage times (2·k·save_every + s)·dt/2, s = 0..2·save_every, of block k
-    (k = n_save gives sample n's time t_final as row 0); `timed`: rows [c, ċ, t], for a
-    perturbed loop, whose torque disturbance reads the time."""
-    half = settings.dt.astype(dtype) / 2
-    s = jnp.arange(2 * settings.save_every + 1)
-    ts = (2 * k * settings.save_every + s).astype(dtype) * half
+    """[c, ċ] at the stage times of block k (`_block_times`; k = n_save gives sample n's
+    time t_final as row 0); `timed`: rows [c, ċ, t], for a perturbed loop, whose torque
+    disturbance reads the time."""
+    ts = _block_times(k, settings, dtype)
     rows = curvature_at(profile, ts)
     return jnp.concatenate([rows, ts[:, None]], axis=1) if timed else rows
+
+
+def _block_knots(profile: CurvatureProfile, k, settings: EvalSettings, dtype
+                 ) -> Float[Array, "n 4"]:
+    """`step_knots` of block k's save_every steps."""
+    return step_knots(profile, _block_times(k, settings, dtype)[:-1:2],
+                      settings.dt.astype(dtype))
 
 
 def _timed(loop) -> bool:
@@ -335,47 +363,71 @@ def _take(settings: EvalSettings, c: _Carry, s: _Sample, k) -> _Carry:
 
 
 def _advance(loop: ClosedLoop, settings: EvalSettings, c: _Carry, stages, k,
-             profile: CurvatureProfile | None = None, batch_axis: str | None = None
-             ) -> _Carry:
+             profile: CurvatureProfile | None = None, batch_axis: str | None = None,
+             knots=None) -> _Carry:
     """Block k: sample k at the block's start, then save_every RK4 steps on the block's
-    `stages` (S, 2); with a designed target `stages` is None and the steps read `profile` at
-    the state's s. `batch_axis`: the vmap's axis name over the chunk (`fixed_step_at`)."""
-    x = c.x
-    dtype = x.dtype
+    `stages` (S, 2) and `knots` (save_every, 4) (`_block_stages`, `_block_knots`; None: no
+    step splits at a knot); with a designed target `stages` is None and the steps read
+    `profile` at the state's s. `batch_axis`: the vmap's axis name over the chunk
+    (`fixed_step_at`).
+
+    A block with a knot of c(t) inside one of its steps runs the steps that split there;
+    the others, nearly all, run steps without that branch (`_integrate.split_at_knots`: a
+    `lax.cond` per step cost about 20 % of the kinematic level's time, one per block
+    nothing measurable; README "RK4 across the knots of c(t)")."""
+    dtype = c.x.dtype
     dt = settings.dt.astype(dtype)
     se = settings.save_every
+    method = settings.method
+    if stages is None:  # each step reads c(s) of its state: data are the steps' start times
+        def step_on_profile(lp, y, t):
+            return fixed_step(lp, profile, t, y, dt, method, batch_axis)
+
+        def row_of_state(y, t):
+            return (*loop.curvature_at(t, y, profile), t)
+
+        return _run_block(loop, settings, c, k, (k * se + jnp.arange(se)).astype(dtype) * dt,
+                          step_on_profile, row_of_state, False)
+    # data: the rows t, t + dt/2, t + dt of each step ([c, ċ] or [c, ċ, t]) and its knot row
+    rows = stages[2 * np.arange(se)[:, None] + np.arange(3)]
+
+    def row(y, d):
+        st = d[0][0]
+        return st[0], st[1], (st[2] if st.shape[-1] > 2 else None)
+
+    def step(lp, y, d):
+        return fixed_step_at(lp, y, dt, d[0], method, batch_axis, d[1])
+
+    def run(cc, split):
+        return _run_block(loop, settings, cc, k, (rows, knots if split else None), step, row,
+                          _PEEL_FIRST_STEP[loop.level])
+
+    if knots is None:
+        return run(c, False)
+    return split_at_knots(knots, dt, batch_axis, run, c)
+
+
+def _run_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k, data, step, row,
+               peel: bool) -> _Carry:
+    """`_advance`'s block k: sample k, then the steps `step(lp, y, d)` (one step of the loop
+    `lp` from state y) over `data` (leading axis save_every); `row(y, d)`: (c, ċ, t) at the
+    step's start; `peel` (static): the first step taken beside the sample
+    (`_PEEL_FIRST_STEP`)."""
+    x = c.x
+    dt = settings.dt.astype(x.dtype)
+    first = jax.tree.map(lambda a: a[0], data)
+    c0, rate0, t0 = row(x, first)
     if sampled(loop):  # noise or a zero-order hold: samples held over the steps
-        js = k * se + jnp.arange(se)
-        if stages is None:
-            data = js.astype(dtype) * dt  # the steps' start times
-            step = lambda lp, y, t: fixed_step(lp, profile, t, y, dt, settings.method, batch_axis)  # noqa: E501, E731
-            row = lambda y, t: (*loop.curvature_at(t, y, profile), t)  # noqa: E731
-        else:  # rows t, t + dt/2, t + dt of each step, [c, ċ, t]
-            data = stages[2 * np.arange(se)[:, None] + np.arange(3)]
-            step = lambda lp, y, st: fixed_step_at(lp, y, dt, st, settings.method, batch_axis)  # noqa: E501, E731
-            row = lambda y, st: (st[0, 0], st[0, 1], st[0, 2])  # noqa: E731
-        c0, rate0, t0 = row(x, jax.tree.map(lambda a: a[0], data))
         lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
         c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
-        x = held_steps(loop, x, dt, js, data, step, row)
-        return eqx.tree_at(lambda cc: cc.x, c, x)
-    if stages is None:
-        t0 = k * (se * dt)
-        c0, rate0 = loop.curvature_at(t0, x, profile)
-        c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
-        x, _ = jax.lax.scan(lambda y, j: (fixed_step(loop, profile, t0 + j * dt, y, dt,
-                                                     settings.method, batch_axis), None),
-                            x, jnp.arange(se))
-    else:
-        c = _take(settings, c, _sample(loop, settings, x, stages[0, 0], stages[0, 1]), k)
-        peel = _PEEL_FIRST_STEP[loop.level]
-        if peel:  # the first step beside the sample: its first stage is the sample's law
-            x = fixed_step_at(loop, x, dt, stages[:3], settings.method, batch_axis)
-        # rows t, t + dt/2, t + dt of each (further) step
-        steps = stages[2 * np.arange(int(peel), se)[:, None] + np.arange(3)]
-        if steps.shape[0]:
-            x, _ = jax.lax.scan(lambda y, st: (fixed_step_at(loop, y, dt, st, settings.method,
-                                                            batch_axis), None), x, steps)
+        js = k * settings.save_every + jnp.arange(settings.save_every)
+        return eqx.tree_at(lambda cc: cc.x, c, held_steps(loop, x, dt, js, data, step, row))
+    c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
+    if peel:  # the first step beside the sample: its first stage is the sample's law
+        x = step(loop, x, first)
+        data = jax.tree.map(lambda a: a[1:], data)
+    if settings.save_every > int(peel):
+        x, _ = jax.lax.scan(lambda y, d: (step(loop, y, d), None), x, data)
     return eqx.tree_at(lambda cc: cc.x, c, x)
 
 
@@ -433,9 +485,11 @@ def trajectory_metrics(loop: ClosedLoop, profile: CurvatureProfile, x0: State,
     dtype = carry.x.dtype
 
     def block(c, k):
-        stages = None if loop.target.designed else _block_stages(profile, k, settings, dtype,
-                                                                 _timed(loop))
-        return _advance(loop, settings, c, stages, k, profile), None
+        if loop.target.designed:
+            return _advance(loop, settings, c, None, k, profile), None
+        return _advance(loop, settings, c, _block_stages(profile, k, settings, dtype,
+                                                         _timed(loop)), k, profile,
+                        knots=_block_knots(profile, k, settings, dtype)), None
 
     carry, _ = jax.lax.scan(block, carry, jnp.arange(settings.n_save))
     return _finish(loop, settings, carry, *_end_curvature(loop, settings, carry.x, profile))
@@ -496,9 +550,18 @@ def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
     The replicated arguments (loop, profiles, settings) come first and the batched ones
     (x0s, pidx, and `perts`, a batched `Perturbation` or None) last: the order
     `_sharding.shard_batch_fn` takes. Each trajectory runs `loop.perturbed(perts[b])`.
+
+    A chunk whose pairs all use one profile (`profiles` of size 1: the sweep's, the tuner's
+    and the benchmarks' pair orders, profile-major, give that whenever the chunk size
+    divides the number of initial conditions) gives the law its stage rows unbatched, so
+    that the curvature-only part of the law (Q(c)⁻¹, dP1/dc) is computed once for the chunk
+    instead of once per trajectory (measured 15 % less time at the actuator level, 22 % at
+    the kinematic level, README "Evaluation speed"). The two forms agree to rounding, not
+    bit for bit.
     """
     dtype = x0s.dtype
     timed = perts is not None
+    shared = profiles.size == 1
 
     def at(b_pert):  # the loop of one trajectory
         return loop if b_pert is None else loop.perturbed(b_pert)
@@ -509,10 +572,16 @@ def _chunk_fn(loop: ClosedLoop, profiles: ProfileBatch, settings: EvalSettings,
                                                        profiles[i], _CHUNK),
                              axis_name=_CHUNK)(carry, pidx, perts)
             return carry, None
-        stages = jax.vmap(lambda t, c: _block_stages(CurvatureProfile(t, c), k, settings,
-                                                     dtype, timed))(profiles.t, profiles.c)
+        stages, knots = jax.vmap(lambda t, c: (
+            _block_stages(CurvatureProfile(t, c), k, settings, dtype, timed),
+            _block_knots(CurvatureProfile(t, c), k, settings, dtype)))(profiles.t, profiles.c)
+        if shared:  # one profile: its rows enter unbatched (see `_chunk_fn`'s docstring)
+            carry = jax.vmap(lambda ci, q: _advance(at(q), settings, ci, stages[0], k,
+                                                    batch_axis=_CHUNK, knots=knots[0]),
+                             axis_name=_CHUNK)(carry, perts)
+            return carry, None
         carry = jax.vmap(lambda ci, i, q: _advance(at(q), settings, ci, stages[i], k,
-                                                   batch_axis=_CHUNK),
+                                                   batch_axis=_CHUNK, knots=knots[i]),
                          axis_name=_CHUNK)(carry, pidx, perts)
         return carry, None
 
@@ -565,8 +634,8 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     - `x0s`: (B, d) initial conditions (d = 3, 5 at the actuator level, or the full state).
     - `profile_index`: (B,) integers in [0, P): the profile of each pair.
     - `settings`: `EvalSettings`.
-    - `chunk_size`: trajectories per compiled call; the last chunk is padded by repeating the
-      batch's first pair, so every chunk has the same shape and one executable serves all.
+    - `chunk_size`: trajectories per compiled call; the last chunk is padded by repeating its
+      first pair, so every chunk has the same shape and one executable serves all.
       With a `mesh` each call is padded up to a multiple of the number of devices (the chunk
       boundaries, hence the results file's chunks, do not depend on the device count).
     - `dtype`: "float64" (default) or "float32" (validate it with `validate_dtype`).
@@ -625,10 +694,12 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     # Each call carries only the profiles its pairs use, padded to the largest count over ALL
     # chunks (so that one executable serves every chunk, and a resumed run is the same
     # computation as an uninterrupted one).
+    # Padded with the chunk's first pair (a valid member, with a profile the chunk already
+    # uses: a chunk of one profile stays one, whatever the device count).
     sels = [np.where(np.arange(j * chunk_size, j * chunk_size + call_size)
                      < min((j + 1) * chunk_size, B),
-                     np.arange(j * chunk_size, j * chunk_size + call_size), 0)
-            for j in range(n_chunks)]  # pad with the first pair (a valid member)
+                     np.arange(j * chunk_size, j * chunk_size + call_size), j * chunk_size)
+            for j in range(n_chunks)]
     used = [np.unique(pidx[sel]) for sel in sels]
     n_used = max((u.size for u in used), default=1)
     out = {k: np.full(B, np.nan) for k in METRICS}

@@ -1,5 +1,11 @@
-"""Integrators for one closed-loop trajectory: diffrax Tsit5 (reference) and two fixed-step
-methods in `lax.scan`, RK4 and the exponential "exp-motor".
+"""Integrators for one closed-loop trajectory: diffrax Tsit5 (reference) and three fixed-step
+methods in `lax.scan`, RK4, the exponential "exp-motor" and the 8th-order "dopri8".
+
+"dopri8" is the 8th-order solution of Prince & Dormand's RK8(7)13M (diffrax's `Dopri8`
+tableau) at a fixed step: 13 field evaluations a step against RK4's 4, for a step several
+times larger at the same error where the field is smooth between knots of c(t) (README
+"Evaluation speed"). Like RK4 it splits a step at a knot (`_split_at_knot`); region facets
+and voltage clips still cost it an error of order dt.
 
 All take a single initial state and profile; batch with `jax.vmap` at the call site. All are
 jit-compatible; their numbers of steps are static.
@@ -19,6 +25,8 @@ facet already does for RK4), which the measurement in README.md bounds.
 """
 
 import dataclasses
+import functools
+import math
 
 import equinox as eqx
 import jax
@@ -163,30 +171,190 @@ def held_steps(loop, x: State, dt, js, data, step, row):
     return x
 
 
-def _rk4(f, x: State, dt, stages) -> State:
+def _rk4(f, x: State, dt, stages, k1: State | None = None) -> State:
     """One classical RK4 step of `f(x, stage)` from `x`; `stages[0]`, `stages[1]`,
-    `stages[2]` describe the stage times t, t + dt/2 and t + dt."""
-    k1 = f(x, stages[0])
+    `stages[2]` describe the stage times t, t + dt/2 and t + dt; `k1`: f(x, stages[0]) if
+    already computed."""
+    k1 = f(x, stages[0]) if k1 is None else k1
     k2 = f(x + dt / 2 * k1, stages[1])
     k3 = f(x + dt / 2 * k2, stages[1])
     k4 = f(x + dt * k3, stages[2])
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"]) -> State:
+def step_knots(profile: CurvatureProfile, ts: Times, dt) -> Float[Array, "T 4"]:
+    """(T, 4): the first knot of `profile` inside each fixed step [t, t + dt] that starts at
+    a time of `ts` [s] (more than 1e-9·dt from its ends), as [τ, c, ċ, t_k]: its offset
+    τ ∈ (0, dt) from the step's start [s], the curvature there [1/m], the slope of the piece
+    after it [1/(m·s)] and its time [s]; τ = dt (and the row of t + dt) where the step holds
+    no knot."""
+    ts = jnp.asarray(ts)
+    knots = profile.t.astype(ts.dtype)
+    # A knot within 1e-9·dt of the step's ends is on the grid (the step times' rounding):
+    # stepping over that much of the next piece costs nothing measurable.
+    eps = 1e-9 * dt
+    inside = (knots > ts[:, None] + eps) & (knots < ts[:, None] + dt - eps)
+    has = jnp.any(inside, axis=1)
+    t_k = jnp.where(has, jnp.min(jnp.where(inside, knots, jnp.inf), axis=1), ts + dt)
+    tau = jnp.where(has, t_k - ts, dt)
+    return jnp.concatenate([tau[:, None], curvature_at(profile, t_k), t_k[:, None]], axis=1)
+
+
+@functools.cache
+def _tableau(method: str) -> tuple:
+    """(c, a, b) of the explicit Runge–Kutta `method`, as Python floats (trace-time
+    constants), with the stages no output needs dropped (None): "rk4" the classical method,
+    "dopri8" the 8th-order solution of Prince & Dormand's RK8(7)13M (1981) as diffrax's
+    `Dopri8` holds it (its 14th stage, the first of the next step, is not needed: 13 field
+    evaluations per step)."""
+    if method == "rk4":
+        c, a, b = (0.0, 0.5, 0.5, 1.0), ((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)), (1, 2, 2, 1)
+        return c, a, tuple(w / 6 for w in b)
+    import diffrax  # only when used: it adds seconds to `import pwapv_jax`
+
+    tab = diffrax.Dopri8.tableau
+    c = (0.0, *map(float, tab.c))
+    a = [tuple(map(float, row)) for row in tab.a_lower]
+    b = tuple(map(float, tab.b_sol))
+    need = [bj != 0 for bj in b]
+    for i in range(len(c) - 1, 0, -1):  # a stage is needed if an output or a needed stage reads it
+        if need[i]:
+            for j, aij in enumerate(a[i - 1]):
+                need[j] = need[j] or aij != 0
+    return c, tuple(row if need[i + 1] else None for i, row in enumerate(a)), b
+
+
+def real_stability(method: str) -> float:
+    """The real stability interval of the explicit `method` ("rk4", "dopri8"): the largest
+    x such that |R(−y)| ≤ 1 for all y in [0, x], R(z) = 1 + z·bᵀ(I − zA)⁻¹1 its stability
+    function, to 4 significant figures rounded down (2.785 for RK4; a real pole λ needs
+    dt·λ ≤ x)."""
+    c, a, b = _tableau(method)
+    s = len(c)
+    A = np.zeros((s, s))
+    for i, row in enumerate(a):
+        if row is not None:
+            A[i + 1, : len(row)] = row
+    ys = np.linspace(0.0, 20.0, 200_001)[1:]
+    # explicit: (I − zA)⁻¹1 = Σ_k (zA)^k 1, finite (A is strictly lower triangular)
+    terms, v = [], np.ones(s)
+    for _ in range(s):
+        terms.append(np.asarray(b) @ v)
+        v = A @ v
+    R = 1.0 + sum(t * (-ys) ** (k + 1) for k, t in enumerate(terms))
+    bad = np.abs(R) > 1.0 + 1e-12
+    edge = float(ys[np.argmax(bad) - 1] if bad.any() else ys[-1])
+    # 4 significant figures, rounded down (inside the interval): 2.785 for RK4
+    scale = 10.0 ** (math.floor(math.log10(edge)) - 3)
+    return math.floor(edge / scale) * scale
+
+
+def _explicit_rk(f, x: State, h, method: str, k1: State | None = None) -> State:
+    """One step of the explicit Runge–Kutta `method` (`_tableau`) of `f(y, θ)`, the field at
+    the fraction θ ∈ [0, 1] of the step, from `x` over `h` [s]; `k1`: f(x, 0) if computed."""
+    c, a, b = _tableau(method)
+    ks = [f(x, 0.0) if k1 is None else k1]
+    for i in range(1, len(c)):
+        row = a[i - 1]
+        if row is None:  # no output reads this stage
+            ks.append(None)
+            continue
+        incr = sum(aij * ks[j] for j, aij in enumerate(row) if aij != 0)
+        ks.append(f(x + h * incr, c[i]))
+    return x + h * sum(bj * ks[j] for j, bj in enumerate(b) if bj != 0)
+
+
+def _tableau_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
+                     knot: Float[Array, " 4"] | None, batch_axis: str | None,
+                     method: str) -> State:
+    """One step of the explicit `method` ("dopri8") of `loop.field`, on the stage rows of
+    `_rk4_step_at`: between knots c(t) is linear, so c at a stage is the row at t plus the
+    step's slope (the midpoint row's ċ) times the stage's offset; the first stage reads the
+    row at t itself (as RK4's, and as a metric sample at t: XLA computes the law once for
+    both). Split at a knot inside the step (`_split_at_knot`)."""
+    timed = stages.shape[-1] > 2
+
+    def step_on(y, h, rows, first=False):
+        c0, slope = rows[0, 0], rows[1, 1]
+
+        def f(yy, theta):
+            if theta == 0.0:
+                return loop.field(yy, c0, rows[0, 1], *_row_time(rows[0]))
+            return loop.field(yy, c0 + (theta * h) * slope, slope,
+                              *((rows[0, 2] + theta * h,) if timed else ()))
+
+        return _explicit_rk(f, y, h, method)
+
+    return _split_at_knot(step_on, x, dt, stages, knot, batch_axis)
+
+
+def _rk4_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
+                 knot: Float[Array, " 4"] | None = None, batch_axis: str | None = None
+                 ) -> State:
     """One RK4 step of `loop.field`, given [c, ċ] at the three stage times (rows): the
     PWAPV loop depends on time only through them (a perturbed loop also on the time itself,
     which rows of three, [c, ċ, t], carry).
 
     The last stage (at t + dt) takes ċ of the midpoint row: the slope of the piece the step
     ends in. A knot of c(t) at the step's end is where ċ jumps, and the row at t + dt holds
-    the next piece's slope, which the step does not cover (an error of order dt·|jump|
-    per knot)."""
+    the next piece's slope, which the step does not cover. `knot`: the step's row of
+    `step_knots`; a step with a knot inside is split there (`_split_at_knot`).
+    """
     def f(y, st):  # st: (row of c and t, row of ċ)
         return loop.field(y, st[0][0], st[1][1], *_row_time(st[0]))
 
-    return _rk4(f, x, dt, ((stages[0], stages[0]), (stages[1], stages[1]),
-                           (stages[2], stages[1])))
+    k1 = f(x, (stages[0], stages[0]))  # shared by both branches (and with a sample's law)
+
+    def step_on(y, h, rows, first=False):
+        return _rk4(f, y, h, ((rows[0], rows[0]), (rows[1], rows[1]), (rows[2], rows[1])),
+                    k1 if first else None)
+
+    return _split_at_knot(step_on, x, dt, stages, knot, batch_axis)
+
+
+def _split_at_knot(step_on, x: State, dt, stages, knot, batch_axis) -> State:
+    """`step_on(x, dt, stages, first=True)`, one fixed step on its three stage rows, split in
+    two where `knot` (the step's row of `step_knots`, or None) lies inside it: [t, t + τ] on
+    the piece before the knot and [t + τ, t + dt] on the piece after, each with its own rows.
+
+    Across a knot ċ jumps (and c has a kink), and one step over it costs a local error of
+    order dt·|jump| (measured: it was the whole of RK4's error at dt = 0.02 s in the
+    README's benchmark). The whole step is always computed; only a step with a knot pays
+    for the split as well (`lax.cond`; under `jax.vmap(..., axis_name=batch_axis)` for the
+    whole batch, `_any`), and a trajectory without a knot in the step keeps the whole
+    step's numbers exactly. A second knot inside
+    the same step is not split (c is taken linear after the first). `first=True` marks the
+    call that starts at `x` on `stages[0]`.
+    """
+    whole = step_on(x, dt, stages, first=True)
+    if knot is None:
+        return whole
+    has = knot[0] < dt
+    # a member without a knot takes a harmless split (then discarded), never one of length 0
+    tau = jnp.where(has, knot[0], dt / 2)
+
+    def split(_):
+        def row(c, rate, t):  # a stage row in the layout of `stages`
+            return jnp.stack([c, rate, t][: stages.shape[-1]])
+
+        timed = stages.shape[-1] > 2
+        t0, t1 = (stages[0, 2], stages[2, 2]) if timed else (0.0, 0.0)
+        c0, rate_a = stages[0, 0], stages[0, 1]
+        c_k, rate_b = knot[1], knot[2]
+        c_k = jnp.where(has, c_k, c0 + rate_a * tau)
+        t_k = t0 + tau if not timed else jnp.where(has, knot[3], t0 + tau)
+        rest = dt - tau
+        before = jnp.stack([stages[0], row(c0 + rate_a * tau / 2, rate_a, t0 + tau / 2),
+                            row(c_k, rate_a, t_k)])
+        after = jnp.stack([row(c_k, rate_b, t_k),
+                           row(c_k + rate_b * rest / 2, rate_b, t_k + rest / 2),
+                           row(stages[2, 0], rate_b, t1)])
+        return step_on(step_on(x, tau, before, first=True), rest, after)
+
+    # the whole step is computed outside the branch, so that a trajectory without a knot
+    # gets the same numbers (bit for bit) whether or not another member's step was split
+    split_or_whole = jax.lax.cond(_any(has, batch_axis), split, lambda _: whole, None)
+    return jnp.where(has, split_or_whole, whole)
 
 
 def _row_time(row) -> tuple:
@@ -375,6 +543,15 @@ def _any(pred, batch_axis):
     return jax.lax.psum(pred.astype(jnp.int32), batch_axis) > 0
 
 
+def split_at_knots(knots: Float[Array, "n 4"], dt, batch_axis, run, operand):
+    """`run(operand, True)` if one of a block of steps holds a knot of c(t) inside it
+    (`knots`: their rows of `step_knots`; under the vmap `batch_axis`: any member's),
+    else `run(operand, False)`: the steps split at a knot (`_split_at_knot`) only in the
+    blocks that have one, one `lax.cond` per block (per step it cost about 20 %)."""
+    has = _any(jnp.any(knots[:, 0] < dt), batch_axis)
+    return jax.lax.cond(has, lambda o: run(o, True), lambda o: run(o, False), operand)
+
+
 # Sub-steps of a step in which a switch of the pole is predicted or the PWAPV region changes
 # (`_exp_motor`), and the horizon (in steps) within which a predicted switch counts.
 SWITCH_SUBSTEPS = 4
@@ -519,12 +696,16 @@ def _row_at(stages, s, dt):
 
 
 def _exp_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
-                 batch_axis=None) -> State:
+                 batch_axis=None, knot: Float[Array, " 4"] | None = None) -> State:
     """One exp-motor step of `loop`, given [c, ċ] at the stage times t, t + dt/2, t + dt
-    (`_row_at`: the rows hold no knot inside the step, so the rate time is not needed)."""
-    return _exp_motor(
-        loop, lambda y, s, sr=None: loop.field_and_voltage(y, *_row_at(stages, s, dt)),
-        x, dt, batch_axis)
+    (`_row_at`: the rows of a (part-)step hold no knot inside it, so the rate time is not
+    needed), split at a knot inside the step (`_split_at_knot`)."""
+    def step_on(y, h, rows, first=False):
+        return _exp_motor(
+            loop, lambda yy, s, sr=None: loop.field_and_voltage(yy, *_row_at(rows, s, h)),
+            y, h, batch_axis)
+
+    return _split_at_knot(step_on, x, dt, stages, knot, batch_axis)
 
 
 def _fixed_target(loop) -> bool:
@@ -533,9 +714,15 @@ def _fixed_target(loop) -> bool:
     return isinstance(loop, ClosedLoop) and not loop.target.designed
 
 
-def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=None) -> State:
+def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=None,
+              split=True) -> State:
     """One exp-motor step at time `t` [s] (the curvature read from `profile`); `fv(y, s, sr)`
-    takes ċ at offset `sr` (the stage at a (part-)step's end: its midpoint, `_rk4_step_at`)."""
+    takes ċ at offset `sr` (the stage at a (part-)step's end: its midpoint, `_rk4_step_at`).
+    With c(t) of the time, that of `_exp_step_at` on the profile's rows, split at a knot."""
+    if _fixed_target(loop):
+        rows, knot = _rows_and_knot(profile, t, dt, split)
+        return _exp_step_at(loop, x, dt, rows, batch_axis, knot)
+
     def fv(y, s, sr=None):
         c, rate = loop.curvature_at(t + s, y, profile)
         if sr is not None and _fixed_target(loop):
@@ -546,7 +733,7 @@ def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=
 
 
 # The fixed-step methods: name -> (step at [c, ċ] stage rows, step reading the profile).
-FIXED_STEP_METHODS = ("rk4", "exp-motor")
+FIXED_STEP_METHODS = ("rk4", "exp-motor", "dopri8")
 
 
 def check_fixed_method(method: str, loop) -> None:
@@ -566,35 +753,53 @@ def check_fixed_method(method: str, loop) -> None:
 
 
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
-                  method: str = "rk4", batch_axis: str | None = None) -> State:
-    """One fixed step of `method` ("rk4" or "exp-motor") given [c, ċ] at the stage times.
+                  method: str = "rk4", batch_axis: str | None = None,
+                  knot: Float[Array, " 4"] | None = None) -> State:
+    """One fixed step of `method` ("rk4", "exp-motor" or "dopri8") given [c, ċ] at the stage times.
 
     `batch_axis`: the `axis_name` of the `jax.vmap` over trajectories this step runs under,
-    if any; exp-motor then branches for the whole batch (`_exp_motor`), with the same
-    result for each trajectory up to rounding."""
+    if any; the branches of a step (exp-motor's, RK4's split at a knot) are then taken for
+    the whole batch (`_exp_motor`, `_rk4_step_at`), with the same result for each trajectory
+    up to rounding. `knot`: the step's row of `step_knots` (both methods split the step
+    there, `_split_at_knot`)."""
     if method == "exp-motor":
-        return _exp_step_at(loop, x, dt, stages, batch_axis)
-    return _rk4_step_at(loop, x, dt, stages)
+        return _exp_step_at(loop, x, dt, stages, batch_axis, knot)
+    if method == "rk4":
+        return _rk4_step_at(loop, x, dt, stages, knot, batch_axis)
+    return _tableau_step_at(loop, x, dt, stages, knot, batch_axis, method)
 
 
 def fixed_step(loop, profile: CurvatureProfile, t, x, dt, method: str = "rk4",
-               batch_axis: str | None = None) -> State:
-    """One fixed step of `method` ("rk4" or "exp-motor") at time `t` [s] on `profile`
-    (`batch_axis`: as `fixed_step_at`)."""
+               batch_axis: str | None = None, split: bool = True) -> State:
+    """One fixed step of `method` ("rk4", "exp-motor" or "dopri8") at time `t` [s] on `profile`
+    (`batch_axis`: as `fixed_step_at`; `split` (static): split the step at a knot of c(t)
+    inside it, `_split_at_knot`; False for a step known to hold none)."""
     if method == "exp-motor":
-        return _exp_step(loop, profile, t, x, dt, batch_axis)
-    return _rk4_step(loop, profile, t, x, dt)
+        return _exp_step(loop, profile, t, x, dt, batch_axis, split)
+    return _rk4_step(loop, profile, t, x, dt, batch_axis, split, method)
 
 
-def _rk4_step(loop, profile: CurvatureProfile, t, x, dt) -> State:
-    """One RK4 step of `loop.vector_field(t, x, profile)` (any loop, e.g. the baseline's,
-    whose curvature depends on its state); with c(t) of the time, that of `_rk4_step_at`
-    on the profile's rows at t, t + dt/2, t + dt."""
+def _rows_and_knot(profile: CurvatureProfile, t, dt, split: bool):
+    """The stage rows [c, ċ, t] at t, t + dt/2, t + dt of a step from `t`, and its knot
+    row (`step_knots`; None unless `split`)."""
+    ts = jnp.stack([t, t + dt / 2, t + dt])
+    rows = jnp.concatenate([curvature_at(profile, ts), ts[:, None]], axis=1)
+    return rows, (step_knots(profile, ts[:1], dt)[0] if split else None)
+
+
+def _rk4_step(loop, profile: CurvatureProfile, t, x, dt, batch_axis=None, split=True,
+              method: str = "rk4") -> State:
+    """One step of the explicit `method` ("rk4", "dopri8") of `loop.vector_field(t, x,
+    profile)` (any loop, e.g. the baseline's, whose curvature depends on its state); with
+    c(t) of the time, that of `fixed_step_at` on the profile's rows at t, t + dt/2, t + dt,
+    split at a knot inside the step."""
     if _fixed_target(loop):
-        ts = jnp.stack([t, t + dt / 2, t + dt])
-        rows = jnp.concatenate([curvature_at(profile, ts), ts[:, None]], axis=1)
-        return _rk4_step_at(loop, x, dt, rows)
-    return _rk4(lambda y, s: loop.vector_field(s, y, profile), x, dt, (t, t + dt / 2, t + dt))
+        rows, knot = _rows_and_knot(profile, t, dt, split)
+        return fixed_step_at(loop, x, dt, rows, method, batch_axis, knot)
+    if method == "rk4":
+        return _rk4(lambda y, s: loop.vector_field(s, y, profile), x, dt,
+                    (t, t + dt / 2, t + dt))
+    return _explicit_rk(lambda y, th: loop.vector_field(t + th * dt, y, profile), x, dt, method)
 
 
 def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float, dt: float,
@@ -609,15 +814,30 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
     - `n_save` (static): number of samples after the initial one.
     - `save_every` (static): steps between samples; samples are t0 + k·save_every·dt,
       k = 0..n_save.
-    - `method` (static): "rk4" or "exp-motor" (`FIXED_STEP_METHODS`, module docstring).
+    - `method` (static): "rk4", "exp-motor" or "dopri8" (`FIXED_STEP_METHODS`, module
+      docstring).
     - `batch_axis` (static): the `axis_name` of a `jax.vmap` over trajectories this runs
       under (`fixed_step_at`): with it a batch of exp-motor runs pays for the sub-steps of
-      a switching step only in the steps where some member switches.
+      a switching step only in the steps where some member switches, and a batch over
+      several profiles pays for a step's split at a knot of c(t) only in the steps where
+      some member's profile has one. Without it, under a `vmap` over profiles, every step
+      computes the split too (about 3× the work); over initial conditions on one profile
+      it makes no difference.
     """
-    def inner(carry, j):
+    def inner(carry, j, split=True):
         x, k = carry
         t = t0 + (k * save_every + j) * dt  # from the index, so time does not drift
-        return (fixed_step(loop, profile, t, x, dt, method, batch_axis), k), None
+        return (fixed_step(loop, profile, t, x, dt, method, batch_axis, split), k), None
+
+    def steps(x, k):
+        def run(y, split):
+            return jax.lax.scan(lambda cj, j: inner(cj, j, split), (y, k),
+                                jnp.arange(save_every))[0][0]
+
+        if not _fixed_target(loop):  # its steps read c(s) of the state: no known knots
+            return run(x, True)
+        ts = t0 + (k * save_every + jnp.arange(save_every)) * dt
+        return split_at_knots(step_knots(profile, ts, dt), dt, batch_axis, run, x)
 
     def outer(x, k):
         if sampled(loop):  # noise and held commands: held over the steps they cover
@@ -628,7 +848,7 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
                                                        batch_axis),
                            lambda y, t: (*loop.curvature_at(t, y, profile), t))
             return x, x
-        (x, _), _ = jax.lax.scan(inner, (x, k), jnp.arange(save_every))
+        x = steps(x, k)
         return x, x
 
     _, xs = jax.lax.scan(outer, x0, jnp.arange(n_save))
@@ -648,8 +868,9 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
     - `x0`: (3,) kinematic initial error or a full (N,) state (see
       `ClosedLoop.initial_state`).
     - `t_final`: final time [s]; `dt_save`: sampling interval of the output [s].
-    - `method`: "tsit5" (reference, adaptive), "rk4" or "exp-motor" (fixed step `dt`, which
-      must divide `dt_save`; "exp-motor" only at the actuator level, module docstring).
+    - `method`: "tsit5" (reference, adaptive), "rk4", "exp-motor" or "dopri8" (fixed step
+      `dt`, which must divide `dt_save`; "exp-motor" only at the actuator level, module
+      docstring).
     """
     if not t_final > t0:
         raise ValueError(f"simulate: expected t_final > t0 = {t0}, found {t_final}")
@@ -660,8 +881,8 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
     if sampled(loop):
         if method not in FIXED_STEP_METHODS:
             raise ValueError(f"simulate: a loop with measurement noise or digital control "
-                             f"holds samples over fixed steps: expected method 'rk4' or "
-                             f"'exp-motor', found {method!r}")
+                             f"holds samples over fixed steps: expected method 'rk4', 'exp-motor' "
+                             f"or 'dopri8', found {method!r}")
         check_sampling(loop.perturbation, dt, dt_save)
     if method == "tsit5":
         ts = jnp.asarray(np.linspace(t0, t_final, n_save + 1))
@@ -671,7 +892,7 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
         check_fixed_method(method, loop)
         return _rk4_jit(loop, profile, x0, t0, dt, n_save, contract.save_every(dt, dt_save),
                         method)
-    raise ValueError(f"simulate: expected method 'tsit5', 'rk4' or 'exp-motor', found "
+    raise ValueError(f"simulate: expected method 'tsit5', 'rk4', 'exp-motor' or 'dopri8', found "
                      f"{method!r}")
 
 
