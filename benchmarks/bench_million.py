@@ -2,13 +2,15 @@
 
     python benchmarks/bench_million.py --controller controller.json
     python benchmarks/bench_million.py --controller controller.json --n 4096 --profiles 2
+    python benchmarks/bench_million.py --controller controller.json --integrator dopri8 --dt 0.25
 
 Runs `pwapv sweep experiments/sweep-million.toml` (optionally with fewer Sobol points or
-profiles, or float32) as a child process, exactly as a user would, and reports the wall time,
-the rate, the child's peak resident set size (`getrusage(RUSAGE_CHILDREN).ru_maxrss`, which
-covers the JAX runtime, the compiled executables and the open netCDF file) and the size of the
-results file, against issue 14's targets (10^6 in <= 8 min, peak RSS <= 2 GB). The wall time
-includes start-up, the import, compilation and the file's creation: what the user waits for.
+profiles, float32, or another fixed-step integrator and step) as a child process, exactly
+as a user would, and reports the wall time, the rate, the child's peak resident set size
+(`getrusage(RUSAGE_CHILDREN).ru_maxrss`, which covers the JAX runtime, the compiled
+executables and the open netCDF file) and the size of the results file, against issue 14's
+targets (10^6 in <= 8 min, peak RSS <= 2 GB). The wall time includes start-up, the import,
+compilation and the file's creation: what the user waits for.
 """
 
 import argparse
@@ -26,7 +28,8 @@ TARGET_S = 8 * 60.0
 TARGET_RSS_GB = 2.0
 
 
-def _config(n: int | None, profiles: int | None, dtype: str | None) -> str:
+def _config(n: int | None, profiles: int | None, dtype: str | None,
+            integrator: str | None = None, dt: float | None = None) -> str:
     """The shipped config's text with the overrides applied (keys replaced in place)."""
     lines = []
     section = None
@@ -37,12 +40,16 @@ def _config(n: int | None, profiles: int | None, dtype: str | None) -> str:
             lines.append(line)
             if section == "simulation" and dtype:
                 lines.append(f'dtype = "{dtype}"')
+            if section == "simulation" and integrator:
+                lines.append(f'integrator = "{integrator}"')
             continue
         key = stripped.split("=")[0].strip() if "=" in stripped else None
         if section == "initial_conditions" and key == "n" and n:
             line = f"n = {n}"
         if section == "profiles" and key == "count" and profiles:
             line = f"count = {profiles}"
+        if section == "simulation" and key == "dt" and dt:
+            line = f"dt = {dt!r}"
         lines.append(line)
     return "\n".join(lines) + "\n"
 
@@ -53,10 +60,13 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=None, help="Sobol points (a power of two)")
     ap.add_argument("--profiles", type=int, default=None, help="random profiles")
     ap.add_argument("--dtype", choices=("float64", "float32"), default=None)
+    ap.add_argument("--integrator", choices=("rk4", "dopri8"), default=None,
+                    help="simulation.integrator (shipped: rk4)")
+    ap.add_argument("--dt", type=float, default=None, help="simulation.dt [s] (shipped: 0.05)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "million.toml"
-        cfg.write_text(_config(args.n, args.profiles, args.dtype))
+        cfg.write_text(_config(args.n, args.profiles, args.dtype, args.integrator, args.dt))
         out = Path(tmp) / "million.nc"
         cmd = [sys.executable, "-c", "import sys; from pwapv.cli import main; "
                "sys.exit(main(sys.argv[1:]))", "sweep", str(cfg), "--controller",
@@ -76,7 +86,8 @@ def main() -> None:
     summary = [line for line in proc.stderr.splitlines() if "wrote" in line]
     print(f"`{' '.join(['pwapv', 'sweep', 'experiments/sweep-million.toml'])}` "
           f"(n = {args.n or 'as shipped'}, profiles = {args.profiles or 'as shipped'}, "
-          f"dtype = {args.dtype or 'float64'})\n")
+          f"dtype = {args.dtype or 'float64'}, integrator = {args.integrator or 'rk4'}, "
+          f"dt = {args.dt or 'as shipped'})\n")
     print("| measurement | value | target |")
     print("|---|---|---|")
     print(f"| pairs (computed / in file) | {done:,} / {pairs:,} | 10^6 |")

@@ -1,7 +1,7 @@
 """Tuning throughput: trials (SDP re-solve + closed-loop evaluation) per 10 minutes.
 
 Run: python benchmarks/bench_tune.py [--trials 100] [--workers 2] [--n-ic 1024] [--n-profiles 8]
-     [--dtype float32]
+     [--dtype float32] [--integrator dopri8 --dt 0.25]
 
 Target (issue 14): at least 100 trials within 10 min on 2 cores, each a DPP re-solve of
 Problem 5.1 plus a closed-loop evaluation of 8 profiles x 1024 initial conditions (8192
@@ -127,6 +127,10 @@ def main() -> None:
                     help="objective.chunk_size (default: the config's)")
     ap.add_argument("--dtype", choices=("float64", "float32"), default=None,
                     help="objective.dtype (default: the config's)")
+    ap.add_argument("--integrator", choices=("rk4", "dopri8"), default=None,
+                    help="objective.integrator (default: the config's)")
+    ap.add_argument("--dt", type=float, default=None, help="objective.dt [s] (default: the "
+                                                           "config's)")
     ap.add_argument("--config", default=str(Path(__file__).parents[1] / "experiments" /
                                             "tune.toml"))
     ap.add_argument("--eval-variants", type=int, nargs="+", metavar="CHUNK", default=None,
@@ -144,6 +148,10 @@ def main() -> None:
         values["chunk_size"] = args.chunk
     if args.dtype is not None:
         values["dtype"] = f'"{args.dtype}"'
+    if args.integrator is not None:
+        values["integrator"] = f'"{args.integrator}"'
+    if args.dt is not None:
+        values["dt"] = repr(args.dt)
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "tune.toml"
         config.write_text(override_objective(Path(args.config).read_text(), values))
@@ -166,7 +174,9 @@ def main() -> None:
     med = statistics.median
     print(f"\nconfig {args.config} with objective n_ic = {args.n_ic}, n_profiles = "
           f"{args.n_profiles}" + (f", chunk_size = {args.chunk}" if args.chunk else "")
-          + (f", dtype = {args.dtype}" if args.dtype else "") + "\n")
+          + (f", dtype = {args.dtype}" if args.dtype else "")
+          + (f", integrator = {args.integrator}" if args.integrator else "")
+          + (f", dt = {args.dt}" if args.dt else "") + "\n")
     print("| measurement | value | target |")
     print("|---|---|---|")
     print(f"| {len(trials)} trials, {args.workers} workers, wall time [s] | {wall:.1f} | <= 600 |")

@@ -193,7 +193,7 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
     except ArtifactError as err:  # the loader checks the format; this, the numbers
         raise ArtifactError(f"--controller '{args.controller}': {err}") from None
     plant = loop.plant
-    if loop.saturate and req.integrator in ("rk4", "dopri8"):  # --saturation or --dead-zone
+    if loop.saturate and req.integrator in pj.EXPLICIT_METHODS:  # --saturation or --dead-zone
         # While a voltage is clipped, R_a·i is no longer cancelled: the electrical pole
         # −R_a/L_a returns, and an explicit method is stable only for dt·R_a/L_a within its
         # real stability interval (2.785 for RK4).

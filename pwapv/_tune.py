@@ -120,6 +120,8 @@ class TuneConfig:
     chunk_size: int = 1024
     # The search's evaluation precision; the held-out verdict always runs in float64.
     dtype: str = "float64"
+    # The fixed-step method of every evaluation (search and held-out): "rk4" or "dopri8".
+    integrator: str = "rk4"
     search: EvalSet = EvalSet()
     heldout: EvalSet = EvalSet(seed=1)
     heldout_sets: int = 8
@@ -208,6 +210,7 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
         **{f"{axis}_range": _range(axis) for axis in ("theta", "s1", "y1")},
         "chunk_size": _count(1, "chunk_size"),
         "dtype": declare("string", one_of(pj.DTYPES)),
+        "integrator": declare("string", one_of(pj.EXPLICIT_METHODS)),
         "n_ic": _count(1, "search.n_ic"),
         "n_profiles": _count(1, "search.n_profiles", _PROFILES_PER_SET),
         "seed": _count(0, "search.seed"),
@@ -301,7 +304,7 @@ def _validate_sizes(cfg: TuneConfig) -> None:
     before any worker starts (a worker's own error would only fail its trials)."""
     try:
         pj.EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol, cfg.pos_tol,
-                             cfg.window, cfg.include_s1)
+                             cfg.window, cfg.include_s1, method=cfg.integrator)
     except ValueError as err:
         _fail("objective.dt", cfg.dt, f"must give a valid time grid with objective.dt_save = "
               f"{cfg.dt_save!r} and objective.t_final = {cfg.t_final!r} ({err})")
@@ -391,7 +394,8 @@ class Objective:
                          else self.base.lmi.formulation != "robust")
         self.pairs = eval_pairs(cfg, cfg.search, self.base.path)
         self.settings = pj.EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol,
-                                             cfg.pos_tol, cfg.window, cfg.include_s1)
+                                             cfg.pos_tol, cfg.window, cfg.include_s1,
+                                             method=cfg.integrator)
         self.f32_check: dict | None = None  # set by the first float32 trial (`measure`)
 
     def suggest(self, trial) -> dict:

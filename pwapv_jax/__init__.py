@@ -28,6 +28,7 @@ from ._evaluate import (
     validate_dtype as validate_dtype,
 )
 from ._integrate import (
+    EXPLICIT_METHODS as EXPLICIT_METHODS,
     real_stability as real_stability,
     simulate as simulate,
     solve_reference as solve_reference,

@@ -647,12 +647,14 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
       placeholders (NaN; False for the flags; 0 switches) in the returned arrays: only the
       sweep uses it, and it takes the values of the computed chunks through `on_chunk`.
     - `perturbations`: optional `Perturbation` (`_perturb`) with leaves of leading size B:
-      pair b simulates `loop.perturbed(perturbations[b])`; None (default): the design robot.
+      pair b simulates `loop.perturbed(perturbations[b])`; None (default): the design robot,
+      or, for a loop already perturbed (`loop.perturbed(p)`), that robot for every pair.
 
     **Returns:** dict of numpy arrays of shape (B,), keyed as `METRICS`.
 
-    **Raises:** `ValueError` for inconsistent shapes, a bad chunk size, a bad dtype, or
-    "float64" while JAX's x64 mode is off (`check_dtype`).
+    **Raises:** `ValueError` for inconsistent shapes, a bad chunk size, a bad dtype,
+    "float64" while JAX's x64 mode is off (`check_dtype`), or a perturbation both on the loop
+    and in `perturbations`.
     """
     check_dtype(dtype)
     if int(chunk_size) != chunk_size or chunk_size < 1:
@@ -670,6 +672,16 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
         raise ValueError(f"profile_index: expected integers in [0, {n_prof - 1}], found "
                          f"range [{pidx.min()}, {pidx.max()}]")
     B = x0s.shape[0]
+    if _timed(loop):  # loop.perturbed(p): the same robot for every pair
+        if perturbations is not None:
+            raise ValueError("evaluate: expected the perturbation either on the loop "
+                             "(loop.perturbed(p), the same for every pair) or per pair "
+                             "(perturbations=), found both")
+        if loop.perturbation.size is not None:
+            raise ValueError(f"evaluate: expected one trajectory's values on a perturbed "
+                             f"loop, found a batch of size {loop.perturbation.size}; pass a "
+                             f"batch as perturbations=")
+        loop, perturbations = loop.perturbed(None), loop.perturbation.repeat(B)
     if perturbations is not None and perturbations.size != B:
         raise ValueError(f"evaluate: expected perturbations for the B = {B} pairs, found "
                          f"{perturbations.size}")

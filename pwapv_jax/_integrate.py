@@ -224,11 +224,18 @@ def _tableau(method: str) -> tuple:
     return c, tuple(row if need[i + 1] else None for i, row in enumerate(a)), b
 
 
+@functools.cache
 def real_stability(method: str) -> float:
-    """The real stability interval of the explicit `method` ("rk4", "dopri8"): the largest
-    x such that |R(−y)| ≤ 1 for all y in [0, x], R(z) = 1 + z·bᵀ(I − zA)⁻¹1 its stability
-    function, to 4 significant figures rounded down (2.785 for RK4; a real pole λ needs
-    dt·λ ≤ x)."""
+    """The real stability interval of the explicit `method` (`EXPLICIT_METHODS`: "rk4",
+    "dopri8"): the largest x such that |R(−y)| ≤ 1 for all y in [0, x], R(z) =
+    1 + z·bᵀ(I − zA)⁻¹1 its stability function, to 4 significant figures rounded down (2.785
+    for RK4; a real pole λ needs dt·λ ≤ x).
+
+    **Raises:** `ValueError` for a method that is not explicit ("exp-motor" integrates the
+    motor pole exactly, so no such bound applies to it)."""
+    if method not in EXPLICIT_METHODS:
+        raise ValueError(f"real_stability: expected an explicit method, one of "
+                         f"{', '.join(EXPLICIT_METHODS)}, found {method!r}")
     c, a, b = _tableau(method)
     s = len(c)
     A = np.zeros((s, s))
@@ -732,8 +739,10 @@ def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=
     return _exp_motor(loop, fv, x, dt, batch_axis)
 
 
-# The fixed-step methods: name -> (step at [c, ċ] stage rows, step reading the profile).
+# The fixed-step methods, and those among them that are explicit Runge–Kutta methods (an
+# uncancelled motor pole bounds their step by `real_stability`; exp-motor integrates it exactly).
 FIXED_STEP_METHODS = ("rk4", "exp-motor", "dopri8")
+EXPLICIT_METHODS = ("rk4", "dopri8")
 
 
 def check_fixed_method(method: str, loop) -> None:

@@ -198,8 +198,22 @@ class Perturbation(eqx.Module):
 
     def __getitem__(self, i) -> Perturbation:
         """Trajectory `i` (or an index array) of a batch."""
-        return Perturbation(**{k: getattr(self, k)[i] for k in (*FIELDS, *SAMPLING_FIELDS,
-                                                                *SPEED_FIELDS)},
+        return self._map(lambda a: a[i])
+
+    def repeat(self, n: int) -> Perturbation:
+        """A batch of `n` copies of one trajectory's values (the same robot, the same noise
+        key: the same noise sequence in every copy).
+
+        **Raises:** `ValueError` if this is already a batch."""
+        if self.size is not None:
+            raise ValueError(f"Perturbation.repeat: expected one trajectory's values, found "
+                             f"a batch of size {self.size}")
+        return self._map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))))
+
+    def _map(self, fn) -> Perturbation:
+        """`fn` applied to every value leaf (not the per-step state `speed_now`, `held_*`)."""
+        return Perturbation(**{k: fn(getattr(self, k)) for k in (*FIELDS, *SAMPLING_FIELDS,
+                                                                 *SPEED_FIELDS)},
                             noisy=self.noisy, digital=self.digital,
                             varying_speed=self.varying_speed)
 

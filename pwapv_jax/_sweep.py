@@ -58,7 +58,7 @@ from pwapv_contract import (
 from pwapv_contract._lock import atomic_output, hold_output, temp_path
 
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
-from ._integrate import FIXED_STEP_METHODS, real_stability
+from ._integrate import EXPLICIT_METHODS, FIXED_STEP_METHODS, real_stability
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
 from ._paths import MAX_CURVATURE
 from ._perturb import (
@@ -587,7 +587,7 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
 
     s, c, ic, p = cfg.simulation, cfg.convergence, cfg.initial_conditions, cfg.profiles
     plant = Plant.from_artifact(artifact)
-    if ("saturation" in s or s.get("dead_zone")) and s["integrator"] != "exp-motor":
+    if ("saturation" in s or s.get("dead_zone")) and s["integrator"] in EXPLICIT_METHODS:
         bound = real_stability(s["integrator"])
         limit = bound * float(plant.L_a) / float(plant.R_a)
         if s["dt"] > limit:
@@ -649,7 +649,7 @@ def _perturbations(cfg: SweepConfig, plant, n_pairs: int):
         return None
     mismatch = {k: q[k] for k in MISMATCH_PARAMS if k in q}
     dist = q.get("distribution", "fixed")
-    explicit = s["integrator"] != "exp-motor"
+    explicit = s["integrator"] in EXPLICIT_METHODS
     bound = real_stability(s["integrator"]) if explicit else None
     if s["level"] == "actuator" and explicit:
         # The law cancels R_a·i with the design values; with a motor mismatch the pole

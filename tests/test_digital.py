@@ -160,6 +160,36 @@ def test_soeanto_and_sweep_path_hold_the_same_samples(art):
         assert err.max() < TOL
 
 
+def test_evaluate_takes_an_already_perturbed_loop(art):
+    """`evaluate(loop.perturbed(p), ...)` simulates that robot (noise and hold included) for
+    every pair: equal to `simulate` of the perturbed loop per pair (the held-step solve,
+    checked against scipy above); a perturbation both on the loop and per pair, or a batch on
+    the loop, is an error naming which."""
+    loop = pj.ClosedLoop.from_artifact(art, "kinematic", "exact")
+    pert = Perturbation.make(noise={"theta": 0.02, "y1": 0.01}, noise_rate=10.0,
+                             control_rate=20.0, noise_seed=5, slip=0.002)
+    prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
+    x0s = np.array([[0.3, 0.1, -0.2], [-0.2, 0.05, 0.1]])
+    settings = pj.EvalSettings.make(T_FINAL, DT, 0.5, window=1.0)
+    args = (pj.stack_profiles([prof]), x0s, np.zeros(2, int), settings)
+    m = pj.evaluate(loop.perturbed(pert), *args, chunk_size=2)
+    for b in range(2):
+        tr = pj.simulate(loop.perturbed(pert), prof, x0s[b], T_FINAL, dt_save=0.5,
+                         method="rk4", dt=DT)
+        np.testing.assert_allclose([m["theta_final"][b], m["s1_final"][b], m["y1_final"][b]],
+                                   np.asarray(tr.x)[-1, :3], atol=1e-12)
+    design = pj.evaluate(loop, *args, chunk_size=2)
+    assert np.abs(design["y1_final"] - m["y1_final"]).max() > 1e-4  # the noise matters
+    pairs = pert.repeat(2)
+    with pytest.raises(ValueError, match="found both"):
+        pj.evaluate(loop.perturbed(pert), *args, perturbations=pairs)
+    with pytest.raises(ValueError, match="found a batch of size 2"):
+        pj.evaluate(loop.perturbed(pairs), *args)
+    with pytest.raises(ValueError, match="Perturbation.repeat: expected one trajectory's "
+                                         "values, found a batch of size 2"):
+        pairs.repeat(3)
+
+
 def test_noise_is_seeded_and_has_its_statistics():
     """Same key, same samples; another key, others; over 4000 intervals each channel's
     mean is 0 ± 4σ/√n and its standard deviation σ ± 4σ/√(2n) (normal: the sample
@@ -291,8 +321,9 @@ def test_adaptive_and_off_grid_runs_are_refused(art):
     pairs = draw_perturbations(1, 0, {}, "fixed", control_rate=5.0)
     with pytest.raises(ValueError, match=r"control_rate = 5 Hz: expected a period "
                                          r"1/control_rate = 0.2 s that divides dt_save = 0.5"):
-        pj.evaluate(loop, pj.stack_profiles([prof]), X1_0[None], np.zeros(1, int),
-                    pj.EvalSettings.make(2.0, 0.05, 0.5, window=1.0), perturbations=pairs)
+        pj.evaluate(loop.perturbed(None), pj.stack_profiles([prof]), X1_0[None],
+                    np.zeros(1, int), pj.EvalSettings.make(2.0, 0.05, 0.5, window=1.0),
+                    perturbations=pairs)
     with pytest.raises(ValueError, match="expected a noise_rate"):
         Perturbation.make(noise={"theta": 0.01})
     with pytest.raises(ValueError, match=r"unknown channel\(s\) \['psi'\]"):

@@ -148,6 +148,11 @@ def test_real_stability_and_order_of_the_tableaus():
     np.testing.assert_allclose(coeffs[:8], [1 / factorial(k + 1) for k in range(8)],
                                rtol=1e-12)
     assert 3 < pj.real_stability("dopri8") < 7
+    # exp-motor integrates the motor pole exactly: no such bound, and asking is an error
+    assert pj.EXPLICIT_METHODS == ("rk4", "dopri8")
+    with pytest.raises(ValueError, match="expected an explicit method, one of rk4, dopri8, "
+                                         "found 'exp-motor'"):
+        pj.real_stability("exp-motor")
 
 
 def test_reference_reports_exhausted_budget(parts):

@@ -104,6 +104,20 @@ def test_float32_search_is_checked_against_float64(tmp_path):
     assert f"trial {first.number}: converged flags agree on" in report
 
 
+def test_integrator_reaches_every_evaluation(tmp_path):
+    """objective.integrator = "dopri8": the search's and the held-out sets' evaluations
+    (one `EvalSettings`) take that method at objective.dt."""
+    from pwapv._tune import Objective
+
+    cfg_path = tmp_path / "tune.toml"
+    cfg_path.write_text(SMALL.replace("dt = 0.1\n", 'dt = 0.25\nintegrator = "dopri8"\n'))
+    cfg = load_tune_config(cfg_path)
+    assert (cfg.integrator, cfg.dt) == ("dopri8", 0.25)
+    settings = Objective(cfg).settings
+    assert settings.method == "dopri8" and float(settings.dt) == 0.25
+    assert load_tune_config(_config(tmp_path, name="plain.toml")).integrator == "rk4"
+
+
 def test_infeasible_trials_are_recorded_as_failures(tmp_path):
     base = tmp_path / "base.toml"
     # |k_i*(c)| = u |c| = 0.1 cannot be below k_lim = 0.05: every SDP is infeasible.
@@ -209,6 +223,8 @@ BAD = [
     ({"objective": {"level": "wheel"}}, r"objective\.level' = 'wheel'"),
     ({"objective": {"n_ic": 0}}, r"objective\.n_ic' = 0"),
     ({"objective": {"dtype": "float16"}}, r"objective\.dtype' = 'float16'.*float64, float32"),
+    ({"objective": {"integrator": "exp-motor"}},
+     r"objective\.integrator' = 'exp-motor'.*rk4, dopri8"),
     ({"objective": {"dt": -1.0}}, r"dt' = -1\.0: must be a number > 0"),
     ({"objective": {"colour": 1}}, r"'objective\.colour' is unknown"),
     ({"base": {"preset": "thesis", "config": "x.toml"}}, r"exactly one of"),
