@@ -299,12 +299,19 @@ def _validate_mode(cfg: TuneConfig) -> None:
               f"target.mode = '{mode}' (the designed target regulates s1)")
 
 
+def eval_settings(cfg: TuneConfig) -> pj.EvalSettings:
+    """The `EvalSettings` of every evaluation of the study (search and held-out sets).
+
+    **Raises:** `ValueError` for a time grid `EvalSettings.make` refuses."""
+    return pj.EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol, cfg.pos_tol,
+                                cfg.window, cfg.include_s1, method=cfg.integrator)
+
+
 def _validate_sizes(cfg: TuneConfig) -> None:
     """The time grid, the step count per trajectory and the memory of one evaluation, checked
     before any worker starts (a worker's own error would only fail its trials)."""
     try:
-        pj.EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol, cfg.pos_tol,
-                             cfg.window, cfg.include_s1, method=cfg.integrator)
+        eval_settings(cfg)
     except ValueError as err:
         _fail("objective.dt", cfg.dt, f"must give a valid time grid with objective.dt_save = "
               f"{cfg.dt_save!r} and objective.t_final = {cfg.t_final!r} ({err})")
@@ -393,9 +400,7 @@ class Objective:
         self.tune_eps = (cfg.tune_eps if cfg.tune_eps is not None
                          else self.base.lmi.formulation != "robust")
         self.pairs = eval_pairs(cfg, cfg.search, self.base.path)
-        self.settings = pj.EvalSettings.make(cfg.t_final, cfg.dt, cfg.dt_save, cfg.theta_tol,
-                                             cfg.pos_tol, cfg.window, cfg.include_s1,
-                                             method=cfg.integrator)
+        self.settings = eval_settings(cfg)
         self.f32_check: dict | None = None  # set by the first float32 trial (`measure`)
 
     def suggest(self, trial) -> dict:
