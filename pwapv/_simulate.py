@@ -45,6 +45,8 @@ def _number(token: str) -> float:
     """`token` as a float; also `pi`, `-pi/2`, `0.5pi`, `2*pi/3`. **Raises:** `ValueError`
     with the reason."""
     token = token.strip().lower()
+    if not token.isascii():  # float() reads other scripts' digits too (e.g. full-width)
+        raise ValueError("is not a number in ASCII digits")
     try:
         return float(token)
     except ValueError:
@@ -133,6 +135,9 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
     t_final = _positive("--t-final", args.t_final, "time [s]")
     dt = _positive("--dt", getattr(args, "dt", 0.01), "step [s]")
     dt_save = _positive("--dt-save", getattr(args, "dt_save", 0.1), "sampling interval [s]")
+    if dt_save > t_final:
+        raise InputError(f"--dt-save: expected a sampling interval <= --t-final = {t_final:g} s, "
+                         f"found {dt_save:g} s")
     max_memory = limit_value(getattr(args, "max_memory", None), "--max-memory",
                              DEFAULT_MAX_MEMORY_GB)
     max_steps = limit_value(getattr(args, "max_steps", None), "--max-steps",

@@ -8,6 +8,7 @@ neither cvxpy nor JAX. Commands that run JAX get float64 here, once (`enable_x64
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import textwrap
 from collections.abc import Callable, Sequence
@@ -78,6 +79,25 @@ def _sub(sub: argparse._SubParsersAction, name: str, **kwargs) -> argparse.Argum
     return p
 
 
+def number(text: str) -> float:
+    """An argparse type: a number written in ASCII (Python's float() also reads other scripts'
+    digits, e.g. full-width ones, which a command line should not)."""
+    if not text.isascii():
+        raise argparse.ArgumentTypeError(f"expected a number in ASCII digits, found {text!r}")
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, found {text!r}") from None
+
+
+def integer(text: str) -> int:
+    """An argparse type: an integer written in ASCII digits, of at most 18 of them."""
+    if not (text.isascii() and re.fullmatch(r"[+-]?[0-9]{1,18}", text.strip())):
+        raise argparse.ArgumentTypeError(f"expected an integer of at most 18 ASCII digits, "
+                                         f"found {text!r}")
+    return int(text)
+
+
 def _force_option(p: argparse.ArgumentParser, text: str = "overwrite an existing --out file"
                   ) -> None:
     p.add_argument("--force", action="store_true", help=text)
@@ -91,11 +111,11 @@ def _certified_option(p: argparse.ArgumentParser) -> None:
 
 def _limit_options(p: argparse.ArgumentParser, steps: bool = True) -> None:
     # Checked (positive, finite) by the command; the estimates are made before any work.
-    p.add_argument("--max-memory", type=float, default=None, metavar="GB",
+    p.add_argument("--max-memory", type=number, default=None, metavar="GB",
                    help=f"refuse a request whose estimated memory is above GB gigabytes "
                         f"(default {DEFAULT_MAX_MEMORY_GB:g})")
     if steps:
-        p.add_argument("--max-steps", type=float, default=None, metavar="N",
+        p.add_argument("--max-steps", type=number, default=None, metavar="N",
                        help=f"refuse more than N fixed integration steps per trajectory "
                             f"(default {DEFAULT_MAX_STEPS:.0e})")
 
@@ -157,15 +177,15 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                    help='initial state, "theta,s1,y1" or the level\'s full state; numbers may '
                         'be written as pi, -pi/2, 0.5pi; |theta| <= 10 pi rad, every other '
                         'entry <= 1e3 in its unit')
-    p.add_argument("--t-final", type=float, default=200.0, help="final time [s]")
+    p.add_argument("--t-final", type=number, default=200.0, help="final time [s]")
     p.add_argument("--derivatives", choices=("thesis", "exact"), default="thesis",
                    help="derivatives of the backstepping references")
     p.add_argument("--out", required=True, help="npz file to write (its name must end in .npz)")
     _force_option(p)
     _certified_option(p)
-    p.add_argument("--saturation", type=float, default=None, metavar="VOLTS",
+    p.add_argument("--saturation", type=number, default=None, metavar="VOLTS",
                    help="clip the motor voltages to ±VOLTS (actuator level; off by default)")
-    p.add_argument("--dead-zone", type=float, default=None, metavar="VOLTS",
+    p.add_argument("--dead-zone", type=number, default=None, metavar="VOLTS",
                    help="symmetric dead-zone of width VOLTS on each motor voltage: no output "
                         "for |V| <= VOLTS, then V -/+ VOLTS (actuator level; off by default)")
     p.add_argument("--integrator", choices=("tsit5", "rk4", "exp-motor", "dopri8"),
@@ -174,14 +194,14 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                         "exp-motor (actuator level: exact motor pole while a voltage is "
                         "clipped, so dt = 0.01 s works with --saturation), or fixed-step "
                         "8th-order dopri8 (13 field evaluations a step, for large steps)")
-    p.add_argument("--dt", type=float, default=0.01,
+    p.add_argument("--dt", type=number, default=0.01,
                    help="fixed step [s] (rk4, exp-motor, dopri8)")
-    p.add_argument("--dt-save", type=float, default=0.1,
+    p.add_argument("--dt-save", type=number, default=0.1,
                    help="sampling interval of the output [s]")
-    p.add_argument("--k-vel", type=float, default=None, metavar="GAIN",
+    p.add_argument("--k-vel", type=number, default=None, metavar="GAIN",
                    help="backstepping gain [1/s] on the velocity errors u-u_des, r-r_des "
                         "(default: the thesis's alpha/2)")
-    p.add_argument("--k-torque", type=float, default=None, metavar="GAIN",
+    p.add_argument("--k-torque", type=number, default=None, metavar="GAIN",
                    help="backstepping gain [1/s] on the torque errors (default: alpha/2)")
     _limit_options(p)
     p.set_defaults(handler=_run_simulate)
@@ -268,8 +288,8 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
                          "resumes the study.")
     p.add_argument("config", help="tune TOML file (see experiments/tune.toml)")
     # --trials and --workers are checked by the tune module, with its own messages
-    p.add_argument("--trials", type=int, default=100, help="number of finished trials wanted")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--trials", type=integer, default=100, help="number of finished trials wanted")
+    p.add_argument("--workers", type=integer, default=1, help="parallel worker processes")
     p.add_argument("--out", required=True, help="study folder (journal, results, plots)")
     p.set_defaults(handler=_run_tune)
 
@@ -289,7 +309,7 @@ def _add_check(sub: argparse._SubParsersAction) -> None:
                          "the file says); 2: a claim does not hold or the file is no "
                          "controller.")
     p.add_argument("controller", help="pwapv-controller JSON (format 2, or 1)")
-    p.add_argument("--samples", type=int, default=None,
+    p.add_argument("--samples", type=integer, default=None,
                    help="samples of the sampled Lyapunov check (default: the file's "
                         "parameters.sample_points, else 100000)")
     p.add_argument("--pwq", action="store_true",

@@ -22,7 +22,7 @@ import numpy as np
 
 from ._errors import InputError
 from ._frozen import freeze, FrozenDict, thaw
-from ._io import read_file
+from ._io import parse_text, read_file
 
 
 FORMAT = "pwapv-controller/2"
@@ -695,10 +695,7 @@ class Artifact(FrozenDict):
 
         **Raises:** `ArtifactError` for text that is not JSON, or naming the offending key.
         """
-        try:
-            obj = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise ArtifactError(f"controller artifact is not valid JSON: {err}") from None
+        obj = parse_text(text, "controller artifact", ArtifactError)
         return cls(_from_json(obj), controller=controller)
 
     @classmethod

@@ -78,6 +78,8 @@ def one_of(choices: Iterable[str]) -> Rule:
     return Rule(lambda v: v in choices, f"allowed: {', '.join(choices)}")
 
 
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1  # the 64-bit integers
+
 # The type of each kind of key, and what its error says.
 KINDS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "number": ((int, float), "a finite number"),
@@ -212,6 +214,10 @@ class Schema:
         k = self.sections[section][name]
         if not k.has_type(value):
             self.fail(f"{section}.{name}", value, k.type_text())
+        if isinstance(value, int) and not isinstance(value, bool) and not (
+                INT_MIN <= value <= INT_MAX):
+            # every integer becomes a 64-bit one somewhere (numpy, JAX, netCDF)
+            self.fail(f"{section}.{name}", value, f"must be an integer in [{INT_MIN}, {INT_MAX}]")
         for rule in k.rules:
             if not rule.test(value):
                 self.fail(f"{section}.{name}", value, rule.text)

@@ -585,6 +585,9 @@ def _interval_bound(F0: np.ndarray, Fm: np.ndarray, F1: np.ndarray) -> float:
     return float(max(np.linalg.eigvalsh(M).max() for M in (F0, F1, corner)))
 
 
+MAX_DRAWS_PER_SAMPLE = 20
+
+
 def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_000) -> dict:
     """Sampled check of V' <= -alpha V on the TRUE nonlinear kinematic loop, inside and outside E.
 
@@ -600,8 +603,13 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
     unit ball (a quarter of them on its surface, where violations start); outside: x uniform
     in theta in (-pi, pi], s1, y1 in [-2, 2] m with V > 1.
 
-    **Returns:** a dict with, for "inside" and "outside", the number of samples, of
-    violations, the worst (V' + alpha V) / V, and for "inside" the largest |r~| and |v| seen.
+    At most `MAX_DRAWS_PER_SAMPLE * points` points are drawn on each side. Where fewer than
+    `points` are kept (outside: when E covers the whole sampling box), the side reports what
+    it has, with a `note` saying so.
+
+    **Returns:** a dict with, for "inside" and "outside", the number of samples kept and of
+    points drawn, of violations, the worst (V' + alpha V) / V, a `note` where fewer than
+    `points` were kept, and for "inside" the largest |r~| and |v| seen.
     """
     rng = np.random.default_rng(seed)
     tgt, par, dec = art["target"], art["parameters"], art["decision"]
@@ -641,10 +649,15 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
         return V, Vd, r_t, v
 
     out = {}
+    # Outside E, only draws with V > 1 count; where E covers the whole sampling box none does,
+    # so the draws are bounded (MAX_DRAWS_PER_SAMPLE per sample asked for) and the shortfall
+    # is an outcome with a note, never a loop that waits for ever.
+    max_draws = MAX_DRAWS_PER_SAMPLE * points
     for where in ("inside", "outside"):
-        n_done, viol, worst, rmax, vmax = 0, 0, -np.inf, 0.0, 0.0
-        while n_done < points:
-            m = min(chunk, points - n_done)
+        n_done, drawn, viol, worst, rmax, vmax = 0, 0, 0, -np.inf, 0.0, 0.0
+        while n_done < points and drawn < max_draws:
+            m = min(chunk, points - n_done, max_draws - drawn)
+            drawn += m
             c = rng.uniform(cmin, cmax, m)
             cdot = rate * rng.choice([-1.0, 1.0], m)
             if where == "inside":
@@ -668,7 +681,14 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
                 rmax = max(rmax, float(np.abs(r_t[keep]).max()))
                 vmax = max(vmax, float(np.abs(v[keep]).max()))
             n_done += int(keep.sum())
-        out[where] = {"samples": int(n_done), "violations": viol, "worst_ratio": worst}
+        out[where] = {"samples": int(n_done), "drawn": int(drawn), "violations": viol,
+                      "worst_ratio": worst}
+        if n_done < points:
+            box = "theta in (-pi, pi], s1, y1 in [-2, 2] m" if where == "outside" else "E"
+            out[where]["note"] = (
+                f"the region covers the sampling box ({box}): no draw of {drawn} had V > 1; "
+                f"outside-E sampling skipped" if where == "outside" and n_done == 0 else
+                f"{n_done} of {points} samples {where} E after {drawn} draws ({box})")
         if where == "inside":
             out[where].update(max_abs_r_tilde=rmax, max_abs_v=vmax)
     return out
@@ -801,7 +821,8 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
     sampled = vt_lyapunov_samples(dict(art, certificate=dict(
         art["certificate"], rate_max_recheck=rate)), points, seed)
     out["sampled"] = sampled
-    checks["sampled_inside_E"] = {"ok": sampled["inside"]["violations"] == 0,
+    checks["sampled_inside_E"] = {"ok": sampled["inside"]["violations"] == 0
+                                  and sampled["inside"]["samples"] >= points,
                                   "value": sampled["inside"]["violations"]}
     # the LMIs above rebuild A from the kinematics; the stored record must still match it
     bad = {k: v["value"] for k, v in red["fields"].items() if not v["ok"]}

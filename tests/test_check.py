@@ -266,3 +266,36 @@ def test_a_smaller_sampled_check_never_overrules_the_files(tmp_path, capsys):
     assert main(["check", _write(tmp_path, obj), "--samples", SAMPLES]) == 3
     out, _ = capsys.readouterr()
     assert "NOT certified (failed: sampled_as_recorded)" in out
+
+
+def test_a_region_covering_the_sampling_box_ends_the_outside_sampling(tmp_path, capsys):
+    """Q scaled x10 makes E(c) cover the whole outside-E sampling box, so no draw has V > 1:
+    the sampler stops after its bounded number of draws and says so, and `pwapv check`
+    answers (before the bound existed it looped for ever). An alarm turns a regression into a
+    failure instead of a hang."""
+    import signal
+
+    obj = _raw(VT)
+    _scale(obj, "Q", 10.0)
+    obj["certificate"]["certified"] = False
+    path = _write(tmp_path, obj)
+
+    def hang(*_):
+        raise TimeoutError("the re-check did not end within 120 s")
+
+    old = signal.signal(signal.SIGALRM, hang)
+    signal.alarm(120)
+    try:
+        rc = synthesis.recheck(pc.load_artifact(path), sample_points=int(SAMPLES))
+        assert main(["check", path, "--samples", SAMPLES]) == 2  # claims no longer hold
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    outside = rc["sampled"]["outside"]
+    assert outside["samples"] == 0 and outside["violations"] == 0
+    assert outside["drawn"] == synthesis._certificate.MAX_DRAWS_PER_SAMPLE * int(SAMPLES)
+    assert "covers the sampling box" in outside["note"] and "skipped" in outside["note"]
+    # every draw is inside E: the region does reach beyond the box on each axis
+    assert all(r > b for r, b in zip(rc["region"]["reach"], (np.pi, 2.0, 2.0)))
+    assert rc["certified"] is False
+    assert "certificate.sampled.inside.violations" in capsys.readouterr().err

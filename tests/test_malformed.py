@@ -199,7 +199,7 @@ CASES: list[Case] = [
       "--max-memory", "0"),
     S("max-memory-nan", 2, r"--max-memory: expected a positive, finite number, found nan",
       "--max-memory", "nan"),
-    S("max-memory-text", 2, r"argument --max-memory: invalid float value: 'lots'",
+    S("max-memory-text", 2, r"argument --max-memory: expected a number, found 'lots'",
       "--max-memory", "lots"),
     S("max-memory-exceeded", 2, r"approximation\.samples' = 200 needs about 0\.05\d* GB of "
       r"memory, above the limit of 0\.001 GB \(--max-memory\)", "--max-memory", "0.001"),
@@ -277,7 +277,7 @@ CASES: list[Case] = [
     M("t-final-nan", 2, r"--t-final: expected a positive, finite time \[s\], found nan",
       "--t-final", "nan"),
     M("t-final-inf", 2, r"--t-final: expected a positive, finite time", "--t-final", "inf"),
-    M("t-final-text", 2, r"argument --t-final: invalid float value: 'long'", "--t-final",
+    M("t-final-text", 2, r"argument --t-final: expected a number, found 'long'", "--t-final",
       "long"),
     M("t-final-1e12", 2, r"--t-final 1e\+12 s / --dt-save 0\.1 s = 1e\+13 output samples "
       r"needs about .* GB of memory, above the limit of 8 GB", "--t-final", "1e12"),
@@ -536,7 +536,7 @@ CASES: list[Case] = [
     T("config-missing", r"cannot read tune config '.*none\.toml'", None, "@tmp/none.toml"),
     T("trials-zero", r"--trials = 0: must be an integer >= 1", None, "--trials", "0"),
     T("workers-zero", r"--workers = 0: must be an integer >= 1", None, "--workers", "0"),
-    T("trials-text", r"argument --trials: invalid int value: 'many'", None, "--trials", "many"),
+    T("trials-text", r"argument --trials: expected an integer of at most 18 ASCII digits, found 'many'", None, "--trials", "many"),
 
     # ---- reproduce ---------------------------------------------------------------------
     Case("reproduce-out-file", "reproduce", 2, r"--out '.*afile' is a file; expected a folder",
@@ -549,6 +549,42 @@ CASES: list[Case] = [
          args=["--preset", "thesis"]),
     Case("command-misspelt", "reproduc", 2, r"invalid choice: 'reproduc'"),
 ]
+
+# Input that is only bad for its size or script: numbers in other scripts' digits, integers
+# beyond 64 bits or beyond Python's int-string limit, nesting beyond any real file, and a
+# sampling interval longer than the run. Each is bad input (exit 2), never an internal error.
+DEEP = "[" * 100_000 + "]" * 100_000
+CASES += [
+    M("x0-full-width-digits", 2, r"--x0: entry 1 \('０\.5'\) is not a number in ASCII",
+      "--x0", "０.5,0,0"),
+    M("t-final-full-width-digits", 2, r"argument --t-final: expected a number in ASCII digits, "
+      r"found '１０'", "--t-final", "１０"),
+    M("dt-save-longer-than-the-run", 2, r"--dt-save: expected a sampling interval <= --t-final "
+      r"= 1 s, found 5 s", "--dt-save", "5"),
+    Case("tune-trials-30-digits", "tune", 2, r"argument --trials: expected an integer of at "
+         r"most 18 ASCII digits", args=["--trials", "1" * 30]),
+    Case("tune-trials-full-width", "tune", 2, r"argument --trials: .*found '２'",
+         args=["--trials", "２"]),
+    W("seed-2-to-the-64", r"sweep config key 'simulation\.seed' = 18446744073709551616: must "
+      r"be an integer in \[-9223372036854775808, 9223372036854775807\]",
+      {"simulation": {"seed": str(2**64)}}),
+    W("integer-of-5000-digits", r"sweep config '.*sweep\.toml' holds a number too long to read",
+      {"simulation": {"chunk_size": "1" * 5000}}),
+    W("nested-1e5-deep", r"sweep config '.*sweep\.toml' nests its tables or lists too deeply",
+      {"simulation": {"dt": DEEP}}),
+    W("nested-40-deep", r"sweep config '.*sweep\.toml' nests its tables or lists more than 32 "
+      r"levels deep", {"simulation": {"dt": "[" * 40 + "]" * 40}}),
+]
+BAD_ARTIFACTS.update({
+    "nested-1e5-deep": (DEEP, r"controller artifact '.*art\.json' nests its tables or lists "
+                              r"too deeply"),
+    "integer-of-5000-digits": ('{"format": ' + "7" * 5000 + "}",
+                               r"controller artifact '.*art\.json' holds a number too long"),
+})
+BAD_PROFILES.update({
+    "nested-40-deep": ("[" * 40 + "]" * 40, r"profile '.*p\.json' nests its tables or lists "
+                                             r"more than 32 levels deep"),
+})
 
 # the controller artifacts and profiles, for both commands that read them
 for name, (content, match) in BAD_ARTIFACTS.items():

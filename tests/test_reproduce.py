@@ -41,12 +41,25 @@ def test_gain_usability_rejects_huge_gains():
 
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
+    """`pwapv reproduce`'s exit code and output folder. The job takes minutes, so where a run
+    of it already exists (CI's first stage runs it from a bare install), the environment
+    variable PWAPV_REPRODUCE_OUT names its folder and the tests read that; its exit code was
+    checked by whoever ran it (CI stops there on a failure)."""
+    import os
+    from pathlib import Path
+
     from pwapv.cli import main
 
+    done = os.environ.get("PWAPV_REPRODUCE_OUT")
+    if done:
+        out = Path(done)
+        assert (out / "report.md").is_file(), f"PWAPV_REPRODUCE_OUT={done!r} has no report.md"
+        return 0, out
     out = tmp_path_factory.mktemp("reproduce")
     return main(["reproduce", "--out", str(out)]), out
 
 
+@pytest.mark.slow
 def test_reproduce_runs_and_writes_everything(reproduced):
     # No wall-time assertion: its duration depends on the machine's load (it failed at 665 s
     # on 2 shared cores); speed is measured by benchmarks, not asserted by tests.
@@ -61,6 +74,7 @@ def test_reproduce_runs_and_writes_everything(reproduced):
     assert "## Comparison with Soeanto et al." in report
 
 
+@pytest.mark.slow
 def test_reproduce_certificate_is_reported_honestly(reproduced):
     _, out = reproduced
     report = (out / "report.md").read_text()
@@ -77,6 +91,7 @@ def test_reproduce_certificate_is_reported_honestly(reproduced):
         assert f"{margin:.3g}" in row
 
 
+@pytest.mark.slow
 def test_reproduce_states_the_voltage_claim(reproduced):
     _, out = reproduced
     report = (out / "report.md").read_text()
@@ -92,6 +107,7 @@ def _cells(line: str) -> list[str]:
     return [c.strip() for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
 
 
+@pytest.mark.slow
 def test_report_reads_like_a_table(reproduced):
     _, out = reproduced
     lines = (out / "report.md").read_text().splitlines()
@@ -115,6 +131,7 @@ def test_report_reads_like_a_table(reproduced):
     assert tables >= 4
 
 
+@pytest.mark.slow
 def test_summary_compares_the_four_on_one_sweep(reproduced):
     """The summary table has the thesis, recommended, virtual-target and Soeanto rows, each
     simulated one with a converged fraction inside its interval."""
