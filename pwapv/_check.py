@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pwapv_contract import ArtifactError, integrity_status, load_artifact
 
 from ._console import note, verbosity_of, warn
@@ -106,8 +108,9 @@ def compare(art: dict, rc: dict | None) -> list[Mismatch]:
     Compared: `certificate.certified`; `certificate.margin` (and `margin_grid`,
     `margin_between`); every `certificate.checks.<name>.ok` the file states; the re-derived
     fields (`system.*`, `regions.L`, `regions.l`, `approximation.slope`/`offset`, `rho.*`);
-    `uncertainty.containment.contained`; and whether the sampled check found violations
-    (`certificate.sampled`).
+    `uncertainty.containment.contained`; the stated bounds (`STATED_BOUNDS`: max |K|,
+    cond Q, the region's reach and extents, max |r~| on E); and whether the sampled check
+    found violations (`certificate.sampled`).
     """
     cert = art["certificate"]
     claimed = bool(cert["certified"])
@@ -144,6 +147,7 @@ def compare(art: dict, rc: dict | None) -> list[Mismatch]:
                                 f"differs by {_short(check['value'])} from the value "
                                 f"re-derived from path.speed, regions.edges and "
                                 f"approximation"))
+    out += _stated_bounds(cert, rc)
     stored = art["uncertainty"].get("containment")
     if isinstance(stored, dict) and "contained" in stored and "containment" in rc:
         found = rc["containment"].get("contained")
@@ -159,6 +163,29 @@ def compare(art: dict, rc: dict | None) -> list[Mismatch]:
                 if s["violations"] == 0 and f.get("violations") != 0:
                     key = "certificate.sampled" + (f".{where}" if where else "") + ".violations"
                     out.append(Mismatch(key, s["violations"], f.get("violations")))
+    return out
+
+
+# The bounds a file states about its gains and region, each re-derived by the re-check.
+STATED_BOUNDS = ("max_abs_K", "cond_Q", "region.reach", "region.extents",
+                 "region.max_abs_r_tilde_bound")
+
+
+def _stated_bounds(cert: dict, rc: dict) -> list[Mismatch]:
+    """Each bound of `STATED_BOUNDS` that the file states and the re-check finds otherwise."""
+    out = []
+    for key in STATED_BOUNDS:
+        said, found = cert, rc
+        for part in key.split("."):
+            said = said.get(part) if isinstance(said, dict) else None
+            found = found.get(part) if isinstance(found, dict) else None
+        if said is None or found is None:
+            continue  # not stated (an older or hand-written file), or not re-derived
+        said_v = np.atleast_1d(np.asarray(said, dtype=float))
+        found_v = np.atleast_1d(np.asarray(found, dtype=float))
+        if said_v.shape != found_v.shape or not all(
+                _close(float(a), float(b)) for a, b in zip(said_v, found_v)):
+            out.append(Mismatch(f"certificate.{key}", said, found))
     return out
 
 

@@ -157,6 +157,7 @@ def _gains(art: dict, rho: float) -> np.ndarray:
 # Re-derivation of what the file states about the model (issue 12): never trusted, recomputed.
 
 REDERIVE_TOL = 1e-9  # relative to the largest entry; the fit is a least-squares solve
+VT_RATE_RTOL = 1e-4  # virtual target: rho.rate_max against the re-check's enclosure of it
 
 
 def _model_of(art: dict) -> PWAModel:
@@ -731,6 +732,11 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
     sectors = vt_sectors(art)
     rate = float(tgt["curvature_slope_max"]) * float(np.abs(speed).max())
     out["rate_max_recheck"] = rate
+    # The LMIs below use this rate, never the file's; the file's is compared as a claim. The
+    # speed range here is an enclosure widened by half its grid spacing (about 2e-6 of it).
+    rate_diff = abs(float(art["rho"]["rate_max"]) - rate)
+    red["fields"]["rho.rate_max"] = {"ok": bool(rate_diff <= VT_RATE_RTOL * rate),
+                                     "value": rate_diff}
     verts = vt_vertices(tgt["mode"])
 
     def worst_at(i, c):

@@ -49,6 +49,13 @@ def _scale(obj, key, factor):
         obj["decision"][key][c] = (np.asarray(obj["decision"][key][c]) * factor).tolist()
 
 
+def _scale_slab(obj, key, slab, factor):
+    for c in ("c0", "c1"):
+        values = np.asarray(obj["decision"][key][c])
+        values[slab] *= factor
+        obj["decision"][key][c] = values.tolist()
+
+
 def _shift_A(obj, certified):
     # the attack: a stabilising shift of A, no uncertainty, containment claimed
     M, n = obj["M"], obj["n"]
@@ -93,6 +100,21 @@ TAMPERINGS = [
     ("Q-indefinite", VT, _indefinite, r"decision\.Q.*positive definite"),
     ("edges-10", VT, _edges, r"regions\.edges.*partition \(-pi, pi\]"),
     ("Y-1e300", VT, _huge_Y, r"decision\.Y\.c0.*magnitude"),
+    # claims the re-check re-derives: the rate bound, and the stated bounds on gains and region
+    ("rate-max-halved", VT, lambda o: _set(o, 3.5, "rho", "rate_max"),
+     r"rho\.rate_max: differs by 3\.5"),
+    ("central-gain-doubled", VT, lambda o: _scale_slab(o, "Y", 2, 2.0),
+     r"certificate\.max_abs_K: the file says 0\.655"),
+    ("max-abs-K-understated", VT, lambda o: _set(o, 0.1, "certificate", "max_abs_K"),
+     r"certificate\.max_abs_K: the file says 0\.1, the re-check finds 0\.655"),
+    ("cond-Q-understated", VT, lambda o: _set(o, 1.0, "certificate", "cond_Q"),
+     r"certificate\.cond_Q: the file says 1, the re-check finds 1\.8"),
+    ("reach-overstated", VT, lambda o: _set(o, [4.0, 3.0, 3.0], "certificate", "region", "reach"),
+     r"certificate\.region\.reach: the file says \[4\.0, 3\.0, 3\.0\]"),
+    ("r-tilde-bound-understated", VT, lambda o: _set(o, 1.0, "certificate", "region",
+                                                    "max_abs_r_tilde_bound"),
+     r"certificate\.region\.max_abs_r_tilde_bound: the file says 1, the re-check "
+     r"finds 3\.069"),
 ]
 IDS = [t[0] for t in TAMPERINGS]
 

@@ -536,7 +536,8 @@ CASES: list[Case] = [
     T("config-missing", r"cannot read tune config '.*none\.toml'", None, "@tmp/none.toml"),
     T("trials-zero", r"--trials = 0: must be an integer >= 1", None, "--trials", "0"),
     T("workers-zero", r"--workers = 0: must be an integer >= 1", None, "--workers", "0"),
-    T("trials-text", r"argument --trials: expected an integer of at most 18 ASCII digits, found 'many'", None, "--trials", "many"),
+    T("trials-text", r"argument --trials: expected an integer of at most 18 ASCII digits, "
+      r"found 'many'", None, "--trials", "many"),
 
     # ---- reproduce ---------------------------------------------------------------------
     Case("reproduce-out-file", "reproduce", 2, r"--out '.*afile' is a file; expected a folder",
