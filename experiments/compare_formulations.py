@@ -2,13 +2,14 @@
 
 Run: python experiments/compare_formulations.py [--mu-scan] [--closed-loop]
 
-Prints a markdown table (the one in the README). With --mu-scan it also scans the robust
-formulation's mu, the measurement behind the recommended mu = -3. With --closed-loop it
-measures each formulation's closed loop on a seeded batch (64 initial conditions x 4 random
-profiles, 200 s, RK4 at dt = 0.01, backstepping gains 1 1/s) at the kinematic and actuator
-levels: converged fraction (|theta| <= 0.05 rad, |y1| <= 0.02 m over the last 20 s) with its
-95 % interval (a BCa bootstrap over the 4 profiles, `pwapv_jax.fraction_interval`; the row
-names the interval), failed (non-finite) trajectories and the peak voltage.
+Prints a markdown table (the one in docs/findings/formulations.md). With --mu-scan it also
+scans the robust formulation's mu, the measurement behind the recommended mu = -3. With
+--closed-loop it measures each formulation's closed loop on a seeded batch (64 initial
+conditions x 4 random profiles, 200 s, RK4 at dt = 0.01, backstepping gains 1 1/s) at the
+kinematic and actuator levels: converged fraction (|theta| <= 0.05 rad, |y1| <= 0.02 m over the
+last 20 s) with its 95 % interval (a BCa bootstrap over the 4 profiles,
+`pwapv_jax.fraction_interval`; the row names the interval), failed (non-finite) trajectories
+and the peak voltage.
 """
 
 from __future__ import annotations

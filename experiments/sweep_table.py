@@ -1,5 +1,5 @@
-"""A Markdown table of sweep files side by side: the rows of the README's comparison of the
-virtual-target design with the baseline (issue 11).
+"""A Markdown table of sweep files side by side: the rows of the comparison of the
+virtual-target design with the baseline in docs/findings/virtual-target.md.
 
     python experiments/sweep_table.py vt.nc base.nc vt-actuator.nc base-actuator.nc
 

@@ -1,4 +1,4 @@
-"""Exploration of thesis-vt variants on a set that is not the README's (issue 11, session 5).
+"""Exploration of thesis-vt variants on a set that is not the evaluation sets.
 
     python experiments/vt_explore.py NAME '{"Y_lim": "[3.0, 20.0, 20.0]", "slab_multiplier": 0.1,
         "tradeoff": "\\"margin\\"", "sample_points": 20000}' [--sim '{"k_vel": 3.0}'] [--baseline]
@@ -7,12 +7,13 @@
 Writes experiments/thesis-vt.toml with the given keys replaced (TOML text values) to
 OUT/NAME/cfg.toml, runs `pwapv synthesize` on it (or takes --controller), then `pwapv sweep`
 with experiments/sweep-vt*.toml re-seeded to 5000 (8 Sobol initial conditions x 16 random
-profiles, seeds 5000-5015; --seed, --n and --count choose another set: session 6 used seed
+profiles, seeds 5000-5015; --seed, --n and --count choose another set: set S is seed
 6000, 32 x 32), and prints one JSON line: certified, converged fraction, median
 settling and the peak |V| median / max / fraction <= 20 V per level and law. OUT is
-$VT_EXPLORE_OUT or /tmp/vtx. The README's exploration table of "The design's settling time and
-voltages" comes from these runs, made while the files said k_vel = 1 and before thesis-vt.toml
-held the session-5 design: the previous preset is '{"tradeoff": "\\"region-first\\"",
+$VT_EXPLORE_OUT or /tmp/vtx. The exploration tables of docs/findings/virtual-target.md come
+from these runs, the first
+made while the files said k_vel = 1 and before thesis-vt.toml held a steering cap: the
+region-first design is '{"tradeoff": "\\"region-first\\"",
 "slab_multiplier": 0.3, "Y_lim": "[20.0, 20.0, 20.0]", "iterations": 6}', and the k_vel = 1
 rows need --sim '{"k_vel": 1.0}' now that sweep-vt-actuator.toml says 3.
 """
@@ -47,7 +48,8 @@ def variant_toml(over: dict) -> str:
 
 
 def sweep_toml(level: str, seed: int, n: int, count: int, sim_over: dict) -> str:
-    """The README's sweep file of `level`, re-seeded and resized, with [simulation] changes."""
+    """The evaluation sets' sweep file of `level`, re-seeded and resized, with [simulation]
+    changes."""
     name = "sweep-vt-actuator.toml" if level == "actuator" else "sweep-vt.toml"
     text = (WT / "experiments" / name).read_text()
     text = re.sub(r"^seed = \d+", f"seed = {seed}", text, flags=re.M)

@@ -219,7 +219,7 @@ class SoeantoLoop(eqx.Module):
         return c * sd + theta_dot
 
     def torque_law(self, x2: State, c: ScalarLike, dc_ds: ScalarLike) -> Pair:
-        """The torque-level law [T_R, T_L] [N·m] at x2 = [u, r, θ, s1, y1, s] on curvature
+        """The torque-level law [T_R, T_L] in N·m at x2 = [u, r, θ, s1, y1, s] on curvature
         `c` [1/m] changing at `dc_ds` [1/m²] along the path."""
         u, r, x1 = x2[0], x2[1], x2[2:5]
         sd = self.target_speed(x1, u)
@@ -239,7 +239,7 @@ class SoeantoLoop(eqx.Module):
                                 self.kinematics(x1, u, r, c), self.target_speed(x1, u)[None]])
 
     def voltage_law(self, x3: State, c: ScalarLike, dc_ds: ScalarLike) -> Pair:
-        """Voltages [V_R, V_L] [V] of the layer (5.31) over the torque law, Ṫ_des exact."""
+        """Voltages [V_R, V_L] in V of the layer (5.31) over the torque law, Ṫ_des exact."""
         T, x2 = x3[:2], x3[2:]
         u, r, x1 = x2[0], x2[1], x2[2:5]
         x2_dot = self._x2_dot(T, x2, c)

@@ -320,7 +320,7 @@ class ClosedLoop(eqx.Module):
     # ---- layer 2: torques -------------------------------------------------------------
     def torque_law(self, x2: State, c: ScalarLike, c_dot: ScalarLike,
                    frozen: bool = False) -> Pair:
-        """Desired torques [T_R, T_L] [N·m] of (5.17) at x2 = [u, r, θ, s1, y1 (, s)].
+        """Desired torques [T_R, T_L] in N·m of (5.17) at x2 = [u, r, θ, s1, y1 (, s)].
 
         `c_dot` is `curvature_at`'s rate (ċ, or c′(s) for a designed target); `frozen` holds
         the gains at the current c under differentiation (`torque_law_and_dot`).
@@ -401,7 +401,7 @@ class ClosedLoop(eqx.Module):
 
     # ---- layer 3: voltages ------------------------------------------------------------
     def voltage_law(self, x3: State, c: ScalarLike, c_dot: ScalarLike) -> Pair:
-        """Voltages [V_R, V_L] [V] of (5.31) at x3 = [T_R, T_L, u, r, θ, s1, y1], unclipped."""
+        """Voltages [V_R, V_L] in V of (5.31) at x3 = [T_R, T_L, u, r, θ, s1, y1], unclipped."""
         T, x2 = x3[:2], x3[2:]
         u, r, x1 = x2[0], x2[1], x2[2:5]
         x2_dot = self._x2_dot(T, x2, c)
@@ -450,7 +450,7 @@ class ClosedLoop(eqx.Module):
 
     def field_and_voltage(self, x: State, c: ScalarLike, c_dot: ScalarLike,
                           t: ScalarLike | None = None) -> tuple[State, Pair]:
-        """`field` and the commanded (unclipped) voltages [V_R, V_L] [V] at `x` (zeros below
+        """`field` and the commanded (unclipped) voltages [V_R, V_L] in V at `x` (zeros below
         the actuator level): what the exponential integrator (`_integrate`) needs to find
         the wheels whose voltage is clipped, where the backstepping no longer cancels the
         motor pole R_a/L_a. `t`: as `field`."""

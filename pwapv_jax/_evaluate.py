@@ -90,7 +90,7 @@ class EvalSettings(eqx.Module):
 
     - `dt`: () RK4 step [s].
     - `theta_tol`: () heading tolerance [rad]; `pos_tol`: () position tolerance [m].
-    - `window`: () the tolerance must hold over [t_final − window, t_final] [s].
+    - `window`: () the tolerance must hold over [t_final − window, t_final], in s.
     - `n_save` (static): number of metric samples after t = 0.
     - `save_every` (static): RK4 steps between samples (dt_save = save_every·dt).
     - `method` (static): the fixed-step method, "rk4", "exp-motor" or "dopri8"

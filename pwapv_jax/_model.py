@@ -88,12 +88,12 @@ def kinematics(x1: KinState, u: ScalarLike, r: ScalarLike, c: ScalarLike,
 
 
 def wheel_rates(plant: Plant, u: ScalarLike, r: ScalarLike) -> Pair:
-    """Wheel angular speeds [φ̇_R, φ̇_L] [rad/s] from (2.2), rolling without slip."""
+    """Wheel angular speeds [φ̇_R, φ̇_L] in rad/s from (2.2), rolling without slip."""
     return jnp.stack([u + plant.half_track * r, u - plant.half_track * r]) / plant.wheel_radius
 
 
 def body_accelerations(plant: Plant, T: Pair) -> Pair:
-    """[u̇ m/s², ṙ rad/s²] from the wheel torques T = [T_R, T_L] [N·m], (2.13)."""
+    """[u̇ m/s², ṙ rad/s²] from the wheel torques T = [T_R, T_L] in N·m, (2.13)."""
     u_dot = (T[0] + T[1]) / (plant.mass * plant.wheel_radius)
     r_dot = plant.half_track * (T[0] - T[1]) / (plant.inertia * plant.wheel_radius)
     return jnp.stack([u_dot, r_dot])

@@ -224,7 +224,7 @@ class Perturbation(eqx.Module):
         return self.noisy or self.digital or self.varying_speed
 
     def speed_at(self, t: ScalarLike) -> Pair:
-        """[u_des, u̇_des] [m/s, m/s²] at time `t` [s]: linear between the knots, constant
+        """[u_des, u̇_des] in m/s and m/s² at time `t` [s]: linear between the knots, constant
         outside them. The piece is the one that holds t, [t_j, t_{j+1}), or, within a fixed
         step (`speed_step` set), the one that holds the step's midpoint, so that a stage at
         the step's end on a knot does not see the next piece's slope (a jump of u̇_des,

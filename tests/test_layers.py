@@ -1,4 +1,4 @@
-"""The package layers import only downward (README, "Layout").
+"""The package layers import only downward (docs/architecture.md, "Layout").
 
     pwapv            application: the CLI and the jobs that use both halves
     synthesis        cvxpy, never JAX          pwapv_jax   JAX, never cvxpy
