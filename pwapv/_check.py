@@ -154,6 +154,13 @@ def compare(art: dict, rc: dict | None) -> list[Mismatch]:
         if [bool(x) for x in stored["contained"]] != [bool(x) for x in (found or [])]:
             out.append(Mismatch("uncertainty.containment.contained", stored["contained"],
                                 found))
+    return out + _sampled_claims(cert, rc)
+
+
+def _sampled_claims(cert: dict, rc: dict) -> list[Mismatch]:
+    """A file's claim of no sampled violation (overall, or inside E) that the re-check's own
+    sampled check contradicts."""
+    out = []
     said, found = cert.get("sampled"), rc.get("sampled")
     if isinstance(said, dict) and isinstance(found, dict):
         for where in ("inside", None):
