@@ -32,6 +32,7 @@ def _equal(a, b, path=""):
         assert a == b, path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("formulation", ["thesis", "robust"])
 def test_round_trip(synthesized, tmp_path, formulation):
     art, _ = synthesized(formulation)
@@ -109,6 +110,7 @@ def test_load_errors_name_the_file(tmp_path):
         pwapv.load_artifact(tmp_path / "missing.json")
 
 
+@pytest.mark.slow
 def test_cli_synthesize_preset(tmp_path, capsys):
     out = tmp_path / "controller.json"
     assert main(["synthesize", "--preset", "thesis-robust", "--out", str(out)]) == 0
@@ -120,6 +122,7 @@ def test_cli_synthesize_preset(tmp_path, capsys):
     assert "cond(Q)" in text and "uncontrollable" in text
 
 
+@pytest.mark.slow
 def test_cli_reports_unsolved_as_exit_1(tmp_path, capsys):
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[lmi]\nk_lim = 0.05\n")

@@ -140,6 +140,7 @@ class NumpySoeanto:
         return np.concatenate([Tdot, x2dot]), V
 
 
+@pytest.mark.slow
 def test_actuator_level_matches_numpy_reference():
     from scipy.integrate import solve_ivp
 
@@ -160,6 +161,7 @@ def test_actuator_level_matches_numpy_reference():
     np.testing.assert_allclose(np.asarray(traj.inputs), V, rtol=0, atol=1e-5 * np.abs(V).max())
 
 
+@pytest.mark.slow
 def test_evaluate_runs_the_baseline_on_the_same_pairs():
     """The baseline has the evaluator's interface: batched metrics equal the single ones, and
     it converges (s1 included) at the actuator level with finite voltages."""
@@ -204,6 +206,7 @@ class NumpySoeantoActuator(NumpySoeanto):
 BASE_SAT_TOL = 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("v_max, d, dt", [(15.0, 0.0, 0.01), (8.0, 0.5, 0.002)])
 def test_saturated_baseline_exp_motor_meets_stiff_reference(v_max, d, dt):
     from scipy.integrate import solve_ivp

@@ -43,6 +43,7 @@ SMALL = {"fixed": lambda: synthesis.preset("thesis").replace(grid_points=5),
              grid_points=3, iterations=2, sample_points=2000)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", sorted(SMALL))
 def test_synthesize_validates_once_and_serialises_once(mode, tmp_path, monkeypatch, counted,
                                                        capsys):

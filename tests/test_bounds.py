@@ -83,6 +83,7 @@ def test_dense_grid_reports_violation_between_samples(fitted):
     assert max(c["worst_violation"]) > 0
 
 
+@pytest.mark.slow
 def test_inflate_makes_bounds_hold_on_the_dense_grid():
     cfg = synthesis.preset("thesis").replace(inflate=True)
     model = synthesis.build_pwa_model(cfg)

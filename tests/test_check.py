@@ -136,6 +136,7 @@ def _one_error_line(err, match):
     assert re.search(match, errors[0]), errors[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,base,tamper,match", TAMPERINGS, ids=IDS)
 def test_pwapv_check_detects(name, base, tamper, match, tmp_path, capsys):
     obj = _raw(base)
@@ -147,6 +148,7 @@ def test_pwapv_check_detects(name, base, tamper, match, tmp_path, capsys):
     _one_error_line(err, match)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,base,tamper,match", TAMPERINGS, ids=IDS)
 @pytest.mark.parametrize("command", ["simulate", "sweep"])
 def test_loaders_detect(command, name, base, tamper, match, tmp_path, profile, capsys):

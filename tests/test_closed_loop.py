@@ -42,8 +42,10 @@ PROF_T = np.array([0.0, 4.0, 4.5, 12.0, 13.0, 20.0])
 PROF_C = np.array([0.0, 0.0, 1.0, 1.0, -1.0, -1.0])
 
 
-@pytest.mark.parametrize("level, derivatives", [("kinematic", "thesis"), ("dynamic", "thesis"),
-                                                ("dynamic", "exact")])
+@pytest.mark.parametrize("level, derivatives", [
+    ("kinematic", "thesis"),  # the fast tier's check of the loop against scipy
+    pytest.param("dynamic", "thesis", marks=pytest.mark.slow),
+    pytest.param("dynamic", "exact", marks=pytest.mark.slow)])
 def test_matches_scipy_reference(artifact, parts, level, derivatives):
     ctl, plant = parts
     prof = pj.CurvatureProfile(jnp.asarray(PROF_T), jnp.asarray(PROF_C))
@@ -79,6 +81,7 @@ def _dense_dynamic(parts, level, x1_0, prof, t1, h):
     return loop, traj
 
 
+@pytest.mark.slow
 def test_exact_r_des_dot_is_time_derivative(parts):
     """Inside one region, d/dt r_des(x1(t), c(t)) by finite differences = exact ṙ_des."""
     # c ramps from −1 to 1 at ċ = 0.2, so the ċ·∂r_des/∂c terms that (5.20) drops matter.
@@ -106,6 +109,7 @@ def test_exact_r_des_dot_is_time_derivative(parts):
     assert np.abs(thesis - fd).max() > 1e-2
 
 
+@pytest.mark.slow
 def test_exact_T_des_dot_is_time_derivative(parts):
     """At the actuator level, d/dt T_des(x2(t), c(t)) by finite differences = exact Ṫ_des."""
     prof = pj.CurvatureProfile(jnp.array([0.0, 10.0]), jnp.array([-1.0, 1.0]))
@@ -134,6 +138,7 @@ REST = {"kinematic": [0, 0, 0], "dynamic": [0.1, 0, 0, 0, 0],
 REST_INPUT = {"kinematic": 0.0, "dynamic": 0.0, "actuator": 1e-4 * 0.1 / 0.05}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level", ["kinematic", "dynamic", "actuator"])
 @pytest.mark.parametrize("derivatives", ["thesis", "exact"])
 def test_zero_error_on_straight_line_is_rest(parts, level, derivatives):
@@ -149,6 +154,7 @@ def test_zero_error_on_straight_line_is_rest(parts, level, derivatives):
                                    REST_INPUT[level], atol=1e-15)
 
 
+@pytest.mark.slow
 def test_zero_error_on_straight_line_stays_zero(parts):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact")
@@ -159,6 +165,7 @@ def test_zero_error_on_straight_line_stays_zero(parts):
     np.testing.assert_allclose(np.asarray(traj.inputs), REST_INPUT["actuator"], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_plain_jit_vmap_agree(parts):
     ctl, plant = parts
     # dynamic level, exact derivatives: nested jvp inside the field, cheap enough to run
@@ -248,6 +255,7 @@ def _thesis_case(parts, level, gain):
     return loop, np.asarray(traj.x)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level", ["kinematic", "dynamic", "actuator"])
 def test_converges_from_theta_pi_in_thesis_scenario(parts, level):
     """On the path with θ = π (the thesis's particular case), 250 s, backstepping gains 1 1/s."""
@@ -277,6 +285,7 @@ def test_dynamic_converges_with_thesis_gains(parts):
     assert abs(x[-1, 0] - 0.1) < 1e-3 and np.abs(x[-1, -3:]).max() < 1e-2
 
 
+@pytest.mark.slow
 def test_thesis_derivatives_are_exact_when_curvature_is_constant(parts):
     """With ċ = 0 nothing that (5.20)/(6.29) drop is present: both modes must agree."""
     ctl, plant = parts

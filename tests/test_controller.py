@@ -97,6 +97,7 @@ def test_lyapunov_is_quadratic_form(artifact, ctl):
                                                                    rel=1e-12)
 
 
+@pytest.mark.slow
 def test_jit_vmap_grad(ctl):
     xs = jnp.stack([jnp.array([t, 0.1, -0.2]) for t in np.linspace(-3, 3, 7)])
     cs = jnp.linspace(-1, 1, 7)

@@ -82,6 +82,7 @@ CASES = [  # (level, noise, noise rate, control rate, seed)
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level, noise, f_n, f_c, seed", CASES)
 def test_held_noise_and_command_match_scipy(art, level, noise, f_n, f_c, seed):
     loop = pj.ClosedLoop.from_artifact(art, level, "exact")
@@ -108,6 +109,7 @@ def test_held_noise_and_command_match_scipy(art, level, noise, f_n, f_c, seed):
     assert (np.abs(x_cont - x_ref) / scale).max() > 100 * TOL
 
 
+@pytest.mark.slow
 def test_soeanto_and_sweep_path_hold_the_same_samples(art):
     """The baseline at the dynamic level under noise and a hold: scipy on a numpy robot with
     the baseline's law; and `evaluate` (the sweep's block path, per-pair keys) equals
@@ -160,6 +162,7 @@ def test_soeanto_and_sweep_path_hold_the_same_samples(art):
         assert err.max() < TOL
 
 
+@pytest.mark.slow
 def test_evaluate_takes_an_already_perturbed_loop(art):
     """`evaluate(loop.perturbed(p), ...)` simulates that robot (noise and hold included) for
     every pair: equal to `simulate` of the perturbed loop per pair (the held-step solve,
@@ -222,6 +225,7 @@ def test_noise_is_seeded_and_has_its_statistics():
     assert set(NOISE_CHANNELS) >= set(noise)
 
 
+@pytest.mark.slow
 def test_hold_is_the_continuous_law_to_first_order_in_its_period(art):
     """A zero-order hold of period T_c differs from the continuous loop by O(T_c): at
     dt = 0.01 s with f_c = 1/dt (held over each step: RK4 then sees a forward-Euler law) and
@@ -330,6 +334,7 @@ def test_adaptive_and_off_grid_runs_are_refused(art):
         Perturbation.make(noise={"psi": 0.01}, noise_rate=1.0)
 
 
+@pytest.mark.slow
 def test_sweep_keys_reach_the_loop(tmp_path, art):
     """A kinematic sweep with noise, a hold and a speed profile: its `*_final` equal
     `simulate` of each pair's loop with the noise of the specification (pair b:
@@ -388,6 +393,7 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
 
 
 
+@pytest.mark.slow
 def test_noisy_sweep_resumes_to_an_identical_file(tmp_path, art):
     """A sweep with noise, a hold and a speed profile (the per-pair variables of all three),
     interrupted after its first chunk and resumed, is byte for byte the uninterrupted one
@@ -434,6 +440,7 @@ def _u_des(t, piece):
     return us[piece] + slope * (np.clip(t, ts[piece], ts[piece + 1]) - ts[piece]), slope
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level", ["kinematic", "dynamic"])
 def test_speed_profile_matches_scipy(art, level):
     """u_des(t) piecewise linear: at the kinematic level the robot moves at u_des(t); at the
@@ -483,6 +490,7 @@ def test_speed_profile_matches_scipy(art, level):
     assert (np.abs(base - x) / scale).max() > 100 * TOL
 
 
+@pytest.mark.slow
 def test_a_constant_profile_at_the_path_speed_is_the_design_loop(art):
     """u_des(t) ≡ path.speed: the virtual-target loop (its feed-forward c·ṡ(x1, u_des) and
     target speed read u_des) and the Soeanto baseline (the robot's speed and its target's)
@@ -499,6 +507,7 @@ def test_a_constant_profile_at_the_path_speed_is_the_design_loop(art):
         np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["pwapv-thesis", "pwapv-exact", "vt-exact", "soeanto"])
 def test_torque_law_derivative_follows_the_speed_profile(art, which):
     """Ṫ_des, which the actuator level feeds forward, is the time derivative of T_des along
@@ -539,6 +548,7 @@ def test_torque_law_derivative_follows_the_speed_profile(art, which):
     assert np.abs(off - fd).max() > 1e-4 * np.abs(fd).max()
 
 
+@pytest.mark.slow
 def test_virtual_target_holds_its_speed(art):
     """The virtual-target artifact's kinematic loop under noise and a hold: the held command
     is [r, ṡ] (the target moves at the held speed), against scipy on a numpy robot with the
@@ -576,6 +586,7 @@ def test_virtual_target_holds_its_speed(art):
                                np.asarray(tr.x)[-1, :3], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_robustness_study_takes_a_noise_axis(tmp_path, capsys, count_traces):
     """`pwapv robustness` with an axis over perturbation.noise_theta ("off" first: the base's
     noise_rate alone perturbs nothing) and one over the control rate, a hold in the base:
@@ -678,6 +689,7 @@ def test_sweep_noise_keys_map_to_the_channels(art):
     np.testing.assert_allclose(ds.perturbation_noise_rate.values, 10.0, rtol=1e-15)
 
 
+@pytest.mark.slow
 def test_held_voltages_match_radau(art):
     """The actuator level under a hold of the voltages (exp-motor at dt = 0.01 s, 1 s): the
     motor pole R_a/L_a = 10⁴ 1/s is wholly uncancelled, each new voltage starts a 10⁻⁴ s

@@ -69,9 +69,9 @@ def _pairs(n, seed=0, n_prof=3):
 
 
 @pytest.mark.parametrize("level,v_max,t_final,dt,dt_save", [
-    ("kinematic", None, 40.0, 0.05, 0.5),
+    ("kinematic", None, 40.0, 0.05, 0.5),  # the fast tier's check of evaluate
     # clipping un-cancels the motor's electrical pole (R_a/L_a = 1e4 1/s): tiny steps
-    ("actuator", 0.3, 0.5, 1e-4, 0.01),
+    pytest.param("actuator", 0.3, 0.5, 1e-4, 0.01, marks=pytest.mark.slow),
 ])
 def test_batched_equals_per_trajectory(parts, profiles, level, v_max, t_final, dt, dt_save):
     ctl, plant = parts
@@ -94,6 +94,7 @@ def test_batched_equals_per_trajectory(parts, profiles, level, v_max, t_final, d
         assert np.all(got["peak_V"] <= v_max + 1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_prof", [3, 1])
 @pytest.mark.parametrize("level", ["kinematic", "actuator"])
 def test_shared_curvature_tables_equal_the_single_trajectory_function(parts, profiles, level,
@@ -120,6 +121,7 @@ def test_shared_curvature_tables_equal_the_single_trajectory_function(parts, pro
     assert len(np.unique(pidx)) == n_prof and got["switches"].max() >= 1
 
 
+@pytest.mark.slow
 def test_chunking_and_padding_change_nothing(parts, profiles):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
@@ -133,6 +135,7 @@ def test_chunking_and_padding_change_nothing(parts, profiles):
             np.testing.assert_array_equal(other[key], base[key], err_msg=f"{key}, {size}")
 
 
+@pytest.mark.slow
 def test_one_executable_serves_every_chunk(parts, profiles, count_traces):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
@@ -153,6 +156,7 @@ def test_one_executable_serves_every_chunk(parts, profiles, count_traces):
         assert len(traces) == 1
 
 
+@pytest.mark.slow
 def test_nan_trajectories_are_failed_not_dropped(parts, profiles):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
@@ -182,6 +186,7 @@ def test_nan_trajectories_are_failed_not_dropped(parts, profiles):
     assert not late["converged"][pidx == 1].any()
 
 
+@pytest.mark.slow
 def test_float32_is_validated_against_float64(parts, profiles):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
@@ -212,6 +217,7 @@ def test_lazy_names_resolve_on_first_access():
         pj.no_such_name  # noqa: B018
 
 
+@pytest.mark.slow
 def test_float64_without_x64_is_an_error():
     """With JAX's x64 off (a fresh process; this one has it on, see conftest.py), float64 is
     refused instead of silently computed in float32, float32 still runs, and importing the
@@ -265,6 +271,7 @@ def test_float64_without_x64_is_an_error():
     assert lines[-1].endswith("| file made: False")  # refused before the long computation
 
 
+@pytest.mark.slow
 def test_bad_settings_have_clear_errors(parts, profiles):
     with pytest.raises(ValueError, match="dt: expected a step that divides dt_save = 0.5"):
         ev.EvalSettings.make(10.0, 0.3, 0.5)
