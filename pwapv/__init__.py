@@ -18,4 +18,8 @@ from pwapv_contract import (
 )
 from pwapv_contract._version import __version__ as __version__
 
+from ._cache import (
+    disable_compilation_cache as disable_compilation_cache,
+    enable_compilation_cache as enable_compilation_cache,
+)
 from ._startup import enable_x64 as enable_x64

@@ -90,7 +90,8 @@ class Progress:
       `terminal`: force the bar (True) or the lines (False); default: `stream.isatty()`.
 
     Use as a context manager; call `advance(n)` or `update(completed)`, or `stage(name)` for
-    a list of stages (`total` = the number of stages).
+    a list of stages (`total` = the number of stages); `status(text)` says what the current
+    wait is (e.g. compiling) until the next count.
     """
 
     def __init__(self, command: str, what: str, total: int, *, verbosity: int = NORMAL,
@@ -110,6 +111,7 @@ class Progress:
         self._last_step = self._step(self.completed)
         self._final_printed = False
         self._stages: list[str] = []
+        self._status = False
 
     def _step(self, completed: int) -> int:
         if self.total <= 0:
@@ -156,6 +158,9 @@ class Progress:
         if not self.enabled:
             return
         if self._bar is not None:
+            if self._status:  # the wait it described is over
+                self._status = False
+                self._bar.update(self._task, description=self._description())
             self._bar.update(self._task, completed=self.completed)
             return
         step = self._step(self.completed)
@@ -168,6 +173,21 @@ class Progress:
                   f"{self.total:,}{unit}, {time.perf_counter() - self._start:.0f} s)",
                   file=self.stream, flush=True)
 
+    def _description(self) -> str:
+        return self._stages[-1] if self._stages else self.what
+
+    def status(self, text: str) -> None:
+        """Say what the work waits on now, e.g. "compiling": the bar shows it after the
+        current description until the next `update`, `advance` or `stage`; plain mode prints
+        `pwapv <command>: <text>` once."""
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._status = True
+            self._bar.update(self._task, description=f"{self._description()} ({text})")
+        else:
+            print(f"pwapv {self.command}: {text}", file=self.stream, flush=True)
+
     def stage(self, name: str) -> None:
         """Start stage `name`; the previous one (if any) counts as done.
 
@@ -176,6 +196,7 @@ class Progress:
         if self._stages:
             self.completed = min(self.completed + 1, self.total)
         self._stages.append(name)
+        self._status = False
         if not self.enabled:
             return
         if self._bar is not None:

@@ -141,11 +141,12 @@ STAGES = (*(f"synthesis '{label}'" for label in LABELS), "closed-loop simulation
           f"({ROC_SET['n_ic'] * ROC_SET['n_profiles']} pairs each)", "figures and report")
 
 
-def reproduce(out: Path, stage=lambda name: None) -> Reproduction:
+def reproduce(out: Path, stage=lambda name: None, status=lambda text: None) -> Reproduction:
     """Synthesize, simulate and run the baseline; writes only the two artifacts into `out`.
 
     **Arguments:** `out`: an existing folder; `stage`: called with the name of each stage of
-    `STAGES` as it starts (the last one, the files, is the caller's).
+    `STAGES` as it starts (the last one, the files, is the caller's); `status`: called with
+    what a long stage waits on (which of its sweeps compiles and runs).
     """
     start = time.perf_counter()
     log: list[str] = []
@@ -166,7 +167,7 @@ def reproduce(out: Path, stage=lambda name: None) -> Reproduction:
         log, "Soeanto baseline, 5 actuator-level trajectories", _simulate, base_loop, x0s,
         profile))
     stage(STAGES[-2])
-    roc = _roc(synthesized, base_loop, log)
+    roc = _roc(synthesized, base_loop, log, status)
     return Reproduction(synthesized, runs, exact, reference, baseline, profile, roc, log,
                         time.perf_counter() - start)
 
@@ -220,7 +221,8 @@ def _particular_case(runs: list[Run], profile, x0s, log: list[str]):
     return exact, reference
 
 
-def _roc(synthesized: dict[str, Synthesized], base_loop, log: list[str]) -> dict[str, dict]:
+def _roc(synthesized: dict[str, Synthesized], base_loop, log: list[str],
+         status=lambda text: None) -> dict[str, dict]:
     """The summary sweep of every usable controller and of the baseline on one seeded set:
     converged fraction (s1 counted) with its interval over profiles, median settling time of
     the converged pairs and the peak voltages (`ROC_SET`, actuator level, exact derivatives,
@@ -233,7 +235,9 @@ def _roc(synthesized: dict[str, Synthesized], base_loop, log: list[str]) -> dict
              for label, s in synthesized.items() if s.usable}
     loops["Soeanto et al."] = base_loop
     out = {}
-    for label, loop in loops.items():
+    for k, (label, loop) in enumerate(loops.items()):
+        # each loop is a program of its own: compiled first, silently, unless said here
+        status(f"'{label}' ({k + 1}/{len(loops)}): compiling, then {len(pairs.x0s):,} pairs")
         t0 = time.perf_counter()
         m = pj.evaluate(loop, pairs.profiles, pairs.x0s, pairs.profile_index, settings,
                         chunk_size=256)
@@ -727,7 +731,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
     # one run at a time on a folder: a second gets a one-line "in use" error
     with hold_output(out), Progress("reproduce", "reproduce", len(STAGES),
                                     verbosity=verbosity_of(args), unit="stages") as bar:
-        rep = reproduce(out, stage=bar.stage)
+        rep = reproduce(out, stage=bar.stage, status=bar.status)
         bar.stage("figures and report")
         figures = write_figures(out, rep)
         (out / "report.md").write_text(render_report(rep, figures))

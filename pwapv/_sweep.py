@@ -94,6 +94,9 @@ def run_sweep(args: argparse.Namespace) -> int:
             def chunk_done(j: int) -> None:
                 bar.update(min((j + 1) * chunk, total))
 
+            # the first chunk waits on XLA's compilation (seconds to minutes; a program in
+            # the compilation cache loads in about a second): say so, not a frozen 0 %
+            bar.status("compiling, then the first chunk")
             out = pj.sweep(cfg, artifact, sha, out, resume=bool(args.resume), progress=False,
                            on_chunk=chunk_done, on_note=_warn)
     if jax.process_index() != 0:

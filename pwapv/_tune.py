@@ -59,7 +59,7 @@ from pwapv_contract import (
 from pwapv_contract._lock import atomic_output, hold_output, write_atomic
 from pwapv_jax._sweep import BYTES_PER_CALL_TRAJECTORY, BYTES_PER_PAIR
 
-from ._console import optuna_log_level, Progress, verbosity_of
+from ._console import optuna_log_level, Progress, QUIET, verbosity_of
 from ._errors import CommandFailure, EXIT_FAILURE
 from ._outputs import check_study_folder
 
@@ -740,12 +740,16 @@ def _worker(config_path: str, folder: str, n_trials: int, seed: int,
             on_trial(_finished(study))
 
 
-def _worker_process(parent_pid: int, *args) -> None:
+def _worker_process(parent_pid: int, *args, cache: str | None = None) -> None:
     """A spawned worker's entry: stop with the parent; an input error is one line on stderr
-    and exit code 2, not a traceback."""
+    and exit code 2, not a traceback. `cache`: the parent's compilation cache folder (None:
+    off), so the workers load what the parent or an earlier run compiled."""
     import sys
 
+    from ._cache import use_cache_folder
+
     _stop_with_parent(parent_pid)
+    use_cache_folder(cache)
     try:
         _worker(*args)
     except InputError as err:
@@ -913,10 +917,13 @@ def run_study(config_path: str | Path, folder: str | Path, n_trials: int, worker
 def _run_workers(config_path, folder: Path, n_trials: int, seeds: list[int], verbosity: int,
                  first: int, storage, bar) -> None:
     """Spawn one worker per seed and wait for them; raise if one ended with an error."""
+    from ._cache import active_cache_folder
+
     ctx = multiprocessing.get_context("spawn")
     procs = [ctx.Process(target=_worker_process,
                          args=(os.getpid(), str(config_path), str(folder), n_trials, seed,
-                               verbosity, None, first))
+                               verbosity, None, first),
+                         kwargs={"cache": active_cache_folder()})
              for seed in seeds]
     for p in procs:
         p.start()
@@ -1124,24 +1131,35 @@ def _measure_candidate(objective: Objective, name: str, params: dict, art: dict 
     return Candidate(name, params, record, results, art)
 
 
-def compare_heldout(objective: Objective, candidates: list[tuple[str, dict]]
-                    ) -> HeldoutComparison:
+def heldout_stages(cfg: TuneConfig, candidates: list) -> int:
+    """The number of `compare_heldout`'s stages: one per candidate, one for the refinement."""
+    return len(candidates) + (cfg.refine_steps > 0)
+
+
+def compare_heldout(objective: Objective, candidates: list[tuple[str, dict]],
+                    stage=lambda name: None) -> HeldoutComparison:
     """Synthesize each candidate and measure it on the K held-out sets at both levels.
 
     The first candidate is the best trial (refined by optax too when `refine.steps > 0`);
-    the one named `REFERENCE` is what every other is compared with, set by set.
+    the one named `REFERENCE` is what every other is compared with, set by set. `stage` is
+    called with the name of each step as it starts: one per candidate, and the refinement
+    (`heldout_stages` counts them).
     """
     cfg = objective.cfg
     sets = heldout_pairs(cfg, objective.base.path)
     joined = _joined(sets)
     levels = (cfg.level,) if cfg.level == "actuator" else (cfg.level, "actuator")
     measured = []
-    for name, params in candidates:
+    for k, (name, params) in enumerate(candidates):
+        # the first evaluation at each level compiles (minutes on a small machine)
+        stage(f"held-out sets, '{name}': synthesis, then {' and '.join(levels)}"
+              + (" (compiling first)" if k == 0 else ""))
         art, rec = objective.synthesize(params)
         measured.append(_measure_candidate(objective, name, params, art, rec, joined,
                                            len(sets), levels))
     refine = None
     if cfg.refine_steps > 0 and measured[0].artifact is not None:
+        stage("refining the best trial (optax), then its held-out sets")
         refined, refine = refine_best(objective, measured[0].artifact)
         measured.append(_measure_candidate(objective, "best trial, refined (optax)",
                                            measured[0].params, refined, dict(refine), joined,
@@ -1371,9 +1389,9 @@ def plot_importance(study, path: Path) -> tuple[dict, str | None]:
 
 
 def write_outputs(study, cfg: TuneConfig, folder: Path, objective: Objective | None = None,
-                  top: int = 10) -> dict:
+                  top: int = 10, verbosity: int = QUIET) -> dict:
     """Compute the held-out comparison, then write trials.csv, the plots, the controllers,
-    report.md and summary.json to `folder`.
+    report.md and summary.json to `folder`. `verbosity` > -1 shows the comparison's stages.
 
     **Returns:** the summary: `trials`, `failures`, `table` (top trials, Markdown),
     `importance`, `verdict`, and `heldout` / `differences` (see `comparison_summary`).
@@ -1386,7 +1404,10 @@ def write_outputs(study, cfg: TuneConfig, folder: Path, objective: Objective | N
     comp = None
     if any(r["state"] == "COMPLETE" for r in rows):
         objective = objective or Objective(cfg)
-        comp = compare_heldout(objective, candidate_params(study, objective))
+        candidates = candidate_params(study, objective)
+        with Progress("tune", "held-out comparison", heldout_stages(cfg, candidates),
+                      verbosity=verbosity, unit="stages") as bar:
+            comp = compare_heldout(objective, candidates, stage=bar.stage)
         for c in comp.candidates:
             if c.artifact is not None and c.name.startswith("best trial"):
                 refined = c.name != "best trial"
@@ -1414,7 +1435,7 @@ def run_tune(args: argparse.Namespace) -> int:
     with hold_output(folder):  # the study and its outputs, one run at a time
         study = run_study(args.config, folder, args.trials, args.workers, verbosity_of(args))
         elapsed = time.perf_counter() - t0
-        summary = write_outputs(study, cfg, folder)
+        summary = write_outputs(study, cfg, folder, verbosity=verbosity_of(args))
     done = _finished(study)
     if done < args.trials:
         errors = [t.user_attrs.get("failure") for t in study.get_trials(deepcopy=False)

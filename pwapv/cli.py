@@ -2,7 +2,8 @@
 controllers, and reproduce the thesis's chapter 6.
 
 Each subcommand's module is imported only when it runs, so that `pwapv --help` imports
-neither cvxpy nor JAX. Commands that run JAX get float64 here, once (`enable_x64`).
+neither cvxpy nor JAX. Commands that run JAX get float64 and the persistent compilation
+cache here, once (`enable_x64`, `enable_compilation_cache`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Callable, Sequence
 from pwapv_contract._limits import DEFAULT_MAX_MEMORY_GB, DEFAULT_MAX_STEPS
 from pwapv_contract._version import __version__
 
+from ._cache import ENV_DIR as CACHE_ENV_DIR, JAX_ENV_DIR as CACHE_JAX_ENV_DIR
 from ._console import NORMAL, QUIET, VERBOSE, warning_lines
 from ._errors import EXIT_CODES_TEXT, EXIT_INTERRUPTED, report_error
 from ._startup import enable_x64
@@ -23,12 +25,17 @@ from ._startup import enable_x64
 
 JAX_COMMANDS = ("simulate", "reproduce", "sweep", "tune", "robustness")
 
-EPILOG = "\n\n".join(textwrap.fill(t, 90) for t in (
+EPILOG = "\n\n".join(textwrap.fill(t, 90, break_on_hyphens=False) for t in (
     EXIT_CODES_TEXT,
     "-q prints only each command's outcome line (and warnings and errors); -v prints more, and "
     "the traceback of any error. Outputs are never overwritten without --force. The synthesis "
     "presets are listed by `pwapv synthesize --help` (it imports cvxpy, so it takes a few "
-    "seconds)."))
+    "seconds).",
+    f"Compiled XLA programs are kept on disk, so that a repeated command does not compile "
+    f"them again: in a subfolder per JAX version of ${CACHE_ENV_DIR}, else of the user's "
+    f"cache folder; JAX's own ${CACHE_JAX_ENV_DIR}, when set and ${CACHE_ENV_DIR} is not, is "
+    f"used as it is. --no-cache turns the cache off; deleting the folder costs the next run "
+    f"only its compilation."))
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -72,10 +79,24 @@ def _verbosity_options(p: argparse.ArgumentParser, top: bool) -> None:
                    default=default, help="print more, and the traceback of any error")
 
 
+def _cache_option(p: argparse.ArgumentParser, top: bool) -> None:
+    # on the top parser and on each JAX command, as -q/-v, for the same reason
+    import platformdirs
+
+    where = platformdirs.user_cache_dir("pwapv")
+    p.add_argument("--no-cache", dest="no_cache", action="store_true",
+                   default=False if top else argparse.SUPPRESS,
+                   help=f"compile every program again and store none (the persistent "
+                        f"compilation cache lives in ${CACHE_ENV_DIR}, else "
+                        f"${CACHE_JAX_ENV_DIR} as it is, else {where})")
+
+
 def _sub(sub: argparse._SubParsersAction, name: str, **kwargs) -> argparse.ArgumentParser:
     p = sub.add_parser(name, formatter_class=_Formatter, epilog=textwrap.fill(EXIT_CODES_TEXT, 90),
                        **kwargs)
     _verbosity_options(p, top=False)
+    if name in JAX_COMMANDS:
+        _cache_option(p, top=False)
     return p
 
 
@@ -332,6 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
                      formatter_class=_Formatter)
     parser.add_argument("--version", action="version", version=f"pwapv {__version__}")
     _verbosity_options(parser, top=True)
+    _cache_option(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_robustness,
                 _add_tune, _add_check):
@@ -380,6 +402,17 @@ def join_dash_values(parser: argparse.ArgumentParser, argv: Sequence[str]) -> li
     return out
 
 
+def _compilation_cache(args: argparse.Namespace) -> None:
+    """The persistent compilation cache on (a folder that cannot be written: one warning
+    line, and the command runs without it), or off under `--no-cache`."""
+    from ._cache import disable_compilation_cache, enable_compilation_cache
+
+    if getattr(args, "no_cache", False):
+        disable_compilation_cache()
+    else:
+        enable_compilation_cache()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `pwapv` console script; returns the process exit code.
 
@@ -398,6 +431,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command in JAX_COMMANDS:
         enable_x64()
     with warning_lines(args.command):
+        if args.command in JAX_COMMANDS:
+            _compilation_cache(args)
         try:
             return int(args.handler(args) or 0)
         except KeyboardInterrupt:

@@ -5,6 +5,17 @@ import os
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
 
+# The commands run in-process and in subprocesses keep JAX's compiled programs in
+# PWAPV_CACHE_DIR: a fresh folder of this test run, unless it is set (a folder shared between
+# runs makes the later ones skip most compilations). Never the user's own cache folder.
+if not os.environ.get("PWAPV_CACHE_DIR"):
+    import atexit
+    import shutil
+    import tempfile
+
+    os.environ["PWAPV_CACHE_DIR"] = tempfile.mkdtemp(prefix="pwapv-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["PWAPV_CACHE_DIR"], True)
+
 try:  # the synthesis tests run without JAX
     import jax
 
