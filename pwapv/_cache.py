@@ -25,9 +25,12 @@ from ._console import PwapvWarning
 ENV_DIR = "PWAPV_CACHE_DIR"
 JAX_ENV_DIR = "JAX_COMPILATION_CACHE_DIR"
 JAX_ENV_MIN_TIME = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
-# Programs that compile faster than this are not stored: the many one-operation programs of
-# eager array code compile in milliseconds, while the integrators' programs take seconds.
-MIN_COMPILE_TIME_S = 0.1
+# Every program is stored (JAX's default keeps only those over 1 s). Loading one from the
+# cache takes about a millisecond; the one-operation programs of eager array code take 10 to
+# 100 ms each to compile on a loaded 2-core machine, and with a threshold in between, a
+# program that compiled just under it in one run and just over it in the next was stored,
+# and compiled, again.
+MIN_COMPILE_TIME_S = 0.0
 
 
 class CacheWarning(PwapvWarning):

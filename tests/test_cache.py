@@ -39,7 +39,9 @@ def _run(tmp_path: Path, name: str, args: list[str], cache: Path, **env) -> tupl
     """Run `pwapv ARGS` in a fresh process with `PWAPV_CACHE_DIR=cache`; (the monitoring
     event counts, stderr)."""
     counts = tmp_path / f"{name}.json"
-    child = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    # pwapv's own defaults: JAX's cache variables of the calling shell left out
+    child = {k: v for k, v in os.environ.items() if not k.startswith("JAX_PERSISTENT_CACHE")
+             and k != "JAX_COMPILATION_CACHE_DIR"}
     child.update(PWAPV_CACHE_DIR=str(cache), PYTHONPATH=os.pathsep.join(
         [str(ROOT), str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")]), **env)
     run = subprocess.run([sys.executable, "-c", WRAPPER, str(counts), *args], cwd=ROOT,
@@ -62,16 +64,13 @@ def _entries(cache: Path) -> list[Path]:
 @pytest.mark.slow
 def test_second_process_compiles_nothing_new(tmp_path):
     cache = tmp_path / "cache"
-    # every program is stored (JAX's own variable, which pwapv leaves alone when set), so a
-    # program that compiles in about the threshold's time cannot make the count flaky
-    store_all = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
-    first, _ = _run(tmp_path, "first", _sweep_args(tmp_path, "a.nc"), cache, **store_all)
+    first, _ = _run(tmp_path, "first", _sweep_args(tmp_path, "a.nc"), cache)
     files = _entries(cache)
     assert first.get(MISSES, 0) >= 1 and len(files) == first[MISSES]
     # one subfolder per JAX version and platform holds them
     (folder,) = {p.parent for p in files}
     assert folder.parent == cache and folder.name.startswith("xla-jax")
-    second, _ = _run(tmp_path, "second", _sweep_args(tmp_path, "b.nc"), cache, **store_all)
+    second, _ = _run(tmp_path, "second", _sweep_args(tmp_path, "b.nc"), cache)
     assert second.get(MISSES, 0) == 0, second  # nothing compiled was new
     assert second[REQUESTS] == first[REQUESTS]
     assert second.get(HITS, 0) >= first[MISSES], (first, second)
@@ -83,8 +82,7 @@ def test_second_process_compiles_nothing_new(tmp_path):
 @pytest.mark.slow
 def test_no_cache_writes_nothing(tmp_path):
     cache = tmp_path / "cache"
-    counts, _ = _run(tmp_path, "off", ["--no-cache", *_sweep_args(tmp_path, "a.nc")], cache,
-                     JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    counts, _ = _run(tmp_path, "off", ["--no-cache", *_sweep_args(tmp_path, "a.nc")], cache)
     assert counts.get(REQUESTS, 0) == 0 and counts.get(MISSES, 0) == 0, counts
     assert _entries(cache) == []
 

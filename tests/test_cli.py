@@ -488,6 +488,27 @@ def test_progress_plain_lines_every_few_percent():
     assert "(100/100 pairs, " in lines[-1]
 
 
+def test_progress_status_says_what_it_waits_on():
+    stream = io.StringIO()
+    with _console.Progress("sweep", "sweep", 4, unit="pairs", every=50, stream=stream) as bar:
+        bar.status("compiling, then the first chunk")
+        bar.update(2)
+    assert stream.getvalue().splitlines()[0] == "pwapv sweep: compiling, then the first chunk"
+    rich = io.StringIO()
+    with _console.Progress("sweep", "sweep", 4, stream=rich, terminal=True) as bar:
+        bar.status("compiling")
+        assert bar._bar.tasks[0].description == "sweep (compiling)"
+        bar.update(2)  # the first result ends the wait
+        assert bar._bar.tasks[0].description == "sweep"
+        bar.stage("next")
+        bar.status("compiling")
+        assert bar._bar.tasks[0].description == "next (compiling)"
+    quiet = io.StringIO()
+    with _console.Progress("sweep", "sweep", 4, verbosity=_console.QUIET, stream=quiet) as bar:
+        bar.status("compiling")
+    assert quiet.getvalue() == ""
+
+
 def test_progress_stages_quiet_and_terminal():
     stream = io.StringIO()
     with _console.Progress("synthesize", "synthesis", 2, stream=stream) as bar:
