@@ -81,14 +81,12 @@ def _verbosity_options(p: argparse.ArgumentParser, top: bool) -> None:
 
 def _cache_option(p: argparse.ArgumentParser, top: bool) -> None:
     # on the top parser and on each JAX command, as -q/-v, for the same reason
-    import platformdirs
-
-    where = platformdirs.user_cache_dir("pwapv")
     p.add_argument("--no-cache", dest="no_cache", action="store_true",
                    default=False if top else argparse.SUPPRESS,
                    help=f"compile every program again and store none (the persistent "
                         f"compilation cache lives in ${CACHE_ENV_DIR}, else "
-                        f"${CACHE_JAX_ENV_DIR} as it is, else {where})")
+                        f"${CACHE_JAX_ENV_DIR} as it is, else the user's cache folder, "
+                        f"e.g. ~/.cache/pwapv)")
 
 
 def _sub(sub: argparse._SubParsersAction, name: str, **kwargs) -> argparse.ArgumentParser:
