@@ -429,9 +429,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command in JAX_COMMANDS:
         enable_x64()
     with warning_lines(args.command):
-        if args.command in JAX_COMMANDS:
-            _compilation_cache(args)
         try:
+            if args.command in JAX_COMMANDS:
+                _compilation_cache(args)
             return int(args.handler(args) or 0)
         except KeyboardInterrupt:
             print(f"pwapv {args.command}: interrupted", file=sys.stderr)
