@@ -143,7 +143,8 @@ def _add_synthesize(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "synthesize",
              help="PWA fit, uncertainty bounds and PWAPV LMI synthesis; writes a controller "
                   "artifact",
-             description="Run problems 3.1, 3.2 and 5.1 and re-check the certificate in numpy.")
+             description=textwrap.fill("Run problems 3.1, 3.2 and 5.1 and re-check the "
+                                       "certificate in numpy. " + PRESET_ADVICE, 90))
     src = p.add_mutually_exclusive_group()
     src.add_argument("config", nargs="?", help="synthesis TOML file (see experiments/thesis.toml)")
     preset = src.add_argument("--preset", help="a built-in configuration (default: thesis)")
@@ -160,11 +161,17 @@ def _add_synthesize(sub: argparse._SubParsersAction) -> None:
         import synthesis
 
         preset.help = (f"a built-in configuration; one of: {', '.join(preset_names())} "
-                       f"(default: thesis)")
+                       f"(default: thesis). {PRESET_ADVICE}")
         formulation.help = f"override [lmi] formulation; one of: " \
                            f"{', '.join(synthesis.FORMULATIONS)}"
 
     p.help_hooks.append(list_choices)
+
+
+PRESET_ADVICE = ("Use thesis-vt: the virtual-target design, the one preset whose certificate "
+                 "holds (re-checked in numpy). thesis is the faithful reproduction of chapter "
+                 "6 (not certified; its gains, max |K| about 1.8e7, cannot be simulated); "
+                 "thesis-robust is the fixed target's well-conditioned design (not certified).")
 
 
 def preset_names() -> tuple[str, ...]:

@@ -502,8 +502,11 @@ def preset(name: str) -> Config:
     `thesis-vt` is the same data with the recommended virtual-target design (`THESIS_VT`:
     Soeanto's target, k1 = 0.1 1/s, alpha = 0.02, 11 grid points).
 
+    Only `thesis-vt` is certified on the thesis data (see the findings in the docs); `thesis`
+    is the faithful reproduction, and its gains are too large to simulate.
+
     The chapter's text says c = 0.20 m, but its equations (6.19), (6.20) and (6.28) use
-    c = 0.10 m (track 2c = 0.20 m); see `shared/design/findings.md`.
+    c = 0.10 m (track 2c = 0.20 m).
     """
     if name not in PRESETS:
         raise ConfigError(f"preset '{name}' is unknown; allowed: {', '.join(PRESETS)}")
