@@ -4,7 +4,7 @@ million-trajectory sweep.
     python benchmarks/bench_kinematic_methods.py          # 2048 pairs, the README's table
     python benchmarks/bench_kinematic_methods.py --n 256 --steps rk4:0.05 dopri8:0.25
 
-Draws `--n` pairs (numpy seed 0, without replacement) from `experiments/sweep-million.toml`
+Draws `--n` pairs (numpy seed 0, without replacement) from `pwapv/examples/sweep-million.toml`
 (65,536 Sobol initial conditions in θ₀ ∈ (−π, π], s₁₀, y₁₀ ∈ [−2, 2] m × 16 random profiles)
 with the recommended controller (`tests/data/thesis_robust_controller.json`), evaluates them
 over 200 s with RK4 at dt 0.005 s (the reference) and with each METHOD:DT of `--steps`, and
@@ -65,7 +65,7 @@ def main(argv=None) -> None:
                     default=[("rk4", 0.01), ("rk4", 0.05), ("dopri8", 0.125),
                              ("dopri8", 0.25)])
     args = ap.parse_args(argv)
-    cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep-million.toml")
+    cfg = sw.load_sweep_config(ROOT / "pwapv" / "examples" / "sweep-million.toml")
     art = pwapv.load_artifact(ROOT / "tests" / "data" / "thesis_robust_controller.json")
     pr = sw.build_problem(cfg, art)
     n_ic = len(pr.x0s)
@@ -85,7 +85,7 @@ def main(argv=None) -> None:
     ref, t_ref = run(*REFERENCE)
     rows = [(method, dt, t, compare(ref, m)) for method, dt in args.steps
             for m, t in [run(method, dt)]]
-    print(f"{args.n} pairs of experiments/sweep-million.toml, reference {REFERENCE[0]} at dt "
+    print(f"{args.n} pairs of pwapv/examples/sweep-million.toml, reference {REFERENCE[0]} at dt "
           f"{REFERENCE[1]} s ({t_ref:.1f} s, converged {ref['converged'].mean():.4f})\n")
     print("| method, step | converged flags equal to the reference | largest settling-time "
           "difference [s] | final θ difference, median / max [rad] | final s1 or y1 "

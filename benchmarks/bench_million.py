@@ -4,7 +4,7 @@
     python benchmarks/bench_million.py --controller controller.json --n 4096 --profiles 2
     python benchmarks/bench_million.py --controller controller.json --integrator dopri8 --dt 0.25
 
-Runs `pwapv sweep experiments/sweep-million.toml` (optionally with fewer Sobol points or
+Runs `pwapv sweep pwapv/examples/sweep-million.toml` (optionally with fewer Sobol points or
 profiles, float32, or another fixed-step integrator and step) as a child process, exactly
 as a user would, and reports the wall time, the rate, the child's peak resident set size
 (`getrusage(RUSAGE_CHILDREN).ru_maxrss`, which covers the JAX runtime, the compiled
@@ -23,7 +23,7 @@ from pathlib import Path
 
 
 ROOT = Path(__file__).resolve().parent.parent
-CONFIG = ROOT / "experiments" / "sweep-million.toml"
+CONFIG = ROOT / "pwapv" / "examples" / "sweep-million.toml"
 TARGET_S = 8 * 60.0
 TARGET_RSS_GB = 2.0
 
@@ -84,7 +84,7 @@ def main() -> None:
             pairs = int(ds.sizes["profile"] * ds.sizes["ic"])
             done = int(ds["converged"].notnull().sum())
     summary = [line for line in proc.stderr.splitlines() if "wrote" in line]
-    print(f"`{' '.join(['pwapv', 'sweep', 'experiments/sweep-million.toml'])}` "
+    print(f"`{' '.join(['pwapv', 'sweep', 'pwapv/examples/sweep-million.toml'])}` "
           f"(n = {args.n or 'as shipped'}, profiles = {args.profiles or 'as shipped'}, "
           f"dtype = {args.dtype or 'float64'}, integrator = {args.integrator or 'rk4'}, "
           f"dt = {args.dt or 'as shipped'})\n")

@@ -5,8 +5,8 @@ Run: python benchmarks/bench_tune.py [--trials 100] [--workers 2] [--n-ic 1024] 
 
 Target (issue 14): at least 100 trials within 10 min on 2 cores, each a DPP re-solve of
 Problem 5.1 plus a closed-loop evaluation of 8 profiles x 1024 initial conditions (8192
-trajectories, kinematic level, 200 s at dt = 0.05 as in experiments/tune.toml). The
-benchmark runs `experiments/tune.toml` (or `--config`) with `objective.n_ic` and
+trajectories, kinematic level, 200 s at dt = 0.05 as in pwapv/examples/tune.toml). The
+benchmark runs `pwapv/examples/tune.toml` (or `--config`) with `objective.n_ic` and
 `objective.n_profiles` replaced by `--n-ic` and `--n-profiles` (a copy in a temporary
 folder; `--n-ic 64 --n-profiles 16` is the shipped config's 1024 trajectories of issue 5).
 The wall time includes start-up: each worker builds the SDP and compiles the evaluator once.
@@ -131,7 +131,7 @@ def main() -> None:
                     help="objective.integrator (default: the config's)")
     ap.add_argument("--dt", type=float, default=None, help="objective.dt [s] (default: the "
                                                            "config's)")
-    ap.add_argument("--config", default=str(Path(__file__).parents[1] / "experiments" /
+    ap.add_argument("--config", default=str(Path(__file__).parents[1] / "pwapv" / "examples" /
                                             "tune.toml"))
     ap.add_argument("--eval-variants", type=int, nargs="+", metavar="CHUNK", default=None,
                     help="instead of a study: time one trial's evaluation at these chunk "

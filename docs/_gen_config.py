@@ -3,7 +3,7 @@
 Every key of the synthesis, sweep and tune configs is declared once, in a
 `pwapv_contract.Schema` (type, default, rules, unit, meaning). This script reads those schemas
 and prints one table per section. Where a key declares no meaning or unit of its own, the
-comment beside it in the shipped, documented example file (`experiments/*.toml`) is used, so
+comment beside it in the shipped, documented example file (`pwapv/examples/*.toml`) is used, so
 the page says what the files say and nothing else.
 
 Run `python docs/_gen_config.py` from the repository root to print the Markdown; the docs
@@ -25,10 +25,11 @@ ROOT = Path(__file__).resolve().parents[1]
 # (title, Schema.what, packages searched for the schema, documented example files)
 CONFIGS = (
     ("Synthesis config", "config", ("synthesis",),
-     ("experiments/thesis.toml", "experiments/thesis-vt.toml", "experiments/robust.toml")),
-    ("Sweep config", "sweep config", ("pwapv_jax", "pwapv"), ("experiments/sweep.toml",)),
+     ("pwapv/examples/thesis.toml", "pwapv/examples/thesis-vt.toml",
+      "pwapv/examples/robust.toml")),
+    ("Sweep config", "sweep config", ("pwapv_jax", "pwapv"), ("pwapv/examples/sweep.toml",)),
     ("Tune config", "tune config", ("pwapv", "pwapv_jax"),
-     ("experiments/tune.toml", "experiments/tune-vt.toml")),
+     ("pwapv/examples/tune.toml", "pwapv/examples/tune-vt.toml")),
 )
 # Meanings of the keys that neither their schema nor their example file documents. They belong
 # in the schemas' `doc=`; until they are there, the page takes them from here.

@@ -15,7 +15,7 @@
 # # Region of convergence from a `pwapv sweep` file
 #
 # Loads the netCDF written by
-# `pwapv sweep experiments/sweep.toml --controller controller.json --out results.nc`
+# `pwapv sweep pwapv/examples/sweep.toml --controller controller.json --out results.nc`
 # and plots the measured region of convergence and the distributions of the metrics.
 # The file is taken from the environment variable `PWAPV_SWEEP_FILE` (default
 # `results.nc`); figures go to `PWAPV_FIGURES` (default `roc-figures/`).

@@ -4,9 +4,9 @@
         "tradeoff": "\\"margin\\"", "sample_points": 20000}' [--sim '{"k_vel": 3.0}'] [--baseline]
         [--controller vt.json] [--levels actuator] [--seed 6000 --n 32 --count 32]
 
-Writes experiments/thesis-vt.toml with the given keys replaced (TOML text values) to
+Writes pwapv/examples/thesis-vt.toml with the given keys replaced (TOML text values) to
 OUT/NAME/cfg.toml, runs `pwapv synthesize` on it (or takes --controller), then `pwapv sweep`
-with experiments/sweep-vt*.toml re-seeded to 5000 (8 Sobol initial conditions x 16 random
+with pwapv/examples/sweep-vt*.toml re-seeded to 5000 (8 Sobol initial conditions x 16 random
 profiles, seeds 5000-5015; --seed, --n and --count choose another set: set S is seed
 6000, 32 x 32), and prints one JSON line: certified, converged fraction, median
 settling and the peak |V| median / max / fraction <= 20 V per level and law. OUT is
@@ -34,15 +34,15 @@ import pwapv_jax as pj
 
 WT = Path(__file__).resolve().parents[1]
 OUT = Path(os.environ.get("VT_EXPLORE_OUT", "/tmp/vtx"))
-BASE = (WT / "experiments/thesis-vt.toml").read_text()
+BASE = (WT / "pwapv/examples/thesis-vt.toml").read_text()
 
 def variant_toml(over: dict) -> str:
-    """experiments/thesis-vt.toml with each key's value replaced by the TOML text given."""
+    """pwapv/examples/thesis-vt.toml with each key's value replaced by the TOML text given."""
     text = BASE
     for key, val in over.items():
         pat = re.compile(rf"^{key}\s*=.*?(?=\s*#|$)", re.M)
         if not pat.search(text):
-            raise SystemExit(f"key {key!r} is not in experiments/thesis-vt.toml")
+            raise SystemExit(f"key {key!r} is not in pwapv/examples/thesis-vt.toml")
         text = pat.sub(f"{key} = {val}", text, count=1)
     return text
 
@@ -51,7 +51,7 @@ def sweep_toml(level: str, seed: int, n: int, count: int, sim_over: dict) -> str
     """The evaluation sets' sweep file of `level`, re-seeded and resized, with [simulation]
     changes."""
     name = "sweep-vt-actuator.toml" if level == "actuator" else "sweep-vt.toml"
-    text = (WT / "experiments" / name).read_text()
+    text = (WT / "pwapv" / "examples" / name).read_text()
     text = re.sub(r"^seed = \d+", f"seed = {seed}", text, flags=re.M)
     text = re.sub(r"^n = \d+", f"n = {n}", text, flags=re.M)
     text = re.sub(r"^count = \d+", f"count = {count}", text, flags=re.M)

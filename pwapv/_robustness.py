@@ -1,6 +1,6 @@
 """`pwapv robustness`: degradation curves of several controllers over perturbation axes.
 
-A study (a TOML file, documented in `experiments/robustness.toml`) names a base sweep and a
+A study (a TOML file, documented in `pwapv/examples/robustness.toml`) names a base sweep and a
 list of perturbation axes; each axis sets one sweep config key (`section.key`, any key of
 `pwapv_jax._sweep.SCHEMA`, so new perturbation keys plug in by config alone) to each of its
 levels, the first being the nominal one. For every axis, level and controller (each PWAPV

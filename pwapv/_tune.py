@@ -86,7 +86,7 @@ class EvalSet:
 
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
-    """A validated `pwapv tune` configuration (see `experiments/tune.toml`)."""
+    """A validated `pwapv tune` configuration (see `pwapv/examples/tune.toml`)."""
 
     base_preset: str | None = "thesis-robust"
     base_config: str | None = None

@@ -126,7 +126,7 @@ def _add_synthesize(sub: argparse._SubParsersAction) -> None:
                   "artifact",
              description="Run problems 3.1, 3.2 and 5.1 and re-check the certificate in numpy.")
     src = p.add_mutually_exclusive_group()
-    src.add_argument("config", nargs="?", help="synthesis TOML file (see experiments/thesis.toml)")
+    src.add_argument("config", nargs="?", help="synthesis TOML file (see `pwapv example list`)")
     preset = src.add_argument("--preset", help="a built-in configuration (default: thesis)")
     formulation = p.add_argument("--formulation", help="override [lmi] formulation")
     p.add_argument("--out", required=True, help="path of the pwapv-controller/2 JSON to write")
@@ -234,7 +234,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "sweep", help="batched closed-loop evaluation over initial conditions x "
                                 "profiles, written chunk by chunk to netCDF",
              description="Evaluate every (profile, initial condition) pair of a sweep config.")
-    p.add_argument("config", help="sweep TOML file (see experiments/sweep.toml)")
+    p.add_argument("config", help="sweep TOML file (see `pwapv example list`)")
     p.add_argument("--controller", required=True, help="pwapv-controller JSON (format 2, or 1)")
     p.add_argument("--out", required=True, help="results netCDF file")
     p.add_argument("--resume", action="store_true",
@@ -259,10 +259,10 @@ def _add_robustness(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "robustness", help="degradation curves: one sweep per perturbation level "
                                      "and controller on the same scenarios, figures and "
                                      "report.md",
-             description="Run a robustness study (see experiments/robustness.toml): for "
+             description="Run a robustness study (see `pwapv example list`): for "
                          "every axis, level and controller one sweep file in --out, then one "
                          "figure per axis and report.md with the summary table.")
-    p.add_argument("config", help="robustness TOML file (see experiments/robustness.toml)")
+    p.add_argument("config", help="robustness TOML file (see `pwapv example list`)")
     p.add_argument("--controller", required=True, action="append",
                    help="pwapv-controller JSON; repeat it for several controllers")
     p.add_argument("--baseline", choices=("soeanto",), default=None,
@@ -286,7 +286,7 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
                                "fraction (Optuna, resumable)",
              description="Tune the LMI hyperparameters; running it again on the same --out "
                          "resumes the study.")
-    p.add_argument("config", help="tune TOML file (see experiments/tune.toml)")
+    p.add_argument("config", help="tune TOML file (see `pwapv example list`)")
     # --trials and --workers are checked by the tune module, with its own messages
     p.add_argument("--trials", type=integer, default=100, help="number of finished trials wanted")
     p.add_argument("--workers", type=integer, default=1, help="parallel worker processes")
@@ -325,6 +325,27 @@ def _run_check(args: argparse.Namespace) -> int:
     return run_check(args)
 
 
+def _add_example(sub: argparse._SubParsersAction) -> None:
+    p = _sub(sub, "example", help="list the shipped example configs, or write one into a folder",
+             description="The example configs (synthesis, sweep, robustness and tune TOML "
+                         "files, each documenting its keys): `list` names them, `write NAME "
+                         "[DIR]` copies NAME.toml into DIR with the examples it names (a "
+                         "robustness study's base sweep).")
+    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    _sub(actions, "list", help="name and describe each example")
+    w = _sub(actions, "write", help="write NAME.toml into DIR")
+    w.add_argument("name", metavar="NAME", help="an example name (see `pwapv example list`)")
+    w.add_argument("dir", metavar="DIR", nargs="?", default=".", help="an existing folder")
+    _force_option(w, "overwrite an existing NAME.toml in DIR")
+    p.set_defaults(handler=_run_example)
+
+
+def _run_example(args: argparse.Namespace) -> int:
+    from ._examples import run_example
+
+    return run_example(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `pwapv` with every subcommand."""
     parser = _Parser(prog="pwapv", description=" ".join(__doc__.split("\n\n")[0].split()),
@@ -334,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     _verbosity_options(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_robustness,
-                _add_tune, _add_check):
+                _add_tune, _add_check, _add_example):
         add(sub)
     return parser
 

@@ -4,7 +4,7 @@ LeBel (2007), *Path Following Control of Wheeled Mobile Robots Combining Piecewi
 Linear Parameter-Varying, and Backstepping Theories*, chapter 6. Equation and table numbers
 are the thesis's. `synthesis` builds its `thesis` preset from these values, `pwapv_jax` its
 `Plant.thesis()`, its demo artifact and its scenario, and the tuning job its reference
-parameters; `experiments/thesis.toml` writes them out (`tests/test_config.py` checks that it
+parameters; `pwapv/examples/thesis.toml` writes them out (`tests/test_config.py` checks that it
 equals the preset).
 """
 

@@ -18,7 +18,7 @@ an uninterrupted run (tests/test_sweep.py and tests/test_kill.py check it). A `-
 that finds only the temporary file, or a file that never got its header, starts afresh with
 a note. The writer holds the lock `out` + ".lock" throughout, so two runs never share `out`.
 
-The TOML config is documented in `experiments/sweep.toml`.
+The TOML config is documented in `pwapv/examples/sweep.toml`.
 """
 
 from __future__ import annotations

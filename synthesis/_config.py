@@ -457,7 +457,7 @@ def config_from_dict(data: dict[str, Any], base: Config | None = None) -> Config
 
 
 def load_config(path: str | Path) -> Config:
-    """Read and validate a synthesis TOML file (see `experiments/thesis.toml`)."""
+    """Read and validate a synthesis TOML file (see `pwapv/examples/thesis.toml`)."""
     return read_config(path, "config", config_from_dict, ConfigError)
 
 
@@ -483,7 +483,7 @@ def recommended(cfg: Config) -> Config:
 # session 6, too fast a steering once the backstepping adds its -dV1/dtheta term) and
 # slab multiplier tau = 0.1 (0.3 leaves no feasible point under a cap of 3); README, "The
 # design's settling time and voltages" and "The steering cap against actuator-level settling".
-# `experiments/thesis-vt.toml` writes it out.
+# `pwapv/examples/thesis-vt.toml` writes it out.
 THESIS_VT = {"mode": "soeanto", "k1": 0.1, "alpha": 0.02, "grid_points": 11,
              "box_theta": 3.1415, "tradeoff": "margin", "slab_multiplier": 0.1,
              "Y_lim": (2.375, 20.0, 20.0), "iterations": 3,

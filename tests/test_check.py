@@ -157,7 +157,7 @@ def test_loaders_detect(command, name, base, tamper, match, tmp_path, profile, c
         argv = ["simulate", "--controller", controller, "--profile", profile, "--x0", "0.1,0,0",
                 "--t-final", "1", "--out", str(tmp_path / "t.npz")]
     else:
-        argv = ["sweep", str(Path(__file__).parents[1] / "experiments" / "sweep-vt.toml"),
+        argv = ["sweep", str(Path(__file__).parents[1] / "pwapv" / "examples" / "sweep-vt.toml"),
                 "--controller", controller, "--out", str(tmp_path / "s.nc")]
     rc = main(argv)
     _, err = capsys.readouterr()

@@ -26,18 +26,18 @@ def write(tmp_path, text):
 
 
 def test_thesis_file_equals_preset():
-    cfg = synthesis.load_config(ROOT / "experiments" / "thesis.toml")
+    cfg = synthesis.load_config(ROOT / "pwapv" / "examples" / "thesis.toml")
     assert cfg == synthesis.preset("thesis")
     assert cfg.vehicle.half_track == 0.10
 
 
 def test_robust_file_equals_recommended_preset():
-    cfg = synthesis.load_config(ROOT / "experiments" / "robust.toml")
+    cfg = synthesis.load_config(ROOT / "pwapv" / "examples" / "robust.toml")
     assert cfg == synthesis.preset("thesis-robust")
 
 
 def test_vt_file_equals_preset():
-    cfg = synthesis.load_config(ROOT / "experiments" / "thesis-vt.toml")
+    cfg = synthesis.load_config(ROOT / "pwapv" / "examples" / "thesis-vt.toml")
     assert cfg == synthesis.preset("thesis-vt")
     assert cfg.target.mode == "soeanto" and cfg.target.k1 == 0.1 and cfg.lmi.alpha == 0.02
     assert cfg.region.box_theta < PI and cfg.lmi.grid_points % 2 == 1  # the grid holds c = 0

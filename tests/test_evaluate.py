@@ -242,7 +242,7 @@ def test_float64_without_x64_is_an_error():
         print("float32 ran:", bool(np.isfinite(out["y1_final"]).all()))
         import pathlib, tempfile
         from pwapv_jax import _sweep as sw
-        cfg = sw.load_sweep_config({str(ROOT / "experiments" / "sweep.toml")!r})
+        cfg = sw.load_sweep_config({str(ROOT / "pwapv" / "examples" / "sweep.toml")!r})
         out = pathlib.Path(tempfile.mkdtemp()) / "x.nc"
         try:
             sw.sweep(cfg, art, "sha", out, progress=False)

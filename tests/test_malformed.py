@@ -759,7 +759,7 @@ def test_sweep_memory_estimate_scales_with_pairs_and_chunks():
     assert cfg((2, 3, 4), 8).n_pairs == 24 and cfg((20, 3, 4), 80).n_pairs == 240
     assert big["pairs"] == pytest.approx(10 * small["pairs"])
     assert big["chunk_size"] == pytest.approx(10 * small["chunk_size"])
-    default = pj.load_sweep_config(Path(__file__).parents[1] / "experiments" / "sweep.toml")
+    default = pj.load_sweep_config(Path(__file__).parents[1] / "pwapv" / "examples" / "sweep.toml")
     default.check_size()  # the shipped sweep (11,560 pairs) is far inside the limits
     assert sum(default.memory_estimate().values()) < 0.05e9
     with pytest.raises(SweepInputError, match=r"1\.16e\+04 pairs needs about 0\.00\d+ GB "

@@ -266,7 +266,7 @@ def test_bad_controller_and_folder_in_use(tmp_path, capsys):
 
 
 def test_documented_study_loads():
-    study = load_study(Path(__file__).parent.parent / "experiments" / "robustness.toml")
+    study = load_study(Path(__file__).parent.parent / "pwapv" / "examples" / "robustness.toml")
     assert [a.key for a in study.axes] == ["simulation.saturation", "simulation.dead_zone",
                                            "perturbation.control_rate"]
     assert study.axes[1].levels[0] == "off" and study.threshold == 0.9
@@ -293,7 +293,7 @@ def test_shipped_plant_studies_load(name, level, keys):
     config (`load_study` builds each), the nominal level "off" (the design robot), and the
     torque limit at the dynamic level, the only one it exists at; an axis per sign (its
     levels one-signed, monotone in size), so that "keeps through" reads along one direction."""
-    study = load_study(Path(__file__).parent.parent / "experiments" / name)
+    study = load_study(Path(__file__).parent.parent / "pwapv" / "examples" / name)
     assert [a.key for a in study.axes] == keys
     assert all(a.levels[0] == "off" for a in study.axes)
     for a in study.axes:

@@ -288,10 +288,10 @@ def test_saturation_step_limit_and_bad_toml(tmp_path, setup):
 
 
 def test_saturated_example_builds_with_exp_motor(setup):
-    """experiments/sweep-saturated.toml: exp-motor lifts RK4's dt limit; a negative
+    """pwapv/examples/sweep-saturated.toml: exp-motor lifts RK4's dt limit; a negative
     dead-zone is refused."""
     *_, art, _ = setup
-    cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep-saturated.toml")
+    cfg = sw.load_sweep_config(ROOT / "pwapv" / "examples" / "sweep-saturated.toml")
     assert (cfg.simulation["integrator"], cfg.simulation["dt"]) == ("exp-motor", 0.01)
     problem = sw.build_problem(cfg, art)
     assert problem.settings.method == "exp-motor" and problem.loop.saturate
@@ -307,7 +307,7 @@ def _raw(cfg):
 
 
 def test_example_config_is_valid():
-    cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep.toml")
+    cfg = sw.load_sweep_config(ROOT / "pwapv" / "examples" / "sweep.toml")
     assert cfg.simulation["level"] in sw.LEVELS
 
 

@@ -410,7 +410,7 @@ def test_resume_after_the_base_file_changed_is_refused_naming_its_key(tmp_path):
     from pwapv._tune import _config_json
 
     base = tmp_path / "base.toml"
-    shutil.copy(Path(__file__).parent.parent / "experiments" / "thesis.toml", base)
+    shutil.copy(Path(__file__).parent.parent / "pwapv" / "examples" / "thesis.toml", base)
     cfg_path = _config(tmp_path, f'[base]\nconfig = "{base}"\n')
     folder = tmp_path / "study"
     folder.mkdir()
