@@ -28,6 +28,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from pwapv.plot import profile_fractions
 from pwapv_jax import fraction_interval, open_sweep, plot_maps, summary
 from pwapv_jax._sweep import IC_COORDS
 
@@ -59,19 +60,10 @@ conv = (ds["converged"].values == 1) & done_pairs
 s = summary(conv, ds["failed"].values == 1, mask=done_pairs)
 print(f"all pairs: {s['converged']} of {s['trials']} converged = "
       f"{s['interval'].describe(percent=True)}, {s['failed']} failed")
-per_profile = []
 for p in range(ds.sizes["profile"]):
     ci = fraction_interval(conv[p:p + 1], done_pairs[p:p + 1])
-    per_profile.append((ci.fraction, ci.low, ci.high))
     print(f"profile {int(ds['profile'].values[p])}: {ci.describe()}")
-per_profile = np.array(per_profile)
-fig, ax = plt.subplots(figsize=(6, 3.2), constrained_layout=True)
-ax.errorbar(ds["profile"].values, per_profile[:, 0],
-            yerr=[per_profile[:, 0] - per_profile[:, 1], per_profile[:, 2] - per_profile[:, 0]],
-            fmt="o", capsize=3)
-ax.set_xlabel("profile id")
-ax.set_ylabel("converged fraction (95 % Wilson CI)")
-ax.set_ylim(-0.05, 1.05)
+fig = profile_fractions(ds)
 fig.savefig(FIGURES / "converged_by_profile.png", dpi=110)
 
 # %% [markdown]

@@ -583,17 +583,15 @@ def render_report(result: StudyResult, figures: dict[str, str], header: str) -> 
     return "\n".join(parts)
 
 
-def plot_axis(result: StudyResult, axis: Axis, path: Path) -> None:
-    """One figure of `axis`: converged fraction with its interval band, median settling
-    time and peak |V| (median, p99 dashed) against the level, every controller on shared
-    axes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def axis_figure(result: StudyResult, axis: Axis):
+    """One `matplotlib.figure.Figure` of `axis`: converged fraction with its interval band,
+    median settling time and peak |V| (median, p99 dashed) against the level, every
+    controller on shared axes."""
+    from matplotlib.figure import Figure
 
     ks = np.arange(len(axis.levels))
-    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), sharex=True)
+    fig = Figure(figsize=(13, 3.8), layout="tight")
+    ax = fig.subplots(1, 3, sharex=True)
     for c in result.controllers:
         cells = [result.cell(axis.name, int(k), c) for k in ks]
         line, = ax[0].plot(ks, [x.fraction for x in cells], "o-", label=c)
@@ -612,9 +610,12 @@ def plot_axis(result: StudyResult, axis: Axis, path: Path) -> None:
         a.grid(alpha=0.3)
     ax[0].set_ylim(-0.02, 1.02)
     ax[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")
-    plt.close(fig)
+    return fig
+
+
+def plot_axis(result: StudyResult, axis: Axis, path: Path) -> None:
+    """`axis_figure` of `axis`, written to `path` as PNG."""
+    axis_figure(result, axis).savefig(path, dpi=110, format="png")
 
 
 def write_outputs(result: StudyResult, folder: Path, header: str) -> list[Path]:

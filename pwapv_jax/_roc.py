@@ -349,7 +349,7 @@ def plot_maps(ic: Mapping[str, np.ndarray], converged: np.ndarray,
               title: str = "") -> list[Path]:
     """PNG maps of the ROC: slices θ0 × y1_0 (at s1_0 ≈ at["s1"]) and s1_0 × y1_0 (at
     θ0 ≈ at["theta"]), each coloured by the converged fraction over profiles and by the
-    median settling time [s] of the converged pairs.
+    median settling time [s] of the converged pairs (`map_figure`).
 
     **Arguments:**
 
@@ -362,23 +362,16 @@ def plot_maps(ic: Mapping[str, np.ndarray], converged: np.ndarray,
 
     **Returns:** the two PNG paths.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     at = {"theta": 0.0, "s1": 0.0, **(at or {})}
-    slab = slab or {}
     maps = roc_maps(converged, settling_time, len(ic["theta"]))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for xa, fixed, name in (("theta", "s1", "roc_theta_y1.png"),
                             ("s1", "theta", "roc_s1_y1.png")):
-        fig = _map_figure(plt, maps, ic, xa, fixed, at, slab.get(fixed), title)
+        fig = map_figure(maps, ic, xa, "y1", {fixed: at[fixed]}, slab, title)
         path = out_dir / name
         fig.savefig(path, dpi=110)
-        plt.close(fig)
         paths.append(path)
     return paths
 
@@ -406,16 +399,30 @@ def roc_maps(converged: np.ndarray, settling_time: np.ndarray, n_ic: int) -> Roc
     return RocMaps(frac, med, frac == 0, conv.shape[0])
 
 
-def _map_figure(plt, maps: RocMaps, ic: Mapping[str, np.ndarray], xa: str, fixed: str,
-                at: Mapping[str, float], slab: float | None, title: str):
-    """One ROC slice (axis `xa` × y1_0 at `fixed` ≈ at[fixed]) as a figure of two panels:
-    the converged fraction and the median settling time. Rendering only."""
+def map_figure(maps: RocMaps, ic: Mapping[str, np.ndarray], xa: str, ya: str,
+               fixed: Mapping[str, float], slab: Mapping[str, float] | None = None,
+               title: str = ""):
+    """One ROC slice as a `matplotlib.figure.Figure` of two panels: the converged fraction
+    over profiles and the median settling time of the converged pairs, at each initial
+    condition of the slice, `xa`_0 across and `ya`_0 up.
+
+    **Arguments:** `maps`: `roc_maps` of the sweep; `ic`: axis name → (I,) initial values;
+    `fixed`: axis name → position of the slice on each other axis shown (the nearest grid
+    value, or with `slab` the points within `slab[axis]` of it); `title`: prefix of the title.
+    """
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    slab = slab or {}
     n_prof = maps.n_prof
     # the fraction over P profiles takes P + 1 values: one colour each
-    frac_cmap = plt.get_cmap("RdYlGn", n_prof + 1)
-    mask = _slice_mask(np.asarray(ic[fixed]), at[fixed], slab)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
-    xs, ys = np.asarray(ic[xa])[mask], np.asarray(ic["y1"])[mask]
+    frac_cmap = matplotlib.colormaps["RdYlGn"].resampled(n_prof + 1)
+    mask = np.ones(len(ic[xa]), bool)
+    for a, pos in fixed.items():
+        mask &= _slice_mask(np.asarray(ic[a]), pos, slab.get(a))
+    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    axes = fig.subplots(1, 2)
+    xs, ys = np.asarray(ic[xa])[mask], np.asarray(ic[ya])[mask]
     for ax, val, label, cmap, lim in (
             (axes[0], maps.frac[mask], f"converged fraction over {n_prof} profiles", frac_cmap,
              (-0.5 / n_prof, 1 + 0.5 / n_prof)),
@@ -426,16 +433,17 @@ def _map_figure(plt, maps: RocMaps, ic: Mapping[str, np.ndarray], xa: str, fixed
                         marker="s", edgecolors="none")
         fig.colorbar(sc, ax=ax, label=label)
         ax.set_xlabel(f"{xa}_0 [{UNITS[xa]}]")
-        ax.set_ylabel("y1_0 [m]")
+        ax.set_ylabel(f"{ya}_0 [{UNITS[ya]}]")
     nv = maps.never[mask]
     if nv.any():  # shown, not dropped: the settling panel has no value for them
         axes[1].scatter(xs[nv], ys[nv], marker="x", c="k", s=20,
                         label=f"never converged ({int(nv.sum())})")
         axes[1].legend(fontsize=8, loc="upper right")
-    where = (f"{fixed}_0 = {np.asarray(ic[fixed])[mask][0]:+.3g}" if slab is None
-             and mask.any() else f"|{fixed}_0 − {at[fixed]:g}| ≤ {slab}")
-    fig.suptitle(f"{title} region of convergence, {where} ({int(mask.sum())} ICs × "
-                 f"{n_prof} profiles)".strip())
+    where = ", ".join(
+        f"{a}_0 = {np.asarray(ic[a])[mask][0]:+.3g}" if a not in slab and mask.any()
+        else f"|{a}_0 − {pos:g}| ≤ {slab.get(a)}" for a, pos in fixed.items())
+    fig.suptitle(f"{title} region of convergence{', ' if where else ''}{where} "
+                 f"({int(mask.sum())} ICs × {n_prof} profiles)".strip())
     return fig
 
 

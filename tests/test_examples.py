@@ -5,7 +5,6 @@ The per-kind checks of the sweep configs (size limits) are those of tests/test_e
 this file covers every example, of every kind, as `pwapv example write` puts it in a folder.
 """
 
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -16,6 +15,7 @@ import synthesis
 from pwapv._examples import DESCRIPTIONS, example_names, write_example
 from pwapv._robustness import load_study
 from pwapv._tune import load_tune_config
+from pwapv_contract._io import parse_text
 
 
 FOLDER = Path(__file__).resolve().parents[1] / "pwapv" / "examples"
@@ -23,7 +23,7 @@ FILES = sorted(p.stem for p in FOLDER.glob("*.toml"))
 
 
 def _kind(name: str) -> str:
-    data = tomllib.loads((FOLDER / f"{name}.toml").read_text())
+    data = parse_text((FOLDER / f"{name}.toml").read_text(), name, fmt="toml")
     if "axis" in data:
         return "robustness"
     if "objective" in data or "search" in data:

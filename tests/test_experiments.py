@@ -1,4 +1,5 @@
-"""Every shipped sweep config in `pwapv/examples/` loads, validates and fits the default size limits.
+"""Every shipped sweep config in `pwapv/examples/` loads, validates and fits the default size
+limits.
 
 The README's commands name these files; a key renamed in a schema without the file following
 would otherwise surface only when a user runs the command.
