@@ -45,6 +45,9 @@ def render() -> str:
                   "      members: false", "      show_root_heading: false", ""]
         for name in public_names(package):
             lines += [f"::: {package}.{name}", "    options:", "      heading_level: 3", ""]
+    # the figures: a public module of its own (its `__all__` lists its functions)
+    lines += ["## `pwapv.plot`", "", "::: pwapv.plot", "    options:",
+              "      show_root_heading: false", "      heading_level: 3", ""]
     return "\n".join(lines)
 
 

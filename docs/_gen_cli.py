@@ -37,7 +37,10 @@ def render() -> str:
     os.environ["COLUMNS"] = WIDTH  # argparse wraps at the terminal's width
     try:
         parser = build_parser()
-        parts = [("pwapv", parser)] + [(f"pwapv {n}", p) for n, p in commands(parser).items()]
+        parts = [("pwapv", parser)]
+        for n, p in commands(parser).items():  # each command, then its own subcommands
+            parts += [(f"pwapv {n}", p)] + [(f"pwapv {n} {m}", q)
+                                            for m, q in commands(p).items()]
         lines: list[str] = []
         for title, p in parts:
             lines += [f"## `{title}`", "", "```text", p.format_help().rstrip(), "```", ""]
