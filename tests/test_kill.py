@@ -27,6 +27,10 @@ from pwapv_contract._lock import hold_output, lock_path, OutputInUse, temp_path
 from pwapv_jax import _sweep as sw
 
 
+# Slow as a whole: subprocesses killed and resumed, each paying the JAX import.
+pytestmark = pytest.mark.slow
+
+
 DATA = Path(__file__).parent / "data"
 CONTROLLER = DATA / "jax_demo_controller.json"
 ROOT = Path(__file__).parent.parent

@@ -5,8 +5,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import pwapv
 from pwapv_jax import _sweep as sw
+
+
+# Slow as a whole: a sweep, then the notebook executed by a nested pytest.
+pytestmark = pytest.mark.slow
 
 
 ROOT = Path(__file__).parent.parent

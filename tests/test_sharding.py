@@ -18,6 +18,10 @@ from pwapv_jax import _evaluate as ev, _sweep as sw
 from pwapv_jax._sharding import make_mesh, shard_batch_fn
 
 
+# Slow as a whole: subprocesses with forced host devices, each compiling the sweep.
+pytestmark = pytest.mark.slow
+
+
 ROOT = Path(__file__).parent.parent
 CONTROLLER = ROOT / "tests" / "data" / "jax_demo_controller.json"
 CONFIG = textwrap.dedent("""
