@@ -74,7 +74,7 @@ def test_the_scan_finds_a_copy():
 # Named numbers with one home: these defaults must refer to it (a Name or an attribute such
 # as `pj.SETTLE_WINDOW`), never repeat the number as a literal.
 NAMED_DEFAULTS = {
-    "pwapv/_tune.py": ("theta_tol", "pos_tol", "window", "v_limit"),
+    "pwapv/_tune_config.py": ("theta_tol", "pos_tol", "window", "v_limit"),
 }
 
 

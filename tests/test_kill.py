@@ -248,7 +248,7 @@ TUNE = tune_toml(n_ic=2)
 
 
 def _study(folder):
-    from pwapv._tune import _storage, STUDY_NAME
+    from pwapv._tune_study import _storage, STUDY_NAME
 
     return optuna.load_study(study_name=STUDY_NAME, storage=_storage(folder))
 

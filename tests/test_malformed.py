@@ -577,7 +577,7 @@ def nothing_runs(monkeypatch):
     an internal error (exit 1), which its exit-code assertion catches."""
     import pwapv_jax
     import synthesis
-    from pwapv import _reproduce, _tune
+    from pwapv import _reproduce, _tune_study
 
     def stop(*args, **kwargs):
         raise AssertionError("a malformed input reached the work")
@@ -586,7 +586,7 @@ def nothing_runs(monkeypatch):
     monkeypatch.setattr(pwapv_jax, "simulate", stop)
     monkeypatch.setattr(pwapv_jax, "sweep", stop)
     monkeypatch.setattr(pwapv_jax, "split_host_cpu", stop)
-    monkeypatch.setattr(_tune, "Objective", stop)
+    monkeypatch.setattr(_tune_study, "Objective", stop)  # the workers build it there
     monkeypatch.setattr(_reproduce, "run_reproduce", stop)
 
 

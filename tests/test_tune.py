@@ -38,7 +38,7 @@ def _config(tmp_path, extra="", name="tune.toml"):
 def _study(folder):
     import optuna
 
-    from pwapv._tune import _storage, STUDY_NAME
+    from pwapv._tune_study import _storage, STUDY_NAME
 
     return optuna.load_study(study_name=STUDY_NAME, storage=_storage(folder))
 
@@ -158,7 +158,7 @@ def test_evaluation_set_errors_are_found_before_any_worker(tmp_path):
 
 
 def test_resume_with_another_config_is_refused_naming_the_keys(tmp_path):
-    from pwapv._tune import _config_json
+    from pwapv._tune_study import _config_json
 
     folder = tmp_path / "study"
     folder.mkdir()
@@ -177,7 +177,7 @@ def test_workers_never_reserve_more_trials_than_missing(tmp_path):
     worker gets another (the cause of `--trials 12` finishing 13)."""
     import optuna
 
-    from pwapv._tune import _reserve, _storage, STUDY_NAME
+    from pwapv._tune_study import _reserve, _storage, STUDY_NAME
 
     folder = tmp_path / "study"
     folder.mkdir()
@@ -204,7 +204,7 @@ def test_worker_seeds_are_fresh_per_run_and_worker():
 
 
 def test_journal_repair_cuts_only_a_partial_last_line(tmp_path):
-    from pwapv._tune import _repair_journal
+    from pwapv._tune_study import _repair_journal
 
     j = tmp_path / "journal.log"
     j.write_bytes(b'{"a":1}\n{"b":2}\n{"c":')
@@ -407,7 +407,7 @@ def test_resume_after_the_base_file_changed_is_refused_naming_its_key(tmp_path):
     path) is a different config; the refusal names the base file's key and both values."""
     import shutil
 
-    from pwapv._tune import _config_json
+    from pwapv._tune_study import _config_json
 
     base = tmp_path / "base.toml"
     shutil.copy(Path(__file__).parent.parent / "experiments" / "thesis.toml", base)
