@@ -27,7 +27,6 @@ import numpy as np  # noqa: E402
 
 import pwapv  # noqa: E402
 import pwapv_jax as pj  # noqa: E402
-from pwapv_jax import _sweep as sw  # noqa: E402
 
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -65,9 +64,9 @@ def main(argv=None) -> None:
                     default=[("rk4", 0.01), ("rk4", 0.05), ("dopri8", 0.125),
                              ("dopri8", 0.25)])
     args = ap.parse_args(argv)
-    cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep-million.toml")
+    cfg = pwapv.load_sweep_config(ROOT / "experiments" / "sweep-million.toml")
     art = pwapv.load_artifact(ROOT / "tests" / "data" / "thesis_robust_controller.json")
-    pr = sw.build_problem(cfg, art)
+    pr = pj.build_problem(cfg, art)
     n_ic = len(pr.x0s)
     flat = np.sort(np.random.default_rng(0).choice(pr.profiles.size * n_ic, args.n,
                                                    replace=False))

@@ -28,8 +28,9 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from pwapv_jax import fraction_interval, open_sweep, plot_maps, summary
-from pwapv_jax._sweep import IC_COORDS
+from pwapv import open_sweep
+from pwapv._sweep_file import IC_COORDS
+from pwapv_jax import fraction_interval, plot_maps, summary
 
 
 SWEEP_FILE = Path(os.environ.get("PWAPV_SWEEP_FILE", "results.nc"))

@@ -14,13 +14,14 @@ import sys
 
 import numpy as np
 
+import pwapv
 import pwapv_jax as pj
 from pwapv_contract import thesis
 
 
 def row(path: str) -> str:
     """One table row for the sweep file at `path` (refused if incomplete)."""
-    ds = pj.open_sweep(path, complete=True)
+    ds = pwapv.open_sweep(path, complete=True)
     sim = json.loads(ds.attrs["config"])["simulation"]
     conv = ds["converged"].values == 1
     ci = pj.fraction_interval(conv)

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+import pwapv
 import pwapv.cli as cli
-import pwapv_jax as pj
 
 
 WT = Path(__file__).resolve().parents[1]
@@ -60,7 +60,7 @@ def sweep_toml(level: str, seed: int, n: int, count: int, sim_over: dict) -> str
 
 def summary(path) -> dict:
     """Converged fraction, median settling [s] and peak |V| of a finished sweep file."""
-    ds = pj.open_sweep(path, complete=True)
+    ds = pwapv.open_sweep(path, complete=True)
     conv = ds["converged"].values == 1
     st = ds["settling_time"].values[conv]
     out = {"conv": float(conv.mean()), "settle": float(np.median(st)) if st.size else None}

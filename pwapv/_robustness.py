@@ -2,10 +2,10 @@
 
 A study (a TOML file, documented in `experiments/robustness.toml`) names a base sweep and a
 list of perturbation axes; each axis sets one sweep config key (`section.key`, any key of
-`pwapv_jax._sweep.SCHEMA`, so new perturbation keys plug in by config alone) to each of its
+`pwapv._sweep_config.SCHEMA`, so new perturbation keys plug in by config alone) to each of its
 levels, the first being the nominal one. For every axis, level and controller (each PWAPV
 artifact, and the Soeanto baseline on the artifacts' robot and path) the study runs one sweep
-on the same seeded scenarios, in-process through `pwapv_jax.sweep`, each into its own netCDF
+on the same seeded scenarios, in-process through `pwapv.sweep`, each into its own netCDF
 file in the study folder, so an interrupted study keeps every finished sweep and `--resume`
 skips them (and resumes a partial one, chunk by chunk).
 
@@ -83,7 +83,7 @@ class Study:
 
 def _sweep_key(name: str, where: str) -> tuple[str, str]:
     """`section.key` checked against the sweep schema. **Raises:** the one-line error."""
-    from pwapv_jax._sweep import SCHEMA
+    from ._sweep_config import SCHEMA
 
     section, _, key = name.partition(".")
     if not key or "." in key:
@@ -104,8 +104,7 @@ def with_level(base: dict, axis: Axis, k: int):
     **Raises:** `RobustnessConfigError` naming the axis and level when the sweep config
     refuses the value (its own message follows).
     """
-    from pwapv_jax import SweepConfig
-    from pwapv_jax._sweep import SweepInputError
+    from ._sweep_config import SweepConfig, SweepInputError
 
     section, key = axis.key.split(".")
     raw = {s: dict(v) for s, v in base.items()}
@@ -156,7 +155,7 @@ def parse_study(data: Any, folder: Path = Path(".")) -> Study:
     the value and what is allowed; every level of every axis is checked by building its
     sweep config, so a bad level fails before any sweep runs.
     """
-    from pwapv_jax._sweep import SweepInputError
+    from ._sweep_config import SweepInputError
 
     if not isinstance(data, dict):
         raise RobustnessConfigError("robustness config must be a table")
@@ -174,7 +173,7 @@ def parse_study(data: Any, folder: Path = Path(".")) -> Study:
     elif not isinstance(base, dict):
         raise _fail("base", base, "must be a sweep config file name or a table of its "
                                   "sections")
-    from pwapv_jax import SweepConfig
+    from ._sweep_config import SweepConfig
 
     SweepConfig.from_dict(base)  # the base itself, with the sweep config's own messages
     study = data.get("study", {})
@@ -264,7 +263,7 @@ def _config_for(study: Study, axis: Axis, k: int, law: str):
     cfg = with_level(study.base, axis, k)
     if law == cfg.simulation["law"]:
         return cfg
-    from pwapv_jax import SweepConfig
+    from ._sweep_config import SweepConfig
 
     raw = json.loads(cfg.to_json())
     raw["simulation"]["law"] = law
@@ -294,7 +293,7 @@ def check_same_scenarios(runs: list[Run]) -> None:
 
     **Raises:** `InputError` naming the two sweeps and what to set.
     """
-    from pwapv_jax._sweep import build_problem
+    from pwapv_jax import build_problem
 
     first, ref = None, None
     for run in {r.file: r for r in runs}.values():
@@ -312,7 +311,7 @@ def check_same_scenarios(runs: list[Run]) -> None:
 
 def file_status(path: Path, cfg, sha: str) -> str:
     """"missing", "complete" (the same sweep, finished), or "partial" (anything else there:
-    `pwapv_jax.sweep(..., resume=True)` continues it, or refuses it with its reason)."""
+    `pwapv.sweep(..., resume=True)` continues it, or refuses it with its reason)."""
     if not path.exists():
         return "missing"
     try:
@@ -333,7 +332,7 @@ def run_plan(runs: list[Run], resume: bool, on_note=None, log=None) -> dict[str,
     """Run every sweep of the plan not finished yet; returns the counts of sweeps `ran`,
     `resumed` and `skipped` (finished before). An interruption keeps every finished file
     (and the finished chunks of the one in flight)."""
-    import pwapv_jax as pj
+    from . import _sweep_run
 
     counts = {"ran": 0, "resumed": 0, "skipped": 0}
     todo = list({r.file: r for r in runs}.values())  # each distinct sweep once, in order
@@ -343,8 +342,9 @@ def run_plan(runs: list[Run], resume: bool, on_note=None, log=None) -> dict[str,
             counts["skipped"] += 1
             continue
         t0 = time.perf_counter()
-        pj.sweep(run.config, run.controller.artifact, run.controller.sha, run.file,
-                 resume=status == "partial" and resume, progress=False, on_note=on_note)
+        _sweep_run.sweep(run.config, run.controller.artifact, run.controller.sha, run.file,
+                         resume=status == "partial" and resume, progress=False,
+                         on_note=on_note)
         done = "resumed" if status == "partial" else "ran"
         counts[done] += 1
         if log is not None:
@@ -505,13 +505,13 @@ def summarize(result: StudyResult) -> StudyResult:
 
 def study_result(study: Study, runs: list[Run]) -> StudyResult:
     """Read every sweep file of the plan (complete ones only) into a summarized result."""
-    import pwapv_jax as pj
+    from ._sweep_file import open_sweep
 
     values: dict[Path, dict] = {}
     cells = []
     for r in runs:
         if r.file not in values:
-            values[r.file] = cell_values(pj.open_sweep(r.file, complete=True))
+            values[r.file] = cell_values(open_sweep(r.file, complete=True))
         axis = next(a for a in study.axes if a.name == r.axis)
         cells.append(Cell(r.axis, r.k, axis.level_text(r.k), r.controller.label,
                           r.file.name, **values[r.file]))

@@ -1,4 +1,4 @@
-"""`pwapv sweep`: the command around `pwapv_jax.sweep`."""
+"""`pwapv sweep`: the command around `pwapv.sweep` (`pwapv._sweep_run`)."""
 
 from __future__ import annotations
 
@@ -21,13 +21,16 @@ from pwapv_contract import (
 )
 from pwapv_contract._lock import hold_output, temp_path
 
+from . import _sweep_run
 from ._check import trusted_certificate
 from ._console import note, Progress, PwapvWarning, verbosity_of, warn
 from ._errors import InputError, NotCertified
 from ._outputs import check_output_file
+from ._sweep_config import load_sweep_config, sweep_definition_text, SweepConfig
+from ._sweep_file import open_sweep
 
 
-def sweep_size(cfg: pj.SweepConfig) -> int:
+def sweep_size(cfg: SweepConfig) -> int:
     """The number of (profile, initial condition) pairs a validated config asks for."""
     return cfg.n_pairs
 
@@ -80,7 +83,7 @@ def run_sweep(args: argparse.Namespace) -> int:
         pj.split_host_cpu(None if cpu == "auto" else cpu)
     pj.initialize_distributed()
     writer = jax.process_index() == 0
-    # The writer holds --out's lock from here to the end (pj.sweep takes it again, which is
+    # The writer holds --out's lock from here to the end (sweep takes it again, which is
     # re-entrant): a second run on the same file fails now, before the work, and --force
     # never removes a file that another run is writing.
     with hold_output(out) if writer else contextlib.nullcontext():
@@ -94,20 +97,20 @@ def run_sweep(args: argparse.Namespace) -> int:
             def chunk_done(j: int) -> None:
                 bar.update(min((j + 1) * chunk, total))
 
-            out = pj.sweep(cfg, artifact, sha, out, resume=bool(args.resume), progress=False,
-                           on_chunk=chunk_done, on_note=_warn)
+            out = _sweep_run.sweep(cfg, artifact, sha, out, resume=bool(args.resume),
+                                   progress=False, on_chunk=chunk_done, on_note=_warn)
     if jax.process_index() != 0:
         return 0
-    ds = pj.open_sweep(out, complete=True)
+    ds = open_sweep(out, complete=True)
     for line in outcome_lines(out, cfg, pj.summary(ds["converged"].values, ds["failed"].values)):
         print(line)
     return 0
 
 
-def _config(args: argparse.Namespace) -> pj.SweepConfig:
+def _config(args: argparse.Namespace) -> SweepConfig:
     """The sweep config of `args.config`, its size checked against the limits and
     `--baseline` applied. **Raises:** `InputError` subclasses naming the key or option."""
-    cfg = pj.load_sweep_config(args.config)  # before anything slow, so a typo fails fast
+    cfg = load_sweep_config(args.config)  # before anything slow, so a typo fails fast
     cfg.check_size(limit_value(getattr(args, "max_memory", None), "--max-memory",
                                DEFAULT_MAX_MEMORY_GB),
                    limit_value(getattr(args, "max_steps", None), "--max-steps",
@@ -115,12 +118,12 @@ def _config(args: argparse.Namespace) -> pj.SweepConfig:
     if getattr(args, "baseline", None):
         # through the config, so the file records it and --resume checks it
         raw = json.loads(cfg.to_json())
-        cfg = pj.SweepConfig.from_dict({**raw, "simulation": {**raw["simulation"],
+        cfg = SweepConfig.from_dict({**raw, "simulation": {**raw["simulation"],
                                                               "law": args.baseline}})
     return cfg
 
 
-def _controller(args: argparse.Namespace, cfg: pj.SweepConfig):
+def _controller(args: argparse.Namespace, cfg: SweepConfig):
     """The `--controller` artifact and its file's SHA-256, with a note (or `NotCertified`
     under `--require-certified`) when it is not certified and warnings where the profiles
     leave its design."""
@@ -138,9 +141,9 @@ def _controller(args: argparse.Namespace, cfg: pj.SweepConfig):
     return artifact, sha
 
 
-def outcome_lines(out: Path, cfg: pj.SweepConfig, s: dict) -> list[str]:
+def outcome_lines(out: Path, cfg: SweepConfig, s: dict) -> list[str]:
     """The closing lines of `pwapv sweep`: what was written, the converged count with its
     interval (`s` = `pj.summary`'s dict) and the definition of converged."""
     return [f"pwapv sweep: wrote {out}: {s['trials']:,} pairs, converged {s['converged']:,} "
             f"({s['interval'].describe(percent=True)}), failed {s['failed']}",
-            f"  converged = {pj.sweep_definition_text(cfg)}"]
+            f"  converged = {sweep_definition_text(cfg)}"]

@@ -36,7 +36,8 @@ from pwapv_contract import (
     thesis,
     with_defaults,
 )
-from pwapv_jax._sweep import BYTES_PER_CALL_TRAJECTORY, BYTES_PER_PAIR
+
+from ._sweep_config import BYTES_PER_CALL_TRAJECTORY, BYTES_PER_PAIR
 
 
 MIN_HELDOUT_SETS = 8  # a paired t-interval over fewer sets is too wide to decide anything
@@ -114,8 +115,6 @@ def _is_interval(v) -> bool:
 
 _INTERVAL = (Rule(_is_interval, "must be a list [low, high] of two finite numbers"),
              Rule(lambda v: v[0] < v[1], "needs low < high"))
-
-
 _LOG_INTERVAL = (*_INTERVAL, Rule(lambda v: v[0] > 0, "needs low > 0 (searched on a log "
                                                       "scale)"))
 
@@ -135,28 +134,16 @@ def _count(low: int, field: str, *more: Rule, text: str = "") -> Key:
 # The virtual-target search keys (synthesis.VT_TUNABLE holds which mode uses which); those in
 # VT_LOG are positive scales, searched on a log scale. The fixed-target keys of [search].
 VT_SEARCH = ("k1", "v_max", "relax", "slab_multiplier", "ellipsoid_multiplier")
-
-
 VT_LOG = ("k1", "v_max", "slab_multiplier")
-
-
 FIXED_SEARCH = ("mu_abs", "mu_mode", "eps", "tune_eps")
 
-
 _POSITIVE = above(0, "must be a number > 0")
-
-
 _NONNEGATIVE = at_least(0, "must be a number >= 0")
-
-
 _PROFILES_PER_SET = at_most(pj.PROFILE_SEED_STRIDE, f"must be <= {pj.PROFILE_SEED_STRIDE} "
                                                     "(profiles per set)")
-
-
 # Upper bounds of the tuning counts: beyond them one study runs for days.
 TUNE_CAPS = {"heldout.sets": 1000, "refine.steps": 10_000,
              "refine.lyapunov_samples": 100_000_000}
-
 
 # Each key's `field` is its TuneConfig attribute ("search.n_ic": `TuneConfig.search.n_ic`),
 # whose default is the key's.
@@ -216,8 +203,6 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
         "lyapunov_samples": _count(1, "refine_lyapunov_samples",
                                    at_most(TUNE_CAPS["refine.lyapunov_samples"]))},
 }.items()}, TuneConfigError)
-
-
 _fail = SCHEMA.fail
 
 

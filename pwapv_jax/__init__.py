@@ -1,11 +1,12 @@
 """pwapv-jax, the JAX side: PWAPV steering, backstepping to torques and voltages, paths,
 integrators, the Soeanto baseline, batched evaluation (region of convergence, sampled
-Lyapunov check, sweeps, sharding) and gradient refinement of the gains.
+Lyapunov check, a sweep's problem and its chunks, sharding) and gradient refinement of the
+gains. The sweep's config, results file and resume are the application's (`pwapv.sweep`).
 
 Importing the package loads JAX and equinox (every module needs them) but not diffrax (the
 reference integrator imports it on first use) nor optax (`refine_gains` and `surrogate` are
-loaded on first access, through the module `__getattr__` below); the sweep's xarray, the
-plots' matplotlib and the tuner's optuna are imported inside the functions that use them.
+loaded on first access, through the module `__getattr__` below); the plots' matplotlib is
+imported inside the functions that use it.
 
 JAX should run in float64 (`jax.config.update("jax_enable_x64", True)`), as the reference
 integrator is meant to; the `pwapv` command switches it on at start-up, the library never
@@ -98,11 +99,9 @@ from ._sharding import (
     split_host_cpu as split_host_cpu,
 )
 from ._sweep import (
-    load_sweep_config as load_sweep_config,
-    open_sweep as open_sweep,
-    sweep as sweep,
-    sweep_definition_text as sweep_definition_text,
-    SweepConfig as SweepConfig,
+    build_problem as build_problem,
+    evaluate_chunks as evaluate_chunks,
+    SweepInputError as SweepInputError,
 )
 from ._target import Target as Target, TARGET_MODES as TARGET_MODES
 

@@ -281,12 +281,12 @@ def test_reproduce_refuses_a_non_empty_folder(tmp_path, monkeypatch, capsys):
 
 @pytest.fixture()
 def sweep_setup(tmp_path, monkeypatch):
-    import pwapv_jax
+    from pwapv import _sweep_run
 
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL_SWEEP)
     calls = []
-    monkeypatch.setattr(pwapv_jax, "sweep", lambda *a, **k: calls.append(a) or 1 / 0)
+    monkeypatch.setattr(_sweep_run, "sweep", lambda *a, **k: calls.append(a) or 1 / 0)
     return cfg, calls
 
 
@@ -313,9 +313,8 @@ def test_sweep_missing_config_is_an_input_error(tmp_path, sweep_setup, capsys):
 
 
 def test_sweep_size_matches_the_problem(tmp_path):
-    import pwapv_jax as pj
     from pwapv._sweep import sweep_size
-    from pwapv_jax._sweep import build_problem
+    from pwapv_jax import build_problem
 
     for old, new, n in [("", "", 36), ("count = 2", "count = 3", 54),
                         ("sampling = \"grid\"", "sampling = \"sobol\"\nn = 8", 16)]:
@@ -323,7 +322,7 @@ def test_sweep_size_matches_the_problem(tmp_path):
         if "sobol" in text:
             text = text.replace("counts = { theta = 3, s1 = 2, y1 = 3 }", "")
         (tmp_path / "s.toml").write_text(text)
-        cfg = pj.load_sweep_config(tmp_path / "s.toml")
+        cfg = pwapv.load_sweep_config(tmp_path / "s.toml")
         problem = build_problem(cfg, pwapv.load_artifact(CONTROLLER))
         assert sweep_size(cfg) == problem.profiles.size * len(problem.x0s) == n
 
@@ -431,9 +430,9 @@ def test_a_library_input_check_is_an_input_error(tmp_path, profile, no_simulatio
 def test_every_layers_input_errors_share_one_base():
     import pwapv_contract
     import synthesis
+    from pwapv import SweepInputError
     from pwapv._tune import TuneConfigError
     from pwapv_jax._paths import ProfileError
-    from pwapv_jax._sweep import SweepInputError
 
     for cls in (pwapv_contract.ArtifactError, synthesis.ConfigError, ProfileError,
                 SweepInputError, TuneConfigError):

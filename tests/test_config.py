@@ -189,8 +189,7 @@ def test_memory_estimate_grows_with_the_sizes_and_refuses_above_the_limit():
 
 # ---- one config mechanism (issue 10): each error form, for each of the three config kinds --
 def _kinds():
-    from pwapv import _tune
-    from pwapv_jax import _sweep
+    from pwapv import _sweep_config, _tune
 
     sweep_doc = {"initial_conditions": {"theta": [-1.0, 1.0], "s1": [-0.1, 0.1],
                                         "y1": [-0.1, 0.1],
@@ -198,7 +197,8 @@ def _kinds():
     return {  # kind: (build from parsed TOML, its schema, its error class, a valid document)
         "synthesis": (synthesis.config_from_dict, synthesis.CONFIG_SCHEMA,
                       synthesis.ConfigError, {}),
-        "sweep": (_sweep.SweepConfig.from_dict, _sweep.SCHEMA, _sweep.SweepInputError,
+        "sweep": (_sweep_config.SweepConfig.from_dict, _sweep_config.SCHEMA,
+                  _sweep_config.SweepInputError,
                   sweep_doc),
         "tune": (_tune.tune_config_from_dict, _tune.SCHEMA, _tune.TuneConfigError, {}),
     }

@@ -22,7 +22,7 @@ from _reference import NumpyLoop, solve_held
 
 import pwapv
 import pwapv_jax as pj
-from pwapv_jax import _sweep as sw
+from pwapv import _sweep_file
 from pwapv_jax._closed_loop import backstep_voltages
 from pwapv_jax._perturb import draw_perturbations, NOISE_CHANNELS, Perturbation
 
@@ -293,16 +293,16 @@ BAD = [
 @pytest.mark.parametrize("level, line, message", BAD)
 def test_bad_sampling_values_have_one_line_errors(level, line, message):
     text = textwrap.dedent(BASE.format(level=level)) + line + "\n"
-    with pytest.raises(sw.SweepInputError, match=message) as err:
-        sw.SweepConfig.from_dict(tomllib.loads(text))
+    with pytest.raises(pwapv.SweepInputError, match=message) as err:
+        pwapv.SweepConfig.from_dict(tomllib.loads(text))
     assert "\n" not in str(err.value)
 
 
 def test_held_actuator_needs_exp_motor_or_a_tiny_step(art):
     text = textwrap.dedent(BASE.format(level="actuator")) + "control_rate = 20.0\n"
-    with pytest.raises(sw.SweepInputError, match=r"'simulation.dt' = 0.01: must be <= "
+    with pytest.raises(pwapv.SweepInputError, match=r"'simulation.dt' = 0.01: must be <= "
                                                  r"0.000278 s with perturbation.control_rate"):
-        sw.build_problem(sw.SweepConfig.from_dict(tomllib.loads(text)), art)
+        pj.build_problem(pwapv.SweepConfig.from_dict(tomllib.loads(text)), art)
 
 
 def test_adaptive_and_off_grid_runs_are_refused(art):
@@ -348,9 +348,9 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
         speed_pieces = 4
         """)
     (tmp_path / "c.toml").write_text(text)
-    cfg = sw.load_sweep_config(tmp_path / "c.toml")
-    out = sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "n.nc", progress=False)
-    ds = pj.open_sweep(out, complete=True)
+    cfg = pwapv.load_sweep_config(tmp_path / "c.toml")
+    out = pwapv.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "n.nc", progress=False)
+    ds = pwapv.open_sweep(out, complete=True)
     assert sorted(k for k in ds.variables if k.startswith("perturbation_")) == [
         "perturbation_control_rate", "perturbation_noise_rate", "perturbation_noise_theta",
         "perturbation_noise_y1", "perturbation_speed_t", "perturbation_speed_u"]
@@ -404,9 +404,9 @@ def test_noisy_sweep_resumes_to_an_identical_file(tmp_path, art):
         speed_rate = 0.02
         speed_pieces = 4
         """)
-    cfg = sw.SweepConfig.from_dict(tomllib.loads(text))
+    cfg = pwapv.SweepConfig.from_dict(tomllib.loads(text))
     sha = pwapv.artifact_hash(CONTROLLER)
-    full = sw.sweep(cfg, art, sha, tmp_path / "full.nc", progress=False)
+    full = pwapv.sweep(cfg, art, sha, tmp_path / "full.nc", progress=False)
     out = tmp_path / "part.nc"
 
     def stop(j):
@@ -414,12 +414,12 @@ def test_noisy_sweep_resumes_to_an_identical_file(tmp_path, art):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        sw.sweep(cfg, art, sha, out, progress=False, on_chunk=stop)
+        pwapv.sweep(cfg, art, sha, out, progress=False, on_chunk=stop)
     seen = []
-    sw.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
+    pwapv.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
     assert seen == [1]
     assert out.read_bytes() == Path(full).read_bytes()
-    ds = pj.open_sweep(out, complete=True)
+    ds = pwapv.open_sweep(out, complete=True)
     np.testing.assert_array_equal(ds.perturbation_noise_theta.values, 0.02)
     np.testing.assert_array_equal(ds.perturbation_control_rate.values, 10.0)
 
@@ -628,7 +628,7 @@ def test_robustness_study_takes_a_noise_axis(tmp_path, capsys, count_traces):
                          str(out)]) == 0
     assert len(traces) == 2
     assert "4 sweeps ran" in capsys.readouterr().out
-    sets = {f.name.split("__")[1][:-3]: pj.open_sweep(f, complete=True)
+    sets = {f.name.split("__")[1][:-3]: pwapv.open_sweep(f, complete=True)
             for f in sorted(out.glob("*.nc"))}
     assert sorted(sets) == ["hold=10", "noise=0.01", "noise=0.05", "noise=off"]
     finals = {k: ds.theta_final.values for k, ds in sets.items()}
@@ -654,7 +654,7 @@ def test_sweep_noise_keys_map_to_the_channels(art):
         noise_rate = 10.0
         seed = 4
         """).replace('level = "actuator"', 'level = "actuator"\nintegrator = "exp-motor"')
-    problem = sw.build_problem(sw.SweepConfig.from_dict(tomllib.loads(text)), art)
+    problem = pj.build_problem(pwapv.SweepConfig.from_dict(tomllib.loads(text)), art)
     pert = problem.perturbations
     want = np.array([0.01, 0, 0, 0.002, 0, 0.003, 0.003])
     np.testing.assert_array_equal(np.asarray(pert.noise_std), np.broadcast_to(want, (2, 7)))
@@ -667,7 +667,7 @@ def test_sweep_noise_keys_map_to_the_channels(art):
     import xarray as xr
 
     ds = xr.Dataset(coords={"profile": [0], "ic": [0, 1]})
-    sw._add_sampling_vars(ds, sw.SweepConfig.from_dict(tomllib.loads(text)), pert, 1, 2)
+    _sweep_file._add_sampling_vars(ds, pwapv.SweepConfig.from_dict(tomllib.loads(text)), pert, 1, 2)
     assert sorted(ds.data_vars) == ["perturbation_noise_rate", "perturbation_noise_theta",
                                     "perturbation_noise_torque_L", "perturbation_noise_torque_R",
                                     "perturbation_noise_u"]

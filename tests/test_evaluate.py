@@ -241,11 +241,10 @@ def test_float64_without_x64_is_an_error():
         out = ev.evaluate(loop, batch, x0s, pidx, s, dtype="float32")
         print("float32 ran:", bool(np.isfinite(out["y1_final"]).all()))
         import pathlib, tempfile
-        from pwapv_jax import _sweep as sw
-        cfg = sw.load_sweep_config({str(ROOT / "experiments" / "sweep.toml")!r})
+        cfg = pwapv.load_sweep_config({str(ROOT / "experiments" / "sweep.toml")!r})
         out = pathlib.Path(tempfile.mkdtemp()) / "x.nc"
         try:
-            sw.sweep(cfg, art, "sha", out, progress=False)
+            pwapv.sweep(cfg, art, "sha", out, progress=False)
         except ValueError as err:
             print("sweep raised:", err, "| file made:", out.exists())
     """)

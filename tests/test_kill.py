@@ -24,7 +24,6 @@ from _configs import sweep_toml, tune_toml
 import pwapv
 from pwapv.cli import main
 from pwapv_contract._lock import hold_output, lock_path, OutputInUse, temp_path
-from pwapv_jax import _sweep as sw
 
 
 DATA = Path(__file__).parent / "data"
@@ -39,16 +38,11 @@ def sweep_setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("kill")
     cfg_path = d / "sweep.toml"
     cfg_path.write_text(SWEEP)
-    cfg = sw.load_sweep_config(cfg_path)
+    cfg = pwapv.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(CONTROLLER)
     sha = pwapv.artifact_hash(CONTROLLER)
-    reference = sw.sweep(cfg, art, sha, d / "reference.nc", progress=False)
+    reference = pwapv.sweep(cfg, art, sha, d / "reference.nc", progress=False)
     return d, cfg_path, reference.read_bytes()
-
-
-def _sweep_cmd(cfg_path, out, *extra):
-    return [sys.executable, "-m", "pwapv.cli", "-q", "sweep", str(cfg_path), "--controller",
-            str(CONTROLLER), "--out", str(out), *extra]
 
 
 def _wait_for(predicate, timeout, proc=None, what=""):
@@ -75,12 +69,26 @@ def test_sweep_killed_at_creation_and_at_a_random_moment_resumes_identically(swe
     file byte-identical to an uninterrupted run."""
     d, cfg_path, reference = sweep_setup
     out = d / "killed.nc"
-    env = dict(os.environ, PWAPV_SWEEP_PAUSE="created", PYTHONWARNINGS="ignore")
-    proc = subprocess.Popen(_sweep_cmd(cfg_path, out), cwd=ROOT, env=env,
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    # the sweep stops where its file is created, whole but not renamed yet (`on_stage`)
+    script = textwrap.dedent(f"""
+        import sys, time, jax
+        jax.config.update("jax_enable_x64", True)
+        import pwapv
+        def pause(stage):
+            if stage == "created":
+                print("paused", stage, file=sys.stderr, flush=True)
+                time.sleep(3600)
+        pwapv.sweep(pwapv.load_sweep_config({str(cfg_path)!r}),
+                    pwapv.load_artifact({str(CONTROLLER)!r}),
+                    pwapv.artifact_hash({str(CONTROLLER)!r}), {str(out)!r}, progress=False,
+                    on_stage=pause)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         line = ""
-        while "PWAPV_SWEEP_PAUSE created" not in line:
+        while "paused created" not in line:
             line = proc.stderr.readline()
             if not line and proc.poll() is not None:
                 pytest.fail(f"the sweep ended (code {proc.returncode}) before creating its "
@@ -99,16 +107,15 @@ def test_sweep_killed_at_creation_and_at_a_random_moment_resumes_identically(swe
         import sys, time, jax
         jax.config.update("jax_enable_x64", True)
         import pwapv
-        from pwapv_jax import _sweep as sw
         def slow(j):
             print("chunk", j, file=sys.stderr, flush=True)
             time.sleep(0.25)
-        sw.sweep(sw.load_sweep_config({str(cfg_path)!r}),
-                 pwapv.load_artifact({str(CONTROLLER)!r}), pwapv.artifact_hash({str(CONTROLLER)!r}),
-                 {str(out)!r}, resume=True, progress=False, on_chunk=slow,
-                 on_note=lambda text: print(text, file=sys.stderr, flush=True))
+        pwapv.sweep(pwapv.load_sweep_config({str(cfg_path)!r}),
+                    pwapv.load_artifact({str(CONTROLLER)!r}),
+                    pwapv.artifact_hash({str(CONTROLLER)!r}), {str(out)!r}, resume=True,
+                    progress=False, on_chunk=slow,
+                    on_note=lambda text: print(text, file=sys.stderr, flush=True))
     """)
-    env.pop("PWAPV_SWEEP_PAUSE")
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     with proc.stderr:

@@ -25,9 +25,10 @@ from pathlib import Path
 
 import pytest
 
+import pwapv
+from pwapv._sweep_config import SweepInputError
 from pwapv.cli import main
 from pwapv_contract import InputError
-from pwapv_jax._sweep import SweepInputError
 
 
 DATA = Path(__file__).parent / "data"
@@ -577,14 +578,14 @@ def nothing_runs(monkeypatch):
     an internal error (exit 1), which its exit-code assertion catches."""
     import pwapv_jax
     import synthesis
-    from pwapv import _reproduce, _tune_study
+    from pwapv import _reproduce, _sweep_run, _tune_study
 
     def stop(*args, **kwargs):
         raise AssertionError("a malformed input reached the work")
 
     monkeypatch.setattr(synthesis, "Synthesizer", stop)
     monkeypatch.setattr(pwapv_jax, "simulate", stop)
-    monkeypatch.setattr(pwapv_jax, "sweep", stop)
+    monkeypatch.setattr(_sweep_run, "sweep", stop)
     monkeypatch.setattr(pwapv_jax, "split_host_cpu", stop)
     monkeypatch.setattr(_tune_study, "Objective", stop)  # the workers build it there
     monkeypatch.setattr(_reproduce, "run_reproduce", stop)
@@ -694,7 +695,7 @@ def test_simulate_and_sweep_share_the_design_range_words(tmp_path):
     import pwapv_jax as pj
 
     path = {"curvature_min": -1.0, "curvature_max": 1.0, "curvature_rate_max": 2.0}
-    cfg = pj.SweepConfig.from_dict({
+    cfg = pwapv.SweepConfig.from_dict({
         "initial_conditions": {"theta": [0, 1], "s1": [0, 1], "y1": [0, 1],
                                "counts": {"theta": 1, "s1": 1, "y1": 1}},
         "profiles": {"c_min": -3.0, "c_max": 2.0, "rate_max": 5.0}})
@@ -710,10 +711,8 @@ def pj_array(values):
 
 # ---- the size estimates are estimates of something real -----------------------------------
 def test_sweep_memory_estimate_scales_with_pairs_and_chunks():
-    import pwapv_jax as pj
-
     def cfg(counts, chunk):
-        return pj.SweepConfig.from_dict({
+        return pwapv.SweepConfig.from_dict({
             "simulation": {"chunk_size": chunk},
             "initial_conditions": {"theta": [0, 1], "s1": [0, 1], "y1": [0, 1],
                                    "counts": dict(zip(("theta", "s1", "y1"), counts))}})
@@ -722,7 +721,7 @@ def test_sweep_memory_estimate_scales_with_pairs_and_chunks():
     assert cfg((2, 3, 4), 8).n_pairs == 24 and cfg((20, 3, 4), 80).n_pairs == 240
     assert big["pairs"] == pytest.approx(10 * small["pairs"])
     assert big["chunk_size"] == pytest.approx(10 * small["chunk_size"])
-    default = pj.load_sweep_config(Path(__file__).parents[1] / "experiments" / "sweep.toml")
+    default = pwapv.load_sweep_config(Path(__file__).parents[1] / "experiments" / "sweep.toml")
     default.check_size()  # the shipped sweep (11,560 pairs) is far inside the limits
     assert sum(default.memory_estimate().values()) < 0.05e9
     with pytest.raises(SweepInputError, match=r"1\.16e\+04 pairs needs about 0\.00\d+ GB "
@@ -731,9 +730,7 @@ def test_sweep_memory_estimate_scales_with_pairs_and_chunks():
 
 
 def test_step_limit_counts_the_rk4_steps():
-    import pwapv_jax as pj
-
-    cfg = pj.SweepConfig.from_dict({
+    cfg = pwapv.SweepConfig.from_dict({
         "simulation": {"t_final": 10.0, "dt": 0.01, "dt_save": 0.5},
         "convergence": {"window": 5.0},
         "initial_conditions": {"theta": [0, 1], "s1": [0, 1], "y1": [0, 1],
@@ -746,7 +743,6 @@ def test_step_limit_counts_the_rk4_steps():
 
 def test_x0_bounds_are_the_sweep_bounds():
     """simulate's --x0 and the sweep's ranges refuse at the same bound, by state."""
-    import pwapv_jax as pj
     from pwapv._simulate import parse_x0
 
     names = ("theta", "s1", "y1")
@@ -761,10 +757,10 @@ def test_x0_bounds_are_the_sweep_bounds():
         ic = {"theta": [0, 1], "s1": [0, 1], "y1": [0, 1],
               "counts": {"theta": 1, "s1": 1, "y1": 1}}
         ic[name] = [-bound, bound]
-        pj.SweepConfig.from_dict({"initial_conditions": ic})
+        pwapv.SweepConfig.from_dict({"initial_conditions": ic})
         ic[name] = [-bound * 1.001, bound]
         with pytest.raises(SweepInputError, match=rf"initial_conditions\.{name}' = "):
-            pj.SweepConfig.from_dict({"initial_conditions": ic})
+            pwapv.SweepConfig.from_dict({"initial_conditions": ic})
 
 
 # ---- the error tiers ----------------------------------------------------------------------

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 import pwapv
-from pwapv_jax import _sweep as sw
 
 
 ROOT = Path(__file__).parent.parent
@@ -33,8 +32,8 @@ def test_roc_notebook_runs_on_a_small_sweep(tmp_path):
     cfg = tmp_path / "nb.toml"
     cfg.write_text(CONFIG)
     results = tmp_path / "small.nc"
-    sw.sweep(sw.load_sweep_config(cfg), pwapv.load_artifact(CONTROLLER),
-             pwapv.artifact_hash(CONTROLLER), results, progress=False)
+    pwapv.sweep(pwapv.load_sweep_config(cfg), pwapv.load_artifact(CONTROLLER),
+                pwapv.artifact_hash(CONTROLLER), results, progress=False)
     notebook = tmp_path / "roc_analysis.ipynb"
     conv = subprocess.run([sys.executable, "-m", "jupytext", "--to", "ipynb", "-o",
                            str(notebook), str(ROOT / "experiments" / "roc_analysis.py")],

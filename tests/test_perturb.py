@@ -23,7 +23,6 @@ from scipy.integrate import solve_ivp
 
 import pwapv
 import pwapv_jax as pj
-from pwapv_jax import _sweep as sw
 from pwapv_jax._perturb import draw_perturbations, MISMATCH_PARAMS, Perturbation
 
 
@@ -221,9 +220,9 @@ def _run_case(tmp_path, art, case):
                                        theta=ics[0], y1=ics[1])) + \
         textwrap.dedent(extra)
     (tmp_path / "c.toml").write_text(text)
-    cfg = sw.load_sweep_config(tmp_path / "c.toml")
-    out = sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "p.nc", progress=False)
-    return level, law, pj.open_sweep(out, complete=True)
+    cfg = pwapv.load_sweep_config(tmp_path / "c.toml")
+    out = pwapv.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "p.nc", progress=False)
+    return level, law, pwapv.open_sweep(out, complete=True)
 
 
 def _pair_values(ds, i):
@@ -317,9 +316,9 @@ def test_exp_motor_resolves_the_pole_a_motor_mismatch_leaves(art):
     text = textwrap.dedent(BASE.format(level="actuator", law="pwapv", c=CURVATURE, dt=0.01,
                                        **IC)) + \
         "R_a = 0.1\n"
-    with pytest.raises(sw.SweepInputError, match=r"'simulation.dt' = 0.01: must be <= "
+    with pytest.raises(pwapv.SweepInputError, match=r"'simulation.dt' = 0.01: must be <= "
                                                  r"0.00278 s with this motor mismatch"):
-        sw.build_problem(sw.SweepConfig.from_dict(_toml(text)), art)
+        pj.build_problem(pwapv.SweepConfig.from_dict(_toml(text)), art)
 
 
 def _toml(text):
@@ -373,8 +372,8 @@ def test_bad_perturbation_values_have_one_line_errors(level, line, message):
     text = textwrap.dedent(BASE.format(level=level, law="pwapv", c=CURVATURE, dt=0.01,
                                        **IC)) + \
         line + "\n"
-    with pytest.raises(sw.SweepInputError, match=message) as err:
-        sw.SweepConfig.from_dict(_toml(text))
+    with pytest.raises(pwapv.SweepInputError, match=message) as err:
+        pwapv.SweepConfig.from_dict(_toml(text))
     assert "\n" not in str(err.value)
 
 
@@ -384,9 +383,9 @@ def test_no_perturbation_keeps_the_stored_config_and_the_loop(art):
     text = textwrap.dedent(BASE.format(level="dynamic", law="pwapv", c=CURVATURE, dt=0.01,
                                        **IC))
     text = text.replace("[perturbation]\n", "")
-    cfg = sw.SweepConfig.from_dict(_toml(text))
+    cfg = pwapv.SweepConfig.from_dict(_toml(text))
     assert "perturbation" not in cfg.to_json() and not cfg.perturbed
-    problem = sw.build_problem(cfg, art)
+    problem = pj.build_problem(cfg, art)
     assert problem.perturbations is None and problem.loop.perturbation is None
 
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import pwapv_jax as pj
-from pwapv import cli
+import pwapv
+from pwapv import _sweep_run, cli
 from pwapv._robustness import (
     Axis,
     Cell,
@@ -85,7 +85,7 @@ def test_tiny_saturation_study_writes_files_report_and_figures(tmp_path, capsys)
     report = (out / "report.md").read_text()
     assert "![sat](fig_sat.png)" in report and "| controller | axis (key) |" in report
     for name in files:
-        ds = pj.open_sweep(out / name, complete=True)
+        ds = pwapv.open_sweep(out / name, complete=True)
         limit = json.loads(ds.attrs["config"])["simulation"]["saturation"]
         # the applied voltages obey each level's clip, and the 3 V clip is reached
         assert np.nanmax(ds["peak_V"].values) <= limit + 1e-9
@@ -164,7 +164,7 @@ def test_resume_after_an_interruption_skips_finished_sweeps(tmp_path, capsys, mo
     cfg = write_study(tmp_path, KINEMATIC, [{"name": "tol", "key": "convergence.pos_tol",
                                              "levels": [0.02, 0.01, 0.005]}])
     out = tmp_path / "study"
-    real = pj.sweep
+    real = _sweep_run.sweep
     calls = []
     stopped = []
 
@@ -178,14 +178,14 @@ def test_resume_after_an_interruption_skips_finished_sweeps(tmp_path, capsys, mo
             kw = {**kw, "on_chunk": stop}
         return real(cfg, artifact, sha, path, **kw)
 
-    monkeypatch.setattr(pj, "sweep", interrupted)
+    monkeypatch.setattr(_sweep_run, "sweep", interrupted)
     args = ["robustness", str(cfg), "--controller", ROBUST, "--baseline", "soeanto", "--out",
             str(out)]
     assert cli.main(args) == 130
     first, second = out / calls[0], out / calls[1]
     before = first.read_bytes()
     with pytest.warns(UserWarning, match="incomplete sweep"):
-        assert int(np.isfinite(pj.open_sweep(second)["converged"].values).sum()) == 2
+        assert int(np.isfinite(pwapv.open_sweep(second)["converged"].values).sum()) == 2
     capsys.readouterr()
     assert cli.main(args) == 2  # a non-empty folder needs --resume
     assert "pass --resume" in capsys.readouterr().err
@@ -196,18 +196,18 @@ def test_resume_after_an_interruption_skips_finished_sweeps(tmp_path, capsys, mo
                                      for law in ("thesis_robust_controller", "soeanto")]
     assert first.read_bytes() == before  # the finished sweep was not touched
     # every law ran the same seeded scenarios
-    ref = pj.open_sweep(first, complete=True)
+    ref = pwapv.open_sweep(first, complete=True)
     for path in out.glob("*.nc"):
-        ds = pj.open_sweep(path, complete=True)
+        ds = pwapv.open_sweep(path, complete=True)
         for k in ("theta_0", "s1_0", "y1_0", "profile_t", "profile_c"):
             np.testing.assert_array_equal(ds[k].values, ref[k].values)
-    done = pj.open_sweep(second, complete=True)
+    done = pwapv.open_sweep(second, complete=True)
     # resumed chunk by chunk, the file equals a fresh run of the same sweep
     fresh = tmp_path / "fresh.nc"
     assert json.loads(done.attrs["config"])["simulation"]["law"] == "soeanto"
-    real(pj.SweepConfig.from_dict(json.loads(done.attrs["config"])), load_artifact(ROBUST),
+    real(pwapv.SweepConfig.from_dict(json.loads(done.attrs["config"])), load_artifact(ROBUST),
          done.attrs["artifact_sha256"], fresh, progress=False)
-    np.testing.assert_array_equal(pj.open_sweep(fresh)["converged"].values,
+    np.testing.assert_array_equal(pwapv.open_sweep(fresh)["converged"].values,
                                   done["converged"].values)
 
 

@@ -14,7 +14,7 @@ import pytest
 
 import pwapv
 import pwapv_jax as pj
-from pwapv_jax import _evaluate as ev, _sweep as sw
+from pwapv_jax import _evaluate as ev
 from pwapv_jax._sharding import make_mesh, shard_batch_fn
 
 
@@ -46,18 +46,18 @@ SCRIPT = textwrap.dedent("""
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     import pwapv
-    from pwapv_jax import _sweep as sw
+    import pwapv_jax as pj
     from pwapv_jax._sharding import make_mesh
     from jax.sharding import AxisType
     cfg_path, out, npz = sys.argv[1:4]
     mesh = make_mesh()
     assert len(jax.devices()) == 2 and mesh.devices.size == 2, jax.devices()
     assert mesh.axis_types == (AxisType.Auto,)
-    cfg = sw.load_sweep_config(cfg_path)
+    cfg = pwapv.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(sys.argv[4])
     # sharding = "auto" picks up both devices
-    sw.sweep(cfg, art, pwapv.artifact_hash(sys.argv[4]), out, progress=False)
-    p = sw.build_problem(cfg, art)
+    pwapv.sweep(cfg, art, pwapv.artifact_hash(sys.argv[4]), out, progress=False)
+    p = pj.build_problem(cfg, art)
     import pwapv_jax as pj
     from pwapv_jax._evaluate import evaluate
     loop = pj.ClosedLoop.build(p.loop.controller, p.loop.plant, "dynamic")
@@ -81,12 +81,12 @@ def test_sharded_run_equals_single_device_run(tmp_path):
     assert len(json.loads(res.stdout.strip().splitlines()[-1])) == 2
 
     assert len(jax.devices()) == 1  # this process: one device
-    cfg = sw.load_sweep_config(cfg_path)
+    cfg = pwapv.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(CONTROLLER)
-    sw.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "one.nc", progress=False)
+    pwapv.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "one.nc", progress=False)
     assert (tmp_path / "one.nc").read_bytes() == (tmp_path / "two.nc").read_bytes()
 
-    p = sw.build_problem(cfg, art)
+    p = pj.build_problem(cfg, art)
     P, I = p.profiles.size, len(p.x0s)
     loop = pj.ClosedLoop.build(p.loop.controller, p.loop.plant, "dynamic")
     one = ev.evaluate(loop, p.profiles, np.tile(p.x0s, (P, 1)), np.repeat(np.arange(P), I),
@@ -203,10 +203,10 @@ def test_two_hosts_over_jax_distributed_equal_one_process(tmp_path):
     give the single-process file bit for bit (kinematic level)."""
     cfg_path = tmp_path / "hosts.toml"
     cfg_path.write_text(CONFIG.replace("chunk_size = 7", "chunk_size = 7\ncpu_devices = 1"))
-    cfg = sw.load_sweep_config(cfg_path)
+    cfg = pwapv.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(CONTROLLER)
     sha = pwapv.artifact_hash(CONTROLLER)
-    sw.sweep(cfg, art, sha, tmp_path / "one.nc", progress=False)
+    pwapv.sweep(cfg, art, sha, tmp_path / "one.nc", progress=False)
     reference = (tmp_path / "one.nc").read_bytes()
 
     results = _sweep_on_two_processes(cfg_path, tmp_path / "two.nc")
@@ -218,6 +218,6 @@ def test_two_hosts_over_jax_distributed_equal_one_process(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        sw.sweep(cfg, art, sha, tmp_path / "part.nc", progress=False, on_chunk=stop)
+        pwapv.sweep(cfg, art, sha, tmp_path / "part.nc", progress=False, on_chunk=stop)
     _sweep_on_two_processes(cfg_path, tmp_path / "part.nc", "--resume")
     assert (tmp_path / "part.nc").read_bytes() == reference

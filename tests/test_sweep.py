@@ -15,8 +15,9 @@ from _configs import sweep_toml
 
 import pwapv
 import pwapv_jax as pj
+from pwapv import _sweep_file
 from pwapv.cli import main
-from pwapv_jax import _evaluate as ev, _sweep as sw
+from pwapv_jax import _evaluate as ev
 
 
 DATA = Path(__file__).parent / "data"
@@ -32,13 +33,13 @@ def setup(tmp_path_factory):
     cfg_path = d / "small.toml"
     cfg_path.write_text(SMALL)
     art = pwapv.load_artifact(CONTROLLER)
-    return d, cfg_path, sw.load_sweep_config(cfg_path), art, pwapv.artifact_hash(CONTROLLER)
+    return d, cfg_path, pwapv.load_sweep_config(cfg_path), art, pwapv.artifact_hash(CONTROLLER)
 
 
 @pytest.fixture(scope="module")
 def reference_file(setup):
     d, _, cfg, art, sha = setup
-    return sw.sweep(cfg, art, sha, d / "full.nc", progress=False)
+    return pwapv.sweep(cfg, art, sha, d / "full.nc", progress=False)
 
 
 def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
@@ -48,13 +49,13 @@ def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
         assert raw["chunk_done"].values.all()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a complete file opens without a warning
-        ds = pj.open_sweep(reference_file, complete=True)
+        ds = pwapv.open_sweep(reference_file, complete=True)
     # the bookkeeping is not ordinary data
     assert dict(ds.sizes) == {"profile": 2, "ic": 18, "knot": 4}
     assert "chunk_done" not in ds.variables and "pair_order" not in ds.attrs
     assert ds.attrs["complete"] == 1
     assert ds.attrs["artifact_sha256"] == sha
-    assert sw.SweepConfig.from_dict(json.loads(ds.attrs["config"])) == cfg
+    assert pwapv.SweepConfig.from_dict(json.loads(ds.attrs["config"])) == cfg
     assert "jax" in ds.attrs["versions"] and "xarray" in ds.attrs["versions"]
     # one name per axis: the config's [initial_conditions] keys with "_0"
     assert {"theta_0", "s1_0", "y1_0"} <= set(ds.coords)
@@ -64,7 +65,7 @@ def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
     # sweep's chunks of 5 straddle the two profiles, these chunks of 18 hold one each, and
     # a chunk of one profile gives the law its rows unbatched (`_evaluate._chunk_fn`): the
     # same numbers to rounding, not bit for bit.
-    problem = sw.build_problem(cfg, art)
+    problem = pj.build_problem(cfg, art)
     loop = pj.ClosedLoop.build(pj.PWAPVController.from_artifact(art),
                                pj.Plant.from_artifact(art), "kinematic")
     for p in range(2):
@@ -111,8 +112,8 @@ def test_energy_units_follow_the_level(tmp_path, setup, level, input_units):
     *_, art, sha = setup
     path = tmp_path / "level.toml"
     path.write_text(SMALL.replace('level = "kinematic"', f'level = "{level}"'))
-    cfg = sw.load_sweep_config(path)
-    ds = sw.empty_dataset(cfg, sw.build_problem(cfg, art), sha, None)
+    cfg = pwapv.load_sweep_config(path)
+    ds = _sweep_file.empty_dataset(cfg, pj.build_problem(cfg, art), sha, None)
     assert ds["energy"].attrs["units"] == input_units
     assert level in ds["energy"].attrs["long_name"]
 
@@ -124,7 +125,7 @@ def test_one_include_s1_default():
 
     from pwapv_jax._metrics import settling_time
 
-    cfg = sw.SweepConfig.from_dict({"initial_conditions": {
+    cfg = pwapv.SweepConfig.from_dict({"initial_conditions": {
         "theta": [0, 1], "s1": [0, 1], "y1": [0, 1], "counts": {"theta": 1, "s1": 1, "y1": 1}}})
     assert cfg.convergence["include_s1"] is pj.INCLUDE_S1
     assert ev.EvalSettings.make(10.0).include_s1 is pj.INCLUDE_S1
@@ -144,22 +145,22 @@ def test_resume_after_interruption_gives_an_identical_file(setup, reference_file
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        sw.sweep(cfg, art, sha, out, progress=False, on_chunk=stop)
+        pwapv.sweep(cfg, art, sha, out, progress=False, on_chunk=stop)
     with xr.open_dataset(out, engine="h5netcdf") as part:
         assert part["chunk_done"].values.tolist() == [1, 1, 1, 0, 0, 0, 0, 0]
         assert part.attrs["complete"] == 0
     # 3 chunks of 5 pairs are done out of 2 profiles x 18 initial conditions
     with pytest.warns(UserWarning, match=r"incomplete sweep: 15 of 36 pairs finished \(3 of 8 "
                                          r"chunks\).*--resume"):
-        ds = pj.open_sweep(out)
+        ds = pwapv.open_sweep(out)
     flat = {k: ds[k].values.ravel() for k in ev.METRICS}
     for k in ("failed", "converged", "switches", "theta_final", "saturation_time"):
         assert np.isnan(flat[k][15:]).all(), k  # not computed yet: NaN, not False or -1
         assert not np.isnan(flat[k][:15]).any(), k
     with pytest.raises(ValueError, match=r"incomplete sweep: 15 of 36 pairs finished"):
-        pj.open_sweep(out, complete=True)
+        pwapv.open_sweep(out, complete=True)
     seen = []
-    sw.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
+    pwapv.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
     assert seen == [3, 4, 5, 6, 7]  # only the missing chunks were computed
     assert out.read_bytes() == Path(reference_file).read_bytes()
 
@@ -172,13 +173,12 @@ def test_resume_after_a_hard_kill_gives_an_identical_file(setup, reference_file)
         import os, jax
         jax.config.update("jax_enable_x64", True)
         import pwapv
-        from pwapv_jax import _sweep as sw
-        cfg = sw.load_sweep_config({str(cfg_path)!r})
+        cfg = pwapv.load_sweep_config({str(cfg_path)!r})
         art = pwapv.load_artifact({str(CONTROLLER)!r})
         def die(j):
             if j == 4:
                 os._exit(3)
-        sw.sweep(cfg, art, {sha!r}, {str(out)!r}, progress=False, on_chunk=die)
+        pwapv.sweep(cfg, art, {sha!r}, {str(out)!r}, progress=False, on_chunk=die)
     """)
     res = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
                          text=True, timeout=300)
@@ -187,7 +187,7 @@ def test_resume_after_a_hard_kill_gives_an_identical_file(setup, reference_file)
         assert part["chunk_done"].values.tolist() == [1, 1, 1, 1, 1, 0, 0, 0]
         assert part.attrs["complete"] == 0
     with pytest.warns(UserWarning, match="25 of 36 pairs finished"):
-        pj.open_sweep(out)
+        pwapv.open_sweep(out)
     rc = main(["sweep", str(cfg_path), "--controller", str(CONTROLLER), "--out", str(out),
                "--resume"])
     assert rc == 0
@@ -198,10 +198,10 @@ def test_open_sweep_refuses_other_files(tmp_path):
     other = tmp_path / "other.nc"
     xr.Dataset({"x": ("i", np.arange(3.0))}).to_netcdf(other, engine="h5netcdf")
     with pytest.raises(ValueError, match="is not a pwapv sweep file of this format"):
-        pj.open_sweep(other)
+        pwapv.open_sweep(other)
     (tmp_path / "text.nc").write_text("not netCDF")
     with pytest.raises(ValueError, match="cannot read .* as netCDF"):
-        pj.open_sweep(tmp_path / "text.nc")
+        pwapv.open_sweep(tmp_path / "text.nc")
 
 
 def test_command_errors(setup, capsys):
@@ -269,7 +269,7 @@ def test_bad_configs_have_clear_errors(tmp_path, change, message):
     path = tmp_path / "bad.toml"
     path.write_text(SMALL.replace(*change))
     with pytest.raises(ValueError, match=message):
-        sw.load_sweep_config(path)
+        pwapv.load_sweep_config(path)
 
 
 def test_saturation_step_limit_and_bad_toml(tmp_path, setup):
@@ -278,25 +278,25 @@ def test_saturation_step_limit_and_bad_toml(tmp_path, setup):
             .replace("dt = 0.05", "dt = 0.05\nsaturation = 5.0"))
     path = tmp_path / "sat.toml"
     path.write_text(text)
-    cfg = sw.load_sweep_config(path)
+    cfg = pwapv.load_sweep_config(path)
     with pytest.raises(ValueError, match=r"dt' = 0.05: must be <= 0.000278 s with "
                                          r"saturation on"):
-        sw.build_problem(cfg, art)
+        pj.build_problem(cfg, art)
     path.write_text("[simulation\nlevel = 1")
     with pytest.raises(ValueError, match="is not valid TOML"):
-        sw.load_sweep_config(path)
+        pwapv.load_sweep_config(path)
 
 
 def test_saturated_example_builds_with_exp_motor(setup):
     """experiments/sweep-saturated.toml: exp-motor lifts RK4's dt limit; a negative
     dead-zone is refused."""
     *_, art, _ = setup
-    cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep-saturated.toml")
+    cfg = pwapv.load_sweep_config(ROOT / "experiments" / "sweep-saturated.toml")
     assert (cfg.simulation["integrator"], cfg.simulation["dt"]) == ("exp-motor", 0.01)
-    problem = sw.build_problem(cfg, art)
+    problem = pj.build_problem(cfg, art)
     assert problem.settings.method == "exp-motor" and problem.loop.saturate
     with pytest.raises(ValueError, match=r"dead_zone' = -1.0: must be a width >= 0 V"):
-        sw.SweepConfig.from_dict({**_raw(cfg), "simulation": {**cfg.simulation,
+        pwapv.SweepConfig.from_dict({**_raw(cfg), "simulation": {**cfg.simulation,
                                                                "dead_zone": -1.0}})
 
 
@@ -307,8 +307,8 @@ def _raw(cfg):
 
 
 def test_example_config_is_valid():
-    cfg = sw.load_sweep_config(ROOT / "experiments" / "sweep.toml")
-    assert cfg.simulation["level"] in sw.LEVELS
+    cfg = pwapv.load_sweep_config(ROOT / "experiments" / "sweep.toml")
+    assert cfg.simulation["level"] in pj.LEVELS
 
 
 def test_baseline_runs_on_the_same_pairs(setup, tmp_path):
@@ -319,9 +319,9 @@ def test_baseline_runs_on_the_same_pairs(setup, tmp_path):
     out = tmp_path / "base.nc"
     assert main(["sweep", str(cfg_path), "--controller", str(CONTROLLER), "--baseline",
                  "soeanto", "--out", str(out)]) == 0
-    ds = pj.open_sweep(out, complete=True)
+    ds = pwapv.open_sweep(out, complete=True)
     assert json.loads(ds.attrs["config"])["simulation"]["law"] == "soeanto"
-    problem = sw.build_problem(sw.SweepConfig.from_dict(
+    problem = pj.build_problem(pwapv.SweepConfig.from_dict(
         {**json.loads(cfg.to_json()), "simulation": {**cfg.simulation, "law": "soeanto"}}), art)
     assert isinstance(problem.loop, pj.SoeantoLoop)
     loop = pj.SoeantoLoop.build(pj.Plant.from_artifact(art), level="kinematic")
