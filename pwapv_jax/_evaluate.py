@@ -622,6 +622,77 @@ def cast_tree(tree, dtype):
     return jax.tree.map(cast, tree)
 
 
+def _checked_pairs(profiles: ProfileBatch, x0s, profile_index) -> tuple[np.ndarray, np.ndarray]:
+    """`evaluate`'s pairs as numpy, checked: (B, d) initial conditions and (B,) profile
+    indices in [0, P). **Raises:** `ValueError` naming the shape or range found."""
+    x0s = np.asarray(x0s, dtype=float)
+    pidx = np.asarray(profile_index)
+    if x0s.ndim != 2 or pidx.shape != (x0s.shape[0],):
+        raise ValueError(f"evaluate: expected x0s of shape (B, d) and profile_index of shape "
+                         f"(B,), found {x0s.shape} and {pidx.shape}")
+    if not isinstance(profiles, ProfileBatch):
+        raise ValueError(f"evaluate: expected a ProfileBatch (see stack_profiles), found "
+                         f"{type(profiles).__name__}")
+    n_prof = profiles.size
+    if pidx.size and (pidx.min() < 0 or pidx.max() >= n_prof):
+        raise ValueError(f"profile_index: expected integers in [0, {n_prof - 1}], found "
+                         f"range [{pidx.min()}, {pidx.max()}]")
+    return x0s, pidx
+
+
+def _per_pair_perturbations(loop: ClosedLoop, perturbations, B: int, settings: EvalSettings):
+    """`(loop, perturbations)` with the perturbation, if any, as a batch of B (a loop already
+    perturbed, `loop.perturbed(p)`, gives its robot to every pair), checked against the
+    step grid. **Raises:** `ValueError` for a perturbation both on the loop and per pair, or
+    a batch of another size."""
+    if _timed(loop):  # loop.perturbed(p): the same robot for every pair
+        if perturbations is not None:
+            raise ValueError("evaluate: expected the perturbation either on the loop "
+                             "(loop.perturbed(p), the same for every pair) or per pair "
+                             "(perturbations=), found both")
+        if loop.perturbation.size is not None:
+            raise ValueError(f"evaluate: expected one trajectory's values on a perturbed "
+                             f"loop, found a batch of size {loop.perturbation.size}; pass a "
+                             f"batch as perturbations=")
+        loop, perturbations = loop.perturbed(None), loop.perturbation.repeat(B)
+    if perturbations is not None and perturbations.size != B:
+        raise ValueError(f"evaluate: expected perturbations for the B = {B} pairs, found "
+                         f"{perturbations.size}")
+    if perturbations is not None and B and (perturbations.noisy or perturbations.digital):
+        # held samples: periods on the step grid, each metric sample a control instant
+        check_sampling(perturbations[0], float(settings.dt), float(settings.dt_save))
+    return loop, perturbations
+
+
+def _chunk_plan(pidx: np.ndarray, chunk_size: int, call_size: int
+                ) -> tuple[list[np.ndarray], list[np.ndarray], int]:
+    """Each chunk's pairs padded to `call_size` (`sels`), the profiles each uses (`used`) and
+    the largest such count over all chunks (`n_used`).
+
+    Each call carries only the profiles its pairs use, padded to the largest count over ALL
+    chunks (so that one executable serves every chunk, and a resumed run is the same
+    computation as an uninterrupted one). Padded with the chunk's first pair (a valid
+    member, with a profile the chunk already uses: a chunk of one profile stays one,
+    whatever the device count).
+    """
+    B = pidx.shape[0]
+    sels = [np.where(np.arange(j * chunk_size, j * chunk_size + call_size)
+                     < min((j + 1) * chunk_size, B),
+                     np.arange(j * chunk_size, j * chunk_size + call_size), j * chunk_size)
+            for j in range(-(-B // chunk_size))]
+    used = [np.unique(pidx[sel]) for sel in sels]
+    return sels, used, max((u.size for u in used), default=1)
+
+
+def _placeholders(B: int) -> dict[str, np.ndarray]:
+    """`evaluate`'s result before any chunk: NaN metrics, False flags, 0 switches."""
+    out = {k: np.full(B, np.nan) for k in METRICS}
+    for k in ("failed", "converged"):
+        out[k] = np.zeros(B, dtype=bool)
+    out["switches"] = np.zeros(B, dtype=np.int64)
+    return out
+
+
 def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
              settings: EvalSettings, *, chunk_size: int = 1024, dtype: str = "float64",
              mesh=None, on_chunk: Callable[[int, int, dict], None] | None = None,
@@ -659,35 +730,9 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
     check_dtype(dtype)
     if int(chunk_size) != chunk_size or chunk_size < 1:
         raise ValueError(f"chunk_size: expected a positive integer, found {chunk_size}")
-    x0s = np.asarray(x0s, dtype=float)
-    pidx = np.asarray(profile_index)
-    if x0s.ndim != 2 or pidx.shape != (x0s.shape[0],):
-        raise ValueError(f"evaluate: expected x0s of shape (B, d) and profile_index of shape "
-                         f"(B,), found {x0s.shape} and {pidx.shape}")
-    if not isinstance(profiles, ProfileBatch):
-        raise ValueError(f"evaluate: expected a ProfileBatch (see stack_profiles), found "
-                         f"{type(profiles).__name__}")
-    n_prof = profiles.size
-    if pidx.size and (pidx.min() < 0 or pidx.max() >= n_prof):
-        raise ValueError(f"profile_index: expected integers in [0, {n_prof - 1}], found "
-                         f"range [{pidx.min()}, {pidx.max()}]")
+    x0s, pidx = _checked_pairs(profiles, x0s, profile_index)
     B = x0s.shape[0]
-    if _timed(loop):  # loop.perturbed(p): the same robot for every pair
-        if perturbations is not None:
-            raise ValueError("evaluate: expected the perturbation either on the loop "
-                             "(loop.perturbed(p), the same for every pair) or per pair "
-                             "(perturbations=), found both")
-        if loop.perturbation.size is not None:
-            raise ValueError(f"evaluate: expected one trajectory's values on a perturbed "
-                             f"loop, found a batch of size {loop.perturbation.size}; pass a "
-                             f"batch as perturbations=")
-        loop, perturbations = loop.perturbed(None), loop.perturbation.repeat(B)
-    if perturbations is not None and perturbations.size != B:
-        raise ValueError(f"evaluate: expected perturbations for the B = {B} pairs, found "
-                         f"{perturbations.size}")
-    if perturbations is not None and B and (perturbations.noisy or perturbations.digital):
-        # held samples: periods on the step grid, each metric sample a control instant
-        check_sampling(perturbations[0], float(settings.dt), float(settings.dt_save))
+    loop, perturbations = _per_pair_perturbations(loop, perturbations, B, settings)
     chunk_size = int(chunk_size)
     call_size = chunk_size
     if mesh is not None:  # each call must split evenly; chunk boundaries stay where they are
@@ -703,21 +748,8 @@ def evaluate(loop: ClosedLoop, profiles: ProfileBatch, x0s, profile_index,
         fn = shard_batch_fn(_chunk_fn, mesh, n_replicated=3)
     n_chunks = -(-B // chunk_size)
     todo = range(n_chunks) if chunks is None else chunks
-    # Each call carries only the profiles its pairs use, padded to the largest count over ALL
-    # chunks (so that one executable serves every chunk, and a resumed run is the same
-    # computation as an uninterrupted one).
-    # Padded with the chunk's first pair (a valid member, with a profile the chunk already
-    # uses: a chunk of one profile stays one, whatever the device count).
-    sels = [np.where(np.arange(j * chunk_size, j * chunk_size + call_size)
-                     < min((j + 1) * chunk_size, B),
-                     np.arange(j * chunk_size, j * chunk_size + call_size), j * chunk_size)
-            for j in range(n_chunks)]
-    used = [np.unique(pidx[sel]) for sel in sels]
-    n_used = max((u.size for u in used), default=1)
-    out = {k: np.full(B, np.nan) for k in METRICS}
-    for k in ("failed", "converged"):
-        out[k] = np.zeros(B, dtype=bool)
-    out["switches"] = np.zeros(B, dtype=np.int64)
+    sels, used, n_used = _chunk_plan(pidx, chunk_size, call_size)
+    out = _placeholders(B)
     for j in todo:
         start = j * chunk_size
         stop = min(start + chunk_size, B)

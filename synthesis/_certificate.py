@@ -348,6 +348,52 @@ def lyapunov_samples(art: dict, points: int, seed: int = 0,
             "worst_ratio": worst, "box": [math.pi, float(box[0]), float(box[1])]}
 
 
+def _eig_summary(eg: np.ndarray, ed: np.ndarray, dense: np.ndarray) -> dict:
+    """The recheck's eigenvalue entries from the worst LMI eigenvalues per region on the
+    synthesis grid `eg` (M, N) and on the dense grid `ed` (M, len(dense))."""
+    return {"max_eig_grid": eg.tolist(), "max_eig_dense": ed.tolist(),
+            "worst_eig_grid": eg.max(axis=1).tolist(),
+            "worst_eig_dense": ed.max(axis=1).tolist(),
+            "worst_rho_dense": dense[np.argmax(ed, axis=1)].tolist(),
+            "margin": float(ed.max()), "margin_grid": float(eg.max())}
+
+
+def _controllability(art: dict, grid: np.ndarray, dense: np.ndarray) -> dict:
+    """The controllability rank of each region's (A(rho), B(rho)) on both grids, and the dense
+    grid's rho where some region is uncontrollable."""
+    sys_, M, n = art["system"], art["M"], art["n"]
+    out = {}
+    for name, g in (("grid", grid), ("dense", dense)):
+        out[f"controllability_rank_{name}"] = [
+            [controllability_rank(_affine(sys_["A"], r)[i], _affine(sys_["B"], r)[i]) for r in g]
+            for i in range(M)
+        ]
+    out["uncontrollable_rho_dense"] = sorted({
+        float(dense[j]) for i in range(M) for j in range(len(dense))
+        if out["controllability_rank_dense"][i][j] < n})
+    return out
+
+
+def _formulation_checks(art: dict, dense: np.ndarray, kmax: float, tol: float) -> dict:
+    """The checks only some formulations have: |k_i| <= k_lim (thesis, two-sided),
+    dQ/drho <= lambda_max (thesis), positive multipliers (robust)."""
+    par = art["parameters"]
+    form = par["formulation"]
+    checks = {}
+    if form in ("thesis", "two-sided"):
+        # Lemma 4.2 step of the proof needs |k_i(rho)| <= k_lim.
+        checks["k_lim"] = {"ok": kmax <= par["k_lim"] * (1 + tol), "value": kmax}
+    if form == "thesis":
+        lam = float(np.linalg.eigvalsh(np.asarray(art["decision"]["Q"]["c1"])).max())
+        checks["dQ_drho_le_lambda_max"] = {
+            "ok": lam <= par["lambda_max"] + tol * max(1.0, abs(par["lambda_max"])), "value": lam}
+    if form == "robust":
+        mult = art["decision"]["multipliers"]
+        smin = min(float(_affine(mult[k], r).min()) for k in ("sigma", "nu") for r in dense)
+        checks["multipliers_positive"] = {"ok": smin > 0, "value": smin}
+    return checks
+
+
 def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9,
             sample_points: int | None = None, seed: int = 0,
             containment: dict | None = None) -> dict:
@@ -380,7 +426,6 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9,
     stored_art, art = art, dict(art, system=red["system"])
     grid = np.asarray(art["rho"]["grid"], dtype=float)
     dense = dense_grid(art["rho"]["min"], art["rho"]["max"], len(grid), dense_factor)
-    M = art["M"]
     solved = bool(art["certificate"].get("solved", False))
     finite = all(np.all(np.isfinite(np.asarray(art["decision"][k][c])))
                  for k in ("Q", "Y", "k") for c in ("c0", "c1"))
@@ -392,28 +437,13 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9,
         return out
 
     eg, ed = _worst_eigs(art, grid), _worst_eigs(art, dense)
-    out["max_eig_grid"] = eg.tolist()
-    out["max_eig_dense"] = ed.tolist()
-    out["worst_eig_grid"] = eg.max(axis=1).tolist()
-    out["worst_eig_dense"] = ed.max(axis=1).tolist()
-    out["worst_rho_dense"] = dense[np.argmax(ed, axis=1)].tolist()
-    out["margin"] = float(ed.max())
-    out["margin_grid"] = float(eg.max())
+    out.update(_eig_summary(eg, ed, dense))
     if form == "thesis":
         # Findings item 4: what the thesis's solution does at rho_dot = +rho_bar, kept exactly.
         two = _worst_eigs(art, dense, "two-sided")
         out["two_sided_worst_eig_dense"] = two.max(axis=1).tolist()
-
+    out.update(_controllability(art, grid, dense))
     sys_ = art["system"]
-    for name, g in (("grid", grid), ("dense", dense)):
-        out[f"controllability_rank_{name}"] = [
-            [controllability_rank(_affine(sys_["A"], r)[i], _affine(sys_["B"], r)[i]) for r in g]
-            for i in range(M)
-        ]
-    n = art["n"]
-    out["uncontrollable_rho_dense"] = sorted({
-        float(dense[j]) for i in range(M) for j in range(len(dense))
-        if out["controllability_rank_dense"][i][j] < n})
 
     Qmin = np.array([np.linalg.eigvalsh(_affine(art["decision"]["Q"], r)).min() for r in dense])
     Qmax = np.array([np.linalg.eigvalsh(_affine(art["decision"]["Q"], r)).max() for r in dense])
@@ -441,17 +471,7 @@ def recheck(art: dict, dense_factor: int = 10, tol: float = 1e-9,
     }
     bad = {k: v["value"] for k, v in red["fields"].items() if not v["ok"]}
     checks["system_rederived"] = {"ok": not bad, "value": bad or "matches the re-derived model"}
-    if form in ("thesis", "two-sided"):
-        # Lemma 4.2 step of the proof needs |k_i(rho)| <= k_lim.
-        checks["k_lim"] = {"ok": kmax <= par["k_lim"] * (1 + tol), "value": kmax}
-    if form == "thesis":
-        lam = float(np.linalg.eigvalsh(np.asarray(art["decision"]["Q"]["c1"])).max())
-        checks["dQ_drho_le_lambda_max"] = {
-            "ok": lam <= par["lambda_max"] + tol * max(1.0, abs(par["lambda_max"])), "value": lam}
-    if form == "robust":
-        mult = art["decision"]["multipliers"]
-        smin = min(float(_affine(mult[k], r).min()) for k in ("sigma", "nu") for r in dense)
-        checks["multipliers_positive"] = {"ok": smin > 0, "value": smin}
+    checks.update(_formulation_checks(art, dense, kmax, tol))
     if Qmin.min() > 0:
         points = int(sample_points or par.get("sample_points") or 100_000)
         # the stored decision with the re-derived system: the sampled loop uses neither
@@ -674,6 +694,78 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
     return out
 
 
+def _vt_lmi_eigs(art: dict, grid: np.ndarray, dense: np.ndarray, speed, sectors, rate: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The worst eigenvalue of the virtual-target LMIs (all vertices) per region on the
+    synthesis grid (M, N) and the dense grid (M, C), its bound between dense points (M, C - 1),
+    and the relative cubic part of the LMI in c (the quadratic-in-c claim behind that bound:
+    a 4-point interpolation's cubic part must vanish)."""
+    M = art["M"]
+    verts = vt_vertices(art["target"]["mode"])
+
+    def worst_at(i, c):
+        return max(np.linalg.eigvalsh(vt_lmi_lhs(art, i, c, v, speed, sectors, rate)).max()
+                   for v in verts)
+
+    eg = np.array([[worst_at(i, c) for c in grid] for i in range(M)])
+    ed = np.array([[worst_at(i, c) for c in dense] for i in range(M)])
+    between = np.full((M, len(dense) - 1), -np.inf)
+    for i in range(M):
+        for v in verts:
+            F = [vt_lmi_lhs(art, i, c, v, speed, sectors, rate) for c in dense]
+            for j in range(len(dense) - 1):
+                Fm = vt_lmi_lhs(art, i, 0.5 * (dense[j] + dense[j + 1]), v, speed, sectors, rate)
+                between[i, j] = max(between[i, j], _interval_bound(F[j], Fm, F[j + 1]))
+    cs = np.linspace(dense[0], dense[-1], 4)
+    Fs = np.array([vt_lmi_lhs(art, 0 if art["regions"]["istar"] else 1, c, verts[0], speed,
+                              sectors, rate) for c in cs])
+    cubic = np.abs(Fs[3] - 3 * Fs[2] + 3 * Fs[1] - Fs[0]).max() / max(np.abs(Fs).max(), 1e-300)
+    return eg, ed, between, cubic
+
+
+def _in_ellipsoids(dec: dict, x0: np.ndarray, ends) -> bool:
+    """Whether x0 lies in E(c) at both ends c of the curvature range ([[1, x0^T], [x0, Q(c)]]
+    >= 0, up to 1e-9; affine in c, so the ends decide)."""
+    worst = min(float(np.linalg.eigvalsh(np.block([[np.ones((1, 1)), x0[None]],
+                                                   [x0[:, None], _affine(dec["Q"], c)]])).min())
+                for c in ends)
+    return worst >= -1e-9
+
+
+def _vt_region(dec: dict, dense: np.ndarray, Qs: list, M: int, contains: list) -> dict:
+    """The certified region's `extents`, `reach`, `contains` (the required points it holds)
+    and `max_abs_r_tilde_bound` on the dense grid (`Qs`: Q(c) there)."""
+    r_bound = max(float(np.sqrt(max((_affine(dec["Y"], c)[i] @ np.linalg.solve(
+        _affine(dec["Q"], c), _affine(dec["Y"], c)[i].T)).item(), 0.0)))
+        + abs(float(_affine(dec["k"], c)[i][0])) for c in dense for i in range(M))
+    P_diag = np.array([np.diag(np.linalg.inv(Q)) for Q in Qs])
+    return {"extents": (1.0 / np.sqrt(P_diag.max(axis=0))).tolist(),
+            "reach": np.sqrt(np.array([np.diag(Q) for Q in Qs]).max(axis=0)).tolist(),
+            "contains": contains, "max_abs_r_tilde_bound": r_bound}
+
+
+def _vt_enclosure_checks(art: dict, sectors: dict, ends) -> dict:
+    """`sector_bounds_contained` (the artifact's sector bounds hold the ones recomputed here,
+    `sectors`) and, in mode lmi, `v_bound_on_region` (|v| <= v_max on E at both ends c)."""
+    tgt, dec, M = art["target"], art["decision"], art["M"]
+    stored = art["uncertainty"].get("sector", {})
+    sector_ok = all(
+        name in stored
+        and np.all(np.asarray(stored[name]["lo"]) <= sectors[name][:, 0] + 1e-12)
+        and np.all(np.asarray(stored[name]["hi"]) >= sectors[name][:, 1] - 1e-12)
+        for name in sectors)
+    checks = {"sector_bounds_contained": {
+        "ok": bool(sector_ok),
+        "value": {name: sectors[name].tolist() for name in sectors}}}
+    if tgt["mode"] == "lmi":
+        worst_v = min(float(np.linalg.eigvalsh(np.block([
+            [np.full((1, 1), tgt["v_max"] ** 2), _affine(dec["Y_v"], c)[i]],
+            [_affine(dec["Y_v"], c)[i].T, _affine(dec["Q"], c)]])).min())
+            for c in ends for i in range(M))
+        checks["v_bound_on_region"] = {"ok": worst_v >= -1e-9, "value": worst_v}
+    return checks
+
+
 def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = None,
                seed: int = 0) -> dict:
     """Re-check a virtual-target certificate in numpy and decide `certified`.
@@ -711,32 +803,10 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
     sectors = vt_sectors(art)
     rate = float(tgt["curvature_slope_max"]) * float(np.abs(speed).max())
     out["rate_max_recheck"] = rate
-    verts = vt_vertices(tgt["mode"])
 
-    def worst_at(i, c):
-        return max(np.linalg.eigvalsh(vt_lmi_lhs(art, i, c, v, speed, sectors, rate)).max()
-                   for v in verts)
-
-    eg = np.array([[worst_at(i, c) for c in grid] for i in range(M)])
-    ed = np.array([[worst_at(i, c) for c in dense] for i in range(M)])
-    between = np.full((M, len(dense) - 1), -np.inf)
-    for i in range(M):
-        for v in verts:
-            F = [vt_lmi_lhs(art, i, c, v, speed, sectors, rate) for c in dense]
-            for j in range(len(dense) - 1):
-                Fm = vt_lmi_lhs(art, i, 0.5 * (dense[j] + dense[j + 1]), v, speed, sectors, rate)
-                between[i, j] = max(between[i, j], _interval_bound(F[j], Fm, F[j + 1]))
-    out.update(max_eig_grid=eg.tolist(), max_eig_dense=ed.tolist(),
-               worst_eig_grid=eg.max(axis=1).tolist(), worst_eig_dense=ed.max(axis=1).tolist(),
-               worst_rho_dense=dense[np.argmax(ed, axis=1)].tolist(),
-               margin=float(ed.max()), margin_grid=float(eg.max()),
-               margin_between=float(between.max()), worst_eig_between=between.max(axis=1).tolist())
-    # The quadratic-in-c claim behind the interval bound, tested: the cubic part of a
-    # 4-point interpolation must vanish (relative to the matrix size).
-    cs = np.linspace(dense[0], dense[-1], 4)
-    Fs = np.array([vt_lmi_lhs(art, 0 if art["regions"]["istar"] else 1, c, verts[0], speed,
-                              sectors, rate) for c in cs])
-    cubic = np.abs(Fs[3] - 3 * Fs[2] + 3 * Fs[1] - Fs[0]).max() / max(np.abs(Fs).max(), 1e-300)
+    eg, ed, between, cubic = _vt_lmi_eigs(art, grid, dense, speed, sectors, rate)
+    out.update(_eig_summary(eg, ed, dense), margin_between=float(between.max()),
+               worst_eig_between=between.max(axis=1).tolist())
 
     ends = (art["rho"]["min"], art["rho"]["max"])
     Qs = [_affine(dec["Q"], c) for c in dense]
@@ -744,12 +814,7 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
     qmax = max(float(np.linalg.eigvalsh(Q).max()) for Q in Qs)
     box_excess = max(float((np.diag(_affine(dec["Q"], c)) - box ** 2).max()) for c in ends)
     pts = np.asarray(region.get("contains", np.zeros((0, n))), dtype=float).reshape(-1, n)
-    held = []
-    for x0 in pts:
-        worst = min(float(np.linalg.eigvalsh(np.block([[np.ones((1, 1)), x0[None]],
-                                                       [x0[:, None], _affine(dec["Q"], c)]])).min())
-                    for c in ends)
-        held.append(worst >= -1e-9)
+    held = [_in_ellipsoids(dec, x0, ends) for x0 in pts]
     checks = {
         "solver_solved": {"ok": bool(art["certificate"].get("solved", False)),
                           "value": art["certificate"].get("status")},
@@ -768,35 +833,12 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
         "multipliers_nonnegative": {"ok": bool(np.min(par["tau"]) >= 0 and par["lam"] >= 0),
                                     "value": [float(np.min(par["tau"])), float(par["lam"])]},
     }
-    stored = art["uncertainty"].get("sector", {})
-    sector_ok = all(
-        name in stored
-        and np.all(np.asarray(stored[name]["lo"]) <= sectors[name][:, 0] + 1e-12)
-        and np.all(np.asarray(stored[name]["hi"]) >= sectors[name][:, 1] - 1e-12)
-        for name in sectors)
-    checks["sector_bounds_contained"] = {
-        "ok": bool(sector_ok),
-        "value": {name: sectors[name].tolist() for name in sectors}}
-    if tgt["mode"] == "lmi":
-        worst_v = min(float(np.linalg.eigvalsh(np.block([
-            [np.full((1, 1), tgt["v_max"] ** 2), _affine(dec["Y_v"], c)[i]],
-            [_affine(dec["Y_v"], c)[i].T, _affine(dec["Q"], c)]])).min())
-            for c in ends for i in range(M))
-        checks["v_bound_on_region"] = {"ok": worst_v >= -1e-9, "value": worst_v}
+    checks.update(_vt_enclosure_checks(art, sectors, ends))
 
     K = np.array([_affine(dec["Y"], c)[:, 0] @ np.linalg.inv(Q) for c, Q in zip(dense, Qs)])
     out["cond_Q"] = qmax / qmin if qmin > 0 else float("inf")
     out["max_abs_K"] = float(np.abs(K).max())
-    r_bound = max(float(np.sqrt(max((_affine(dec["Y"], c)[i] @ np.linalg.solve(
-        _affine(dec["Q"], c), _affine(dec["Y"], c)[i].T)).item(), 0.0)))
-        + abs(float(_affine(dec["k"], c)[i][0])) for c in dense for i in range(M))
-    P_diag = np.array([np.diag(np.linalg.inv(Q)) for Q in Qs])
-    out["region"] = {
-        "extents": (1.0 / np.sqrt(P_diag.max(axis=0))).tolist(),
-        "reach": np.sqrt(np.array([np.diag(Q) for Q in Qs]).max(axis=0)).tolist(),
-        "contains": [x.tolist() for x, h in zip(pts, held) if h],
-        "max_abs_r_tilde_bound": r_bound,
-    }
+    out["region"] = _vt_region(dec, dense, Qs, M, [x.tolist() for x, h in zip(pts, held) if h])
     points = int(sample_points or par.get("sample_points", 1_000_000))
     sampled = vt_lyapunov_samples(dict(art, certificate=dict(
         art["certificate"], rate_max_recheck=rate)), points, seed)

@@ -493,21 +493,9 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
     Pb = np.asarray(cert["Pbar"], dtype=float)
     edges, istar = np.asarray(cert["edges"]), int(cert["istar"])
     M = len(edges) - 1
-    V_at = lambda i, x: float(np.r_[x, 1.0] @ Pb[i] @ np.r_[x, 1.0])  # noqa: E731
-    gamma = max(V_at(M - 1, [math.pi, 0, 0]), V_at(0, [-math.pi, 0, 0]))
+    gamma = max(_V_at(Pb, M - 1, [math.pi, 0, 0]), _V_at(Pb, 0, [-math.pi, 0, 0]))
     checks.update(recheck_enclosures(cert, art))
-    cont = max(float(np.abs(_face_T(edges[f]).T @ (Pb[f] - Pb[f - 1]) @ _face_T(edges[f])).max())
-               for f in range(1, M))
-    checks["continuity"] = {"ok": cont <= 1e-9 * max(1.0, float(np.abs(Pb).max())),
-                            "value": cont}
-    checks["central_quadratic"] = {"ok": bool(np.all(Pb[istar][3] == 0)
-                                              and np.all(Pb[istar][:, 3] == 0)),
-                                   "value": float(np.abs(Pb[istar][3]).max())}
-    k_star = max(abs(float(law_at(art, c)[1][istar])) for c in (art["rho"]["min"], 0.0,
-                                                               art["rho"]["max"]))
-    checks["equilibrium"] = {"ok": k_star <= 1e-12, "value": k_star}
-    mult = [np.min(cert["tau"]), np.min(cert["tau_pos"]), np.min(cert["nu_box"]), cert["lam"]]
-    checks["multipliers_nonnegative"] = {"ok": bool(min(mult) >= 0), "value": float(min(mult))}
+    checks.update(_pwq_structure_checks(cert, art, Pb, edges, istar))
 
     grid = np.asarray(cert["grid"], dtype=float)
     from ._certificate import dense_grid
@@ -520,7 +508,52 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
     between = np.maximum(eig[:, :-1], eig[:, 1:]).max(axis=(1, 2)) + pad
     checks["decrease_dense"] = {"ok": bool(eig.max() < 0), "value": float(eig.max())}
     checks["decrease_between"] = {"ok": bool(between.max() < 0), "value": float(between.max())}
+    checks.update(_pwq_positivity_checks(cert, art, Pb, edges, istar, gamma,
+                                         checks["speed_range"]["value"]))
+    checks.update(_pwq_face_checks(art, Pb, edges, gamma, dense, kpp, h))
 
+    sampled = pwq_samples(cert, art, sample_points, seed, gamma)
+    checks["sampled"] = {"ok": sampled["violations"] == 0 and sampled["samples"] >= sample_points,
+                         "value": sampled["violations"]}
+    axis, holds = _pwq_holds(cert, Pb, edges, gamma)
+    return {"checks": checks, "certified": bool(all(v["ok"] for v in checks.values())),
+            "gamma": gamma, "margin": float(max(eig.max(), between.max())),
+            "extents": _pwq_extents(Pb, edges, gamma).tolist(), "holds": holds,
+            "max_V_on_theta_axis": axis, "sampled": sampled,
+            "dense_points": int(len(dense)), "time_s": time.perf_counter() - t0}
+
+
+def _V_at(Pb: np.ndarray, i: int, x) -> float:
+    """V_i(x) = [x, 1]^T Pbar_i [x, 1] of slab i at the state x (3,)."""
+    return float(np.r_[x, 1.0] @ Pb[i] @ np.r_[x, 1.0])
+
+
+def _pwq_structure_checks(cert: dict, art: dict, Pb: np.ndarray, edges: np.ndarray,
+                          istar: int) -> dict:
+    """`pwq_recheck`'s `continuity`, `central_quadratic`, `equilibrium` and
+    `multipliers_nonnegative` checks."""
+    M = len(edges) - 1
+    checks = {}
+    cont = max(float(np.abs(_face_T(edges[f]).T @ (Pb[f] - Pb[f - 1]) @ _face_T(edges[f])).max())
+               for f in range(1, M))
+    checks["continuity"] = {"ok": cont <= 1e-9 * max(1.0, float(np.abs(Pb).max())),
+                            "value": cont}
+    checks["central_quadratic"] = {"ok": bool(np.all(Pb[istar][3] == 0)
+                                              and np.all(Pb[istar][:, 3] == 0)),
+                                   "value": float(np.abs(Pb[istar][3]).max())}
+    k_star = max(abs(float(law_at(art, c)[1][istar])) for c in (art["rho"]["min"], 0.0,
+                                                               art["rho"]["max"]))
+    checks["equilibrium"] = {"ok": k_star <= 1e-12, "value": k_star}
+    mult = [np.min(cert["tau"]), np.min(cert["tau_pos"]), np.min(cert["nu_box"]), cert["lam"]]
+    checks["multipliers_nonnegative"] = {"ok": bool(min(mult) >= 0), "value": float(min(mult))}
+    return checks
+
+
+def _pwq_positivity_checks(cert: dict, art: dict, Pb: np.ndarray, edges: np.ndarray,
+                           istar: int, gamma: float, speed_range: float) -> dict:
+    """`pwq_recheck`'s `positive` (V >= eps |x|^2 on every slab) and `box_s1` checks;
+    `speed_range`: the enclosures' covered speed (the `speed_range` check's value)."""
+    M = len(edges) - 1
     D3 = np.diag([1.0, 1.0, 1.0, 0.0])
     Es = np.zeros((N, N))
     Es[1, 1] = 1.0 / float(art["certificate"]["region"]["box"]["s1"]) ** 2
@@ -533,14 +566,21 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
         pos.append(float(np.linalg.eigvalsh(Pb[i] - cert["eps"] * D3
                                             - cert["tau_pos"][i] * S).min()))
         box.append(float(np.linalg.eigvalsh(Pb[i] - Es - cert["nu_box"][i] * S).min()))
-    checks["positive"] = {"ok": min(pos) >= 0, "value": min(pos)}
+    checks = {"positive": {"ok": min(pos) >= 0, "value": min(pos)}}
     # V >= s1^2/box^2 gives |s1| <= box sqrt(gamma) on D; the speed range must cover that
     s1_reach = float(art["certificate"]["region"]["box"]["s1"]) * math.sqrt(gamma)
     sp_need = float(art["target"]["k1"]) * (s1_reach - float(
         art["certificate"]["region"]["box"]["s1"]))
-    checks["box_s1"] = {"ok": min(box) >= 0 and sp_need <= checks["speed_range"]["value"],
+    checks["box_s1"] = {"ok": min(box) >= 0 and sp_need <= speed_range,
                         "value": [min(box), s1_reach]}
+    return checks
 
+
+def _pwq_face_checks(art: dict, Pb: np.ndarray, edges: np.ndarray, gamma: float,
+                     dense: np.ndarray, kpp: float, h: float) -> dict:
+    """`pwq_recheck`'s `faces` and `facets_transversal` checks; `kpp`: the bound on |K''|,
+    `h`: the largest step of the dense grid `dense`."""
+    M = len(edges) - 1
     # faces and facets: the slice {V(theta_f, s1, y1) <= gamma} is an ellipse (G2 > 0 by the
     # positivity check); theta' = K_i(c) x + k_i(c) is affine on it: closed-form extremes.
     cs = dense
@@ -561,18 +601,19 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
 
     up = extreme_rt(M - 1, math.pi, 1.0)
     dn = extreme_rt(0, -math.pi, -1.0)
-    checks["faces"] = {"ok": up < 0 < dn, "value": [up, dn]}
+    checks = {"faces": {"ok": up < 0 < dn, "value": [up, dn]}}
     worst_f = np.inf
     for f in range(1, M):
         th = float(edges[f])
         for i in (f - 1, f):
             worst_f = min(worst_f, -extreme_rt(i, th, 1.0) if th > 0 else extreme_rt(i, th, -1.0))
     checks["facets_transversal"] = {"ok": bool(worst_f > 0), "value": float(worst_f)}
+    return checks
 
-    sampled = pwq_samples(cert, art, sample_points, seed, gamma)
-    checks["sampled"] = {"ok": sampled["violations"] == 0 and sampled["samples"] >= sample_points,
-                         "value": sampled["violations"]}
-    # extents of D on a theta grid (each slice an ellipse)
+
+def _pwq_extents(Pb: np.ndarray, edges: np.ndarray, gamma: float) -> np.ndarray:
+    """The extents of D (max |theta|, |s1|, |y1|) on a theta grid (each slice an ellipse)."""
+    M = len(edges) - 1
     ext = np.zeros(3)
     for i in range(M):
         for th in np.linspace(edges[i], edges[i + 1], 401):
@@ -584,7 +625,15 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
                 if np.isfinite(v):
                     ext[0] = max(ext[0], abs(th))
                     ext[1 + j] = max(ext[1 + j], abs(v), abs(v2))
-    axis = max(V_at(i, [th, 0.0, 0.0]) for i in range(M)
+    return ext
+
+
+def _pwq_holds(cert: dict, Pb: np.ndarray, edges: np.ndarray, gamma: float
+               ) -> tuple[float, dict]:
+    """`(max V / gamma on the theta axis, {point: V / gamma})` at (+-pi, 0, 0), a few of the
+    issue's points and the certificate's `contains`."""
+    M = len(edges) - 1
+    axis = max(_V_at(Pb, i, [th, 0.0, 0.0]) for i in range(M)
                for th in np.linspace(edges[i], edges[i + 1], 201)) / gamma
     pts = {"(pi, 0, 0)": [math.pi, 0, 0], "(-pi, 0, 0)": [-math.pi, 0, 0],
            "(2.9, 0, 0)": [2.9, 0, 0], "(0, 1, 0)": [0, 1, 0], "(0, 0, 1.9)": [0, 0, 1.9],
@@ -595,9 +644,5 @@ def pwq_recheck(cert: dict, art: dict, dense_factor: int = 10, sample_points: in
     for name, x in pts.items():
         i = M - 1 if x[0] == math.pi else int(np.clip(np.searchsorted(edges, x[0], "right") - 1,
                                                         0, M - 1))
-        holds[name] = V_at(i, x) / gamma
-    return {"checks": checks, "certified": bool(all(v["ok"] for v in checks.values())),
-            "gamma": gamma, "margin": float(max(eig.max(), between.max())),
-            "extents": ext.tolist(), "holds": holds, "max_V_on_theta_axis": axis,
-            "sampled": sampled,
-            "dense_points": int(len(dense)), "time_s": time.perf_counter() - t0}
+        holds[name] = _V_at(Pb, i, x) / gamma
+    return axis, holds

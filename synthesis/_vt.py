@@ -217,7 +217,19 @@ class VTProblem:
         self.fixed_margin = float(fixed_margin)
         self.box = np.asarray(box, dtype=float)
         self.u = float(u)
-        lmi_mode = mode == "lmi"
+        self._make_parameters(M, n)
+        self.set_values(alpha, k1, v_max, rate_max, tau, lam, Y_lim)
+        v = self._make_variables(M, n)
+        cons = [v["k0"][model.istar] == 0, v["k1"][model.istar] == 0, v["t"] >= -1.0,
+                v["kappa"] >= 0]
+        if mode != "lmi":
+            cons += [v["Yv0"] == 0, v["Yv1"] == 0]
+        cons += self._region_constraints(contains, k_lim, cond_max)
+        cons += self._decay_lmis(bounds, u)
+        self._make_problem(cons)
+
+    def _make_parameters(self, M: int, n: int) -> None:
+        """The Parameters of the one compiled problem (their values: `set_values`)."""
         # The hyperparameters a tuning study varies are Parameters of the one compiled problem
         # (DPP: each enters multiplied by a variable only), so a new value re-solves without a
         # rebuild: alpha, k1 (soeanto), v_max (lmi, through its bound and the speed range),
@@ -230,11 +242,11 @@ class VTProblem:
         self.p_tau = cp.Parameter(M, nonneg=True, name="tau")
         self.p_lam = cp.Parameter(nonneg=True, name="lam")
         self.p_Ylim = cp.Parameter(n, nonneg=True, name="Y_lim")
-        self.set_values(alpha, k1, v_max, rate_max, tau, lam, Y_lim)
-        A_base = np.zeros((n, n))
-        E_S1 = np.zeros((n, n))
-        E_S1[S1, S1] = 1.0  # -k1 s1 in s1' (soeanto)
 
+    def _make_variables(self, M: int, n: int) -> dict:
+        """The decision variables (`self._v`, returned) and the linearisation Parameters
+        `self.Z`, `self.tZZ`."""
+        model = self.model
         Q0 = cp.Variable((n, n), symmetric=True, name="Q0")
         Q1 = cp.Variable((n, n), symmetric=True, name="Q1")
         Y0, Y1 = cp.Variable((M, n), name="Y0"), cp.Variable((M, n), name="Y1")
@@ -253,9 +265,16 @@ class VTProblem:
                     for key in self.Z}
         self._v = dict(Q0=Q0, Q1=Q1, Y0=Y0, Y1=Y1, k0=k0, k1=k1v, Yv0=Yv0, Yv1=Yv1,
                        zeta=zeta, rbar2=rbar2, kappa=kappa, t=t)
-        cons = [k0[model.istar] == 0, k1v[model.istar] == 0, t >= -1.0, kappa >= 0]
-        if not lmi_mode:
-            cons += [Yv0 == 0, Yv1 == 0]
+        return self._v
+
+    def _region_constraints(self, contains, k_lim: float, cond_max: float) -> list:
+        """Q(c) in its region and containing `contains`, |k_i(c)| <= k_lim, cond Q <= cond_max,
+        the gain and speed caps, at both ends of the grid."""
+        M, n, lmi_mode = self.M, N, self.mode == "lmi"
+        v = self._v
+        Q0, Q1, Y0, Y1, k0, k1v = (v[k] for k in ("Q0", "Q1", "Y0", "Y1", "k0", "k1"))
+        Yv0, Yv1, kappa, zeta, rbar2 = (v[k] for k in ("Yv0", "Yv1", "kappa", "zeta", "rbar2"))
+        cons = []
         D = np.diag(self.box ** 2)
         for c in (self.grid[0], self.grid[-1]):
             # Everything below is affine in c: holding at both ends, it holds on the interval.
@@ -280,6 +299,18 @@ class VTProblem:
                     Yvi = cp.reshape(Yv0[i] + c * Yv1[i], (1, n), order="C")
                     cap = cp.reshape(self.p_vmax2 * (1 - TIGHTEN), (1, 1), order="C")
                     cons.append(cp.bmat([[cap, Yvi], [Yvi.T, Q]]) >> 0)
+        return cons
+
+    def _decay_lmis(self, bounds: dict, u: float) -> list:
+        """The decay LMIs (`self.lmis` lists them) at every grid point, region and vertex."""
+        M, n, mode, model, lmi_mode = self.M, N, self.mode, self.model, self.mode == "lmi"
+        v = self._v
+        Q0, Q1, Y0, Y1, k0, k1v = (v[k] for k in ("Q0", "Q1", "Y0", "Y1", "k0", "k1"))
+        Yv0, Yv1, t = v["Yv0"], v["Yv1"], v["t"]
+        A_base = np.zeros((n, n))
+        E_S1 = np.zeros((n, n))
+        E_S1[S1, S1] = 1.0  # -k1 s1 in s1' (soeanto)
+        cons = []
         self.lmis = []
         for j, c in enumerate(self.grid):
             Q = Q0 + c * Q1
@@ -310,6 +341,11 @@ class VTProblem:
                     size = lhs.shape[0]
                     cons.append((lhs + lhs.T) / 2 << t * np.eye(size))
                     self.lmis.append((i, float(c), vert))
+        return cons
+
+    def _make_problem(self, cons: list) -> None:
+        """`self.problem`: every stage's objective, its weights and caps as Parameters."""
+        t, zeta, rbar2 = self._v["t"], self._v["zeta"], self._v["rbar2"]
         # One problem for every stage: weights and caps are Parameters, so it compiles once.
         self._weights = [cp.Parameter(nonneg=True, name=f"w_{k}") for k in ("t", "zeta", "r")]
         self._t_cap = cp.Parameter(name="t_cap")

@@ -1,6 +1,10 @@
-"""No function over about 60 lines mixes computing with I/O or text output (issue 10).
+"""No library function is over 100 lines, and none over about 60 mixes computing with I/O or
+text output (issue 10).
 
-**The rule.** A function (or method, nested ones included) of more than `MAX_LINES` lines,
+**The length rule.** Every function (or method, nested ones included) of the library, from
+its `def` to its last line, has at most `MAX_ANY_LINES` = 100 lines.
+
+**The I/O rule.** A function (or method, nested ones included) of more than `MAX_LINES` lines,
 from its `def` to its last line, must not do I/O or text output. It does when its body
 (nested functions included) contains any of:
 
@@ -18,11 +22,12 @@ Not counted: an f-string in a `raise` statement or an exception's constructor (a
 message is the error tier, not output) and an f-string used as a name (a cvxpy variable's
 name, a dict key, a dataset variable's attribute): those are not report text.
 
-**Exempt.** Long pure computation is allowed by the issue, and the rule finds it pure by
-itself: the numpy re-checks (`synthesis._certificate.recheck`, `vt_recheck`,
-`vt_lyapunov_samples`, `lmi_lhs`, `synthesis._pwq.pwq_recheck`, `pwq_samples`, `solve_pwq`),
-the LMI builders (`LMIProblem.__init__`, `VTProblem.__init__`), `pwapv_jax.evaluate`,
-`sampled_check`, `fraction_interval`, `_exp_motor`, `build_problem` and the demo artifact's
+**Exempt from the I/O rule.** Long pure computation (within the length rule) is allowed by
+the issue, and the rule finds it pure by itself: the numpy re-checks
+(`synthesis._certificate.recheck`, `vt_recheck`, `vt_lyapunov_samples`, `lmi_lhs`,
+`synthesis._pwq.pwq_recheck`, `pwq_samples`, `solve_pwq`), the LMI builder
+`LMIProblem.__init__`, `pwapv_jax.evaluate`, `sampled_check`, `fraction_interval`,
+`_exp_motor`, `build_problem` and the demo artifact's
 data. `EXEMPT` lists functions that do I/O and are long for a stated reason; it is empty.
 """
 
@@ -35,6 +40,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pwapv", "pwapv_jax", "synthesis", "pwapv_contract")
 MAX_LINES = 60
+MAX_ANY_LINES = 100
 EXEMPT: dict[str, str] = {}  # "package/module.py:qualname" -> why
 
 _CALLS = {"open", "print", "input", "note", "warn", "Progress"}
@@ -115,6 +121,43 @@ def long_io_functions(source: str, where: str = "<source>") -> dict[str, list[st
 
     visit(tree, "")
     return out
+
+
+def long_functions(source: str, where: str = "<source>") -> list[str]:
+    """`"where:qualname (N lines)"` for every function of `source` over `MAX_ANY_LINES`."""
+    out = []
+
+    def visit(node: ast.AST, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                name = f"{prefix}{child.name}"
+                length = child.end_lineno - child.lineno + 1
+                if length > MAX_ANY_LINES:
+                    out.append(f"{where}:{name} ({length} lines)")
+                visit(child, f"{name}.")
+            elif isinstance(child, ast.ClassDef):
+                visit(child, f"{prefix}{child.name}.")
+            else:
+                visit(child, prefix)
+
+    visit(ast.parse(source), "")
+    return out
+
+
+def test_no_library_function_is_over_100_lines():
+    found = []
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            found += long_functions(path.read_text(), str(path.relative_to(ROOT)))
+    assert not found, "split these into well-named helpers:\n" + "\n".join(found)
+
+
+def test_the_length_rule():
+    pure = _function([], MAX_ANY_LINES + 1)
+    assert long_functions(pure, "m.py") == [f"m.py:f ({MAX_ANY_LINES + 1} lines)"]
+    assert not long_functions(_function([], MAX_ANY_LINES))  # at the limit: allowed
+    method = "class A:\n    " + pure.replace("\n", "\n    ")
+    assert long_functions(method, "m.py") == [f"m.py:A.f ({MAX_ANY_LINES + 1} lines)"]
 
 
 def test_no_long_function_mixes_computing_with_io():
