@@ -31,6 +31,7 @@
 import os
 from pathlib import Path
 
+import pwapv
 import pwapv_jax
 from pwapv import cli, plot
 
@@ -50,7 +51,7 @@ for label, extra in RUNS.items():
     if not path.exists():
         argv = ["sweep", CONFIG, "--controller", CONTROLLER, "--out", str(path), *extra]
         assert cli.main(argv) == 0
-    sweeps[label] = pwapv_jax.open_sweep(path)
+    sweeps[label] = pwapv.open_sweep(path)
 
 # %% [markdown]
 # ## Converged fraction per law

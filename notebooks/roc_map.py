@@ -30,7 +30,7 @@
 import os
 from pathlib import Path
 
-import pwapv_jax
+import pwapv
 from pwapv import cli, plot
 
 
@@ -53,7 +53,7 @@ if not RESULTS.exists():
 # `ic` dimension into one dimension per initial-condition axis.
 
 # %%
-ds = pwapv_jax.open_sweep(RESULTS)
+ds = pwapv.open_sweep(RESULTS)
 grid = plot.grid_dims(ds)
 print(dict(grid["converged"].sizes))
 print("converged =", ds.attrs["convergence_definition"])

@@ -4,7 +4,7 @@ Every function returns a `matplotlib.figure.Figure` made without pyplot (no glob
 display needed: it works under the Agg backend and shows inline in Jupyter). The inputs are
 what the commands write:
 
-- a `pwapv sweep` file, as an `xarray.Dataset` (`pwapv_jax.open_sweep(path)`; the variables
+- a `pwapv sweep` file, as an `xarray.Dataset` (`pwapv.open_sweep(path)`; the variables
   are described in docs/sweep-file.md): `roc_map`, `profile_fractions`, `law_fractions`;
 - a `pwapv robustness` study (its config, its --out folder and its controllers):
   `read_study`, then `robustness_curve`;
@@ -50,7 +50,7 @@ def grid_dims(ds: xr.Dataset) -> xr.Dataset:
     """A grid sweep with the flat `ic` dimension unstacked into one dimension per
     initial-condition axis (`theta_0`, `s1_0`, `y1_0`, and `u_0`, `r_0` when present).
 
-    **Arguments:** `ds`: a sweep Dataset (`pwapv_jax.open_sweep`) whose initial conditions
+    **Arguments:** `ds`: a sweep Dataset (`pwapv.open_sweep`) whose initial conditions
     are a full grid (`sampling = "grid"`).
 
     **Returns:** the Dataset with dims (`profile`, `theta_0`, `s1_0`, `y1_0`, ..., `knot`);
@@ -81,7 +81,7 @@ def roc_map(ds: xr.Dataset, x: str = "theta", y: str = "y1", *,
 
     **Arguments:**
 
-    - `ds`: a sweep Dataset (`pwapv_jax.open_sweep`), grid or Sobol.
+    - `ds`: a sweep Dataset (`pwapv.open_sweep`), grid or Sobol.
     - `x`, `y`: the axes shown, two of theta, s1, y1 (u, r where the sweep has them).
     - `at`: the position of the slice on each other axis of theta, s1, y1 (default 0: the
       nearest grid value); `slab`: half-widths around `at` for scattered (Sobol) points.
@@ -112,7 +112,7 @@ def profile_fractions(ds: xr.Dataset) -> Figure:
     """The converged fraction of each profile over the initial conditions, with its 95 %
     Wilson interval (`pwapv_jax.fraction_interval` of the profile's finished pairs).
 
-    **Arguments:** `ds`: a sweep Dataset (`pwapv_jax.open_sweep`).
+    **Arguments:** `ds`: a sweep Dataset (`pwapv.open_sweep`).
     """
     from matplotlib.figure import Figure
 

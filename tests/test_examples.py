@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
+import pwapv
 import pwapv.cli as cli
-import pwapv_jax as pj
 import synthesis
 from pwapv._examples import DESCRIPTIONS, example_names, write_example
 from pwapv._robustness import load_study
@@ -58,7 +58,7 @@ def test_every_example_written_out_loads_through_its_schema(name, tmp_path, caps
     assert f"wrote {path}" in capsys.readouterr().out
     kind = _kind(name)
     if kind == "sweep":
-        cfg = pj.load_sweep_config(path)
+        cfg = pwapv.load_sweep_config(path)
         cfg.check_size()
         assert cfg.n_pairs >= 1
     elif kind == "robustness":  # its base, by relative path, written beside it
