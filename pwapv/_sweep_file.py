@@ -36,7 +36,7 @@ from pwapv_jax._sweep import NOISE_KEYS, SweepInputError
 from ._sweep_config import sweep_definition_text, SweepConfig
 
 
-# One name per quantity: the config's axis names (`[initial_conditions]` keys, `_roc.IC_AXES`),
+# One name per quantity: the config's axis names (`[initial_conditions]` keys, `pwapv_contract.IC_AXES`),
 # "_0" for the initial value (the file's coordinates), "_final" for the value at t_final.
 IC_COORDS = {"theta": "theta_0", "s1": "s1_0", "y1": "y1_0", "u": "u_0", "r": "r_0"}
 

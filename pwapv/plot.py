@@ -22,7 +22,7 @@ from typing import Any, TYPE_CHECKING
 
 import numpy as np
 
-from pwapv_contract import InputError
+from pwapv_contract import IC_AXES, InputError
 
 
 if TYPE_CHECKING:
@@ -35,7 +35,6 @@ __all__ = ["grid_dims", "roc_map", "profile_fractions", "law_fractions", "read_s
 
 # The sweep file's initial-condition coordinates, in the order of the grid's axes
 # (`pwapv_jax.ic_grid`: a meshgrid with indexing "ij", raveled in C order).
-_IC_AXES = ("theta", "s1", "y1", "u", "r")
 
 
 class PlotInputError(InputError):
@@ -43,7 +42,7 @@ class PlotInputError(InputError):
 
 
 def _ic_axes(ds: xr.Dataset) -> tuple[str, ...]:
-    return tuple(a for a in _IC_AXES if f"{a}_0" in ds.coords)
+    return tuple(a for a in IC_AXES if f"{a}_0" in ds.coords)
 
 
 def grid_dims(ds: xr.Dataset) -> xr.Dataset:

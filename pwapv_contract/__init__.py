@@ -43,6 +43,7 @@ from ._limits import (
     check_steps as check_steps,
     DEFAULT_MAX_MEMORY_GB as DEFAULT_MAX_MEMORY_GB,
     DEFAULT_MAX_STEPS as DEFAULT_MAX_STEPS,
+    IC_AXES as IC_AXES,
     limit_value as limit_value,
     state_bound as state_bound,
     state_bound_text as state_bound_text,

@@ -28,6 +28,9 @@ STATE_BOUNDS = {"theta": 10 * math.pi}
 STATE_BOUND_DEFAULT = 1e3
 STATE_UNITS = {"theta": "rad", "s1": "m", "y1": "m", "u": "m/s", "r": "rad/s", "T_R": "N·m",
                "T_L": "N·m"}
+# The axes a sweep's initial conditions may span, in their order; u, r: optional higher-level
+# states [m/s, rad/s].
+IC_AXES = ("theta", "s1", "y1", "u", "r")
 
 
 def state_bound(name: str) -> float:

@@ -15,13 +15,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pwapv_contract import STATE_UNITS
+from pwapv_contract import IC_AXES, STATE_UNITS
 
 from ._evaluate import ProfileBatch, stack_profiles
 from ._paths import random_profile
 
 
-IC_AXES = ("theta", "s1", "y1", "u", "r")  # u, r: optional higher-level states [m/s, rad/s]
 UNITS = {a: STATE_UNITS[a] for a in IC_AXES}
 
 
