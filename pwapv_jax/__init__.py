@@ -52,7 +52,11 @@ from ._metrics import (
 )
 from ._model import (
     body_accelerations as body_accelerations,
+    current_loop_gains as current_loop_gains,
+    current_loop_voltages as current_loop_voltages,
+    DEFAULT_CURRENT_BANDWIDTH as DEFAULT_CURRENT_BANDWIDTH,
     kinematics as kinematics,
+    MOTOR_LAWS as MOTOR_LAWS,
     motor_torque_rates as motor_torque_rates,
     Plant as Plant,
     torques_for as torques_for,

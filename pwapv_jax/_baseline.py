@@ -18,8 +18,9 @@ and the torques that produce (u̇_cmd, ṙ_cmd) through (2.13). ṙ_des is exact
 Because the virtual target's speed is a control, the path is parameterised by arc length:
 c(s) = profile(s/ṡ_nominal), and s is a state. States: [u, r, θ, s1, y1, s] at the
 `dynamic` level (inputs: torques), [T_R, T_L, u, r, θ, s1, y1, s] at the `actuator` level,
-whose voltages come from the same backstepping layer (5.31) as the PWAPV loops
-(`backstep_voltages`) with Ṫ_des exact (`jax.jvp`), so that both laws' voltages compare.
+whose voltages come from the same motor layer as the PWAPV loops ((5.31),
+`backstep_voltages`, or the current loop of `ClosedLoop.motor_law`) with Ṫ_des exact
+(`jax.jvp`), so that both laws' voltages compare.
 
 `SoeantoLoop` has the interface that `evaluate`, `sweep` and the integrators use
 (`field`, `curvature_at`, `outputs_at`, `initial_state`, ...), so the baseline runs on the
@@ -34,12 +35,13 @@ import jax.numpy as jnp
 
 from pwapv_contract import LEVELS
 
-from ._closed_loop import backstep_voltages
+from ._closed_loop import check_motor_options, motor_command, motor_states
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
 from ._model import (
     actuator,
     body_accelerations,
     check_actuator_options,
+    current_loop_gains,
     motor_torque_rates,
     Plant,
     torques_for,
@@ -62,7 +64,10 @@ class SoeantoLoop(eqx.Module):
     [V] voltage clip and `dead_zone` () [V] dead-zone width of the actuator level, the same
     actuator model as `ClosedLoop` (`_model.actuator`), applied when `saturate` (static);
     `perturbation`: a `Perturbation` of the simulated robot or None (as `ClosedLoop`'s: the
-    law keeps `plant`, the dynamics use `true_plant`).
+    law keeps `plant`, the dynamics use `true_plant`); `motor_law` (static) and
+    `current_gains` (2,) [k_p Ω, k_i Ω/s]: the actuator level's motor layer, as
+    `ClosedLoop`'s ("thesis": (5.31); "current-loop": a PI current loop, whose integrals
+    ie_R, ie_L [A·s] end the state).
     """
 
     plant: Plant
@@ -79,12 +84,15 @@ class SoeantoLoop(eqx.Module):
     dead_zone: Scalar = eqx.field(default_factory=lambda: jnp.asarray(0.0))
     saturate: bool = eqx.field(static=True, default=False)
     perturbation: Perturbation | None = None
+    motor_law: str = eqx.field(static=True, default="thesis")
+    current_gains: Pair = eqx.field(default_factory=lambda: jnp.array([0.1, 1000.0]))
     derivatives = "exact"
 
     def __check_init__(self):
         if self.level not in LEVELS:
             raise ValueError(f"SoeantoLoop.level: expected one of {LEVELS}, found "
                              f"{self.level!r}")
+        check_motor_options("SoeantoLoop", self.level, self.motor_law, None)
         for name in ("v_max", "dead_zone"):
             if jnp.shape(getattr(self, name)) != ():
                 raise ValueError(f"SoeantoLoop.{name}: expected a scalar, found shape "
@@ -94,20 +102,26 @@ class SoeantoLoop(eqx.Module):
     def build(cls, plant: Plant, k1=1.0, k2=1.0, gamma=1.0, k_delta=1.0,
               theta_a=jnp.pi / 4, k_u=1.0, k_r=1.0, k_torque=1.0,
               level: str = "dynamic", v_max: float | None = None,
-              dead_zone: float | None = None) -> "SoeantoLoop":
+              dead_zone: float | None = None, motor_law: str = "thesis",
+              current_gains=None) -> "SoeantoLoop":
         """The typical gains k1 = k2 = γ = k_δ = 1, θ_a = π/4; k_u = k_r = k_T = 1 1/s.
 
         `v_max` [V] (None: no clip) and `dead_zone` [V] (None or 0: none) act on the
-        voltages as in `ClosedLoop.build`. **Raises:** `ValueError` if `v_max` is not
-        positive, `dead_zone` is negative, or either is given below the actuator level.
+        voltages, `motor_law` and `current_gains` choose the motor layer, as in
+        `ClosedLoop.build`. **Raises:** `ValueError` if `v_max` is not positive,
+        `dead_zone` is negative, or either is given below the actuator level; for a bad
+        `motor_law` or `current_gains`.
         """
         check_actuator_options("SoeantoLoop.build", level, v_max, dead_zone)
+        check_motor_options("SoeantoLoop.build", level, motor_law, current_gains)
         f = lambda v: jnp.asarray(v, dtype=float)
         return cls(plant, f(k1), f(k2), f(gamma), f(k_delta), f(theta_a), f(k_u), f(k_r),
                    jnp.broadcast_to(f(k_torque), (2,)) * jnp.ones(2), level=level,
                    v_max=f(jnp.inf if v_max is None else v_max),
                    dead_zone=f(0.0 if dead_zone is None else dead_zone),
-                   saturate=v_max is not None or bool(dead_zone))
+                   saturate=v_max is not None or bool(dead_zone), motor_law=motor_law,
+                   current_gains=(current_loop_gains(plant) if current_gains is None
+                                  else f(current_gains)))
 
     def perturbed(self, perturbation: Perturbation | None) -> "SoeantoLoop":
         """This loop simulating a robot perturbed by `perturbation` (None: the design one)."""
@@ -147,10 +161,10 @@ class SoeantoLoop(eqx.Module):
         if self.level == "kinematic":
             u = self._speed()[0]
             return self.r_des(x1, u, c)[None], self.target_speed(x1, u)
-        s_dot = self.target_speed(x1, xm[self.n_state - 6])
+        s_dot = self.target_speed(x1, xm[self._core - 6])
         if self.level == "dynamic":
             return self.torque_law(xm, c, dc_ds), s_dot
-        return self.voltage_law(xm, c, dc_ds), s_dot
+        return self.motor_command(xm, c, dc_ds), s_dot
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -158,7 +172,9 @@ class SoeantoLoop(eqx.Module):
         if self.level == "kinematic":
             return ("theta", "s1", "y1", "s")
         base = ("u", "r", "theta", "s1", "y1", "s")
-        return ("T_R", "T_L") + base if self.level == "actuator" else base
+        if self.level != "actuator":
+            return base
+        return ("T_R", "T_L") + base + (("ie_R", "ie_L") if motor_states(self) else ())
 
     @property
     def input_names(self) -> tuple[str, ...]:
@@ -168,8 +184,18 @@ class SoeantoLoop(eqx.Module):
 
     @property
     def n_state(self) -> int:
-        """Size of the state (6, or 8 at the actuator level)."""
+        """Size of the state (6, or 8 at the actuator level, 10 with the current loop)."""
         return len(self.state_names)
+
+    @property
+    def n_motor(self) -> int:
+        """How many motor-layer states end the state (2 for the current loop, else 0)."""
+        return motor_states(self)
+
+    @property
+    def _core(self) -> int:
+        # the end of the state without the motor layer's (s is the last before it)
+        return self.n_state - self.n_motor
 
     @property
     def target(self) -> Target:
@@ -178,7 +204,7 @@ class SoeantoLoop(eqx.Module):
 
     def kinematic_state(self, x: State) -> KinState:
         """[θ, s1, y1] out of the state."""
-        k = self.n_state - 4
+        k = self._core - 4
         return x[k:k + 3]
 
     def curvature(self, s: ScalarLike, profile: CurvatureProfile) -> tuple[Scalar, Scalar]:
@@ -189,7 +215,7 @@ class SoeantoLoop(eqx.Module):
     def curvature_at(self, t: ScalarLike, x: State, profile: CurvatureProfile
                      ) -> tuple[Scalar, Scalar]:
         """(c(s), c′(s)) with s from the state (as `ClosedLoop.curvature_at`)."""
-        return self.curvature(x[-1], profile)
+        return self.curvature(x[self._core - 1], profile)
 
     def delta(self, y1: ScalarLike) -> Scalar:
         """Approach angle δ(y1) [rad]."""
@@ -239,8 +265,14 @@ class SoeantoLoop(eqx.Module):
                                 self.kinematics(x1, u, r, c), self.target_speed(x1, u)[None]])
 
     def voltage_law(self, x3: State, c: ScalarLike, dc_ds: ScalarLike) -> Pair:
-        """Voltages [V_R, V_L] [V] of the layer (5.31) over the torque law, Ṫ_des exact."""
-        T, x2 = x3[:2], x3[2:]
+        """Voltages [V_R, V_L] [V] of the motor layer ((5.31) by default) over the torque
+        law, Ṫ_des exact."""
+        return self.motor_command(x3, c, dc_ds)[:2]
+
+    def motor_command(self, x3: State, c: ScalarLike, dc_ds: ScalarLike) -> Input:
+        """The motor layer's command at x3: the voltages, and for the current loop the
+        rates of its integrals (`_closed_loop.motor_command`)."""
+        T, x2 = x3[:2], x3[2:self._core]
         u, r, x1 = x2[0], x2[1], x2[2:5]
         x2_dot = self._x2_dot(T, x2, c)
         # dc/ds is piecewise constant along the path: held, with ċ = c′(s)·ṡ
@@ -254,8 +286,8 @@ class SoeantoLoop(eqx.Module):
         else:
             T_des, T_des_dot = jax.jvp(lambda x, cc: self.torque_law(x, cc, dc_ds), (x2, c),
                                        (x2_dot, dc_ds * x2_dot[-1]))
-        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self._speed()[0],
-                                 r - self.r_des(x1, u, c), self.k_torque, u, r)
+        return motor_command(self, x3, T_des, T_des_dot, u - self._speed()[0],
+                             r - self.r_des(x1, u, c))
 
     def applied_voltage(self, V: Pair) -> tuple[Pair, Flag]:
         """The voltage the motors see (dead-zone, then clip, if `saturate`) and whether a
@@ -284,11 +316,12 @@ class SoeantoLoop(eqx.Module):
                                     self.target_speed(x1, u)[None]]), none
         if self.level == "dynamic":
             return self._x2_dot(self.torque_law(x, c, dc_ds), x, c), none
-        T, x2 = x[:2], x[2:]
-        V_cmd = self.voltage_law(x, c, dc_ds)
+        T, x2 = x[:2], x[2:self._core]
+        command = self.motor_command(x, c, dc_ds)
+        V_cmd = command[:2]
         V, _ = self.applied_voltage(V_cmd)
         T_dot = motor_torque_rates(self.plant, T, V, wheel_rates(self.plant, x2[0], x2[1]))
-        return jnp.concatenate([T_dot, self._x2_dot(T, x2, c)]), V_cmd
+        return jnp.concatenate([T_dot, self._x2_dot(T, x2, c), command[2:]]), V_cmd
 
     def vector_field(self, t: ScalarLike, x: State, profile: CurvatureProfile) -> State:
         """dx/dt (the law is time-invariant; the path is read at the state's s)."""
@@ -306,7 +339,7 @@ class SoeantoLoop(eqx.Module):
             rd = self.r_des(x[:3], self._speed()[0], c)
             return (rd[None] if held is None else held), rd, jnp.asarray(-1), \
                 jnp.asarray(False)
-        x2 = x[2:] if self.level == "actuator" else x
+        x2 = x[2:self._core] if self.level == "actuator" else x
         rd = self.r_des(x2[2:5], x2[0], c)
         if self.level == "actuator":
             V, clipped = self.applied_voltage(self.voltage_law(x, c, dc_ds) if held is None
@@ -342,4 +375,5 @@ class SoeantoLoop(eqx.Module):
         x2 = jnp.concatenate([jnp.stack([u, self.r_des(x0, u, c)]), x0, jnp.stack([s0])])
         if self.level == "dynamic":
             return x2
-        return jnp.concatenate([self.torque_law(x2, c, dc_ds), x2])
+        return jnp.concatenate([self.torque_law(x2, c, dc_ds), x2,
+                                jnp.zeros(self.n_motor, x2.dtype)])

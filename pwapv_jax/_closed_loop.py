@@ -37,7 +37,10 @@ from ._model import (
     actuator,
     body_accelerations,
     check_actuator_options,
+    current_loop_gains,
+    current_loop_voltages,
     kinematics,
+    MOTOR_LAWS,
     motor_torque_rates,
     Plant,
     torques_for,
@@ -74,6 +77,58 @@ def backstep_voltages(plant: Plant, T: Pair, T_des: Pair, T_des_dot: Pair, xi_u:
     return voltage_for(plant, T, T_dot_cmd, wheel_rates(plant, u, r))
 
 
+def check_motor_options(who: str, level: str, motor_law: str, current_gains) -> None:
+    """Check a loop's motor layer before it is built (`who` names the builder).
+
+    **Raises:** `ValueError` for an unknown `motor_law`, a current loop below the actuator
+    level, or `current_gains` [k_p, k_i] not (2,) with k_p >= 0, k_i > 0, finite."""
+    if motor_law not in MOTOR_LAWS:
+        raise ValueError(f"{who}: motor_law: expected one of {', '.join(MOTOR_LAWS)}, found "
+                         f"{motor_law!r}")
+    if motor_law != "thesis" and level != "actuator":
+        raise ValueError(f"{who}: motor_law {motor_law!r} acts on the voltages: expected "
+                         f"level 'actuator', found {level!r}")
+    if current_gains is not None:
+        g = jnp.asarray(current_gains, dtype=float)
+        if g.shape != (2,) or not (bool(jnp.all(jnp.isfinite(g))) and float(g[0]) >= 0
+                                   and float(g[1]) > 0):
+            raise ValueError(f"{who}: current_gains: expected [k_p >= 0 Ω, k_i > 0 Ω/s], "
+                             f"finite, found {g.tolist()}")
+
+
+def motor_states(loop) -> int:
+    """How many controller states the motor layer of `loop` appends to its state (2, the
+    current loop's integrals [A·s], or 0)."""
+    return 2 if loop.level == "actuator" and loop.motor_law == "current-loop" else 0
+
+
+def motor_command(loop, x: State, T_des: Pair, T_des_dot: Pair, xi_u: ScalarLike,
+                  xi_r: ScalarLike) -> Input:
+    """The actuator level's command at state `x` (the loop's layout) for the torque law's
+    T_des, Ṫ_des: the voltages (2,) of (5.31) (`backstep_voltages`, motor law "thesis"), or
+    for "current-loop" the voltages of `current_loop_voltages` and the rates of the
+    integrals (4,). The current sensor reads the simulated motor's i = T/K_m; while a
+    wheel's voltage is clipped or in the dead band its integral holds (anti-windup).
+
+    `loop`: a `ClosedLoop` or `SoeantoLoop` (`plant`, `true_plant`, `k_torque`,
+    `motor_law`, `current_gains`, the actuator); `xi_u`, `xi_r`: as `backstep_voltages`.
+
+    **Raises:** `ValueError` for a current loop under a zero-order hold (not modelled).
+    """
+    p = loop.plant
+    T, u, r = x[:2], x[2], x[3]
+    if loop.motor_law == "thesis":
+        return backstep_voltages(p, T, T_des, T_des_dot, xi_u, xi_r, loop.k_torque, u, r)
+    pert = loop.perturbation
+    if pert is not None and pert.digital:
+        raise ValueError("motor_law 'current-loop': a zero-order hold (control_rate) of the "
+                         "law is not modelled with it; expected no control_rate")
+    V, e = current_loop_voltages(p, T / loop.true_plant.K_m, x[-2:], T_des, T_des_dot,
+                                 wheel_rates(p, u, r), loop.current_gains.astype(x.dtype))
+    frozen = actuator(V, loop.v_max, loop.dead_zone)[1] if loop.saturate else False
+    return jnp.concatenate([V, jnp.where(frozen, 0.0, e)])
+
+
 class ClosedLoop(eqx.Module):
     """The robot under the PWAPV law at one level, with its backstepping layers.
 
@@ -94,6 +149,10 @@ class ClosedLoop(eqx.Module):
     - `perturbation`: a `Perturbation` (`_perturb`) of the simulated robot, or None (default:
       the robot is the design `plant`, and the code is exactly the unperturbed one). The laws
       always compute with `plant`; the simulated dynamics use `true_plant`.
+    - `motor_law` (static): the actuator level's motor layer, "thesis" ((5.31), default) or
+      "current-loop" (a PI current loop, `motor_command`; it appends the integrals
+      ie_R, ie_L [A·s] to the state).
+    - `current_gains`: (2,) [k_p Ω, k_i Ω/s] of the current loop (read only by it).
     """
 
     controller: PWAPVController
@@ -107,11 +166,14 @@ class ClosedLoop(eqx.Module):
     derivatives: str = eqx.field(static=True, default="thesis")
     saturate: bool = eqx.field(static=True, default=False)
     perturbation: Perturbation | None = None
+    motor_law: str = eqx.field(static=True, default="thesis")
+    current_gains: Pair = eqx.field(default_factory=lambda: jnp.array([0.1, 1000.0]))
 
     def __check_init__(self):
         if self.level not in LEVELS:
             raise ValueError(f"ClosedLoop.level: expected one of {tuple(LEVELS)}, found "
                              f"{self.level!r}")
+        check_motor_options("ClosedLoop", self.level, self.motor_law, None)
         if self.derivatives not in DERIVATIVES:
             raise ValueError(f"ClosedLoop.derivatives: expected one of {DERIVATIVES}, found "
                              f"{self.derivatives!r}")
@@ -119,7 +181,7 @@ class ClosedLoop(eqx.Module):
             raise ValueError(f"ClosedLoop: expected a controller with n = 3 states and m = 1 "
                              f"input (θ, s1, y1 → r), found n = {self.controller.n}, "
                              f"m = {self.controller.m}")
-        for name in ("k_vel", "k_torque"):
+        for name in ("k_vel", "k_torque", "current_gains"):
             if jnp.shape(getattr(self, name)) != (2,):
                 raise ValueError(f"ClosedLoop.{name}: expected shape (2,), found "
                                  f"{jnp.shape(getattr(self, name))}")
@@ -136,7 +198,8 @@ class ClosedLoop(eqx.Module):
     def build(cls, controller: PWAPVController, plant: Plant, level: str = "kinematic",
               derivatives: str = "thesis", k_vel=None, k_torque=None,
               v_max: float | None = None, target: Target | None = None,
-              dead_zone: float | None = None) -> "ClosedLoop":
+              dead_zone: float | None = None, motor_law: str = "thesis",
+              current_gains=None) -> "ClosedLoop":
         """Convenience constructor; gains default to the thesis's α/2.
 
         **Arguments:**
@@ -147,11 +210,16 @@ class ClosedLoop(eqx.Module):
         - `v_max`: voltage limit [V]; None (default) means no saturation.
         - `target`: the target's speed law; None means the thesis's fixed speed.
         - `dead_zone`: dead-zone width d [V] on each voltage; None (default) or 0 means none.
+        - `motor_law`: "thesis" ((5.31)) or "current-loop" (actuator level only).
+        - `current_gains`: [k_p Ω, k_i Ω/s] of the current loop; None for
+          `current_loop_gains(plant)` (bandwidth `DEFAULT_CURRENT_BANDWIDTH`).
 
         **Raises:** `ValueError` if `v_max` is not positive or `dead_zone` is negative, or
-        either is given below the actuator level.
+        either is given below the actuator level; for a bad `motor_law` or `current_gains`
+        (`check_motor_options`).
         """
         check_actuator_options("ClosedLoop.build", level, v_max, dead_zone)
+        check_motor_options("ClosedLoop.build", level, motor_law, current_gains)
         half_alpha = controller.alpha / 2
 
         def gain(g):
@@ -164,14 +232,17 @@ class ClosedLoop(eqx.Module):
             target=Target.make(M=controller.M, n=controller.n) if target is None else target,
             dead_zone=jnp.asarray(0.0 if dead_zone is None else float(dead_zone)),
             level=level, derivatives=derivatives,
-            saturate=v_max is not None or bool(dead_zone),
+            saturate=v_max is not None or bool(dead_zone), motor_law=motor_law,
+            current_gains=(current_loop_gains(plant) if current_gains is None
+                           else jnp.asarray(current_gains, dtype=float)),
         )
 
     @classmethod
     def from_artifact(cls, artifact: dict, level: str = "kinematic",
                       derivatives: str = "thesis", k_vel=None, k_torque=None,
                       v_max: float | None = None,
-                      dead_zone: float | None = None) -> "ClosedLoop":
+                      dead_zone: float | None = None, motor_law: str = "thesis",
+                      current_gains=None) -> "ClosedLoop":
         """The closed loop of a validated artifact: its controller, its robot (`Plant`) and
         its target's speed law (`Target`; an artifact without one has the fixed target).
 
@@ -179,7 +250,7 @@ class ClosedLoop(eqx.Module):
         """
         return cls.build(PWAPVController.from_artifact(artifact), Plant.from_artifact(artifact),
                          level, derivatives, k_vel, k_torque, v_max,
-                         Target.from_artifact(artifact), dead_zone)
+                         Target.from_artifact(artifact), dead_zone, motor_law, current_gains)
 
     # ---- perturbations -----------------------------------------------------------------
     def perturbed(self, perturbation: Perturbation | None) -> "ClosedLoop":
@@ -227,14 +298,15 @@ class ClosedLoop(eqx.Module):
         s_dot = self.s_dot(x1, xm[self._kin - 2], c)
         if self.level == "dynamic":
             return self.torque_law(xm, c, c_dot), s_dot
-        return self.voltage_law(xm, c, c_dot), s_dot
+        return self.motor_command(xm, c, c_dot), s_dot
 
     # ---- layout -----------------------------------------------------------------------
     @property
     def state_names(self) -> tuple[str, ...]:
-        """Names of the state components at this level (with "s" last for a designed
-        target)."""
-        return LEVELS[self.level][0] + (("s",) if self.target.designed else ())
+        """Names of the state components at this level (with "s" after y1 for a designed
+        target, and the current loop's integrals "ie_R", "ie_L" last)."""
+        return (LEVELS[self.level][0] + (("s",) if self.target.designed else ())
+                + (("ie_R", "ie_L") if motor_states(self) else ()))
 
     @property
     def input_names(self) -> tuple[str, ...]:
@@ -250,6 +322,16 @@ class ClosedLoop(eqx.Module):
     def _kin(self) -> int:
         # where [θ, s1, y1] starts in the state
         return len(LEVELS[self.level][0]) - 3
+
+    @property
+    def n_motor(self) -> int:
+        """How many motor-layer states end the state (2 for the current loop, else 0)."""
+        return motor_states(self)
+
+    @property
+    def _core(self) -> int:
+        # where the motor layer's states start (the end of the state without them)
+        return self.n_state - self.n_motor
 
     # ---- the target and the path ------------------------------------------------------
     def s_dot(self, x1: KinState, u: ScalarLike, c: ScalarLike) -> Scalar:
@@ -267,7 +349,7 @@ class ClosedLoop(eqx.Module):
         """(c, its rate) that `field` takes: (c(t), ċ(t)) for the fixed target, (c(s), c′(s))
         with s from the state for a designed one."""
         if self.target.designed:
-            return self.curvature(x[-1], profile)
+            return self.curvature(x[self._kin + 3], profile)
         return profile(t), profile.rate(t)
 
     def _c_dot(self, rate: ScalarLike, s_dot: ScalarLike) -> Scalar:
@@ -401,13 +483,19 @@ class ClosedLoop(eqx.Module):
 
     # ---- layer 3: voltages ------------------------------------------------------------
     def voltage_law(self, x3: State, c: ScalarLike, c_dot: ScalarLike) -> Pair:
-        """Voltages [V_R, V_L] [V] of (5.31) at x3 = [T_R, T_L, u, r, θ, s1, y1], unclipped."""
-        T, x2 = x3[:2], x3[2:]
+        """Voltages [V_R, V_L] [V] of the motor layer (of (5.31) by default) at
+        x3 = [T_R, T_L, u, r, θ, s1, y1, ...] (the actuator level's state), unclipped."""
+        return self.motor_command(x3, c, c_dot)[:2]
+
+    def motor_command(self, x3: State, c: ScalarLike, c_dot: ScalarLike) -> Input:
+        """The motor layer's command at x3 (the actuator level's state): the voltages, and
+        for the current loop the rates of its integrals (`motor_command`)."""
+        T, x2 = x3[:2], x3[2:self._core]
         u, r, x1 = x2[0], x2[1], x2[2:5]
         x2_dot = self._x2_dot(T, x2, c)
         T_des, T_des_dot = self.torque_law_and_dot(x2, x2_dot, c, c_dot)
-        return backstep_voltages(self.plant, T, T_des, T_des_dot, u - self._speed()[0],
-                                 r - self.r_des(x1, c), self.k_torque, u, r)
+        return motor_command(self, x3, T_des, T_des_dot, u - self._speed()[0],
+                             r - self.r_des(x1, c))
 
     def _x2_dot(self, T: Pair, x2: State, c: ScalarLike) -> State:
         """d/dt of x2 = [u, r, θ, s1, y1 (, s)] under the torques `T`."""
@@ -467,10 +555,12 @@ class ClosedLoop(eqx.Module):
         if self.level == "dynamic":
             return self._x2_dot(self.torque_law(x, c, c_dot), x, c), none
         T, u, r = x[:2], x[2], x[3]
-        V_cmd = self.voltage_law(x, c, c_dot)
+        command = self.motor_command(x, c, c_dot)
+        V_cmd = command[:2]
         V, _ = self._actuate(V_cmd)
         T_dot = motor_torque_rates(p, T, V, wheel_rates(p, u, r))
-        return jnp.concatenate([T_dot, self._x2_dot(T, x[2:], c)]), V_cmd
+        return jnp.concatenate([T_dot, self._x2_dot(T, x[2:self._core], c),
+                                command[2:]]), V_cmd
 
     def kinematic_state(self, x: State) -> KinState:
         """[θ, s1, y1] out of a state of this level."""
@@ -510,7 +600,8 @@ class ClosedLoop(eqx.Module):
         """The full initial state from `x0`.
 
         If `x0` holds only [θ, s1, y1], the dynamic states start at their desired values
-        (u = u_des, r = r_des) and the torques at T_des; a full-size `x0` is returned as is.
+        (u = u_des, r = r_des), the torques at T_des and the current loop's integrals at 0;
+        a full-size `x0` is returned as is.
 
         **Raises:** `ValueError` if `x0` has neither 3 nor `n_state` entries.
         """
@@ -532,4 +623,5 @@ class ClosedLoop(eqx.Module):
         x2 = jnp.concatenate([jnp.stack([self._speed()[0], self.r_des(x0, c)]), x0, s0])
         if self.level == "dynamic":
             return x2
-        return jnp.concatenate([self.torque_law(x2, c, c_dot), x2])
+        return jnp.concatenate([self.torque_law(x2, c, c_dot), x2,
+                                jnp.zeros(self.n_motor, x2.dtype)])

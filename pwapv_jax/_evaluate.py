@@ -196,15 +196,17 @@ def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -
     """The level's full initial state from a (3,), (5,) or full-size `x0`.
 
     (3,) is [θ, s1, y1] (higher states at their desired values, `ClosedLoop.initial_state`);
-    at the actuator level (5,) is [u, r, θ, s1, y1] with the torques started at T_des, so that
-    the ROC can also range over the velocity states.
+    at the actuator level (5,) is [u, r, θ, s1, y1] with the torques started at T_des (and
+    the current loop's integrals at 0), so that the ROC can also range over the velocity
+    states.
     """
     if loop.level == "actuator" and x0.shape == (5,):
         loop = loop.at_time(0.0)  # a speed profile's u_des(0) (else the loop itself)
         if loop.target.designed:  # the target starts at s = 0
             x0 = jnp.concatenate([x0, jnp.zeros(1, x0.dtype)])
         c, c_dot = loop.curvature_at(0.0, x0, profile)
-        return jnp.concatenate([loop.torque_law(x0, c, c_dot), x0]).astype(x0.dtype)
+        return jnp.concatenate([loop.torque_law(x0, c, c_dot), x0,
+                                jnp.zeros(loop.n_motor, x0.dtype)]).astype(x0.dtype)
     return loop.initial_state(x0, profile).astype(x0.dtype)
 
 

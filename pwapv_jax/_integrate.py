@@ -501,8 +501,11 @@ def _held_voltage_step(p, fv, x: State, dt) -> State:
 def _lam_free(loop):
     """The pole [1/s] of a wheel that follows its voltage: the law feeds R_a·T/K_m forward
     with the design values, the motor has the true ones, so Ṫ ∋ −((R_a − R_a'·K_m/K_m')/L_a)·T
-    (' design); 0 without a mismatch."""
+    (' design); 0 without a mismatch. Under the current loop (`ClosedLoop.motor_law`) the
+    motor keeps its pole, raised by the loop's proportional gain: (R_a + k_p)/L_a."""
     p = loop.true_plant
+    if loop.motor_law == "current-loop":
+        return (p.R_a + loop.current_gains[0]) / p.L_a
     if loop.perturbation is None:
         return 0.0
     return (p.R_a - loop.plant.R_a * p.K_m / loop.plant.K_m) / p.L_a
@@ -748,7 +751,8 @@ EXPLICIT_METHODS = ("rk4", "dopri8")
 def check_fixed_method(method: str, loop) -> None:
     """**Raises:** `ValueError` unless `method` is a fixed-step method `loop` can use
     ("exp-motor" needs a `ClosedLoop` or `SoeantoLoop` at the actuator level: only there is
-    a motor; both share the voltage layer and the state layout [T_R, T_L, u, r, ...])."""
+    a motor; both share the voltage layer and the state layout [T_R, T_L, u, r, ...]; with
+    the current loop, no voltage clip, dead-zone or zero-order hold)."""
     if method not in FIXED_STEP_METHODS:
         raise ValueError(f"integrator: expected one of {', '.join(FIXED_STEP_METHODS)}, found "
                          f"{method!r}")
@@ -759,6 +763,13 @@ def check_fixed_method(method: str, loop) -> None:
         raise ValueError(f"integrator 'exp-motor': expected the PWAPV loop at level "
                          f"'actuator' or the baseline's (SoeantoLoop; it integrates the motor "
                          f"currents), found {type(loop).__name__} at level {loop.level!r}")
+    if method == "exp-motor" and loop.motor_law == "current-loop":
+        pert = loop.perturbation
+        if loop.saturate or (pert is not None and pert.digital):
+            # its clip and hold predictions assume the torque rate that (5.31) commands
+            raise ValueError("integrator 'exp-motor' with motor_law 'current-loop': expected "
+                             "no voltage clip, dead-zone or control_rate (use 'rk4' or "
+                             "'dopri8' at a step below the motor's time constant)")
 
 
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],

@@ -153,3 +153,44 @@ def voltage_for(plant: Plant, T: Pair, T_dot: Pair,
     """Inverse of `motor_torque_rates`: V = (L_a/K_m)·Ṫ + K_b·φ̇ + R_a·i, the form of (5.31)."""
     return plant.L_a / plant.K_m * T_dot + plant.K_b * phi_dot + plant.R_a * T / plant.K_m
 
+
+
+# The motor layers of the actuator level: "thesis" is (5.31), which cancels R_a·i with the
+# design values; "current-loop" is a motor driver's PI current loop, which keeps the motor's
+# own electrical pole (docs/motor-layer.md).
+MOTOR_LAWS = ("thesis", "current-loop")
+# The current loop's default bandwidth ω_c [1/s]: k_p = L_a·ω_c, k_i = R_a·ω_c.
+DEFAULT_CURRENT_BANDWIDTH = 100.0
+
+
+def current_loop_gains(plant: Plant, bandwidth: float = DEFAULT_CURRENT_BANDWIDTH) -> Pair:
+    """[k_p Ω, k_i Ω/s] of the PI current loop whose zero cancels the design motor's pole:
+    k_p = L_a·ω_c, k_i = R_a·ω_c, so that with exact parameters the current error's poles are
+    −R_a/L_a and −ω_c. `bandwidth` ω_c [1/s] > 0.
+
+    **Raises:** `ValueError` if `bandwidth` is not a positive, finite number."""
+    w = float(bandwidth)
+    if not (w > 0 and w < float("inf")):
+        raise ValueError(f"current_loop_gains: bandwidth: expected a positive, finite rate "
+                         f"[1/s], found {bandwidth}")
+    return jnp.stack([plant.L_a * w, plant.R_a * w])
+
+
+def current_loop_voltages(plant: Plant, i: Pair, z: Pair, T_des: Pair, T_des_dot: Pair,
+                          phi_dot: Pair, gains: Pair) -> tuple[Pair, Pair]:
+    """The PI current loop of a motor driver on the torque command T_des.
+
+    V = R_a·i_des + K_b·φ̇ + L_a·di_des/dt + k_p·(i_des − i) + k_i·z, i_des = T_des/K_m, with
+    the design parameters of `plant` (feed-forward) and the measured currents `i`.
+
+    **Arguments:** `i` (2,) measured currents [A]; `z` (2,) the integrals ∫(i_des − i) dt
+    [A·s]; `T_des`, `T_des_dot` (2,) [N·m, N·m/s]; `phi_dot` (2,) wheel speeds [rad/s];
+    `gains` [k_p Ω, k_i Ω/s].
+
+    **Returns:** (voltages (2,) [V], current errors i_des − i (2,) [A]: the rate of `z`).
+    """
+    i_des = T_des / plant.K_m
+    e = i_des - i
+    V = (plant.R_a * i_des + plant.K_b * phi_dot + plant.L_a / plant.K_m * T_des_dot
+         + gains[0] * e + gains[1] * z)
+    return V, e

@@ -417,7 +417,8 @@ def noise_keys(seed: int, n: int, start: int = 0) -> UInt32[Array, "n 2"]:
 def plant_field(loop, x: State, command, s_dot: ScalarLike, c: ScalarLike,
                 t: ScalarLike) -> tuple[State, Pair]:
     """dx/dt of the perturbed robot under the law's output `command` (r (1,), the commanded
-    torques or voltages (2,)), the target moving at `s_dot` [m/s], on curvature `c` [1/m]
+    torques or voltages (2,), with the current loop the rates of its integrals after the
+    voltages (4,)), the target moving at `s_dot` [m/s], on curvature `c` [1/m]
     at time `t` [s]; and the commanded voltages (zeros below the actuator level).
 
     The plant side that `ClosedLoop` and `SoeantoLoop` share (the laws differ, the robot
@@ -446,10 +447,12 @@ def plant_field(loop, x: State, command, s_dot: ScalarLike, c: ScalarLike,
     d = pert.torque_disturbance(t)
     if loop.level == "dynamic":
         return x2_dot(pert.limit(command) + d, x), none
-    T, u, r = x[:2], x[2], x[3]
-    V, _ = loop.applied_voltage(command)
+    # the command: the voltages, then the rates of the motor layer's states (`n_motor`,
+    # the current loop's integrals, which end the state)
+    T, u, r, core = x[:2], x[2], x[3], x.shape[0] - loop.n_motor
+    V, _ = loop.applied_voltage(command[:2])
     T_dot = motor_torque_rates(true, T, V, wheel_rates(true, u, r))
-    return jnp.concatenate([T_dot, x2_dot(T + d, x[2:])]), command
+    return jnp.concatenate([T_dot, x2_dot(T + d, x[2:core]), command[2:]]), command[:2]
 
 
 def perturbed_field(loop, x: State, c: ScalarLike, c_dot: ScalarLike,

@@ -60,6 +60,7 @@ from pwapv_contract._lock import atomic_output, hold_output, temp_path
 from ._evaluate import DTYPES, ENERGY_UNITS, METRICS
 from ._integrate import EXPLICIT_METHODS, FIXED_STEP_METHODS, real_stability
 from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
+from ._model import MOTOR_LAWS
 from ._paths import MAX_CURVATURE
 from ._perturb import (
     FIELDS as PERTURBATION_FIELDS,
@@ -230,6 +231,14 @@ SCHEMA = Schema("sweep config", {
                                   "order, 13 evaluations a step)"),
         "dead_zone": declare("number", Rule(lambda v: v >= 0, "must be a width >= 0 V"),
                              default=ABSENT, unit="V", doc="the voltages' symmetric dead-zone"),
+        "motor_law": declare("string", one_of(MOTOR_LAWS), default=ABSENT,
+                             doc="the motor layer (actuator level; default \"thesis\", (5.31))"),
+        "current_kp": declare("number", Rule(lambda v: _finite(v) and v >= 0,
+                                             "must be a gain >= 0 [ohm]"), default=ABSENT,
+                              unit="ohm", doc="the current loop's proportional gain"),
+        "current_ki": declare("number", above(0, "must be a positive, finite gain [ohm/s]"),
+                              default=ABSENT, unit="ohm/s",
+                              doc="the current loop's integral gain"),
     },
     "convergence": {
         "theta_tol": declare("number", above(0, "must be a positive, finite tolerance"),
@@ -317,6 +326,7 @@ class SweepConfig:
                        f"must be a number of seconds in [0, t_final = {s['t_final']}]")
         self._check_ic()
         self._check_perturbation()
+        self._check_motor()
         if p["kind"] == "thesis" and p["count"] != 1:
             raise _err("profiles", "count", p["count"], "must be 1 with kind = \"thesis\"")
         if p["kind"] == "constant":
@@ -330,6 +340,28 @@ class SweepConfig:
                            f"{MAX_CURVATURE:g} 1/m")
         if "c_min" in p and "c_max" in p and not p["c_min"] < p["c_max"]:
             raise _err("profiles", "c_min", p["c_min"], f"must be < c_max = {p['c_max']}")
+
+    def _check_motor(self) -> None:
+        """The motor layer's keys against the level, the integrator and the hold."""
+        s, q = self.simulation, self.perturbation
+        law = s.get("motor_law", "thesis")
+        for key in ("current_kp", "current_ki"):
+            if key in s and law != "current-loop":
+                raise _err("simulation", key, s[key], "must not be given unless motor_law = "
+                           "\"current-loop\" (the gains of its current loop)")
+        if law == "thesis":
+            return
+        if s["level"] != "actuator":
+            raise _err("simulation", "motor_law", law, "must be \"thesis\" unless level = "
+                       "\"actuator\" (the motor layer acts on the voltages)")
+        if "control_rate" in q:
+            raise _err("perturbation", "control_rate", q["control_rate"], "must not be given "
+                       "with motor_law = \"current-loop\" (a held law over the current loop "
+                       "is not modelled)")
+        if s["integrator"] == "exp-motor" and ("saturation" in s or s.get("dead_zone")):
+            raise _err("simulation", "integrator", s["integrator"], "must be \"rk4\" or "
+                       "\"dopri8\" with motor_law = \"current-loop\" and a voltage clip or "
+                       "dead-zone (exp-motor predicts clips for the law (5.31) only)")
 
     def _check_perturbation(self) -> None:
         """The `[perturbation]` keys against the level (each acts where its quantity exists)
@@ -587,6 +619,7 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
 
     s, c, ic, p = cfg.simulation, cfg.convergence, cfg.initial_conditions, cfg.profiles
     plant = Plant.from_artifact(artifact)
+    motor = _motor_options(cfg, plant)
     if ("saturation" in s or s.get("dead_zone")) and s["integrator"] in EXPLICIT_METHODS:
         bound = real_stability(s["integrator"])
         limit = bound * float(plant.L_a) / float(plant.R_a)
@@ -601,12 +634,12 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
         loop = SoeantoLoop.build(plant, k1=s["soeanto_k1"], k_u=s.get("k_vel", 1.0),
                                  k_r=s.get("k_vel", 1.0), k_torque=s.get("k_torque", 1.0),
                                  level=s["level"], v_max=s.get("saturation"),
-                                 dead_zone=s.get("dead_zone"))
+                                 dead_zone=s.get("dead_zone"), **motor)
     else:
         loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
                                         k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),
                                         v_max=s.get("saturation"),
-                                        dead_zone=s.get("dead_zone"))
+                                        dead_zone=s.get("dead_zone"), **motor)
     settings = EvalSettings.make(s["t_final"], s["dt"], s["dt_save"], c["theta_tol"],
                                  c["pos_tol"], c["window"], c["include_s1"],
                                  method=s["integrator"])
@@ -638,6 +671,32 @@ def build_problem(cfg: SweepConfig, artifact: dict) -> Problem:
                    perturbations=_perturbations(cfg, plant, profiles.size * len(x0s)))
 
 
+def _motor_options(cfg: SweepConfig, plant) -> dict:
+    """The loops' `motor_law` and `current_gains` of a config (none for the default); refuses
+    an explicit method's step that the current loop's motor pole makes unstable."""
+    s, q = cfg.simulation, cfg.perturbation
+    if s.get("motor_law", "thesis") == "thesis":
+        return {}
+    from ._model import current_loop_gains
+
+    kp, ki = (float(g) for g in current_loop_gains(plant))
+    kp, ki = s.get("current_kp", kp), s.get("current_ki", ki)
+    if s["integrator"] in EXPLICIT_METHODS:
+        # the current loop keeps the motor's pole, raised by k_p: (R_a + k_p)/L_a (simulated)
+        dist = q.get("distribution", "fixed")
+        e_R, e_L = q.get("R_a", 0.0), q.get("L_a", 0.0)
+        lam = max((float(plant.R_a) * (1 + a) + kp) / (float(plant.L_a) * (1 + b))
+                  for a in ((-e_R, e_R) if dist == "uniform" else (e_R,))
+                  for b in ((-e_L, e_L) if dist == "uniform" else (e_L,)))
+        bound = real_stability(s["integrator"])
+        if s["dt"] * lam > bound:
+            raise _err("simulation", "dt", s["dt"], f"must be <= {bound / lam:.3g} s with "
+                       f"motor_law = \"current-loop\" (the motor keeps its pole (R_a + k_p)/L_a "
+                       f"= {lam:.3g} 1/s; {s['integrator'].upper()} is stable only for dt·pole "
+                       f"<= {bound:.4g}; integrator = \"exp-motor\" integrates it exactly)")
+    return {"motor_law": "current-loop", "current_gains": (kp, ki)}
+
+
 def _perturbations(cfg: SweepConfig, plant, n_pairs: int):
     """The batched `Perturbation` of the flat pairs (profile-major, as `pair_order`), or None
     without a `[perturbation]`; refuses an RK4 step that the mismatched motor makes unstable.
@@ -651,7 +710,7 @@ def _perturbations(cfg: SweepConfig, plant, n_pairs: int):
     dist = q.get("distribution", "fixed")
     explicit = s["integrator"] in EXPLICIT_METHODS
     bound = real_stability(s["integrator"]) if explicit else None
-    if s["level"] == "actuator" and explicit:
+    if s["level"] == "actuator" and explicit and s.get("motor_law", "thesis") == "thesis":
         # The law cancels R_a·i with the design values; with a motor mismatch the pole
         # (R_a − R_a'·K_m/K_m')/L_a (' design) stays: stiff where positive (where negative
         # the loop diverges, which the sweep records as failed).
