@@ -78,15 +78,18 @@ def main(argv=None):
           f"{args.t_final:g} s, exp-motor dt {args.dt:g} s, current-loop bandwidth "
           f"{args.bandwidth:g} 1/s; converged fraction (s1 included):", flush=True)
     rows = {}
-    for motor_law in pj.MOTOR_LAWS:
-        for name, loop in loops(art, motor_law, args.bandwidth).items():
+    by_law = {m: loops(art, m, args.bandwidth) for m in pj.MOTOR_LAWS}
+    for name in by_law["thesis"]:
+        for motor_law in pj.MOTOR_LAWS:
             t0 = time.perf_counter()
-            m = pj.evaluate(loop, profiles, x0s, pidx, settings, chunk_size=len(x0s),
-                            perturbations=perts)
+            m = pj.evaluate(by_law[motor_law][name], profiles, x0s, pidx, settings,
+                            chunk_size=len(x0s), perturbations=perts)
             conv = np.asarray(m["converged"]).reshape(len(CASES), n_pair)
             failed = np.asarray(m["failed"]).reshape(len(CASES), n_pair)
             rows[name, motor_law] = conv.mean(axis=1), failed.mean(axis=1)
-            print(f"  {name}, {motor_law}: {time.perf_counter() - t0:.0f} s", flush=True)
+            print(f"  {name}, {motor_law} ({time.perf_counter() - t0:.0f} s): converged "
+                  + ", ".join(f"{c} {v:.3f}" for c, v in zip(CASES, conv.mean(axis=1),
+                                                             strict=True)), flush=True)
     print(f"\n{'law':16s} {'motor layer':13s} " + " ".join(f"{c:>10s}" for c in CASES))
     for (name, motor_law), (conv, failed) in rows.items():
         print(f"{name:16s} {motor_law:13s} " + " ".join(f"{v:10.3f}" for v in conv))

@@ -443,10 +443,14 @@ def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
     return p.R_a / p.K_m * f[:2], D, T_exit, T_qs, clipped, band
 
 
-def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False):
+def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False,
+                 n_motor: int = 0):
     """`_etd_rk4` with the body rates shifted by the torques whose pole is active (`p`: the
     simulated plant): ũ = u + a·Σ_j T_j/λ_j, r̃ = r + b·Σ_j ±T_j/λ_j over the wheels with
-    λ_j > 0 (a = 1/(M·r_w), b = c/(I·r_w), `body_accelerations`).
+    λ_j > 0 (a = 1/(M·r_w), b = c/(I·r_w), `body_accelerations`); with the current loop's
+    integrals ending the state (`n_motor` = 2, ż_j = i_des,j − T_j/K_m) also
+    z̃_j = z_j − T_j/(K_m·λ_j), whose rate holds no fast transient either (without it the
+    integral's coupling k_i·z through the fast torque made 0.02 s steps unstable).
 
     u̇ and ṙ are linear in the torques, so a torque relaxing at λ = 10⁴ 1/s (a clip that
     begins with the torque far from the clip's steady value, a trajectory that starts
@@ -459,7 +463,10 @@ def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=Fa
 
     def shift(y, sign):  # x -> z (sign +1) or z -> x (sign −1): T is the same in both
         wT = w * y[:2]
-        return y.at[2].add(sign * a * (wT[0] + wT[1])).at[3].add(sign * b * (wT[0] - wT[1]))
+        y = y.at[2].add(sign * a * (wT[0] + wT[1])).at[3].add(sign * b * (wT[0] - wT[1]))
+        if n_motor:
+            y = y.at[-2:].add(-sign * wT / p.K_m)
+        return y
 
     def fz(z, s, sr=None):  # the field in z: dz/dt = J·f(x(z))
         f, V = fv(shift(z, -1.0), s, sr)
@@ -606,7 +613,8 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
     lam = jax.lax.stop_gradient(lam)
 
     def single(_):
-        return _etd_shifted(p, fv, x, f0, lam, 0.0, dt, last_voltage=True)
+        return _etd_shifted(p, fv, x, f0, lam, 0.0, dt, last_voltage=True,
+                            n_motor=loop.n_motor)
 
     def rk4(_):  # `_rk4` with the stages (offset, offset of ċ) of `_rk4_step_at`
         k2 = fv(x + dt / 2 * f0, dt / 2, dt / 2)[0]
@@ -661,7 +669,8 @@ def _exp_two_part(loop: ClosedLoop, fv, x: State, f0: State, V0: Pair, dt) -> St
     pad = jnp.zeros(x.shape[0] - 2, x.dtype)
     t_switch, lam1, inward = _predict(loop, x, f0, V0)
     tau = jnp.clip(jnp.min(jnp.where(inward, t_switch, 0.9 * t_switch)), 0.0, dt)
-    x_mid = _etd_shifted(p, fv, x, f0, jax.lax.stop_gradient(lam1), 0.0, tau)
+    x_mid = _etd_shifted(p, fv, x, f0, jax.lax.stop_gradient(lam1), 0.0, tau,
+                         n_motor=loop.n_motor)
 
     def rest(y):
         f1, V1 = fv(y, tau)
@@ -684,7 +693,8 @@ def _exp_two_part(loop: ClosedLoop, fv, x: State, f0: State, V0: Pair, dt) -> St
                          | (has_dz & (lo < loop.dead_zone) & (hi > -loop.dead_zone)))
         stiff = stays | band1 | reaches
         lam2 = jnp.concatenate([jnp.where(stiff, lam_m, lam_free).astype(y.dtype), pad])
-        return _etd_shifted(p, fv, y, f1, jax.lax.stop_gradient(lam2), tau, dt - tau)
+        return _etd_shifted(p, fv, y, f1, jax.lax.stop_gradient(lam2), tau, dt - tau,
+                            n_motor=loop.n_motor)
 
     return jax.lax.cond(tau < dt, rest, lambda y: y, x_mid)
 

@@ -155,8 +155,10 @@ def test_matches_scipy_reference_under_mismatch(artifact, loop):
 def test_reduces_to_the_dynamic_level_with_exact_parameters(artifact, loop):
     """On the design motor, started at T = T_des with zero integrals, the current loop's
     error obeys a homogeneous equation (the closed form above with w = 0 and Ṫ_des fed
-    forward): T ≡ T_des, z ≡ 0, and [u, r, θ, s1, y1] follow the dynamic level's loop."""
-    prof, t_final = _profile(), 0.6
+    forward): T ≡ T_des, z ≡ 0, and [u, r, θ, s1, y1] follow the dynamic level's loop, as
+    long as T_des is continuous (one region; a ramp of c without knots: at a knot ċ jumps,
+    so does T_des with exact derivatives, and the current needs its own time to follow)."""
+    prof, t_final = pj.CurvatureProfile(jnp.array([0.0, 2.0]), jnp.array([0.0, 0.6])), 0.6
     dyn = pj.ClosedLoop.from_artifact(artifact, "dynamic", "exact", k_vel=GAIN)
     act = pj.simulate(loop, prof, X1_0, t_final, dt_save=0.1, method="rk4", dt=2e-4)
     ref = pj.simulate(dyn, prof, X1_0, t_final, dt_save=0.1, method="rk4", dt=2e-4)
