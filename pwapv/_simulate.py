@@ -109,6 +109,7 @@ class SimulateRequest:
     k_torque: float | None
     out: Path
     dead_zone: float | None = None
+    motor_law: str = "thesis"
 
 
 def _positive(option: str, value, what: str, allow_none: bool = False) -> float | None:
@@ -163,13 +164,22 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
     if integrator == "exp-motor" and level != "actuator":
         raise InputError(f"--integrator exp-motor: integrates the motor currents: expected "
                          f"--level actuator, found {level!r}")
+    motor_law = getattr(args, "motor_law", None) or "thesis"
+    if motor_law != "thesis":
+        if level != "actuator":
+            raise InputError(f"--motor-law {motor_law}: acts on the voltages: expected "
+                             f"--level actuator, found {level!r}")
+        if integrator == "exp-motor" and (saturation is not None or dead_zone):
+            raise InputError(f"--motor-law {motor_law}: with --saturation or --dead-zone "
+                             f"expected --integrator tsit5, rk4 or dopri8, found exp-motor "
+                             f"(it predicts clips for the law (5.31) only)")
     gains = {key: _positive(f"--{key.replace('_', '-')}", getattr(args, key, None),
                             "gain [1/s]", allow_none=True) for key in ("k_vel", "k_torque")}
     out = check_output_file(args.out, force=getattr(args, "force", False), suffix=".npz")
     return SimulateRequest(level=level, x0=x0, t_final=t_final, dt=dt, dt_save=dt_save,
                            integrator=integrator,
                            derivatives=args.derivatives, saturation=saturation, out=out,
-                           dead_zone=dead_zone, **gains)
+                           dead_zone=dead_zone, motor_law=motor_law, **gains)
 
 
 def _load(args: argparse.Namespace, req: SimulateRequest):
@@ -189,7 +199,8 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
         warn(f"the profile {problem}; the controller's design does not cover it")
     try:
         loop = pj.ClosedLoop.from_artifact(artifact, req.level, req.derivatives, req.k_vel,
-                                           req.k_torque, req.saturation, req.dead_zone)
+                                           req.k_torque, req.saturation, req.dead_zone,
+                                           motor_law=req.motor_law)
     except ArtifactError as err:  # the loader checks the format; this, the numbers
         raise ArtifactError(f"--controller '{args.controller}': {err}") from None
     plant = loop.plant
@@ -204,6 +215,14 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
                  f"cancelled while clipping; {req.integrator.upper()} needs dt < "
                  f"{bound / pole:.2g} s "
                  f"(dt = {req.dt:g}); consider --integrator exp-motor")
+    if loop.motor_law == "current-loop" and req.integrator in pj.EXPLICIT_METHODS:
+        # the current loop keeps the motor's pole, raised by k_p
+        pole = float((plant.R_a + loop.current_gains[0]) / plant.L_a)
+        bound = pj.real_stability(req.integrator)
+        if req.dt * pole > bound:
+            warn(f"with --motor-law current-loop the motor keeps its pole "
+                 f"-(R_a + k_p)/L_a = {-pole:.3g} 1/s; {req.integrator.upper()} needs dt < "
+                 f"{bound / pole:.2g} s (dt = {req.dt:g}); consider --integrator exp-motor")
     return profile, artifact, loop
 
 

@@ -183,6 +183,10 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                         "(default: the thesis's alpha/2)")
     p.add_argument("--k-torque", type=float, default=None, metavar="GAIN",
                    help="backstepping gain [1/s] on the torque errors (default: alpha/2)")
+    p.add_argument("--motor-law", choices=("thesis", "current-loop"), default="thesis",
+                   help="the motor layer (actuator level): the thesis's voltage law (5.31), "
+                        "or a PI current loop that keeps the motor's pole (docs/motor-layer.md; "
+                        "its gains: bandwidth 100 1/s)")
     _limit_options(p)
     p.set_defaults(handler=_run_simulate)
 

@@ -153,6 +153,8 @@ def test_x0_bounds_are_inclusive():
     ("--t-final", "inf", "--t-final: expected a positive, finite time [s], found inf"),
     ("--k-vel", "-1", "--k-vel: expected a positive, finite gain [1/s], found -1"),
     ("--saturation", "0", "--saturation: expected a positive, finite voltage [V], found 0"),
+    ("--motor-law", "current-loop", "--motor-law current-loop: acts on the voltages: expected "
+     "--level actuator, found 'kinematic'"),
 ])
 def test_bad_numbers_are_clear_errors(tmp_path, profile, no_simulation, capsys, option, value,
                                       message):

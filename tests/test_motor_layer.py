@@ -237,3 +237,54 @@ def test_refusals(artifact, loop):
     held = loop.perturbed(Perturbation.make(control_rate=20.0))
     with pytest.raises(ValueError, match="zero-order hold"):
         pj.simulate(held, prof, X1_0, 0.1, method="rk4", dt=0.01)
+
+
+def _sweep_config(simulation: dict, perturbation: dict | None = None):
+    from pwapv_jax import _sweep as sw
+
+    raw = {"simulation": {"level": "actuator", **simulation},
+           "initial_conditions": {"theta": [0, 1], "s1": [0, 1], "y1": [0, 1],
+                                  "counts": {"theta": 1, "s1": 1, "y1": 1}}}
+    if perturbation:
+        raw["perturbation"] = perturbation
+    return sw.SweepConfig.from_dict(raw)
+
+
+@pytest.mark.parametrize("simulation, perturbation, match", [
+    ({"motor_law": "ideal"}, None,
+     r"key 'simulation.motor_law' = 'ideal': allowed: thesis, current-loop"),
+    ({"current_ki": 50.0}, None,
+     r"key 'simulation.current_ki' = 50.0: must not be given unless motor_law"),
+    ({"motor_law": "current-loop", "current_kp": -1.0}, None,
+     r"key 'simulation.current_kp' = -1.0: must be a gain >= 0"),
+    ({"motor_law": "current-loop", "level": "dynamic"}, None,
+     r"key 'simulation.motor_law' = 'current-loop': must be \"thesis\" unless level"),
+    ({"motor_law": "current-loop", "integrator": "exp-motor", "saturation": 12.0}, None,
+     r"key 'simulation.integrator' = 'exp-motor': must be \"rk4\" or \"dopri8\""),
+    ({"motor_law": "current-loop"}, {"control_rate": 20.0},
+     r"key 'perturbation.control_rate' = 20.0: must not be given with motor_law"),
+])
+def test_sweep_config_refuses(simulation, perturbation, match):
+    from pwapv_jax import _sweep as sw
+
+    with pytest.raises(sw.SweepInputError, match=match):
+        _sweep_config(simulation, perturbation)
+
+
+def test_sweep_config_builds_the_current_loop(artifact):
+    """The sweep's loop carries the layer and its gains; the thesis's layer is the default
+    (no key in the config, so a config without it reads as before); an RK4 step above the
+    stability bound of the kept pole (R_a + k_p)/L_a is refused."""
+    from pwapv_jax import _sweep as sw
+
+    cfg = _sweep_config({"motor_law": "current-loop", "current_kp": 0.2, "integrator":
+                         "exp-motor", "dt": 0.02})
+    loop = sw.build_problem(cfg, artifact).loop
+    assert loop.motor_law == "current-loop"
+    np.testing.assert_allclose(np.asarray(loop.current_gains), [0.2, 1000.0])
+    plain = _sweep_config({})
+    assert "motor_law" not in plain.simulation
+    assert sw.build_problem(plain, artifact).loop.motor_law == "thesis"
+    with pytest.raises(sw.SweepInputError, match=r"'simulation.dt' = 0.001: must be <= 0.000251"):
+        sw.build_problem(_sweep_config({"motor_law": "current-loop", "dt": 0.001,
+                                        "dt_save": 0.5}, {"R_a": 0.1}), artifact)
