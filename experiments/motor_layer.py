@@ -8,6 +8,7 @@ design robot and with R_a +10 %, R_a −10 %, K_m −10 %, L_a +10 %. Integrated
 which integrates the motor's electrical pole exactly under both layers.
 
     python experiments/motor_layer.py [--ics 16] [--profiles 4] [--t-final 200] [--dt 0.02]
+        [--motor-laws thesis,current-loop] [--laws "virtual target,Soeanto"]
 """
 
 import argparse
@@ -53,6 +54,10 @@ def main(argv=None):
     ap.add_argument("--bandwidth", type=float, default=pj.DEFAULT_CURRENT_BANDWIDTH,
                     help="the current loop's bandwidth [1/s]")
     ap.add_argument("--seed", type=int, default=1000, help="profiles' and Sobol seed")
+    ap.add_argument("--motor-laws", default=",".join(pj.MOTOR_LAWS),
+                    help="comma-separated motor layers to run (default: both)")
+    ap.add_argument("--laws", default="virtual target,Soeanto",
+                    help="comma-separated outer laws to run (default: both)")
     args = ap.parse_args(argv)
     art = pwapv.load_artifact(ARTIFACT)
     path = art["path"]
@@ -78,9 +83,10 @@ def main(argv=None):
           f"{args.t_final:g} s, exp-motor dt {args.dt:g} s, current-loop bandwidth "
           f"{args.bandwidth:g} 1/s; converged fraction (s1 included):", flush=True)
     rows = {}
-    by_law = {m: loops(art, m, args.bandwidth) for m in pj.MOTOR_LAWS}
-    for name in by_law["thesis"]:
-        for motor_law in pj.MOTOR_LAWS:
+    motor_laws = args.motor_laws.split(",")
+    by_law = {m: loops(art, m, args.bandwidth) for m in motor_laws}
+    for name in args.laws.split(","):
+        for motor_law in motor_laws:
             t0 = time.perf_counter()
             m = pj.evaluate(by_law[motor_law][name], profiles, x0s, pidx, settings,
                             chunk_size=len(x0s), perturbations=perts)

@@ -7,6 +7,8 @@ State layouts:
 - `actuator`: [T_R, T_L, u, r, θ, s1, y1], inputs the voltages [V_R, V_L] of (5.31);
 - with a designed target speed (`Target`, modes `soeanto` and `lmi`) the arc length s of the
   target is appended at every level, and the path is read as c(s).
+- with the current loop as the motor layer (`motor_law = "current-loop"`, actuator level) its
+  integrals [ie_R, ie_L] [A·s] end the state (after s); the default layer, (5.31), has none.
 
 With a designed target ṡ = σ(x1, u), the stabilising function is r_des = c·σ(x1, u_des) +
 K_i(c)·x1 + k_i(c), and the backstepping splits the kinematics exactly (they are affine in u
