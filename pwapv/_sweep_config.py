@@ -39,6 +39,7 @@ from pwapv_contract import (
 from pwapv_jax._evaluate import DTYPES
 from pwapv_jax._integrate import FIXED_STEP_METHODS
 from pwapv_jax._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
+from pwapv_jax._model import MOTOR_LAWS
 from pwapv_jax._paths import MAX_CURVATURE
 from pwapv_jax._perturb import (
     FIELDS as PERTURBATION_FIELDS,
@@ -208,6 +209,14 @@ SCHEMA = Schema(SWEEP_CONFIG, {
                                   "order, 13 evaluations a step)"),
         "dead_zone": declare("number", Rule(lambda v: v >= 0, "must be a width >= 0 V"),
                              default=ABSENT, unit="V", doc="the voltages' symmetric dead-zone"),
+        "motor_law": declare("string", one_of(MOTOR_LAWS), default=ABSENT,
+                             doc="the motor layer (actuator level; default \"thesis\", (5.31))"),
+        "current_kp": declare("number", Rule(lambda v: _finite(v) and v >= 0,
+                                             "must be a gain >= 0 [ohm]"), default=ABSENT,
+                              unit="ohm", doc="the current loop's proportional gain"),
+        "current_ki": declare("number", above(0, "must be a positive, finite gain [ohm/s]"),
+                              default=ABSENT, unit="ohm/s",
+                              doc="the current loop's integral gain"),
     },
     "convergence": {
         "theta_tol": declare("number", above(0, "must be a positive, finite tolerance"),
@@ -291,6 +300,7 @@ class SweepConfig:
                        f"must be a number of seconds in [0, t_final = {s['t_final']}]")
         self._check_ic()
         self._check_perturbation()
+        self._check_motor()
         if p["kind"] == "thesis" and p["count"] != 1:
             raise _err("profiles", "count", p["count"], "must be 1 with kind = \"thesis\"")
         if p["kind"] == "constant":
@@ -304,6 +314,28 @@ class SweepConfig:
                            f"{MAX_CURVATURE:g} 1/m")
         if "c_min" in p and "c_max" in p and not p["c_min"] < p["c_max"]:
             raise _err("profiles", "c_min", p["c_min"], f"must be < c_max = {p['c_max']}")
+
+    def _check_motor(self) -> None:
+        """The motor layer's keys against the level, the integrator and the hold."""
+        s, q = self.simulation, self.perturbation
+        law = s.get("motor_law", "thesis")
+        for key in ("current_kp", "current_ki"):
+            if key in s and law != "current-loop":
+                raise _err("simulation", key, s[key], "must not be given unless motor_law = "
+                           "\"current-loop\" (the gains of its current loop)")
+        if law == "thesis":
+            return
+        if s["level"] != "actuator":
+            raise _err("simulation", "motor_law", law, "must be \"thesis\" unless level = "
+                       "\"actuator\" (the motor layer acts on the voltages)")
+        if "control_rate" in q:
+            raise _err("perturbation", "control_rate", q["control_rate"], "must not be given "
+                       "with motor_law = \"current-loop\" (a held law over the current loop "
+                       "is not modelled)")
+        if s["integrator"] == "exp-motor" and ("saturation" in s or s.get("dead_zone")):
+            raise _err("simulation", "integrator", s["integrator"], "must be \"rk4\" or "
+                       "\"dopri8\" with motor_law = \"current-loop\" and a voltage clip or "
+                       "dead-zone (exp-motor predicts clips for the law (5.31) only)")
 
     def _check_perturbation(self) -> None:
         """The `[perturbation]` keys against the level (each acts where its quantity exists)

@@ -443,10 +443,14 @@ def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
     return p.R_a / p.K_m * f[:2], D, T_exit, T_qs, clipped, band
 
 
-def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False):
+def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False,
+                 n_motor: int = 0):
     """`_etd_rk4` with the body rates shifted by the torques whose pole is active (`p`: the
     simulated plant): ũ = u + a·Σ_j T_j/λ_j, r̃ = r + b·Σ_j ±T_j/λ_j over the wheels with
-    λ_j > 0 (a = 1/(M·r_w), b = c/(I·r_w), `body_accelerations`).
+    λ_j > 0 (a = 1/(M·r_w), b = c/(I·r_w), `body_accelerations`); with the current loop's
+    integrals ending the state (`n_motor` = 2, ż_j = i_des,j − T_j/K_m) also
+    z̃_j = z_j − T_j/(K_m·λ_j), whose rate holds no fast transient either (without it the
+    integral's coupling k_i·z through the fast torque made 0.02 s steps unstable).
 
     u̇ and ṙ are linear in the torques, so a torque relaxing at λ = 10⁴ 1/s (a clip that
     begins with the torque far from the clip's steady value, a trajectory that starts
@@ -459,7 +463,10 @@ def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=Fa
 
     def shift(y, sign):  # x -> z (sign +1) or z -> x (sign −1): T is the same in both
         wT = w * y[:2]
-        return y.at[2].add(sign * a * (wT[0] + wT[1])).at[3].add(sign * b * (wT[0] - wT[1]))
+        y = y.at[2].add(sign * a * (wT[0] + wT[1])).at[3].add(sign * b * (wT[0] - wT[1]))
+        if n_motor:
+            y = y.at[-2:].add(-sign * wT / p.K_m)
+        return y
 
     def fz(z, s, sr=None):  # the field in z: dz/dt = J·f(x(z))
         f, V = fv(shift(z, -1.0), s, sr)
@@ -501,8 +508,11 @@ def _held_voltage_step(p, fv, x: State, dt) -> State:
 def _lam_free(loop):
     """The pole [1/s] of a wheel that follows its voltage: the law feeds R_a·T/K_m forward
     with the design values, the motor has the true ones, so Ṫ ∋ −((R_a − R_a'·K_m/K_m')/L_a)·T
-    (' design); 0 without a mismatch."""
+    (' design); 0 without a mismatch. Under the current loop (`ClosedLoop.motor_law`) the
+    motor keeps its pole, raised by the loop's proportional gain: (R_a + k_p)/L_a."""
     p = loop.true_plant
+    if loop.motor_law == "current-loop":
+        return (p.R_a + loop.current_gains[0]) / p.L_a
     if loop.perturbation is None:
         return 0.0
     return (p.R_a - loop.plant.R_a * p.K_m / loop.plant.K_m) / p.L_a
@@ -603,7 +613,8 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
     lam = jax.lax.stop_gradient(lam)
 
     def single(_):
-        return _etd_shifted(p, fv, x, f0, lam, 0.0, dt, last_voltage=True)
+        return _etd_shifted(p, fv, x, f0, lam, 0.0, dt, last_voltage=True,
+                            n_motor=loop.n_motor)
 
     def rk4(_):  # `_rk4` with the stages (offset, offset of ċ) of `_rk4_step_at`
         k2 = fv(x + dt / 2 * f0, dt / 2, dt / 2)[0]
@@ -658,7 +669,8 @@ def _exp_two_part(loop: ClosedLoop, fv, x: State, f0: State, V0: Pair, dt) -> St
     pad = jnp.zeros(x.shape[0] - 2, x.dtype)
     t_switch, lam1, inward = _predict(loop, x, f0, V0)
     tau = jnp.clip(jnp.min(jnp.where(inward, t_switch, 0.9 * t_switch)), 0.0, dt)
-    x_mid = _etd_shifted(p, fv, x, f0, jax.lax.stop_gradient(lam1), 0.0, tau)
+    x_mid = _etd_shifted(p, fv, x, f0, jax.lax.stop_gradient(lam1), 0.0, tau,
+                         n_motor=loop.n_motor)
 
     def rest(y):
         f1, V1 = fv(y, tau)
@@ -681,7 +693,8 @@ def _exp_two_part(loop: ClosedLoop, fv, x: State, f0: State, V0: Pair, dt) -> St
                          | (has_dz & (lo < loop.dead_zone) & (hi > -loop.dead_zone)))
         stiff = stays | band1 | reaches
         lam2 = jnp.concatenate([jnp.where(stiff, lam_m, lam_free).astype(y.dtype), pad])
-        return _etd_shifted(p, fv, y, f1, jax.lax.stop_gradient(lam2), tau, dt - tau)
+        return _etd_shifted(p, fv, y, f1, jax.lax.stop_gradient(lam2), tau, dt - tau,
+                            n_motor=loop.n_motor)
 
     return jax.lax.cond(tau < dt, rest, lambda y: y, x_mid)
 
@@ -748,7 +761,8 @@ EXPLICIT_METHODS = ("rk4", "dopri8")
 def check_fixed_method(method: str, loop) -> None:
     """**Raises:** `ValueError` unless `method` is a fixed-step method `loop` can use
     ("exp-motor" needs a `ClosedLoop` or `SoeantoLoop` at the actuator level: only there is
-    a motor; both share the voltage layer and the state layout [T_R, T_L, u, r, ...])."""
+    a motor; both share the voltage layer and the state layout [T_R, T_L, u, r, ...]; with
+    the current loop, no voltage clip, dead-zone or zero-order hold)."""
     if method not in FIXED_STEP_METHODS:
         raise ValueError(f"integrator: expected one of {', '.join(FIXED_STEP_METHODS)}, found "
                          f"{method!r}")
@@ -759,6 +773,13 @@ def check_fixed_method(method: str, loop) -> None:
         raise ValueError(f"integrator 'exp-motor': expected the PWAPV loop at level "
                          f"'actuator' or the baseline's (SoeantoLoop; it integrates the motor "
                          f"currents), found {type(loop).__name__} at level {loop.level!r}")
+    if method == "exp-motor" and loop.motor_law == "current-loop":
+        pert = loop.perturbation
+        if loop.saturate or (pert is not None and pert.digital):
+            # its clip and hold predictions assume the torque rate that (5.31) commands
+            raise ValueError("integrator 'exp-motor' with motor_law 'current-loop': expected "
+                             "no voltage clip, dead-zone or control_rate (use 'rk4' or "
+                             "'dopri8' at a step below the motor's time constant)")
 
 
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],

@@ -89,6 +89,7 @@ def build_problem(cfg, artifact: dict) -> Problem:
 
     s, c, ic, p = cfg.simulation, cfg.convergence, cfg.initial_conditions, cfg.profiles
     plant = Plant.from_artifact(artifact)
+    motor = _motor_options(cfg, plant)
     if ("saturation" in s or s.get("dead_zone")) and s["integrator"] in EXPLICIT_METHODS:
         bound = real_stability(s["integrator"])
         limit = bound * float(plant.L_a) / float(plant.R_a)
@@ -103,12 +104,12 @@ def build_problem(cfg, artifact: dict) -> Problem:
         loop = SoeantoLoop.build(plant, k1=s["soeanto_k1"], k_u=s.get("k_vel", 1.0),
                                  k_r=s.get("k_vel", 1.0), k_torque=s.get("k_torque", 1.0),
                                  level=s["level"], v_max=s.get("saturation"),
-                                 dead_zone=s.get("dead_zone"))
+                                 dead_zone=s.get("dead_zone"), **motor)
     else:
         loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
                                         k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),
                                         v_max=s.get("saturation"),
-                                        dead_zone=s.get("dead_zone"))
+                                        dead_zone=s.get("dead_zone"), **motor)
     settings = EvalSettings.make(s["t_final"], s["dt"], s["dt_save"], c["theta_tol"],
                                  c["pos_tol"], c["window"], c["include_s1"],
                                  method=s["integrator"])
@@ -140,6 +141,33 @@ def build_problem(cfg, artifact: dict) -> Problem:
                    perturbations=_perturbations(cfg, plant, profiles.size * len(x0s)))
 
 
+def _motor_options(cfg, plant) -> dict:
+    """The loops' `motor_law` and `current_gains` of a config (none for the default); refuses
+    an explicit method's step that the current loop's motor pole makes unstable."""
+    s, q = cfg.simulation, cfg.perturbation
+    if s.get("motor_law", "thesis") == "thesis":
+        return {}
+    from ._model import current_loop_gains
+
+    kp, ki = (float(g) for g in current_loop_gains(plant))
+    kp, ki = s.get("current_kp", kp), s.get("current_ki", ki)
+    if s["integrator"] in EXPLICIT_METHODS:
+        # the current loop keeps the motor's pole, raised by k_p: (R_a + k_p)/L_a (simulated)
+        dist = q.get("distribution", "fixed")
+        e_R, e_L = q.get("R_a", 0.0), q.get("L_a", 0.0)
+        lam = max((float(plant.R_a) * (1 + a) + kp) / (float(plant.L_a) * (1 + b))
+                  for a in ((-e_R, e_R) if dist == "uniform" else (e_R,))
+                  for b in ((-e_L, e_L) if dist == "uniform" else (e_L,)))
+        bound = real_stability(s["integrator"])
+        if s["dt"] * lam > bound:
+            raise config_error("simulation", "dt", s["dt"], f"must be <= {bound / lam:.3g} s "
+                               f"with motor_law = \"current-loop\" (the motor keeps its pole "
+                               f"(R_a + k_p)/L_a = {lam:.3g} 1/s; {s['integrator'].upper()} is "
+                               f"stable only for dt·pole <= {bound:.4g}; integrator = "
+                               f"\"exp-motor\" integrates it exactly)")
+    return {"motor_law": "current-loop", "current_gains": (kp, ki)}
+
+
 def _perturbations(cfg, plant, n_pairs: int):
     """The batched `Perturbation` of the flat pairs (profile-major, as `pair_order`), or None
     without a `[perturbation]`; refuses an RK4 step that the mismatched motor makes unstable.
@@ -153,7 +181,7 @@ def _perturbations(cfg, plant, n_pairs: int):
     dist = q.get("distribution", "fixed")
     explicit = s["integrator"] in EXPLICIT_METHODS
     bound = real_stability(s["integrator"]) if explicit else None
-    if s["level"] == "actuator" and explicit:
+    if s["level"] == "actuator" and explicit and s.get("motor_law", "thesis") == "thesis":
         # The law cancels R_a·i with the design values; with a motor mismatch the pole
         # (R_a − R_a'·K_m/K_m')/L_a (' design) stays: stiff where positive (where negative
         # the loop diverges, which the sweep records as failed).
