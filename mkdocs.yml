@@ -56,6 +56,7 @@ nav:
       - Virtual target: findings/virtual-target.md
       - "θ₀ = ±π": theta-pi.md
       - Robustness: findings/robustness.md
+      - The motor layer: motor-layer.md
       - Study reports:
           - Saturation and dead-zone: robustness/report.md
           - Plant mismatch, disturbance, slip: robustness-plant/report.md

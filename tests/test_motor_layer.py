@@ -240,14 +240,14 @@ def test_refusals(artifact, loop):
 
 
 def _sweep_config(simulation: dict, perturbation: dict | None = None):
-    from pwapv_jax import _sweep as sw
+    import pwapv
 
     raw = {"simulation": {"level": "actuator", **simulation},
            "initial_conditions": {"theta": [0, 1], "s1": [0, 1], "y1": [0, 1],
                                   "counts": {"theta": 1, "s1": 1, "y1": 1}}}
     if perturbation:
         raw["perturbation"] = perturbation
-    return sw.SweepConfig.from_dict(raw)
+    return pwapv.SweepConfig.from_dict(raw)
 
 
 @pytest.mark.parametrize("simulation, perturbation, match", [
