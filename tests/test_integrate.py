@@ -13,6 +13,10 @@ import pwapv
 import pwapv_jax as pj
 
 
+# Slow as a whole: actuator-level compiles of every fixed-step method against diffrax.
+pytestmark = pytest.mark.slow
+
+
 DATA = Path(__file__).parent / "data"
 # RK4 at dt = 0.01 s against Tsit5 at rtol = 1e-9, atol = 1e-11, over the first 70 s of the
 # thesis scenario from θ = π (θ sweeps from π to 0 across four facets; the first arc, the

@@ -23,6 +23,10 @@ from pwapv_jax import Perturbation
 from pwapv_jax._closed_loop import backstep_voltages
 
 
+# Slow as a whole: actuator-level loops with the current loop against scipy's Radau.
+pytestmark = pytest.mark.slow
+
+
 DATA = Path(__file__).parent / "data"
 # The plant errors of the comparison: every motor parameter the layer feeds forward is off.
 MISMATCH = {"R_a": 0.1, "K_m": -0.1, "L_a": 0.1}

@@ -26,6 +26,10 @@ import pwapv_jax as pj
 from pwapv_jax._perturb import draw_perturbations, MISMATCH_PARAMS, Perturbation
 
 
+# Slow as a whole: perturbed actuator-level loops against scipy references.
+pytestmark = pytest.mark.slow
+
+
 DATA = Path(__file__).parent / "data"
 CONTROLLER = DATA / "jax_demo_controller.json"
 CURVATURE = 0.5  # a constant-curvature path: no knot inside the horizon

@@ -27,6 +27,10 @@ from pwapv._robustness import (
 from pwapv_contract import load_artifact
 
 
+# Slow as a whole: robustness studies: several sweeps each, and subprocesses.
+pytestmark = pytest.mark.slow
+
+
 DATA = Path(__file__).parent / "data"
 ROBUST = str(DATA / "thesis_robust_controller.json")
 

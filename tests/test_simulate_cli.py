@@ -12,6 +12,10 @@ from pwapv._simulate import parse_x0
 from pwapv.cli import main
 
 
+# Slow as a whole: pwapv simulate end to end at every level.
+pytestmark = pytest.mark.slow
+
+
 DATA = Path(__file__).parent / "data"
 CONTROLLER = str(DATA / "jax_demo_controller.json")
 

@@ -20,6 +20,10 @@ from pwapv.cli import main
 from pwapv_jax import _evaluate as ev
 
 
+# Slow as a whole: sweeps written, resumed and compared byte for byte.
+pytestmark = pytest.mark.slow
+
+
 DATA = Path(__file__).parent / "data"
 CONTROLLER = DATA / "jax_demo_controller.json"
 ROOT = Path(__file__).parent.parent

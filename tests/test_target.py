@@ -21,6 +21,10 @@ import pwapv_jax as pj
 from pwapv_contract import thesis
 
 
+# Slow as a whole: virtual-target loops at every level against scipy.
+pytestmark = pytest.mark.slow
+
+
 K1 = 0.5
 # c(τ) = −1 + 0.1·τ, read at τ = s/u_des: smooth in s over the whole test (s < 2 m)
 PROF = pj.CurvatureProfile(jnp.array([0.0, 20.0]), jnp.array([-1.0, 1.0]))

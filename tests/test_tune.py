@@ -26,6 +26,10 @@ from pwapv._tune import (
 )
 
 
+# Slow as a whole: tuning studies: SDP re-solves, closed-loop trials, worker processes.
+pytestmark = pytest.mark.slow
+
+
 SMALL = tune_toml()
 
 

@@ -17,6 +17,10 @@ import synthesis
 from synthesis._certificate import _interval_bound, vt_sectors, vt_speed_range
 
 
+# Slow as a whole: virtual-target syntheses and their re-checks.
+pytestmark = pytest.mark.slow
+
+
 PI = math.pi
 EDGES = np.array([-PI, -PI / 2, -PI / 4, PI / 4, PI / 2, PI])
 
