@@ -609,6 +609,29 @@ def _interval_bound(F0: np.ndarray, Fm: np.ndarray, F1: np.ndarray) -> float:
 MAX_DRAWS_PER_SAMPLE = 20
 
 
+def _draw_states(rng, where: str, c, Qc0, Qc1):
+    """States x, one per curvature in `c`: inside E(c) (uniform in the ellipsoid, a quarter on
+    its surface) or uniform in the outside-E sampling box."""
+    m = len(c)
+    if where == "inside":
+        g = rng.standard_normal((m, 3))
+        g /= np.linalg.norm(g, axis=1, keepdims=True)
+        radius = np.where(rng.uniform(size=m) < 0.25, 1.0, rng.uniform(size=m) ** (1 / 3))
+        Lc = np.linalg.cholesky(Qc0[None] + c[:, None, None] * Qc1[None])
+        return np.einsum("nij,nj->ni", Lc, g * radius[:, None])
+    return np.column_stack([rng.uniform(-np.pi, np.pi, m), rng.uniform(-2, 2, m),
+                            rng.uniform(-2, 2, m)])
+
+
+def _shortfall_note(where: str, kept: int, points: int, drawn: int) -> str:
+    """What a side of the sampled check says when it kept fewer than `points` samples."""
+    box = "theta in (-pi, pi], s1, y1 in [-2, 2] m" if where == "outside" else "E"
+    if where == "outside" and kept == 0:
+        return (f"the region covers the sampling box ({box}): no draw of {drawn} had V > 1; "
+                f"outside-E sampling skipped")
+    return f"{kept} of {points} samples {where} E after {drawn} draws ({box})"
+
+
 def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_000) -> dict:
     """Sampled check of V' <= -alpha V on the TRUE nonlinear kinematic loop, inside and outside E.
 
@@ -681,15 +704,7 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
             drawn += m
             c = rng.uniform(cmin, cmax, m)
             cdot = rate * rng.choice([-1.0, 1.0], m)
-            if where == "inside":
-                g = rng.standard_normal((m, 3))
-                g /= np.linalg.norm(g, axis=1, keepdims=True)
-                radius = np.where(rng.uniform(size=m) < 0.25, 1.0, rng.uniform(size=m) ** (1 / 3))
-                Lc = np.linalg.cholesky(Qc0[None] + c[:, None, None] * Qc1[None])
-                x = np.einsum("nij,nj->ni", Lc, g * radius[:, None])
-            else:
-                x = np.column_stack([rng.uniform(-np.pi, np.pi, m), rng.uniform(-2, 2, m),
-                                     rng.uniform(-2, 2, m)])
+            x = _draw_states(rng, where, c, Qc0, Qc1)
             V, Vd, r_t, v = evaluate(c, x, cdot)
             keep = V <= 1.0 if where == "inside" else V > 1.0
             if not keep.any():
@@ -705,11 +720,7 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
         out[where] = {"samples": int(n_done), "drawn": int(drawn), "violations": viol,
                       "worst_ratio": worst}
         if n_done < points:
-            box = "theta in (-pi, pi], s1, y1 in [-2, 2] m" if where == "outside" else "E"
-            out[where]["note"] = (
-                f"the region covers the sampling box ({box}): no draw of {drawn} had V > 1; "
-                f"outside-E sampling skipped" if where == "outside" and n_done == 0 else
-                f"{n_done} of {points} samples {where} E after {drawn} draws ({box})")
+            out[where]["note"] = _shortfall_note(where, n_done, points, drawn)
         if where == "inside":
             out[where].update(max_abs_r_tilde=rmax, max_abs_v=vmax)
     return out
