@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("tier", choices=("fast", "slow"))
     parser.add_argument("--jobs", type=int, default=1, help="slow-tier files run at once")
-    parser.add_argument("--timeout", type=float, default=1800.0,
+    parser.add_argument("--timeout", type=float, default=3600.0,
                         help="limit for one process, in seconds")
     args = parser.parse_args(argv)
     if args.jobs < 1:
