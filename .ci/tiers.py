@@ -54,6 +54,13 @@ def _run(cmd: Sequence[str], timeout: float) -> tuple[int, float, float, str]:
         return proc.returncode, wall, status[1].ru_maxrss / 2**20, log.read()
 
 
+# The longest slow files (measured in CI: test_integrate ran past 30 min with two files at a
+# time, test_evaluate 474 s, test_motor_layer 415 s, test_perturb 299 s) start first, so that
+# the others fill the second slot beside them instead of waiting behind them at the end.
+LONGEST_FIRST = ("tests/test_integrate.py", "tests/test_evaluate.py",
+                 "tests/test_motor_layer.py", "tests/test_perturb.py")
+
+
 def _slow_files() -> list[str]:
     """The test files that hold at least one slow test (collected once, nothing run)."""
     out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-m", "slow",
@@ -62,8 +69,10 @@ def _slow_files() -> list[str]:
     if out.returncode not in (0, 5):
         sys.exit(f".ci/tiers.py: collecting the slow tier failed (exit {out.returncode}):\n"
                  f"{out.stdout[-4000:]}{out.stderr[-4000:]}")
-    return sorted({m.group(1) for m in re.finditer(r"^(tests/[^:\s]+\.py)::", out.stdout,
-                                                   re.M)})
+    files = sorted({m.group(1) for m in re.finditer(r"^(tests/[^:\s]+\.py)::", out.stdout,
+                                                    re.M)})
+    first = [f for f in LONGEST_FIRST if f in files]
+    return first + [f for f in files if f not in first]
 
 
 def _passed(output: str) -> int:
