@@ -9,6 +9,11 @@ which integrates the motor's electrical pole exactly under both layers.
 
     python experiments/motor_layer.py [--ics 16] [--profiles 4] [--t-final 200] [--dt 0.02]
         [--motor-laws thesis,current-loop] [--laws "virtual target,Soeanto"]
+        [--cases "design,R_a +10 %"] [--control-rate 20 [--control-delay 1]]
+
+With `--control-rate` the outer law is digital: computed at that rate from the state and
+held (the voltages under (5.31), the torques over the current loop, which acts on them in
+continuous time), `--control-delay 1` applying each output one sample late.
 """
 
 import argparse
@@ -58,7 +63,18 @@ def main(argv=None):
                     help="comma-separated motor layers to run (default: both)")
     ap.add_argument("--laws", default="virtual target,Soeanto",
                     help="comma-separated outer laws to run (default: both)")
+    ap.add_argument("--cases", default=",".join(CASES),
+                    help="comma-separated plant cases to run (default: all)")
+    ap.add_argument("--control-rate", type=float, default=None,
+                    help="the outer law's rate [Hz] under a zero-order hold (default: "
+                         "continuous)")
+    ap.add_argument("--control-delay", type=int, default=0, choices=(0, 1),
+                    help="samples of delay of the held output (with --control-rate)")
     args = ap.parse_args(argv)
+    unknown = [c for c in args.cases.split(",") if c not in CASES]
+    if unknown:
+        ap.error(f"--cases: unknown {unknown}; expected some of {', '.join(CASES)}")
+    cases = {c: CASES[c] for c in args.cases.split(",")}
     art = pwapv.load_artifact(ARTIFACT)
     path = art["path"]
     names, pts = pj.ic_sobol({"theta": (-3.14159, 3.14159), "s1": (-1.0, 1.0),
@@ -69,11 +85,13 @@ def main(argv=None):
                                   float(path["curvature_min"]), float(path["curvature_max"]),
                                   float(path["curvature_rate_max"]), 6)
     n_pair = len(x0) * args.profiles
-    x0s = np.tile(x0, (args.profiles * len(CASES), 1))
-    pidx = np.tile(np.repeat(np.arange(args.profiles), len(x0)), len(CASES))
-    perts = pj.draw_perturbations(n_pair * len(CASES), 0, {}, "fixed")
-    values = {k: np.zeros(n_pair * len(CASES)) for k in ("R_a", "K_m", "L_a")}
-    for j, errors in enumerate(CASES.values()):
+    x0s = np.tile(x0, (args.profiles * len(cases), 1))
+    pidx = np.tile(np.repeat(np.arange(args.profiles), len(x0)), len(cases))
+    perts = pj.draw_perturbations(n_pair * len(cases), 0, {}, "fixed",
+                                  control_rate=args.control_rate,
+                                  control_delay=args.control_delay)
+    values = {k: np.zeros(n_pair * len(cases)) for k in ("R_a", "K_m", "L_a")}
+    for j, errors in enumerate(cases.values()):
         for name, e in errors.items():
             values[name][j * n_pair:(j + 1) * n_pair] = e
     perts = dataclasses.replace(perts, **{k: jax.numpy.asarray(v) for k, v in values.items()})
@@ -81,7 +99,10 @@ def main(argv=None):
                                     method="exp-motor")
     print(f"{len(x0)} initial conditions x {args.profiles} profiles per case, actuator level, "
           f"{args.t_final:g} s, exp-motor dt {args.dt:g} s, current-loop bandwidth "
-          f"{args.bandwidth:g} 1/s; converged fraction (s1 included):", flush=True)
+          f"{args.bandwidth:g} 1/s; outer law "
+          + ("continuous" if args.control_rate is None else
+             f"at {args.control_rate:g} Hz, delay {args.control_delay} sample(s)")
+          + "; converged fraction (s1 included):", flush=True)
     rows = {}
     motor_laws = args.motor_laws.split(",")
     by_law = {m: loops(art, m, args.bandwidth) for m in motor_laws}
@@ -90,13 +111,13 @@ def main(argv=None):
             t0 = time.perf_counter()
             m = pj.evaluate(by_law[motor_law][name], profiles, x0s, pidx, settings,
                             chunk_size=len(x0s), perturbations=perts)
-            conv = np.asarray(m["converged"]).reshape(len(CASES), n_pair)
-            failed = np.asarray(m["failed"]).reshape(len(CASES), n_pair)
+            conv = np.asarray(m["converged"]).reshape(len(cases), n_pair)
+            failed = np.asarray(m["failed"]).reshape(len(cases), n_pair)
             rows[name, motor_law] = conv.mean(axis=1), failed.mean(axis=1)
             print(f"  {name}, {motor_law} ({time.perf_counter() - t0:.0f} s): converged "
-                  + ", ".join(f"{c} {v:.3f}" for c, v in zip(CASES, conv.mean(axis=1),
+                  + ", ".join(f"{c} {v:.3f}" for c, v in zip(cases, conv.mean(axis=1),
                                                              strict=True)), flush=True)
-    print(f"\n{'law':16s} {'motor layer':13s} " + " ".join(f"{c:>10s}" for c in CASES))
+    print(f"\n{'law':16s} {'motor layer':13s} " + " ".join(f"{c:>10s}" for c in cases))
     for (name, motor_law), (conv, failed) in rows.items():
         print(f"{name:16s} {motor_law:13s} " + " ".join(f"{v:10.3f}" for v in conv))
     print("\nfailed (non-finite) fraction:")

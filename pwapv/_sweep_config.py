@@ -138,7 +138,8 @@ SPEED_KEYS = ("speed_min", "speed_max", "speed_rate", "speed_pieces")
 
 
 # The keys of the noise and the zero-order hold (`Perturbation.noise_std` and the rates).
-SAMPLING_KEYS = (*(f"noise_{ch}" for ch in NOISE_KEYS), "noise_rate", "control_rate")
+SAMPLING_KEYS = (*(f"noise_{ch}" for ch in NOISE_KEYS), "noise_rate", "control_rate",
+                 "control_delay")
 PERTURBATION_KEYS = {
     **{name: _relative_error(name) for name in MISMATCH_PARAMS},
     "distribution": declare("string", one_of(MISMATCH_DISTRIBUTIONS), default=ABSENT,
@@ -166,6 +167,9 @@ PERTURBATION_KEYS = {
                           default=ABSENT, unit="Hz", doc="noise samples per second (held)"),
     "control_rate": declare("number", above(0, "must be a positive, finite rate [Hz]"),
                             default=ABSENT, unit="Hz", doc="the law's sample rate (ZOH)"),
+    "control_delay": declare("integer", Rule(lambda v: v in (0, 1), "must be 0 or 1 "
+                                             "(samples of delay)"),
+                             default=ABSENT, doc="the held output applied one sample late"),
     "speed_min": declare("number", Rule(lambda v: _finite(v) and 0 < v <= MAX_SPEED,
                                         f"must be a speed in (0, {MAX_SPEED:g}] m/s"),
                          default=ABSENT, unit="m/s", doc="the speed profile's lowest u_des"),
@@ -328,10 +332,6 @@ class SweepConfig:
         if s["level"] != "actuator":
             raise _err("simulation", "motor_law", law, "must be \"thesis\" unless level = "
                        "\"actuator\" (the motor layer acts on the voltages)")
-        if "control_rate" in q:
-            raise _err("perturbation", "control_rate", q["control_rate"], "must not be given "
-                       "with motor_law = \"current-loop\" (a held law over the current loop "
-                       "is not modelled)")
         if s["integrator"] == "exp-motor" and ("saturation" in s or s.get("dead_zone")):
             raise _err("simulation", "integrator", s["integrator"], "must be \"rk4\" or "
                        "\"dopri8\" with motor_law = \"current-loop\" and a voltage clip or "
@@ -388,6 +388,9 @@ class SweepConfig:
         if noise and "noise_rate" not in q:
             raise _err("perturbation", noise[0], q[noise[0]], "needs perturbation.noise_rate "
                        "[Hz] (each noise sample is held for 1/noise_rate)")
+        if "control_delay" in q and "control_rate" not in q:
+            raise _err("perturbation", "control_delay", q["control_delay"], "needs "
+                       "perturbation.control_rate [Hz] (the delay is one sample of the hold)")
         for key in ("noise_rate", "control_rate"):
             if key not in q:
                 continue

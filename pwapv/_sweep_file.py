@@ -232,7 +232,8 @@ def _add_sampling_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
     """The variables of the noise and zero-order-hold keys given (dims profile, ic), as each
     pair ran: `perturbation_noise_<channel>` (the standard deviation; `noise_torque` as
     `_R`, `_L` on the channels T_R, T_L), `perturbation_noise_rate` (with noise on) and
-    `perturbation_control_rate` (with the hold on) [Hz], read from the pairs' own
+    `perturbation_control_rate` (with the hold on) [Hz] and `perturbation_control_delay`
+    [samples] (where the config gives it), read from the pairs' own
     `Perturbation` arrays (1/period for the rates), so a study's levels are in each file."""
     q = cfg.perturbation
     std = np.asarray(pert.noise_std, float)
@@ -253,6 +254,9 @@ def _add_sampling_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
         out.append(("control_rate", 1.0 / np.asarray(pert.control_period, float),
                     "control rate of the zero-order hold (the law's output held for "
                     "1/control_rate)", "Hz"))
+    if "control_delay" in q:
+        out.append(("control_delay", np.full(P * I, float(pert.control_delay)),
+                    "samples of delay before the held output is applied", "1"))
     for name, values, text, units in out:
         var = f"perturbation_{name}"
         ds[var] = (("profile", "ic"), values.reshape(P, I))

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 
 from pwapv_contract import LEVELS
 
-from ._closed_loop import check_motor_options, motor_command, motor_states
+from ._closed_loop import check_motor_options, held_motor_command, motor_command, motor_states
 from ._custom_types import Flag, Input, KinState, Pair, RegionIndex, Scalar, ScalarLike, State
 from ._model import (
     actuator,
@@ -332,9 +332,11 @@ class SoeantoLoop(eqx.Module):
         """(the level's inputs (applied voltages at the actuator level), r_des, region = −1,
         voltage-clip flag) at one state."""
         pert = self.perturbation
+        x_true = x
         if pert is not None and pert.sampled:
             x = pert.measure(x)  # what the law reads; under a hold the command is held
-        held = pert.command()[0] if pert is not None and pert.digital else None
+        held = (held_motor_command(self, x_true, pert.command()[0])
+                if pert is not None and pert.digital else None)
         if self.level == "kinematic":
             rd = self.r_des(x[:3], self._speed()[0], c)
             return (rd[None] if held is None else held), rd, jnp.asarray(-1), \
@@ -343,7 +345,7 @@ class SoeantoLoop(eqx.Module):
         rd = self.r_des(x2[2:5], x2[0], c)
         if self.level == "actuator":
             V, clipped = self.applied_voltage(self.voltage_law(x, c, dc_ds) if held is None
-                                              else held)
+                                              else held[:2])
             return V, rd, jnp.asarray(-1), clipped
         T = self.torque_law(x, c, dc_ds) if held is None else held
         if self.perturbation is None:

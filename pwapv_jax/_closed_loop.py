@@ -109,13 +109,12 @@ def motor_command(loop, x: State, T_des: Pair, T_des_dot: Pair, xi_u: ScalarLike
     """The actuator level's command at state `x` (the loop's layout) for the torque law's
     T_des, Ṫ_des: the voltages (2,) of (5.31) (`backstep_voltages`, motor law "thesis"), or
     for "current-loop" the voltages of `current_loop_voltages` and the rates of the
-    integrals (4,). The current sensor reads the simulated motor's i = T/K_m; while a
-    wheel's voltage is clipped or in the dead band its integral holds (anti-windup).
+    integrals (4,) (`current_loop_command`). Under a zero-order hold the current loop's
+    command is T_des itself (2,), the output that the outer law holds
+    (`held_motor_command`).
 
     `loop`: a `ClosedLoop` or `SoeantoLoop` (`plant`, `true_plant`, `k_torque`,
     `motor_law`, `current_gains`, the actuator); `xi_u`, `xi_r`: as `backstep_voltages`.
-
-    **Raises:** `ValueError` for a current loop under a zero-order hold (not modelled).
     """
     p = loop.plant
     T, u, r = x[:2], x[2], x[3]
@@ -123,12 +122,30 @@ def motor_command(loop, x: State, T_des: Pair, T_des_dot: Pair, xi_u: ScalarLike
         return backstep_voltages(p, T, T_des, T_des_dot, xi_u, xi_r, loop.k_torque, u, r)
     pert = loop.perturbation
     if pert is not None and pert.digital:
-        raise ValueError("motor_law 'current-loop': a zero-order hold (control_rate) of the "
-                         "law is not modelled with it; expected no control_rate")
-    V, e = current_loop_voltages(p, T / loop.true_plant.K_m, x[-2:], T_des, T_des_dot,
-                                 wheel_rates(p, u, r), loop.current_gains.astype(x.dtype))
+        return T_des
+    return current_loop_command(loop, x, T_des, T_des_dot)
+
+
+def current_loop_command(loop, x: State, T_des: Pair, T_des_dot: Pair) -> Input:
+    """The current loop's voltages (2,) and the rates of its integrals (2,) at state `x` for
+    the torque command T_des, Ṫ_des (`motor_command`). The current sensor reads the
+    simulated motor's i = T/K_m; while a wheel's voltage is clipped or in the dead band its
+    integral holds (anti-windup)."""
+    p = loop.plant
+    V, e = current_loop_voltages(p, x[:2] / loop.true_plant.K_m, x[-2:], T_des, T_des_dot,
+                                 wheel_rates(p, x[2], x[3]), loop.current_gains.astype(x.dtype))
     frozen = actuator(V, loop.v_max, loop.dead_zone)[1] if loop.saturate else False
     return jnp.concatenate([V, jnp.where(frozen, 0.0, e)])
+
+
+def held_motor_command(loop, x: State, held: Input) -> Input:
+    """The command at the true state `x` while the law's output `held` is held: `held`
+    itself, except with the current loop at the actuator level, where the held output is
+    the torques T_des and the motor driver's current loop acts on them in continuous time
+    (`current_loop_command` with Ṫ_des = 0: the held torques are constant)."""
+    if loop.level != "actuator" or loop.motor_law != "current-loop":
+        return held
+    return current_loop_command(loop, x, held, jnp.zeros_like(held))
 
 
 class ClosedLoop(eqx.Module):
@@ -578,12 +595,14 @@ class ClosedLoop(eqx.Module):
                    ) -> tuple[Input, Scalar, RegionIndex, Flag]:
         """`outputs` at curvature `c` [1/m] and rate `c_dot` [1/(m·s)] instead of a time."""
         pert = self.perturbation
+        x_true = x
         if pert is not None and pert.sampled:
             x = pert.measure(x)  # what the laws read; under a hold the command is held
         x1 = self.kinematic_state(x)
         rd = self.r_des(x1, c)
         region = self.controller.region(x1)
-        held = pert.command()[0] if pert is not None and pert.digital else None
+        held = (held_motor_command(self, x_true, pert.command()[0])
+                if pert is not None and pert.digital else None)
         if self.level == "kinematic":
             return (rd[None] if held is None else held), rd, region, jnp.asarray(False)
         if self.level == "dynamic":
@@ -594,7 +613,7 @@ class ClosedLoop(eqx.Module):
             limit = self.perturbation.torque_limit
             return self.perturbation.limit(T), rd, region, jnp.any(jnp.abs(T) > limit)
         V, clipped = self.applied_voltage(self.voltage_law(x, c, c_dot) if held is None
-                                          else held)
+                                          else held[:2])
         return V, rd, region, clipped
 
     def initial_state(self, x0: State, profile: CurvatureProfile, t0: ScalarLike = 0.0

@@ -55,6 +55,7 @@ from ._controller import wrap_angle
 from ._custom_types import Scalar, State
 from ._integrate import (
     at_sample,
+    hold_buffer,
     curvature_at,
     fixed_step,
     fixed_step_at,
@@ -259,7 +260,8 @@ class _Carry(eqx.Module):
     sample index at which the tolerance failed (−1 if none); `window_ok`: the tolerance held
     at every sample so far inside the window; `peak_r`, `peak_T`, `peak_V`, `energy`,
     `switches`: as the metrics of the same names so far; `sat`: number of clipped samples
-    before k (`saturation_time` = sat·dt_save).
+    before k (`saturation_time` = sat·dt_save); `held`: the zero-order hold's buffer
+    (`_integrate.at_sample`; zeros without a hold).
     """
 
     x: jax.Array
@@ -274,6 +276,7 @@ class _Carry(eqx.Module):
     energy: jax.Array
     switches: jax.Array
     sat: jax.Array
+    held: jax.Array
 
 
 # One trajectory runs as n_save blocks of save_every RK4 steps. Block k takes sample k (at
@@ -341,7 +344,8 @@ def _start(loop: ClosedLoop, settings: EvalSettings, x0: State, profile: Curvatu
     return _Carry(x=x0, region=region, power=zero,
                   finite=jnp.asarray(True), last_bad=jnp.asarray(-1), window_ok=jnp.asarray(True),
                   peak_r=low, peak_T=low, peak_V=low, energy=zero,
-                  switches=jnp.asarray(0, jnp.int32), sat=jnp.asarray(0, jnp.int32))
+                  switches=jnp.asarray(0, jnp.int32), sat=jnp.asarray(0, jnp.int32),
+                  held=hold_buffer(loop, dtype))
 
 
 def _take(settings: EvalSettings, c: _Carry, s: _Sample, k) -> _Carry:
@@ -361,6 +365,7 @@ def _take(settings: EvalSettings, c: _Carry, s: _Sample, k) -> _Carry:
         switches=c.switches + (~first & (s.region != c.region)).astype(jnp.int32),
         # left Riemann sum: sample n (t_final) opens no interval
         sat=c.sat + jnp.where(k < settings.n_save, s.clipped.astype(jnp.int32), 0),
+        held=c.held,
     )
 
 
@@ -420,10 +425,12 @@ def _run_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k, data, ste
     first = jax.tree.map(lambda a: a[0], data)
     c0, rate0, t0 = row(x, first)
     if sampled(loop):  # noise or a zero-order hold: samples held over the steps
-        lp = at_sample(loop, x, t0, dt, c0, rate0)[0]
+        j0 = k * settings.save_every
+        lp = at_sample(loop, x, t0, dt, c0, rate0, j0, c.held)[0]
         c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
-        js = k * settings.save_every + jnp.arange(settings.save_every)
-        return eqx.tree_at(lambda cc: cc.x, c, held_steps(loop, x, dt, js, data, step, row))
+        x, h = held_steps(loop, x, dt, j0 + jnp.arange(settings.save_every), data, step, row,
+                          c.held)
+        return eqx.tree_at(lambda cc: (cc.x, cc.held), c, (x, h))
     c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
     if peel:  # the first step beside the sample: its first stage is the sample's law
         x = step(loop, x, first)
@@ -438,7 +445,8 @@ def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry, c_end, rate_end
     `c_end` and rate `rate_end` (those at t_final)."""
     if sampled(loop):  # the samples a step from t_final would hold
         t_end = settings.t_final.astype(c.x.dtype)
-        loop = at_sample(loop, c.x, t_end, settings.dt.astype(c.x.dtype), c_end, rate_end)[0]
+        loop = at_sample(loop, c.x, t_end, settings.dt.astype(c.x.dtype), c_end, rate_end,
+                         settings.n_save * settings.save_every, c.held)[0]
     c = _take(settings, c, _sample(loop, settings, c.x, c_end, rate_end), settings.n_save)
     dtype = c.x.dtype
     n = settings.n_save

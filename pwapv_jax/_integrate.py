@@ -71,14 +71,19 @@ class Trajectory(eqx.Module):
 
 
 def _with_outputs(loop: ClosedLoop, profile: CurvatureProfile, ts: Times, xs: StatePath,
-                  num_steps, success, dt=None) -> Trajectory:
-    def outputs(t, x):
+                  num_steps, success, dt=None, holds=None) -> Trajectory:
+    """The `Trajectory` of states `xs` at times `ts`; `holds`: (step numbers (T,), hold
+    buffers (T, 2q)) at the samples of a sampled loop on fixed steps of `dt` (`at_sample`)."""
+    def outputs(t, x, j, h):
         if dt is not None and sampled(loop):  # the samples the step from t holds
             c, rate = loop.curvature_at(t, x, profile)
-            return at_sample(loop, x, t, dt, c, rate)[0].outputs(t, x, profile)
+            return at_sample(loop, x, t, dt, c, rate, j, h)[0].outputs(t, x, profile)
         return loop.outputs(t, x, profile)
 
-    inputs, rd, region, sat = jax.vmap(outputs)(ts, xs)
+    if holds is None:
+        inputs, rd, region, sat = jax.vmap(lambda t, x: outputs(t, x, 0, None))(ts, xs)
+    else:
+        inputs, rd, region, sat = jax.vmap(outputs)(ts, xs, *holds)
     success = jnp.logical_and(success, jnp.all(jnp.isfinite(xs)))
     return Trajectory(t=ts, x=xs, inputs=inputs, r_des=rd, region=region, saturated=sat,
                       c=jax.vmap(profile)(ts), num_steps=jnp.asarray(num_steps),
@@ -128,15 +133,27 @@ def sampled(loop) -> bool:
     return pert is not None and pert.sampled
 
 
-def at_sample(loop, x: State, t, dt, c, c_dot, j=0, held=None):
-    """(`loop` for the fixed step of `dt` [s] that starts at time `t` [s] (step number `j`)
-    from state `x`, the held command): the noise sample of the step, the speed profile's
-    u_des(t) (for what the loop outputs at t; each stage sets its own), and under a
-    zero-order hold the command, recomputed from the measured state at a control instant
-    (j a multiple of control_period/dt; always when `held` is None) and else `held`.
+def hold_buffer(loop, dtype) -> Float[Array, " h"]:
+    """The zero-order hold's buffer before a run's first step: (2q,) zeros, q =
+    len(loop.input_names) + 1 (`at_sample`)."""
+    return jnp.zeros(2 * (len(loop.input_names) + 1), dtype)
 
-    `c`, `c_dot`: the curvature and its rate at `t` (as `curvature_at`). The command is
-    (the law output, the target's speed ṡ), (p + 1,).
+
+def at_sample(loop, x: State, t, dt, c, c_dot, j=0, held=None):
+    """(`loop` for the fixed step of `dt` [s] that starts at time `t` [s] (step number `j`
+    of the run, from 0) from state `x`, the hold's buffer after it): the noise sample of
+    the step, the speed profile's u_des(t) (for what the loop outputs at t; each stage sets
+    its own), and under a zero-order hold the applied command.
+
+    The command is (the law output, the target's speed ṡ), (q,). The buffer `held` (2q,)
+    holds [applied, pending]: the command applied over the step before, and the last one
+    computed. At a control instant (j a multiple of control_period/dt) the law is computed
+    from the measured state; it is applied at once, or with `control_delay` = 1 at the next
+    instant (the pending one is applied now; at j = 0 the new one, as none is pending).
+    Between instants the applied command is kept. `held` None: a control instant with no
+    buffer (the new command is applied).
+
+    `c`, `c_dot`: the curvature and its rate at `t` (as `curvature_at`).
     """
     pert = loop.perturbation.at_step(t, dt, loop.state_names).at_time(t)
     lp = loop.perturbed(pert)
@@ -144,21 +161,31 @@ def at_sample(loop, x: State, t, dt, c, c_dot, j=0, held=None):
         return lp, held
     command, s_dot = lp._command(pert.measure(x), c, c_dot)
     new = jnp.concatenate([command, s_dot[None]]).astype(x.dtype)
-    if held is not None:
+    if held is None:
+        applied, pending = new, new
+    else:
+        q = new.shape[0]
         m = jnp.round(pert.control_period / dt).astype(jnp.int32)
-        new = jnp.where(j % m == 0, new, held)
-    return loop.perturbed(dataclasses.replace(pert, held_command=new)), new
+        instant = j % m == 0
+        due = jnp.where(j == 0, new, held[q:]) if pert.control_delay else new
+        applied = jnp.where(instant, due, held[:q])
+        pending = jnp.where(instant, new, held[q:])
+    lp = loop.perturbed(dataclasses.replace(pert, held_command=applied))
+    return lp, jnp.concatenate([applied, pending])
 
 
-def held_steps(loop, x: State, dt, js, data, step, row):
+def held_steps(loop, x: State, dt, js, data, step, row, held=None):
     """Fixed steps of a sampled loop (`sampled`) in `lax.scan`, holding its samples.
 
     **Arguments:** `x` the state; `dt` [s] the step; `js` (n,) the steps' numbers (from
-    t = 0: a control instant is a multiple of control_period/dt; the first must be one);
-    `data`: per-step inputs (leading axis n) given to `step(lp, y, d)` (one step of the loop
-    `lp` that holds the step's samples) and `row(y, d)` (the step's start: (c, ċ, t)).
+    the run's start: a control instant is a multiple of control_period/dt); `data`:
+    per-step inputs (leading axis n) given to `step(lp, y, d)` (one step of the loop `lp`
+    that holds the step's samples) and `row(y, d)` (the step's start: (c, ċ, t)); `held`:
+    the hold's buffer before the first step (`at_sample`; None: `hold_buffer`).
+
+    **Returns:** (the state after the steps, the hold's buffer after them).
     """
-    h0 = jnp.zeros(len(loop.input_names) + 1, x.dtype)
+    h0 = hold_buffer(loop, x.dtype) if held is None else held
 
     def body(carry, jd):
         y, h = carry
@@ -167,8 +194,8 @@ def held_steps(loop, x: State, dt, js, data, step, row):
         lp, h = at_sample(loop, y, t, dt, c, rate, j, h)
         return (step(lp, y, d), h), None
 
-    (x, _), _ = jax.lax.scan(body, (x, h0), (js, data))
-    return x
+    (x, h), _ = jax.lax.scan(body, (x, h0), (js, data))
+    return x, h
 
 
 def _rk4(f, x: State, dt, stages, k1: State | None = None) -> State:
@@ -606,7 +633,8 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
     and for the sub-steps only when some member switches.
     """
     p = loop.true_plant
-    if loop.perturbation is not None and loop.perturbation.digital:
+    if (loop.perturbation is not None and loop.perturbation.digital
+            and loop.motor_law == "thesis"):  # a held voltage (the current loop holds torques)
         return _held_voltage_step(p, fv, x, dt)
     f0, V0 = fv(x, 0.0)
     t_switch, lam, _ = _predict(loop, x, f0, V0)
@@ -762,7 +790,7 @@ def check_fixed_method(method: str, loop) -> None:
     """**Raises:** `ValueError` unless `method` is a fixed-step method `loop` can use
     ("exp-motor" needs a `ClosedLoop` or `SoeantoLoop` at the actuator level: only there is
     a motor; both share the voltage layer and the state layout [T_R, T_L, u, r, ...]; with
-    the current loop, no voltage clip, dead-zone or zero-order hold)."""
+    the current loop, no voltage clip or dead-zone)."""
     if method not in FIXED_STEP_METHODS:
         raise ValueError(f"integrator: expected one of {', '.join(FIXED_STEP_METHODS)}, found "
                          f"{method!r}")
@@ -773,13 +801,11 @@ def check_fixed_method(method: str, loop) -> None:
         raise ValueError(f"integrator 'exp-motor': expected the PWAPV loop at level "
                          f"'actuator' or the baseline's (SoeantoLoop; it integrates the motor "
                          f"currents), found {type(loop).__name__} at level {loop.level!r}")
-    if method == "exp-motor" and loop.motor_law == "current-loop":
-        pert = loop.perturbation
-        if loop.saturate or (pert is not None and pert.digital):
-            # its clip and hold predictions assume the torque rate that (5.31) commands
-            raise ValueError("integrator 'exp-motor' with motor_law 'current-loop': expected "
-                             "no voltage clip, dead-zone or control_rate (use 'rk4' or "
-                             "'dopri8' at a step below the motor's time constant)")
+    if method == "exp-motor" and loop.motor_law == "current-loop" and loop.saturate:
+        # its clip predictions assume the torque rate that (5.31) commands
+        raise ValueError("integrator 'exp-motor' with motor_law 'current-loop': expected "
+                         "no voltage clip or dead-zone (use 'rk4' or 'dopri8' at a step "
+                         "below the motor's time constant)")
 
 
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],
@@ -869,22 +895,26 @@ def solve_rk4(loop: ClosedLoop, profile: CurvatureProfile, x0: State, t0: float,
         ts = t0 + (k * save_every + jnp.arange(save_every)) * dt
         return split_at_knots(step_knots(profile, ts, dt), dt, batch_axis, run, x)
 
-    def outer(x, k):
+    def outer(carry, k):
+        x, h = carry
         if sampled(loop):  # noise and held commands: held over the steps they cover
             js = k * save_every + jnp.arange(save_every)
             ts = t0 + js * dt
-            x = held_steps(loop, x, dt, js, ts,
-                           lambda lp, y, t: fixed_step(lp, profile, t, y, dt, method,
-                                                       batch_axis),
-                           lambda y, t: (*loop.curvature_at(t, y, profile), t))
-            return x, x
-        x = steps(x, k)
-        return x, x
+            x, h = held_steps(loop, x, dt, js, ts,
+                              lambda lp, y, t: fixed_step(lp, profile, t, y, dt, method,
+                                                          batch_axis),
+                              lambda y, t: (*loop.curvature_at(t, y, profile), t), h)
+        else:
+            x = steps(x, k)
+        return (x, h), (x, h)
 
-    _, xs = jax.lax.scan(outer, x0, jnp.arange(n_save))
+    h0 = hold_buffer(loop, x0.dtype)
+    _, (xs, hs) = jax.lax.scan(outer, (x0, h0), jnp.arange(n_save))
     xs = jnp.concatenate([x0[None], xs])
     ts = t0 + jnp.arange(n_save + 1) * (save_every * dt)
-    return _with_outputs(loop, profile, ts, xs, n_save * save_every, True, dt)
+    holds = (jnp.arange(n_save + 1) * save_every, jnp.concatenate([h0[None], hs]))
+    return _with_outputs(loop, profile, ts, xs, n_save * save_every, True, dt,
+                         holds if sampled(loop) else None)
 
 
 def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,

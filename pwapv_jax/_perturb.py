@@ -21,7 +21,12 @@ simulated:
   wheel torques at the dynamic, the voltages at the actuator level) is computed at
   t_k = k/f_c from the measured state and held until t_{k+1}; so is the designed target's
   speed ṡ (s moves at the held speed between samples; with the fixed target the path point
-  moves at u_des, which no controller computes).
+  moves at u_des, which no controller computes). With a delay of one sample
+  (`control_delay` = 1) the output computed at t_k is applied over [t_{k+1}, t_{k+2}) (over
+  [t_0, t_1) the one of t_0, as no earlier one exists): the computation time of a real
+  controller. With the current loop at the actuator level (`ClosedLoop.motor_law`) the law's
+  output is the wheel torques, held, and the motor driver's PI current loop acts on them in
+  continuous time (it runs at a rate far above f_c);
 
 - **speed profile** u_des(t): a piecewise-linear desired speed (knots `speed_t`, `speed_u`)
   instead of the constant `plant.speed`: the kinematic level's robot moves at u_des(t), the
@@ -99,7 +104,8 @@ class Perturbation(eqx.Module):
     - `speed_t`, `speed_u`: (K,) knots [s], [m/s] of the piecewise-linear u_des(t) (held
       at the end values outside them); used when `varying_speed`.
     - `noisy`, `digital`, `varying_speed` (static): whether the noise, the zero-order hold,
-      the speed profile is on.
+      the speed profile is on; `control_delay` (static): 0, or 1 for the hold's output
+      applied one sample late (module docstring).
     - `speed_now`: (2,) [u_des, u̇_des] at the present time (None until `at_time`);
       `speed_step`: () the midpoint [s] of the present fixed step (None: none), which picks
       the profile's piece for every stage of the step (as the noise's sample).
@@ -132,12 +138,16 @@ class Perturbation(eqx.Module):
     noisy: bool = eqx.field(static=True, default=False)
     digital: bool = eqx.field(static=True, default=False)
     varying_speed: bool = eqx.field(static=True, default=False)
+    control_delay: int = eqx.field(static=True, default=0)
     held_noise: State | None = None
     held_command: Float[Array, " q"] | None = None
     speed_now: Pair | None = None
     speed_step: Scalar | None = None
 
     def __check_init__(self):
+        if self.control_delay not in (0, 1) or (self.control_delay and not self.digital):
+            raise ValueError(f"Perturbation.control_delay: expected 0, or 1 with a "
+                             f"control_rate, found {self.control_delay!r}")
         lead = jnp.shape(self.mass)
         for name in (*FIELDS, *SAMPLING_FIELDS):
             want = (*lead, 2) if name in (*TORQUE_FIELDS, "noise_key") else \
@@ -153,21 +163,23 @@ class Perturbation(eqx.Module):
     @classmethod
     def make(cls, noise: dict[str, float] | None = None, noise_rate: float | None = None,
              control_rate: float | None = None, noise_seed: int = 0,
-             speed: tuple | None = None, **values) -> Perturbation:
+             speed: tuple | None = None, control_delay: int = 0,
+             **values) -> Perturbation:
         """One trajectory's perturbation from keyword values (floats, or pairs for the torque
         fields; a single number means both wheels); every field not given is "none" (0, and
         `inf` for `torque_limit`).
 
         `noise`: {channel: standard deviation} for some of `NOISE_CHANNELS`, held for
         1/`noise_rate` [Hz] each, drawn from the key `PRNGKey(noise_seed)`; `control_rate`
-        f_c [Hz]: the law under a zero-order hold (None: continuous). `speed`: (knot times
+        f_c [Hz]: the law under a zero-order hold (None: continuous), its output applied
+        `control_delay` (0 or 1) samples late. `speed`: (knot times
         [s], speeds [m/s]) of a piecewise-linear u_des(t) (None: the constant path speed).
 
         **Raises:** `ValueError` for an unknown name, a relative error <= −1, a negative
         standard deviation, noise without a positive `noise_rate`, or a rate <= 0.
         """
         sampling = _sampling(1, noise, noise_rate, control_rate,
-                             jax.random.PRNGKey(int(noise_seed))[None])
+                             jax.random.PRNGKey(int(noise_seed))[None], control_delay)
         sampling = {k: (v[0] if k in SAMPLING_FIELDS else v) for k, v in sampling.items()}
         unknown = sorted(set(values) - set(FIELDS))
         if unknown:
@@ -215,7 +227,8 @@ class Perturbation(eqx.Module):
         return Perturbation(**{k: fn(getattr(self, k)) for k in (*FIELDS, *SAMPLING_FIELDS,
                                                                  *SPEED_FIELDS)},
                             noisy=self.noisy, digital=self.digital,
-                            varying_speed=self.varying_speed)
+                            varying_speed=self.varying_speed,
+                            control_delay=self.control_delay)
 
     @property
     def sampled(self) -> bool:
@@ -328,7 +341,7 @@ class Perturbation(eqx.Module):
         return out
 
 
-def _sampling(n: int, noise, noise_rate, control_rate, keys) -> dict:
+def _sampling(n: int, noise, noise_rate, control_rate, keys, control_delay: int = 0) -> dict:
     """The `SAMPLING_FIELDS` (leading size n) and static flags of `Perturbation`."""
     noise = dict(noise or {})
     unknown = sorted(set(noise) - set(NOISE_CHANNELS))
@@ -342,6 +355,9 @@ def _sampling(n: int, noise, noise_rate, control_rate, keys) -> dict:
     for name, v in (("noise_rate", noise_rate), ("control_rate", control_rate)):
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"Perturbation: {name}: expected a positive rate [Hz], found {v}")
+    if control_delay not in (0, 1) or (control_delay and control_rate is None):
+        raise ValueError(f"Perturbation: control_delay: expected 0, or 1 with a control_rate, "
+                         f"found {control_delay!r}")
     noisy = any(v > 0 for v in noise.values())
     if noisy and noise_rate is None:
         raise ValueError("Perturbation: noise: expected a noise_rate [Hz] (the samples are "
@@ -351,7 +367,8 @@ def _sampling(n: int, noise, noise_rate, control_rate, keys) -> dict:
             "noise_period": jnp.full(n, np.inf if noise_rate is None else 1.0 / noise_rate),
             "control_period": jnp.full(n, 0.0 if control_rate is None else 1.0 / control_rate),
             "noise_key": jnp.asarray(keys, jnp.uint32),
-            "noisy": noisy, "digital": control_rate is not None}
+            "noisy": noisy, "digital": control_rate is not None,
+            "control_delay": int(control_delay)}
 
 
 def _check_speed_knots(st, su) -> None:
@@ -458,11 +475,15 @@ def plant_field(loop, x: State, command, s_dot: ScalarLike, c: ScalarLike,
 def perturbed_field(loop, x: State, c: ScalarLike, c_dot: ScalarLike,
                     t: ScalarLike) -> tuple[State, Pair]:
     """`field_and_voltage` of a perturbed loop: the law (`loop._command`) at the measured
-    state, or the held command under a zero-order hold, then `plant_field`."""
+    state, or the held command under a zero-order hold (with the current loop acting on
+    held torques, `held_motor_command`), then `plant_field`."""
+    from ._closed_loop import held_motor_command  # here: _closed_loop imports us
+
     loop = loop.at_time(t)
     pert = loop.perturbation
     if pert.digital:
         command, s_dot = pert.command()
+        command = held_motor_command(loop, x, command)
     else:
         command, s_dot = loop._command(pert.measure(x), c, c_dot)
     return plant_field(loop, x, command, s_dot, c, t)
@@ -471,7 +492,7 @@ def perturbed_field(loop, x: State, c: ScalarLike, c_dot: ScalarLike,
 def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distribution: str,
                        noise: dict[str, float] | None = None, noise_rate: float | None = None,
                        control_rate: float | None = None, speed=None,
-                       **fixed) -> Perturbation:
+                       control_delay: int = 0, **fixed) -> Perturbation:
     """A batch of `n` trajectories' perturbations.
 
     **Arguments:**
@@ -481,7 +502,8 @@ def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distributi
       "fixed" the value is every trajectory's relative error, with "uniform" it is the
       half-width w of the uniform distribution U[−w, w] from which each trajectory's error is
       drawn independently (parameters in `MISMATCH_PARAMS` order, then trajectories).
-    - `noise`, `noise_rate`, `control_rate`: as `Perturbation.make`; trajectory b's noise
+    - `noise`, `noise_rate`, `control_rate`, `control_delay`: as `Perturbation.make`;
+      trajectory b's noise
       key is fold_in(PRNGKey(seed), b) (`noise_keys`).
     - `speed`: None, or (knot times (K,), speeds (n, K)) of each trajectory's u_des(t)
       (`random_speed_profiles`).
@@ -521,4 +543,4 @@ def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distributi
                  "speed_u": jnp.zeros((n, 2))}
     return Perturbation(**{k: jnp.asarray(v, dtype=float) for k, v in values.items()},
                         **_sampling(n, noise, noise_rate, control_rate,
-                                    noise_keys(seed, n)), **extra)
+                                    noise_keys(seed, n), control_delay), **extra)

@@ -195,7 +195,8 @@ def _perturbations(cfg, plant, n_pairs: int):
                        f"s with this motor mismatch (the law no longer cancels the pole "
                        f"R_a/L_a: {lam:.3g} 1/s remains; {s['integrator'].upper()} is stable only "
                        f"for dt·pole <= {bound:.4g}; integrator = \"exp-motor\" is not)")
-    if "control_rate" in q and s["level"] == "actuator" and explicit:
+    if ("control_rate" in q and s["level"] == "actuator" and explicit
+            and s.get("motor_law", "thesis") == "thesis"):
         # a held voltage leaves the motor pole R_a/L_a wholly uncancelled
         lam = float(plant.R_a) * (1 + mismatch.get("R_a", 0.0)) / (
             float(plant.L_a) * (1 + mismatch.get("L_a", 0.0)))
@@ -220,7 +221,8 @@ def _perturbations(cfg, plant, n_pairs: int):
                                       q.get("speed_pieces", 6))
     return draw_perturbations(n_pairs, q.get("seed", 0), mismatch, dist, noise=noise,
                               noise_rate=q.get("noise_rate"),
-                              control_rate=q.get("control_rate"), speed=speed, **fixed)
+                              control_rate=q.get("control_rate"), speed=speed,
+                              control_delay=q.get("control_delay", 0), **fixed)
 
 
 def sync_processes(stage: str) -> None:

@@ -238,9 +238,6 @@ def test_refusals(artifact, loop):
     clipped = pj.ClosedLoop.build(ctl, plant, "actuator", v_max=12.0, motor_law="current-loop")
     with pytest.raises(ValueError, match="'exp-motor' with motor_law 'current-loop'"):
         pj.simulate(clipped, prof, X1_0, 0.1, method="exp-motor", dt=0.01)
-    held = loop.perturbed(Perturbation.make(control_rate=20.0))
-    with pytest.raises(ValueError, match="zero-order hold"):
-        pj.simulate(held, prof, X1_0, 0.1, method="rk4", dt=0.01)
 
 
 def _sweep_config(simulation: dict, perturbation: dict | None = None):
@@ -265,8 +262,6 @@ def _sweep_config(simulation: dict, perturbation: dict | None = None):
      r"key 'simulation.motor_law' = 'current-loop': must be \"thesis\" unless level"),
     ({"motor_law": "current-loop", "integrator": "exp-motor", "saturation": 12.0}, None,
      r"key 'simulation.integrator' = 'exp-motor': must be \"rk4\" or \"dopri8\""),
-    ({"motor_law": "current-loop"}, {"control_rate": 20.0},
-     r"key 'perturbation.control_rate' = 20.0: must not be given with motor_law"),
 ])
 def test_sweep_config_refuses(simulation, perturbation, match):
     from pwapv_jax import _sweep as sw
