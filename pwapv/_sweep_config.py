@@ -320,8 +320,8 @@ class SweepConfig:
             raise _err("profiles", "c_min", p["c_min"], f"must be < c_max = {p['c_max']}")
 
     def _check_motor(self) -> None:
-        """The motor layer's keys against the level, the integrator and the hold."""
-        s, q = self.simulation, self.perturbation
+        """The motor layer's keys against the level and the integrator."""
+        s = self.simulation
         law = s.get("motor_law", "thesis")
         for key in ("current_kp", "current_ki"):
             if key in s and law != "current-loop":

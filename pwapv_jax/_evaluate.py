@@ -55,12 +55,12 @@ from ._controller import wrap_angle
 from ._custom_types import Scalar, State
 from ._integrate import (
     at_sample,
-    hold_buffer,
     curvature_at,
     fixed_step,
     fixed_step_at,
     FIXED_STEP_METHODS,
     held_steps,
+    hold_buffer,
     sampled,
     split_at_knots,
     step_knots,
