@@ -153,6 +153,9 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
                              f"{dt_save:g} s, found {dt:g} s")
         check_steps(t_final / dt, f"--t-final {t_final:g} s / --dt {dt:g} s", max_steps,
                     hint="raise --dt or shorten --t-final")
+        if divides(dt, t_final) is None:  # else the last step would overshoot t_final
+            raise InputError(f"--t-final: expected a multiple of the fixed step --dt = {dt:g} s, "
+                             f"found {t_final:g} s")
     saturation = _positive("--saturation", getattr(args, "saturation", None), "voltage [V]",
                            allow_none=True)
     if saturation is not None and level != "actuator":

@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from pwapv_contract import (
-    above,
     ABSENT,
+    between,
     check_memory,
     check_steps,
     declare,
@@ -33,9 +33,11 @@ from pwapv_contract import (
     REQUIRED,
     Rule,
     Schema,
+    SEED,
     state_bound,
     state_bound_text,
 )
+from pwapv_contract._limits import STATE_BOUND_DEFAULT
 from pwapv_jax._evaluate import DTYPES
 from pwapv_jax._integrate import FIXED_STEP_METHODS
 from pwapv_jax._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
@@ -78,17 +80,29 @@ BYTES_PER_PAIR = 2 * 8 * 26
 BYTES_PER_CALL_TRAJECTORY = 4096
 
 
-_POSITIVE_INT = Rule(lambda v: v >= 1, "must be a positive integer")
+# The stated ranges of the keys no physics bounds tighter: times [s] (the step limit bounds
+# t_final / dt further), counts (the memory limit bounds the pairs further), gains, voltages,
+# rates and the CPU devices a host is split into (each is a thread pool of XLA's; 10^6 of
+# them take minutes to create, and more devices than cores gain nothing).
+MAX_SECONDS = 1e9
+MAX_COUNT = 10**9
+MAX_GAIN = 1e6
+MAX_VOLTAGE = 1e4
+MAX_RATE = 1e6
+MAX_CPU_DEVICES = 256
+MAX_SOBOL = 2**40
+_COUNT = Rule(lambda v: 1 <= v <= MAX_COUNT, f"must be a positive integer <= {MAX_COUNT:,}")
 
 
 def _seconds(default: float, doc: str) -> Key:
-    return declare("number", above(0, "must be a positive number of seconds"), default=default,
-               unit="s", doc=doc)
+    return declare("number", Rule(lambda v: _finite(v) and 0 < v <= MAX_SECONDS, f"must be a "
+                                  f"positive number of seconds <= {MAX_SECONDS:g}"),
+                   default=default, unit="s", doc=doc)
 
 
 def _gain(doc: str) -> Key:
-    return declare("number", above(0, "must be a positive, finite gain [1/s]"), default=ABSENT,
-               unit="1/s", doc=doc)
+    return declare("number", between(0, MAX_GAIN, "1/s", low_open=True, what="a gain"),
+                   default=ABSENT, unit="1/s", doc=doc)
 
 
 def _ic_box(axis: str, default: Any) -> Key:
@@ -143,8 +157,8 @@ PERTURBATION_KEYS = {
     **{name: _relative_error(name) for name in MISMATCH_PARAMS},
     "distribution": declare("string", one_of(MISMATCH_DISTRIBUTIONS), default=ABSENT,
                             doc="the mismatch: fixed errors, or uniform half-widths"),
-    "seed": declare("integer", Rule(lambda v: v >= 0, "must be an integer >= 0"),
-                    default=ABSENT, doc="seeds the uniform draws and the noise (default 0)"),
+    "seed": declare("integer", SEED, default=ABSENT,
+                    doc="seeds the uniform draws and the noise (default 0)"),
     "torque_bias": _per_wheel(lambda v: abs(v) <= MAX_TORQUE, f"a torque within "
                               f"±{MAX_TORQUE:g}", "N m", "the disturbance's constant part"),
     "torque_amplitude": _per_wheel(lambda v: 0 <= v <= MAX_TORQUE, f"an amplitude in "
@@ -156,15 +170,17 @@ PERTURBATION_KEYS = {
     "slip": declare("number", Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
                                    f"must be a velocity within ±{MAX_SLIP:g} m/s"),
                     default=ABSENT, unit="m/s", doc="lateral slip velocity added to dy1/dt"),
-    "torque_limit": declare("number", above(0, "must be a positive, finite torque [N m]"),
+    "torque_limit": declare("number", between(0, MAX_TORQUE, "N m", low_open=True,
+                                              what="a torque"),
                             default=ABSENT, unit="N m", doc="wheel-torque clip (dynamic level)"),
-    **{f"noise_{ch}": declare("number", Rule(lambda v: _finite(v) and v >= 0, f"must be a "
-                                             f"standard deviation >= 0 [{unit}]"),
+    **{f"noise_{ch}": declare("number", between(0, STATE_BOUND_DEFAULT, unit,
+                                                what="a standard deviation"),
                               default=ABSENT, unit=unit, doc=f"measurement noise on {ch}")
        for ch, unit in NOISE_KEYS.items()},
-    "noise_rate": declare("number", above(0, "must be a positive, finite rate [Hz]"),
+    "noise_rate": declare("number", between(0, MAX_RATE, "Hz", low_open=True, what="a rate"),
                           default=ABSENT, unit="Hz", doc="noise samples per second (held)"),
-    "control_rate": declare("number", above(0, "must be a positive, finite rate [Hz]"),
+    "control_rate": declare("number", between(0, MAX_RATE, "Hz", low_open=True,
+                                              what="a rate"),
                             default=ABSENT, unit="Hz", doc="the law's sample rate (ZOH)"),
     "speed_min": declare("number", Rule(lambda v: _finite(v) and 0 < v <= MAX_SPEED,
                                         f"must be a speed in (0, {MAX_SPEED:g}] m/s"),
@@ -189,39 +205,45 @@ SCHEMA = Schema(SWEEP_CONFIG, {
         "t_final": _seconds(200.0, "the horizon"),
         "dt": _seconds(0.05, "the RK4 step; divides dt_save"),
         "dt_save": _seconds(0.5, "the metrics' sampling interval; divides t_final"),
-        "saturation": declare("number", above(0, "must be a positive, finite voltage"),
+        "saturation": declare("number", between(0, MAX_VOLTAGE, "V", low_open=True,
+                                                what="a voltage"),
                           default=ABSENT, unit="V", doc="the voltage clip (actuator level)"),
         "dtype": declare("string", one_of(DTYPES), default="float64"),
-        "chunk_size": declare("integer", _POSITIVE_INT, default=1024,
+        "chunk_size": declare("integer", _COUNT, default=1024,
                           doc="trajectories per compiled call"),
-        "seed": declare("integer", Rule(lambda v: v >= 0, "must be an integer >= 0"), default=0),
+        "seed": declare("integer", SEED, default=0),
         "sharding": declare("string", one_of(SHARDING), default="auto"),
         "cpu_devices": declare(("string", "integer"), Rule(
-            lambda v: v == "auto" or (isinstance(v, int) and v >= 1),
-            'must be "auto" or a positive integer'), default="auto"),
+            lambda v: v == "auto" or (isinstance(v, int) and 1 <= v <= MAX_CPU_DEVICES),
+            f'must be "auto" or an integer in [1, {MAX_CPU_DEVICES}] (CPU devices)'),
+            default="auto"),
         "k_vel": _gain("the velocity loop's gain"),
         "k_torque": _gain("the torque loop's gain"),
         "law": declare("string", one_of(LAWS), default="pwapv"),
-        "soeanto_k1": declare("number", above(0, "must be a positive gain [1/s]"), default=1.0,
+        "soeanto_k1": declare("number", between(0, MAX_GAIN, "1/s", low_open=True,
+                                                what="a gain"), default=1.0,
                           unit="1/s", doc="the baseline's k1"),
         "integrator": declare("string", one_of(FIXED_STEP_METHODS), default="rk4",
                               doc="the fixed-step method (exp-motor: actuator level; dopri8: 8th "
                                   "order, 13 evaluations a step)"),
-        "dead_zone": declare("number", Rule(lambda v: v >= 0, "must be a width >= 0 V"),
+        "dead_zone": declare("number", between(0, MAX_VOLTAGE, "V", what="a width"),
                              default=ABSENT, unit="V", doc="the voltages' symmetric dead-zone"),
         "motor_law": declare("string", one_of(MOTOR_LAWS), default=ABSENT,
                              doc="the motor layer (actuator level; default \"thesis\", (5.31))"),
-        "current_kp": declare("number", Rule(lambda v: _finite(v) and v >= 0,
-                                             "must be a gain >= 0 [ohm]"), default=ABSENT,
+        "current_kp": declare("number", between(0, MAX_GAIN, "ohm", what="a gain"),
+                              default=ABSENT,
                               unit="ohm", doc="the current loop's proportional gain"),
-        "current_ki": declare("number", above(0, "must be a positive, finite gain [ohm/s]"),
+        "current_ki": declare("number", between(0, MAX_GAIN, "ohm/s", low_open=True,
+                                                what="a gain"),
                               default=ABSENT, unit="ohm/s",
                               doc="the current loop's integral gain"),
     },
     "convergence": {
-        "theta_tol": declare("number", above(0, "must be a positive, finite tolerance"),
+        "theta_tol": declare("number", between(0, 10 * math.pi, "rad", low_open=True,
+                                               what="a tolerance"),
                          default=SETTLE_THETA, unit="rad"),
-        "pos_tol": declare("number", above(0, "must be a positive, finite tolerance"),
+        "pos_tol": declare("number", between(0, STATE_BOUND_DEFAULT, "m", low_open=True,
+                                             what="a tolerance"),
                        default=SETTLE_POS, unit="m"),
         "window": declare("number", default=SETTLE_WINDOW, unit="s", doc="in [0, t_final]"),
         "include_s1": declare("bool", default=INCLUDE_S1),
@@ -231,11 +253,13 @@ SCHEMA = Schema(SWEEP_CONFIG, {
         **{axis: _ic_box(axis, REQUIRED) for axis in ("theta", "s1", "y1")},
         **{axis: _ic_box(axis, ABSENT) for axis in ("u", "r")},
         "counts": declare("table", default=ABSENT, doc="grid points per axis (sampling grid)"),
-        "n": declare("integer", default=ABSENT, doc="Sobol points, a power of two"),
+        "n": declare("integer", Rule(lambda v: 1 <= v <= MAX_SOBOL, f"must be a power of two "
+                                     f"in [1, 2^{MAX_SOBOL.bit_length() - 1}]"),
+                     default=ABSENT, doc="Sobol points, a power of two"),
     },
     "profiles": {
         "kind": declare("string", one_of(PROFILE_KINDS), default="random"),
-        "count": declare("integer", _POSITIVE_INT, default=1),
+        "count": declare("integer", _COUNT, default=1),
         "n_pieces": declare("integer", Rule(lambda v: 1 <= v <= MAX_PIECES,
                                         f"must be an integer in [1, {MAX_PIECES}]"), default=6),
         "c_min": _curvature("the random profiles' lowest curvature"),
@@ -245,7 +269,7 @@ SCHEMA = Schema(SWEEP_CONFIG, {
                                        "1/(m s)"), default=ABSENT, unit="1/(m s)"),
         "curvatures": declare("list", default=ABSENT, unit="1/m", doc="kind constant"),
     },
-    "validation": {"float32_subset": declare("integer", _POSITIVE_INT, default=64)},
+    "validation": {"float32_subset": declare("integer", _COUNT, default=64)},
     "perturbation": PERTURBATION_KEYS,
 }, SweepInputError, floats=True)
 
@@ -279,6 +303,9 @@ class SweepConfig:
         if divides(s["dt"], s["dt_save"]) is None:
             raise _err("simulation", "dt", s["dt"], f"must be a step that divides dt_save = "
                        f"{s['dt_save']}")
+        if s["dt_save"] > s["t_final"]:
+            raise _err("simulation", "dt_save", s["dt_save"], f"must be an interval <= "
+                       f"t_final = {s['t_final']} (a multiple of dt that divides t_final)")
         if divides(s["dt_save"], s["t_final"]) is None:
             raise _err("simulation", "dt_save", s["dt_save"], f"must be an interval that "
                        f"divides t_final = {s['t_final']}")
@@ -429,9 +456,9 @@ class SweepConfig:
                                f"allowed only for the axes given ({', '.join(axes)})")
             for a in axes:
                 n = counts.get(a)
-                if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+                if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= MAX_COUNT:
                     raise _err("initial_conditions", f"counts.{a}", n, "must be a positive "
-                               "integer")
+                               f"integer <= {MAX_COUNT:,}")
         else:
             n = ic.get("n")
             if n is None or "counts" in ic:

@@ -29,6 +29,7 @@ from ._errors import EXIT_FAILURE
 from ._outputs import check_study_folder
 from ._tune_config import (
     base_synthesis_config as base_synthesis_config,
+    check_run_counts as check_run_counts,
     eval_settings as eval_settings,
     EvalSet as EvalSet,
     load_tune_config as load_tune_config,
@@ -75,6 +76,7 @@ from ._tune_study import (
 
 def run_tune(args: argparse.Namespace) -> int:
     """Handler of `pwapv tune CONFIG --trials N --workers W --out FOLDER`."""
+    check_run_counts(args.trials, args.workers)
     cfg = _checked_run(args.config, args.trials, args.workers)  # before the folder exists
     t0 = time.perf_counter()
     folder = check_study_folder(args.out)

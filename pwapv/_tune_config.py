@@ -16,21 +16,23 @@ from typing import Any
 import pwapv_jax as pj
 import synthesis
 from pwapv_contract import (
-    above,
     at_least,
     at_most,
+    between,
     check_memory,
     check_steps,
     ConfigInputError,
     declare,
     finite_number,
     InputError,
+    interval_text,
     Key,
     LEVELS,
     one_of,
     read_config,
     Rule,
     Schema,
+    SEED,
     state_bound,
     state_bound_text,
     thesis,
@@ -131,19 +133,49 @@ def _count(low: int, field: str, *more: Rule, text: str = "") -> Key:
                    field=field)
 
 
+def _seed(field: str) -> Key:
+    return declare("integer", SEED, field=field)
+
+
+def _in_design(name: str, transform=lambda x: x) -> Rule:
+    """A searched interval whose ends both lie in the synthesis key `name`'s stated range
+    (`synthesis.DESIGN_RANGES`), after `transform` (-x for mu_abs, searched as |mu|)."""
+    low, high, unit, low_open, high_open = synthesis.DESIGN_RANGES[name]
+    shown = name
+    if transform(1.0) < 0:  # |mu|: the range of -mu, its ends swapped
+        low, high, low_open, high_open = -high or 0.0, -low, high_open, low_open
+        shown = f"|{name}|"
+    rule = between(low, high, unit, low_open, high_open)
+    return Rule(lambda v: all(rule.test(x) for x in v),
+                f"must lie within {interval_text(low, high, unit, low_open, high_open)} (the "
+                f"allowed range of the synthesis config key {shown})")
+
+
 # The virtual-target search keys (synthesis.VT_TUNABLE holds which mode uses which); those in
 # VT_LOG are positive scales, searched on a log scale. The fixed-target keys of [search].
 VT_SEARCH = ("k1", "v_max", "relax", "slab_multiplier", "ellipsoid_multiplier")
 VT_LOG = ("k1", "v_max", "slab_multiplier")
 FIXED_SEARCH = ("mu_abs", "mu_mode", "eps", "tune_eps")
+VT_SECTION = {"k1": "target", "v_max": "target", "relax": "region", "slab_multiplier": "region",
+              "ellipsoid_multiplier": "region"}  # each VT key's section of the synthesis config
 
-_POSITIVE = above(0, "must be a number > 0")
-_NONNEGATIVE = at_least(0, "must be a number >= 0")
 _PROFILES_PER_SET = at_most(pj.PROFILE_SEED_STRIDE, f"must be <= {pj.PROFILE_SEED_STRIDE} "
                                                     "(profiles per set)")
 # Upper bounds of the tuning counts: beyond them one study runs for days.
 TUNE_CAPS = {"heldout.sets": 1000, "refine.steps": 10_000,
              "refine.lyapunov_samples": 100_000_000}
+# The stated ranges of the other numbers: times [s] (the step limit bounds t_final / dt
+# further), counts of pairs or trajectories (the memory limit bounds them further), the
+# voltage limit [V], the backstepping gain [1/s] and the objective's weights.
+MAX_SECONDS = 1e9
+MAX_COUNT = 10**9
+MAX_VOLTAGE = 1e4
+MAX_GAIN = 1e6
+MAX_WEIGHT = 1e6
+# `pwapv tune --trials` and `--workers` at most: a study of more trials runs for months, and
+# each worker is a process of its own (JAX and cvxpy, about 1 GB each).
+MAX_TRIALS = 100_000
+MAX_WORKERS = 256
 
 # Each key's `field` is its TuneConfig attribute ("search.n_ic": `TuneConfig.search.n_ic`),
 # whose default is the key's.
@@ -156,50 +188,56 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
     "search": {
         "alpha": declare("list", *_INTERVAL, Rule(lambda v: v[0] >= 0, "needs low >= 0 "
                                                                        "(alpha >= 0)"),
-                         unit="1/s"),
-        "mu_abs": declare("list", *_LOG_INTERVAL),
+                         _in_design("lmi.alpha"), unit="1/s"),
+        "mu_abs": declare("list", *_LOG_INTERVAL, _in_design("lmi.mu", lambda x: -x)),
         "mu_mode": declare("string", one_of(("shared", "per-region"))),
         "eps": Key("list", (Rule(lambda v: len(v) == 6, "must be a list of 6 intervals "
-                                                        "[low, high]"),), each=_LOG_INTERVAL),
+                                                        "[low, high]"),),
+                   each=(*_LOG_INTERVAL, _in_design("lmi.eps"))),
         "tune_eps": declare("bool"),
         # the virtual-target search space (a base target.mode "soeanto" or "lmi"; VT_SEARCH)
         **{k: declare("list", *(_LOG_INTERVAL if k in VT_LOG else _INTERVAL),
-                      Rule(lambda v: v[0] >= 0, "needs low >= 0"))
+                      Rule(lambda v: v[0] >= 0, "needs low >= 0"),
+                      _in_design(f"{VT_SECTION[k]}.{k}"))
            for k in VT_SEARCH if k != "relax"},
         "relax": declare("list", *_INTERVAL, Rule(lambda v: v[0] > 0 and v[1] <= 1,
                                                   "must lie in (0, 1]")),
-        "sampler_seed": _count(0, "sampler_seed")},
+        "sampler_seed": _seed("sampler_seed")},
     "objective": {
         "level": declare("string", one_of(LEVELS)),
-        **{k: declare("number", _POSITIVE, unit=u) for k, u in (
-            ("t_final", "s"), ("dt", "s"), ("dt_save", "s"), ("theta_tol", "rad"),
-            ("pos_tol", "m"))},
-        "window": declare("number", _NONNEGATIVE, unit="s"),
+        **{k: declare("number", between(0, high, u, low_open=True), unit=u) for k, high, u in (
+            ("t_final", MAX_SECONDS, "s"), ("dt", MAX_SECONDS, "s"),
+            ("dt_save", MAX_SECONDS, "s"), ("theta_tol", 10 * math.pi, "rad"),
+            ("pos_tol", 1e3, "m"))},
+        "window": declare("number", between(0, MAX_SECONDS, "s"), unit="s"),
         "include_s1": declare("bool"),
         "backstepping_gain": declare(("number", "string"), Rule(
-            lambda g: g == "alpha/2" or (finite_number(g) and g > 0),
-            'must be a number > 0 [1/s] or "alpha/2"')),
+            lambda g: g == "alpha/2" or (finite_number(g) and 0 < g <= MAX_GAIN),
+            f'must be a number in (0, {MAX_GAIN:g}] 1/s or "alpha/2"')),
         **{f"{axis}_range": _range(axis) for axis in ("theta", "s1", "y1")},
-        "chunk_size": _count(1, "chunk_size"),
+        "chunk_size": _count(1, "chunk_size", at_most(MAX_COUNT)),
         "dtype": declare("string", one_of(pj.DTYPES)),
         "integrator": declare("string", one_of(pj.EXPLICIT_METHODS)),
-        "n_ic": _count(1, "search.n_ic"),
+        "n_ic": _count(1, "search.n_ic", at_most(MAX_COUNT)),
         "n_profiles": _count(1, "search.n_profiles", _PROFILES_PER_SET),
-        "seed": _count(0, "search.seed"),
-        "v_limit": declare("number", _POSITIVE, unit="V"),
-        **{k: declare("number", _NONNEGATIVE) for k in ("w_voltage", "w_gain", "w_margin")}},
+        "seed": _seed("search.seed"),
+        "v_limit": declare("number", between(0, MAX_VOLTAGE, "V", low_open=True), unit="V"),
+        **{k: declare("number", between(0, MAX_WEIGHT)) for k in ("w_voltage", "w_gain",
+                                                                  "w_margin")}},
     "heldout": {
-        "n_ic": _count(1, "heldout.n_ic"),
+        "n_ic": _count(1, "heldout.n_ic", at_most(MAX_COUNT)),
         "n_profiles": _count(1, "heldout.n_profiles", _PROFILES_PER_SET),
-        "seed": _count(0, "heldout.seed"),
+        "seed": _seed("heldout.seed"),
         "sets": _count(MIN_HELDOUT_SETS, "heldout_sets", at_most(TUNE_CAPS["heldout.sets"]),
                        text=f"must be an integer >= {MIN_HELDOUT_SETS} (independent held-out "
                             "sets of the paired comparison)")},
     "refine": {
         "steps": _count(0, "refine_steps", at_most(TUNE_CAPS["refine.steps"])),
-        "learning_rate": declare("number", _POSITIVE, field="refine_learning_rate"),
-        "n_ic": _count(1, "refine_n_ic"),
-        "t_final": declare("number", _POSITIVE, field="refine_t_final", unit="s"),
+        "learning_rate": declare("number", between(0, 1e3, low_open=True),
+                                 field="refine_learning_rate"),
+        "n_ic": _count(1, "refine_n_ic", at_most(MAX_COUNT)),
+        "t_final": declare("number", between(0, MAX_SECONDS, "s", low_open=True),
+                           field="refine_t_final", unit="s"),
         "lyapunov_samples": _count(1, "refine_lyapunov_samples",
                                    at_most(TUNE_CAPS["refine.lyapunov_samples"]))},
 }.items()}, TuneConfigError)
@@ -303,6 +341,18 @@ def _validate_sizes(cfg: TuneConfig) -> None:
                      hint="lower objective.chunk_size")
     except InputError as err:
         raise TuneConfigError(str(err)) from None
+
+
+def check_run_counts(n_trials: Any, workers: Any) -> None:
+    """Refuse `pwapv tune --trials` above `MAX_TRIALS` or `--workers` above `MAX_WORKERS`
+    (the lower bounds are the study's own checks).
+
+    **Raises:** `TuneConfigError` naming the option, the value and the range.
+    """
+    for option, value, high in (("--trials", n_trials, MAX_TRIALS),
+                                ("--workers", workers, MAX_WORKERS)):
+        if isinstance(value, int) and not isinstance(value, bool) and value > high:
+            raise TuneConfigError(f"{option} = {value}: must be an integer in [1, {high:,}]")
 
 
 def load_tune_config(path: str | Path) -> TuneConfig:

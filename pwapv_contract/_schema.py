@@ -72,6 +72,35 @@ def within(low: float, high: float, text: str) -> Rule:
     return Rule(lambda v: low <= v <= high, text)
 
 
+def _short(x: float) -> str:
+    """A number as a person writes it: 10000, 0.5, 1e6, 1e-12 (no "+" or leading zeros)."""
+    return f"{x:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
+
+
+def interval_text(low: float, high: float, unit: str = "", low_open: bool = False,
+                  high_open: bool = False) -> str:
+    """An interval as the messages write it, e.g. "[0, 1) 1/s"."""
+    text = f"{'(' if low_open else '['}{_short(low)}, {_short(high)}{')' if high_open else ']'}"
+    return f"{text} {unit}".rstrip()
+
+
+def between(low: float, high: float, unit: str = "", low_open: bool = False,
+            high_open: bool = False, what: str = "a number") -> Rule:
+    """A finite number in the interval from `low` to `high`, each end closed unless `*_open`;
+    its text "must be <what> in [low, high] <unit>" states the range."""
+    def test(v: Any) -> bool:
+        return (finite_number(v) and (v > low if low_open else v >= low)
+                and (v < high if high_open else v <= high))
+    return Rule(test, f"must be {what} in {interval_text(low, high, unit, low_open, high_open)}")
+
+
+# Seeds are 32-bit unsigned integers: numpy's and JAX's generators are seeded with them, and
+# a larger seed would be reduced (two seeds giving one draw) or refused deep in the work.
+SEED_MAX = 2**32 - 1
+SEED = Rule(lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= SEED_MAX,
+            f"must be a seed, an integer in [0, {SEED_MAX}] (32 bits)")
+
+
 def one_of(choices: Iterable[str]) -> Rule:
     """One of `choices`."""
     choices = tuple(choices)
@@ -150,6 +179,15 @@ def _did_you_mean(name: str, allowed: Iterable[str], fmt: str = "{}") -> str:
     return f"did you mean '{fmt.format(close[0])}'? " if close else ""
 
 
+def _passes(rule: Rule, value: Any) -> bool:
+    """Whether `value` passes `rule`; an integer too large for a float (10**400) that a rule
+    cannot compare passes it, and is refused as outside the 64-bit integers instead."""
+    try:
+        return bool(rule.test(value))
+    except OverflowError:
+        return True
+
+
 class Schema:
     """The sections and keys of one config file, and its one error form.
 
@@ -214,13 +252,13 @@ class Schema:
         k = self.sections[section][name]
         if not k.has_type(value):
             self.fail(f"{section}.{name}", value, k.type_text())
+        for rule in k.rules:
+            if not _passes(rule, value):
+                self.fail(f"{section}.{name}", value, rule.text)
         if isinstance(value, int) and not isinstance(value, bool) and not (
                 INT_MIN <= value <= INT_MAX):
             # every integer becomes a 64-bit one somewhere (numpy, JAX, netCDF)
             self.fail(f"{section}.{name}", value, f"must be an integer in [{INT_MIN}, {INT_MAX}]")
-        for rule in k.rules:
-            if not rule.test(value):
-                self.fail(f"{section}.{name}", value, rule.text)
         for i, item in enumerate(value if k.each and isinstance(value, (list, tuple)) else ()):
             for rule in k.each:
                 if not rule.test(item):

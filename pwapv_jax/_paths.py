@@ -32,6 +32,15 @@ MAX_CURVATURE = 1e3
 
 def _check_knots(t: Any, c: Any, source: str) -> tuple[np.ndarray, np.ndarray]:
     """Validate concrete knot arrays and return them as float64 numpy arrays."""
+    for name, values in (("t", t), ("c", c)):
+        # numpy reads True as 1.0 and "2" as 2.0: a profile's knots are numbers, never these
+        if getattr(values, "dtype", None) is not None and np.dtype(values.dtype).kind == "b":
+            raise ProfileError(f"{source}: 't' and 'c' must be lists of numbers, found "
+                               f"booleans in '{name}'")
+        for i, x in enumerate(values if isinstance(values, (list, tuple)) else ()):
+            if isinstance(x, (bool, np.bool_, str, bytes)) or x is None:
+                raise ProfileError(f"{source}: 't' and 'c' must be lists of numbers, found "
+                                   f"{x!r} at {name}[{i}]")
     try:
         t = np.asarray(t, dtype=float)
         c = np.asarray(c, dtype=float)

@@ -33,6 +33,8 @@ from ._config import (
     config_from_dict as config_from_dict,
     CONFIG_SCHEMA as CONFIG_SCHEMA,
     ConfigError as ConfigError,
+    DESIGN_RANGES as DESIGN_RANGES,
+    design_rule as design_rule,
     FORMULATIONS as FORMULATIONS,
     load_config as load_config,
     memory_estimate as memory_estimate,

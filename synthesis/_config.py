@@ -11,6 +11,7 @@ from pwapv_contract import (
     above,
     at_least,
     at_most,
+    between,
     check_memory,
     ConfigInputError,
     declare,
@@ -265,17 +266,48 @@ def _count(name: str, low: int) -> Key:
                    at_most(high, f"must be an integer in [{low}, {high:,}]"))
 
 
-def _positive(text: str = "must be > 0") -> Key:
-    return declare("number", above(0, text))
+# The stated ranges of the design settings: (low, high, unit, low open, high open). The
+# decay rate alpha [1/s] of V' <= -alpha V is kept below 1 1/s: the shipped designs use 0.01
+# to 0.02 and the tuner searches [0, 0.05]; the LMIs accept any alpha >= 0, but a larger one
+# is a typo that leaves the SDP infeasible or numerically broken (1e308 overflows the solver).
+# The multipliers, tolerances and caps span many decades around the thesis's values
+# (eps_1 = 7.2e6, mu = -100, Y_lim = 20), so that every tuned value fits.
+DESIGN_RANGES: dict[str, tuple[float, float, str, bool, bool]] = {
+    "lmi.alpha": (0.0, 1.0, "1/s", False, True),
+    "lmi.mu": (-1e6, 0.0, "", False, True),
+    "lmi.eps": (1e-12, 1e12, "", False, False),
+    "lmi.k_lim": (0.0, 1e6, "", True, False),
+    "lmi.lambda_max": (0.0, 1e6, "", True, False),
+    "lmi.Y_lim": (0.0, 1e6, "", True, False),
+    "lmi.cond_max": (1.0, 1e8, "", False, False),
+    "lmi.gain_max": (0.0, 1e6, "", True, False),
+    "lmi.q_min": (1e-6, 1e6, "", False, False),
+    "target.k1": (0.0, 100.0, "1/s", False, False),
+    "target.v_max": (0.0, 100.0, "m/s", False, False),
+    "target.curvature_slope_max": (0.0, 1e6, "1/m^2", False, False),
+    "region.box_s1": (0.0, 1e3, "m", True, False),
+    "region.box_y1": (0.0, 1e3, "m", True, False),
+    "region.relax": (0.0, 1.0, "", True, False),
+    "region.fixed_margin": (0.0, 1.0, "", True, False),
+    "region.slab_multiplier": (0.0, 1e3, "", True, False),
+    "region.ellipsoid_multiplier": (0.0, 1e3, "", False, False),
+}
 
 
-def _nonnegative() -> Key:
-    return declare("number", at_least(0, "must be a number >= 0"))
+def design_rule(name: str) -> Rule:
+    """The rule of design setting `name` (a key of `DESIGN_RANGES`): a finite number in its
+    stated range."""
+    low, high, unit, low_open, high_open = DESIGN_RANGES[name]
+    return between(low, high, unit, low_open, high_open)
 
 
-def _vector(n: int, text: str, unit: str = "") -> Key:
-    return Key("list", (Rule(lambda v: len(v) == n, text),), each=(above(0, "must be > 0"),),
-               unit=unit)
+def _ranged(name: str) -> Key:
+    return declare("number", design_rule(name), unit=DESIGN_RANGES[name][2])
+
+
+def _vector(n: int, text: str, name: str) -> Key:
+    return Key("list", (Rule(lambda v: len(v) == n, text),), each=(design_rule(name),),
+               unit=DESIGN_RANGES[name][2])
 
 
 def _edges_increase(edges: tuple) -> bool:
@@ -314,34 +346,30 @@ CONFIG_SCHEMA = Schema("config", _sections(
         "inflate": declare("bool")}),
     lmi=(LMI, {
         "formulation": declare("string", one_of(FORMULATIONS)),
-        "alpha": _nonnegative(),
-        "mu": Key(("number", "list"), each=(Rule(lambda v: finite_number(v) and v < 0,
-                                                 "must be < 0"),)),
-        "eps": _vector(6, "must be a list of 6 numbers (eps_1 ... eps_6)"),
-        "k_lim": _positive(), "lambda_max": _positive(),
-        "Y_lim": _vector(3, "must be a list of 3 numbers (one per state)"),
+        "alpha": _ranged("lmi.alpha"),
+        "mu": Key(("number", "list"), each=(design_rule("lmi.mu"),)),
+        "eps": _vector(6, "must be a list of 6 numbers (eps_1 ... eps_6)", "lmi.eps"),
+        "k_lim": _ranged("lmi.k_lim"), "lambda_max": _ranged("lmi.lambda_max"),
+        "Y_lim": _vector(3, "must be a list of 3 numbers (one per state)", "lmi.Y_lim"),
         "grid_points": _count("lmi.grid_points", 2),
         "dense_factor": _count("lmi.dense_factor", 10),
-        "cond_max": declare("number", above(0, "must be > 0"), at_least(1, "must be >= 1")),
-        "gain_max": _positive(), "q_min": _positive(),
+        "cond_max": _ranged("lmi.cond_max"),
+        "gain_max": _ranged("lmi.gain_max"), "q_min": _ranged("lmi.q_min"),
         "solver": declare("string", one_of(("CLARABEL", "SCS")))}),
     target=(Target, {
         "mode": declare("string", one_of(TARGET_MODES)),
-        "k1": _nonnegative(), "v_max": _nonnegative(), "curvature_slope_max": _nonnegative()}),
+        **{k: _ranged(f"target.{k}") for k in ("k1", "v_max", "curvature_slope_max")}}),
     region=(Region, {
         "box_theta": declare("number", above(0, "must be a number > 0"), Rule(
             lambda v: v < math.pi, "must be < pi = 3.141592653589793 (theta must not wrap on "
                                    "the certified region)")),
-        "box_s1": _positive("must be a number > 0"), "box_y1": _positive("must be a number > 0"),
+        "box_s1": _ranged("region.box_s1"), "box_y1": _ranged("region.box_y1"),
         "contains": declare("list", Rule(lambda c: all(
             isinstance(x, tuple) and len(x) == 3 and all(finite_number(e) for e in x) for x in c),
             "must be a list of [theta, s1, y1] points")),
         "tradeoff": declare("string", one_of(TRADEOFFS)),
-        "relax": declare("number", above(0, "must be a number > 0"), at_most(1, "must be in "
-                                                                              "(0, 1]")),
-        "fixed_margin": _positive("must be a number > 0"),
-        "slab_multiplier": _positive("must be a number > 0"),
-        "ellipsoid_multiplier": _nonnegative(),
+        **{k: _ranged(f"region.{k}") for k in ("relax", "fixed_margin", "slab_multiplier",
+                                               "ellipsoid_multiplier")},
         "iterations": _count("region.iterations", 1),
         "sample_points": _count("region.sample_points", 1000)}),
 ), ConfigError)

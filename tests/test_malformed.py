@@ -242,7 +242,7 @@ CASES: list[Case] = [
       r"partition\.edges.*cover \[-pi, pi\]"),
     C("edges-text", "[partition]\nedges = \"all\"\n", r"partition\.edges' = 'all'"),
     C("alpha-negative", "[lmi]\nalpha = -0.1\n", r"lmi\.alpha' = -0\.1"),
-    C("mu-positive", "[lmi]\nmu = 5.0\n", r"lmi\.mu\[0\]' = 5\.0: must be < 0"),
+    C("mu-positive", "[lmi]\nmu = 5.0\n", r"lmi\.mu\[0\]' = 5\.0: must be a number in \[-1e6, 0\)"),
     C("mu-length", "[lmi]\nmu = [-1.0, -1.0]\n", r"lmi\.mu.*list of 5"),
     C("eps-length", "[lmi]\neps = [1.0, 2.0]\n", r"lmi\.eps.*6 numbers"),
     C("eps-zero", "[lmi]\neps = [1.0, 1.0, 0.0, 1.0, 1.0, 1.0]\n", r"lmi\.eps\[2\]' = 0\.0"),
@@ -405,18 +405,18 @@ CASES: list[Case] = [
     W("sharding-unknown", r"simulation\.sharding' = 'all'",
       {"simulation": {"sharding": '"all"'}}),
     W("cpu-devices-zero", r"simulation\.cpu_devices' = 0", {"simulation": {"cpu_devices": "0"}}),
-    W("seed-negative", r"simulation\.seed' = -1: must be an integer >= 0",
+    W("seed-negative", r"simulation\.seed' = -1: must be a seed, an integer in \[0, 4294967295\]",
       {"simulation": {"seed": "-1"}}),
     W("saturation-kinematic", r"simulation\.saturation' = 12\.0: must not be given "
       r"unless level = \"actuator\"", {"simulation": {"saturation": "12.0"}}),
-    W("saturation-inf", r"simulation\.saturation' = inf: must be a positive, finite voltage",
+    W("saturation-inf", r"simulation\.saturation' = inf: must be a voltage in \(0, 10000\] V",
       {"simulation": {"saturation": "inf", "level": '"actuator"'}}),
-    W("k-vel-inf", r"simulation\.k_vel' = inf: must be a positive, finite gain",
+    W("k-vel-inf", r"simulation\.k_vel' = inf: must be a gain in \(0, 1e6\] 1/s",
       {"simulation": {"k_vel": "inf"}}),
     W("k-torque-zero", r"simulation\.k_torque' = 0\.0", {"simulation": {"k_torque": "0.0"}}),
     W("soeanto-k1-nan", r"simulation\.soeanto_k1' = nan", {"simulation": {"soeanto_k1": "nan"}}),
-    W("theta-tol-inf", r"convergence\.theta_tol' = inf: must be a positive, finite "
-      r"tolerance", {"convergence": {"theta_tol": "inf"}}),
+    W("theta-tol-inf", r"convergence\.theta_tol' = inf: must be a tolerance in "
+      r"\(0, 31\.4159\] rad", {"convergence": {"theta_tol": "inf"}}),
     W("pos-tol-zero", r"convergence\.pos_tol' = 0\.0", {"convergence": {"pos_tol": "0.0"}}),
     W("window-long", r"convergence\.window' = 50\.0: must be a number of seconds in \[0, "
       r"t_final", {"convergence": {"window": "50.0"}}),
@@ -508,7 +508,7 @@ CASES: list[Case] = [
     T("eps-length", r"search\.eps' .*must be a list of 6 intervals",
       {"search": {"eps": "[[1.0, 2.0]]"}}),
     T("level-unknown", r"objective\.level' = 'wheel'", {"objective": {"level": '"wheel"'}}),
-    T("t-final-zero", r"objective\.t_final' = 0\.0: must be a number > 0",
+    T("t-final-zero", r"objective\.t_final' = 0\.0: must be a number in \(0, 1e9\] s",
       {"objective": {"t_final": "0.0"}}),
     T("dt-not-dividing", r"objective\.dt' = 0\.03: must give a valid time grid",
       {"objective": {"dt": "0.03"}}),
@@ -568,7 +568,7 @@ CASES += [
     Case("tune-trials-full-width", "tune", 2, r"argument --trials: .*found '２'",
          args=["--trials", "２"]),
     W("seed-2-to-the-64", r"sweep config key 'simulation\.seed' = 18446744073709551616: must "
-      r"be an integer in \[-9223372036854775808, 9223372036854775807\]",
+      r"be a seed, an integer in \[0, 4294967295\] \(32 bits\)",
       {"simulation": {"seed": str(2**64)}}),
     W("integer-of-5000-digits", r"sweep config '.*sweep\.toml' holds a number too long to read",
       {"simulation": {"chunk_size": "1" * 5000}}),
@@ -577,6 +577,129 @@ CASES += [
     W("nested-40-deep", r"sweep config '.*sweep\.toml' nests its tables or lists more than 32 "
       r"levels deep", {"simulation": {"dt": "[" * 40 + "]" * 40}}),
 ]
+
+# Every number has a stated range, checked before any work: sizes (the CPU devices a sweep
+# splits the host into, the tuning's trials and workers), design settings (the decay rate
+# alpha, the multipliers and caps), gains, voltages, rates, times and seeds (32 bits); a
+# searched tune interval lies inside the synthesis key's own range. Numbers are numbers: a
+# string or a boolean is refused wherever a number stands, knots of a profile included. Time
+# grids are consistent: dt_save <= t_final, both multiples of dt.
+TUNE_VT = {"base": {"preset": '"thesis-vt"'}}
+CASES += [
+    W("cpu-devices-1e6", r"sweep config key 'simulation\.cpu_devices' = 1000000: must be "
+      r"\"auto\" or an integer in \[1, 256\] \(CPU devices\)",
+      {"simulation": {"cpu_devices": "1000000"}}),
+    Case("tune-trials-1e9", "tune", 2, r"--trials = 1000000000: must be an integer in "
+         r"\[1, 100,000\]", args=["--trials", "1000000000"]),
+    Case("tune-workers-1e6", "tune", 2, r"--workers = 1000000: must be an integer in "
+         r"\[1, 256\]", args=["--workers", "1000000"]),
+    T("search-alpha-beyond-1", r"tune config key 'search\.alpha' = \[0\.0, 2\.0\]: must lie "
+      r"within \[0, 1\) 1/s \(the allowed range of the synthesis config key lmi\.alpha\)",
+      {"search": {"alpha": "[0.0, 2.0]"}}),
+    T("search-mu-abs-huge", r"search\.mu_abs' = \[1\.0, 10000000\.0\]: must lie within "
+      r"\(0, 1e6\] \(the allowed range of the synthesis config key \|lmi\.mu\|\)",
+      {"search": {"mu_abs": "[1.0, 1e7]"}}),
+    T("search-eps-huge", r"search\.eps\[5\]' = \[1\.0, 1000000000000000\.0\]: must lie within "
+      r"\[1e-12, 1e12\]", {"search": {"eps": "[" + "[1.0, 2.0], " * 5 + "[1.0, 1e15]]"}}),
+    T("search-k1-huge", r"search\.k1' = \[0\.1, 1000\.0\]: must lie within \[0, 100\] 1/s "
+      r"\(the allowed range of the synthesis config key target\.k1\)",
+      {**TUNE_VT, "search": {"k1": "[0.1, 1000.0]"}}),
+    T("search-slab-multiplier-huge", r"search\.slab_multiplier' = \[0\.1, 1000000000\.0\]: must lie "
+      r"within \(0, 1000\]", {**TUNE_VT, "search": {"slab_multiplier": "[0.1, 1e9]"}}),
+    T("objective-seed-2-to-the-32", r"objective\.seed' = 4294967296: must be a seed, an "
+      r"integer in \[0, 4294967295\]", {"objective": {"seed": str(2**32)}}),
+    T("heldout-seed-2-to-the-64", r"heldout\.seed' = 18446744073709551616: must be a seed",
+      {"heldout": {"seed": str(2**64)}}),
+    T("sampler-seed-negative", r"search\.sampler_seed' = -1: must be a seed",
+      {"search": {"sampler_seed": "-1"}}),
+    T("v-limit-1e9", r"objective\.v_limit' = 1000000000\.0: must be a number in \(0, 10000\] V",
+      {"objective": {"v_limit": "1e9"}}),
+    T("w-gain-inf", r"objective\.w_gain' = inf: must be a number in \[0, 1e6\]",
+      {"objective": {"w_gain": "inf"}}),
+    T("backstepping-gain-huge", r"objective\.backstepping_gain' = 1e\+300: must be a number "
+      r"in \(0, 1e\+06\] 1/s or \"alpha/2\"", {"objective": {"backstepping_gain": "1e300"}}),
+    T("learning-rate-1e9", r"refine\.learning_rate' = 1000000000\.0: must be a number in "
+      r"\(0, 1000\]", {"refine": {"learning_rate": "1e9"}}),
+    T("refine-n-ic-1e10", r"refine\.n_ic' = 10000000000: must be <= 1,000,000,000",
+      {"refine": {"n_ic": "10000000000"}}),
+    T("t-final-bool", r"objective\.t_final' = True: must be a finite number",
+      {"objective": {"t_final": "true"}}),
+    T("dt-save-beyond-t-final", r"objective\.dt' = 0\.05: must give a valid time grid with "
+      r"objective\.dt_save = 50\.0 and objective\.t_final = 20\.0",
+      {"objective": {"dt_save": "50.0"}}),
+    C("alpha-2", "[lmi]\nalpha = 2\n", r"config key 'lmi\.alpha' = 2: must be a number in "
+      r"\[0, 1\) 1/s"),
+    C("alpha-1e308", "[lmi]\nalpha = 1e308\n", r"lmi\.alpha' = 1e\+308: must be a number in "
+      r"\[0, 1\) 1/s"),
+    C("alpha-string", "[lmi]\nalpha = \"0.01\"\n", r"lmi\.alpha' = '0\.01': must be a finite "
+      r"number"),
+    C("alpha-bool", "[lmi]\nalpha = true\n", r"lmi\.alpha' = True: must be a finite number"),
+    C("q-min-1e300", "[lmi]\nq_min = 1e300\n", r"lmi\.q_min' = 1e\+300: must be a number in "
+      r"\[1e-6, 1e6\]"),
+    C("cond-max-1e12", "[lmi]\ncond_max = 1e12\n", r"lmi\.cond_max' = 1000000000000\.0: must "
+      r"be a number in \[1, 1e8\]"),
+    C("k-lim-inf", "[lmi]\nk_lim = inf\n", r"lmi\.k_lim' = inf: must be a number in \(0, 1e6\]"),
+    C("y-lim-huge", "[lmi]\nY_lim = [1e300, 1.0, 1.0]\n", r"lmi\.Y_lim\[0\]' = 1e\+300: must "
+      r"be a number in \(0, 1e6\]"),
+    C("mu-huge", "[lmi]\nmu = -1e300\n", r"lmi\.mu\[0\]' = -1e\+300: must be a number in "
+      r"\[-1e6, 0\)"),
+    C("eps-bool", "[lmi]\neps = [1.0, 1.0, true, 1.0, 1.0, 1.0]\n", r"lmi\.eps\[2\]' = True: "
+      r"must be a number in"),
+    C("k1-huge", "[target]\nk1 = 1e9\n", r"target\.k1' = 1000000000\.0: must be a number in "
+      r"\[0, 100\] 1/s"),
+    C("v-max-inf", "[target]\nv_max = inf\n", r"target\.v_max' = inf"),
+    C("fixed-margin-2", "[region]\nfixed_margin = 2.0\n", r"region\.fixed_margin' = 2\.0: "
+      r"must be a number in \(0, 1\]"),
+    C("slab-multiplier-1e9", "[region]\nslab_multiplier = 1e9\n", r"region\.slab_multiplier'"),
+    C("box-y1-1e9", "[region]\nbox_y1 = 1e9\n", r"region\.box_y1' = 1000000000\.0: must be a "
+      r"number in \(0, 1000\] m"),
+    W("dead-zone-inf", r"simulation\.dead_zone' = inf: must be a width in \[0, 10000\] V",
+      {"simulation": {"dead_zone": "inf", "level": '"actuator"'}}),
+    W("current-ki-inf", r"simulation\.current_ki' = inf: must be a gain in \(0, 1e6\] ohm/s",
+      {"simulation": {"current_ki": "inf"}}),
+    W("noise-theta-1e9", r"perturbation\.noise_theta' = 1000000000\.0: must be a standard "
+      r"deviation in \[0, 1000\] rad", {"perturbation": {"noise_theta": "1e9"}}),
+    W("noise-rate-1e12", r"perturbation\.noise_rate' = 1000000000000\.0: must be a rate in "
+      r"\(0, 1e6\] Hz", {"perturbation": {"noise_rate": "1e12"}}),
+    W("torque-limit-inf", r"perturbation\.torque_limit' = inf: must be a torque in "
+      r"\(0, 1000\] N m", {"perturbation": {"torque_limit": "inf"}}),
+    W("perturbation-seed-2-to-the-32", r"perturbation\.seed' = 4294967296: must be a seed, "
+      r"an integer in \[0, 4294967295\] \(32 bits\)", {"perturbation": {"seed": str(2**32)}}),
+    W("chunk-size-2-to-the-40", r"simulation\.chunk_size' = 1099511627776: must be a positive "
+      r"integer <= 1,000,000,000", {"simulation": {"chunk_size": str(2**40)}}),
+    W("profiles-count-1e10", r"profiles\.count' = 10000000000: must be a positive integer "
+      r"<= 1,000,000,000", {"profiles": {"count": "10000000000"}}),
+    W("counts-1e10", r"initial_conditions\.counts\.theta' = 10000000000: must be a positive "
+      r"integer <= 1,000,000,000", {"initial_conditions": {
+          "counts": "{ theta = 10000000000, s1 = 2, y1 = 3 }"}}),
+    W("sobol-2-to-the-50", r"initial_conditions\.n' = 1125899906842624: must be a power of "
+      r"two in \[1, 2\^40\]", {"initial_conditions": {"sampling": '"sobol"', "counts": None,
+                                                       "n": str(2**50)}}),
+    W("t-final-400-digits", r"simulation\.t_final' = 1000+: must be an integer in "
+      r"\[-9223372036854775808, 9223372036854775807\]",
+      {"simulation": {"t_final": "1" + "0" * 400}}),
+    W("t-final-1e10", r"simulation\.t_final' = 10000000000\.0: must be a positive number of "
+      r"seconds <= 1e\+09", {"simulation": {"t_final": "1e10"}}),
+    W("t-final-bool", r"simulation\.t_final' = True: must be a finite number",
+      {"simulation": {"t_final": "true"}}),
+    W("curvatures-strings", r"profiles\.curvatures' = \['0\.1', 0\.2\]: must be a non-empty "
+      r"list of curvatures", {"profiles": {"kind": '"constant"', "curvatures": '["0.1", 0.2]'}}),
+    W("curvatures-bools", r"profiles\.curvatures' = \[True, False\]: must be a non-empty list",
+      {"profiles": {"kind": '"constant"', "curvatures": "[true, false]"}}),
+    W("dt-save-beyond-t-final", r"simulation\.dt_save' = 50\.0: must be an interval <= "
+      r"t_final = 20\.0 \(a multiple of dt that divides t_final\)",
+      {"simulation": {"dt_save": "50.0"}}),
+    M("t-final-not-a-multiple-of-dt", 2, r"--t-final: expected a multiple of the fixed step "
+      r"--dt = 0\.05 s, found 1\.03 s", "--t-final", "1.03"),
+]
+BAD_PROFILES.update({
+    "t-booleans": (json.dumps({"t": [False, True], "c": [0, 0]}),
+                   r"'t' and 'c' must be lists of numbers, found False at t\[0\]"),
+    "c-booleans": (json.dumps({"t": [0, 1], "c": [0, True]}),
+                   r"'t' and 'c' must be lists of numbers, found True at c\[1\]"),
+    "t-numbers-as-strings": (json.dumps({"t": [0, "1"], "c": [0, 0]}),
+                             r"'t' and 'c' must be lists of numbers, found '1' at t\[1\]"),
+})
 BAD_ARTIFACTS.update({
     "nested-1e5-deep": (DEEP, r"controller artifact '.*art\.json' nests its tables or lists "
                               r"too deeply"),
