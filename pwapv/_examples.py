@@ -14,6 +14,7 @@ from importlib import resources
 from pathlib import Path
 
 from pwapv_contract._io import parse_text
+from pwapv_contract._lock import write_atomic
 
 from ._errors import InputError
 from ._outputs import check_output_file
@@ -111,7 +112,7 @@ def write_example(name: str, folder: str | os.PathLike = ".", *, force: bool = F
     for path, _ in plan:
         check_output_file(path, force=force, option="example write")
     for path, body in plan:
-        path.write_text(body, encoding="utf-8")
+        write_atomic(path, body)  # whole or not at all
     return [path for path, _ in plan]
 
 

@@ -28,7 +28,7 @@ from matplotlib.figure import Figure
 import pwapv_jax as pj
 import synthesis
 from pwapv_contract import save_artifact, save_every, thesis
-from pwapv_contract._lock import hold_output
+from pwapv_contract._lock import atomic_output, hold_output, write_atomic
 
 from ._console import Progress, verbosity_of
 
@@ -499,7 +499,8 @@ def render_report(rep: Reproduction, figures: list[str]) -> str:
 
 def _save(fig: Figure, out: Path, name: str, figures: list[str]) -> None:
     fig.tight_layout()
-    fig.savefig(out / name, dpi=110)
+    with atomic_output(out / name) as tmp:  # a figure whole or not at all
+        fig.savefig(tmp, dpi=110, format="png")
     figures.append(name)
 
 
@@ -734,7 +735,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
         rep = reproduce(out, stage=bar.stage, status=bar.status)
         bar.stage("figures and report")
         figures = write_figures(out, rep)
-        (out / "report.md").write_text(render_report(rep, figures))
+        write_atomic(out / "report.md", render_report(rep, figures))
     print(f"pwapv reproduce: wrote {out / 'report.md'} and {len(figures)} figures in "
           f"{rep.elapsed_s:.0f} s")
     return 0

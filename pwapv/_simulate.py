@@ -126,6 +126,19 @@ def _positive(option: str, value, what: str, allow_none: bool = False) -> float 
     return v
 
 
+def _check_fixed_step(t_final: float, dt: float, dt_save: float, max_steps: int) -> None:
+    """The time grid of a fixed-step integrator: --dt [s] divides --dt-save and --t-final
+    [s], and gives at most `max_steps` steps. **Raises:** `InputError` naming the option."""
+    if divides(dt, dt_save) is None:  # checked here too, so that it fails before loading
+        raise InputError(f"--dt: expected a fixed step that divides --dt-save = "
+                         f"{dt_save:g} s, found {dt:g} s")
+    check_steps(t_final / dt, f"--t-final {t_final:g} s / --dt {dt:g} s", max_steps,
+                hint="raise --dt or shorten --t-final")
+    if divides(dt, t_final) is None:  # else the last step would overshoot t_final
+        raise InputError(f"--t-final: expected a multiple of the fixed step --dt = {dt:g} s, "
+                         f"found {t_final:g} s")
+
+
 def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> SimulateRequest:
     """Every option of `args` checked, before anything slow, so that a typo fails at once.
 
@@ -148,14 +161,7 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
                  f"{dt_save:g} s = {samples:.3g} output samples", max_memory,
                  hint="raise --dt-save or shorten --t-final")
     if (getattr(args, "integrator", None) or "tsit5") != "tsit5":
-        if divides(dt, dt_save) is None:  # checked here too, so that it fails before loading
-            raise InputError(f"--dt: expected a fixed step that divides --dt-save = "
-                             f"{dt_save:g} s, found {dt:g} s")
-        check_steps(t_final / dt, f"--t-final {t_final:g} s / --dt {dt:g} s", max_steps,
-                    hint="raise --dt or shorten --t-final")
-        if divides(dt, t_final) is None:  # else the last step would overshoot t_final
-            raise InputError(f"--t-final: expected a multiple of the fixed step --dt = {dt:g} s, "
-                             f"found {t_final:g} s")
+        _check_fixed_step(t_final, dt, dt_save, max_steps)
     saturation = _positive("--saturation", getattr(args, "saturation", None), "voltage [V]",
                            allow_none=True)
     if saturation is not None and level != "actuator":

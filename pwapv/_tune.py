@@ -22,9 +22,10 @@ import sys
 import time
 from pathlib import Path
 
+from pwapv_contract import read_file
 from pwapv_contract._lock import hold_output
 
-from ._console import verbosity_of
+from ._console import note, verbosity_of
 from ._errors import EXIT_FAILURE
 from ._outputs import check_study_folder
 from ._tune_config import (
@@ -74,10 +75,30 @@ from ._tune_study import (
 )
 
 
+def _defaults_note(args: argparse.Namespace, cfg: TuneConfig) -> None:
+    """A note naming the study's size when the config leaves sections out (an empty config
+    is a whole study on the defaults: hours of work, said before it starts)."""
+    given = read_file(args.config, "tune config", TuneConfigError, fmt="toml")
+    missing = [name for name in SCHEMA.sections if name not in given]
+    if not missing:
+        return
+    what = ("is empty: every key takes its default" if not given else
+            "has no " + ", ".join(f"[{m}]" for m in missing) + ": their keys take their "
+            "defaults")
+    base = (f"base.preset = '{cfg.base_preset}'" if cfg.base_preset is not None
+            else f"base.config = '{cfg.base_config}'")
+    note(args, "tune", f"tune config '{args.config}' {what} ({base}; each trial evaluates "
+                       f"{cfg.search.n_ic} initial conditions x {cfg.search.n_profiles} "
+                       f"profiles over t_final = {cfg.t_final:g} s at dt = {cfg.dt:g} s; the "
+                       f"verdict {cfg.heldout_sets} held-out sets of {cfg.heldout.n_ic} x "
+                       f"{cfg.heldout.n_profiles}; --trials {args.trials})")
+
+
 def run_tune(args: argparse.Namespace) -> int:
     """Handler of `pwapv tune CONFIG --trials N --workers W --out FOLDER`."""
     check_run_counts(args.trials, args.workers)
     cfg = _checked_run(args.config, args.trials, args.workers)  # before the folder exists
+    _defaults_note(args, cfg)
     t0 = time.perf_counter()
     folder = check_study_folder(args.out)
     folder.mkdir(parents=True, exist_ok=True)

@@ -215,7 +215,8 @@ def plot_history(rows: list[dict], path: Path) -> None:
     ax.set_ylabel("score")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_output(path) as tmp:  # a figure whole or not at all
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
 
 
@@ -244,7 +245,8 @@ def plot_importance(study, path: Path) -> tuple[dict, str | None]:
         ax.text(0.5, 0.5, f"importance not available: {error}", ha="center", va="center",
                 wrap=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_output(path) as tmp:  # a figure whole or not at all
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
     return imp, error
 

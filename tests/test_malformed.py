@@ -604,8 +604,8 @@ CASES += [
     T("search-k1-huge", r"search\.k1' = \[0\.1, 1000\.0\]: must lie within \[0, 100\] 1/s "
       r"\(the allowed range of the synthesis config key target\.k1\)",
       {**TUNE_VT, "search": {"k1": "[0.1, 1000.0]"}}),
-    T("search-slab-multiplier-huge", r"search\.slab_multiplier' = \[0\.1, 1000000000\.0\]: must lie "
-      r"within \(0, 1000\]", {**TUNE_VT, "search": {"slab_multiplier": "[0.1, 1e9]"}}),
+    T("search-slab-multiplier-huge", r"search\.slab_multiplier' = \[0\.1, 1000000000\.0\]: "
+      r"must lie within \(0, 1000\]", {**TUNE_VT, "search": {"slab_multiplier": "[0.1, 1e9]"}}),
     T("objective-seed-2-to-the-32", r"objective\.seed' = 4294967296: must be a seed, an "
       r"integer in \[0, 4294967295\]", {"objective": {"seed": str(2**32)}}),
     T("heldout-seed-2-to-the-64", r"heldout\.seed' = 18446744073709551616: must be a seed",
@@ -1005,3 +1005,70 @@ def test_the_limits_are_documented():
         text = sub[name].format_help()
         assert "--max-memory GB" in text, name
         assert ("--max-steps N" in text) == (name != "synthesize"), name
+
+
+# ---- nothing half-written: a command that fails after its work leaves no output -----------
+def _nan(x):
+    return [_nan(v) for v in x] if isinstance(x, list) else math.nan
+
+
+def _solved_then(failure: str):
+    """A stand-in for `synthesis.Synthesizer` whose `run` has solved, then fails as `failure`
+    says: the solver's result raises, the artifact it returns is invalid (NaN gains), or the
+    write itself fails when the temporary file is renamed into place."""
+    artifact = json.loads(CONTROLLER.read_text())
+
+    class Solved:
+        def __init__(self, cfg):
+            self.cfg = cfg
+
+        def run(self):
+            if failure == "raises":
+                raise ArithmeticError("the solver overflowed after 12 iterations")
+            if failure == "invalid":
+                artifact["decision"]["Y"] = _nan(artifact["decision"]["Y"])
+            return artifact
+    return Solved
+
+
+@pytest.mark.parametrize("failure", ["raises", "invalid", "rename"])
+def test_synthesize_failing_after_the_solve_leaves_no_file(failure, tmp_path, capsys,
+                                                           monkeypatch):
+    import synthesis
+
+    monkeypatch.setattr(synthesis, "Synthesizer", _solved_then(failure))
+    if failure == "rename":
+        def full_disk(self, target):
+            raise OSError(28, "No space left on device")
+        monkeypatch.setattr(Path, "replace", full_disk)
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text("[lmi]\nalpha = 0.5\n")
+    code = main(["synthesize", str(cfg), "--out", str(tmp_path / "c.json")])
+    err = capsys.readouterr().err
+    assert code in (1, 2), err
+    assert "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cfg.toml"]  # no c.json, .tmp, lock
+
+
+def test_an_empty_tune_config_runs_on_its_defaults_and_says_so(tmp_path, capsys,
+                                                               monkeypatch):
+    """An empty tune config is checked in a second and runs the defaults, with a note that
+    names them; the study stops where the work would start (as if interrupted)."""
+    import time
+
+    from pwapv import _tune
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(_tune, "run_study", interrupted)
+    (tmp_path / "tune.toml").write_text("")
+    t0 = time.perf_counter()
+    code = main(["tune", str(tmp_path / "tune.toml"), "--out", str(tmp_path / "study")])
+    assert time.perf_counter() - t0 < 30
+    assert code == 130
+    notes = [ln for ln in capsys.readouterr().err.splitlines() if ": note: " in ln]
+    assert len(notes) == 1, notes
+    assert re.search(r"tune config '.*tune\.toml' is empty: every key takes its default "
+                     r"\(base\.preset = 'thesis-robust'.*64 initial conditions x 16 profiles",
+                     notes[0]), notes
