@@ -30,6 +30,7 @@ from ._check import trusted_certificate
 from ._console import note, VERBOSE, verbosity_of, warn
 from ._errors import InputError, NotCertified, SolverFailure
 from ._outputs import check_output_file, claim_output_file
+from ._sweep_config import MAX_GAIN, MAX_VOLTAGE
 
 
 _PI_TERM = re.compile(r"^([+-]?)(\d+(?:\.\d*)?|\.\d+)?\*?pi(?:/(\d+(?:\.\d*)?))?$")
@@ -114,7 +115,8 @@ class SimulateRequest:
     motor_law: str = "thesis"
 
 
-def _positive(option: str, value, what: str, allow_none: bool = False) -> float | None:
+def _positive(option: str, value, what: str, allow_none: bool = False,
+              high: float | None = None) -> float | None:
     if value is None and allow_none:
         return None
     try:
@@ -123,6 +125,9 @@ def _positive(option: str, value, what: str, allow_none: bool = False) -> float 
         v = float("nan")
     if not (math.isfinite(v) and v > 0):
         raise InputError(f"{option}: expected a positive, finite {what}, found {value}")
+    if high is not None and v > high:  # the sweep config's stated range of the same key
+        raise InputError(f"{option}: expected a positive, finite {what} <= {high:g}, found "
+                         f"{value}")
     return v
 
 
@@ -163,14 +168,15 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
     if (getattr(args, "integrator", None) or "tsit5") != "tsit5":
         _check_fixed_step(t_final, dt, dt_save, max_steps)
     saturation = _positive("--saturation", getattr(args, "saturation", None), "voltage [V]",
-                           allow_none=True)
+                           allow_none=True, high=MAX_VOLTAGE)
     if saturation is not None and level != "actuator":
         warn(f"--saturation only acts at the actuator level; level '{level}' ignores it")
         saturation = None
     dead_zone = getattr(args, "dead_zone", None)
     if dead_zone is not None:
-        if not (math.isfinite(dead_zone) and dead_zone >= 0):
-            raise InputError(f"--dead-zone: expected a width >= 0 V, found {dead_zone}")
+        if not (math.isfinite(dead_zone) and 0 <= dead_zone <= MAX_VOLTAGE):
+            raise InputError(f"--dead-zone: expected a width in [0, {MAX_VOLTAGE:g}] V, found "
+                             f"{dead_zone}")
         if level != "actuator":
             raise InputError(f"--dead-zone: acts on the voltages: expected --level actuator, "
                              f"found {level!r}")
@@ -188,7 +194,8 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
                              f"expected --integrator tsit5, rk4 or dopri8, found exp-motor "
                              f"(it predicts clips for the law (5.31) only)")
     gains = {key: _positive(f"--{key.replace('_', '-')}", getattr(args, key, None),
-                            "gain [1/s]", allow_none=True) for key in ("k_vel", "k_torque")}
+                            "gain [1/s]", allow_none=True, high=MAX_GAIN)
+             for key in ("k_vel", "k_torque")}
     out = check_output_file(args.out, force=getattr(args, "force", False), suffix=".npz")
     return SimulateRequest(level=level, x0=x0, t_final=t_final, dt=dt, dt_save=dt_save,
                            integrator=integrator,

@@ -33,6 +33,7 @@ from pwapv_contract import (
     Rule,
     Schema,
     SEED,
+    SEED_MAX,
     state_bound,
     state_bound_text,
     thesis,
@@ -275,6 +276,9 @@ def _validate(cfg: TuneConfig) -> None:
     if (cfg.base_preset is None) == (cfg.base_config is None):
         _fail("base.preset", cfg.base_preset, "give exactly one of base.preset and base.config")
     seeds = range(cfg.heldout.seed, cfg.heldout.seed + cfg.heldout_sets)
+    if seeds.stop - 1 > SEED_MAX:
+        _fail("heldout.seed", cfg.heldout.seed, f"must leave the held-out sets' seeds "
+              f"heldout.seed + k (k < heldout.sets = {cfg.heldout_sets}) <= {SEED_MAX} (32 bits)")
     if cfg.search.seed in seeds:
         _fail("heldout.seed", cfg.heldout.seed,
               f"the held-out sets use seeds {seeds.start}..{seeds.stop - 1} (heldout.seed + k "

@@ -610,6 +610,9 @@ CASES += [
       r"integer in \[0, 4294967295\]", {"objective": {"seed": str(2**32)}}),
     T("heldout-seed-2-to-the-64", r"heldout\.seed' = 18446744073709551616: must be a seed",
       {"heldout": {"seed": str(2**64)}}),
+    T("heldout-seeds-beyond-32-bits", r"heldout\.seed' = 4294967290: must leave the held-out "
+      r"sets' seeds heldout\.seed \+ k \(k < heldout\.sets = 8\) <= 4294967295",
+      {"heldout": {"seed": "4294967290"}}),
     T("sampler-seed-negative", r"search\.sampler_seed' = -1: must be a seed",
       {"search": {"sampler_seed": "-1"}}),
     T("v-limit-1e9", r"objective\.v_limit' = 1000000000\.0: must be a number in \(0, 10000\] V",
@@ -689,6 +692,12 @@ CASES += [
     W("dt-save-beyond-t-final", r"simulation\.dt_save' = 50\.0: must be an interval <= "
       r"t_final = 20\.0 \(a multiple of dt that divides t_final\)",
       {"simulation": {"dt_save": "50.0"}}),
+    M("saturation-1e300", 2, r"--saturation: expected a positive, finite voltage \[V\] <= "
+      r"10000, found 1e\+300", "--level", "actuator", "--x0", "0,0,0", "--saturation", "1e300"),
+    M("dead-zone-1e300", 2, r"--dead-zone: expected a width in \[0, 10000\] V, found 1e\+300",
+      "--level", "actuator", "--x0", "0,0,0", "--dead-zone", "1e300"),
+    M("k-vel-1e300", 2, r"--k-vel: expected a positive, finite gain \[1/s\] <= 1e\+06, found "
+      r"1e\+300", "--k-vel", "1e300"),
     M("t-final-not-a-multiple-of-dt", 2, r"--t-final: expected a multiple of the fixed step "
       r"--dt = 0\.05 s, found 1\.03 s", "--t-final", "1.03"),
 ]
@@ -1072,3 +1081,24 @@ def test_an_empty_tune_config_runs_on_its_defaults_and_says_so(tmp_path, capsys,
     assert re.search(r"tune config '.*tune\.toml' is empty: every key takes its default "
                      r"\(base\.preset = 'thesis-robust'.*64 initial conditions x 16 profiles",
                      notes[0]), notes
+
+
+@pytest.mark.parametrize("writer", ["reproduce", "tune-history"])
+def test_a_figure_that_fails_half_way_leaves_no_file(writer, tmp_path, monkeypatch):
+    """A figure whose write fails after its first bytes (a full disk, an interrupt) leaves
+    neither the figure nor its temporary file."""
+    from matplotlib.figure import Figure
+
+    from pwapv import _reproduce, _tune_report
+
+    def half_written(self, path, **kwargs):
+        Path(path).write_bytes(b"\x89PNG half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", half_written)
+    with pytest.raises(OSError, match="No space left"):
+        if writer == "reproduce":
+            _reproduce._save(Figure(), tmp_path, "fig.png", [])
+        else:
+            _tune_report.plot_history([{"trial": 0, "score": 1.0}], tmp_path / "fig.png")
+    assert list(tmp_path.iterdir()) == []
