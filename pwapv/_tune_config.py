@@ -214,7 +214,8 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
         "include_s1": declare("bool"),
         "backstepping_gain": declare(("number", "string"), Rule(
             lambda g: g == "alpha/2" or (finite_number(g) and 0 < g <= MAX_GAIN),
-            f'must be a number in (0, {MAX_GAIN:g}] 1/s or "alpha/2"')),
+            f'must be a number in {interval_text(0, MAX_GAIN, "1/s", low_open=True)} or '
+            '"alpha/2"')),
         **{f"{axis}_range": _range(axis) for axis in ("theta", "s1", "y1")},
         "chunk_size": _count(1, "chunk_size", at_most(MAX_COUNT)),
         "dtype": declare("string", one_of(pj.DTYPES)),

@@ -267,7 +267,7 @@ BASE = """
 """
 BAD = [
     ("kinematic", "noise_theta = -0.1\nnoise_rate = 10.0",
-     r"'perturbation.noise_theta' = -0.1: must be a standard deviation >= 0 \[rad\]"),
+     r"'perturbation.noise_theta' = -0.1: must be a standard deviation in \[0, 1000\] rad"),
     ("kinematic", "noise_theta = 0.1", r"'perturbation.noise_theta' = 0.1: needs "
                                        r"perturbation.noise_rate"),
     ("kinematic", "noise_u = 0.01\nnoise_rate = 10.0", r"'perturbation.noise_u' = 0.01: must "
@@ -278,7 +278,7 @@ BAD = [
      r"must be a rate whose period 1/noise_rate = 0.0333333 s is a multiple of "
      r"simulation.dt = 0.01"),
     ("dynamic", "control_rate = 0.0", r"'perturbation.control_rate' = 0.0: must be a "
-                                      r"positive, finite rate \[Hz\]"),
+                                      r"rate in \(0, 1e6\] Hz"),
     ("dynamic", "control_rate = 5.0", r"'perturbation.control_rate' = 5.0: must be a rate "
      r"whose period 1/control_rate = 0.2 s divides simulation.dt_save = 0.5"),
     ("dynamic", "speed_min = 0.05", r"'perturbation.speed_min' = 0.05: needs perturbation."

@@ -620,7 +620,7 @@ CASES += [
     T("w-gain-inf", r"objective\.w_gain' = inf: must be a number in \[0, 1e6\]",
       {"objective": {"w_gain": "inf"}}),
     T("backstepping-gain-huge", r"objective\.backstepping_gain' = 1e\+300: must be a number "
-      r"in \(0, 1e\+06\] 1/s or \"alpha/2\"", {"objective": {"backstepping_gain": "1e300"}}),
+      r"in \(0, 1e6\] 1/s or \"alpha/2\"", {"objective": {"backstepping_gain": "1e300"}}),
     T("learning-rate-1e9", r"refine\.learning_rate' = 1000000000\.0: must be a number in "
       r"\(0, 1000\]", {"refine": {"learning_rate": "1e9"}}),
     T("refine-n-ic-1e10", r"refine\.n_ic' = 10000000000: must be <= 1,000,000,000",

@@ -260,7 +260,7 @@ def _sweep_config(simulation: dict, perturbation: dict | None = None):
     ({"current_ki": 50.0}, None,
      r"key 'simulation.current_ki' = 50.0: must not be given unless motor_law"),
     ({"motor_law": "current-loop", "current_kp": -1.0}, None,
-     r"key 'simulation.current_kp' = -1.0: must be a gain >= 0"),
+     r"key 'simulation.current_kp' = -1.0: must be a gain in \[0, 1e6\] ohm"),
     ({"motor_law": "current-loop", "level": "dynamic"}, None,
      r"key 'simulation.motor_law' = 'current-loop': must be \"thesis\" unless level"),
     ({"motor_law": "current-loop", "integrator": "exp-motor", "saturation": 12.0}, None,

@@ -222,7 +222,7 @@ BAD = [
                                         r"names no sweep config section"),
     ({"levels": [20.0]}, r"axis\[0\]\.levels' = \[20\.0\]: must be a list of at least 2"),
     ({"levels": ["off", -3.0]}, r"axis 'sat' level -3: .*simulation\.saturation' = -3\.0: "
-                                r"must be a positive, finite voltage"),
+                                r"must be a voltage in \(0, 10000\] V"),
     ({"levels": ["none", 3.0]}, r"axis 'sat' level none: sweep config key "
                                 r"'simulation\.saturation' = 'none': must be a finite number"),
     ({"name": "a b"}, r"axis\[0\]\.name' = 'a b': must be a name"),

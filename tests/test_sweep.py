@@ -247,9 +247,9 @@ def test_command_errors(setup, capsys):
     (("dt = 0.05", "dt = 0.05\ndead_zone = 0.5"),
      r"dead_zone' = 0.5: must not be given unless level = \"actuator\""),
     (("seed = 3", "seed = 3\ncpu_devices = 0"),
-     r"simulation\.cpu_devices' = 0: must be \"auto\" or a positive integer"),
+     r"simulation\.cpu_devices' = 0: must be \"auto\" or an integer in \[1, 256\]"),
     (("seed = 3", "seed = 3\ncpu_devices = \"all\""),
-     r"simulation\.cpu_devices' = 'all': must be \"auto\" or a positive integer"),
+     r"simulation\.cpu_devices' = 'all': must be \"auto\" or an integer in \[1, 256\]"),
     (("seed = 3", "seed = 3\ncpu_devices = 2.0"),
      r"simulation\.cpu_devices' = 2.0: must be a string or an integer"),
     (("[profiles]", "[profile]"), r"section '\[profile\]' is unknown; did you mean '\[profiles\]'"),
@@ -299,7 +299,7 @@ def test_saturated_example_builds_with_exp_motor(setup):
     assert (cfg.simulation["integrator"], cfg.simulation["dt"]) == ("exp-motor", 0.01)
     problem = pj.build_problem(cfg, art)
     assert problem.settings.method == "exp-motor" and problem.loop.saturate
-    with pytest.raises(ValueError, match=r"dead_zone' = -1.0: must be a width >= 0 V"):
+    with pytest.raises(ValueError, match=r"dead_zone' = -1.0: must be a width in \[0, 10000\] V"):
         pwapv.SweepConfig.from_dict({**_raw(cfg), "simulation": {**cfg.simulation,
                                                                "dead_zone": -1.0}})
 

@@ -212,8 +212,9 @@ def test_infeasible_request_is_an_outcome_not_a_traceback():
     # A region that must hold |theta| = 3 with a box of 2.9 cannot be valid: the config rejects it.
     with pytest.raises(synthesis.ConfigError, match=r"region\.contains\[0\]"):
         synthesis.preset("thesis-vt").replace(box_theta=2.9)
-    # alpha far too large: no certificate; reported in the artifact, not raised.
-    cfg = synthesis.preset("thesis-vt").replace(alpha=5.0, grid_points=3, iterations=2,
+    # alpha far too large (0.9 1/s, 45 times the design's): no certificate; reported in the
+    # artifact, not raised.
+    cfg = synthesis.preset("thesis-vt").replace(alpha=0.9, grid_points=3, iterations=2,
                                                  sample_points=5000)
     art = synthesis.synthesize(cfg)
     assert art["certificate"]["certified"] is False
