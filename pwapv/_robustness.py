@@ -37,6 +37,9 @@ from ._errors import InputError
 # A level that leaves the axis's key unset in the base sweep (e.g. no voltage clip at all).
 OFF = "off"
 BASELINES = ("soeanto",)
+# A study's size at most: every level of every axis is one sweep per controller.
+MAX_LEVELS = 100
+MAX_AXES = 100
 DEFAULT_THRESHOLD = 0.9
 V_CLAIM = _thesis.V_CLAIM  # the thesis's |V| < 20 V claim [V]
 
@@ -143,6 +146,10 @@ def _parse_axis(i: int, raw: Any, names: set) -> Axis:
     if not isinstance(levels, list) or len(levels) < 2:
         raise _fail(f"{where}.levels", levels, "must be a list of at least 2 levels, the "
                                                "nominal one first")
+    if len(levels) > MAX_LEVELS:  # each level is a sweep of its own, checked before any runs
+        raise RobustnessConfigError(f"robustness config key '{where}.levels' holds "
+                                    f"{len(levels)} levels: must be a list of 2 to "
+                                    f"{MAX_LEVELS} levels")
     if len({json.dumps(v) for v in levels}) != len(levels):
         raise _fail(f"{where}.levels", levels, "must not repeat a level")
     return Axis(name, raw["key"], tuple(levels))
@@ -186,6 +193,9 @@ def parse_study(data: Any, folder: Path = Path(".")) -> Study:
     raw_axes = data.get("axis")
     if not isinstance(raw_axes, list) or not raw_axes:
         raise _fail("axis", raw_axes, "must be one or more [[axis]] tables")
+    if len(raw_axes) > MAX_AXES:
+        raise RobustnessConfigError(f"robustness config key 'axis' holds {len(raw_axes)} "
+                                    f"[[axis]] tables: must be 1 to {MAX_AXES}")
     axes: list[Axis] = []
     for i, raw in enumerate(raw_axes):
         axes.append(_parse_axis(i, raw, {a.name for a in axes}))

@@ -701,6 +701,23 @@ CASES += [
     M("t-final-not-a-multiple-of-dt", 2, r"--t-final: expected a multiple of the fixed step "
       r"--dt = 0\.05 s, found 1\.03 s", "--t-final", "1.03"),
 ]
+
+
+def R(cid, match, axes):  # noqa: N802 - a robustness study over the default sweep config
+    base = "".join(f"[base.{sec}]\n" + "".join(f"{k} = {v}\n" for k, v in keys.items())
+                   for sec, keys in SWEEP.items())
+    text = base + "".join(f'[[axis]]\nname = "a{i}"\nkey = "simulation.saturation"\n'
+                          f"levels = {levels}\n" for i, levels in enumerate(axes))
+    return Case(f"robustness-{cid}", "robustness", 2, match, files={"r.toml": text},
+                args=["@tmp/r.toml", "--controller", str(CONTROLLER), "--out", "@tmp/study"])
+
+
+CASES += [
+    R("levels-1e4", r"robustness config key 'axis\[0\]\.levels' holds 10000 levels: must be "
+      r"a list of 2 to 100 levels", [json.dumps(["off", *range(1, 10000)])]),
+    R("axes-1000", r"robustness config key 'axis' holds 1000 \[\[axis\]\] tables: must be 1 "
+      r"to 100", ['["off", 1.0]'] * 1000),
+]
 BAD_PROFILES.update({
     "t-booleans": (json.dumps({"t": [False, True], "c": [0, 0]}),
                    r"'t' and 'c' must be lists of numbers, found False at t\[0\]"),
