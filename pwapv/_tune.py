@@ -6,7 +6,7 @@ This module is the command (`run_tune`); the work is in one module per job:
 - `pwapv._tune_objective`: one trial, an SDP re-solved and its closed loop measured
   (`Objective`);
 - `pwapv._tune_study`: the Optuna study, its journal, locks and worker processes, resume
-  (`run_study`);
+  (`run_study`); `pwapv._tune_shared`: a study in a database, shared across hosts;
 - `pwapv._tune_heldout`: the best trial against the thesis's parameters on K independent
   held-out sets, as paired differences (`compare_heldout`);
 - `pwapv._tune_report`: report.md, trials.csv, the plots and summary.json (`write_outputs`).
@@ -65,6 +65,7 @@ from ._tune_study import (
     _finished,
     _STATE,
     check_resume_config as check_resume_config,
+    interrupted as interrupted,
     run_study as run_study,
     STUDY_NAME as STUDY_NAME,
     trial_rows as trial_rows,
@@ -86,8 +87,7 @@ def run_tune(args: argparse.Namespace) -> int:
     done = _finished(study)
     if done < args.trials:
         errors = [t.user_attrs.get("failure") for t in study.get_trials(deepcopy=False)
-                  if t.state == _STATE.FAIL and not str(t.user_attrs.get("failure", ""))
-                  .startswith("interrupted")]
+                  if t.state == _STATE.FAIL and not interrupted(t)]
         print(f"pwapv tune: error: stopped with {done} of {args.trials} trials complete: "
               f"{len(errors)} trials raised an error, the last: {errors[-1] if errors else '?'}",
               file=sys.stderr)

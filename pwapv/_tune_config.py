@@ -107,6 +107,35 @@ class TuneConfig:
     refine_n_ic: int = 16
     refine_t_final: float = 60.0
     refine_lyapunov_samples: int = 1_000_000
+    # Where the study lives: None = the journal file in the --out folder (one host); an
+    # Optuna database URL (postgresql://..., sqlite:///...) = shared by runs on any host.
+    storage: str | None = None
+    grace_period: int = 60  # s without a heartbeat after which a database trial is dead
+
+
+STORAGE_DRIVERS = ("postgresql", "postgresql+psycopg2", "postgresql+psycopg", "sqlite")
+
+
+def storage_url_problem(url: str) -> str | None:
+    """Why `url` is not a database URL `pwapv tune` can share a study through (None: fine)."""
+    import sqlalchemy
+
+    try:
+        u = sqlalchemy.engine.make_url(url)
+    except Exception:  # sqlalchemy's ArgumentError, or a bad port number
+        return "is not a database URL"
+    if u.drivername not in STORAGE_DRIVERS:
+        return f"has the database driver {u.drivername!r}; allowed: {', '.join(STORAGE_DRIVERS)}"
+    if u.drivername == "sqlite":
+        return (None if u.database and u.database != ":memory:"
+                else "needs a database file (sqlite:///path/to/study.db)")
+    if not u.database:
+        return "needs a database name (postgresql://user@host:port/database)"
+    return None
+
+
+_STORAGE_TEXT = ("must be an Optuna database URL, postgresql://user@host:port/database or "
+                 "sqlite:///path/to/study.db")
 
 
 def _is_interval(v) -> bool:
@@ -195,6 +224,13 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
         "sets": _count(MIN_HELDOUT_SETS, "heldout_sets", at_most(TUNE_CAPS["heldout.sets"]),
                        text=f"must be an integer >= {MIN_HELDOUT_SETS} (independent held-out "
                             "sets of the paired comparison)")},
+    "study": {
+        "storage": declare("string", Rule(lambda v: storage_url_problem(v) is None,
+                                          _STORAGE_TEXT), field="storage",
+                           doc="where the study lives, shared by runs on any host (default: "
+                               "the journal file in the --out folder)"),
+        "grace_period": _count(2, "grace_period", at_most(86_400),
+                               text="must be an integer >= 2 [s]")},
     "refine": {
         "steps": _count(0, "refine_steps", at_most(TUNE_CAPS["refine.steps"])),
         "learning_rate": declare("number", _POSITIVE, field="refine_learning_rate"),

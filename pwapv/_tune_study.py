@@ -1,9 +1,10 @@
-"""Running a `pwapv tune` study: the Optuna journal, its locks, the workers, resume.
+"""Running a `pwapv tune` study: its Optuna storage, its locks, the workers, resume.
 
 Parallel workers are separate processes (spawned, never forked: a fork after a Clarabel solve
-hangs) sharing one Optuna journal file, which is also what an interrupted study resumes from
-(`run_study`). A resume is refused when the config differs from the study's own
-(`check_resume_config`).
+hangs) sharing one Optuna storage, which is also what an interrupted study resumes from
+(`run_study`): by default a journal file in the --out folder (one host), or the database of
+`[study] storage`, shared by runs on any host (`pwapv._tune_shared`). A resume is refused when
+the config differs from the study's own (`check_resume_config`).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pwapv_contract import (
 )
 from pwapv_contract._lock import hold_output, write_atomic
 
+from . import _tune_shared as _shared
 from ._console import optuna_log_level, Progress
 from ._errors import CommandFailure
 from ._outputs import check_study_folder
@@ -66,7 +68,10 @@ class _FlockLock:
             os.close(fd)  # closing drops the flock
 
 
-def _storage(folder: Path):
+def _storage(folder: Path, url: str | None = None):
+    """The study's storage: the database at `url`, or the journal file in `folder`."""
+    if url is not None:
+        return _shared.database_storage(url)
     journal = folder / "journal.log"
     try:
         import fcntl  # noqa: F401
@@ -93,14 +98,17 @@ def _failed_since(study, first: int) -> int:
                for t in study.get_trials(deepcopy=False))
 
 
-def worker_seed(sampler_seed: int, worker: int, n_existing: int) -> int:
+def worker_seed(sampler_seed: int, worker: int, n_existing: int, run: int | None = None) -> int:
     """The sampler seed of worker `worker` in a run that finds `n_existing` trials.
 
     A resumed study gets seeds no earlier run used (a seeded TPE sampler draws the same
     startup parameters from the same seed, so reusing it repeats earlier trials), and a
-    rerun of the same study from the same state gets the same seeds.
+    rerun of the same study from the same state gets the same seeds. `run`: the run's number
+    in a database study (runs on several hosts may start from the same state), None for a
+    journal.
     """
-    return int(np.random.SeedSequence([sampler_seed, worker, n_existing]).generate_state(1)[0])
+    entropy = [sampler_seed, worker, n_existing] + ([] if run is None else [run])
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
 def _stop_with_parent(parent_pid: int) -> None:
@@ -140,8 +148,20 @@ def _reserve(study, folder: Path, n_trials: int):
     """Ask for a trial if fewer than `n_trials` are COMPLETE or RUNNING, else None.
 
     Counting and asking happen under the study's slot lock, so that workers never start
-    more trials than are missing (else `--trials 12` with 2 workers finishes 13).
+    more trials than are missing (else `--trials 12` with 2 workers finishes 13). A database
+    study's lock is the database's own (`pwapv._tune_shared.slot_lock`), and its trials whose
+    worker died (no heartbeat for the grace period) are marked FAIL first.
     """
+    if isinstance(folder, _shared.Shared):
+        with folder.lock():
+            optuna.storages.fail_stale_trials(study)
+            busy = sum(t.state in (_STATE.COMPLETE, _STATE.RUNNING)
+                       for t in study.get_trials(deepcopy=False))
+            if busy >= n_trials:
+                return None
+            trial = study.ask()
+            study._storage.record_heartbeat(trial._trial_id)  # stale from now on if killed
+            return trial
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not POSIX: one worker at a time is exact
@@ -173,34 +193,49 @@ def _worker(config_path: str, folder: str, n_trials: int, seed: int,
     optuna.logging.set_verbosity(optuna_log_level(verbosity))
     cfg = load_tune_config(config_path)
     objective = Objective(cfg)
-    folder = Path(folder)
-    study = optuna.load_study(study_name=STUDY_NAME, storage=_storage(folder),
+    shared = (_shared.Shared(cfg.storage, cfg.grace_period) if cfg.storage is not None
+              else None)
+    storage = shared.storage if shared is not None else _storage(Path(folder))
+    study = optuna.load_study(study_name=STUDY_NAME, storage=storage,
                               sampler=optuna.samplers.TPESampler(seed=seed))
     while _finished(study) < n_trials and _failed_since(study, first_trial) < max(n_trials, 3):
-        trial = _reserve(study, folder, n_trials)
+        trial = _reserve(study, shared or Path(folder), n_trials)
         if trial is None:
-            break  # the missing trials are running in other workers
+            # the missing trials are running in other workers; in a database study, wait
+            # for them (one may die and free its slot) unless none is left running
+            if shared is not None and shared.others_running(study):
+                continue
+            break
         trial.set_user_attr("sampler_seed", seed)
-        try:
-            value = objective(trial)
-        except Exception as err:  # a bug in one trial: recorded, the study goes on
-            trial.set_user_attr("failure", f"error: {type(err).__name__}: {err}")
-            study.tell(trial, state=_STATE.FAIL)
-        except BaseException:  # Ctrl-C: the trial is lost, not counted
-            trial.set_user_attr("failure", "interrupted (worker stopped)")
-            study.tell(trial, state=_STATE.FAIL)
-            raise
-        else:
-            try:
-                study.tell(trial, value)
-            except ValueError:
-                # A later run took the study over and marked this trial failed (a worker
-                # that outlived its parent): its result belongs to no run, stop quietly.
-                if study.get_trials(deepcopy=False)[trial.number].state == _STATE.FAIL:
-                    return
-                raise
+        with _shared.heartbeat(storage, trial):
+            if not _run_trial(study, objective, trial):
+                return
         if on_trial is not None:
             on_trial(_finished(study))
+
+
+def _run_trial(study, objective, trial) -> bool:
+    """Run one reserved trial and tell its result; False when the trial was taken over."""
+    try:
+        value = objective(trial)
+    except Exception as err:  # a bug in one trial: recorded, the study goes on
+        trial.set_user_attr("failure", f"error: {type(err).__name__}: {err}")
+        study.tell(trial, state=_STATE.FAIL)
+    except BaseException:  # Ctrl-C: the trial is lost, not counted
+        trial.set_user_attr("failure", "interrupted (worker stopped)")
+        study.tell(trial, state=_STATE.FAIL)
+        raise
+    else:
+        try:
+            study.tell(trial, value)
+        except ValueError:
+            # A later run took the study over and marked this trial failed (a worker that
+            # outlived its parent, or a database trial whose heartbeat stopped for the grace
+            # period): its result belongs to no run, stop quietly.
+            if study.get_trials(deepcopy=False)[trial.number].state == _STATE.FAIL:
+                return False
+            raise
+    return True
 
 
 def _worker_process(parent_pid: int, *args, cache: str | None = None) -> None:
@@ -241,11 +276,18 @@ _TOML_KEY = {k.field or key: f"{section}.{key}" for section, keys in SCHEMA.sect
              for key, k in keys.items()}
 
 
+# where the study lives, and when its trials count as dead, are not part of what it measures
+# (each host may name the database server its own way)
+_NOT_FINGERPRINTED = ("storage", "grace_period")
+
+
 def _config_json(cfg: TuneConfig) -> dict:
     """The config as stored in `tune_config.json`: its fields, plus `base_values`, the values
     of the base synthesis config it starts from (so a resume compares the base file's content,
     not its path: an edited base file would otherwise rank new trials with the old ones)."""
     out = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    for key in _NOT_FINGERPRINTED:
+        del out[key]
     out["base_values"] = json.loads(json.dumps(dataclasses.asdict(base_synthesis_config(cfg)),
                                                default=str))
     return out
@@ -278,17 +320,23 @@ def check_resume_config(folder: Path, cfg: TuneConfig) -> bool:
         raise TuneConfigError(f"--out '{folder}': cannot read the study's '{stored_path}' "
                               f"({err}); resume with the original folder intact or choose "
                               f"another --out") from None
+    _refuse_other_config(stored, cfg, f"--out '{folder}'", "another --out")
+    return True
+
+
+def _refuse_other_config(stored: dict, cfg: TuneConfig, where: str, other: str) -> None:
+    """Raise `TuneConfigError` naming every key in which `cfg` differs from the `stored`
+    config of the study in `where` (`other`: the way out, e.g. "another --out")."""
     old, new = _flat(stored), _flat(_config_json(cfg))
     if not any(k.startswith("base_values.") for k in old):  # stored before they were recorded
         new = {k: v for k, v in new.items() if not k.startswith("base_values.")}
     diffs = [_difference(k, old.get(k), new.get(k), cfg)
              for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
     if diffs:
-        raise TuneConfigError(f"--out '{folder}' holds a study started with another config, "
+        raise TuneConfigError(f"{where} holds a study started with another config, "
                               f"which cannot be resumed with this one (its trials would be "
                               f"ranked together): {'; '.join(diffs)}; use the study's config "
-                              f"or another --out")
-    return True
+                              f"or {other}")
 
 
 def _repair_journal(path: Path) -> None:
@@ -326,6 +374,8 @@ def _checked_run(config_path, n_trials, workers) -> TuneConfig:
         base = base_synthesis_config(cfg)  # a bad preset or base file fails here, not in workers
     except InputError as err:
         raise TuneConfigError(f"tune config [base]: {err}") from None
+    if cfg.storage is not None:
+        _shared.check_driver(cfg.storage)
     try:  # the seeded sets (profiles that fit in t_final, ...), as each worker draws them
         eval_pairs(cfg, cfg.search, base.path)
         eval_pairs(cfg, cfg.heldout, base.path)
@@ -355,17 +405,9 @@ def run_study(config_path: str | Path, folder: str | Path, n_trials: int, worker
     folder = check_study_folder(folder)
     folder.mkdir(parents=True, exist_ok=True)
     with hold_output(folder):
-        resumed = check_resume_config(folder, cfg)
-        if not resumed:
-            write_atomic(folder / "tune_config.json",
-                         json.dumps(_config_json(cfg), indent=1))
-        _repair_journal(folder / "journal.log")
-        storage = _storage(folder)
-        study = optuna.create_study(study_name=STUDY_NAME, storage=storage,
-                                    direction="maximize", load_if_exists=True)
-        _mark_interrupted(storage, study)
+        storage, study, run = _open_study(cfg, folder)
         first = len(study.get_trials(deepcopy=False))
-        seeds = [worker_seed(cfg.sampler_seed, w, first) for w in range(workers)]
+        seeds = [worker_seed(cfg.sampler_seed, w, first, run) for w in range(workers)]
         with Progress("tune", "trials", n_trials, verbosity=verbosity, unit="trials",
                       completed=min(_finished(study), n_trials)) as bar:
             if workers == 1:
@@ -375,6 +417,29 @@ def run_study(config_path: str | Path, folder: str | Path, n_trials: int, worker
                 _run_workers(config_path, folder, n_trials, seeds, verbosity, first, storage,
                              bar)
         return optuna.load_study(study_name=STUDY_NAME, storage=storage)
+
+
+def _open_study(cfg: TuneConfig, folder: Path):
+    """Create or resume the study of a run that holds `folder`'s lock, its config checked.
+
+    **Returns:** its storage, the study and the run's number (None for a journal: the
+    folder's lock makes its runs one at a time, so a trial left RUNNING is dead).
+    """
+    if cfg.storage is not None:
+        shared = _shared.Shared(cfg.storage, cfg.grace_period)
+        where = f"study.storage '{_shared.shown_url(cfg.storage)}'"
+        study, run = shared.open(STUDY_NAME, _config_json(cfg), lambda stored: (
+            _refuse_other_config(stored, cfg, where, "another database")))
+        return shared.storage, study, run
+    resumed = check_resume_config(folder, cfg)
+    if not resumed:
+        write_atomic(folder / "tune_config.json", json.dumps(_config_json(cfg), indent=1))
+    _repair_journal(folder / "journal.log")
+    storage = _storage(folder)
+    study = optuna.create_study(study_name=STUDY_NAME, storage=storage,
+                                direction="maximize", load_if_exists=True)
+    _mark_interrupted(storage, study)
+    return storage, study, None
 
 
 def _run_workers(config_path, folder: Path, n_trials: int, seeds: list[int], verbosity: int,
@@ -411,13 +476,21 @@ def _run_workers(config_path, folder: Path, n_trials: int, seeds: list[int], ver
                                   "kept in the study, rerun to resume it")
 
 
+def interrupted(trial) -> bool:
+    """Whether `trial` is one a stopped worker left unfinished (FAIL "interrupted", or FAIL
+    without a failure, as a database trial whose heartbeat stopped is marked)."""
+    failure = trial.user_attrs.get("failure")
+    return trial.state == _STATE.FAIL and (failure is None
+                                           or str(failure).startswith("interrupted"))
+
+
 def trial_rows(study) -> list[dict]:
     """One flat record per finished (COMPLETE or FAIL) trial, in trial order."""
     rows = []
     for t in study.get_trials(deepcopy=False):
         if t.state not in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL):
             continue
-        if str(t.user_attrs.get("failure", "")).startswith("interrupted"):
+        if interrupted(t):
             continue  # a trial a stopped run left unfinished: nothing was measured
         a = t.user_attrs
         p = a.get("params_full", {})
