@@ -94,7 +94,9 @@ def _finished(study) -> int:
 
 
 def _failed_since(study, first: int) -> int:
-    return sum(t.state == _STATE.FAIL and t.number >= first
+    """The trials from number `first` on that raised an error (not those interrupted: in a
+    database study, other hosts' workers may die)."""
+    return sum(t.state == _STATE.FAIL and t.number >= first and not interrupted(t)
                for t in study.get_trials(deepcopy=False))
 
 
@@ -144,13 +146,13 @@ def _stop_with_parent(parent_pid: int) -> None:
 EXIT_ORPHANED = 75  # a worker that found its parent gone (never seen by a living parent)
 
 
-def _reserve(study, folder: Path, n_trials: int):
+def _reserve(study, folder: Path | _shared.Shared, n_trials: int):
     """Ask for a trial if fewer than `n_trials` are COMPLETE or RUNNING, else None.
 
     Counting and asking happen under the study's slot lock, so that workers never start
     more trials than are missing (else `--trials 12` with 2 workers finishes 13). A database
-    study's lock is the database's own (`pwapv._tune_shared.slot_lock`), and its trials whose
-    worker died (no heartbeat for the grace period) are marked FAIL first.
+    study (`folder` is its `Shared`) is locked by the database (`Shared.lock`), and its trials
+    whose worker died (no heartbeat for the grace period) are marked FAIL first.
     """
     if isinstance(folder, _shared.Shared):
         with folder.lock():
@@ -388,6 +390,11 @@ def _checked_run(config_path, n_trials, workers) -> TuneConfig:
 def run_study(config_path: str | Path, folder: str | Path, n_trials: int, workers: int = 1,
               verbosity: int = 0) -> Any:
     """Create or resume the study in `folder` and run it until `n_trials` trials are COMPLETE.
+
+    The study lives in `folder` (its journal), or in the database of the config's
+    `[study] storage`, which runs on other hosts join at the same time (`pwapv._tune_shared`:
+    there the config is the study's user attribute, and trials left RUNNING are failed by
+    their stopped heartbeat, not at start-up).
 
     Everything that can fail is checked before a worker starts: the config (the base preset
     or file included), `n_trials`, `workers`, the folder, its lock (`OutputInUse` if another

@@ -8,6 +8,7 @@ starts on 127.0.0.1 with the PostgreSQL server programs (initdb, pg_ctl) found o
 in /usr/lib/postgresql/*/bin; without either the server tests skip, saying why.
 """
 
+import contextlib
 import glob
 import itertools
 import os
@@ -220,12 +221,12 @@ def test_a_changed_config_is_refused_by_the_database_study(database, tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="kills process groups")
 def test_two_hosts_one_killed_mid_trial_then_a_resume(database, tmp_path):
-    """Run A (`pwapv tune`, its own --out) finishes a trial; run B joins the study from
-    another --out; A is killed (SIGKILL, whole) while both run a trial. B waits out A's dead
-    trial's grace period, takes its slot and ends with exactly --trials COMPLETE trials and
-    the verdict; a resume adds exactly the trials asked for, keeping every COMPLETE one, and
-    no parameters repeat."""
-    n = 4
+    """Runs A and B (`pwapv tune`, each its own --out, as two hosts would) share the study;
+    once a trial is COMPLETE, A is killed (SIGKILL, whole) while both run a trial. B waits
+    out A's dead trial's grace period, takes its slot and ends with exactly --trials COMPLETE
+    trials and the verdict; a resume adds exactly the trials asked for, keeping every
+    COMPLETE one, and no parameters repeat."""
+    n = 5
     cfg = tmp_path / "tune.toml"
     cfg.write_text(f'[study]\nstorage = "{database}"\ngrace_period = 4\n' + TUNE)
     env = dict(os.environ, PYTHONWARNINGS="ignore")
@@ -236,7 +237,9 @@ def test_two_hosts_one_killed_mid_trial_then_a_resume(database, tmp_path):
                                 cwd=ROOT, env=env, start_new_session=True,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
-    storage = optuna.storages.RDBStorage(database)
+    from pwapv._tune_shared import driver_url
+
+    storage = optuna.storages.RDBStorage(driver_url(database))
 
     def states():
         try:
@@ -256,14 +259,13 @@ def test_two_hosts_one_killed_mid_trial_then_a_resume(database, tmp_path):
                 pytest.fail(f"timed out waiting for {what}")
             time.sleep(0.1)
 
-    a = start("host-a")
-    b = None
+    a, b = start("host-a"), start("host-b")  # together: each pays its own start-up
     try:
-        wait(lambda: states().count("COMPLETE") >= 1, "A's first COMPLETE trial", [a])
-        b = start("host-b")
-        wait(lambda: states().count("RUNNING") >= 2, "a trial of each run", [a, b])
+        wait(lambda: (lambda s: s.count("COMPLETE") >= 1 and s.count("RUNNING") >= 2)(states()),
+             "a COMPLETE trial, then a trial of each run running", [a, b])
     finally:
-        os.killpg(a.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(a.pid, signal.SIGKILL)  # the whole run A, mid-trial
         a.wait()
         a.stdout.close()
     before = {t.number: (t.value, t.params) for t in optuna.load_study(
