@@ -229,7 +229,7 @@ SCHEMA = Schema("tune config", {section: with_defaults(keys, TuneConfig()) for s
                                           _STORAGE_TEXT), field="storage",
                            doc="where the study lives, shared by runs on any host (default: "
                                "the journal file in the --out folder)"),
-        "grace_period": declare("integer", at_least(2, "must be an integer >= 2 [s]"),
+        "grace_period": declare("integer", at_least(2, "must be an integer >= 2"),
                                 at_most(86_400), field="grace_period", unit="s",
                                 doc="a database trial without a heartbeat for this long is "
                                     "marked FAIL, its worker dead, and its slot taken over")},

@@ -177,6 +177,32 @@ def test_database_workers_never_reserve_more_trials_than_missing(database):
     assert sum(t.state.name == "COMPLETE" for t in sb.trials) == 2
 
 
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")  # from threads
+def test_concurrent_reservations_never_exceed_the_cap(database):
+    """Eight workers (threads, each with its own connections, as on eight hosts) reserve at
+    once under a cap of 3: the database lock lets exactly 3 through."""
+    import threading
+
+    from pwapv._tune_shared import Shared
+    from pwapv._tune_study import _reserve, STUDY_NAME
+
+    shares = [Shared(database, 60) for _ in range(8)]
+    studies = [sh.open(STUDY_NAME, {}, lambda stored: None)[0] for sh in shares]
+    start, got = threading.Barrier(len(shares)), []
+
+    def reserve(sh, study):
+        start.wait()
+        got.append(_reserve(study, sh, 3))
+
+    threads = [threading.Thread(target=reserve, args=pair) for pair in zip(shares, studies)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sum(t is not None for t in got) == 3
+    assert len(studies[0].trials) == 3
+
+
 def test_a_dead_workers_trial_frees_its_slot_after_the_grace_period(database):
     """A RUNNING trial without heartbeats is marked FAIL after the grace period (and counts
     as interrupted); one whose heartbeat goes on keeps its slot."""
