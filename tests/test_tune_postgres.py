@@ -126,8 +126,9 @@ def server():
                         "-c fsync=off", "start"], **run)
     except subprocess.CalledProcessError as err:
         shutil.rmtree(d, ignore_errors=True)
-        pytest.skip(f"could not start a PostgreSQL server with {err.cmd[len(prefix)]}: "
-                    f"{(err.stderr or err.stdout).strip()[-300:]}")
+        said = (err.stderr or err.stdout or "").strip()[-300:]
+        pytest.skip(f"could not start a PostgreSQL server: {err.cmd[len(prefix)]} ended with "
+                    f"exit code {err.returncode}: {said}")
     try:
         yield f"postgresql://pwapv@127.0.0.1:{port}/postgres"
     finally:
