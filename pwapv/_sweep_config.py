@@ -359,10 +359,6 @@ class SweepConfig:
         if s["level"] != "actuator":
             raise _err("simulation", "motor_law", law, "must be \"thesis\" unless level = "
                        "\"actuator\" (the motor layer acts on the voltages)")
-        if s["integrator"] == "exp-motor" and ("saturation" in s or s.get("dead_zone")):
-            raise _err("simulation", "integrator", s["integrator"], "must be \"rk4\" or "
-                       "\"dopri8\" with motor_law = \"current-loop\" and a voltage clip or "
-                       "dead-zone (exp-motor predicts clips for the law (5.31) only)")
 
     def _check_perturbation(self) -> None:
         """The `[perturbation]` keys against the level (each acts where its quantity exists)

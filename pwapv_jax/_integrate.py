@@ -38,7 +38,7 @@ import pwapv_contract as contract
 
 from ._closed_loop import ClosedLoop
 from ._custom_types import FlagPath, InputPath, Pair, RegionPath, State, StatePath, Times
-from ._model import body_accelerations, motor_torque_rates, wheel_rates
+from ._model import actuator, body_accelerations, motor_torque_rates, wheel_rates
 from ._paths import CurvatureProfile
 from ._perturb import check_sampling
 
@@ -471,13 +471,15 @@ def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
 
 
 def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False,
-                 n_motor: int = 0):
+                 n_motor: int = 0, integrating=None):
     """`_etd_rk4` with the body rates shifted by the torques whose pole is active (`p`: the
     simulated plant): ũ = u + a·Σ_j T_j/λ_j, r̃ = r + b·Σ_j ±T_j/λ_j over the wheels with
     λ_j > 0 (a = 1/(M·r_w), b = c/(I·r_w), `body_accelerations`); with the current loop's
     integrals ending the state (`n_motor` = 2, ż_j = i_des,j − T_j/K_m) also
     z̃_j = z_j − T_j/(K_m·λ_j), whose rate holds no fast transient either (without it the
-    integral's coupling k_i·z through the fast torque made 0.02 s steps unstable).
+    integral's coupling k_i·z through the fast torque made 0.02 s steps unstable);
+    `integrating` (2,): the wheels whose integral runs (the others' is held under a clip,
+    ż = 0, and is not shifted); None: every wheel.
 
     u̇ and ṙ are linear in the torques, so a torque relaxing at λ = 10⁴ 1/s (a clip that
     begins with the torque far from the clip's steady value, a trajectory that starts
@@ -492,7 +494,8 @@ def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=Fa
         wT = w * y[:2]
         y = y.at[2].add(sign * a * (wT[0] + wT[1])).at[3].add(sign * b * (wT[0] - wT[1]))
         if n_motor:
-            y = y.at[-2:].add(-sign * wT / p.K_m)
+            wz = wT if integrating is None else jnp.where(integrating, wT, 0.0)
+            y = y.at[-2:].add(-sign * wz / p.K_m)
         return y
 
     def fz(z, s, sr=None):  # the field in z: dz/dt = J·f(x(z))
@@ -633,9 +636,10 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
     and for the sub-steps only when some member switches.
     """
     p = loop.true_plant
-    if (loop.perturbation is not None and loop.perturbation.digital
-            and loop.motor_law == "thesis"):  # a held voltage (the current loop holds torques)
-        return _held_voltage_step(p, fv, x, dt)
+    if loop.motor_law == "current-loop":
+        return _exp_current_loop(loop, fv, x, dt, batch_axis)
+    if loop.perturbation is not None and loop.perturbation.digital:
+        return _held_voltage_step(p, fv, x, dt)  # a held voltage
     f0, V0 = fv(x, 0.0)
     t_switch, lam, _ = _predict(loop, x, f0, V0)
     lam = jax.lax.stop_gradient(lam)
@@ -671,6 +675,49 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
 
             f, V = g(y, 0.0)
             return _exp_two_part(loop, g, y, f, V, h), None
+
+        y, _ = jax.lax.scan(sub, x, jnp.arange(SWITCH_SUBSTEPS, dtype=x.dtype))
+        return jnp.where(redo, y, whole)
+
+    return jax.lax.cond(_any(redo, batch_axis), substeps, lambda _: whole, None)
+
+
+def _exp_current_loop(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
+    """One exp-motor step of `dt` [s] from `x` under the current loop (`_exp_motor`'s
+    arguments). Each wheel's torque keeps a pole of about 10⁴ 1/s whether its voltage is
+    free, (R_a + k_p)/L_a, or clipped or in the dead band, R_a/L_a (the current loop no longer
+    acts; its integral is held): ETDRK4 with each wheel's pole at the step's start. Where a
+    wheel's clip begins or ends within the step, or the region changes, the step is taken
+    again in `SWITCH_SUBSTEPS` sub-steps, each with the poles at its own start; a switch
+    inside a sub-step costs a local error of the order of the sub-step (unlike (5.31)'s
+    clip, no switch time is predicted)."""
+    p = loop.true_plant
+    lam_m, lam_free = p.R_a / p.L_a, _lam_free(loop)
+    pad = jnp.zeros(x.shape[0] - 2, x.dtype)
+
+    def frozen(V):  # clipped or in the dead band
+        if not loop.saturate:
+            return jnp.zeros(2, bool)
+        return actuator(V, loop.v_max, loop.dead_zone)[1]
+
+    def step(y, f, V, g, h):
+        fr = frozen(V)
+        lam = jnp.concatenate([jnp.where(fr, lam_m, lam_free).astype(x.dtype), pad])
+        return _etd_shifted(p, g, y, f, jax.lax.stop_gradient(lam), 0.0, h,
+                            last_voltage=True, n_motor=loop.n_motor, integrating=~fr)
+
+    f0, V0 = fv(x, 0.0)
+    whole, V_end = step(x, f0, V0, fv, dt)
+    redo = jnp.any(frozen(V_end) != frozen(V0)) | (_region(loop, whole) != _region(loop, x))
+
+    def substeps(_):
+        h = dt / SWITCH_SUBSTEPS
+
+        def sub(y, j):
+            def g(yy, s, sr=None):
+                return fv(yy, j * h + s, None if sr is None else j * h + sr)
+
+            return step(y, *g(y, 0.0), g, h)[0], None
 
         y, _ = jax.lax.scan(sub, x, jnp.arange(SWITCH_SUBSTEPS, dtype=x.dtype))
         return jnp.where(redo, y, whole)
@@ -790,7 +837,7 @@ def check_fixed_method(method: str, loop) -> None:
     """**Raises:** `ValueError` unless `method` is a fixed-step method `loop` can use
     ("exp-motor" needs a `ClosedLoop` or `SoeantoLoop` at the actuator level: only there is
     a motor; both share the voltage layer and the state layout [T_R, T_L, u, r, ...]; with
-    the current loop, no voltage clip or dead-zone)."""
+    the current loop too)."""
     if method not in FIXED_STEP_METHODS:
         raise ValueError(f"integrator: expected one of {', '.join(FIXED_STEP_METHODS)}, found "
                          f"{method!r}")
@@ -801,11 +848,6 @@ def check_fixed_method(method: str, loop) -> None:
         raise ValueError(f"integrator 'exp-motor': expected the PWAPV loop at level "
                          f"'actuator' or the baseline's (SoeantoLoop; it integrates the motor "
                          f"currents), found {type(loop).__name__} at level {loop.level!r}")
-    if method == "exp-motor" and loop.motor_law == "current-loop" and loop.saturate:
-        # its clip predictions assume the torque rate that (5.31) commands
-        raise ValueError("integrator 'exp-motor' with motor_law 'current-loop': expected "
-                         "no voltage clip or dead-zone (use 'rk4' or 'dopri8' at a step "
-                         "below the motor's time constant)")
 
 
 def fixed_step_at(loop: ClosedLoop, x: State, dt, stages: Float[Array, "3 2"],

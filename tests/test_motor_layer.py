@@ -234,10 +234,6 @@ def test_refusals(artifact, loop):
                             current_gains=[1.0, 0.0])
     with pytest.raises(ValueError, match="bandwidth"):
         pj.current_loop_gains(plant, -1.0)
-    prof = _profile()
-    clipped = pj.ClosedLoop.build(ctl, plant, "actuator", v_max=12.0, motor_law="current-loop")
-    with pytest.raises(ValueError, match="'exp-motor' with motor_law 'current-loop'"):
-        pj.simulate(clipped, prof, X1_0, 0.1, method="exp-motor", dt=0.01)
 
 
 def _sweep_config(simulation: dict, perturbation: dict | None = None):
@@ -260,8 +256,6 @@ def _sweep_config(simulation: dict, perturbation: dict | None = None):
      r"key 'simulation.current_kp' = -1.0: must be a gain in \[0, 1e6\] ohm"),
     ({"motor_law": "current-loop", "level": "dynamic"}, None,
      r"key 'simulation.motor_law' = 'current-loop': must be \"thesis\" unless level"),
-    ({"motor_law": "current-loop", "integrator": "exp-motor", "saturation": 12.0}, None,
-     r"key 'simulation.integrator' = 'exp-motor': must be \"rk4\" or \"dopri8\""),
 ])
 def test_sweep_config_refuses(simulation, perturbation, match):
     from pwapv_jax import _sweep as sw

@@ -43,9 +43,14 @@ def loop(artifact):
                                        k_torque=GAIN, motor_law="current-loop")
 
 
-def _reference(artifact, gains, x0, delay: int, t_final=T_FINAL, f_c=F_C):
+def _reference(artifact, gains, x0, delay: int, t_final=T_FINAL, f_c=F_C, v_max=np.inf,
+               dead_zone=0.0, fixed_step=None):
     """The state at `t_final` of the reference: the held torque law over the current loop
-    on the mismatched motor, one Radau solve per hold interval."""
+    on the mismatched motor, one Radau solve per hold interval; the driver's voltage passes
+    a dead-zone of width `dead_zone`, then a clip to ±`v_max` [V], and while a wheel's
+    voltage is in the dead band or clipped its integral is held. `fixed_step` [s]: numpy's
+    RK4 at that step instead of Radau (scipy's stiff solvers stall where the clip switches
+    the integral's rate; RK4 needs step·(R_a + k_p)/L_a ≤ 2.78)."""
     ref = NumpyLoop(artifact, "exact", gain=GAIN)
     Km, Ra, La, Kb = ref.Km, ref.Ra, ref.La, ref.Kb  # design
     Km_t, Ra_t, La_t = (Km * (1 + MISMATCH["K_m"]), Ra * (1 + MISMATCH["R_a"]),
@@ -57,8 +62,11 @@ def _reference(artifact, gains, x0, delay: int, t_final=T_FINAL, f_c=F_C):
         phi = np.array([x2[0] + ref.ch * x2[1], x2[0] - ref.ch * x2[1]]) / ref.rw
         i, i_des = T / Km_t, Td / Km  # the driver's sensor reads the true current
         V = Ra * i_des + Kb * phi + kp * (i_des - i) + ki * z
-        i_dot = (V - Ra_t * i - Kb * phi) / La_t
-        return np.concatenate([Km_t * i_dot, ref.body(T, x2, C), i_des - i])
+        past = np.where(np.abs(V) <= dead_zone, 0.0, V - np.sign(V) * dead_zone)
+        held = (np.abs(V) < dead_zone) | (np.abs(past) > v_max)
+        i_dot = (np.clip(past, -v_max, v_max) - Ra_t * i - Kb * phi) / La_t
+        return np.concatenate([Km_t * i_dot, ref.body(T, x2, C),
+                               np.where(held, 0.0, i_des - i)])
 
     n = int(round(t_final * f_c))
     x, pending = np.asarray(x0, float), None
@@ -66,10 +74,26 @@ def _reference(artifact, gains, x0, delay: int, t_final=T_FINAL, f_c=F_C):
         new = ref.torques(x[2:7], C, 0.0)[0]  # the law at the instant's state
         applied = new if (not delay or pending is None) else pending
         pending = new
-        sol = solve_ivp(rhs, (k / f_c, (k + 1) / f_c), x, args=(applied,), method="Radau",
-                        rtol=1e-10, atol=1e-13)
-        assert sol.success, sol.message
-        x = sol.y[:, -1]
+        if fixed_step is None:
+            sol = solve_ivp(rhs, (k / f_c, (k + 1) / f_c), x, args=(applied,),
+                            method="Radau", rtol=1e-10, atol=1e-13)
+            assert sol.success, sol.message
+            x = sol.y[:, -1]
+        else:
+            x = _rk4_interval(lambda y, Td=applied: rhs(0.0, y, Td), x, 1 / f_c, fixed_step)
+    return x
+
+
+def _rk4_interval(f, x, length, h):
+    """Classical RK4 of ẋ = f(x) over `length` [s] in steps of about `h` [s] (plain numpy:
+    the reference where the clip's switches make the stiff solvers stall)."""
+    n = int(np.ceil(length / h - 1e-9))
+    h = length / n
+    for _ in range(n):
+        k1 = f(x)
+        k2 = f(x + h / 2 * k1)
+        k3 = f(x + h / 2 * k2)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + f(x + h * k3))
     return x
 
 
@@ -96,6 +120,36 @@ def test_held_torques_over_current_loop_match_scipy(artifact, loop, delay):
     continuous = pj.simulate(loop.perturbed(Perturbation.make(**MISMATCH)), prof, x0, T_FINAL,
                              dt_save=0.5, method="rk4", dt=2e-4)
     assert (np.abs(np.asarray(continuous.x)[-1] - x_ref) / scale).max() > 100 * 1e-5
+
+
+@pytest.mark.slow
+def test_clip_and_dead_zone_over_current_loop_match_scipy(artifact):
+    """The held, delayed torques over the current loop with a dead-zone and a clip that
+    both act (the clip over the first 0.2 s; the dead-zone offsets every voltage, which
+    stays above its band: at the band's edge the loop slides, which the stiff reference
+    cannot integrate): exp-motor at 5 ms, with the poles of the clipped
+    and the free wheels, against the reference. A wheel that enters or leaves the clip or the
+    band inside a step costs an error of the order of the (sub-)step: the tolerance is that
+    order, and the clip moves the state by far more."""
+    v_max, dz, t_final = 6.5, 0.3, 2.0
+    loop = pj.ClosedLoop.from_artifact(artifact, "actuator", "exact", k_vel=GAIN,
+                                       k_torque=GAIN, motor_law="current-loop", v_max=v_max,
+                                       dead_zone=dz)
+    prof = pj.CurvatureProfile(jnp.array([0.0, t_final]), jnp.array([C, C]))
+    x0 = np.asarray(loop.initial_state(jnp.asarray(X1_0), prof))
+    gains = np.asarray(loop.current_gains)
+    x_ref = _reference(artifact, gains, x0, 1, t_final, v_max=v_max, dead_zone=dz,
+                       fixed_step=2e-5)
+    scale = np.maximum(np.abs(x_ref), 1e-3)
+    held = loop.perturbed(Perturbation.make(**MISMATCH, control_rate=F_C, control_delay=1))
+    tr = pj.simulate(held, prof, x0, t_final, dt_save=0.1, method="exp-motor", dt=5e-3)
+    frozen = np.asarray(tr.saturated)  # clipped or in the dead band, at the samples
+    assert frozen[:2].all() and not frozen[3:].any()
+    err = np.abs(np.asarray(tr.x)[-1] - x_ref) / scale
+    print(f"clip {v_max} V, dead zone {dz} V, exp-motor: scaled error {err.max():.3g}")
+    assert err.max() < 1e-3
+    free = _reference(artifact, gains, x0, 1, t_final, fixed_step=2e-5)
+    assert (np.abs(free - x_ref) / scale).max() > 100 * 1e-3
 
 
 @pytest.mark.slow
