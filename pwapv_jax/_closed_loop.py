@@ -538,6 +538,7 @@ class ClosedLoop(eqx.Module):
         """
         return self.field_and_voltage(x, c, c_dot, t)[0]
 
+    @eqx.filter_jit
     def field_and_voltage(self, x: State, c: ScalarLike, c_dot: ScalarLike,
                           t: ScalarLike | None = None) -> tuple[State, Pair]:
         """`field` and the commanded (unclipped) voltages [V_R, V_L] in V at `x` (zeros below
