@@ -4,6 +4,7 @@ Radau."""
 
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -11,10 +12,6 @@ from _reference import NumpyLoop
 
 import pwapv
 import pwapv_jax as pj
-
-
-# Slow as a whole: actuator-level compiles of every fixed-step method against diffrax.
-pytestmark = pytest.mark.slow
 
 
 DATA = Path(__file__).parent / "data"
@@ -30,12 +27,22 @@ RK4_DT = 0.01
 AGREE_TOL = {"kinematic": 2e-3, "dynamic": 2e-3, "actuator": 2e-3}
 
 
+@pytest.fixture(autouse=True)
+def _release_compiled_code_per_test():
+    """Drop JAX's compiled executables after each test: each test here compiles an
+    actuator-level program of its own (none is shared), and kept for the whole module they
+    made this file's process the largest of the slow tier."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture(scope="module")
 def parts():
     art = pwapv.load_artifact(DATA / "jax_demo_controller.json")
     return pj.PWAPVController.from_artifact(art), pj.Plant.from_artifact(art)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level", ["kinematic", "dynamic", "actuator"])
 def test_rk4_agrees_with_tsit5_on_thesis_scenario(parts, level):
     ctl, plant = parts
@@ -53,6 +60,7 @@ def test_rk4_agrees_with_tsit5_on_thesis_scenario(parts, level):
     np.testing.assert_array_equal(np.asarray(fast.region)[-20:], np.asarray(ref.region)[-20:])
 
 
+@pytest.mark.slow
 def test_rk4_is_fourth_order_on_smooth_loop(parts):
     """Inside one region with constant curvature the field is smooth: error ∝ dt⁴."""
     ctl, plant = parts
@@ -73,6 +81,7 @@ def test_rk4_is_fourth_order_on_smooth_loop(parts):
 ORDER_CASES = {"rk4": ((0.1, 0.05), 10, 24), "dopri8": ((1.0, 0.5), 120, 1000)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["rk4", "dopri8"])
 @pytest.mark.parametrize("level", ["kinematic", "actuator"])
 def test_fixed_steps_keep_their_order_across_knots_inside_steps(parts, level, method):
@@ -106,6 +115,7 @@ def test_fixed_steps_keep_their_order_across_knots_inside_steps(parts, level, me
                                rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level", ["kinematic", "actuator"])
 def test_dopri8_is_diffrax_dopri8_at_a_fixed_step(parts, level):
     """On a profile without knots, dopri8 is diffrax's own Dopri8 stepped on the same grid
@@ -159,6 +169,7 @@ def test_real_stability_and_order_of_the_tableaus():
         pj.real_stability("exp-motor")
 
 
+@pytest.mark.slow
 def test_reference_reports_exhausted_budget(parts):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
@@ -180,9 +191,9 @@ def test_simulate_argument_errors(parts):
         pj.simulate(loop, prof, jnp.zeros(3), 1.0, method="euler")
 
 
+@pytest.mark.slow
 def test_reference_batches_with_traced_jump_times(parts):
     """vmap over profiles: the knots (jump_ts) are traced, and members still agree."""
-    import jax
 
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "kinematic")
@@ -215,6 +226,7 @@ def artifact():
     return pwapv.load_artifact(DATA / "jax_demo_controller.json")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("v_max", [SAT_VMAX, 1e6])
 def test_numpy_actuator_model_matches_field(artifact, parts, v_max):
     """The independent numpy model is the same loop (clipped and free voltages)."""
@@ -236,6 +248,7 @@ def test_numpy_actuator_model_matches_field(artifact, parts, v_max):
     assert any(clipped) == (v_max == SAT_VMAX)
 
 
+@pytest.mark.slow
 def test_exp_motor_meets_stiff_reference_when_saturated(artifact, parts):
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=SAT_VMAX)
@@ -254,12 +267,12 @@ def test_exp_motor_meets_stiff_reference_when_saturated(artifact, parts):
     assert err < SAT_TOL, f"scaled state error {err:.3g}"
 
 
+@pytest.mark.slow
 def test_exp_motor_is_rk4_where_nothing_clips(parts):
     """With a limit never reached the exponential step is classical RK4 (to rounding) in
     every step that stays in one PWAPV region; a step across a region facet is taken again
     in sub-steps (`_exp_motor`), and there it is closer to RK4 at the sub-step than to RK4
     at the step. Checked step by step along the RK4 trajectory."""
-    import jax
 
     from pwapv_jax._integrate import fixed_step, SWITCH_SUBSTEPS
 
@@ -331,11 +344,17 @@ def test_exp_motor_needs_the_actuator_level(parts):
         pj.ClosedLoop.build(ctl, plant, "dynamic", v_max=5.0)
 
 
+@pytest.mark.slow
 def test_exp_motor_batch_meets_stiff_reference_and_runs_as_alone(artifact, parts):
     """A batch of saturated trajectories at dt = 0.01 s, its branches taken for the whole
-    batch (`batch_axis`), against scipy Radau on the numpy model (≤ 1e-3 scaled), and each
-    member the same as when it runs alone (≤ 1e-12)."""
-    import jax
+    batch (`batch_axis`), against scipy's LSODA on the numpy model (≤ 1e-3 scaled), and each
+    member the same as when it runs alone (≤ 1e-12).
+
+    "Alone" is a batch of copies of that member: a branch taken when any member needs it is
+    then exactly the member's own, and the batch keeps its shape, so the program compiles once
+    (an actuator-level exp-motor program takes minutes to compile on 2 cores). LSODA
+    (stiff-switching, rtol 1e-10) is the reference here, as Radau is in the single run above:
+    on these three trajectories they agree to 2.6e-9 scaled at a fifth of Radau's time."""
 
     from pwapv_jax._integrate import solve_rk4
 
@@ -349,13 +368,23 @@ def test_exp_motor_batch_meets_stiff_reference_and_runs_as_alone(artifact, parts
     batch = np.asarray(run(x0s))
     ts = np.linspace(0.0, 6.0, 61)
     ref = NumpyLoop(artifact, "exact", v_max=SAT_VMAX)
+    saturated = []
     for k in range(len(x0s)):
-        alone = np.asarray(run(x0s[k:k + 1]))[0]
-        np.testing.assert_allclose(batch[k], alone, rtol=0, atol=1e-12)
-        expected = ref.solve("actuator", np.asarray(x0s[k]), SAT_T, SAT_C, ts, method="Radau",
+        alone = np.asarray(run(jnp.broadcast_to(x0s[k], x0s.shape)))
+        np.testing.assert_array_equal(alone[1:], np.broadcast_to(alone[0], alone[1:].shape))
+        np.testing.assert_allclose(batch[k], alone[0], rtol=0, atol=1e-12)
+        expected = ref.solve("actuator", np.asarray(x0s[k]), SAT_T, SAT_C, ts, method="LSODA",
                              rtol=1e-10, atol=1e-12)
         err = (np.abs(batch[k] - expected) / np.abs(expected).max(axis=0)).max()
         assert err < SAT_TOL, f"trajectory {k}: scaled state error {err:.3g}"
+        slope = np.diff(SAT_C) / np.diff(SAT_T)
+        c_dot = slope[np.minimum(np.searchsorted(SAT_T, ts, side="right") - 1, slope.size - 1)]
+        V = np.array([ref.voltages(x, np.interp(t, SAT_T, SAT_C), cd)[0]
+                      for t, x, cd in zip(ts, expected, c_dot, strict=True)])
+        saturated.append(np.abs(V).max(axis=1) > SAT_VMAX)
+    # the members clip at different times, so that a branch one of them needs is taken for
+    # another that does not
+    assert any((a != b).any() for a, b in zip(saturated, saturated[1:], strict=False))
 
 
 def test_eval_settings_name_the_fixed_step_methods():
