@@ -54,11 +54,16 @@ def _run(cmd: Sequence[str], timeout: float) -> tuple[int, float, float, str]:
         return proc.returncode, wall, status[1].ru_maxrss / 2**20, log.read()
 
 
-# The longest slow files (measured in CI: test_integrate ran past 30 min with two files at a
-# time, test_evaluate 474 s, test_motor_layer 415 s, test_perturb 299 s) start first, so that
-# the others fill the second slot beside them instead of waiting behind them at the end.
+# The slow files by their last measured wall time in CI (two at a time), longest first, so
+# that the others fill the second slot beside the long ones instead of waiting behind them at
+# the end (test_integrate ran past 30 min before its exp-motor batch test compiled once;
+# test_evaluate 474 s, test_motor_layer 415 s, test_tune 326 s, test_perturb 299 s,
+# test_closed_loop 171 s, test_digital 148 s, test_sharding 144 s, test_simulate_cli 141 s,
+# test_target 116 s, test_kill 114 s; the rest under 80 s, in name order after these).
 LONGEST_FIRST = ("tests/test_integrate.py", "tests/test_evaluate.py",
-                 "tests/test_motor_layer.py", "tests/test_perturb.py")
+                 "tests/test_motor_layer.py", "tests/test_tune.py", "tests/test_perturb.py",
+                 "tests/test_closed_loop.py", "tests/test_digital.py", "tests/test_sharding.py",
+                 "tests/test_simulate_cli.py", "tests/test_target.py", "tests/test_kill.py")
 
 
 def _slow_files() -> list[str]:

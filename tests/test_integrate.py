@@ -1,6 +1,6 @@
 """The fast fixed-step paths (RK4, exp-motor, dopri8) against the diffrax Tsit5 reference and,
 for the saturated actuator level, against an independent numpy model integrated by scipy's
-Radau."""
+stiff solvers (Radau, LSODA)."""
 
 from pathlib import Path
 
