@@ -10,10 +10,6 @@ import pwapv_jax as pj
 from pwapv_jax import _lyapunov as ly, _roc as roc
 
 
-# Slow as a whole: sampled Lyapunov checks of synthesized controllers.
-pytestmark = pytest.mark.slow
-
-
 @pytest.fixture(scope="module")
 def robust(synthesized):
     art = synthesized("robust")[0]

@@ -22,10 +22,6 @@ from pwapv.cli import build_parser
 from synthesis import _pwq
 
 
-# Slow as a whole: the piecewise-quadratic analysis's SDPs and sampled checks.
-pytestmark = pytest.mark.slow
-
-
 DATA = Path(__file__).parent / "data"
 PI = math.pi
 POINTS = [[2.9, 0, 0], [-2.9, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1.9], [0, 0, -1.9]]

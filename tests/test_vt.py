@@ -17,10 +17,6 @@ import synthesis
 from synthesis._certificate import _interval_bound, vt_sectors, vt_speed_range
 
 
-# Slow as a whole: virtual-target syntheses and their re-checks.
-pytestmark = pytest.mark.slow
-
-
 PI = math.pi
 EDGES = np.array([-PI, -PI / 2, -PI / 4, PI / 4, PI / 2, PI])
 
@@ -71,6 +67,7 @@ def test_interval_bound_is_an_upper_bound_and_can_fail():
     assert np.linalg.eigvalsh(F(1.0)).max() < 0 and _interval_bound(F(-1), F(0), F(1)) > 0
 
 
+@pytest.mark.slow
 def test_vt_preset_is_certified_with_the_region(vt_art):
     c = vt_art["certificate"]
     assert c["certified"] is True, {k: v for k, v in c["checks"].items() if not v["ok"]}
@@ -112,6 +109,7 @@ def _vdot_fd(art, x, c, cdot, h=1e-7):
     return (V(x + h * f, c + h * cdot) - V(x - h * f, c - h * cdot)) / (2 * h), V(x, c)
 
 
+@pytest.mark.slow
 def test_true_loop_decreases_inside_E_independent_reference(vt_art):
     rng = np.random.default_rng(7)
     alpha = vt_art["parameters"]["alpha"]
@@ -128,6 +126,7 @@ def test_true_loop_decreases_inside_E_independent_reference(vt_art):
         checked += 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [-1.0, 0.0])
 def test_broken_certificate_is_flagged_by_the_sampled_check(vt_art, scale):
     art = copy.deepcopy(vt_art)
@@ -139,6 +138,7 @@ def test_broken_certificate_is_flagged_by_the_sampled_check(vt_art, scale):
     assert out["sampled"]["inside"]["violations"] > 0
 
 
+@pytest.mark.slow
 def test_broken_certificate_scaled_Y_fails_the_lmis(vt_art):
     art = copy.deepcopy(vt_art)
     for c in ("c0", "c1"):
@@ -147,6 +147,7 @@ def test_broken_certificate_scaled_Y_fails_the_lmis(vt_art):
     assert out["certified"] is False and out["margin"] > 0
 
 
+@pytest.mark.slow
 def test_broken_region_is_flagged(vt_art):
     # Q scaled up: E leaves the box (s1 reach > box_s1), so the bounds used no longer hold on E.
     art = copy.deepcopy(vt_art)
@@ -156,6 +157,7 @@ def test_broken_region_is_flagged(vt_art):
     assert out["checks"]["region_in_box"]["ok"] is False and out["certified"] is False
 
 
+@pytest.mark.slow
 def test_artifact_v2_round_trip_and_v1_loads_as_fixed(vt_art, synthesized, tmp_path):
     path = pwapv_contract.save_artifact(vt_art, tmp_path / "vt.json")
     back = pwapv_contract.load_artifact(path)
@@ -184,6 +186,7 @@ MUTATIONS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mutate,match", MUTATIONS, ids=[m for _, m in MUTATIONS])
 def test_v2_validation_names_the_key(vt_art, mutate, match):
     art = copy.deepcopy(vt_art)
@@ -192,6 +195,7 @@ def test_v2_validation_names_the_key(vt_art, mutate, match):
         pwapv_contract.validate_artifact(art)
 
 
+@pytest.mark.slow
 def test_lmi_target_mode_certified_with_speed_bound():
     cfg = synthesis.preset("thesis-vt").replace(mode="lmi", v_max=0.05, grid_points=3,
                                                  sample_points=20000)
@@ -208,6 +212,7 @@ def test_lmi_target_mode_certified_with_speed_bound():
         assert all(math.sqrt(y @ np.linalg.solve(Q, y.T)) <= 0.05 * (1 + 1e-6) for y in Yv[:, 0])
 
 
+@pytest.mark.slow
 def test_infeasible_request_is_an_outcome_not_a_traceback():
     # A region that must hold |theta| = 3 with a box of 2.9 cannot be valid: the config rejects it.
     with pytest.raises(synthesis.ConfigError, match=r"region\.contains\[0\]"):
@@ -220,6 +225,7 @@ def test_infeasible_request_is_an_outcome_not_a_traceback():
     assert art["certificate"]["stages"]
 
 
+@pytest.mark.slow
 def test_enclosures_of_the_recheck_match_synthesis(vt_art):
     sec = vt_sectors(vt_art)["y1"]
     stored = vt_art["uncertainty"]["sector"]["y1"]
@@ -240,6 +246,7 @@ def test_committed_v1_file_loads_unchanged_as_fixed(tmp_path):
     np.testing.assert_array_equal(again["decision"]["Y"]["c0"], art["decision"]["Y"]["c0"])
 
 
+@pytest.mark.slow
 def test_too_narrow_sector_is_flagged(vt_art):
     # A sector claimed narrower than sin(theta)/theta really is on slab 0: the re-check's own
     # enclosure is not contained, so the certificate must not stand.
@@ -281,6 +288,7 @@ def test_committed_vt_artifact_rechecks_certified():
     assert out["certified"] is True and out["margin_between"] < 0
 
 
+@pytest.mark.slow
 def test_steering_cap_and_exact_measures_of_the_margin_design(vt_art):
     # The preset caps |Y_i(c)| <= lmi.Y_lim (Y_theta ~ K_theta Q_theta,theta: the turning
     # acceleration K_theta r~) and keeps the best-margin solution itself (tradeoff "margin"),
