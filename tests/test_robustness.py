@@ -27,10 +27,6 @@ from pwapv._robustness import (
 from pwapv_contract import load_artifact
 
 
-# Slow as a whole: robustness studies: several sweeps each, and subprocesses.
-pytestmark = pytest.mark.slow
-
-
 DATA = Path(__file__).parent / "data"
 ROBUST = str(DATA / "thesis_robust_controller.json")
 
@@ -73,6 +69,7 @@ KINEMATIC = {"simulation": {"level": "kinematic", "t_final": 4.0, "dt": 0.05, "d
              "initial_conditions": TINY_IC, "profiles": TINY_PROFILES}
 
 
+@pytest.mark.slow
 def test_tiny_saturation_study_writes_files_report_and_figures(tmp_path, capsys):
     """Two saturation levels at the actuator level: one file per level, the figure and
     report.md; each file's clip holds and the 3 V clip is reached.
@@ -164,6 +161,7 @@ def test_interval_rule_against_hand_computed_intervals():
     assert interval_verdict(nan, result.cell("sat", 0, "a"), 0.9) == "undecided"
 
 
+@pytest.mark.slow
 def test_resume_after_an_interruption_skips_finished_sweeps(tmp_path, capsys, monkeypatch):
     cfg = write_study(tmp_path, KINEMATIC, [{"name": "tol", "key": "convergence.pos_tol",
                                              "levels": [0.02, 0.01, 0.005]}])

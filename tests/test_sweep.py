@@ -20,10 +20,6 @@ from pwapv.cli import main
 from pwapv_jax import _evaluate as ev
 
 
-# Slow as a whole: sweeps written, resumed and compared byte for byte.
-pytestmark = pytest.mark.slow
-
-
 DATA = Path(__file__).parent / "data"
 CONTROLLER = DATA / "jax_demo_controller.json"
 ROOT = Path(__file__).parent.parent
@@ -46,6 +42,7 @@ def reference_file(setup):
     return pwapv.sweep(cfg, art, sha, d / "full.nc", progress=False)
 
 
+@pytest.mark.slow
 def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
     _, _, cfg, art, sha = setup
     with xr.open_dataset(reference_file, engine="h5netcdf") as raw:
@@ -88,6 +85,7 @@ def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
     assert set(np.unique(ds["converged"].values)) == {0.0, 1.0}  # both outcomes occur
 
 
+@pytest.mark.slow
 def test_file_follows_cf_conventions(setup, reference_file):
     with xr.open_dataset(reference_file, engine="h5netcdf") as ds:
         assert ds.attrs["Conventions"].startswith("CF-")
@@ -140,6 +138,7 @@ def test_one_include_s1_default():
     assert np.isnan(settling_time(t, x1)) and settling_time(t, x1, include_s1=False) == 0.0
 
 
+@pytest.mark.slow
 def test_resume_after_interruption_gives_an_identical_file(setup, reference_file):
     d, _, cfg, art, sha = setup
     out = d / "interrupted.nc"
@@ -169,6 +168,7 @@ def test_resume_after_interruption_gives_an_identical_file(setup, reference_file
     assert out.read_bytes() == Path(reference_file).read_bytes()
 
 
+@pytest.mark.slow
 def test_resume_after_a_hard_kill_gives_an_identical_file(setup, reference_file):
     """The process dies (os._exit, no cleanup) right after chunk 4 is written."""
     d, cfg_path, cfg, art, sha = setup
@@ -208,6 +208,7 @@ def test_open_sweep_refuses_other_files(tmp_path):
         pwapv.open_sweep(tmp_path / "text.nc")
 
 
+@pytest.mark.slow
 def test_command_errors(setup, capsys):
     d, cfg_path, *_ = setup
     out = d / "cmd.nc"
@@ -315,6 +316,7 @@ def test_example_config_is_valid():
     assert cfg.simulation["level"] in pj.LEVELS
 
 
+@pytest.mark.slow
 def test_baseline_runs_on_the_same_pairs(setup, tmp_path):
     """`pwapv sweep --baseline soeanto`: the Soeanto law on the controller's robot and the
     config's pairs; its file records the law, and its metrics equal single trajectories of
