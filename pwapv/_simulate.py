@@ -113,6 +113,8 @@ class SimulateRequest:
     out: Path
     dead_zone: float | None = None
     motor_law: str = "thesis"
+    control_rate: float | None = None
+    control_delay: int = 0
 
 
 def _positive(option: str, value, what: str, allow_none: bool = False,
@@ -189,18 +191,40 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
         if level != "actuator":
             raise InputError(f"--motor-law {motor_law}: acts on the voltages: expected "
                              f"--level actuator, found {level!r}")
-        if integrator == "exp-motor" and (saturation is not None or dead_zone):
-            raise InputError(f"--motor-law {motor_law}: with --saturation or --dead-zone "
-                             f"expected --integrator tsit5, rk4 or dopri8, found exp-motor "
-                             f"(it predicts clips for the law (5.31) only)")
     gains = {key: _positive(f"--{key.replace('_', '-')}", getattr(args, key, None),
                             "gain [1/s]", allow_none=True, high=MAX_GAIN)
              for key in ("k_vel", "k_torque")}
+    control = _check_control(args, integrator, dt, dt_save)
     out = check_output_file(args.out, force=getattr(args, "force", False), suffix=".npz")
     return SimulateRequest(level=level, x0=x0, t_final=t_final, dt=dt, dt_save=dt_save,
                            integrator=integrator,
                            derivatives=args.derivatives, saturation=saturation, out=out,
-                           dead_zone=dead_zone, motor_law=motor_law, **gains)
+                           dead_zone=dead_zone, motor_law=motor_law, **control, **gains)
+
+
+def _check_control(args: argparse.Namespace, integrator: str, dt: float, dt_save: float
+                   ) -> dict:
+    """--control-rate [Hz] and --control-delay [samples]: the law under a zero-order hold
+    needs a fixed step that divides its period, which divides --dt-save (each output sample
+    is a control instant). **Raises:** `InputError` naming the option."""
+    rate = getattr(args, "control_rate", None)
+    delay = getattr(args, "control_delay", None) or 0
+    if rate is None:
+        if delay:
+            raise InputError(f"--control-delay {delay}: expected --control-rate (the delay is "
+                             f"one sample of the hold)")
+        return {}
+    if not (math.isfinite(rate) and 0 < rate <= 1e6):
+        raise InputError(f"--control-rate: expected a rate in (0, 1e6] Hz, found {rate}")
+    if integrator == "tsit5":
+        raise InputError("--control-rate: holds the law over fixed steps: expected "
+                         "--integrator rk4, exp-motor or dopri8, found tsit5")
+    period = 1.0 / rate
+    if divides(dt, period) is None or divides(period, dt_save) is None:
+        raise InputError(f"--control-rate: expected a period 1/rate that is a multiple of "
+                         f"--dt = {dt:g} s and divides --dt-save = {dt_save:g} s, found "
+                         f"{rate:g} Hz (period {period:.6g} s)")
+    return {"control_rate": float(rate), "control_delay": int(delay)}
 
 
 def _load(args: argparse.Namespace, req: SimulateRequest):
@@ -224,6 +248,9 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
                                            motor_law=req.motor_law)
     except ArtifactError as err:  # the loader checks the format; this, the numbers
         raise ArtifactError(f"--controller '{args.controller}': {err}") from None
+    if req.control_rate is not None:
+        loop = loop.perturbed(pj.Perturbation.make(control_rate=req.control_rate,
+                                                   control_delay=req.control_delay))
     plant = loop.plant
     if loop.saturate and req.integrator in pj.EXPLICIT_METHODS:  # --saturation or --dead-zone
         # While a voltage is clipped, R_a·i is no longer cancelled: the electrical pole
@@ -236,6 +263,14 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
                  f"cancelled while clipping; {req.integrator.upper()} needs dt < "
                  f"{bound / pole:.2g} s "
                  f"(dt = {req.dt:g}); consider --integrator exp-motor")
+    if (req.control_rate is not None and req.level == "actuator"
+            and loop.motor_law == "thesis" and req.integrator in pj.EXPLICIT_METHODS):
+        pole = float(plant.R_a / plant.L_a)  # a held voltage cancels nothing
+        bound = pj.real_stability(req.integrator)
+        if req.dt * pole > bound:
+            warn(f"with --control-rate a held voltage leaves the motor pole -R_a/L_a = "
+                 f"{-pole:.3g} 1/s uncancelled; {req.integrator.upper()} needs dt < "
+                 f"{bound / pole:.2g} s (dt = {req.dt:g}); consider --integrator exp-motor")
     if loop.motor_law == "current-loop" and req.integrator in pj.EXPLICIT_METHODS:
         # the current loop keeps the motor's pole, raised by k_p
         pole = float((plant.R_a + loop.current_gains[0]) / plant.L_a)

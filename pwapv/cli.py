@@ -233,6 +233,14 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                    help="the motor layer (actuator level): the thesis's voltage law (5.31), "
                         "or a PI current loop that keeps the motor's pole (docs/motor-layer.md; "
                         "its gains: bandwidth 100 1/s)")
+    p.add_argument("--control-rate", type=number, default=None, metavar="HZ",
+                   help="digital control: the law computed at HZ from the state and held "
+                        "(the voltages, or over --motor-law current-loop the torques); "
+                        "1/HZ a multiple of --dt that divides --dt-save; fixed-step "
+                        "integrators only (off by default: continuous)")
+    p.add_argument("--control-delay", type=integer, default=0, choices=(0, 1),
+                   help="samples of delay before a held output is applied (with "
+                        "--control-rate)")
     _limit_options(p)
     p.set_defaults(handler=_run_simulate)
 

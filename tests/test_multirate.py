@@ -10,6 +10,7 @@ state at t_k and applied over [t_k, t_{k+1}), or with one sample of delay over
 interval (the motor's pole, about 10⁴ 1/s, stays).
 """
 
+import re
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -192,3 +193,51 @@ def test_delay_needs_a_hold_and_is_zero_or_one():
     with pytest.raises(pwapv.SweepInputError,
                        match=r"'perturbation.control_delay' = 2: must be 0 or 1"):
         pwapv.SweepConfig.from_dict(cfg)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--control-delay", "1"], r"--control-delay 1: expected --control-rate"),
+    (["--control-rate", "20"], r"--control-rate: holds the law over fixed steps: expected "
+                               r"--integrator rk4, exp-motor or dopri8, found tsit5"),
+    (["--control-rate", "30", "--integrator", "rk4"],
+     r"--control-rate: expected a period 1/rate that is a multiple of --dt = 0.01 s and "
+     r"divides --dt-save = 0.1 s, found 30 Hz"),
+    (["--control-rate", "0", "--integrator", "rk4"], r"--control-rate: expected a rate in "
+                                                     r"\(0, 1e6\] Hz, found 0"),
+])
+def test_simulate_refuses_bad_control_options(tmp_path, capsys, extra, message):
+    from pwapv.cli import main
+
+    prof = tmp_path / "p.json"
+    prof.write_text('{"t": [0.0, 1.0], "c": [0.5, 0.5]}')
+    rc = main(["simulate", "--controller", str(DATA / "jax_demo_controller.json"), "--profile",
+               str(prof), "--x0", "0.3,0.1,-0.1", "--t-final", "1", *extra,
+               "--out", str(tmp_path / "t.npz")])
+    assert rc == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not (tmp_path / "t.npz").exists()
+
+
+@pytest.mark.slow
+def test_simulate_holds_the_law(artifact, tmp_path, capsys):
+    """`pwapv simulate --control-rate 20 --control-delay 1` over the current loop writes the
+    trajectory that `pj.simulate` gives for the same perturbed loop (checked against scipy
+    above)."""
+    from pwapv.cli import main
+
+    prof = tmp_path / "p.json"
+    prof.write_text('{"t": [0.0, 1.0], "c": [0.5, 0.5]}')
+    out = tmp_path / "t.npz"
+    rc = main(["simulate", "--controller", str(DATA / "jax_demo_controller.json"), "--profile",
+               str(prof), "--level", "actuator", "--x0", "0.3,0.1,-0.1", "--t-final", "1",
+               "--integrator", "exp-motor", "--dt", "0.005", "--motor-law", "current-loop",
+               "--k-vel", "1", "--k-torque", "1", "--control-rate", "20",
+               "--control-delay", "1", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    loop = pj.ClosedLoop.from_artifact(artifact, "actuator", "thesis", k_vel=GAIN,
+                                       k_torque=GAIN, motor_law="current-loop")
+    pc = pj.CurvatureProfile(jnp.array([0.0, 1.0]), jnp.array([C, C]))
+    tr = pj.simulate(loop.perturbed(Perturbation.make(control_rate=F_C, control_delay=1)), pc,
+                     X1_0, 1.0, dt_save=0.1, method="exp-motor", dt=5e-3)
+    with np.load(out) as d:
+        np.testing.assert_allclose(d["x"], np.asarray(tr.x), rtol=0, atol=1e-12)
