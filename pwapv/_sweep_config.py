@@ -149,6 +149,9 @@ MAX_SLIP = 10.0
 MAX_SPEED = 10.0  # [m/s]: the thesis robot's path speed is 0.1 m/s
 MAX_SPEED_RATE = 100.0  # [m/s²]
 SPEED_KEYS = ("speed_min", "speed_max", "speed_rate", "speed_pieces")
+# The drawn fields' ranges: {field: (its [low, high] keys)} (`_perturb.RANGED_FIELDS`).
+RANGE_KEYS = {"slip": ("slip_min", "slip_max"),
+              "torque_bias": ("torque_bias_min", "torque_bias_max")}
 
 
 # The keys of the noise and the zero-order hold (`Perturbation.noise_std` and the rates).
@@ -171,6 +174,19 @@ PERTURBATION_KEYS = {
     "slip": declare("number", Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
                                    f"must be a velocity within ±{MAX_SLIP:g} m/s"),
                     default=ABSENT, unit="m/s", doc="lateral slip velocity added to dy1/dt"),
+    "slip_min": declare("number", Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
+                                       f"must be a velocity within ±{MAX_SLIP:g} m/s"),
+                        default=ABSENT, unit="m/s",
+                        doc="the lowest slip; each pair draws U[slip_min, slip_max]"),
+    "slip_max": declare("number", Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
+                                       f"must be a velocity within ±{MAX_SLIP:g} m/s"),
+                        default=ABSENT, unit="m/s", doc="the highest slip drawn per pair"),
+    "torque_bias_min": _per_wheel(lambda v: abs(v) <= MAX_TORQUE, f"a torque within "
+                                  f"±{MAX_TORQUE:g}", "N m", "the lowest bias; each pair and "
+                                  "wheel draws U[torque_bias_min, torque_bias_max]"),
+    "torque_bias_max": _per_wheel(lambda v: abs(v) <= MAX_TORQUE, f"a torque within "
+                                  f"±{MAX_TORQUE:g}", "N m", "the highest bias drawn per pair "
+                                  "and wheel"),
     "torque_limit": declare("number", between(0, MAX_TORQUE, "N m", low_open=True,
                                               what="a torque"),
                             default=ABSENT, unit="N m", doc="wheel-torque clip (dynamic level)"),
@@ -379,6 +395,7 @@ class SweepConfig:
             if name in q and level == "kinematic":
                 raise _err("perturbation", name, q[name], "must not be given at level "
                            "\"kinematic\" (no wheel torques there)")
+        self._check_ranges()
         if "torque_limit" in q and level != "dynamic":
             raise _err("perturbation", "torque_limit", q["torque_limit"], "must not be given "
                        "unless level = \"dynamic\" (the torques are the inputs only there; "
@@ -394,6 +411,32 @@ class SweepConfig:
             if not q["speed_min"] <= q["speed_max"]:
                 raise _err("perturbation", "speed_min", q["speed_min"], f"must be <= "
                            f"speed_max = {q['speed_max']}")
+
+    def _check_ranges(self) -> None:
+        """The drawn slip and torque bias: both ends of a range, low <= high (per wheel), no
+        fixed value beside the range, no torque bias at the kinematic level."""
+        q = self.perturbation
+        for name, (lo_key, hi_key) in RANGE_KEYS.items():
+            given = [k for k in (lo_key, hi_key) if k in q]
+            if not given:
+                continue
+            if name in q:
+                raise _err("perturbation", given[0], q[given[0]], f"must not be given with "
+                           f"perturbation.{name} (a fixed value, or a range [{lo_key}, "
+                           f"{hi_key}] that each pair draws from)")
+            if len(given) == 1:
+                other = hi_key if given[0] == lo_key else lo_key
+                raise _err("perturbation", given[0], q[given[0]], f"needs perturbation."
+                           f"{other} (each pair draws U[{lo_key}, {hi_key}])")
+            if name in TORQUE_FIELDS and self.simulation["level"] == "kinematic":
+                raise _err("perturbation", lo_key, q[lo_key], "must not be given at level "
+                           "\"kinematic\" (no wheel torques there)")
+            lo, hi = ((list(v) if isinstance(v, (list, tuple)) else [v, v])
+                      for v in (q[lo_key], q[hi_key]))
+            if not all(a <= b for a, b in zip(lo, hi)):
+                raise _err("perturbation", lo_key, q[lo_key], f"must be <= {hi_key} = "
+                           f"{q[hi_key]} (on each wheel)" if name in TORQUE_FIELDS else
+                           f"must be <= {hi_key} = {q[hi_key]}")
 
     def _check_sampling(self) -> None:
         """The noise and zero-order-hold keys: each channel where it is a state, a rate with
@@ -432,7 +475,8 @@ class SweepConfig:
         seed)."""
         # noise_rate alone (a study's base, its noise axis "off") perturbs nothing
         return any(k in self.perturbation for k in (*PERTURBATION_FIELDS, *SAMPLING_KEYS,
-                                                    *SPEED_KEYS) if k != "noise_rate")
+                                                    *SPEED_KEYS, *sum(RANGE_KEYS.values(), ()))
+                   if k != "noise_rate")
 
     def _check_ic(self) -> None:
         level, ic = self.simulation["level"], self.initial_conditions

@@ -33,7 +33,7 @@ from pwapv_jax._perturb import (
 )
 from pwapv_jax._sweep import NOISE_KEYS, SweepInputError
 
-from ._sweep_config import sweep_definition_text, SweepConfig
+from ._sweep_config import RANGE_KEYS, sweep_definition_text, SweepConfig
 
 
 # One name per quantity: the config's axis names (`[initial_conditions]` keys,
@@ -196,10 +196,12 @@ _WHEEL = {"R": "right", "L": "left"}
 
 def _add_perturbation_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
     """The variables `perturbation_<field>` (dims profile, ic) of the `[perturbation]` keys
-    given, as simulated for each pair (the drawn mismatch errors included)."""
-    rows = pert.as_rows()
+    given, as simulated for each pair: the drawn mismatch errors, slip and torque biases
+    included; the speed profile's knots and, with noise on, each pair's noise key."""
+    rows, q = pert.as_rows(), cfg.perturbation
     for key in PERTURBATION_FIELDS:
-        if key not in cfg.perturbation:
+        drawn = key in RANGE_KEYS and RANGE_KEYS[key][0] in q  # U[<key>_min, <key>_max]
+        if key not in q and not drawn:
             continue
         long_name, units = _PERTURBATION_ATTRS[key]
         names = ([(f"{key}_{w}", f"{long_name}, {_WHEEL[w]} wheel") for w in "RL"]
@@ -207,10 +209,16 @@ def _add_perturbation_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
         for name, text in names:
             var = f"perturbation_{name}"
             ds[var] = (("profile", "ic"), np.asarray(rows[name], float).reshape(P, I))
-            comment = ("drawn per pair from U[-w, w], w = the config's value, seeded by "
-                       "perturbation.seed" if key in MISMATCH_PARAMS and
-                       cfg.perturbation.get("distribution") == "uniform" else
-                       "the config's value, the same for every pair")
+            if drawn:
+                lo, hi = RANGE_KEYS[key]
+                comment = (f"drawn per pair{' and wheel' if key in TORQUE_FIELDS else ''} "
+                           f"from U[{lo}, {hi}] (the config's perturbation.{lo}, "
+                           f"perturbation.{hi}), seeded by perturbation.seed")
+            elif key in MISMATCH_PARAMS and q.get("distribution") == "uniform":
+                comment = ("drawn per pair from U[-w, w], w = the config's value, seeded by "
+                           "perturbation.seed")
+            else:
+                comment = "the config's value, the same for every pair"
             ds[var].attrs.update({"long_name": text, "units": units, "comment": comment})
             ds[var].encoding["_FillValue"] = None  # known for every pair at creation
     _add_sampling_vars(ds, cfg, pert, P, I)
@@ -226,6 +234,15 @@ def _add_perturbation_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
             "speed_rate, speed_pieces), seeded by perturbation.seed"})
         for var in ("perturbation_speed_t", "perturbation_speed_u"):
             ds[var].encoding["_FillValue"] = None
+    if pert.noisy:  # the key each pair's noise samples are folded from
+        var = "perturbation_noise_key"
+        ds[var] = (("profile", "ic", "key_word"), np.asarray(pert.noise_key, np.uint32)
+                   .reshape(P, I, 2))
+        ds[var].attrs.update({
+            "long_name": "jax.random key of the pair's measurement noise (sample k is "
+                         "std * normal(fold_in(key, k)))", "units": "1",
+            "comment": "fold_in(PRNGKey(perturbation.seed), flat pair index)"})
+        ds[var].encoding["_FillValue"] = None
 
 
 def _add_sampling_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:

@@ -81,6 +81,10 @@ NOISE_CHANNELS = ("theta", "s1", "y1", "u", "r", "T_R", "T_L")
 SAMPLING_FIELDS = ("noise_std", "noise_period", "control_period", "noise_key")
 # The speed profile's knots (per trajectory: `speed_u` is recorded per pair).
 SPEED_FIELDS = ("speed_t", "speed_u")
+# The fields that `draw_perturbations` may draw per trajectory from U[low, high] (`ranges`),
+# each from its own stream `numpy.random.default_rng([seed, 2 + index here])`: apart from the
+# mismatch's ([seed]) and the speed profiles' ([seed, 1]), so adding one draw changes no other.
+RANGED_FIELDS = ("slip", "torque_bias")
 
 
 class Perturbation(eqx.Module):
@@ -489,10 +493,42 @@ def perturbed_field(loop, x: State, c: ScalarLike, c_dot: ScalarLike,
     return plant_field(loop, x, command, s_dot, c, t)
 
 
+def draw_ranges(n: int, seed: int, ranges: dict) -> dict[str, np.ndarray]:
+    """Each trajectory's values of the `RANGED_FIELDS` in `ranges`, drawn uniformly.
+
+    **Arguments:** `n`: the number of trajectories; `seed`: the sweep's seed; `ranges`:
+    {field: (low, high)}, scalars [m/s] for "slip", scalars or (2,) [right, left] [N·m] for
+    "torque_bias" (each wheel its own draw).
+
+    **Returns:** {field: (n,) for "slip", (n, 2) for "torque_bias"}: field k of
+    `RANGED_FIELDS` from `numpy.random.default_rng([seed, 2 + k]).uniform(low, high, size)`,
+    trajectory by trajectory (the right wheel before the left), so trajectory b's values
+    depend on the seed and on b only, not on n nor on how the trajectories are chunked.
+
+    **Raises:** `ValueError` for an unknown field, or a range not finite with low <= high.
+    """
+    unknown = sorted(set(ranges) - set(RANGED_FIELDS))
+    if unknown:
+        raise ValueError(f"draw_perturbations: ranges: unknown field(s) {unknown}; expected "
+                         f"some of {', '.join(RANGED_FIELDS)}")
+    out = {}
+    for k, name in enumerate(RANGED_FIELDS):
+        if name not in ranges:
+            continue
+        shape = (n, 2) if name in TORQUE_FIELDS else (n,)
+        lo, hi = (np.broadcast_to(np.asarray(v, float), shape[1:]) for v in ranges[name])
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+            raise ValueError(f"draw_perturbations: ranges: {name}: expected finite (low, high) "
+                             f"with low <= high, found {ranges[name]!r}")
+        out[name] = np.random.default_rng([int(seed), 2 + k]).uniform(lo, hi, size=shape)
+    return out
+
+
 def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distribution: str,
                        noise: dict[str, float] | None = None, noise_rate: float | None = None,
                        control_rate: float | None = None, speed=None,
-                       control_delay: int = 0, **fixed) -> Perturbation:
+                       control_delay: int = 0, ranges: dict | None = None,
+                       **fixed) -> Perturbation:
     """A batch of `n` trajectories' perturbations.
 
     **Arguments:**
@@ -507,12 +543,19 @@ def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distributi
       key is fold_in(PRNGKey(seed), b) (`noise_keys`).
     - `speed`: None, or (knot times (K,), speeds (n, K)) of each trajectory's u_des(t)
       (`random_speed_profiles`).
+    - `ranges`: {field: (low, high)} for some of `RANGED_FIELDS`: each trajectory's value
+      drawn from U[low, high] (`draw_ranges`), per wheel for the torque bias.
     - `fixed`: the other `Perturbation` fields, the same for every trajectory.
 
     **Returns:** a `Perturbation` with leaves of leading size `n`.
 
-    **Raises:** `ValueError` for an unknown distribution or field.
+    **Raises:** `ValueError` for an unknown distribution or field, a bad range, or a field
+    both fixed and drawn.
     """
+    both = sorted(set(ranges or {}) & set(fixed))
+    if both:
+        raise ValueError(f"draw_perturbations: {both[0]}: expected a fixed value or a range "
+                         f"to draw from, found both")
     if distribution not in ("fixed", "uniform"):
         raise ValueError(f"draw_perturbations: distribution: expected 'fixed' or 'uniform', "
                          f"found {distribution!r}")
@@ -531,6 +574,7 @@ def draw_perturbations(n: int, seed: int, mismatch: dict[str, float], distributi
     for name in (*TORQUE_FIELDS, "slip", "torque_limit"):
         a = np.asarray(getattr(one, name))
         values[name] = np.broadcast_to(a, (n, *a.shape)).copy()
+    values.update(draw_ranges(n, seed, ranges or {}))
     extra = {}
     if speed is not None:
         st, su = np.asarray(speed[0], float), np.asarray(speed[1], float)

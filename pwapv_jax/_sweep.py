@@ -207,6 +207,9 @@ def _perturbations(cfg, plant, n_pairs: int):
                        f"integrator = \"exp-motor\" integrates it exactly)")
     fixed = {k: (tuple(q[k]) if isinstance(q[k], (list, tuple)) else q[k])
              for k in (*TORQUE_FIELDS, "slip", "torque_limit") if k in q}
+    # slip_min/slip_max, torque_bias_min/torque_bias_max: drawn per pair (per wheel)
+    ranges = {name: (q[f"{name}_min"], q[f"{name}_max"]) for name in ("slip", "torque_bias")
+              if f"{name}_min" in q}
     # noise_torque is both wheels'; the sweep's seed seeds the noise too (per pair)
     noise = {("T_R" if ch == "torque" else ch): q[f"noise_{ch}"] for ch in NOISE_KEYS
              if f"noise_{ch}" in q}
@@ -222,7 +225,8 @@ def _perturbations(cfg, plant, n_pairs: int):
     return draw_perturbations(n_pairs, q.get("seed", 0), mismatch, dist, noise=noise,
                               noise_rate=q.get("noise_rate"),
                               control_rate=q.get("control_rate"), speed=speed,
-                              control_delay=q.get("control_delay", 0), **fixed)
+                              control_delay=q.get("control_delay", 0), ranges=ranges,
+                              **fixed)
 
 
 def sync_processes(stage: str) -> None:

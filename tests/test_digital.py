@@ -357,8 +357,9 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
     out = pwapv.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "n.nc", progress=False)
     ds = pwapv.open_sweep(out, complete=True)
     assert sorted(k for k in ds.variables if k.startswith("perturbation_")) == [
-        "perturbation_control_rate", "perturbation_noise_rate", "perturbation_noise_theta",
-        "perturbation_noise_y1", "perturbation_speed_t", "perturbation_speed_u"]
+        "perturbation_control_rate", "perturbation_noise_key", "perturbation_noise_rate",
+        "perturbation_noise_theta", "perturbation_noise_y1", "perturbation_speed_t",
+        "perturbation_speed_u"]
     assert '"control_rate": 10.0' in ds.attrs["config"]
     for var, units in (("noise_theta", "rad"), ("noise_y1", "m"), ("noise_rate", "Hz"),
                        ("control_rate", "Hz")):
@@ -373,6 +374,7 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
     prof = pj.CurvatureProfile(jnp.array([0.0, 4.0]), jnp.array([0.5, 0.5]))
     for b in range(2):
         key = jax.random.fold_in(jax.random.PRNGKey(9), b)
+        np.testing.assert_array_equal(ds.perturbation_noise_key.values[0, b], np.asarray(key))
         # the pair's loop from the values its file records (the config's: 0.02 rad, 0.01 m,
         # 20 Hz, 10 Hz); a wrong record would end elsewhere
         rec = {k: float(ds[f"perturbation_{k}"].values[0, b]) for k in

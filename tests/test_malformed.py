@@ -668,6 +668,29 @@ CASES += [
       r"\(0, 1000\] N m", {"perturbation": {"torque_limit": "inf"}}),
     W("perturbation-seed-2-to-the-32", r"perturbation\.seed' = 4294967296: must be a seed, "
       r"an integer in \[0, 4294967295\] \(32 bits\)", {"perturbation": {"seed": str(2**32)}}),
+    W("slip-min-alone", r"perturbation\.slip_min' = 0\.0: needs perturbation\.slip_max "
+      r"\(each pair draws U\[slip_min, slip_max\]\)", {"perturbation": {"slip_min": "0.0"}}),
+    W("slip-min-above-max", r"perturbation\.slip_min' = 0\.02: must be <= slip_max = 0\.01",
+      {"perturbation": {"slip_min": "0.02", "slip_max": "0.01"}}),
+    W("slip-max-20", r"perturbation\.slip_max' = 20\.0: must be a velocity within ±10 m/s",
+      {"perturbation": {"slip_min": "0.0", "slip_max": "20.0"}}),
+    W("slip-and-its-range", r"perturbation\.slip_min' = 0\.0: must not be given with "
+      r"perturbation\.slip \(a fixed value, or a range", {"perturbation": {
+          "slip": "0.001", "slip_min": "0.0", "slip_max": "0.01"}}),
+    W("torque-bias-range-kinematic", r"perturbation\.torque_bias_min' = -0\.1: must not be "
+      r"given at level \"kinematic\"", {"perturbation": {"torque_bias_min": "-0.1",
+                                                          "torque_bias_max": "0.1"}}),
+    W("torque-bias-min-above-max-left", r"perturbation\.torque_bias_min' = \[-0\.1, 0\.2\]: "
+      r"must be <= torque_bias_max = \[0\.1, 0\.1\] \(on each wheel\)", {
+          "simulation": {"level": '"dynamic"'},
+          "perturbation": {"torque_bias_min": "[-0.1, 0.2]", "torque_bias_max": "[0.1, 0.1]"}}),
+    W("torque-bias-max-three-wheels", r"perturbation\.torque_bias_max' = \[0\.1, 0\.1, 0\.1\]: "
+      r"must be a torque within ±1000 \[N m\] or a list \[right, left\] of two", {
+          "simulation": {"level": '"dynamic"'},
+          "perturbation": {"torque_bias_min": "-0.1", "torque_bias_max": "[0.1, 0.1, 0.1]"}}),
+    W("torque-bias-min-string", r"perturbation\.torque_bias_min' = '-0\.1'", {
+          "simulation": {"level": '"dynamic"'},
+          "perturbation": {"torque_bias_min": '"-0.1"', "torque_bias_max": "0.1"}}),
     W("chunk-size-2-to-the-40", r"simulation\.chunk_size' = 1099511627776: must be a positive "
       r"integer <= 1,000,000,000", {"simulation": {"chunk_size": str(2**40)}}),
     W("profiles-count-1e10", r"profiles\.count' = 10000000000: must be a positive integer "
