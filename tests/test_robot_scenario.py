@@ -180,7 +180,7 @@ def _check_sweep_against_single_runs(tmp_path, art, level: str) -> None:
     assert abs(finals[0][2] - float(np.asarray(without.x)[-1][names.index("y1")])) > 1e-4
 
 
-# Slow: a sweep's compilation and the single runs' (about 25 s kinematic, 2 min dynamic on
+# Slow: a sweep's compilation and the single runs' (12 s kinematic, 36 s dynamic on
 # the shared 2-core machine).
 @pytest.mark.slow
 @pytest.mark.parametrize("level", ["kinematic", "dynamic"])
