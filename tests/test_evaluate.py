@@ -95,8 +95,11 @@ def test_batched_equals_per_trajectory(parts, profiles, level, v_max, t_final, d
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("n_prof", [3, 1])
-@pytest.mark.parametrize("level", ["kinematic", "actuator"])
+# The actuator level once (one profile: the law's rows unbatched); three profiles at the
+# dynamic level, whose law reads ċ as the actuator's does (two actuator-level cases took
+# 51 s each, mostly compiling)
+@pytest.mark.parametrize(("level", "n_prof"), [("kinematic", 3), ("kinematic", 1),
+                                               ("dynamic", 3), ("actuator", 1)])
 def test_shared_curvature_tables_equal_the_single_trajectory_function(parts, profiles, level,
                                                                       n_prof):
     """`evaluate` evaluates c(t) once per profile of a chunk (and with one profile in the

@@ -2,6 +2,7 @@
 for the saturated actuator level, against an independent numpy model integrated by scipy's
 stiff solvers (Radau, LSODA)."""
 
+import functools
 from pathlib import Path
 
 import jax
@@ -82,8 +83,10 @@ ORDER_CASES = {"rk4": ((0.1, 0.05), 10, 24), "dopri8": ((1.0, 0.5), 120, 1000)}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["rk4", "dopri8"])
-@pytest.mark.parametrize("level", ["kinematic", "actuator"])
+# dopri8 at the dynamic level, which reads ċ as the actuator level does: its actuator-level
+# program (13 stages, twice at a split step, and the evaluator's) took 3 min to compile
+@pytest.mark.parametrize(("level", "method"), [("kinematic", "rk4"), ("actuator", "rk4"),
+                                               ("kinematic", "dopri8"), ("dynamic", "dopri8")])
 def test_fixed_steps_keep_their_order_across_knots_inside_steps(parts, level, method):
     """Knots of c(t) off the step grid: c has a kink there and ċ (which the dynamic and
     actuator laws read) a jump. RK4 and dopri8 split a step at a knot (`_split_at_knot`), so
@@ -284,15 +287,20 @@ def test_exp_motor_is_rk4_where_nothing_clips(parts):
                     dt=dt)
     ts, xs = a.t[:-1], a.x[:-1]
 
-    def both(t, x):
-        fine = x
-        for j in range(SWITCH_SUBSTEPS):  # RK4 at the sub-step
-            fine = fixed_step(loop, prof, t + j * dt / SWITCH_SUBSTEPS, fine,
-                              dt / SWITCH_SUBSTEPS, "rk4")
-        return (fixed_step(loop, prof, t, x, dt, "exp-motor"),
-                fixed_step(loop, prof, t, x, dt, "rk4"), fine)
+    # RK4 in n steps of h from each state: one program for n = 1 (the step) and
+    # n = SWITCH_SUBSTEPS (the sub-steps), each compiled apart from the exponential step (an
+    # actuator-level step is a large program; compiled together, or unrolled, the steps
+    # multiplied this test's compile time)
+    @jax.jit
+    @functools.partial(jax.vmap, in_axes=(0, 0, None, None))
+    def rk4(t, x, n, h):
+        return jax.lax.fori_loop(0, n, lambda j, y: fixed_step(loop, prof, t + j * h, y, h,
+                                                                "rk4"), x)
 
-    e, r, fine = (np.asarray(v) for v in jax.jit(jax.vmap(both))(ts, xs))
+    e = np.asarray(jax.jit(jax.vmap(lambda t, x: fixed_step(loop, prof, t, x, dt,
+                                                              "exp-motor")))(ts, xs))
+    r = np.asarray(rk4(ts, xs, 1, dt))
+    fine = np.asarray(rk4(ts, xs, SWITCH_SUBSTEPS, dt / SWITCH_SUBSTEPS))
     region = np.asarray(a.region)
     assert not np.asarray(a.saturated).any()
     same = region[:-1] == region[1:]

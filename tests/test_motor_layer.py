@@ -136,16 +136,18 @@ def _reference_solution(artifact, gains, x0, ts):
 
 @pytest.mark.slow
 def test_matches_scipy_reference_under_mismatch(artifact, loop):
-    """R_a +10 %, K_m −10 %, L_a +10 %: the JAX loop with the current loop, by every method
-    (RK4 and dopri8 at a step within their stability for the pole (R_a + k_p)/L_a, exp-motor
-    at 5 ms, diffrax's Tsit5), against the scipy reference."""
+    """R_a +10 %, K_m −10 %, L_a +10 %: the JAX loop with the current loop, by RK4 at a step
+    within its stability for the pole (R_a + k_p)/L_a, exp-motor at 5 ms and diffrax's
+    Tsit5, against the scipy reference. (dopri8 steps the same field by a tableau that
+    tests/test_integrate.py checks against diffrax's; its actuator-level program took a
+    minute to compile here.)"""
     prof, t_final = _profile(), 0.6
     lp = loop.perturbed(Perturbation.make(**MISMATCH))
     x0 = np.asarray(loop.initial_state(jnp.asarray(X1_0), prof))
     assert x0.shape == (9,) and lp.state_names[-2:] == ("ie_R", "ie_L")
     ts = np.linspace(0.0, t_final, 7)
     ref = _reference_solution(artifact, np.asarray(loop.current_gains), x0, ts)
-    runs = {"rk4": (2e-4, 1e-8), "dopri8": (2e-4, 1e-8), "exp-motor": (5e-3, 1e-5)}
+    runs = {"rk4": (2e-4, 1e-8), "exp-motor": (5e-3, 1e-5)}
     for method, (dt, tol) in runs.items():
         tr = pj.simulate(lp, prof, x0, t_final, dt_save=0.1, method=method, dt=dt)
         assert set(np.asarray(tr.region).tolist()) == {int(tr.region[0])}

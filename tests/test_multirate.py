@@ -157,10 +157,13 @@ def test_clip_and_dead_zone_over_current_loop_match_scipy(artifact):
 def test_evaluate_carries_the_delayed_hold(artifact, loop):
     """`evaluate` (the sweep's block path, the hold's buffer carried from block to block)
     equals `simulate` per pair with one sample of delay, at the thesis's voltage law and
-    at the current loop; the applied voltage at a sample is the one `simulate` outputs."""
+    at the current loop; the applied voltage at a sample is the one `simulate` outputs.
+    Both by RK4 at a step within its stability for the current loop's pole: the hold is the
+    same code under every method, and RK4's programs compile in a fraction of exp-motor's."""
     prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
     x0s = np.array([[0.3, 0.1, -0.1], [-0.2, 0.05, 0.1]])
-    settings = pj.EvalSettings.make(T_FINAL, 5e-3, 0.1, window=0.5, method="exp-motor")
+    dt = 2.5e-4
+    settings = pj.EvalSettings.make(T_FINAL, dt, 0.1, window=0.5, method="rk4")
     thesis = pj.ClosedLoop.from_artifact(artifact, "actuator", "exact", k_vel=GAIN,
                                          k_torque=GAIN)
     pert = Perturbation.make(**MISMATCH, control_rate=F_C, control_delay=1)
@@ -169,7 +172,7 @@ def test_evaluate_carries_the_delayed_hold(artifact, loop):
                         settings, chunk_size=2)
         for b in range(2):
             tr = pj.simulate(lp.perturbed(pert), prof, x0s[b], T_FINAL, dt_save=0.1,
-                             method="exp-motor", dt=5e-3)
+                             method="rk4", dt=dt)
             x = np.asarray(tr.x)[-1]
             np.testing.assert_allclose([m["theta_final"][b], m["s1_final"][b],
                                         m["y1_final"][b]], x[4:7], atol=1e-12)
