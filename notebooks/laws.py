@@ -60,7 +60,7 @@ for label, extra in RUNS.items():
 
 # %%
 for label, ds in sweeps.items():
-    ci = pwapv_jax.fraction_interval(ds["converged"].values == 1, ds["failed"].notnull().values)
+    ci = pwapv_jax.fraction_interval(ds["converged"].values, ds["finished"].values)
     print(f"{label}: {ci.describe(percent=True)}")
 fig = plot.law_fractions(sweeps)
 fig.savefig(OUT / "laws.png", dpi=110)

@@ -76,5 +76,5 @@ fig
 
 # %%
 s1_mid = grid["s1_0"].values[abs(grid["s1_0"].values).argmin()]
-fraction = grid["converged"].sel(s1_0=s1_mid).mean("profile")
+fraction = grid["converged"].where(grid["finished"]).sel(s1_0=s1_mid).mean("profile")
 print(fraction.to_pandas().round(2))

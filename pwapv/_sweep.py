@@ -101,7 +101,8 @@ def run_sweep(args: argparse.Namespace) -> int:
             # the compilation cache loads in about a second): say so, not a frozen 0 %
             bar.status("compiling, then the first chunk")
             out = _sweep_run.sweep(cfg, artifact, sha, out, resume=bool(args.resume),
-                                   progress=False, on_chunk=chunk_done, on_note=_warn)
+                                   progress=False, on_chunk=chunk_done, on_note=_warn,
+                                   command=getattr(args, "command_line", None))
     if jax.process_index() != 0:
         return 0
     ds = open_sweep(out, complete=True)

@@ -7,17 +7,22 @@ convergence definition, the artifact's SHA-256 and package versions; every varia
 attribute is described, with units, in `docs/sweep-file.md`.
 
 The file is created whole (`empty_dataset`, `create_file`: every variable written with its
-fill value, so HDF5 allocates all storage at once and a pair not computed yet reads as NaN),
-then each finished chunk's values are written in place and its `chunk_done` flag set
-(`SweepFile`); the only metadata change after creation is the `complete` attribute
-(`mark_complete`). `check_resume` reads what a file to be resumed holds. How a run uses them
-(the temporary name, the lock, `--resume`) is `pwapv._sweep_run`'s.
+fill value, so HDF5 allocates all storage at once; a pair not computed yet reads as NaN in the
+float metrics, False in the flags and in its `finished` flag), then each finished chunk's
+values are written in place, then its pairs' `finished` flags and its `chunk_done` flag
+(`SweepFile`); the only metadata changes after creation are the `complete` attribute
+(`mark_complete`) and, on a resume, a line appended to `history` (`SweepFile.append_history`).
+`check_resume` reads what a file to be resumed holds. How a run uses them (the temporary
+name, the lock, `--resume`) is `pwapv._sweep_run`'s.
 """
 
 from __future__ import annotations
 
 import json
+import shlex
+import sys
 import warnings
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +62,19 @@ def _versions() -> dict[str, str]:
 
 
 FLAG = {"flag_values": np.array([0, 1], dtype=np.int8), "flag_meanings": "false true"}
+# the metrics that are flags: int8 0/1 on disk, no fill value, decoded as bool
+FLAG_METRICS = ("failed", "converged")
+# what NaN means in a float metric of a finished pair (NaN where `finished` is false: not
+# computed yet)
+_NAN_FAILED = "or the trajectory failed (a failed pair keeps its metrics as computed)"
+_NAN_MEANS = {
+    "settling_time": "the tolerance does not hold at t_final (not converged) " + _NAN_FAILED,
+    "peak_T": "the level is kinematic (no torques) " + _NAN_FAILED,
+    "peak_V": "the level is not actuator (no voltages) " + _NAN_FAILED,
+}
+REFERENCES = ("S. LeBel, Path Following Control of Wheeled Mobile Robots Combining "
+              "Piecewise-Affine, Linear Parameter-Varying, and Backstepping Theories, M.A.Sc. "
+              "thesis, Concordia University, Montreal, 2007")
 # (long_name, units, extra attributes) of every metric; `energy`'s units depend on the level
 _METRIC_ATTRS = {
     "failed": ("trajectory failed: a state or input was NaN or inf at some sample", "1",
@@ -64,18 +82,14 @@ _METRIC_ATTRS = {
     "converged": ("trajectory converged (see the global attribute convergence_definition)",
                   "1", FLAG),
     "settling_time": ("first sample time after which the convergence tolerance holds until "
-                      "t_final", "s",
-                      {"comment": "NaN if the tolerance does not hold at t_final or the "
-                                  "trajectory failed"}),
+                      "t_final", "s", {}),
     "theta_final": ("heading error theta at t_final, wrapped into (-pi, pi]", "rad", {}),
     "s1_final": ("along-path error s1 at t_final", "m", {}),
     "y1_final": ("cross-track error y1 at t_final", "m", {}),
     "peak_r": ("maximum over the samples of |r| (r_des at the kinematic level, the yaw-rate "
                "state otherwise)", "rad/s", {}),
-    "peak_T": ("maximum over the samples and wheels of |T|", "N m",
-               {"comment": "NaN at the kinematic level (no torques)"}),
-    "peak_V": ("maximum over the samples and wheels of the applied |V|", "V",
-               {"comment": "NaN unless level = actuator"}),
+    "peak_T": ("maximum over the samples and wheels of |T|", "N m", {}),
+    "peak_V": ("maximum over the samples and wheels of the applied |V|", "V", {}),
     "energy": ("control energy: integral of the squared input norm over [0, t_final], "
                "trapezoid rule on the samples", None, {}),
     "switches": ("number of samples whose PWAPV region differs from the previous sample's",
@@ -88,20 +102,44 @@ _IC_LONG_NAMES = {"theta": "initial heading error theta(0)",
                   "s1": "initial along-path error s1(0)",
                   "y1": "initial cross-track error y1(0)",
                   "u": "initial forward speed u(0)", "r": "initial yaw rate r(0)"}
-# On-disk encoding of each metric: pairs not computed yet hold the fill value, which xarray
-# decodes as NaN (the int8 flags and the integer switch count become floats with NaN).
-_ENCODING = {"failed": ("int8", -1), "converged": ("int8", -1), "switches": ("int32", -1)}
+# On-disk encoding of the non-float metrics (the flags aside): pairs not computed yet hold the
+# fill value, which xarray decodes as NaN (the integer switch count becomes a float).
+_ENCODING = {"switches": ("int32", -1)}
 # bookkeeping of the writer and `--resume`, left out of `open_sweep`'s Dataset
 _PRIVATE_VARS = ("chunk_done",)
 _PRIVATE_ATTRS = ("pair_order", "chunk_size")
 
 
+def _utc_now() -> str:
+    """The current UTC time, ISO 8601 to the second ("2026-01-31T12:00:00Z")."""
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def default_command() -> str:
+    """The command line of this process, as `history` records it when no command is given."""
+    argv = list(sys.argv) or [""]
+    # "-c" or "" for `python -c` and the interactive interpreter
+    head = ["python", argv[0]] if argv[0] in ("-c", "") else [Path(argv[0]).name]
+    return shlex.join([h for h in head if h] + argv[1:])
+
+
+def history_line(command: str | None, when: str | None = None) -> str:
+    """One line of the `history` attribute (CF): "<ISO 8601 UTC time>: <command>".
+
+    **Arguments:** `command`: the command that wrote the file (None: this process's
+    `sys.argv`); `when`: the ISO 8601 time (None: now).
+    """
+    return f"{when or _utc_now()}: {command or default_command()}"
+
+
 def empty_dataset(cfg: SweepConfig, problem, artifact_sha: str,
-                  f32_report: dict | None):
-    """The Dataset of the sweep with every metric at its fill value (decoded: NaN).
+                  f32_report: dict | None, command: str | None = None):
+    """The Dataset of the sweep with every metric at its fill value (decoded: NaN; the flags
+    False) and every `finished` flag False.
 
     **Arguments:** `cfg`: the config; `problem`: `build_problem(cfg, artifact)`;
-    `artifact_sha`: the controller's SHA-256; `f32_report`: `validate_dtype`'s dict or None.
+    `artifact_sha`: the controller's SHA-256; `f32_report`: `validate_dtype`'s dict or None;
+    `command`: the command line recorded in `history` (None: this process's `sys.argv`).
 
     **Returns:** an `xarray.Dataset` whose variables carry their netCDF encoding (dtype,
     `_FillValue`), ready for `to_netcdf`.
@@ -110,7 +148,9 @@ def empty_dataset(cfg: SweepConfig, problem, artifact_sha: str,
 
     P, I = problem.profiles.size, len(problem.x0s)
     n_chunks = -(-P * I // cfg.simulation["chunk_size"])
-    data = {k: (("profile", "ic"), np.full((P, I), np.nan)) for k in METRICS}
+    data = {k: (("profile", "ic"), np.zeros((P, I), bool) if k in FLAG_METRICS
+                else np.full((P, I), np.nan)) for k in METRICS}
+    data["finished"] = (("profile", "ic"), np.zeros((P, I), bool))
     data["profile_t"] = (("profile", "knot"), np.asarray(problem.profiles.t))
     data["profile_c"] = (("profile", "knot"), np.asarray(problem.profiles.c))
     data["chunk_done"] = (("chunk",), np.zeros(n_chunks, dtype=np.int8))
@@ -122,7 +162,34 @@ def empty_dataset(cfg: SweepConfig, problem, artifact_sha: str,
     if problem.perturbations is not None:
         _add_perturbation_vars(ds, cfg, problem.perturbations, P, I)
     _describe(ds, cfg, problem.ic_names, artifact_sha, f32_report)
+    when = _utc_now()
+    ds.attrs.update({"date_created": when, "history": history_line(command, when),
+                     "references": REFERENCES})
     return ds
+
+
+def _describe_metric(ds, k: str, level: str) -> None:
+    """Long name, units, comment and netCDF encoding of metric `k`, set on `ds` in place."""
+    long_name, units, extra = _METRIC_ATTRS[k]
+    if k == "energy":
+        units = ENERGY_UNITS[level]
+        long_name = f"{long_name}, of the input {_ENERGY_INPUT[level]} (level {level})"
+    if k in FLAG_METRICS:
+        # bool data: xarray stores int8 with the attribute dtype = "bool" and decodes it back
+        # to bool; a fill value would make it decode to float, so there is none
+        comment = "false in a pair not computed yet (finished = false)"
+        ds[k].encoding["_FillValue"] = None
+    elif k in _ENCODING:
+        dtype, fill = _ENCODING[k]
+        comment = f"{fill} (the _FillValue, decoded as NaN) in a pair not computed yet"
+        ds[k].encoding.update({"dtype": dtype, "_FillValue": fill})
+    else:
+        why = _NAN_MEANS.get(k, "the trajectory failed (a failed pair keeps its metrics as "
+                                "computed)")
+        comment = (f"NaN (the _FillValue) in a pair not computed yet (finished = false); in a "
+                   f"finished pair NaN means {why}")
+        ds[k].encoding.update({"dtype": "float64", "_FillValue": np.nan})
+    ds[k].attrs.update({"long_name": long_name, "units": units, **extra, "comment": comment})
 
 
 def _describe(ds, cfg: SweepConfig, ic_names, artifact_sha: str,
@@ -131,13 +198,11 @@ def _describe(ds, cfg: SweepConfig, ic_names, artifact_sha: str,
     and netCDF encoding, and the global attributes (config, definitions, provenance)."""
     level = cfg.simulation["level"]
     for k in METRICS:
-        long_name, units, extra = _METRIC_ATTRS[k]
-        if k == "energy":
-            units = ENERGY_UNITS[level]
-            long_name = f"{long_name}, of the input {_ENERGY_INPUT[level]} (level {level})"
-        ds[k].attrs.update({"long_name": long_name, "units": units, **extra})
-        dtype, fill = _ENCODING.get(k, ("float64", np.nan))
-        ds[k].encoding.update({"dtype": dtype, "_FillValue": fill})
+        _describe_metric(ds, k, level)
+    ds["finished"].attrs.update({
+        "long_name": "pair finished: its metrics are computed and written", "units": "1",
+        **FLAG, "comment": "set for each pair once its chunk's values are in the file; "
+                           "false pairs of an interrupted sweep are computed by --resume"})
     for a in ic_names:
         ds[IC_COORDS[a]].attrs.update({"long_name": _IC_LONG_NAMES[a], "units": STATE_UNITS[a]})
     fixed = {
@@ -152,7 +217,7 @@ def _describe(ds, cfg: SweepConfig, ic_names, artifact_sha: str,
     for k, (long_name, units) in fixed.items():
         ds[k].attrs.update({"long_name": long_name, "units": units})
         ds[k].encoding["_FillValue"] = None  # never missing
-    for k in ds.coords:
+    for k in ("finished", *ds.coords):
         ds[k].encoding["_FillValue"] = None
     c = cfg.convergence
     ds.attrs.update({
@@ -284,7 +349,8 @@ def _add_sampling_vars(ds, cfg: SweepConfig, pert, P: int, I: int) -> None:
 
 # ---- the file ----------------------------------------------------------------------------
 class SweepFile:
-    """Open results file; writes one chunk's values in place and marks it done."""
+    """Open results file; writes one chunk's values in place and marks its pairs finished and
+    the chunk done."""
 
     def __init__(self, path: Path, n_ic: int, chunk_size: int):
         import h5netcdf
@@ -296,18 +362,39 @@ class SweepFile:
 
     def write_chunk(self, j: int, start: int, values: dict[str, np.ndarray]) -> None:
         n = len(next(iter(values.values())))
-        flat = np.arange(start, start + n)
-        prof, ic = flat // self.n_ic, flat % self.n_ic
-        for p in np.unique(prof):
-            sel = prof == p
-            lo, hi = int(ic[sel][0]), int(ic[sel][-1]) + 1
+        rows = self._rows(start, n)
+        for p, lo, hi, sel in rows:
             for k in METRICS:
                 v = values[k][sel]
-                if k in _ENCODING:  # raw writes: the on-disk integer type, never the fill
+                if k in FLAG_METRICS:  # raw writes: the on-disk integer type
+                    v = v.astype(np.int8)
+                elif k in _ENCODING:  # never the fill
                     v = v.astype(_ENCODING[k][0])
-                self.f.variables[k][int(p), lo:hi] = v
-        self.f.flush()  # data first, then the flag: a flag never claims unwritten data
+                self.f.variables[k][p, lo:hi] = v
+        self.f.flush()  # data first, then the flags: a flag never claims unwritten data
+        if "finished" in self.f.variables:  # absent in a file of an older format
+            for p, lo, hi, _ in rows:
+                self.f.variables["finished"][p, lo:hi] = np.ones(hi - lo, np.int8)
         self.f.variables["chunk_done"][j] = 1
+        self.f.flush()
+
+    def _rows(self, start: int, n: int) -> list[tuple[int, int, int, np.ndarray]]:
+        """The flat pairs [start, start + n) as (profile, first ic, last ic + 1, selection
+        of the chunk's values) per profile row."""
+        flat = np.arange(start, start + n)
+        prof, ic = flat // self.n_ic, flat % self.n_ic
+        out = []
+        for p in np.unique(prof):
+            sel = prof == p
+            out.append((int(p), int(ic[sel][0]), int(ic[sel][-1]) + 1, sel))
+        return out
+
+    def append_history(self, line: str) -> None:
+        """Append `line` to the global `history` attribute (CF: one line per run that wrote
+        the file; set to `line` in a file of an older format without it)."""
+        old = self.f.attrs.get("history", "")
+        old = old.decode() if isinstance(old, bytes) else str(old)
+        self.f.attrs["history"] = f"{old}\n{line}" if old else line
         self.f.flush()
 
     def close(self) -> None:
@@ -387,12 +474,18 @@ def check_resume(path: Path, cfg: SweepConfig, sha: str, n_chunks: int) -> np.nd
 def open_sweep(path: str | Path, complete: bool = False):
     """Read a `pwapv sweep` results file into memory as an `xarray.Dataset`.
 
-    Pairs not computed yet (an interrupted sweep) are NaN in every metric, `failed` and
-    `converged` included (decoded from the file's fill values: the flags read as 0.0 / 1.0 /
-    NaN, `switches` as a float count or NaN). The bookkeeping of the writer is left out: the
-    `chunk_done` variable (and its `chunk` dimension) and the `pair_order` and `chunk_size`
-    attributes; open the file with xarray or h5netcdf directly to see them. The variables and
-    attributes are described in `docs/sweep-file.md`.
+    The flags `failed`, `converged` and `finished` are bool. `finished` is True for the pairs
+    computed and written; the others (an interrupted sweep) are NaN in the float metrics and
+    `switches` and False in the flags, so select or mask with it (`ds.converged.where(
+    ds.finished)`). In a finished pair NaN means "not defined": no settling time (not
+    converged), no torque at the kinematic level, or a failed trajectory. A file of an older
+    format, without `finished` (its flags stored with the fill value -1), reads the same:
+    `finished` is inferred from its `chunk_done` flags and `pair_order` (a pair is finished
+    when its chunk is done) and the flags become bool (False where not finished). The
+    bookkeeping of the writer is left out: the `chunk_done` variable (and its `chunk`
+    dimension) and the `pair_order` and `chunk_size` attributes; open the file with xarray or
+    h5netcdf directly to see them. The variables and attributes are described in
+    `docs/sweep-file.md`.
 
     **Arguments:**
 
@@ -416,10 +509,9 @@ def open_sweep(path: str | Path, complete: bool = False):
         raise SweepInputError(f"open_sweep: '{path}' is not a pwapv sweep file of this format "
                               f"(expected a 'complete' attribute and 'chunk_done', 'failed' "
                               f"variables)")
-    n_pairs = int(ds.sizes["profile"] * ds.sizes["ic"])
-    chunk = int(ds.attrs["chunk_size"])
     done = ds["chunk_done"].values == 1
-    finished = int(sum(min(chunk, n_pairs - j * chunk) for j in np.flatnonzero(done)))
+    ds = _as_current_format(ds, done)
+    n_pairs, finished = int(ds["finished"].size), int(ds["finished"].values.sum())
     is_complete = bool(ds.attrs["complete"]) and bool(done.all())
     ds = ds.drop_vars(list(_PRIVATE_VARS))
     for key in _PRIVATE_ATTRS:
@@ -427,10 +519,32 @@ def open_sweep(path: str | Path, complete: bool = False):
     if not is_complete:
         message = (f"'{path}' is an incomplete sweep: {finished:,} of {n_pairs:,} pairs "
                    f"finished ({int(done.sum())} of {done.size} chunks); the other pairs are "
-                   f"NaN. Continue it with `pwapv sweep ... --out {path} --resume`")
+                   f"NaN (False in the flags; see `finished`). Continue it with `pwapv sweep "
+                   f"... --out {path} --resume`")
         if complete:
             raise SweepInputError(f"open_sweep: {message}")
         warnings.warn(message, UserWarning, stacklevel=2)
+    return ds
+
+
+def _as_current_format(ds, done: np.ndarray):
+    """`ds` with bool flags and a `finished` variable: as read for a file of this format; for
+    an older one, `finished` inferred from the chunks `done` (`pair_order`: flat pair
+    profile * n_ic + ic, chunk j = flat pairs [j*chunk_size, (j+1)*chunk_size)) and the
+    flags' 0/1/NaN turned into bool (NaN, not computed: False)."""
+    if "finished" not in ds:
+        n_prof, n_ic = ds.sizes["profile"], ds.sizes["ic"]
+        chunk = np.arange(n_prof * n_ic) // int(ds.attrs["chunk_size"])
+        ds["finished"] = (("profile", "ic"), done[chunk].reshape(n_prof, n_ic))
+        ds["finished"].attrs.update({
+            "long_name": "pair finished: its metrics are computed and written", "units": "1",
+            **FLAG, "comment": "inferred by open_sweep from chunk_done (a file without "
+                               "the finished variable)"})
+    for k in FLAG_METRICS:
+        if ds[k].dtype != bool:
+            attrs = ds[k].attrs
+            ds[k] = (ds[k].fillna(0) == 1) & ds["finished"]
+            ds[k].attrs.update(attrs)
     return ds
 
 

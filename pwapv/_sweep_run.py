@@ -42,6 +42,7 @@ from ._sweep_file import (
     check_resume,
     create_file,
     empty_dataset,
+    history_line,
     mark_complete,
     NoHeader,
     SweepFile,
@@ -93,7 +94,7 @@ def _restart_reason(out: Path, resume: bool, cfg: SweepConfig, sha: str,
 
 def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, *,
           resume: bool = False, progress: bool = True, on_chunk=None, mesh=None,
-          on_note=None, on_stage=None) -> Path:
+          on_note=None, on_stage=None, command: str | None = None) -> Path:
     """Run (or resume) a sweep and write `out`.
 
     **Arguments:**
@@ -113,6 +114,8 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
     - `on_stage`: optional callback `(stage)` at two points of the file's life (tests kill
       the run there): "created" (the temporary file is whole, not renamed yet) and "renamed"
       (the file is in place, no chunk computed yet).
+    - `command`: the command line recorded in the file's `history` attribute, with the time
+      (default: this process's `sys.argv`); a resume appends its own line.
 
     The file is written under the temporary name `out` + ".tmp" and renamed once its header
     is whole; the writing process holds the lock `out` + ".lock" (`pwapv_contract._lock`)
@@ -132,14 +135,15 @@ def sweep(cfg: SweepConfig, artifact: dict, artifact_sha: str, out: str | Path, 
     writer = jax.process_index() == 0
     with hold_output(out) if writer else contextlib.nullcontext():
         _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, mesh,
-                      on_note, on_stage, writer)
+                      on_note, on_stage, writer, command)
     return out
 
 
 def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, mesh,
-                  on_note, on_stage, writer) -> None:
+                  on_note, on_stage, writer, command) -> None:
     """`sweep` with the output lock held (by the writing process): plan, find what `out`
-    holds, create it afresh if needed, run the chunks not done, mark it complete."""
+    holds, create it afresh if needed (or append this run to the `history` of the file it
+    continues), run the chunks not done, mark it complete."""
     s = cfg.simulation
     check_dtype("float64")  # before the file exists: float32 runs are validated in float64
     problem = build_problem(cfg, artifact)
@@ -157,18 +161,22 @@ def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, 
         else:
             on_note(note)
     sync_processes("pwapv sweep: state read")  # every process has read the old file before it goes
-    if done is None:
+    resumed = done is not None
+    if not resumed:
         done = np.zeros(n_chunks, bool)
         f32 = float32_report(cfg, problem)
         if writer:
             out.unlink(missing_ok=True)  # a header-less file found by --resume
             temp_path(out).unlink(missing_ok=True)  # a leftover of a stopped creation
-            create_file(out, empty_dataset(cfg, problem, artifact_sha, f32), on_stage)
+            create_file(out, empty_dataset(cfg, problem, artifact_sha, f32, command),
+                        on_stage)
     # nobody reads the file once process 0 opens it (HDF5)
     sync_processes("pwapv sweep: file ready")
     if on_stage is not None:
         on_stage("renamed")
     f = SweepFile(out, I, s["chunk_size"]) if writer else None
+    if f is not None and resumed:
+        f.append_history(history_line(command))
     try:
         _run_chunks(cfg, problem, done, mesh, f, progress, on_chunk)
     finally:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import shlex
 import sys
 import textwrap
 from collections.abc import Callable, Sequence
@@ -466,6 +467,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(join_dash_values(parser, argv))
     except SystemExit as exit_:  # --help, --version, usage errors (code 2)
         return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
+    args.command_line = shlex.join(["pwapv", *argv])  # what a results file's history records
     if args.command in JAX_COMMANDS:
         enable_x64()
     with warning_lines(args.command):

@@ -96,15 +96,23 @@ def roc_map(ds: xr.Dataset, x: str = "theta", y: str = "y1", *,
     fixed = {a: 0.0 for a in ("theta", "s1", "y1") if a not in (x, y)}
     fixed.update(at or {})
     ic = {a: ds[f"{a}_0"].values for a in axes}
-    maps = roc_maps(ds["converged"].values, ds["settling_time"].values, ds.sizes["ic"])
+    # roc_maps leaves out NaN pairs: the unfinished ones, False in the bool flag
+    maps = roc_maps(ds["converged"].where(_finished(ds)).values, ds["settling_time"].values,
+                    ds.sizes["ic"])
     return map_figure(maps, ic, x, y, fixed, slab, title)
 
 
 def _interval(ds: xr.Dataset, profiles: slice = slice(None)):
     import pwapv_jax as pj
 
-    done = ds["failed"].notnull().values[profiles]  # unfinished pairs are NaN
+    done = _finished(ds).values[profiles]
     return pj.fraction_interval((ds["converged"].values[profiles] == 1) & done, done)
+
+
+def _finished(ds: xr.Dataset) -> xr.DataArray:
+    """The pairs computed: `finished` (`open_sweep`), or, in a Dataset without it (flags as
+    0/1 with NaN for the pairs not computed), where `failed` is not NaN."""
+    return ds["finished"] if "finished" in ds else ds["failed"].notnull()
 
 
 def profile_fractions(ds: xr.Dataset) -> Figure:

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import tomllib
 from _reference import NumpyLoop, solve_held
+from _sweepfiles import assert_same_sweep_file
 
 import pwapv
 import pwapv_jax as pj
@@ -398,7 +399,8 @@ def test_sweep_keys_reach_the_loop(tmp_path, art):
 @pytest.mark.slow
 def test_noisy_sweep_resumes_to_an_identical_file(tmp_path, art):
     """A sweep with noise, a hold and a speed profile (the per-pair variables of all three),
-    interrupted after its first chunk and resumed, is byte for byte the uninterrupted one
+    interrupted after its first chunk and resumed, is the uninterrupted one byte for byte in
+    every variable and attribute, the provenance attributes aside
     (the variables are written whole at creation; only the chunks' values follow). Four
     pairs in chunks of two: the executable of `test_sweep_keys_reach_the_loop`."""
     text = textwrap.dedent(BASE.format(level="kinematic")).replace(
@@ -426,7 +428,7 @@ def test_noisy_sweep_resumes_to_an_identical_file(tmp_path, art):
     seen = []
     pwapv.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
     assert seen == [1]
-    assert out.read_bytes() == Path(full).read_bytes()
+    assert_same_sweep_file(out, full)
     ds = pwapv.open_sweep(out, complete=True)
     np.testing.assert_array_equal(ds.perturbation_noise_theta.values, 0.02)
     np.testing.assert_array_equal(ds.perturbation_control_rate.values, 10.0)

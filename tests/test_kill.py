@@ -1,7 +1,8 @@
 """Kills and concurrent runs: a sweep killed (SIGKILL) at any moment, file creation included,
 and a tune study killed parent-only and whole, then resumed; and two runs on one output.
 
-A sweep resumed after a kill must give a file byte-identical to an uninterrupted run; a
+A sweep resumed after a kill must give the file of an uninterrupted run (the same bytes in
+every variable and attribute, the provenance attributes `date_created` and `history` aside); a
 resumed study keeps every finished trial, counts only COMPLETE ones, and leaves no worker
 process behind. Each subprocess pays the JAX import, so there are few, on tiny problems.
 """
@@ -20,6 +21,7 @@ import optuna
 import pytest
 import xarray as xr
 from _configs import sweep_toml, tune_toml
+from _sweepfiles import assert_same_sweep_file
 
 import pwapv
 from pwapv.cli import main
@@ -46,7 +48,7 @@ def sweep_setup(tmp_path_factory):
     art = pwapv.load_artifact(CONTROLLER)
     sha = pwapv.artifact_hash(CONTROLLER)
     reference = pwapv.sweep(cfg, art, sha, d / "reference.nc", progress=False)
-    return d, cfg_path, reference.read_bytes()
+    return d, cfg_path, reference
 
 
 def _wait_for(predicate, timeout, proc=None, what=""):
@@ -138,14 +140,18 @@ def test_sweep_killed_at_creation_and_at_a_random_moment_resumes_identically(swe
     assert not temp_path(out).exists()
     with xr.open_dataset(out, engine="h5netcdf") as part:
         done = part["chunk_done"].values.astype(bool)
-        failed = part["failed"].values.ravel()  # NaN where not computed
+        finished = part["finished"].values.ravel()
+        switches = part["switches"].values.ravel()  # NaN where not computed
     assert 0 < done.sum() < done.size  # killed between the first and the last chunk
-    for j, flag in enumerate(done):  # a flag never claims a chunk that is not written
+    # a flag never claims a pair that is not written: chunk done => its pairs finished =>
+    # their values written (the kill may fall between the data and the flags)
+    for j, flag in enumerate(done):
         if flag:
-            assert not any(map(_isnan, failed[3 * j:3 * j + 3])), j
+            assert finished[3 * j:3 * j + 3].all(), j
+    assert not any(map(_isnan, switches[finished]))
     assert main(["-q", "sweep", str(cfg_path), "--controller", str(CONTROLLER), "--out",
                  str(out), "--resume"]) == 0
-    assert out.read_bytes() == reference
+    assert_same_sweep_file(out, reference)
     capsys.readouterr()
 
 
@@ -164,21 +170,22 @@ def _lock_held(path):
 def test_resume_of_a_headerless_file_or_a_leftover_starts_afresh(sweep_setup, capsys):
     """What an older in-place creation left when killed (an unreadable start of a file), and
     a truncated temporary file: --resume starts afresh with a note, a fresh run over the
-    temporary file is allowed, and both finish byte-identical to an uninterrupted run."""
+    temporary file is allowed, and both finish as an uninterrupted run's file."""
     d, cfg_path, reference = sweep_setup
     args = ["-q", "sweep", str(cfg_path), "--controller", str(CONTROLLER), "--out"]
     headerless = d / "headerless.nc"
-    headerless.write_bytes(reference[:700])  # the HDF5 superblock, no more
+    headerless.write_bytes(reference.read_bytes()[:700])  # the HDF5 superblock, no more
     assert main([*args, str(headerless), "--resume"]) == 0
     assert "never got its header" in capsys.readouterr().err
-    assert headerless.read_bytes() == reference
+    assert_same_sweep_file(headerless, reference)
     for resume in (True, False):
         out = d / f"leftover-{resume}.nc"
-        temp_path(out).write_bytes(reference[:2000])
+        temp_path(out).write_bytes(reference.read_bytes()[:2000])
         assert main([*args, str(out), *(["--resume"] if resume else [])]) == 0
         err = capsys.readouterr().err
         assert ("starting afresh" if resume else "removed") in err
-        assert out.read_bytes() == reference and not temp_path(out).exists()
+        assert_same_sweep_file(out, reference)
+        assert not temp_path(out).exists()
     # a file that opens but is no sweep file is never replaced
     other = d / "other.nc"
     xr.Dataset({"x": ("i", [1.0, 2.0])}).to_netcdf(other, engine="h5netcdf")

@@ -23,10 +23,12 @@ def grid_sweep(counts=(3, 2, 4), n_prof=3, seed=0, sobol=False):
     if sobol:
         pts = rng.uniform(-1, 1, pts.shape)
     n_ic = len(pts)
-    conv = (rng.random((n_prof, n_ic)) < 0.6).astype(float)
-    settle = np.where(conv == 1, rng.uniform(5, 50, conv.shape), np.nan)
+    conv = rng.random((n_prof, n_ic)) < 0.6
+    settle = np.where(conv, rng.uniform(5, 50, conv.shape), np.nan)
     return xr.Dataset(
-        {"converged": (("profile", "ic"), conv), "failed": (("profile", "ic"), 0 * conv),
+        {"converged": (("profile", "ic"), conv),
+         "failed": (("profile", "ic"), np.zeros_like(conv)),
+         "finished": (("profile", "ic"), np.ones_like(conv)),
          "settling_time": (("profile", "ic"), settle),
          "y1_final": (("profile", "ic"), rng.normal(size=conv.shape))},
         coords={"profile": np.arange(n_prof), "ic": np.arange(n_ic),

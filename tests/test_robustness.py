@@ -187,7 +187,7 @@ def test_resume_after_an_interruption_skips_finished_sweeps(tmp_path, capsys, mo
     first, second = out / calls[0], out / calls[1]
     before = first.read_bytes()
     with pytest.warns(UserWarning, match="incomplete sweep"):
-        assert int(np.isfinite(pwapv.open_sweep(second)["converged"].values).sum()) == 2
+        assert int(pwapv.open_sweep(second)["finished"].values.sum()) == 2
     capsys.readouterr()
     assert cli.main(args) == 2  # a non-empty folder needs --resume
     assert "pass --resume" in capsys.readouterr().err

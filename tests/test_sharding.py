@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from _sweepfiles import assert_same_sweep_file
 
 import pwapv
 import pwapv_jax as pj
@@ -88,7 +89,7 @@ def test_sharded_run_equals_single_device_run(tmp_path):
     cfg = pwapv.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(CONTROLLER)
     pwapv.sweep(cfg, art, pwapv.artifact_hash(CONTROLLER), tmp_path / "one.nc", progress=False)
-    assert (tmp_path / "one.nc").read_bytes() == (tmp_path / "two.nc").read_bytes()
+    assert_same_sweep_file(tmp_path / "one.nc", tmp_path / "two.nc")
 
     p = pj.build_problem(cfg, art)
     P, I = p.profiles.size, len(p.x0s)
@@ -204,18 +205,19 @@ def _sweep_on_two_processes(cfg_path, out, *extra):
 
 def test_two_hosts_over_jax_distributed_equal_one_process(tmp_path):
     """Several hosts, simulated by two local processes: a fresh sweep and a resumed one each
-    give the single-process file bit for bit (kinematic level)."""
+    give the single-process file bit for bit (kinematic level; the provenance attributes
+    aside)."""
     cfg_path = tmp_path / "hosts.toml"
     cfg_path.write_text(CONFIG.replace("chunk_size = 7", "chunk_size = 7\ncpu_devices = 1"))
     cfg = pwapv.load_sweep_config(cfg_path)
     art = pwapv.load_artifact(CONTROLLER)
     sha = pwapv.artifact_hash(CONTROLLER)
     pwapv.sweep(cfg, art, sha, tmp_path / "one.nc", progress=False)
-    reference = (tmp_path / "one.nc").read_bytes()
+    reference = tmp_path / "one.nc"
 
     results = _sweep_on_two_processes(cfg_path, tmp_path / "two.nc")
     assert "wrote" in results[0][0] and "wrote" not in results[1][0]  # process 0 reports
-    assert (tmp_path / "two.nc").read_bytes() == reference
+    assert_same_sweep_file(tmp_path / "two.nc", reference)
 
     def stop(j):
         if j == 1:
@@ -224,4 +226,4 @@ def test_two_hosts_over_jax_distributed_equal_one_process(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         pwapv.sweep(cfg, art, sha, tmp_path / "part.nc", progress=False, on_chunk=stop)
     _sweep_on_two_processes(cfg_path, tmp_path / "part.nc", "--resume")
-    assert (tmp_path / "part.nc").read_bytes() == reference
+    assert_same_sweep_file(tmp_path / "part.nc", reference)

@@ -5,6 +5,7 @@ import subprocess
 import sys
 import textwrap
 import warnings
+from datetime import datetime
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 import xarray as xr
 from _configs import sweep_toml
+from _sweepfiles import assert_same_sweep_file
 
 import pwapv
 import pwapv_jax as pj
@@ -25,6 +27,13 @@ CONTROLLER = DATA / "jax_demo_controller.json"
 ROOT = Path(__file__).parent.parent
 
 SMALL = sweep_toml()
+
+
+def _utc(text: str) -> datetime:
+    """An ISO 8601 time in UTC (the file's `date_created`, a `history` line's time)."""
+    t = datetime.fromisoformat(text)
+    assert t.utcoffset() is not None and t.utcoffset().total_seconds() == 0, text
+    return t
 
 
 @pytest.fixture(scope="module")
@@ -80,9 +89,11 @@ def test_file_layout_and_values_match_direct_evaluation(setup, reference_file):
                                            err_msg=k)
         np.testing.assert_array_equal(ds["profile_c"].values[p],
                                       np.asarray(problem.profiles.c[p]))
-    # flags and counts decode to floats, so that an unfinished pair can be NaN
-    assert ds["converged"].dtype.kind == "f" and ds["switches"].dtype.kind == "f"
-    assert set(np.unique(ds["converged"].values)) == {0.0, 1.0}  # both outcomes occur
+    # the flags are bool; the count decodes to float, so that an unfinished pair can be NaN
+    assert ds["converged"].dtype == bool and ds["failed"].dtype == bool
+    assert ds["finished"].dtype == bool and ds["finished"].values.all()
+    assert ds["switches"].dtype.kind == "f"
+    assert set(np.unique(ds["converged"].values)) == {False, True}  # both outcomes occur
 
 
 @pytest.mark.slow
@@ -148,24 +159,40 @@ def test_resume_after_interruption_gives_an_identical_file(setup, reference_file
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        pwapv.sweep(cfg, art, sha, out, progress=False, on_chunk=stop)
+        pwapv.sweep(cfg, art, sha, out, progress=False, on_chunk=stop, command="first run")
     with xr.open_dataset(out, engine="h5netcdf") as part:
         assert part["chunk_done"].values.tolist() == [1, 1, 1, 0, 0, 0, 0, 0]
         assert part.attrs["complete"] == 0
+        # exactly the pairs of the 3 chunks written (profile-major, 5 pairs a chunk)
+        assert part["finished"].dtype == bool
+        assert np.flatnonzero(part["finished"].values.ravel()).tolist() == list(range(15))
+        assert not part["converged"].values.ravel()[15:].any()
+        created = part.attrs["date_created"]
+        assert part.attrs["history"] == f"{created}: first run"
     # 3 chunks of 5 pairs are done out of 2 profiles x 18 initial conditions
     with pytest.warns(UserWarning, match=r"incomplete sweep: 15 of 36 pairs finished \(3 of 8 "
                                          r"chunks\).*--resume"):
         ds = pwapv.open_sweep(out)
     flat = {k: ds[k].values.ravel() for k in ev.METRICS}
-    for k in ("failed", "converged", "switches", "theta_final", "saturation_time"):
-        assert np.isnan(flat[k][15:]).all(), k  # not computed yet: NaN, not False or -1
+    for k in ("switches", "theta_final", "saturation_time"):
+        assert np.isnan(flat[k][15:]).all(), k  # not computed yet: NaN, not -1
         assert not np.isnan(flat[k][:15]).any(), k
+    for k in ("failed", "converged"):  # bool: False where not computed (finished tells)
+        assert ds[k].dtype == bool and not flat[k][15:].any(), k
     with pytest.raises(ValueError, match=r"incomplete sweep: 15 of 36 pairs finished"):
         pwapv.open_sweep(out, complete=True)
+    assert ds["finished"].values.ravel().tolist() == [True] * 15 + [False] * 21
     seen = []
-    pwapv.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append)
+    pwapv.sweep(cfg, art, sha, out, resume=True, progress=False, on_chunk=seen.append,
+                command="second run")
     assert seen == [3, 4, 5, 6, 7]  # only the missing chunks were computed
-    assert out.read_bytes() == Path(reference_file).read_bytes()
+    assert_same_sweep_file(out, reference_file)
+    done = pwapv.open_sweep(out, complete=True)
+    assert done["finished"].values.all()
+    lines = done.attrs["history"].split("\n")
+    assert lines[0] == f"{created}: first run" and lines[1].endswith(": second run")
+    assert done.attrs["date_created"] == created  # the creation, not the resume
+    assert _utc(lines[1].split(": ")[0]) >= _utc(created)
 
 
 @pytest.mark.slow
@@ -195,7 +222,10 @@ def test_resume_after_a_hard_kill_gives_an_identical_file(setup, reference_file)
     rc = main(["sweep", str(cfg_path), "--controller", str(CONTROLLER), "--out", str(out),
                "--resume"])
     assert rc == 0
-    assert out.read_bytes() == Path(reference_file).read_bytes()
+    assert_same_sweep_file(out, reference_file)
+    history = pwapv.open_sweep(out, complete=True).attrs["history"].split("\n")
+    assert len(history) == 2 and history[1].endswith(
+        f"pwapv sweep {cfg_path} --controller {CONTROLLER} --out {out} --resume")
 
 
 def test_open_sweep_refuses_other_files(tmp_path):
