@@ -24,7 +24,11 @@ def _attrs(obj, skip=()) -> dict:
 
 def _objects(f: h5py.File) -> dict:
     out = {}
-    f.visititems(lambda name, obj: out.setdefault(name, obj))
+
+    def add(name, obj):  # returns None: visititems stops at the first other return value
+        out[name] = obj
+
+    f.visititems(add)
     return out
 
 
