@@ -7,12 +7,14 @@ each as it finishes, and marks the file complete.
 
 The file is created whole at the start under the temporary name `out` + ".tmp", flushed and
 renamed onto `out`: `out` never exists without its whole header. Then each finished chunk's
-values are written in place, its `chunk_done` flag set, and the file flushed. The only
-metadata change after creation is the `complete` attribute, written in place (same type and
-size) from 0 to 1 once every chunk is done. So an interruption (Ctrl-C, a kill) loses at most
-the chunk being computed, and `--resume` recomputes exactly the chunks not marked done: the
-final file is byte-for-byte the file of an uninterrupted run (tests/test_sweep.py and
-tests/test_kill.py check it). A `--resume` that finds only the temporary file, or a file that
+values are written in place, its pairs' `finished` flags and its `chunk_done` flag set, and
+the file flushed. The only metadata changes after creation are the `complete` attribute,
+written in place (same type and size) from 0 to 1 once every chunk is done, and the line a
+`--resume` appends to `history`. So an interruption (Ctrl-C, a kill) loses at most the chunk
+being computed, and `--resume` recomputes exactly the chunks not marked done: the final file
+is the file of an uninterrupted run, byte for byte in every variable and attribute but the
+provenance `date_created` and `history` (tests/test_sweep.py and tests/test_kill.py check
+it). A `--resume` that finds only the temporary file, or a file that
 never got its header, starts afresh with a note. The writer holds the lock `out` + ".lock"
 throughout, so two runs never share `out`.
 """
