@@ -177,7 +177,7 @@ def _sweep_locked(cfg, artifact, artifact_sha, out, resume, progress, on_chunk, 
     if on_stage is not None:
         on_stage("renamed")
     f = SweepFile(out, I, s["chunk_size"]) if writer else None
-    if f is not None and resumed:
+    if f is not None and resumed and not done.all():  # a finished file is left as it is
         f.append_history(history_line(command))
     try:
         _run_chunks(cfg, problem, done, mesh, f, progress, on_chunk)

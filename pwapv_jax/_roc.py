@@ -354,7 +354,7 @@ def plot_maps(ic: Mapping[str, np.ndarray], converged: np.ndarray,
 
     - `ic`: axis name → (I,) initial values (theta, s1, y1 at least).
     - `converged`, `settling_time`: (P, I) per (profile, initial condition), e.g. from the
-      sweep file (`open_sweep`); NaN marks pairs not computed.
+      sweep file (`open_sweep`: `converged.where(finished)`); NaN marks pairs not computed.
     - `out_dir`: folder for `roc_theta_y1.png` and `roc_s1_y1.png`.
     - `at`: slice positions (default 0); `slab`: half-widths for scattered (Sobol) points;
       without it the nearest grid value is used.

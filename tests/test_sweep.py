@@ -193,6 +193,9 @@ def test_resume_after_interruption_gives_an_identical_file(setup, reference_file
     assert lines[0] == f"{created}: first run" and lines[1].endswith(": second run")
     assert done.attrs["date_created"] == created  # the creation, not the resume
     assert _utc(lines[1].split(": ")[0]) >= _utc(created)
+    before = out.read_bytes()
+    pwapv.sweep(cfg, art, sha, out, resume=True, progress=False, command="third run")
+    assert out.read_bytes() == before  # nothing left to compute: no history line either
 
 
 @pytest.mark.slow
