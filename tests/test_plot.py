@@ -97,6 +97,25 @@ def test_profile_fractions_are_wilson_intervals_per_profile():
     np.testing.assert_allclose([s[:, 1].max() for s in bars], hi, atol=1e-12)
 
 
+def test_unfinished_pairs_are_left_out_of_the_fractions():
+    """An interrupted sweep as `open_sweep` returns it: the pairs not computed are False in
+    `converged` and `finished`; the fractions count the finished pairs only."""
+    ds = grid_sweep(seed=3)
+    finished = np.ones(ds["converged"].shape, bool)
+    finished[1, 5:] = False
+    finished[2] = False
+    ds["finished"] = (("profile", "ic"), finished)
+    ds["converged"] = ds["converged"] & ds["finished"]
+    conv = ds["converged"].values
+    line = plot.profile_fractions(ds).axes[0].lines[0]
+    np.testing.assert_allclose(line.get_ydata()[:2], [conv[0].mean(), conv[1, :5].mean()])
+    fig = plot.roc_map(ds, "theta", "y1", at={"s1": 1.0})
+    on = ds["s1_0"].values == 1.0
+    want = [conv[finished[:, i], i].mean() for i in np.flatnonzero(on)]
+    got = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"][0].collections[0]
+    np.testing.assert_allclose(got.get_array(), want)
+
+
 def test_law_fractions_one_bar_per_law_with_its_interval():
     a, b = grid_sweep(seed=1), grid_sweep(seed=2)
     fig = plot.law_fractions({"design": a, "soeanto": b})
