@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import functools
 import math
+import textwrap
 import time
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,8 @@ PRESETS = {"thesis": "thesis", "recommended": "thesis-robust", "virtual-target":
 ROC_SET = {"n_ic": 32, "n_profiles": 16, "seed": 2026}
 ROC_RANGES = {"theta": (-math.pi, math.pi), "s1": (-1.0, 1.0), "y1": (-1.0, 1.0)}
 ROC_T_FINAL, ROC_DT, ROC_GAIN = 200.0, 0.02, 1.0
+ROC_FILE = "roc-pairs.npz"  # each pair of the summary sweep, for the maps and re-analysis
+ROC_PAIR_KEYS = ("converged", "settling_time", "peak_V", "failed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +87,7 @@ class Reproduction:
     roc: dict[str, dict]
     log: list[str]
     elapsed_s: float
+    roc_ics: np.ndarray | None = None  # (I, 3) θ0, s1_0, y1_0 of the summary sweep
 
 
 def _synthesize(label: str, out: Path, log: list[str]) -> Synthesized:
@@ -167,9 +171,10 @@ def reproduce(out: Path, stage=lambda name: None, status=lambda text: None) -> R
         log, "Soeanto baseline, 5 actuator-level trajectories", _simulate, base_loop, x0s,
         profile))
     stage(STAGES[-2])
-    roc = _roc(synthesized, base_loop, log, status)
+    roc, ics = _roc(synthesized, base_loop, log, status)
+    save_roc_pairs(out / ROC_FILE, ics, roc)
     return Reproduction(synthesized, runs, exact, reference, baseline, profile, roc, log,
-                        time.perf_counter() - start)
+                        time.perf_counter() - start, ics)
 
 
 def _closed_loop_runs(synthesized: dict[str, Synthesized], profile, x0s,
@@ -222,11 +227,12 @@ def _particular_case(runs: list[Run], profile, x0s, log: list[str]):
 
 
 def _roc(synthesized: dict[str, Synthesized], base_loop, log: list[str],
-         status=lambda text: None) -> dict[str, dict]:
+         status=lambda text: None) -> tuple[dict[str, dict], np.ndarray]:
     """The summary sweep of every usable controller and of the baseline on one seeded set:
     converged fraction (s1 counted) with its interval over profiles, median settling time of
     the converged pairs and the peak voltages (`ROC_SET`, actuator level, exact derivatives,
-    backstepping gains `ROC_GAIN`)."""
+    backstepping gains `ROC_GAIN`), with each pair's values (`ROC_PAIR_KEYS`, (P, I)
+    arrays); and the (I, 3) initial conditions (θ0, s1_0, y1_0)."""
     pairs = pj.eval_set(**ROC_SET, ranges=ROC_RANGES, t_final=ROC_T_FINAL,
                         c_min=thesis.CURVATURE_MIN, c_max=thesis.CURVATURE_MAX,
                         rate_max=thesis.CURVATURE_RATE_MAX)
@@ -250,9 +256,23 @@ def _roc(synthesized: dict[str, Synthesized], base_loop, log: list[str],
                       "v_median": float(np.nanmedian(v)), "v_max": float(np.nanmax(v)),
                       "v_ok": float(np.mean(v <= thesis.V_CLAIM)),
                       "failed": int(np.sum(m["failed"]))}
+        out[label].update({k: np.asarray(m[k]).reshape(shape) for k in ROC_PAIR_KEYS})
         log.append(f"summary sweep '{label}': {conv.size} pairs in "
                    f"{time.perf_counter() - t0:.1f} s")
-    return out
+    return out, np.asarray(pairs.ics, float)
+
+
+def save_roc_pairs(path: Path, ics: np.ndarray, roc: dict[str, dict]) -> Path:
+    """Write the summary sweep's pairs to `path` (.npz): `label` (L,) the controllers,
+    `theta_0` [rad], `s1_0`, `y1_0` [m] (I,) the initial conditions, and `converged`,
+    `settling_time` [s], `peak_V` [V], `failed` (L, P, I) per controller, profile and
+    initial condition (profile p is `random_profiles` id p of the seeded set)."""
+    labels = list(roc)
+    arrays = {k: np.stack([np.asarray(roc[lb][k]) for lb in labels]) for k in ROC_PAIR_KEYS}
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, label=np.array(labels), theta_0=ics[:, 0], s1_0=ics[:, 1],
+                 y1_0=ics[:, 2], **arrays)
+    return path
 
 
 # --------------------------------------------------------------------------- the numbers
@@ -457,8 +477,25 @@ def _baseline_lines(rep: Reproduction) -> list[str]:
             ""]
 
 
-def render_report(rep: Reproduction, figures: list[str]) -> str:
-    """The Markdown text of `report.md`: a summary first, then the tables, figures and log."""
+def _figure_lines(figures: list[tuple[str, str, str]]) -> list[str]:
+    """Each figure embedded (its title as the image's text) with its caption under it."""
+    lines = ["## Figures", "",
+             f"Every pair of the summary sweep is in `{ROC_FILE}` (numpy .npz): `label` (L,) "
+             f"the controllers, `theta_0`, `s1_0`, `y1_0` (I,) the initial conditions, and "
+             f"`converged`, `settling_time` [s], `peak_V` [V], `failed` (L, P, I) per "
+             f"controller, profile and initial condition.", ""]
+    for name, title, caption in figures:
+        alt = " ".join(title.split()).replace("[", "\\[").replace("]", "\\]")
+        lines += [f"![{alt}]({name})", "", f"`{name}`: {caption}", ""]
+    return lines
+
+
+def render_report(rep: Reproduction, figures: list[tuple[str, str, str]]) -> str:
+    """The Markdown text of `report.md`: a summary first, then the tables, figures and log.
+
+    **Arguments:** `rep`: what `reproduce` measured; `figures`: (file name, title, caption)
+    of each figure, as `write_figures` returns them.
+    """
     lines = ["# Chapter 6 reproduced", "",
              f"Scenario: straight lines and circles (c ∈ [−1, 1] 1/m, |ċ| ≤ 2 1/(m·s)), ending "
              f"on a straight line, ṡ = {thesis.SPEED:g} m/s, {T_FINAL:g} s, actuator level, 5 "
@@ -487,24 +524,89 @@ def render_report(rep: Reproduction, figures: list[str]) -> str:
               f"Settled once |θ| ≤ {pj.SETTLE_THETA:g} rad, |s1| ≤ {pj.SETTLE_POS:g} m and "
               f"|y1| ≤ {pj.SETTLE_POS:g} m hold until the end "
               "(the second column drops s1: with u = ṡ on a straight line ṡ1 = u(cos θ − 1) ≤ 0, "
-              "so a robot behind its target cannot catch up at the kinematic level).", "",
-              "## Figures", ""] + [f"- `{f}`" for f in figures] + [
-              "", "## Log", ""] + [f"- {m}" for m in rep.log] + [
+              "so a robot behind its target cannot catch up at the kinematic level).", ""
+              ] + _figure_lines(figures) + ["## Log", ""] + [f"- {m}" for m in rep.log] + [
               f"- total run time {rep.elapsed_s:.0f} s", ""]
     return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- the figures
 
+CASE1 = "case 1 (on the path, θ0 = π)"
 
-def _save(fig: Figure, out: Path, name: str, figures: list[str]) -> None:
-    fig.tight_layout()
+
+def _title(fig: Figure, text: str, width: int = 80) -> None:
+    """Title `fig` with `text` wrapped into lines of at most `width` characters, so that a
+    long list of controllers stays inside a 7-inch-wide figure."""
+    fig.suptitle(textwrap.fill(text, width), fontsize=10)
+
+
+def _names(runs: list[Run]) -> str:
+    return "; ".join(f"'{r.name}'" for r in runs)
+
+
+def _case_title(fig: Figure, what: str, runs: list[Run]) -> None:
+    """The title of a figure of the particular case: what it shows, the case, the runs."""
+    _title(fig, f"{what}, {CASE1}: {_names(runs)}")
+
+
+def _bounds(ax, values, label: str) -> None:
+    """Dotted grey horizontal lines at `values`, the first labelled `label` for the legend."""
+    for k, v in enumerate(values):
+        ax.axhline(v, ls=":", c="gray", lw=1, label=label if k == 0 else None)
+
+
+def _break_wraps(t: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t, θ) with NaN inserted wherever wrapped θ [rad] jumps by more than π between
+    samples, so that a line drawn through them breaks at the wraps instead of crossing the
+    plot vertically."""
+    jumps = np.flatnonzero(np.abs(np.diff(theta)) > math.pi) + 1
+    return np.insert(np.asarray(t, float), jumps, np.nan), np.insert(theta, jumps, np.nan)
+
+
+def _plane(xs: list, ys: list, width: float = 7.0):
+    """A figure with one X–Y axes [m] of equal scales, sized to the data's aspect so the
+    drawing fills the canvas: the limits are the data's with a 4 % margin, the shorter side
+    widened about its centre where the data are too flat or too tall for a figure of
+    `width` inches by 3.2–9 inches. `xs`, `ys`: the arrays that will be drawn; returns
+    (figure, axes)."""
+    x = np.concatenate([np.ravel(a) for a in xs])
+    y = np.concatenate([np.ravel(a) for a in ys])
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    pad = 0.04 * max(float(np.ptp(x)), float(np.ptp(y)), 1e-6)
+    lims = [[x.min() - pad, x.max() + pad], [y.min() - pad, y.max() + pad]]
+    box_w, frame = 0.85 * width, 1.5  # the axes' width and the height around it [in]
+    aspect = (lims[1][1] - lims[1][0]) / (lims[0][1] - lims[0][0])
+    want = float(np.clip(aspect, (3.2 - frame) / box_w, (9.0 - frame) / box_w))
+    grow, k = (want / aspect, 1) if want > aspect else (aspect / want, 0)
+    mid, half = sum(lims[k]) / 2, (lims[k][1] - lims[k][0]) / 2 * grow
+    lims[k] = [mid - half, mid + half]
+    fig = Figure(figsize=(width, want * box_w + frame), layout="constrained")
+    ax = fig.subplots()
+    ax.set_xlim(*lims[0])
+    ax.set_ylim(*lims[1])
+    ax.set_aspect("equal")
+    ax.set_anchor("N")  # what the aspect leaves over goes below, where _save crops it
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    return fig, ax
+
+
+def _save(fig: Figure, out: Path, name: str, figures: list, caption: str = "") -> None:
+    """Write `fig` as `out/name` (PNG, its title and `caption` in the file's metadata) and
+    append (name, title, caption) to `figures`."""
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
+    title = fig.get_suptitle() or ""
+    meta = {"Title": title, "Description": caption}
     with atomic_output(out / name) as tmp:  # a figure whole or not at all
-        fig.savefig(tmp, dpi=110, format="png")
-    figures.append(name)
+        fig.savefig(tmp, dpi=110, format="png", metadata=meta, bbox_inches="tight",
+                    pad_inches=0.1)
+    figures.append((name, title, caption))
 
 
-def _fig_pwa(out: Path, art: dict, figures: list[str]) -> None:
+def _fig_pwa(out: Path, label: str, art: dict, figures: list) -> None:
     """Figure 6.1 analogue: u(cos θ − 1) and u·sin θ with the artifact's PWA model at c = 0."""
     u = art["path"]["speed"]
     edges = art["regions"]["edges"]
@@ -518,55 +620,68 @@ def _fig_pwa(out: Path, art: dict, figures: list[str]) -> None:
     for j, name in enumerate(("ṡ1 part: u(cos θ − 1) [m/s]", "ẏ1 part: u sin θ [m/s]")):
         ax[j].plot(th, true[j], "k", label="nonlinear")
         ax[j].plot(th, A0[i, j + 1, 0] * th + a0[i, j + 1], "r--", label="PWA")
-        for e in edges[1:-1]:
-            ax[j].axvline(e, ls=":", c="gray", lw=0.8)
+        for k, e in enumerate(edges[1:-1]):
+            ax[j].axvline(e, ls=":", c="gray", lw=0.8, label="region facets" if k == 0 else None)
         ax[j].set_ylabel(name)
         ax[j].legend(fontsize=8)
     ax[1].set_xlabel("θ [rad]")
-    _save(fig, out, "fig6_01_pwa_fit.png", figures)
+    _title(fig, f"PWA model of the '{label}' artifact ({art['M']} regions in θ) against the "
+                f"nonlinear kinematics, at c = 0, s1 = y1 = 0, u = {u:g} m/s")
+    _save(fig, out, "fig6_01_pwa_fit.png", figures,
+          f"The '{label}' design's piecewise-affine model (red dashes) of the kinematic "
+          f"terms against the nonlinear ones (black) over θ at c = 0; the gap between them "
+          f"inside each region (dotted facets) is the model error the synthesis ignores.")
 
 
-def _fig_path(out: Path, rep: Reproduction, geometry, figures: list[str]) -> None:
+def _fig_path(out: Path, rep: Reproduction, geometry, figures: list) -> None:
     """Figures 6.2–6.4: the path with every case's trajectory, c(t) and ċ(t)."""
     tk, c, cdot, Xp, Yp = geometry
     run, speed = rep.runs[0], thesis.SPEED
-    fig = Figure(figsize=(7, 9))
-    ax = fig.subplots(2, 1)
-    ax[0].plot(Xp, Yp, "k")
-    ax[0].set_title("desired path")
-    ax[1].plot(Xp, Yp, "k", lw=2, label="desired")
+    poses = []
     for k in range(run.traj.x.shape[0]):
         x, t = np.asarray(run.traj.x[k]), np.asarray(run.traj.t[k])
-        X, Y, _ = pj.vehicle_pose(rep.profile, speed, speed * t, x[:, -3], x[:, -2], x[:, -1])
-        ax[1].plot(X, Y, lw=1, label=f"case {k + 1}")
-    ax[1].set_title(f"actual trajectories, 5 initial conditions ({run.name})")
-    for a in ax:
-        a.set_aspect("equal")
-        a.set_xlabel("X [m]")
-        a.set_ylabel("Y [m]")
-    ax[1].legend(fontsize=7)
-    _save(fig, out, "fig6_02_trajectories.png", figures)
+        poses.append(pj.vehicle_pose(rep.profile, speed, speed * t, x[:, -3], x[:, -2],
+                                     x[:, -1])[:2])
+    fig, ax = _plane([Xp, *(p[0] for p in poses)], [Yp, *(p[1] for p in poses)])
+    ax.plot(Xp, Yp, "k", lw=2, label="desired path")
+    ax.plot(Xp[0], Yp[0], "ks", ms=7, label="path start")
+    for k, (X, Y) in enumerate(poses):
+        x0 = ", ".join(f"{v:.2g}" for v in pj.THESIS_X0S[k])
+        line, = ax.plot(X, Y, lw=1, label=f"case {k + 1}: (θ0, s1, y1) = ({x0})")
+        ax.plot(X[0], Y[0], "o", c=line.get_color(), mfc="none", ms=7)
+    ax.plot([], [], "o", c="gray", mfc="none", label="start of each case")
+    ax.legend(fontsize=7)
+    _title(fig, f"Trajectories of the 5 cases and the desired path: '{run.name}'")
+    _save(fig, out, "fig6_02_trajectories.png", figures,
+          f"The robot's path in the plane from each of the 5 initial conditions (circles) "
+          f"under '{run.name}', with the desired path (black, from the square): look for "
+          f"each coloured line joining the black one.")
 
-    fig = Figure(figsize=(7, 3))
+    fig = Figure(figsize=(7, 3.2))
     ax = fig.subplots()
-    ax.plot(tk, c)
-    for v in (thesis.CURVATURE_MIN, thesis.CURVATURE_MAX):
-        ax.axhline(v, ls=":", c="gray")
+    ax.plot(tk, c, label="c(t)")
+    _bounds(ax, (thesis.CURVATURE_MIN, thesis.CURVATURE_MAX), "design range [c_min, c_max]")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("c [1/m]")
-    ax.set_title("curvature c(t)")
-    _save(fig, out, "fig6_03_curvature.png", figures)
+    ax.legend(fontsize=8)
+    _title(fig, "Curvature c(t) of the scenario's path (shared by every controller and case)")
+    _save(fig, out, "fig6_03_curvature.png", figures,
+          "The path's curvature against time, shared by every run: straight lines (c = 0) "
+          "and circles, inside the design range the controllers are synthesized for.")
 
-    fig = Figure(figsize=(7, 5))
-    ax = fig.subplots(2, 1, sharex=True)
-    ax[0].plot(tk, cdot)
-    for v in (-thesis.CURVATURE_RATE_MAX, thesis.CURVATURE_RATE_MAX):
-        ax[0].axhline(v, ls=":", c="gray")
-    ax[0].set_ylabel("dc/dt [1/(m s)]")
-    ax[1].plot(tk, c)
-    ax[1].set_ylabel("c [1/m]")
-    ax[1].set_xlabel("t [s]")
-    _save(fig, out, "fig6_04_curvature_rate.png", figures)
+    fig = Figure(figsize=(7, 3.2))
+    ax = fig.subplots()
+    ax.plot(tk, cdot, label="dc/dt")
+    _bounds(ax, (-thesis.CURVATURE_RATE_MAX, thesis.CURVATURE_RATE_MAX),
+            f"design bound |dc/dt| ≤ {thesis.CURVATURE_RATE_MAX:g} 1/(m s)")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("dc/dt [1/(m s)]")
+    ax.legend(fontsize=8, loc="center right")
+    _title(fig, "Curvature rate dc/dt of the scenario's path (shared by every controller and "
+                "case)")
+    _save(fig, out, "fig6_04_curvature_rate.png", figures,
+          "The rate of change of the path's curvature (the ramps between straight lines and "
+          "circles), which stays inside the bound the synthesis assumes.")
 
 
 def _kinematic(run: Run, k: int = 0):
@@ -580,37 +695,45 @@ def _kinematic(run: Run, k: int = 0):
 
 
 def _fig_case(out: Path, prefix: tuple[str, str, str], runs: list[Run], rep: Reproduction,
-              geometry, figures: list[str]) -> None:
+              geometry, figures: list) -> None:
     """The particular case (θ0 = π) of each run on shared axes: the trajectory in the plane,
     the kinematic errors and the dynamic states u, r (figures 6.6–6.8 or 6.13–6.15)."""
     _, _, _, Xp, Yp = geometry
-    title = " vs ".join(r.name for r in runs)
-    fig = Figure(figsize=(7, 6))
-    ax = fig.subplots()
-    ax.plot(Xp, Yp, "k", label="desired")
+    who = _names(runs)
+    poses = []
     for r in runs:
         _, x1, _, s = _kinematic(r)
-        X, Y, _ = pj.vehicle_pose(rep.profile, thesis.SPEED, s, x1[:, 0], x1[:, 1], x1[:, 2])
-        ax.plot(X, Y, label=r.name)
-    ax.set_aspect("equal")
-    ax.set_xlabel("X [m]")
-    ax.set_ylabel("Y [m]")
-    ax.legend(fontsize=8)
-    ax.set_title(f"actual trajectory, θ0 = π ({title})", fontsize=9)
-    _save(fig, out, f"{prefix[0]}_trajectory.png", figures)
+        poses.append(pj.vehicle_pose(rep.profile, thesis.SPEED, s, x1[:, 0], x1[:, 1],
+                                     x1[:, 2])[:2])
+    fig, ax = _plane([Xp, *(p[0] for p in poses)], [Yp, *(p[1] for p in poses)])
+    ax.plot(Xp, Yp, "k", lw=2, label="desired path")
+    for r, (X, Y) in zip(runs, poses, strict=True):
+        line, = ax.plot(X, Y, lw=1, label=r.name)
+        ax.plot(X[0], Y[0], "o", c=line.get_color(), mfc="none", ms=7)
+    ax.plot([], [], "o", c="gray", mfc="none", label="start")
+    ax.legend(fontsize=7)
+    _case_title(fig, "Trajectory", runs)
+    _save(fig, out, f"{prefix[0]}_trajectory.png", figures,
+          f"The particular case (starting on the path, facing backwards) in the plane "
+          f"under {who}: look for how wide the turn-around loop is before the robot joins "
+          f"the desired path (black).")
 
     fig = Figure(figsize=(7, 7))
     ax = fig.subplots(3, 1, sharex=True)
     for r in runs:
         t, x1, _, _ = _kinematic(r)
-        for j in range(3):
-            ax[j].plot(t, x1[:, j], label=r.name)
-    for j, n in enumerate(("θ [rad]", "s1 [m]", "y1 [m]")):
-        ax[j].set_ylabel(n)
+        line, = ax[0].plot(*_break_wraps(t, x1[:, 0]), label=r.name)
+        for j in (1, 2):
+            ax[j].plot(t, x1[:, j], c=line.get_color())
+    for j, n in enumerate(("θ [rad], wrapped to (−π, π]", "s1 [m]", "y1 [m]")):
+        ax[j].set_ylabel(n, fontsize=9)
     ax[-1].set_xlabel("t [s]")
-    ax[0].legend(fontsize=8)
-    ax[0].set_title(f"kinematic errors ({title})", fontsize=9)
-    _save(fig, out, f"{prefix[1]}_kinematic_errors.png", figures)
+    ax[0].legend(fontsize=7)
+    _case_title(fig, "Kinematic errors", runs)
+    _save(fig, out, f"{prefix[1]}_kinematic_errors.png", figures,
+          f"Heading, along-path and cross-path errors of the particular case under {who}: "
+          f"look for all three reaching zero (a θ line that breaks at ±π is a wrap, not a "
+          f"jump).")
 
     fig = Figure(figsize=(7, 5))
     ax = fig.subplots(2, 1, sharex=True)
@@ -622,59 +745,72 @@ def _fig_case(out: Path, prefix: tuple[str, str, str], runs: list[Run], rep: Rep
     ax[0].set_ylabel("u [m/s]")
     ax[1].set_ylabel("r [rad/s]")
     ax[1].set_xlabel("t [s]")
-    ax[0].legend(fontsize=8)
-    ax[0].set_title(f"dynamic states ({title})", fontsize=9)
-    _save(fig, out, f"{prefix[2]}_dynamic_states.png", figures)
+    ax[0].legend(fontsize=7)
+    _case_title(fig, "Dynamic states (forward speed u, yaw rate r)", runs)
+    _save(fig, out, f"{prefix[2]}_dynamic_states.png", figures,
+          f"Forward speed and yaw rate of the particular case under {who}: look for the "
+          f"turn-around (large r early) and u settling at the path speed "
+          f"{thesis.SPEED:g} m/s.")
 
 
-def _fig_actuation(out: Path, rep: Reproduction, figures: list[str]) -> None:
+def _fig_actuation(out: Path, rep: Reproduction, figures: list) -> None:
     """Figures 6.9–6.12 for the first run's particular case: torques, voltages, r_des, region."""
     run = rep.runs[0]
     t, _, x, _ = _kinematic(run)
-    fig = Figure(figsize=(7, 5))
-    ax = fig.subplots(2, 1, sharex=True)
-    for j, n in enumerate(("T_R [N m]", "T_L [N m]")):
-        ax[j].plot(t, x[:, j])
-        ax[j].set_ylabel(n)
-    ax[1].set_xlabel("t [s]")
-    _save(fig, out, "fig6_09_torques.png", figures)
-
     V = np.asarray(run.traj.inputs[0])
-    fig = Figure(figsize=(7, 5))
-    ax = fig.subplots(2, 1, sharex=True)
-    for j, n in enumerate(("V_R [V]", "V_L [V]")):
-        ax[j].plot(t, V[:, j], label=n.split()[0])
-        ax[j].axhline(thesis.V_CLAIM, ls=":", c="gray", label=f"±{thesis.V_CLAIM:g} V (thesis)")
-        ax[j].axhline(-thesis.V_CLAIM, ls=":", c="gray")
-        ax[j].set_ylabel(n)
-        ax[j].legend(fontsize=8)
-    ax[1].set_xlabel("t [s]")
-    _save(fig, out, "fig6_10_voltages.png", figures)
+    for name, what, cols, claim, caption in (
+            ("fig6_09_torques.png", "Wheel torques", (x[:, 0], x[:, 1]), None,
+             "the actuator-level states; look for their peaks during the turn-around"),
+            ("fig6_10_voltages.png", "Motor voltages", (V[:, 0], V[:, 1]), thesis.V_CLAIM,
+             f"the inputs; look for whether they stay within the thesis's ±{thesis.V_CLAIM:g} V")):
+        fig = Figure(figsize=(7, 5))
+        ax = fig.subplots(2, 1, sharex=True)
+        for j, side in enumerate("RL"):
+            sym = "T" if claim is None else "V"
+            ax[j].plot(t, cols[j], label=f"{sym}_{side}")
+            if claim is not None:
+                _bounds(ax[j], (claim, -claim), f"±{claim:g} V (thesis claim)")
+            ax[j].set_ylabel(f"{sym}_{side} [{'N m' if claim is None else 'V'}]")
+            ax[j].legend(fontsize=8)
+        ax[1].set_xlabel("t [s]")
+        _case_title(fig, f"{what} (right, left)", [run])
+        _save(fig, out, name, figures,
+              f"{what} of the right and left wheels in the particular case under "
+              f"'{run.name}': {caption}.")
 
-    fig = Figure(figsize=(7, 3))
+    fig = Figure(figsize=(7, 3.2))
     ax = fig.subplots()
     ax.plot(t, np.asarray(run.traj.r_des[0]))
     ax.set_xlabel("t [s]")
     ax.set_ylabel("r_des [rad/s]")
-    _save(fig, out, "fig6_11_r_des.png", figures)
+    _case_title(fig, "Desired yaw rate r_des of the kinematic law", [run])
+    _save(fig, out, "fig6_11_r_des.png", figures,
+          f"The yaw rate the PWA kinematic law asks for in the particular case under "
+          f"'{run.name}': look for its jump during the turn-around, as θ crosses the "
+          f"region facets, and its steps where the path's curvature changes.")
 
     M = len(run.loop.controller.edges) - 1
-    fig = Figure(figsize=(7, 3))
+    fig = Figure(figsize=(7, 3.2))
     ax = fig.subplots()
     ax.step(t, np.asarray(run.traj.region[0]), where="post")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("region i (0 = θ near −π)")
     ax.set_yticks(range(M))
-    _save(fig, out, "fig6_12_regions.png", figures)
+    _case_title(fig, "Active PWA region against time", [run])
+    _save(fig, out, "fig6_12_regions.png", figures,
+          f"Which of the {M} θ-regions the controller '{run.name}' uses in the particular "
+          f"case: look for the passage from the θ = π end to the middle region and for "
+          f"chattering between neighbours (sliding on a facet).")
 
 
-def _fig_baseline(out: Path, rep: Reproduction, figures: list[str]) -> None:
+def _fig_baseline(out: Path, rep: Reproduction, figures: list) -> None:
     """Figure 6.16 and its voltage twin: the particular case's torques and voltages of the
     baseline and of every PWAPV controller shown (recommended, virtual target) on shared
     axes; all run at the actuator level."""
     runs = [rep.baseline] + [r for r in _shown(rep)]
-    for name, col, units, claim in (("fig6_16_torques_soeanto.png", 0, "N m", None),
-                                    ("fig_vt_voltages.png", 1, "V", thesis.V_CLAIM)):
+    for name, col, units, claim, what in (
+            ("fig6_16_torques_soeanto.png", 0, "N m", None, "Wheel torques"),
+            ("fig_vt_voltages.png", 1, "V", thesis.V_CLAIM, "Motor voltages")):
         fig = Figure(figsize=(7, 5))
         ax = fig.subplots(2, 1, sharex=True)
         for r in runs:
@@ -686,11 +822,39 @@ def _fig_baseline(out: Path, rep: Reproduction, figures: list[str]) -> None:
         for j, side in enumerate("RL"):
             ax[j].set_ylabel(f"{'T' if col == 0 else 'V'}_{side} [{units}]")
             if claim is not None:
-                ax[j].axhline(claim, ls=":", c="gray", label=f"±{claim:g} V (thesis)")
-                ax[j].axhline(-claim, ls=":", c="gray")
+                _bounds(ax[j], (claim, -claim), f"±{claim:g} V (thesis claim)")
         ax[1].set_xlabel("t [s]")
         ax[0].legend(fontsize=7)
-        _save(fig, out, name, figures)
+        _case_title(fig, f"{what} (right, left)", runs)
+        _save(fig, out, name, figures,
+              f"{what} of the particular case under the Soeanto et al. baseline and the "
+              f"PWAPV controllers shown ({_names(runs[1:])}), all at the actuator level: "
+              f"compare the peaks" + (f" with ±{claim:g} V." if claim else "."))
+
+
+def _fig_roc(out: Path, rep: Reproduction, figures: list) -> None:
+    """The region of convergence of each controller of the summary sweep: its seeded initial
+    conditions in the θ0 × y1_0 plane (every s1_0 of the box), coloured by the converged
+    fraction over the profiles and by the median settling time (`pwapv_jax` `map_figure`)."""
+    from pwapv_jax._roc import map_figure, roc_maps
+
+    if rep.roc_ics is None:
+        return
+    ic = dict(zip(("theta", "s1", "y1"), np.asarray(rep.roc_ics).T, strict=True))
+    half = max(abs(v) for v in ROC_RANGES["s1"])
+    for label, r in rep.roc.items():
+        if "converged" not in r:
+            continue
+        maps = roc_maps(r["converged"], r["settling_time"], len(ic["theta"]))
+        fig = map_figure(maps, ic, "theta", "y1", {"s1": 0.0}, {"s1": half}, f"'{label}':")
+        slug = "".join(ch if ch.isalnum() else "-" for ch in label).strip("-").lower()
+        _save(fig, out, f"fig_roc_{slug}.png", figures,
+              f"Region of convergence of '{label}' on the summary sweep: each square is one "
+              f"of its {len(ic['theta'])} seeded initial conditions (s1_0 ∈ "
+              f"[{ROC_RANGES['s1'][0]:g}, {ROC_RANGES['s1'][1]:g}] m projected onto θ0 × "
+              f"y1_0), coloured by how many of the {maps.n_prof} random profiles converge "
+              f"(left) and by their median settling time (right); look for red squares, the "
+              f"initial conditions it loses.")
 
 
 def _shown(rep: Reproduction) -> list[Run]:
@@ -700,28 +864,30 @@ def _shown(rep: Reproduction) -> list[Run]:
     return rep.runs[:1] + vt[:1]
 
 
-def write_figures(out: Path, rep: Reproduction) -> list[str]:
-    """Write every figure of `rep` into `out`; returns the file names in report order."""
-    figures: list[str] = []
+def write_figures(out: Path, rep: Reproduction) -> list[tuple[str, str, str]]:
+    """Write every figure of `rep` into `out`; returns (file name, title, caption) of each,
+    in report order."""
+    figures: list[tuple[str, str, str]] = []
     art = rep.synthesized["recommended"].artifact
     if art is not None:
-        _fig_pwa(out, art, figures)
-    if not rep.runs:
-        return figures
-    tk = np.linspace(0, T_FINAL, 2501)
-    c = np.interp(tk, np.asarray(rep.profile.t), np.asarray(rep.profile.c))
-    cdot = np.asarray(jax.vmap(rep.profile.rate)(jnp.asarray(tk)))
-    Xp, Yp, _ = pj.path_geometry(rep.profile, thesis.SPEED, thesis.SPEED * tk)
-    geometry = (tk, c, cdot, Xp, Yp)
-    _fig_path(out, rep, geometry, figures)
-    _fig_case(out, ("fig6_06", "fig6_07", "fig6_08"), rep.runs[:1], rep, geometry, figures)
-    _fig_actuation(out, rep, figures)
-    for j, run in enumerate(rep.runs[1:]):  # further usable controllers, side by side
-        _fig_case(out, (f"side{j + 1}_06", f"side{j + 1}_07", f"side{j + 1}_08"), [run], rep,
+        _fig_pwa(out, "recommended", art, figures)
+    if rep.runs:
+        tk = np.linspace(0, T_FINAL, 2501)
+        c = np.interp(tk, np.asarray(rep.profile.t), np.asarray(rep.profile.c))
+        cdot = np.asarray(jax.vmap(rep.profile.rate)(jnp.asarray(tk)))
+        Xp, Yp, _ = pj.path_geometry(rep.profile, thesis.SPEED, thesis.SPEED * tk)
+        geometry = (tk, c, cdot, Xp, Yp)
+        _fig_path(out, rep, geometry, figures)
+        _fig_case(out, ("fig6_06", "fig6_07", "fig6_08"), rep.runs[:1], rep, geometry,
+                  figures)
+        _fig_actuation(out, rep, figures)
+        for j, run in enumerate(rep.runs[1:]):  # further usable controllers, side by side
+            _fig_case(out, (f"side{j + 1}_06", f"side{j + 1}_07", f"side{j + 1}_08"), [run],
+                      rep, geometry, figures)
+        _fig_case(out, ("fig6_13", "fig6_14", "fig6_15"), [rep.baseline, *_shown(rep)], rep,
                   geometry, figures)
-    _fig_case(out, ("fig6_13", "fig6_14", "fig6_15"), [rep.baseline, *_shown(rep)], rep,
-              geometry, figures)
-    _fig_baseline(out, rep, figures)
+        _fig_baseline(out, rep, figures)
+    _fig_roc(out, rep, figures)
     return figures
 
 

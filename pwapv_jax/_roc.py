@@ -398,6 +398,17 @@ def roc_maps(converged: np.ndarray, settling_time: np.ndarray, n_ic: int) -> Roc
     return RocMaps(frac, med, frac == 0, conv.shape[0])
 
 
+def _category_ticks(bar, n_prof: int, most: int = 9) -> None:
+    """Ticks of the converged-fraction colour bar at its categories only (k of `n_prof`
+    profiles converged, k = 0 … n_prof), labelled "k/n_prof"; at most `most` labels, the
+    ends always among them, the other categories marked by unlabelled minor ticks."""
+    step = max(1, math.ceil(n_prof / (most - 1)))
+    major = sorted({*range(0, n_prof + 1, step), n_prof})
+    bar.set_ticks([k / n_prof for k in major], labels=[f"{k}/{n_prof}" for k in major])
+    bar.ax.yaxis.set_ticks([k / n_prof for k in range(n_prof + 1) if k not in major],
+                           minor=True)
+
+
 def map_figure(maps: RocMaps, ic: Mapping[str, np.ndarray], xa: str, ya: str,
                fixed: Mapping[str, float], slab: Mapping[str, float] | None = None,
                title: str = ""):
@@ -430,7 +441,9 @@ def map_figure(maps: RocMaps, ic: Mapping[str, np.ndarray], xa: str, ya: str,
         ax.set_facecolor("0.85")  # grey: no value (not computed, or never converged)
         sc = ax.scatter(xs, ys, c=val, cmap=cmap, vmin=lim[0], vmax=lim[1], s=36,
                         marker="s", edgecolors="none")
-        fig.colorbar(sc, ax=ax, label=label)
+        bar = fig.colorbar(sc, ax=ax, label=label)
+        if cmap is frac_cmap:
+            _category_ticks(bar, n_prof)
         ax.set_xlabel(f"{xa}_0 [{UNITS[xa]}]")
         ax.set_ylabel(f"{ya}_0 [{UNITS[ya]}]")
     nv = maps.never[mask]

@@ -73,6 +73,23 @@ def test_roc_map_shows_the_fraction_over_profiles_on_the_slice():
     assert "s1_0 = +1" in fig.get_suptitle() and "(12 ICs × 3 profiles)" in fig.get_suptitle()
 
 
+@pytest.mark.parametrize("n_prof", [2, 3, 16])
+def test_roc_map_fraction_bar_is_ticked_at_its_categories(n_prof):
+    """The converged-fraction colour bar has P + 1 colours, one per count of converged
+    profiles; its labelled ticks sit on those counts only (none outside [0, 1])."""
+    fig = plot.roc_map(grid_sweep(n_prof=n_prof), "theta", "y1")
+    fig.canvas.draw()
+    bar = next(ax for ax in fig.axes if ax.get_label() == "<colorbar>")
+    ticks = bar.get_yticks()
+    k = ticks * n_prof
+    np.testing.assert_allclose(k, np.round(k), atol=1e-9)  # every tick is a count k/P
+    assert ticks.min() == 0.0 and ticks.max() == 1.0
+    labels = [t.get_text() for t in bar.get_yticklabels()]
+    assert labels == [f"{round(v)}/{n_prof}" for v in k]
+    every = sorted({*ticks, *bar.yaxis.get_minorticklocs()})
+    np.testing.assert_allclose(every, np.arange(n_prof + 1) / n_prof, atol=1e-12)
+
+
 def test_roc_map_names_the_allowed_axes():
     with pytest.raises(InputError, match=r"y = 'u': expected one of s1, y1"):
         plot.roc_map(grid_sweep(), "theta", "u")

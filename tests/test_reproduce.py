@@ -153,3 +153,130 @@ def test_summary_compares_the_four_on_one_sweep(reproduced):
         assert m, cells
         frac, lo, hi = map(float, m.groups())
         assert lo <= frac <= hi
+
+
+# --------------------------------------------------------------------------- the figures
+
+
+def test_break_wraps_splits_the_line_at_each_wrap_only():
+    from pwapv._reproduce import _break_wraps
+
+    t = np.linspace(0.0, 10.0, 201)
+    unwrapped = 2.0 + 1.5 * t  # crosses π, 3π, 5π: three wraps
+    theta = (unwrapped + np.pi) % (2 * np.pi) - np.pi
+    tb, thb = _break_wraps(t, theta)
+    gaps = np.isnan(thb)
+    assert gaps.sum() == int((unwrapped[-1] + np.pi) // (2 * np.pi)) == 3
+    np.testing.assert_array_equal(thb[~gaps], theta)
+    np.testing.assert_array_equal(tb[~gaps], t)
+    assert np.isnan(tb[gaps]).all()
+    # the drawn segments (consecutive finite samples) never jump across the plot
+    seg = np.diff(thb)
+    assert np.nanmax(np.abs(seg)) < 0.1
+    smooth = np.sin(t)  # no wrap, no break
+    assert not np.isnan(_break_wraps(t, smooth)[1]).any()
+
+
+def _drawn(fig):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return canvas.get_renderer()
+
+
+def test_a_long_title_is_wrapped_inside_the_figure():
+    """`_title` keeps a title of three controller names inside a 7-inch figure, where the
+    same text unwrapped runs off both sides."""
+    from matplotlib.figure import Figure
+
+    from pwapv._reproduce import _title
+
+    text = ("Trajectory, case 1 (on the path, θ0 = π): 'Soeanto et al.'; 'recommended, gains "
+            "separate 1/s'; 'virtual-target, gains separate 1/s, exact derivatives'")
+    for wrap, inside in ((True, True), (False, False)):
+        fig = Figure(figsize=(7, 5))
+        fig.subplots().plot([0, 1])
+        if wrap:
+            _title(fig, text)
+        else:
+            fig.suptitle(text, fontsize=10)
+        fig.tight_layout()
+        box = fig.get_suptitle() and fig._suptitle.get_window_extent(_drawn(fig))
+        fits = box.x0 >= 0 and box.x1 <= fig.bbox.width and box.y1 <= fig.bbox.height
+        assert fits == inside, (wrap, box, fig.bbox)
+
+
+@pytest.mark.parametrize("shape", [(20.0, 4.0), (6.0, 6.0), (3.0, 9.0)])
+def test_plane_axes_fill_the_figure(shape):
+    """Equal-aspect X–Y axes of wide, square and tall data cover most of the canvas (a
+    fixed 7 x 6 figure left half of it blank for a wide path)."""
+    from pwapv._reproduce import _plane
+
+    w, h = shape
+    fig, ax = _plane([np.array([0.0, w])], [np.array([0.0, h])])
+    _drawn(fig)
+    ax.apply_aspect()
+    box = ax.get_window_extent()
+    assert box.width * box.height / (fig.bbox.width * fig.bbox.height) > 0.5
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    assert x0 <= 0 and x1 >= w and y0 <= 0 and y1 >= h  # the data all shown
+    # equal scales: a metre is as long across as up
+    assert box.width / (x1 - x0) == pytest.approx(box.height / (y1 - y0), rel=1e-3)
+
+
+def _pngs_and_report(out):
+    report = (out / "report.md").read_text()
+    return sorted(p.name for p in out.glob("*.png")), report
+
+
+@pytest.mark.slow
+def test_report_embeds_every_figure_with_a_caption(reproduced):
+    _, out = reproduced
+    pngs, report = _pngs_and_report(out)
+    embedded = re.findall(r"^!\[(.*)\]\(([^)\s]+\.png)\)$", report, flags=re.M)
+    names = [n for _, n in embedded]
+    assert sorted(names) == pngs and len(set(names)) == len(names)
+    for alt, name in embedded:
+        caption = re.search(rf"^`{re.escape(name)}`: (.+)$", report, flags=re.M)
+        assert caption and len(caption.group(1).split()) >= 8, name
+        assert alt.strip(), name
+
+
+@pytest.mark.slow
+def test_every_figure_has_a_title_naming_controller_and_case(reproduced):
+    """Each PNG carries the title drawn on it (the `Title` text of the file, written from
+    the figure's own suptitle); the per-controller figures name a controller, and those of
+    the particular case say so."""
+    from PIL import Image
+
+    _, out = reproduced
+    pngs, _ = _pngs_and_report(out)
+    names = ("thesis", "recommended", "virtual-target", "Soeanto et al.")
+    for name in pngs:
+        with Image.open(out / name) as im:
+            title = im.text.get("Title", "")
+        assert title.strip(), f"{name} has no title"
+        if name.startswith(("fig6_0", "fig6_1", "side", "fig_vt", "fig_roc")) and not \
+                name.startswith(("fig6_03", "fig6_04")):
+            assert any(n in title for n in names), (name, title)
+        if re.match(r"(fig6_(0[6-9]|1[0-6])|side\d_0[6-8]|fig_vt)", name):
+            assert "case 1 (on the path, θ0 = π)" in title, (name, title)
+
+
+@pytest.mark.slow
+def test_roc_pairs_are_kept_and_mapped(reproduced):
+    """The summary sweep's pairs are in roc-pairs.npz; each controller's converged fraction
+    over them is the one in the summary table, and each has its map."""
+    _, out = reproduced
+    data = np.load(out / "roc-pairs.npz")
+    lines = (out / "report.md").read_text().splitlines()
+    n_ic = data["theta_0"].size
+    assert data["converged"].shape == (data["label"].size, 16, n_ic)
+    for k, label in enumerate(data["label"]):
+        row = next(_cells(x) for x in lines[lines.index("## Summary"):]
+                   if x.startswith(f"| {label} |"))
+        assert row[4].startswith(f"{np.mean(data['converged'][k]):.3f} "), (label, row)
+        slug = re.sub(r"[^0-9a-z]+", "-", str(label).lower()).strip("-")
+        assert (out / f"fig_roc_{slug}.png").is_file(), slug
