@@ -1,10 +1,12 @@
 """How much program the evaluator hands to XLA: traced equations and trace time per level.
 
     python benchmarks/bench_trace.py [--levels kinematic dynamic actuator]
-                                     [--derivatives thesis exact] [--compile]
+                                     [--derivatives thesis exact]
+                                     [--methods rk4 exp-motor dopri8] [--compile]
 
-For each level and derivative mode, the chunk program of `evaluate` (4 trajectories, one
-curvature profile, 20 s at dt 0.05 s, RK4) is traced with `jax.make_jaxpr`, and its equations
+For each level, derivative mode and fixed-step method (exp-motor at the actuator level only),
+the chunk program of `evaluate` (4 trajectories, one curvature profile, 20 s at dt 0.05 s) is
+traced with `jax.make_jaxpr`, and its equations
 are counted, those inside scans, conds and nested calls included. The count does not depend
 on the machine's load, the trace time does (so the load is printed beside it). `--compile`
 also lowers and compiles each program and reports XLA's compile time.
@@ -46,12 +48,12 @@ def count_eqns(jaxpr) -> int:
     return n
 
 
-def measure(level: str, derivatives: str, do_compile: bool) -> dict:
+def measure(level: str, derivatives: str, method: str, do_compile: bool) -> dict:
     art = pwapv.load_artifact(CONTROLLER)
     ctl, plant = pj.PWAPVController.from_artifact(art), pj.Plant.from_artifact(art)
     loop = pj.ClosedLoop.build(ctl, plant, level, derivatives=derivatives, k_vel=1.0,
                                k_torque=1.0)
-    settings = ev.EvalSettings.make(20.0, 0.05, 0.5, window=5.0)
+    settings = ev.EvalSettings.make(20.0, 0.05, 0.5, window=5.0, method=method)
     batch = ev.stack_profiles([pj.random_profile(0, 40.0, -1.0, 1.0, 2.0, n_pieces=3)])
     pidx = jnp.zeros(4, int)
     x0s = jax.vmap(lambda x0, i: ev.full_initial_state(loop, x0, batch[i]))(
@@ -75,17 +77,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--levels", nargs="+", default=["kinematic", "dynamic", "actuator"])
     parser.add_argument("--derivatives", nargs="+", default=["thesis", "exact"])
+    parser.add_argument("--methods", nargs="+", default=["rk4"],
+                        choices=["rk4", "exp-motor", "dopri8"])
     parser.add_argument("--compile", action="store_true", help="also time XLA's compile")
     args = parser.parse_args()
     print(f"load average before: {os.getloadavg()}")
-    print("| level | derivatives | traced equations | trace [s] |"
+    print("| level | derivatives | method | traced equations | trace [s] |"
           + (" compile [s] |" if args.compile else ""))
-    print("|---|---|---|---|" + ("---|" if args.compile else ""))
+    print("|---|---|---|---|---|" + ("---|" if args.compile else ""))
     for level in args.levels:
         for derivatives in args.derivatives if level != "kinematic" else ["thesis"]:
-            m = measure(level, derivatives, args.compile)
-            print(f"| {level} | {derivatives} | {m['eqns']:,} | {m['trace_s']:.1f} |"
-                  + (f" {m['compile_s']:.1f} |" if args.compile else ""), flush=True)
+            for method in args.methods:
+                if method == "exp-motor" and level != "actuator":
+                    continue
+                m = measure(level, derivatives, method, args.compile)
+                print(f"| {level} | {derivatives} | {method} | {m['eqns']:,} | "
+                      f"{m['trace_s']:.1f} |"
+                      + (f" {m['compile_s']:.1f} |" if args.compile else ""), flush=True)
     print(f"load average after: {os.getloadavg()}")
 
 

@@ -383,7 +383,12 @@ def _split_at_knot(step_on, x: State, dt, stages, knot, batch_axis) -> State:
         after = jnp.stack([row(c_k, rate_b, t_k),
                            row(c_k + rate_b * rest / 2, rate_b, t_k + rest / 2),
                            row(stages[2, 0], rate_b, t1)])
-        return step_on(step_on(x, tau, before, first=True), rest, after)
+        # the two parts by one scan: a step written twice doubled the program XLA compiles
+        # (an actuator-level exp-motor step is large); the first part recomputes the field
+        # at x that `whole` has (`first`), in the steps that split only
+        y, _ = jax.lax.scan(lambda y, part: (step_on(y, *part), None), x,
+                            (jnp.stack([tau, rest]), jnp.stack([before, after])))
+        return y
 
     # the whole step is computed outside the branch, so that a trajectory without a knot
     # gets the same numbers (bit for bit) whether or not another member's step was split
@@ -622,8 +627,8 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
 
     The field jumps where the PWAPV region changes and the motor's pole switches where a
     wheel's clip begins or ends; a step across either costs a local error of the order of
-    the step. So the step is first taken whole: classical RK4 if no wheel's pole is active,
-    else one ETDRK4 step with the poles at the start (`_predict`). Where the region at its
+    the step. So the step is first taken whole: one ETDRK4 step with the poles at the start
+    (`_predict`), which is classical RK4 where no wheel's pole is active. Where the region at its
     end differs from the start's, or a switch of the pole is predicted within
     `SWITCH_HORIZON` steps, it is taken again in `SWITCH_SUBSTEPS` sub-steps, each split
     where its switch is predicted (`_exp_two_part`), so that the error is made on a
@@ -632,8 +637,7 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
     Each case computes the same numbers as the one before where it does not apply (ETDRK4 is
     RK4 where λ = 0; the sub-stepped case keeps the whole step where nothing switches), so
     that under `jax.vmap(..., axis_name=batch_axis)` the branches can be taken for the
-    whole batch (`_any`): a step pays for ETDRK4 only when some member has a pole active,
-    and for the sub-steps only when some member switches.
+    whole batch (`_any`): a step pays for the sub-steps only when some member switches.
     """
     p = loop.true_plant
     if loop.motor_law == "current-loop":
@@ -644,17 +648,10 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
     t_switch, lam, _ = _predict(loop, x, f0, V0)
     lam = jax.lax.stop_gradient(lam)
 
-    def single(_):
-        return _etd_shifted(p, fv, x, f0, lam, 0.0, dt, last_voltage=True,
-                            n_motor=loop.n_motor)
-
-    def rk4(_):  # `_rk4` with the stages (offset, offset of ċ) of `_rk4_step_at`
-        k2 = fv(x + dt / 2 * f0, dt / 2, dt / 2)[0]
-        k3 = fv(x + dt / 2 * k2, dt / 2, dt / 2)[0]
-        k4, v = fv(x + dt * k3, dt, dt / 2)
-        return x + dt / 6 * (f0 + 2 * k2 + 2 * k3 + k4), v
-
-    whole, V_end = jax.lax.cond(_any(jnp.any(lam != 0), batch_axis), single, rk4, None)
+    # ETDRK4 is RK4's formulas to the bit where λ = 0 (`_etd_rk4`), so no branch for RK4:
+    # a second copy of the stages made the program XLA compiles a fifth larger
+    whole, V_end = _etd_shifted(p, fv, x, f0, lam, 0.0, dt, last_voltage=True,
+                                n_motor=loop.n_motor)
 
     def frozen(V):  # clipped or in the dead band (`_motor`)
         return (jnp.abs(V) > loop.v_max + loop.dead_zone) | (jnp.abs(V) < loop.dead_zone)

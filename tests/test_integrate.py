@@ -215,11 +215,11 @@ def test_reference_batches_with_traced_jump_times(parts):
 # A profile with a straight start, an arc and a reversal (knots at 1, 1.5, 3, 3.5 s).
 SAT_T = np.array([0.0, 1.0, 1.5, 3.0, 3.5, 6.0])
 SAT_C = np.array([0.0, 0.0, 1.0, 1.0, -1.0, -1.0])
-# Saturated run: exp-motor at dt = 0.01 s against Radau (rtol 1e-10) over 6 s from
-# θ = 1.2 rad with V_max = 8 V (the free loop peaks at 20.3 V: both wheels start clipped,
-# relax onto the clip and leave it). Scaled error: max over samples and states of
-# |x − x_ref| / max_t |x_ref| per state. Measured 6.0e-4 (dt = 0.01), 1.2e-3 (dt = 0.02);
-# RK4 needs dt = 2e-4 for 4.4e-4 and is unstable at 2.5e-4 (0.29).
+# Saturated runs: exp-motor at dt = 0.01 s over 6 s with V_max = 8 V. From θ = 1.2 rad the
+# free loop peaks at 20.3 V: both wheels start clipped, relax onto the clip and leave it.
+# Scaled error: max over samples and states of |x − x_ref| / max_t |x_ref| per state.
+# Measured against Radau (rtol 1e-10) from θ = 1.2 rad: 6.0e-4 (dt = 0.01), 1.2e-3
+# (dt = 0.02); RK4 needs dt = 2e-4 for 4.4e-4 and is unstable at 2.5e-4 (0.29).
 SAT_VMAX = 8.0
 SAT_TOL = 1e-3
 
@@ -249,25 +249,6 @@ def test_numpy_actuator_model_matches_field(artifact, parts, v_max):
                                    ref.rhs("actuator", t, x, SAT_T, SAT_C), rtol=1e-9,
                                    atol=1e-9)
     assert any(clipped) == (v_max == SAT_VMAX)
-
-
-@pytest.mark.slow
-def test_exp_motor_meets_stiff_reference_when_saturated(artifact, parts):
-    ctl, plant = parts
-    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=SAT_VMAX)
-    prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
-    x1_0 = jnp.array([1.2, 0.2, -0.3])
-    x0 = np.asarray(loop.initial_state(x1_0, prof))
-    ts = np.linspace(0.0, 6.0, 61)
-    # scipy's Radau (stiff), rtol 1e-10, one smooth piece of c(t) at a time
-    expected = NumpyLoop(artifact, "exact", v_max=SAT_VMAX).solve(
-        "actuator", x0, SAT_T, SAT_C, ts, method="Radau", rtol=1e-10, atol=1e-12)
-    fast = pj.simulate(loop, prof, x1_0, 6.0, dt_save=0.1, method="exp-motor", dt=0.01)
-    assert bool(fast.success) and bool(np.asarray(fast.saturated)[0])
-    assert not np.asarray(fast.saturated)[-1]  # it entered and left the clip
-    scale = np.abs(expected).max(axis=0)
-    err = (np.abs(np.asarray(fast.x) - expected) / scale).max()
-    assert err < SAT_TOL, f"scaled state error {err:.3g}"
 
 
 @pytest.mark.slow
@@ -356,13 +337,15 @@ def test_exp_motor_needs_the_actuator_level(parts):
 def test_exp_motor_batch_meets_stiff_reference_and_runs_as_alone(artifact, parts):
     """A batch of saturated trajectories at dt = 0.01 s, its branches taken for the whole
     batch (`batch_axis`), against scipy's LSODA on the numpy model (≤ 1e-3 scaled), and each
-    member the same as when it runs alone (≤ 1e-12).
+    member the same as when it runs alone (≤ 1e-12). The last member starts with both wheels
+    clipped, relaxes onto the clip and leaves it (`SAT_VMAX`); `pj.simulate`'s exp-motor
+    path under a clip is tests/test_simulate_cli.py's.
 
     "Alone" is a batch of copies of that member: a branch taken when any member needs it is
     then exactly the member's own, and the batch keeps its shape, so the program compiles once
     (an actuator-level exp-motor program takes minutes to compile on 2 cores). LSODA
-    (stiff-switching, rtol 1e-10) is the reference here, as Radau is in the single run above:
-    on these three trajectories they agree to 2.6e-9 scaled at a fifth of Radau's time."""
+    (stiff-switching, rtol 1e-10) is the reference: on the first three trajectories it
+    agreed with Radau to 2.6e-9 scaled, at a fifth of Radau's time."""
 
     from pwapv_jax._integrate import solve_rk4
 
@@ -370,7 +353,8 @@ def test_exp_motor_batch_meets_stiff_reference_and_runs_as_alone(artifact, parts
     loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=SAT_VMAX)
     prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
     x0s = jnp.stack([loop.initial_state(jnp.asarray(x), prof) for x in
-                     ([-1.0, 0.1, 0.2], [1.4, -0.2, 0.1], [0.9, 0.3, -0.2])])
+                     ([-1.0, 0.1, 0.2], [1.4, -0.2, 0.1], [0.9, 0.3, -0.2],
+                      [1.2, 0.2, -0.3])])
     run = jax.jit(jax.vmap(lambda x: solve_rk4(loop, prof, x, 0.0, 0.01, 60, 10, "exp-motor",
                                                batch_axis="b").x, axis_name="b"))
     batch = np.asarray(run(x0s))
@@ -393,6 +377,7 @@ def test_exp_motor_batch_meets_stiff_reference_and_runs_as_alone(artifact, parts
     # the members clip at different times, so that a branch one of them needs is taken for
     # another that does not
     assert any((a != b).any() for a, b in zip(saturated, saturated[1:], strict=False))
+    assert saturated[-1][0] and not saturated[-1][-1]  # it entered and left the clip
 
 
 def test_eval_settings_name_the_fixed_step_methods():
