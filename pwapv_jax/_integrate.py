@@ -423,21 +423,31 @@ def _phi(z, k: int):
     return jnp.where(small, series, closed)
 
 
-def _etd_rk4(fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False):
+def _etd_rk4(fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False, active=None):
     """One ETDRK4 step (Cox & Matthews 2002) of ẋ = −λ∘x + N(x), N = f + λ∘x, from offset
     `s0` [s] over `dt` [s] (may be 0). `fv(y, s)` returns (f(y), ...) at offset s; `f0` is
     f(x) at s0 (`fv(y, s, sr)`: ċ at offset sr); λ ≥ 0 (N,) is held over the step. Where
     λ_j = 0 the entry is computed by the classical RK4 formulas themselves (`_rk4`), so
     that a trajectory's step does not depend on whether another member of its batch made
     the step exponential. `last_voltage`: also return fv's second output at the last stage
-    (the end of the step, to second order)."""
+    (the end of the step, to second order). `active`: None, or a scalar bool, false only
+    where every λ is 0: the φ functions are then skipped (`lax.cond`), with the same
+    numbers (a step without an active pole ran a third slower computing them)."""
     z = -lam * dt
-    e_half, e_full = jnp.exp(z / 2), jnp.exp(z)
-    q = dt / 2 * _phi(z / 2, 1)
-    p1, p2, p3 = _phi(z, 1), _phi(z, 2), _phi(z, 3)
-    b1 = p1 - 3 * p2 + 4 * p3
-    b23 = 2 * p2 - 4 * p3
-    b4 = 4 * p3 - p2
+
+    def exponential(z):
+        p1, p2, p3 = _phi(z, 1), _phi(z, 2), _phi(z, 3)
+        return (jnp.exp(z / 2), jnp.exp(z), dt / 2 * _phi(z / 2, 1), p1 - 3 * p2 + 4 * p3,
+                2 * p2 - 4 * p3, 4 * p3 - p2)
+
+    def classical(z):  # λ = 0: e_half = 1, q = dt/2 as `exponential` gives them, to the bit
+        one = jnp.ones_like(z)
+        return one, one, dt / 2 * one, one, one, one
+
+    if active is None:
+        e_half, e_full, q, b1, b23, b4 = exponential(z)
+    else:
+        e_half, e_full, q, b1, b23, b4 = jax.lax.cond(active, exponential, classical, z)
     free = lam == 0  # e_half = 1 and q = dt/2 exactly there: a and b are RK4's stages
 
     def N(y, s, sr=None):
@@ -476,7 +486,7 @@ def _motor(loop: ClosedLoop, x: State, f: State, V_cmd: Pair):
 
 
 def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=False,
-                 n_motor: int = 0, integrating=None):
+                 n_motor: int = 0, integrating=None, active=None):
     """`_etd_rk4` with the body rates shifted by the torques whose pole is active (`p`: the
     simulated plant): ũ = u + a·Σ_j T_j/λ_j, r̃ = r + b·Σ_j ±T_j/λ_j over the wheels with
     λ_j > 0 (a = 1/(M·r_w), b = c/(I·r_w), `body_accelerations`); with the current loop's
@@ -490,7 +500,7 @@ def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=Fa
     begins with the torque far from the clip's steady value, a trajectory that starts
     clipped) is a fast transient in them that explicit stages integrate with an error of
     order the step; the rates of ũ, r̃ hold none (`_held_voltage_step`). Where λ = 0 the
-    shift is 0 and the step is `_etd_rk4`'s (RK4's) to the bit."""
+    shift is 0 and the step is `_etd_rk4`'s (RK4's) to the bit; `active`: as `_etd_rk4`'s."""
     lam_T = lam[:2]
     w = jnp.where(lam_T > 0, 1.0 / jnp.where(lam_T > 0, lam_T, 1.0), 0.0)
     a, b = 1.0 / (p.mass * p.wheel_radius), p.half_track / (p.inertia * p.wheel_radius)
@@ -507,7 +517,7 @@ def _etd_shifted(p, fv, x: State, f0: State, lam: State, s0, dt, last_voltage=Fa
         f, V = fv(shift(z, -1.0), s, sr)
         return shift(f, 1.0), V
 
-    out = _etd_rk4(fz, shift(x, 1.0), shift(f0, 1.0), lam, s0, dt, last_voltage)
+    out = _etd_rk4(fz, shift(x, 1.0), shift(f0, 1.0), lam, s0, dt, last_voltage, active)
     if last_voltage:
         return shift(out[0], -1.0), out[1]
     return shift(out, -1.0)
@@ -637,7 +647,8 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
     Each case computes the same numbers as the one before where it does not apply (ETDRK4 is
     RK4 where λ = 0; the sub-stepped case keeps the whole step where nothing switches), so
     that under `jax.vmap(..., axis_name=batch_axis)` the branches can be taken for the
-    whole batch (`_any`): a step pays for the sub-steps only when some member switches.
+    whole batch (`_any`): a step pays for the φ functions of ETDRK4 only when some member
+    has a pole active, and for the sub-steps only when some member switches.
     """
     p = loop.true_plant
     if loop.motor_law == "current-loop":
@@ -649,9 +660,11 @@ def _exp_motor(loop: ClosedLoop, fv, x: State, dt, batch_axis=None) -> State:
     lam = jax.lax.stop_gradient(lam)
 
     # ETDRK4 is RK4's formulas to the bit where λ = 0 (`_etd_rk4`), so no branch for RK4:
-    # a second copy of the stages made the program XLA compiles a fifth larger
+    # a second copy of the stages made the program XLA compiles a fifth larger; only the
+    # φ functions are skipped while no member has a pole active
     whole, V_end = _etd_shifted(p, fv, x, f0, lam, 0.0, dt, last_voltage=True,
-                                n_motor=loop.n_motor)
+                                n_motor=loop.n_motor,
+                                active=_any(jnp.any(lam != 0), batch_axis))
 
     def frozen(V):  # clipped or in the dead band (`_motor`)
         return (jnp.abs(V) > loop.v_max + loop.dead_zone) | (jnp.abs(V) < loop.dead_zone)
