@@ -230,25 +230,37 @@ class _Sample(eqx.Module):
     clipped: jax.Array
 
 
+def _peaks(loop: ClosedLoop, x, c, c_dot, inputs=None):
+    """(|r| [rad/s], max |T| [N·m], max applied |V| [V]) at state `x`, curvature `c` [1/m]
+    and rate `c_dot`: r is the state r, or at the kinematic level the applied r_des (under a
+    hold the held one); T the state's torques at the actuator level, the applied ones at the
+    dynamic level, NaN at the kinematic level; V NaN below the actuator level. `inputs`:
+    `loop.outputs_at(x, c, c_dot)[0]` if already computed (else computed, except at the
+    actuator level's r and T, which are states)."""
+    nan = jnp.full((), jnp.nan, x.dtype)
+
+    def applied():
+        return loop.outputs_at(x, c, c_dot)[0] if inputs is None else inputs
+
+    if loop.level == "kinematic":
+        return jnp.abs(applied()[0]), nan, nan
+    r = jnp.abs(x[loop.state_names.index("r")])
+    if loop.level == "dynamic":
+        return r, jnp.max(jnp.abs(applied())), nan
+    return r, jnp.max(jnp.abs(x[:2])), jnp.max(jnp.abs(applied()))
+
+
 def _sample(loop: ClosedLoop, settings: EvalSettings, x, c, c_dot) -> _Sample:
     """The `_Sample` of state `x` at curvature `c` [1/m] and rate `c_dot`."""
-    inputs, rd, region, clipped = loop.outputs_at(x, c, c_dot)
+    inputs, _, region, clipped = loop.outputs_at(x, c, c_dot)
     x1 = loop.kinematic_state(x)
     theta = wrap_angle(x1[0])
     ok = (jnp.abs(theta) <= settings.theta_tol) & (jnp.abs(x1[2]) <= settings.pos_tol)
     if settings.include_s1:
         ok = ok & (jnp.abs(x1[1]) <= settings.pos_tol)
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(inputs))
-    nan = jnp.full((), jnp.nan, x.dtype)
-    r = rd if loop.level == "kinematic" else x[loop.state_names.index("r")]
-    if loop.level == "kinematic":
-        T = nan
-    elif loop.level == "dynamic":
-        T = jnp.max(jnp.abs(inputs))
-    else:
-        T = jnp.max(jnp.abs(x[:2]))
-    V = jnp.max(jnp.abs(inputs)) if loop.level == "actuator" else nan
-    return _Sample(ok=ok, finite=finite, r=jnp.abs(r), T=T, V=V, power=jnp.sum(inputs ** 2),
+    r, T, V = _peaks(loop, x, c, c_dot, inputs)
+    return _Sample(ok=ok, finite=finite, r=r, T=T, V=V, power=jnp.sum(inputs ** 2),
                    region=region, clipped=clipped)
 
 
@@ -419,7 +431,9 @@ def _run_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k, data, ste
     """`_advance`'s block k: sample k, then the steps `step(lp, y, d)` (one step of the loop
     `lp` from state y) over `data` (leading axis save_every); `row(y, d)`: (c, ċ, t) at the
     step's start; `peel` (static): the first step taken beside the sample
-    (`_PEEL_FIRST_STEP`)."""
+    (`_PEEL_FIRST_STEP`). The peaks are also taken at each step's start state (`_peaks`, in
+    the same computation as the step, whose first stage evaluates the same law there: XLA
+    computes it once)."""
     x = c.x
     dt = settings.dt.astype(x.dtype)
     first = jax.tree.map(lambda a: a[0], data)
@@ -428,16 +442,25 @@ def _run_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k, data, ste
         j0 = k * settings.save_every
         lp = at_sample(loop, x, t0, dt, c0, rate0, j0, c.held)[0]
         c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
-        x, h = held_steps(loop, x, dt, j0 + jnp.arange(settings.save_every), data, step, row,
-                          c.held)
-        return eqx.tree_at(lambda cc: (cc.x, cc.held), c, (x, h))
+        x, h, pk = held_steps(loop, x, dt, j0 + jnp.arange(settings.save_every), data, step,
+                              row, c.held, lambda lq, y, cc, rr: _peaks(lq, y, cc, rr),
+                              (c.peak_r, c.peak_T, c.peak_V))
+        return eqx.tree_at(lambda cc: (cc.x, cc.held, cc.peak_r, cc.peak_T, cc.peak_V), c,
+                           (x, h, *pk))
     c = _take(settings, c, _sample(loop, settings, x, c0, rate0), k)
     if peel:  # the first step beside the sample: its first stage is the sample's law
         x = step(loop, x, first)
         data = jax.tree.map(lambda a: a[1:], data)
+    pk = (c.peak_r, c.peak_T, c.peak_V)
     if settings.save_every > int(peel):
-        x, _ = jax.lax.scan(lambda y, d: (step(loop, y, d), None), x, data)
-    return eqx.tree_at(lambda cc: cc.x, c, x)
+        def body(carry, d):
+            y, p = carry
+            cc, rr = row(y, d)[:2]
+            return (step(loop, y, d), jax.tree.map(jnp.maximum, p, _peaks(loop, y, cc, rr))
+                    ), None
+
+        (x, pk), _ = jax.lax.scan(body, (x, pk), data)
+    return eqx.tree_at(lambda cc: (cc.x, cc.peak_r, cc.peak_T, cc.peak_V), c, (x, *pk))
 
 
 def _finish(loop: ClosedLoop, settings: EvalSettings, c: _Carry, c_end, rate_end) -> Metrics:

@@ -174,28 +174,35 @@ def at_sample(loop, x: State, t, dt, c, c_dot, j=0, held=None):
     return lp, jnp.concatenate([applied, pending])
 
 
-def held_steps(loop, x: State, dt, js, data, step, row, held=None):
+def held_steps(loop, x: State, dt, js, data, step, row, held=None, probe=None, peak=None):
     """Fixed steps of a sampled loop (`sampled`) in `lax.scan`, holding its samples.
 
     **Arguments:** `x` the state; `dt` [s] the step; `js` (n,) the steps' numbers (from
     the run's start: a control instant is a multiple of control_period/dt); `data`:
     per-step inputs (leading axis n) given to `step(lp, y, d)` (one step of the loop `lp`
     that holds the step's samples) and `row(y, d)` (the step's start: (c, ċ, t)); `held`:
-    the hold's buffer before the first step (`at_sample`; None: `hold_buffer`).
+    the hold's buffer before the first step (`at_sample`; None: `hold_buffer`); `probe`:
+    optional `probe(lp, y, c, ċ)`, a pytree of values at each step's start state `y` under
+    the loop `lp` that holds the step's samples (so, under a zero-order hold, the command
+    applied over the step), whose running maximum from `peak` (a pytree of the same
+    structure) is kept over the steps.
 
-    **Returns:** (the state after the steps, the hold's buffer after them).
+    **Returns:** (the state after the steps, the hold's buffer after them), and with a
+    `probe` the running maximum as a third element.
     """
     h0 = hold_buffer(loop, x.dtype) if held is None else held
 
     def body(carry, jd):
-        y, h = carry
+        y, h, pk = carry
         j, d = jd
         c, rate, t = row(y, d)
         lp, h = at_sample(loop, y, t, dt, c, rate, j, h)
-        return (step(lp, y, d), h), None
+        if probe is not None:
+            pk = jax.tree.map(jnp.maximum, pk, probe(lp, y, c, rate))
+        return (step(lp, y, d), h, pk), None
 
-    (x, h), _ = jax.lax.scan(body, (x, h0), (js, data))
-    return x, h
+    (x, h, pk), _ = jax.lax.scan(body, (x, h0, peak), (js, data))
+    return (x, h) if probe is None else (x, h, pk)
 
 
 def _rk4(f, x: State, dt, stages, k1: State | None = None) -> State:
@@ -779,6 +786,9 @@ def _row_at(stages, s, dt):
     t + dt): c linear between the rows, ċ the row's at or before s, and at s = dt the
     midpoint row's (the slope of the piece the step ends in, `_rk4_step_at`): exact between
     knots of a piecewise-linear profile."""
+    if isinstance(s, float) and s == 0.0:  # the step's start row itself (the same numbers),
+        # so that XLA sees the same law as at a metric sample at the start and computes it once
+        return (stages[0, 0], stages[0, 1], *_row_time(stages[0]))
     half = dt / 2
     first = s < half
     w = jnp.where(first, s / half, (s - half) / half)
@@ -819,10 +829,12 @@ def _exp_step(loop: ClosedLoop, profile: CurvatureProfile, t, x, dt, batch_axis=
         return _exp_step_at(loop, x, dt, rows, batch_axis, knot)
 
     def fv(y, s, sr=None):
-        c, rate = loop.curvature_at(t + s, y, profile)
+        # at the start, t itself: the law a metric sample at t reads (XLA computes it once)
+        ts = t if isinstance(s, float) and s == 0.0 else t + s
+        c, rate = loop.curvature_at(ts, y, profile)
         if sr is not None and _fixed_target(loop):
             rate = profile.rate(t + sr)
-        return loop.field_and_voltage(y, c, rate, t + s)
+        return loop.field_and_voltage(y, c, rate, ts)
 
     return _exp_motor(loop, fv, x, dt, batch_axis)
 

@@ -9,11 +9,13 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _reference import NumpyLoop
 
 import pwapv
 import pwapv_jax as pj
 from pwapv_jax import _evaluate as ev
 from pwapv_jax._metrics import settling_time
+from pwapv_jax._perturb import Perturbation
 
 
 DATA = Path(__file__).parent / "data"
@@ -31,8 +33,24 @@ def profiles():
     return [pj.random_profile(s, 40.0, -1.0, 1.0, 2.0, n_pieces=3) for s in range(3)]
 
 
-def reference_metrics(loop, traj, settings):
-    """The metrics of one solve_rk4 trajectory, computed in numpy from its samples."""
+def step_peaks(loop, fine):
+    """peak_r, peak_T, peak_V of a trajectory saved at every step (`fine`, dt_save = dt),
+    in numpy from its states and outputs: the maxima over every integration step."""
+    x, inputs = np.asarray(fine.x), np.asarray(fine.inputs)
+    level = loop.level
+    # the applied r_des at the kinematic level (the held one under a hold)
+    r = inputs[:, 0] if level == "kinematic" else x[:, loop.state_names.index("r")]
+    return {
+        "peak_r": float(np.abs(r).max()),
+        "peak_T": (np.nan if level == "kinematic" else
+                   float(np.abs(inputs if level == "dynamic" else x[:, :2]).max())),
+        "peak_V": float(np.abs(inputs).max()) if level == "actuator" else np.nan,
+    }
+
+
+def reference_metrics(loop, traj, settings, fine=None):
+    """The metrics of one solve_rk4 trajectory, computed in numpy from its samples; with
+    `fine`, the same trajectory saved at every step, the peaks from it (`step_peaks`)."""
     t, x = np.asarray(traj.t), np.asarray(traj.x)
     inputs, region = np.asarray(traj.inputs), np.asarray(traj.region)
     x1 = x[:, -3:].copy()
@@ -59,7 +77,7 @@ def reference_metrics(loop, traj, settings):
         "energy": float(np.sum(dts / 2 * (power[1:] + power[:-1]))),
         "switches": int(np.sum(region[1:] != region[:-1])),
         "saturation_time": float(np.asarray(traj.saturated)[:-1].sum() * dts),
-    }
+    } | ({} if fine is None else step_peaks(loop, fine))
 
 
 def _pairs(n, seed=0, n_prof=3):
@@ -83,7 +101,9 @@ def test_batched_equals_per_trajectory(parts, profiles, level, v_max, t_final, d
         prof = profiles[pidx[b]]
         traj = pj.simulate(loop, prof, jnp.asarray(x0s[b]), t_final, dt_save=dt_save,
                            method="rk4", dt=dt)
-        ref = reference_metrics(loop, traj, settings)
+        fine = pj.simulate(loop, prof, jnp.asarray(x0s[b]), t_final, dt_save=dt,
+                           method="rk4", dt=dt)
+        ref = reference_metrics(loop, traj, settings, fine)
         for key, want in ref.items():
             np.testing.assert_allclose(got[key][b], want, rtol=1e-8, atol=1e-10,
                                        err_msg=f"{level} pair {b} metric {key}")
@@ -92,6 +112,75 @@ def test_batched_equals_per_trajectory(parts, profiles, level, v_max, t_final, d
     if v_max is not None:
         assert got["saturation_time"].max() > 0
         assert np.all(got["peak_V"] <= v_max + 1e-12)
+
+
+def _numpy_r_des(art, profile, ts, xs):
+    """(T,): the kinematic law r_des (5.5) of the numpy reference (`_reference.NumpyLoop`,
+    independent of the package's law) at the states `xs` [θ, s1, y1] at times `ts` on
+    `profile`."""
+    ref = NumpyLoop(art)
+    pt, pc = np.asarray(profile.t), np.asarray(profile.c)
+    return np.array([ref.law(x, np.interp(t, pt, pc))[2] for t, x in zip(ts, xs, strict=True)])
+
+
+# A pulse of c(t) from 1.234 s to 1.434 s (knots off the step grid): r_des peaks with it,
+# between the samples at 1.0 s and 1.5 s
+PULSE = pj.CurvatureProfile(jnp.array([0.0, 1.234, 1.334, 1.434, 4.0]),
+                            jnp.array([0.0, 0.0, 0.8, 0.0, 0.0]))
+X0_PEAKS = np.array([[0.0, 0.0, 0.0], [0.3, 0.1, -0.2]])  # on the path; off it
+
+
+@pytest.mark.slow
+def test_peaks_are_maxima_over_every_step(parts):
+    """peak_r is the maximum over every RK4 step's start, t_final included: it equals the
+    numpy reference's law (independent of the package's) on the states of the same run
+    saved at every step, and the run's own saved r_des; it is at least the maximum over
+    the 0.5 s samples, and above it where the peak falls between samples."""
+    art = pwapv.load_artifact(DATA / "jax_demo_controller.json")
+    loop = pj.ClosedLoop.build(*parts, "kinematic")
+    dt, dt_save, t_final = 0.01, 0.5, 4.0
+    settings = ev.EvalSettings.make(t_final, dt, dt_save, window=1.0)
+    got = ev.evaluate(loop, ev.stack_profiles([PULSE]), X0_PEAKS, np.zeros(2, int), settings,
+                      chunk_size=2)
+    every = round(dt_save / dt)
+    for b in range(2):
+        fine = pj.simulate(loop, PULSE, jnp.asarray(X0_PEAKS[b]), t_final, dt_save=dt,
+                           method="rk4", dt=dt)
+        t = np.asarray(fine.t)
+        assert t.size == round(t_final / dt) + 1  # every step's start, and t_final
+        r_ref = np.abs(_numpy_r_des(art, PULSE, t, np.asarray(fine.x)))
+        np.testing.assert_allclose(got["peak_r"][b], r_ref.max(), rtol=1e-9)
+        np.testing.assert_allclose(got["peak_r"][b], np.abs(np.asarray(fine.inputs)).max(),
+                                   rtol=1e-12)
+        assert got["peak_r"][b] >= r_ref[::every].max() * (1 - 1e-12)
+        if b == 0:  # on the path at t = 0: the pulse's peak, between the samples
+            assert 1.234 < t[r_ref.argmax()] < 1.5
+            assert got["peak_r"][b] > 1.2 * r_ref[::every].max()
+
+
+@pytest.mark.slow
+def test_held_peaks_are_the_applied_command(parts):
+    """Under a zero-order hold (control_rate 20 Hz: the command is computed every 5 steps
+    of 0.01 s and held) peak_r is the largest applied (held) command: the numpy reference's
+    law at the control instants' states, which the run saved at every instant gives; above
+    the maximum over the 0.5 s samples where the peak falls between them."""
+    art = pwapv.load_artifact(DATA / "jax_demo_controller.json")
+    held = pj.ClosedLoop.build(*parts, "kinematic").perturbed(
+        Perturbation.make(control_rate=20.0))
+    dt, t_final = 0.01, 4.0
+    settings = ev.EvalSettings.make(t_final, dt, 0.5, window=1.0)
+    got = ev.evaluate(held, ev.stack_profiles([PULSE]), X0_PEAKS, np.zeros(2, int), settings,
+                      chunk_size=2)
+    for b in range(2):
+        at_instants = pj.simulate(held, PULSE, jnp.asarray(X0_PEAKS[b]), t_final,
+                                  dt_save=0.05, method="rk4", dt=dt)
+        t, x = np.asarray(at_instants.t), np.asarray(at_instants.x)
+        applied = np.abs(_numpy_r_des(art, PULSE, t, x))  # held over the 5 steps after t
+        np.testing.assert_allclose(got["peak_r"][b], applied.max(), rtol=1e-9)
+        np.testing.assert_allclose(got["peak_r"][b],
+                                   np.abs(np.asarray(at_instants.inputs)).max(), rtol=1e-12)
+        if b == 0:
+            assert got["peak_r"][b] > 1.2 * applied[::10].max()
 
 
 @pytest.mark.slow
