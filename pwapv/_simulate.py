@@ -326,7 +326,7 @@ def report_lines(req: SimulateRequest, traj, state_names, input_names) -> list[s
     peak_text = ", ".join(f"|{n}| = {v:.4g}" for n, v in zip(input_names, peaks, strict=True))
     lines = [f"pwapv simulate: wrote {req.out} ({traj.t.shape[0]} samples, level {req.level}, "
              f"derivatives {req.derivatives}, {req.integrator})",
-             f"  final: {finals}", f"  peak inputs: {peak_text}"]
+             f"  final: {finals}", f"  peak inputs (over the samples): {peak_text}"]
     if req.saturation is not None:
         saturated = np.asarray(traj.saturated)
         state = "ACTIVE" if saturated.any() else "never active"

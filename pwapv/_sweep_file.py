@@ -57,6 +57,10 @@ def _versions() -> dict[str, str]:
 
 
 FLAG = {"flag_values": np.array([0, 1], dtype=np.int8), "flag_meanings": "false true"}
+# where the peaks are taken (pwapv_jax._evaluate's module docstring)
+STEP_PEAK = {"comment": "at the start of every step of simulation.dt and at t_final, not only "
+                        "at the samples of dt_save; under control_rate the command held over "
+                        "the step"}
 # (long_name, units, extra attributes) of every metric; `energy`'s units depend on the level
 _METRIC_ATTRS = {
     "failed": ("trajectory failed: a state or input was NaN or inf at some sample", "1",
@@ -70,12 +74,12 @@ _METRIC_ATTRS = {
     "theta_final": ("heading error theta at t_final, wrapped into (-pi, pi]", "rad", {}),
     "s1_final": ("along-path error s1 at t_final", "m", {}),
     "y1_final": ("cross-track error y1 at t_final", "m", {}),
-    "peak_r": ("maximum over the samples of |r| (r_des at the kinematic level, the yaw-rate "
-               "state otherwise)", "rad/s", {}),
-    "peak_T": ("maximum over the samples and wheels of |T|", "N m",
-               {"comment": "NaN at the kinematic level (no torques)"}),
-    "peak_V": ("maximum over the samples and wheels of the applied |V|", "V",
-               {"comment": "NaN unless level = actuator"}),
+    "peak_r": ("maximum over every integration step of |r| (the applied r_des at the "
+               "kinematic level, the yaw-rate state otherwise)", "rad/s", STEP_PEAK),
+    "peak_T": ("maximum over every integration step and the wheels of |T|", "N m",
+               {"comment": "NaN at the kinematic level (no torques); " + STEP_PEAK["comment"]}),
+    "peak_V": ("maximum over every integration step and the wheels of the applied |V|", "V",
+               {"comment": "NaN unless level = actuator; " + STEP_PEAK["comment"]}),
     "energy": ("control energy: integral of the squared input norm over [0, t_final], "
                "trapezoid rule on the samples", None, {}),
     "switches": ("number of samples whose PWAPV region differs from the previous sample's",

@@ -12,7 +12,8 @@ evaluates [c, ċ] at each block's RK4 stage times once per profile it uses and s
 `_select`), which XLA cannot fuse on a CPU; and on a CPU each kernel runs on about one core,
 so a chunk is best split over one device per core (`split_host_cpu` and a `mesh`).
 
-**Metrics** (sampled every `dt_save` seconds, at t_k = k·dt_save, k = 0..n):
+**Metrics** (sampled every `dt_save` seconds, at t_k = k·dt_save, k = 0..n; the peaks at
+every integration step instead):
 
 - `failed`: a state or input was NaN or inf at some sample. A failed trajectory is never
   `converged`, and it is kept (never dropped) with its other metrics as computed (often NaN).
@@ -23,9 +24,17 @@ so a chunk is best split over one device per core (`split_host_cpu` and a `mesh`
   NaN if it does not hold at t_final.
 - `theta_final` [rad]: θ(t_final) wrapped into (−π, π]; `s1_final` [m], `y1_final` [m]:
   s1(t_final), y1(t_final) (signed; one unit each, instead of a norm mixing rad and m).
-- `peak_r` [rad/s]: max |r| (r_des at the kinematic level, the state r otherwise);
-  `peak_T` [N·m]: max over wheels of |T| (NaN at the kinematic level); `peak_V` [V]: max over
-  wheels of the applied |V| (actuator level only, NaN otherwise).
+- `peak_r` [rad/s]: max |r| (the applied r_des at the kinematic level, the state r
+  otherwise); `peak_T` [N·m]: max over wheels of |T| (the applied torques at the dynamic
+  level, the torque states at the actuator level; NaN at the kinematic level); `peak_V` [V]:
+  max over wheels of the applied |V| (after the dead-zone and the clip; actuator level only,
+  NaN otherwise). Maxima over the state at the start of every integration step of `dt`,
+  t_j = j·dt, j = 0..N−1, and the final state at t_N = t_final (so t = 0 and t_final
+  included; not over the stages or exp-motor's sub-steps inside a step). Under a zero-order
+  hold the inputs are those applied over the step from t_j (the held command), under noise
+  the law's at the step's measured state. They are folded into the scan's carry step by step
+  (nothing per step is stored); the law they read is the one the step's first stage
+  evaluates at the same state, which XLA computes once for both.
 - `energy`: ∫ ‖input‖² dt over the level's inputs (r_des², T_R² + T_L² or V_R² + V_L²),
   trapezoid rule on the samples; units rad²/s, N²·m²·s or V²·s (`ENERGY_UNITS`).
 - `switches`: number of samples whose PWAPV region differs from the previous sample's.
@@ -270,8 +279,9 @@ class _Carry(eqx.Module):
     **Fields:** `x`: the state; `region`, `power`: those of sample k (for `switches` and the
     trapezoid of `energy`); `finite`: every sample so far was finite; `last_bad`: the last
     sample index at which the tolerance failed (−1 if none); `window_ok`: the tolerance held
-    at every sample so far inside the window; `peak_r`, `peak_T`, `peak_V`, `energy`,
-    `switches`: as the metrics of the same names so far; `sat`: number of clipped samples
+    at every sample so far inside the window; `peak_r`, `peak_T`, `peak_V`: as the metrics
+    of the same names over every step so far (`_run_block`); `energy`, `switches`: as the
+    metrics of the same names so far; `sat`: number of clipped samples
     before k (`saturation_time` = sat·dt_save); `held`: the zero-order hold's buffer
     (`_integrate.at_sample`; zeros without a hold).
     """

@@ -50,7 +50,10 @@ class Trajectory(eqx.Module):
 
     - `t`: (T,) sample times [s].
     - `x`: (T, N) states in the level's layout (see `ClosedLoop.state_names`).
-    - `inputs`: (T, p) inputs of the level: r_des, [T_R, T_L] or [V_R, V_L] (applied).
+    - `inputs`: (T, p) inputs of the level: r_des, [T_R, T_L] or [V_R, V_L] (applied; under
+      a zero-order hold the command held over the step from the sample), at the samples
+      only: a maximum over them is per sample (`evaluate`'s peaks are per step; save every
+      step, dt_save = dt, for the same here).
     - `r_des`: (T,) the steering reference [rad/s].
     - `region`: (T,) 0-based region index of the PWAPV law.
     - `saturated`: (T,) whether the voltage limit was active at the sample.
@@ -985,6 +988,11 @@ def simulate(loop: ClosedLoop, profile: CurvatureProfile, x0, t_final: float, *,
     - `method`: "tsit5" (reference, adaptive), "rk4", "exp-motor" or "dopri8" (fixed step
       `dt`, which must divide `dt_save`; "exp-motor" only at the actuator level, module
       docstring).
+
+    The returned `Trajectory` reports no peaks: its inputs are per sample, so a maximum over
+    them understates one between samples; `dt_save = dt` saves every step (under a
+    zero-order hold the sampling must keep each sample a control instant, so the finest is
+    the control period, over which the applied command is constant).
     """
     if not t_final > t0:
         raise ValueError(f"simulate: expected t_final > t0 = {t0}, found {t_final}")

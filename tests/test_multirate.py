@@ -157,7 +157,10 @@ def test_clip_and_dead_zone_over_current_loop_match_scipy(artifact):
 def test_evaluate_carries_the_delayed_hold(artifact, loop):
     """`evaluate` (the sweep's block path, the hold's buffer carried from block to block)
     equals `simulate` per pair with one sample of delay, at the thesis's voltage law and
-    at the current loop; the applied voltage at a sample is the one `simulate` outputs.
+    at the current loop. peak_V is a maximum over every step: under the thesis's law the
+    held voltage, constant over each control period, so `simulate`'s outputs saved at every
+    control instant give it; under the current loop the driver's voltage moves within the
+    period, and those outputs bound it from below.
     Both by RK4 at a step within its stability for the current loop's pole: the hold is the
     same code under every method, and RK4's programs compile in a fraction of exp-motor's."""
     prof = pj.CurvatureProfile(jnp.array([0.0, T_FINAL]), jnp.array([C, C]))
@@ -171,13 +174,16 @@ def test_evaluate_carries_the_delayed_hold(artifact, loop):
         m = pj.evaluate(lp.perturbed(pert), pj.stack_profiles([prof]), x0s, np.zeros(2, int),
                         settings, chunk_size=2)
         for b in range(2):
-            tr = pj.simulate(lp.perturbed(pert), prof, x0s[b], T_FINAL, dt_save=0.1,
+            tr = pj.simulate(lp.perturbed(pert), prof, x0s[b], T_FINAL, dt_save=1 / F_C,
                              method="rk4", dt=dt)
             x = np.asarray(tr.x)[-1]
             np.testing.assert_allclose([m["theta_final"][b], m["s1_final"][b],
                                         m["y1_final"][b]], x[4:7], atol=1e-12)
             peak = np.abs(np.asarray(tr.inputs)).max()
-            np.testing.assert_allclose(m["peak_V"][b], peak, rtol=1e-12)
+            if lp.motor_law == "thesis":
+                np.testing.assert_allclose(m["peak_V"][b], peak, rtol=1e-12)
+            else:
+                assert m["peak_V"][b] >= peak * (1 - 1e-12)
 
 
 def test_delay_needs_a_hold_and_is_zero_or_one():
