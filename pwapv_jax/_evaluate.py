@@ -34,7 +34,7 @@ every integration step instead):
   hold the inputs are those applied over the step from t_j (the held command), under noise
   the law's at the step's measured state. They are folded into the scan's carry step by step
   (nothing per step is stored); the law they read is the one the step's first stage
-  evaluates at the same state, which XLA computes once for both.
+  evaluates at the same state, which XLA can compute once for both.
 - `energy`: ∫ ‖input‖² dt over the level's inputs (r_des², T_R² + T_L² or V_R² + V_L²),
   trapezoid rule on the samples; units rad²/s, N²·m²·s or V²·s (`ENERGY_UNITS`).
 - `switches`: number of samples whose PWAPV region differs from the previous sample's.
@@ -224,8 +224,7 @@ class _Sample(eqx.Module):
     """What the metrics need of one sample (scalars, or (B,) under `vmap`).
 
     **Fields:** `ok`: the convergence tolerance holds; `finite`: state and inputs are finite;
-    `r`: |r| [rad/s] (r_des at the kinematic level); `T`: max |T| [N·m] (NaN at the kinematic
-    level); `V`: max applied |V| [V] (NaN below the actuator level); `power`: ‖input‖²;
+    `r`, `T`, `V`: the peaks' values at the sample (`_peaks`); `power`: ‖input‖²;
     `region`: the PWAPV region index; `clipped`: whether the voltage clip is active.
     """
 
@@ -442,8 +441,8 @@ def _run_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k, data, ste
     `lp` from state y) over `data` (leading axis save_every); `row(y, d)`: (c, ċ, t) at the
     step's start; `peel` (static): the first step taken beside the sample
     (`_PEEL_FIRST_STEP`). The peaks are also taken at each step's start state (`_peaks`, in
-    the same computation as the step, whose first stage evaluates the same law there: XLA
-    computes it once)."""
+    the same computation as the step, whose first stage evaluates the same law there, which XLA
+    can compute once)."""
     x = c.x
     dt = settings.dt.astype(x.dtype)
     first = jax.tree.map(lambda a: a[0], data)
