@@ -23,10 +23,12 @@ def grid_sweep(counts=(3, 2, 4), n_prof=3, seed=0, sobol=False):
     if sobol:
         pts = rng.uniform(-1, 1, pts.shape)
     n_ic = len(pts)
-    conv = (rng.random((n_prof, n_ic)) < 0.6).astype(float)
-    settle = np.where(conv == 1, rng.uniform(5, 50, conv.shape), np.nan)
+    conv = rng.random((n_prof, n_ic)) < 0.6
+    settle = np.where(conv, rng.uniform(5, 50, conv.shape), np.nan)
     return xr.Dataset(
-        {"converged": (("profile", "ic"), conv), "failed": (("profile", "ic"), 0 * conv),
+        {"converged": (("profile", "ic"), conv),
+         "failed": (("profile", "ic"), np.zeros_like(conv)),
+         "finished": (("profile", "ic"), np.ones_like(conv)),
          "settling_time": (("profile", "ic"), settle),
          "y1_final": (("profile", "ic"), rng.normal(size=conv.shape))},
         coords={"profile": np.arange(n_prof), "ic": np.arange(n_ic),
@@ -73,6 +75,23 @@ def test_roc_map_shows_the_fraction_over_profiles_on_the_slice():
     assert "s1_0 = +1" in fig.get_suptitle() and "(12 ICs × 3 profiles)" in fig.get_suptitle()
 
 
+@pytest.mark.parametrize("n_prof", [2, 3, 16])
+def test_roc_map_fraction_bar_is_ticked_at_its_categories(n_prof):
+    """The converged-fraction colour bar has P + 1 colours, one per count of converged
+    profiles; its labelled ticks sit on those counts only (none outside [0, 1])."""
+    fig = plot.roc_map(grid_sweep(n_prof=n_prof), "theta", "y1")
+    fig.canvas.draw()
+    bar = next(ax for ax in fig.axes if ax.get_label() == "<colorbar>")
+    ticks = bar.get_yticks()
+    k = ticks * n_prof
+    np.testing.assert_allclose(k, np.round(k), atol=1e-9)  # every tick is a count k/P
+    assert ticks.min() == 0.0 and ticks.max() == 1.0
+    labels = [t.get_text() for t in bar.get_yticklabels()]
+    assert labels == [f"{round(v)}/{n_prof}" for v in k]
+    every = sorted({*ticks, *bar.yaxis.get_minorticklocs()})
+    np.testing.assert_allclose(every, np.arange(n_prof + 1) / n_prof, atol=1e-12)
+
+
 def test_roc_map_names_the_allowed_axes():
     with pytest.raises(InputError, match=r"y = 'u': expected one of s1, y1"):
         plot.roc_map(grid_sweep(), "theta", "u")
@@ -93,6 +112,25 @@ def test_profile_fractions_are_wilson_intervals_per_profile():
     bars = ax.collections[0].get_segments()  # the error bars, one segment per profile
     np.testing.assert_allclose([s[:, 1].min() for s in bars], lo, atol=1e-12)
     np.testing.assert_allclose([s[:, 1].max() for s in bars], hi, atol=1e-12)
+
+
+def test_unfinished_pairs_are_left_out_of_the_fractions():
+    """An interrupted sweep as `open_sweep` returns it: the pairs not computed are False in
+    `converged` and `finished`; the fractions count the finished pairs only."""
+    ds = grid_sweep(seed=3)
+    finished = np.ones(ds["converged"].shape, bool)
+    finished[1, 5:] = False
+    finished[2] = False
+    ds["finished"] = (("profile", "ic"), finished)
+    ds["converged"] = ds["converged"] & ds["finished"]
+    conv = ds["converged"].values
+    line = plot.profile_fractions(ds).axes[0].lines[0]
+    np.testing.assert_allclose(line.get_ydata()[:2], [conv[0].mean(), conv[1, :5].mean()])
+    fig = plot.roc_map(ds, "theta", "y1", at={"s1": 1.0})
+    on = ds["s1_0"].values == 1.0
+    want = [conv[finished[:, i], i].mean() for i in np.flatnonzero(on)]
+    got = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"][0].collections[0]
+    np.testing.assert_allclose(got.get_array(), want)
 
 
 def test_law_fractions_one_bar_per_law_with_its_interval():
