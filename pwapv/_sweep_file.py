@@ -86,10 +86,14 @@ _METRIC_ATTRS = {
     "theta_final": ("heading error theta at t_final, wrapped into (-pi, pi]", "rad", {}),
     "s1_final": ("along-path error s1 at t_final", "m", {}),
     "y1_final": ("cross-track error y1 at t_final", "m", {}),
-    "peak_r": ("maximum over the samples of |r| (r_des at the kinematic level, the yaw-rate "
+    "peak_r": ("maximum over every integration step (each step's start and t_final, not only "
+               "the samples) of |r| (the applied r_des at the kinematic level, the yaw-rate "
                "state otherwise)", "rad/s", {}),
-    "peak_T": ("maximum over the samples and wheels of |T|", "N m", {}),
-    "peak_V": ("maximum over the samples and wheels of the applied |V|", "V", {}),
+    "peak_T": ("maximum over every integration step (each step's start and t_final) and the "
+               "wheels of |T|", "N m", {}),
+    "peak_V": ("maximum over every integration step (each step's start and t_final) and the "
+               "wheels of the applied |V| (under control_rate the command held over the step)",
+               "V", {}),
     "energy": ("control energy: integral of the squared input norm over [0, t_final], "
                "trapezoid rule on the samples", None, {}),
     "switches": ("number of samples whose PWAPV region differs from the previous sample's",
