@@ -393,12 +393,7 @@ def _split_at_knot(step_on, x: State, dt, stages, knot, batch_axis) -> State:
         after = jnp.stack([row(c_k, rate_b, t_k),
                            row(c_k + rate_b * rest / 2, rate_b, t_k + rest / 2),
                            row(stages[2, 0], rate_b, t1)])
-        # the two parts by one scan: a step written twice doubled the program XLA compiles
-        # (an actuator-level exp-motor step is large); the first part recomputes the field
-        # at x that `whole` has (`first`), in the steps that split only
-        y, _ = jax.lax.scan(lambda y, part: (step_on(y, *part), None), x,
-                            (jnp.stack([tau, rest]), jnp.stack([before, after])))
-        return y
+        return step_on(step_on(x, tau, before, first=True), rest, after)
 
     # the whole step is computed outside the branch, so that a trajectory without a knot
     # gets the same numbers (bit for bit) whether or not another member's step was split
