@@ -154,6 +154,10 @@ RANGE_KEYS = {"slip": ("slip_min", "slip_max"),
               "torque_bias": ("torque_bias_min", "torque_bias_max")}
 
 
+# The slip and the ends of its drawn range (`perturbation.slip`, `.slip_min`, `.slip_max`).
+SLIP_RULE = Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
+                 f"must be a velocity within ±{MAX_SLIP:g} m/s")
+
 # The keys of the noise and the zero-order hold (`Perturbation.noise_std` and the rates).
 SAMPLING_KEYS = (*(f"noise_{ch}" for ch in NOISE_KEYS), "noise_rate", "control_rate",
                  "control_delay")
@@ -171,16 +175,12 @@ PERTURBATION_KEYS = {
                                    f"[0, {MAX_FREQUENCY:g}]", "Hz", "the sinusoid's frequency"),
     "torque_phase": _per_wheel(lambda v: abs(v) <= 2 * math.pi, "a phase within ±2π", "rad",
                                "the sinusoid's phase"),
-    "slip": declare("number", Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
-                                   f"must be a velocity within ±{MAX_SLIP:g} m/s"),
-                    default=ABSENT, unit="m/s", doc="lateral slip velocity added to dy1/dt"),
-    "slip_min": declare("number", Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
-                                       f"must be a velocity within ±{MAX_SLIP:g} m/s"),
-                        default=ABSENT, unit="m/s",
+    "slip": declare("number", SLIP_RULE, default=ABSENT, unit="m/s",
+                    doc="lateral slip velocity added to dy1/dt"),
+    "slip_min": declare("number", SLIP_RULE, default=ABSENT, unit="m/s",
                         doc="the lowest slip; each pair draws U[slip_min, slip_max]"),
-    "slip_max": declare("number", Rule(lambda v: _finite(v) and abs(v) <= MAX_SLIP,
-                                       f"must be a velocity within ±{MAX_SLIP:g} m/s"),
-                        default=ABSENT, unit="m/s", doc="the highest slip drawn per pair"),
+    "slip_max": declare("number", SLIP_RULE, default=ABSENT, unit="m/s",
+                        doc="the highest slip drawn per pair"),
     "torque_bias_min": _per_wheel(lambda v: abs(v) <= MAX_TORQUE, f"a torque within "
                                   f"±{MAX_TORQUE:g}", "N m", "the lowest bias; each pair and "
                                   "wheel draws U[torque_bias_min, torque_bias_max]"),

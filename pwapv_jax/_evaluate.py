@@ -452,7 +452,7 @@ def _run_block(loop: ClosedLoop, settings: EvalSettings, c: _Carry, k, data, ste
         lp = at_sample(loop, x, t0, dt, c0, rate0, j0, c.held)[0]
         c = _take(settings, c, _sample(lp, settings, x, c0, rate0), k)
         x, h, pk = held_steps(loop, x, dt, j0 + jnp.arange(settings.save_every), data, step,
-                              row, c.held, lambda lq, y, cc, rr: _peaks(lq, y, cc, rr),
+                              row, c.held, _peaks,
                               (c.peak_r, c.peak_T, c.peak_V))
         return eqx.tree_at(lambda cc: (cc.x, cc.held, cc.peak_r, cc.peak_T, cc.peak_V), c,
                            (x, h, *pk))
