@@ -1,5 +1,5 @@
 """The application layer of pwapv-jax: the `pwapv` command line and the jobs that use both
-halves (`pwapv reproduce`, `pwapv tune`, `pwapv sweep`).
+halves (`pwapv reproduce`, `pwapv tune`, `pwapv sweep`, `pwapv compare`).
 
 It sits on top: it imports `synthesis`, `pwapv_jax` and the contract `pwapv_contract`, and
 nothing imports it. The artifact's functions are re-exported here for convenience; they are
@@ -25,6 +25,10 @@ from pwapv_contract._version import __version__ as __version__
 from ._cache import (
     disable_compilation_cache as disable_compilation_cache,
     enable_compilation_cache as enable_compilation_cache,
+)
+from ._compare import (
+    compare_sweeps as compare_sweeps,
+    CompareInputError as CompareInputError,
 )
 from ._startup import enable_x64 as enable_x64
 

@@ -19,6 +19,7 @@ from pwapv_contract._limits import DEFAULT_MAX_MEMORY_GB, DEFAULT_MAX_STEPS
 from pwapv_contract._version import __version__
 
 from ._cache import ENV_DIR as CACHE_ENV_DIR, JAX_ENV_DIR as CACHE_JAX_ENV_DIR
+from ._compare import FORMATS
 from ._console import NORMAL, QUIET, VERBOSE, warning_lines
 from ._errors import EXIT_CODES_TEXT, EXIT_INTERRUPTED, report_error
 from ._startup import enable_x64
@@ -294,6 +295,30 @@ def _run_sweep(args: argparse.Namespace) -> int:
     return run_sweep(args)
 
 
+def _add_compare(sub: argparse._SubParsersAction) -> None:
+    p = _sub(sub, "compare", help="sweep results files side by side: converged fraction with "
+                                  "its interval, settling time, peak voltages",
+             description=textwrap.fill(
+                 "Print one row per sweep file (e.g. a design and its --baseline soeanto run "
+                 "on the same pairs): law, level, pairs, the converged fraction of the "
+                 "finished pairs with its 95 % interval over profiles, the median settling "
+                 "time of the converged pairs and, at the actuator level, the peak |V| "
+                 "(median, 99th percentile, max) and the share of pairs within 20 V. An "
+                 "incomplete sweep's row counts its finished pairs, and a warning says how "
+                 "many; so does a warning when the files do not hold the same pairs.", 90))
+    p.add_argument("files", nargs="+", metavar="FILE", help="pwapv sweep results netCDF file")
+    p.add_argument("--format", choices=FORMATS, default="markdown",
+                   help="markdown: the table as printed in the docs; csv: every column of "
+                        "pwapv.compare_sweeps at full precision")
+    p.set_defaults(handler=_run_compare)
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    from ._compare import run_compare
+
+    return run_compare(args)
+
+
 def _add_robustness(sub: argparse._SubParsersAction) -> None:
     p = _sub(sub, "robustness", help="degradation curves: one sweep per perturbation level "
                                      "and controller on the same scenarios, figures and "
@@ -394,8 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
     _verbosity_options(parser, top=True)
     _cache_option(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_robustness,
-                _add_tune, _add_check, _add_example):
+    for add in (_add_synthesize, _add_simulate, _add_reproduce, _add_sweep, _add_compare,
+                _add_robustness, _add_tune, _add_check, _add_example):
         add(sub)
     return parser
 
