@@ -141,6 +141,20 @@ def _pair_set(ds: xr.Dataset) -> tuple:
               ("profile_seed", "profile_t", "profile_c", *coords) if k in ds.variables))
 
 
+def _other_pairs_text(labels: list[str], pair_sets: list[tuple]) -> str:
+    """The warning for sweeps that do not hold the same pairs: their sizes where those
+    differ, else that their profiles or initial values do."""
+    shapes = [p[:2] for p in pair_sets]
+    if len(set(shapes)) > 1:
+        sizes = ", ".join(f"'{f}' {n_p} x {n_i}" for f, (n_p, n_i) in zip(labels, shapes,
+                                                                           strict=True))
+        what = f"(profiles x initial conditions: {sizes})"
+    else:
+        what = (f"(each {shapes[0][0]} profiles x {shapes[0][1]} initial conditions, but other "
+                f"profiles or initial values)")
+    return f"the sweeps do not hold the same pairs {what}; their rows are not paired"
+
+
 def compare_sweeps(sweeps, *, confidence: float = 0.95, seed: int = 0) -> pd.DataFrame:
     """Sweep results side by side: one row per file, e.g. a design and `--baseline soeanto`
     on the same pairs.
@@ -183,10 +197,7 @@ def compare_sweeps(sweeps, *, confidence: float = 0.95, seed: int = 0) -> pd.Dat
         pair_sets.append(_pair_set(ds))
     same = all(p == pair_sets[0] for p in pair_sets)
     if not same:
-        sizes = ", ".join(f"'{r['file']}' {p[0]} x {p[1]}" for r, p in zip(rows, pair_sets,
-                                                                            strict=True))
-        warn(f"the sweeps do not hold the same pairs (profiles x initial conditions: {sizes}, "
-             f"or other profiles or initial values); their rows are not paired")
+        warn(_other_pairs_text([r["file"] for r in rows], pair_sets))
     table = pd.DataFrame(rows, columns=list(COLUMNS))
     table.attrs["same_pairs"] = same
     return table

@@ -215,6 +215,12 @@ def test_the_command_warns_on_a_partial_sweep_and_on_other_pairs(tmp_path, empti
     assert "do not hold the same pairs" in err and f"'{other}' 2 x {I}" in err
     code, _, err = _run(capsys, full, full)
     assert code == 0 and err == ""
+    # the same sizes, other initial values
+    shifted = empties["kinematic"].assign_coords(theta_0=empties["kinematic"]["theta_0"] + 0.1)
+    moved = _write(tmp_path / "moved.nc", shifted, _values(P * I, 7))
+    code, _, err = _run(capsys, full, moved)
+    assert code == 0 and f"(each {P} profiles x {I} initial conditions, but other profiles or " \
+                         f"initial values)" in err
 
 
 def test_the_experiments_script_prints_the_same_table(tmp_path, empties, capsys):
