@@ -122,8 +122,13 @@ def _config(args: argparse.Namespace) -> SweepConfig:
     if getattr(args, "baseline", None):
         # through the config, so the file records it and --resume checks it
         raw = json.loads(cfg.to_json())
-        cfg = SweepConfig.from_dict({**raw, "simulation": {**raw["simulation"],
-                                                              "law": args.baseline}})
+        sim = {**raw["simulation"], "law": args.baseline}
+        dropped = [k for k in ("estimate_gains", "torque_budget") if sim.pop(k, None) is not None]
+        if dropped:
+            note(args, "sweep", f"the baseline has neither a disturbance estimate nor a "
+                 f"torque budget: simulation.{', simulation.'.join(dropped)} left out of this "
+                 f"run")
+        cfg = SweepConfig.from_dict({**raw, "simulation": sim})
     return cfg
 
 

@@ -40,7 +40,7 @@ from pwapv_contract import (
 from pwapv_contract._limits import STATE_BOUND_DEFAULT
 from pwapv_jax._evaluate import DTYPES
 from pwapv_jax._integrate import FIXED_STEP_METHODS
-from pwapv_jax._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
+from pwapv_jax._metrics import HEADINGS, INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
 from pwapv_jax._model import MOTOR_LAWS
 from pwapv_jax._paths import MAX_CURVATURE
 from pwapv_jax._perturb import (
@@ -239,6 +239,22 @@ SCHEMA = Schema(SWEEP_CONFIG, {
             default="auto"),
         "k_vel": _gain("the velocity loop's gain"),
         "k_torque": _gain("the torque loop's gain"),
+        "estimate_gains": declare(("number", "list"), Rule(
+            lambda v: (_finite(v) and 0 < v <= MAX_GAIN) or (
+                isinstance(v, (list, tuple)) and len(v) == 2
+                and all(_finite(x) and 0 < x <= MAX_GAIN for x in v)),
+            f"must be a gain in (0, {MAX_GAIN:g}] [1/s^2] or a list [gamma_u, gamma_r] of two"),
+            default=ABSENT, unit="1/s^2",
+            doc="the velocity layer's disturbance estimate (dynamic and actuator levels, the "
+                "PWAPV law): the estimates of constant body accelerations follow "
+                "[gamma_u, gamma_r] * [u - u_des, r - r_des]; absent: none"),
+        "torque_budget": declare("number", between(0, MAX_TORQUE, "N m", low_open=True,
+                                                   what="a torque"),
+                                 default=ABSENT, unit="N m",
+                                 doc="the torque a wheel can give (dynamic and actuator "
+                                     "levels, the PWAPV law): where the torque law asks more, "
+                                     "its turning part is cut first, so the speed keeps its "
+                                     "authority; absent: none"),
         "law": declare("string", one_of(LAWS), default="pwapv"),
         "soeanto_k1": declare("number", between(0, MAX_GAIN, "1/s", low_open=True,
                                                 what="a gain"), default=1.0,
@@ -267,6 +283,11 @@ SCHEMA = Schema(SWEEP_CONFIG, {
                        default=SETTLE_POS, unit="m"),
         "window": declare("number", default=SETTLE_WINDOW, unit="s", doc="in [0, t_final]"),
         "include_s1": declare("bool", default=INCLUDE_S1),
+        "heading": declare("string", one_of(HEADINGS), default="body",
+                           doc="the angle theta_tol bounds: the heading error theta (body) "
+                               "or the course over the ground relative to the path (course: "
+                               "atan2(u sin(theta) + slip, u cos(theta)), which a robot under "
+                               "a lateral slip can bring to 0 while theta cannot)"),
     },
     "initial_conditions": {
         "sampling": declare("string", one_of(SAMPLINGS), default="grid"),
@@ -363,8 +384,14 @@ class SweepConfig:
             raise _err("profiles", "c_min", p["c_min"], f"must be < c_max = {p['c_max']}")
 
     def _check_motor(self) -> None:
-        """The motor layer's keys against the level and the integrator."""
+        """The motor layer's and the disturbance estimate's keys against the level, the law
+        and the integrator."""
         s = self.simulation
+        for key in ("estimate_gains", "torque_budget"):
+            if key in s and (s["level"] == "kinematic" or s["law"] != "pwapv"):
+                raise _err("simulation", key, s[key], "must not be given at the kinematic "
+                           "level or with law = \"soeanto\" (it acts in the PWAPV law's "
+                           "torque layer)")
         law = s.get("motor_law", "thesis")
         for key in ("current_kp", "current_ki"):
             if key in s and law != "current-loop":
@@ -637,7 +664,10 @@ def sweep_definition_text(cfg: SweepConfig) -> str:
     """The convergence definition in words (stored in the file and printed)."""
     c = cfg.convergence
     pos = "|s1|, |y1|" if c["include_s1"] else "|y1|"
-    return (f"|θ| ≤ {c['theta_tol']:g} rad and {pos} ≤ {c['pos_tol']:g} m at every sample "
+    angle = ("|θ|" if c["heading"] == "body" else
+             "|χ| (the course over the ground relative to the path, atan2(u sin θ + slip, "
+             "u cos θ))")
+    return (f"{angle} ≤ {c['theta_tol']:g} rad and {pos} ≤ {c['pos_tol']:g} m at every sample "
             f"(every {cfg.simulation['dt_save']:g} s) of the last {c['window']:g} s, and no "
             f"NaN/inf; s1 {'counts' if c['include_s1'] else 'does not count'} "
             f"(include_s1 = {'true' if c['include_s1'] else 'false'})")

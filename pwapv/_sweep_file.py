@@ -238,6 +238,7 @@ def _describe(ds, cfg: SweepConfig, ic_names, artifact_sha: str,
         "convergence_pos_tol": float(c["pos_tol"]),
         "convergence_window": float(c["window"]),
         "convergence_include_s1": np.int8(c["include_s1"]),
+        "convergence_heading": c["heading"],
         "metric_sample_interval": float(cfg.simulation["dt_save"]),
         "t_final": float(cfg.simulation["t_final"]),
         "pair_order": "profile-major: flat pair index = profile * n_ic + ic; chunk j holds "

@@ -44,6 +44,7 @@ from ._lyapunov import (
 )
 from ._metrics import (
     gain_usability as gain_usability,
+    HEADINGS as HEADINGS,
     INCLUDE_S1 as INCLUDE_S1,
     peaks as peaks,
     SETTLE_POS as SETTLE_POS,

@@ -193,6 +193,17 @@ class SoeantoLoop(eqx.Module):
         return motor_states(self)
 
     @property
+    def n_estimate(self) -> int:
+        """How many disturbance estimates the state holds (none in the baseline)."""
+        return 0
+
+    @property
+    def n_integral(self) -> int:
+        """How many integral states the state holds (none: the baseline has no integral
+        action)."""
+        return 0
+
+    @property
     def _core(self) -> int:
         # the end of the state without the motor layer's (s is the last before it)
         return self.n_state - self.n_motor

@@ -138,6 +138,36 @@ def current_loop_command(loop, x: State, T_des: Pair, T_des_dot: Pair) -> Input:
     return jnp.concatenate([V, jnp.where(frozen, 0.0, e)])
 
 
+def speed_first(T: Pair, budget: ScalarLike) -> Pair:
+    """The wheel torques `T` [T_R, T_L] [N·m] within `budget` [N·m] per wheel, the common
+    part (T_R + T_L)/2, which drives the speed, kept and the differential part, which turns,
+    cut to what is left: |(T_R − T_L)/2| <= max(budget − |(T_R + T_L)/2|, 0). `T` itself
+    where it is within the budget (or `budget` is inf).
+
+    Why: when a large turning demand saturates both wheels in opposite senses, no authority
+    is left for the speed, and a constant force (a torque bias, a slope) then accelerates the
+    robot unopposed; a faster robot makes the path errors grow faster, which asks for more
+    turning (a runaway measured on the realistic robot scenario)."""
+    common, diff = (T[0] + T[1]) / 2, (T[0] - T[1]) / 2
+    room = jnp.maximum(budget - jnp.abs(common), 0.0)
+    cut = jnp.clip(diff, -room, room)
+    # T itself, to the bit, wherever nothing is cut
+    return jnp.where(jnp.abs(diff) > room, jnp.stack([common + cut, common - cut]), T)
+
+
+def hold_outer_integrators(loop, x2_dot: State, clipped) -> State:
+    """`x2_dot` (d/dt of x2 = [u, r, θ, s1, y1 (, z) (, s) (, δ̂_u, δ̂_r)]) with the rates of
+    the outer law's integrators, the integral z and the disturbance estimates, set to 0 while
+    `clipped` (a wheel's voltage is clipped): anti-windup, as the current loop holds its own
+    integrals, because a clipped command cannot reduce the errors they integrate."""
+    n = x2_dot.shape[0]
+    idx = ([5] if loop.n_integral else []) + ([n - 2, n - 1] if loop.n_estimate else [])
+    if not idx:
+        return x2_dot
+    mask = jnp.isin(jnp.arange(n), jnp.asarray(idx))
+    return jnp.where(mask & clipped, 0.0, x2_dot)
+
+
 def held_motor_command(loop, x: State, held: Input) -> Input:
     """The command at the true state `x` while the law's output `held` is held: `held`
     itself, except with the current loop at the actuator level, where the held output is
@@ -172,6 +202,13 @@ class ClosedLoop(eqx.Module):
       "current-loop" (a PI current loop, `motor_command`; it appends the integrals
       ie_R, ie_L [A·s] to the state).
     - `current_gains`: (2,) [k_p Ω, k_i Ω/s] of the current loop (read only by it).
+    - `estimate_gains`: (2,) [γ_u, γ_r] in 1/s² of the velocity layer's disturbance
+      estimate, read only with `estimate` (`disturbance_rates`).
+    - `estimate` (static): estimate constant disturbance accelerations [δ_u m/s², δ_r
+      rad/s²] of the body (a torque bias, a slope) and subtract them in the torque law
+      (dynamic and actuator levels); the estimates "du_hat", "dr_hat" follow s in the state.
+    - `torque_budget`: () [N·m] the torque a wheel can give (inf: no budget): where the torque
+      law asks more of a wheel, its turning part is cut first (`speed_first`).
     """
 
     controller: PWAPVController
@@ -187,6 +224,9 @@ class ClosedLoop(eqx.Module):
     perturbation: Perturbation | None = None
     motor_law: str = eqx.field(static=True, default="thesis")
     current_gains: Pair = eqx.field(default_factory=lambda: jnp.array([0.1, 1000.0]))
+    estimate_gains: Pair = eqx.field(default_factory=lambda: jnp.ones(2))
+    estimate: bool = eqx.field(static=True, default=False)
+    torque_budget: Scalar = eqx.field(default_factory=lambda: jnp.asarray(jnp.inf))
 
     def __check_init__(self):
         if self.level not in LEVELS:
@@ -196,15 +236,25 @@ class ClosedLoop(eqx.Module):
         if self.derivatives not in DERIVATIVES:
             raise ValueError(f"ClosedLoop.derivatives: expected one of {DERIVATIVES}, found "
                              f"{self.derivatives!r}")
-        if (self.controller.n, self.controller.m) != (3, 1):
-            raise ValueError(f"ClosedLoop: expected a controller with n = 3 states and m = 1 "
-                             f"input (θ, s1, y1 → r), found n = {self.controller.n}, "
-                             f"m = {self.controller.m}")
-        for name in ("k_vel", "k_torque", "current_gains"):
+        if self.controller.n not in (3, 4) or self.controller.m != 1:
+            raise ValueError(f"ClosedLoop: expected a controller with n = 3 states (θ, s1, y1) "
+                             f"or 4 (with the integral z = ∫y1 dt) and m = 1 input (r), found "
+                             f"n = {self.controller.n}, m = {self.controller.m}")
+        if self.controller.n == 4 and not self.target.designed:
+            raise ValueError("ClosedLoop: a controller with integral action (n = 4) needs a "
+                             "designed target (mode 'soeanto' or 'lmi'), found the fixed one")
+        if self.estimate and self.level == "kinematic":
+            raise ValueError("ClosedLoop: the disturbance estimate acts in the torque law: "
+                             "expected level 'dynamic' or 'actuator', found 'kinematic'")
+        if self.estimate and self.derivatives == "thesis" and not self.target.designed:
+            raise ValueError("ClosedLoop: the disturbance estimate needs derivatives 'exact' "
+                             "or a designed target (the printed (5.35)-(5.37) hold no "
+                             "estimate), found 'thesis' with the fixed target")
+        for name in ("k_vel", "k_torque", "current_gains", "estimate_gains"):
             if jnp.shape(getattr(self, name)) != (2,):
                 raise ValueError(f"ClosedLoop.{name}: expected shape (2,), found "
                                  f"{jnp.shape(getattr(self, name))}")
-        for name in ("v_max", "dead_zone"):
+        for name in ("v_max", "dead_zone", "torque_budget"):
             if jnp.shape(getattr(self, name)) != ():
                 raise ValueError(f"ClosedLoop.{name}: expected a scalar, found shape "
                                  f"{jnp.shape(getattr(self, name))}")
@@ -218,7 +268,8 @@ class ClosedLoop(eqx.Module):
               derivatives: str = "thesis", k_vel=None, k_torque=None,
               v_max: float | None = None, target: Target | None = None,
               dead_zone: float | None = None, motor_law: str = "thesis",
-              current_gains=None) -> "ClosedLoop":
+              current_gains=None, estimate_gains=None,
+              torque_budget: float | None = None) -> "ClosedLoop":
         """Convenience constructor; gains default to the thesis's α/2.
 
         **Arguments:**
@@ -232,6 +283,10 @@ class ClosedLoop(eqx.Module):
         - `motor_law`: "thesis" ((5.31)) or "current-loop" (actuator level only).
         - `current_gains`: [k_p Ω, k_i Ω/s] of the current loop; None for
           `current_loop_gains(plant)` (bandwidth `DEFAULT_CURRENT_BANDWIDTH`).
+        - `estimate_gains`: scalar or (2,) [γ_u, γ_r] in 1/s², > 0, of the velocity layer's
+          disturbance estimate (`disturbance_rates`); None (default): no estimate.
+        - `torque_budget`: [N·m] > 0, the torque a wheel can give (`speed_first`); None
+          (default): none.
 
         **Raises:** `ValueError` if `v_max` is not positive or `dead_zone` is negative, or
         either is given below the actuator level; for a bad `motor_law` or `current_gains`
@@ -254,6 +309,12 @@ class ClosedLoop(eqx.Module):
             saturate=v_max is not None or bool(dead_zone), motor_law=motor_law,
             current_gains=(current_loop_gains(plant) if current_gains is None
                            else jnp.asarray(current_gains, dtype=float)),
+            estimate_gains=(jnp.ones(2) if estimate_gains is None else
+                            jnp.broadcast_to(jnp.asarray(estimate_gains, dtype=float), (2,))
+                            * jnp.ones(2)),
+            estimate=estimate_gains is not None,
+            torque_budget=jnp.asarray(jnp.inf if torque_budget is None
+                                      else float(torque_budget)),
         )
 
     @classmethod
@@ -261,7 +322,8 @@ class ClosedLoop(eqx.Module):
                       derivatives: str = "thesis", k_vel=None, k_torque=None,
                       v_max: float | None = None,
                       dead_zone: float | None = None, motor_law: str = "thesis",
-                      current_gains=None) -> "ClosedLoop":
+                      current_gains=None, estimate_gains=None,
+                      torque_budget: float | None = None) -> "ClosedLoop":
         """The closed loop of a validated artifact: its controller, its robot (`Plant`) and
         its target's speed law (`Target`; an artifact without one has the fixed target).
 
@@ -269,7 +331,8 @@ class ClosedLoop(eqx.Module):
         """
         return cls.build(PWAPVController.from_artifact(artifact), Plant.from_artifact(artifact),
                          level, derivatives, k_vel, k_torque, v_max,
-                         Target.from_artifact(artifact), dead_zone, motor_law, current_gains)
+                         Target.from_artifact(artifact), dead_zone, motor_law, current_gains,
+                         estimate_gains, torque_budget)
 
     # ---- perturbations -----------------------------------------------------------------
     def perturbed(self, perturbation: Perturbation | None) -> "ClosedLoop":
@@ -311,7 +374,7 @@ class ClosedLoop(eqx.Module):
     def _command(self, xm: State, c: ScalarLike, c_dot: ScalarLike) -> tuple[Input, Scalar]:
         """(the level's law output at the measured state `xm`: r_des (1,), the torques or
         the unclipped voltages (2,); the target's speed ṡ [m/s] there)."""
-        x1 = self.kinematic_state(xm)
+        x1 = self.steering_state(xm)
         if self.level == "kinematic":
             return self.r_des(x1, c)[None], self.s_dot(x1, self._speed()[0], c)
         s_dot = self.s_dot(x1, xm[self._kin - 2], c)
@@ -322,9 +385,12 @@ class ClosedLoop(eqx.Module):
     # ---- layout -----------------------------------------------------------------------
     @property
     def state_names(self) -> tuple[str, ...]:
-        """Names of the state components at this level (with "s" after y1 for a designed
-        target, and the current loop's integrals "ie_R", "ie_L" last)."""
-        return (LEVELS[self.level][0] + (("s",) if self.target.designed else ())
+        """Names of the state components at this level (with the integral "z" = ∫y1 dt
+        after y1 for a design with integral action, then "s" for a designed target, and the
+        current loop's integrals "ie_R", "ie_L" last)."""
+        return (LEVELS[self.level][0] + (("z",) if self.n_integral else ())
+                + (("s",) if self.target.designed else ())
+                + (("du_hat", "dr_hat") if self.n_estimate else ())
                 + (("ie_R", "ie_L") if motor_states(self) else ()))
 
     @property
@@ -348,6 +414,18 @@ class ClosedLoop(eqx.Module):
         return motor_states(self)
 
     @property
+    def n_integral(self) -> int:
+        """How many integral states follow y1 (1 for a design with integral action, z =
+        ∫y1 dt [m·s], whose steering state is [θ, s1, y1, z]; else 0)."""
+        return self.controller.n - 3
+
+    @property
+    def n_estimate(self) -> int:
+        """How many disturbance estimates follow s (2 with `estimate`: [δ̂_u, δ̂_r]; else
+        0)."""
+        return 2 if self.estimate else 0
+
+    @property
     def _core(self) -> int:
         # where the motor layer's states start (the end of the state without them)
         return self.n_state - self.n_motor
@@ -368,7 +446,7 @@ class ClosedLoop(eqx.Module):
         """(c, its rate) that `field` takes: (c(t), ċ(t)) for the fixed target, (c(s), c′(s))
         with s from the state for a designed one."""
         if self.target.designed:
-            return self.curvature(x[self._kin + 3], profile)
+            return self.curvature(x[self._kin + self.controller.n], profile)
         return profile(t), profile.rate(t)
 
     def _c_dot(self, rate: ScalarLike, s_dot: ScalarLike) -> Scalar:
@@ -379,8 +457,9 @@ class ClosedLoop(eqx.Module):
         """∂ẋ1/∂u, the direction in which a speed error moves the kinematic errors."""
         theta, s1, y1 = x1[0], x1[1], x1[2]
         su = self.target.speed_du(x1)
+        # the integral's rate ż = y1 does not depend on u
         return jnp.stack([-c * su, jnp.cos(theta) + (c * y1 - 1.0) * su,
-                          jnp.sin(theta) - c * s1 * su])
+                          jnp.sin(theta) - c * s1 * su] + [0.0 * y1] * self.n_integral)
 
     # ---- layer 1: steering ------------------------------------------------------------
     def r_des(self, x1: KinState, c: ScalarLike, frozen: bool = False) -> Scalar:
@@ -421,12 +500,12 @@ class ClosedLoop(eqx.Module):
     # ---- layer 2: torques -------------------------------------------------------------
     def torque_law(self, x2: State, c: ScalarLike, c_dot: ScalarLike,
                    frozen: bool = False) -> Pair:
-        """Desired torques [T_R, T_L] in N·m of (5.17) at x2 = [u, r, θ, s1, y1 (, s)].
+        """Desired torques [T_R, T_L] in N·m of (5.17) at x2 = [u, r, θ, s1, y1 (, z) (, s)].
 
         `c_dot` is `curvature_at`'s rate (ċ, or c′(s) for a designed target); `frozen` holds
         the gains at the current c under differentiation (`torque_law_and_dot`).
         """
-        u, r, x1 = x2[0], x2[1], x2[2:5]
+        u, r, x1 = x2[0], x2[1], x2[2:2 + self.controller.n]
         cg = jax.lax.stop_gradient(c) if frozen else c
         s_dot = self.s_dot(x1, u, cg)
         x1_dot = kinematics(x1, u, r, c, s_dot)
@@ -438,7 +517,18 @@ class ClosedLoop(eqx.Module):
         if varying:  # ... unless a speed profile is on: its feed-forward
             a_u = a_u + u_des_dot
         a_r = rd_dot - self.k_vel[1] * (r - rd) - grad[0]  # g_r = [1, 0, 0]
-        return torques_for(self.plant, jnp.stack([a_u, a_r]))
+        a = jnp.stack([a_u, a_r])
+        if self.n_estimate:  # less the estimated disturbance accelerations, which end x2
+            a = a - x2[-2:]
+        return speed_first(torques_for(self.plant, a), self.torque_budget)
+
+    def disturbance_rates(self, x2: State, c: ScalarLike) -> Pair:
+        """[δ̂_u, δ̂_r]' = [γ_u·ξ_u, γ_r·ξ_r] at x2 (the dynamic level's layout), the update
+        that makes W = V2 + Σ (δ_j − δ̂_j)²/(2·γ_j) non-increasing for constant disturbance
+        accelerations δ (docs: integral action)."""
+        u, r, x1 = x2[0], x2[1], x2[2:2 + self.controller.n]
+        xi = jnp.stack([u - self._speed()[0], r - self.r_des(x1, c)])
+        return self.estimate_gains.astype(x2.dtype) * xi
 
     def _torque_law_dot_thesis(self, x2: State, x2_dot: State, c: ScalarLike,
                                c_dot: ScalarLike) -> Pair:
@@ -486,7 +576,7 @@ class ClosedLoop(eqx.Module):
         rate = jnp.asarray(c_dot, dtype=dtype)
         # c̈ = 0 on a piecewise-linear profile, so ċ is held while differentiating; with a
         # designed target c′(s) is held instead (piecewise constant in s) and ċ = c′·ṡ.
-        tangent = (self._c_dot(rate, self.s_dot(x2[2:5], x2[0], c))
+        tangent = (self._c_dot(rate, self.s_dot(x2[2:2 + self.controller.n], x2[0], c))
                    if self.target.designed else rate)
         frozen = self.derivatives == "thesis"
         if self._speed()[2]:  # u_des moves at u̇_des (ü_des = 0: piecewise linear)
@@ -510,19 +600,21 @@ class ClosedLoop(eqx.Module):
         """The motor layer's command at x3 (the actuator level's state): the voltages, and
         for the current loop the rates of its integrals (`motor_command`)."""
         T, x2 = x3[:2], x3[2:self._core]
-        u, r, x1 = x2[0], x2[1], x2[2:5]
+        u, r, x1 = x2[0], x2[1], x2[2:2 + self.controller.n]
         x2_dot = self._x2_dot(T, x2, c)
         T_des, T_des_dot = self.torque_law_and_dot(x2, x2_dot, c, c_dot)
         return motor_command(self, x3, T_des, T_des_dot, u - self._speed()[0],
                              r - self.r_des(x1, c))
 
     def _x2_dot(self, T: Pair, x2: State, c: ScalarLike) -> State:
-        """d/dt of x2 = [u, r, θ, s1, y1 (, s)] under the torques `T`."""
-        u, r, x1 = x2[0], x2[1], x2[2:5]
+        """d/dt of x2 = [u, r, θ, s1, y1 (, z) (, s)] under the torques `T`."""
+        u, r, x1 = x2[0], x2[1], x2[2:2 + self.controller.n]
         s_dot = self.s_dot(x1, u, c)
         parts = [body_accelerations(self.plant, T), kinematics(x1, u, r, c, s_dot)]
         if self.target.designed:
             parts.append(s_dot[None])
+        if self.n_estimate:
+            parts.append(self.disturbance_rates(x2, c))
         return jnp.concatenate(parts)
 
     def applied_voltage(self, V: Pair) -> tuple[Pair, Flag]:
@@ -567,7 +659,7 @@ class ClosedLoop(eqx.Module):
         p = self.plant
         none = jnp.zeros(2, x.dtype)  # no voltages below the actuator level
         if self.level == "kinematic":
-            x1 = x[:3]
+            x1 = x[:self.controller.n]
             s_dot = self.s_dot(x1, p.speed, c)
             x1_dot = kinematics(x1, p.speed, self.r_des(x1, c), c, s_dot)
             return (jnp.concatenate([x1_dot, s_dot[None]]) if self.target.designed
@@ -577,14 +669,19 @@ class ClosedLoop(eqx.Module):
         T, u, r = x[:2], x[2], x[3]
         command = self.motor_command(x, c, c_dot)
         V_cmd = command[:2]
-        V, _ = self._actuate(V_cmd)
+        V, clipped = self.applied_voltage(V_cmd)
         T_dot = motor_torque_rates(p, T, V, wheel_rates(p, u, r))
-        return jnp.concatenate([T_dot, self._x2_dot(T, x[2:self._core], c),
-                                command[2:]]), V_cmd
+        x2_dot = hold_outer_integrators(self, self._x2_dot(T, x[2:self._core], c), clipped)
+        return jnp.concatenate([T_dot, x2_dot, command[2:]]), V_cmd
 
     def kinematic_state(self, x: State) -> KinState:
         """[θ, s1, y1] out of a state of this level."""
         return x[self._kin:self._kin + 3]
+
+    def steering_state(self, x: State) -> KinState:
+        """The steering law's state out of a state of this level: [θ, s1, y1], or with
+        integral action [θ, s1, y1, z]."""
+        return x[self._kin:self._kin + self.controller.n]
 
     def outputs(self, t: ScalarLike, x: State, profile: CurvatureProfile
                 ) -> tuple[Input, Scalar, RegionIndex, Flag]:
@@ -599,7 +696,7 @@ class ClosedLoop(eqx.Module):
         x_true = x
         if pert is not None and pert.sampled:
             x = pert.measure(x)  # what the laws read; under a hold the command is held
-        x1 = self.kinematic_state(x)
+        x1 = self.steering_state(x)
         rd = self.r_des(x1, c)
         region = self.controller.region(x1)
         held = (held_motor_command(self, x_true, pert.command()[0])
@@ -621,7 +718,8 @@ class ClosedLoop(eqx.Module):
                       ) -> State:
         """The full initial state from `x0`.
 
-        If `x0` holds only [θ, s1, y1], the dynamic states start at their desired values
+        If `x0` holds only [θ, s1, y1], the integral z (with integral action) and the
+        disturbance estimates start at 0, the dynamic states at their desired values
         (u = u_des, r = r_des), the torques at T_des and the current loop's integrals at 0;
         a full-size `x0` is returned as is.
 
@@ -637,12 +735,14 @@ class ClosedLoop(eqx.Module):
         # a designed target starts where the fixed one would be at t0
         s0 = (jnp.stack([self.plant.speed * t0]).astype(x0.dtype) if self.target.designed
               else x0[:0])
+        x0 = jnp.concatenate([x0, jnp.zeros(self.n_integral, x0.dtype)])
         if self.level == "kinematic":
             return jnp.concatenate([x0, s0])
         if self.perturbation is not None and self.perturbation.varying_speed:
             self = self.at_time(t0)  # noqa: PLW0642 - u starts at u_des(t0)
         c, c_dot = self.curvature_at(t0, jnp.concatenate([x0, s0]), profile)
-        x2 = jnp.concatenate([jnp.stack([self._speed()[0], self.r_des(x0, c)]), x0, s0])
+        x2 = jnp.concatenate([jnp.stack([self._speed()[0], self.r_des(x0, c)]), x0, s0,
+                              jnp.zeros(self.n_estimate, x0.dtype)])
         if self.level == "dynamic":
             return x2
         return jnp.concatenate([self.torque_law(x2, c, c_dot), x2,

@@ -41,10 +41,12 @@ def _inv(Q: Matrix) -> Matrix:
 
     For n = 3 (the thesis's kinematic state) the adjugate formula is used: under `vmap` on a
     CPU a batched LAPACK call per evaluation of the vector field costs far more than these
-    few dozen flops. Q is well away from singular wherever the controller is usable.
+    few dozen flops. Q is well away from singular wherever the controller is usable. Other
+    small sizes (n = 4, a design with integral action) are inverted by unrolled Gauss–Jordan
+    elimination for the same reason (`_gauss_jordan_inv`).
     """
     if Q.shape != (3, 3):
-        return jnp.linalg.inv(Q)
+        return _gauss_jordan_inv(Q) if Q.shape[0] <= 6 else jnp.linalg.inv(Q)
     a, b, c = Q[0, 0], Q[0, 1], Q[0, 2]
     d, e, f = Q[1, 0], Q[1, 1], Q[1, 2]
     g, h, i = Q[2, 0], Q[2, 1], Q[2, 2]
@@ -55,6 +57,20 @@ def _inv(Q: Matrix) -> Matrix:
     ])
     det = a * co[0, 0] + b * co[1, 0] + c * co[2, 0]
     return co / det
+
+
+def _gauss_jordan_inv(Q: Matrix) -> Matrix:
+    """Inverse of a small symmetric positive definite matrix by unrolled elimination, with
+    no pivoting (every pivot of an SPD matrix is positive), as straight-line code."""
+    n = Q.shape[0]
+    eye = jnp.eye(n, dtype=Q.dtype)
+    rows = [jnp.concatenate([Q[i], eye[i]]) for i in range(n)]
+    for k in range(n):
+        rows[k] = rows[k] / rows[k][k]
+        for i in range(n):
+            if i != k:
+                rows[i] = rows[i] - rows[i][k] * rows[k]
+    return jnp.stack([r[n:] for r in rows])
 
 
 def _mm(a: jax.Array, b: jax.Array) -> jax.Array:

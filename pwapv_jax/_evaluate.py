@@ -74,7 +74,7 @@ from ._integrate import (
     split_at_knots,
     step_knots,
 )
-from ._metrics import INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
+from ._metrics import HEADINGS, INCLUDE_S1, SETTLE_POS, SETTLE_THETA, SETTLE_WINDOW
 from ._paths import CurvatureProfile
 from ._perturb import check_sampling
 
@@ -108,6 +108,10 @@ class EvalSettings(eqx.Module):
     - `include_s1` (static): whether s1 must settle too (it cannot shrink on straight segments
       when behind the target; see findings, so the strict definition is a choice); default
       `_metrics.INCLUDE_S1`.
+    - `heading` (static): the angle that `theta_tol` bounds, one of `HEADINGS`: "body" (the
+      heading error θ, default) or "course" (the course over the ground relative to the
+      path, atan2(u·sin θ + d, u·cos θ) with the lateral slip d: under a slip the robot
+      must hold θ = −asin(d/u) to keep y1 constant, so θ itself cannot settle at 0).
     """
 
     dt: Scalar
@@ -118,6 +122,7 @@ class EvalSettings(eqx.Module):
     save_every: int = eqx.field(static=True)
     include_s1: bool = eqx.field(static=True, default=INCLUDE_S1)
     method: str = eqx.field(static=True, default="rk4")
+    heading: str = eqx.field(static=True, default="body")
 
     def __check_init__(self):
         for name in ("dt", "theta_tol", "pos_tol", "window"):
@@ -127,6 +132,9 @@ class EvalSettings(eqx.Module):
         if self.method not in FIXED_STEP_METHODS:
             raise ValueError(f"EvalSettings.method: expected one of "
                              f"{', '.join(FIXED_STEP_METHODS)}, found {self.method!r}")
+        if self.heading not in HEADINGS:
+            raise ValueError(f"EvalSettings.heading: expected one of {', '.join(HEADINGS)}, "
+                             f"found {self.heading!r}")
         if self.n_save < 1 or self.save_every < 1:
             raise ValueError(f"EvalSettings: expected n_save >= 1 and save_every >= 1, found "
                              f"{self.n_save} and {self.save_every}")
@@ -135,13 +143,14 @@ class EvalSettings(eqx.Module):
     def make(cls, t_final: float, dt: float = 0.05, dt_save: float = 0.5,
              theta_tol: float = SETTLE_THETA, pos_tol: float = SETTLE_POS,
              window: float | None = None, include_s1: bool = INCLUDE_S1,
-             method: str = "rk4") -> EvalSettings:
+             method: str = "rk4", heading: str = "body") -> EvalSettings:
         """Build from seconds, checking that `dt` divides `dt_save` and `dt_save` divides
         `t_final`.
 
         **Arguments:** `t_final` horizon [s]; `dt` RK4 step [s]; `dt_save` metric sampling
-        interval [s]; `theta_tol` [rad], `pos_tol` [m], `window` [s], `include_s1`: the
-        convergence definition (module docstring); `window` None means min(20 s, t_final).
+        interval [s]; `theta_tol` [rad], `pos_tol` [m], `window` [s], `include_s1`,
+        `heading`: the convergence definition (module docstring, the fields); `window` None
+        means min(20 s, t_final).
 
         **Raises:** `ValueError` naming the offending value.
         """
@@ -165,7 +174,7 @@ class EvalSettings(eqx.Module):
         return cls(dt=jnp.asarray(float(dt)), theta_tol=jnp.asarray(float(theta_tol)),
                    pos_tol=jnp.asarray(float(pos_tol)), window=jnp.asarray(float(window)),
                    n_save=n_save, save_every=save_every, include_s1=bool(include_s1),
-                   method=method)
+                   method=method, heading=heading)
 
     @property
     def dt_save(self) -> Scalar:
@@ -212,9 +221,11 @@ def full_initial_state(loop: ClosedLoop, x0: State, profile: CurvatureProfile) -
     """
     if loop.level == "actuator" and x0.shape == (5,):
         loop = loop.at_time(0.0)  # a speed profile's u_des(0) (else the loop itself)
-        if loop.target.designed:  # the target starts at s = 0
-            x0 = jnp.concatenate([x0, jnp.zeros(1, x0.dtype)])
+        # the integral (with integral action) starts at z = 0, a designed target at s = 0
+        x0 = jnp.concatenate([x0, jnp.zeros(loop.n_integral + loop.target.designed,
+                                            x0.dtype)])
         c, c_dot = loop.curvature_at(0.0, x0, profile)
+        x0 = jnp.concatenate([x0, jnp.zeros(loop.n_estimate, x0.dtype)])  # δ̂ starts at 0
         return jnp.concatenate([loop.torque_law(x0, c, c_dot), x0,
                                 jnp.zeros(loop.n_motor, x0.dtype)]).astype(x0.dtype)
     return loop.initial_state(x0, profile).astype(x0.dtype)
@@ -258,11 +269,25 @@ def _peaks(loop: ClosedLoop, x, c, c_dot, inputs=None):
     return r, jnp.max(jnp.abs(x[:2])), jnp.max(jnp.abs(applied()))
 
 
+def _course(loop: ClosedLoop, x, theta):
+    """The robot's course over the ground relative to the path [rad] at state `x` with
+    heading error `theta`: atan2(u·sin θ + d, u·cos θ), u the forward speed (u_des at the
+    kinematic level), d the perturbation's lateral slip [m/s] (θ itself without one)."""
+    if loop.perturbation is None:
+        return theta
+    u = (loop._speed()[0] if loop.level == "kinematic"
+         else x[loop.state_names.index("u")])
+    d = loop.perturbation.slip.astype(x.dtype)
+    return jnp.arctan2(u * jnp.sin(theta) + d, u * jnp.cos(theta))
+
+
 def _sample(loop: ClosedLoop, settings: EvalSettings, x, c, c_dot) -> _Sample:
     """The `_Sample` of state `x` at curvature `c` [1/m] and rate `c_dot`."""
     inputs, _, region, clipped = loop.outputs_at(x, c, c_dot)
     x1 = loop.kinematic_state(x)
     theta = wrap_angle(x1[0])
+    if settings.heading == "course":
+        theta = _course(loop, x, theta)
     ok = (jnp.abs(theta) <= settings.theta_tol) & (jnp.abs(x1[2]) <= settings.pos_tol)
     if settings.include_s1:
         ok = ok & (jnp.abs(x1[1]) <= settings.pos_tol)

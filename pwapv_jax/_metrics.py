@@ -16,6 +16,10 @@ SETTLE_WINDOW = 20.0
 # segments when the robot is behind, so False (heading and cross-track only) is the
 # informative alternative; it is always an explicit choice.
 INCLUDE_S1 = True
+# The angles a convergence test can bound by its heading tolerance: the heading error θ
+# ("body"), or the course over the ground relative to the path ("course"), which differs
+# from θ under a lateral slip (`EvalSettings.heading`, the sweep's `[convergence] heading`).
+HEADINGS = ("body", "course")
 # Gains larger than this (rad/s of steering per rad or m of error) are "absurd": at 0.1 m/s
 # a robot cannot use them, and they make the loop stiff.
 GAIN_LIMIT = 100.0

@@ -69,22 +69,25 @@ class Plant(eqx.Module):
 
 def kinematics(x1: KinState, u: ScalarLike, r: ScalarLike, c: ScalarLike,
                s_dot: ScalarLike) -> KinState:
-    """Path-error kinematics (2.12).
+    """Path-error kinematics (2.12), with ż = y1 for a steering state that holds the
+    integral z = ∫y1 dt.
 
     **Arguments:**
 
-    - `x1`: (3,) [θ rad, s1 m, y1 m], heading and position error in the Serret–Frenet frame.
+    - `x1`: (3,) [θ rad, s1 m, y1 m], heading and position error in the Serret–Frenet frame,
+      or (4,) with the integral z [m·s] last (a design with integral action).
     - `u`: forward speed [m/s]; `r`: yaw rate [rad/s].
     - `c`: path curvature at the frame point [1/m]; `s_dot`: speed of the frame [m/s].
 
-    **Returns:** (3,) dx1/dt.
+    **Returns:** dx1/dt, the shape of `x1`.
     """
     theta, s1, y1 = x1[0], x1[1], x1[2]
-    return jnp.stack([
+    rates = [
         r - c * s_dot,
         u * jnp.cos(theta) + c * s_dot * y1 - s_dot,
         u * jnp.sin(theta) - c * s_dot * s1,
-    ])
+    ]
+    return jnp.stack(rates + [y1] * (x1.shape[0] - 3))
 
 
 def wheel_rates(plant: Plant, u: ScalarLike, r: ScalarLike) -> Pair:

@@ -445,25 +445,39 @@ def plant_field(loop, x: State, command, s_dot: ScalarLike, c: ScalarLike,
     The plant side that `ClosedLoop` and `SoeantoLoop` share (the laws differ, the robot
     does not): the true parameters, the torque limit (dynamic level) and disturbance, the
     actuator (dead-zone and clip, `loop.applied_voltage`), the slip on ẏ1. `loop` gives the
-    level, the `perturbation`, `true_plant`, the path speed (`plant.speed`) and whether the
-    target's s is a state (`target.designed`).
+    level, the `perturbation`, `true_plant`, the path speed (`plant.speed`), whether the
+    target's s is a state (`target.designed`) and whether the integral z = ∫y1 dt of
+    integral action follows y1 (`n_integral`). The controller integrates the y1 it measures,
+    continuously (as a fast inner-rate integrator would, also under a zero-order hold of the
+    outer law): ż = y1 + its measurement noise.
     """
+    from ._closed_loop import hold_outer_integrators  # here: _closed_loop imports us
+
     pert, true = loop.perturbation, loop.true_plant
-    slip = jnp.stack([0.0, 0.0, 1.0]).astype(x.dtype) * pert.slip
+    n_int = loop.n_integral
+    # what the true kinematics miss: the slip on ẏ1, and the noise in the integrated y1
+    extra = jnp.stack([0.0, 0.0, 1.0] + [0.0] * n_int).astype(x.dtype) * pert.slip
+    if n_int and pert.noisy:
+        y1 = loop._kin + 2
+        extra = extra.at[3].add(pert.measure(x)[y1] - x[y1])
     u_des = pert.speed(loop.plant.speed)[0]
     # the fixed target is no controller's: it moves at u_des(t), held or not
     s_dot = jnp.asarray(s_dot if loop.target.designed else u_des, x.dtype)
     tail = [s_dot[None]] if loop.target.designed else []
     none = jnp.zeros(2, x.dtype)
+    if loop.n_estimate:  # the controller's estimates, updated from the measured state
+        xm = pert.measure(x) if pert.noisy else x
+        xm2 = xm if loop.level == "dynamic" else xm[2:x.shape[0] - loop.n_motor]
+        tail.append(loop.disturbance_rates(xm2, c))
     if loop.level == "kinematic":
-        x1_dot = kinematics(x[:3], u_des, command[0], c, s_dot) + slip
+        x1_dot = kinematics(x[:3 + n_int], u_des, command[0], c, s_dot) + extra
         return jnp.concatenate([x1_dot, *tail]), none
 
     def x2_dot(T_wheel, x2):
         # the robot's mechanics under the wheel torques T_wheel, and the slip
-        u, r, x1 = x2[0], x2[1], x2[2:5]
+        u, r, x1 = x2[0], x2[1], x2[2:5 + n_int]
         return jnp.concatenate([body_accelerations(true, T_wheel),
-                                kinematics(x1, u, r, c, s_dot) + slip, *tail])
+                                kinematics(x1, u, r, c, s_dot) + extra, *tail])
 
     d = pert.torque_disturbance(t)
     if loop.level == "dynamic":
@@ -471,9 +485,10 @@ def plant_field(loop, x: State, command, s_dot: ScalarLike, c: ScalarLike,
     # the command: the voltages, then the rates of the motor layer's states (`n_motor`,
     # the current loop's integrals, which end the state)
     T, u, r, core = x[:2], x[2], x[3], x.shape[0] - loop.n_motor
-    V, _ = loop.applied_voltage(command[:2])
+    V, clipped = loop.applied_voltage(command[:2])
     T_dot = motor_torque_rates(true, T, V, wheel_rates(true, u, r))
-    return jnp.concatenate([T_dot, x2_dot(T + d, x[2:core]), command[2:]]), command[:2]
+    x2d = hold_outer_integrators(loop, x2_dot(T + d, x[2:core]), clipped)
+    return jnp.concatenate([T_dot, x2d, command[2:]]), command[:2]
 
 
 def perturbed_field(loop, x: State, c: ScalarLike, c_dot: ScalarLike,

@@ -109,10 +109,12 @@ def build_problem(cfg, artifact: dict) -> Problem:
         loop = ClosedLoop.from_artifact(artifact, s["level"], s["derivatives"],
                                         k_vel=s.get("k_vel"), k_torque=s.get("k_torque"),
                                         v_max=s.get("saturation"),
-                                        dead_zone=s.get("dead_zone"), **motor)
+                                        dead_zone=s.get("dead_zone"),
+                                        estimate_gains=s.get("estimate_gains"),
+                                        torque_budget=s.get("torque_budget"), **motor)
     settings = EvalSettings.make(s["t_final"], s["dt"], s["dt_save"], c["theta_tol"],
                                  c["pos_tol"], c["window"], c["include_s1"],
-                                 method=s["integrator"])
+                                 method=s["integrator"], heading=c["heading"])
     ranges = {a: ic[a] for a in ("theta", "s1", "y1", "u", "r") if a in ic}
     if ic["sampling"] == "grid":
         names, pts = ic_grid(ranges, ic["counts"])

@@ -668,6 +668,24 @@ CASES += [
       r"\(0, 1000\] N m", {"perturbation": {"torque_limit": "inf"}}),
     W("perturbation-seed-2-to-the-32", r"perturbation\.seed' = 4294967296: must be a seed, "
       r"an integer in \[0, 4294967295\] \(32 bits\)", {"perturbation": {"seed": str(2**32)}}),
+    W("estimate-kinematic", r"simulation\.estimate_gains' = 1\.0: must not be given at the "
+      r"kinematic level", {"simulation": {"estimate_gains": "1.0"}}),
+    W("estimate-zero", r"simulation\.estimate_gains' = 0\.0: must be a gain in \(0, ",
+      {"simulation": {"estimate_gains": "0.0", "level": '"dynamic"'}}),
+    W("estimate-three", r"simulation\.estimate_gains' = \[1\.0, 1\.0, 1\.0\]: must be a gain "
+      r"in .* or a list \[gamma_u, gamma_r\] of two",
+      {"simulation": {"estimate_gains": "[1.0, 1.0, 1.0]", "level": '"dynamic"'}}),
+    W("estimate-string", r"simulation\.estimate_gains'",
+      {"simulation": {"estimate_gains": '"1"', "level": '"dynamic"'}}),
+    W("estimate-baseline", r"simulation\.estimate_gains' = 1\.0: must not be given .* with "
+      r"law = \"soeanto\"",
+      {"simulation": {"estimate_gains": "1.0", "level": '"dynamic"', "law": '"soeanto"'}}),
+    W("budget-negative", r"simulation\.torque_budget' = -1\.0: must be a torque in \(0, ",
+      {"simulation": {"torque_budget": "-1.0", "level": '"dynamic"'}}),
+    W("budget-kinematic", r"simulation\.torque_budget' = 1\.0: must not be given at the "
+      r"kinematic level", {"simulation": {"torque_budget": "1.0"}}),
+    W("heading-unknown", r"convergence\.heading' = 'wheel'",
+      {"convergence": {"heading": '"wheel"'}}),
     W("slip-min-alone", r"perturbation\.slip_min' = 0\.0: needs perturbation\.slip_max "
       r"\(each pair draws U\[slip_min, slip_max\]\)", {"perturbation": {"slip_min": "0.0"}}),
     W("slip-min-above-max", r"perturbation\.slip_min' = 0\.02: must be <= slip_max = 0\.01",

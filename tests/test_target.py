@@ -55,8 +55,16 @@ def _target(mode, ctl):
 class NumpyTargetLoop:
     """The three levels with a designed target, in numpy."""
 
-    def __init__(self, ctl, target, derivatives, k_vel=1.0, k_torque=1.0):
+    def __init__(self, ctl, target, derivatives, k_vel=1.0, k_torque=1.0, slip=0.0,
+                 gamma=None, bias=(0.0, 0.0)):
         self.Q0, self.Q1 = np.asarray(ctl.Q0), np.asarray(ctl.Q1)
+        # n = 4: the steering state holds the integral z = ∫y1 dt after y1 (ż = y1)
+        self.n = self.Q0.shape[0]
+        self.slip = slip  # [m/s] on ẏ1, the robot's (the integral reads the true y1)
+        # the velocity layer's disturbance estimate [δ̂_u, δ̂_r] ends x2 (after s), its gains
+        # [γ_u, γ_r] 1/s²; `bias` [N·m] adds to the wheel torques (the robot's)
+        self.gamma, self.bias = gamma, np.asarray(bias, float)
+        self.tail = 1 + (2 if gamma is not None else 0)  # s is x[-tail]
         self.Y0, self.Y1 = np.asarray(ctl.Y0), np.asarray(ctl.Y1)
         self.k0, self.k1 = np.asarray(ctl.k0), np.asarray(ctl.k1)
         self.edges = np.asarray(ctl.edges)
@@ -88,14 +96,14 @@ class NumpyTargetLoop:
         Y = self.Y0[i] + c * self.Y1[i]
         K = (Y @ P)[0]
         dK = ((self.Y1[i] - Y @ P @ self.Q1) @ P)[0]
-        return (np.array([w, x1[1], x1[2]]), K, dK, (self.k0[i] + c * self.k1[i])[0],
+        return (np.array([w, *x1[1:self.n]]), K, dK, (self.k0[i] + c * self.k1[i])[0],
                 self.k1[i][0], P, i)
 
     def sigma(self, x1, u, c):
         """ṡ, ∂ṡ/∂x1 (at the wrapped state), ∂ṡ/∂c."""
         if self.mode == "soeanto":
             return (u * math.cos(x1[0]) + self.kk * x1[1],
-                    np.array([-u * math.sin(x1[0]), self.kk, 0.0]), 0.0)
+                    np.array([-u * math.sin(x1[0]), self.kk] + [0.0] * (self.n - 2)), 0.0)
         xw, _, _, _, _, P, i = self.gains(x1, c)
         Yv = (self.Yv0[i] + c * self.Yv1[i])[0]
         Kv = Yv @ P
@@ -103,9 +111,9 @@ class NumpyTargetLoop:
         return u + Kv @ xw, Kv, dKv @ xw
 
     def kin(self, x1, u, r, c, sd):
-        th, s1, y1 = x1
+        th, s1, y1 = x1[:3]
         return np.array([r - c * sd, u * math.cos(th) + c * sd * y1 - sd,
-                         u * math.sin(th) - c * sd * s1])
+                         u * math.sin(th) - c * sd * s1 + self.slip] + [y1] * (self.n - 3))
 
     def r_des(self, x1, c, cg):
         """r_des with the gains evaluated at cg (cg = c unless they are held)."""
@@ -123,45 +131,59 @@ class NumpyTargetLoop:
 
     def torques(self, x2, c, rate, cg=None):
         cg = c if cg is None else cg
-        u, r, x1 = x2[0], x2[1], x2[2:5]
+        u, r, x1 = x2[0], x2[1], x2[2:2 + self.n]
         sd = self.sigma(x1, u, cg)[0]
         x1dot = self.kin(x1, u, r, c, sd)
+        x1dot[2] -= self.slip  # the law's model has no slip
         rd = self.r_des(x1, c, cg)
         rd_dot = self.r_des_dot(x1, x1dot, c, rate * sd, cg)
         xw, _, _, _, _, P, _ = self.gains(x1, c)
         grad = 2 * P @ xw
-        th, s1, y1 = x1
+        th, s1, y1 = x1[:3]
         su = math.cos(th) if self.mode == "soeanto" else 1.0
-        g_u = np.array([-c * su, math.cos(th) + (c * y1 - 1) * su, math.sin(th) - c * s1 * su])
+        g_u = np.array([-c * su, math.cos(th) + (c * y1 - 1) * su, math.sin(th) - c * s1 * su]
+                       + [0.0] * (self.n - 3))
         au = -self.kv * (u - self.ud) - grad @ g_u
         ar = rd_dot - self.kv * (r - rd) - grad[0]
+        if self.gamma is not None:
+            au, ar = au - x2[-2], ar - x2[-1]
         common, diff = self.m * self.rw / 2 * au, self.I * self.rw / (2 * self.ch) * ar
         return np.array([common + diff, common - diff]), rd
 
-    def x2dot(self, T, x2, c):
-        u, r, x1 = x2[0], x2[1], x2[2:5]
+    def x2dot(self, T, x2, c, true=True):
+        """ẋ2 of the robot (`true`: with the torque bias and the slip) or of the law's model."""
+        u, r, x1 = x2[0], x2[1], x2[2:2 + self.n]
         sd = self.sigma(x1, u, c)[0]
-        return np.concatenate([[(T[0] + T[1]) / (self.m * self.rw),
-                                self.ch * (T[0] - T[1]) / (self.I * self.rw)],
-                               self.kin(x1, u, r, c, sd), [sd]])
+        T = T + self.bias if true else T
+        x1dot = self.kin(x1, u, r, c, sd)
+        if not true:
+            x1dot[2] -= self.slip
+        out = [[(T[0] + T[1]) / (self.m * self.rw), self.ch * (T[0] - T[1]) / (self.I * self.rw)],
+               x1dot, [sd]]
+        if self.gamma is not None:
+            out.append(np.asarray(self.gamma) * np.array([u - self.ud,
+                                                          r - self.r_des(x1, c, c)]))
+        return np.concatenate(out)
 
     def rhs(self, level, x):
-        c, rate = self.curv(x[-1])
+        c, rate = self.curv(x[-self.tail])
         if level == "kinematic":
-            x1 = x[:3]
+            x1 = x[:self.n]
             sd = self.sigma(x1, self.ud, c)[0]
             return np.concatenate([self.kin(x1, self.ud, self.r_des(x1, c, c), c, sd), [sd]])
         if level == "dynamic":
             return self.x2dot(self.torques(x, c, rate)[0], x, c)
         T, x2 = x[:2], x[2:]
         xd = self.x2dot(T, x2, c)
-        cdot = rate * xd[-1]
+        cdot = rate * xd[-self.tail]
         h = 1e-6
-        # Ṫ_des along the loop by a central difference, c′ held (it is constant in s here)
+        # Ṫ_des along the loop by a central difference, c′ held (it is constant in s here),
+        # along the law's model of the loop (no slip, no bias)
+        xm = self.x2dot(T, x2, c, true=False)
         cg = None if self.derivatives == "exact" else c
         self.pinned = self.region(x2[2])[0]
-        Tp = self.torques(x2 + h * xd, c + h * cdot, rate, cg)[0]
-        Tm = self.torques(x2 - h * xd, c - h * cdot, rate, cg)[0]
+        Tp = self.torques(x2 + h * xm, c + h * cdot, rate, cg)[0]
+        Tm = self.torques(x2 - h * xm, c - h * cdot, rate, cg)[0]
         self.pinned = None
         Tdes, rd = self.torques(x2, c, rate)
         Tdes_dot = (Tp - Tm) / (2 * h)
@@ -205,6 +227,97 @@ def test_matches_scipy_reference(controller, mode, level, derivatives):
         np.testing.assert_allclose(x0n[loop._kin - 1], ref.r_des(X1_0, c0, c0), atol=1e-12)
     expected = ref.solve(level, x0n, TS)
     np.testing.assert_allclose(np.asarray(traj.x), expected, rtol=0, atol=STATE_TOL)
+
+
+def _with_integral(ctl, kz=-0.004, qz=50.0, coupling=0.3):
+    """`ctl` with the integral z = ∫y1 dt as a 4th state: Q(c) = [[Q3(c), q], [qᵀ, q_z]]
+    (q couples y1 and z) and the z column of Y_i(c) = k_z·q_z, so that every K_i(c) has a
+    z entry and P1(c) couples z with the other states."""
+    Q0 = np.zeros((4, 4))
+    Q0[:3, :3] = np.asarray(ctl.Q0)
+    Q0[3, 3] = qz
+    Q0[2, 3] = Q0[3, 2] = coupling * math.sqrt(float(ctl.Q0[2, 2]) * qz)
+    Q1 = np.zeros((4, 4))
+    Q1[:3, :3] = np.asarray(ctl.Q1)
+    Y0 = np.concatenate([np.asarray(ctl.Y0), np.full((ctl.M, 1, 1), kz * qz)], axis=2)
+    Y1 = np.concatenate([np.asarray(ctl.Y1), np.zeros((ctl.M, 1, 1))], axis=2)
+    return eqx.tree_at(lambda c: (c.Q0, c.Q1, c.Y0, c.Y1), ctl,
+                       tuple(jnp.asarray(a) for a in (Q0, Q1, Y0, Y1)))
+
+
+@pytest.mark.parametrize("level", ["kinematic", "actuator"])
+def test_integral_action_matches_scipy_reference(controller, level):
+    """With the integral z = ∫y1 dt in the steering state, under a slip of 5 mm/s on ẏ1
+    (a `Perturbation`, the sweeps' path): the layout puts z after y1, it starts at 0, and the
+    loop equals the numpy reference, whose law reads z and whose ż = y1."""
+    ctl = _with_integral(controller)
+    target = _target("soeanto", ctl)
+    loop = pj.ClosedLoop.build(ctl, pj.Plant.thesis(), level, "exact", k_vel=1.0,
+                               k_torque=1.0, target=target)
+    loop = loop.perturbed(pj.Perturbation.make(slip=0.005))
+    names = loop.state_names
+    assert names[names.index("y1") + 1:] == ("z", "s") and loop.n_integral == 1
+    x0 = loop.initial_state(jnp.asarray(X1_0), PROF)
+    assert float(x0[names.index("z")]) == 0.0
+    traj = pj.solve_reference(loop, PROF, x0, jnp.asarray(TS), rtol=1e-10, atol=1e-12)
+    assert bool(traj.success)
+    ref = NumpyTargetLoop(ctl, target, "exact", slip=0.005)
+    expected = ref.solve(level, np.asarray(x0), TS)
+    assert abs(expected[-1, names.index("z")]) > 0.1  # the integral moved
+    np.testing.assert_allclose(np.asarray(traj.x), expected, rtol=0, atol=STATE_TOL)
+
+
+@pytest.mark.parametrize("level", ["dynamic", "actuator"])
+def test_disturbance_estimate_matches_scipy_reference(controller, level):
+    """The velocity layer's estimate of constant disturbance accelerations, with integral
+    action, under a torque bias and a slip: the estimates follow s in the state, start at 0,
+    and the loop equals the numpy reference (T_des less the estimate, δ̂' = γ·ξ)."""
+    ctl = _with_integral(controller)
+    target = _target("soeanto", ctl)
+    loop = pj.ClosedLoop.build(ctl, pj.Plant.thesis(), level, "exact", k_vel=1.0,
+                               k_torque=1.0, target=target, estimate_gains=[0.8, 0.5])
+    bias = np.array([0.05, -0.02])
+    loop = loop.perturbed(pj.Perturbation.make(slip=0.005, torque_bias=bias))
+    names = loop.state_names
+    assert names[names.index("s"):] == ("s", "du_hat", "dr_hat") and loop.n_estimate == 2
+    x0 = loop.initial_state(jnp.asarray(X1_0), PROF)
+    traj = pj.solve_reference(loop, PROF, x0, jnp.asarray(TS), rtol=1e-10, atol=1e-12)
+    assert bool(traj.success)
+    ref = NumpyTargetLoop(ctl, target, "exact", slip=0.005, gamma=[0.8, 0.5], bias=bias)
+    expected = ref.solve(level, np.asarray(x0), TS)
+    assert np.all(np.abs(expected[-1, -2:]) > 1e-2)  # the estimates moved
+    np.testing.assert_allclose(np.asarray(traj.x), expected, rtol=0, atol=STATE_TOL)
+
+
+def test_disturbance_estimate_removes_a_torque_bias():
+    """A constant torque bias on a loop with the estimate: the estimates converge to the
+    bias's body accelerations (computed here from the robot's parameters) and the speed
+    error to 0; without the estimate the same bias leaves the speed error δ_u/k_u."""
+    ctl = pj.PWAPVController.from_artifact(pj.demo_artifact())
+    z = jnp.zeros_like(ctl.k0)
+    ctl = eqx.tree_at(lambda c: (c.k0, c.k1), ctl, (z, z))
+    bias = np.array([0.06, 0.02])  # [N·m]
+    v = thesis.VEHICLE
+    du = (bias[0] + bias[1]) / (v["mass"] * v["wheel_radius"])
+    dr = v["half_track"] * (bias[0] - bias[1]) / (v["inertia"] * v["wheel_radius"])
+    pert = pj.Perturbation.make(torque_bias=bias)
+    prof = pj.CurvatureProfile(jnp.array([0.0, 400.0]), jnp.array([0.0, 0.0]))
+    out = {}
+    for gains in (None, [1.0, 1.0]):
+        loop = pj.ClosedLoop.build(ctl, pj.Plant.thesis(), "dynamic", "exact", k_vel=2.0,
+                                   target=_target("soeanto", ctl), estimate_gains=gains)
+        loop = loop.perturbed(pert)
+        traj = pj.simulate(loop, prof, jnp.array([0.3, 0.2, -0.2]), 200.0, dt_save=50.0,
+                           method="rk4", dt=0.02)
+        out[gains is None] = np.asarray(traj.x[-1])
+    np.testing.assert_allclose(out[False][-2:], [du, dr], rtol=1e-6)
+    assert abs(out[False][0] - thesis.SPEED) < 1e-6
+    np.testing.assert_allclose(out[True][0] - thesis.SPEED, du / 2.0, rtol=1e-3)
+
+
+def test_integral_action_needs_a_designed_target(controller):
+    with pytest.raises(ValueError, match=r"integral action \(n = 4\) needs a designed target"):
+        pj.ClosedLoop.build(_with_integral(controller), pj.Plant.thesis(), "kinematic")
 
 
 @pytest.mark.parametrize("mode", ["soeanto", "lmi"])
