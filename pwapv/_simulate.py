@@ -115,6 +115,8 @@ class SimulateRequest:
     motor_law: str = "thesis"
     control_rate: float | None = None
     control_delay: int = 0
+    estimate_gains: float | None = None
+    torque_budget: float | None = None
 
 
 def _positive(option: str, value, what: str, allow_none: bool = False,
@@ -194,6 +196,14 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
     gains = {key: _positive(f"--{key.replace('_', '-')}", getattr(args, key, None),
                             "gain [1/s]", allow_none=True, high=MAX_GAIN)
              for key in ("k_vel", "k_torque")}
+    gains["estimate_gains"] = _positive("--estimate-gains", getattr(args, "estimate_gains", None),
+                                        "gain [1/s^2]", allow_none=True, high=MAX_GAIN)
+    gains["torque_budget"] = _positive("--torque-budget", getattr(args, "torque_budget", None),
+                                       "torque [N m]", allow_none=True, high=1e3)
+    for key in ("estimate_gains", "torque_budget"):
+        if gains[key] is not None and level == "kinematic":
+            raise InputError(f"--{key.replace('_', '-')}: acts in the torque law: expected "
+                             f"--level dynamic or actuator, found 'kinematic'")
     control = _check_control(args, integrator, dt, dt_save)
     out = check_output_file(args.out, force=getattr(args, "force", False), suffix=".npz")
     return SimulateRequest(level=level, x0=x0, t_final=t_final, dt=dt, dt_save=dt_save,
@@ -245,9 +255,13 @@ def _load(args: argparse.Namespace, req: SimulateRequest):
     try:
         loop = pj.ClosedLoop.from_artifact(artifact, req.level, req.derivatives, req.k_vel,
                                            req.k_torque, req.saturation, req.dead_zone,
-                                           motor_law=req.motor_law)
+                                           motor_law=req.motor_law,
+                                           estimate_gains=req.estimate_gains,
+                                           torque_budget=req.torque_budget)
     except ArtifactError as err:  # the loader checks the format; this, the numbers
         raise ArtifactError(f"--controller '{args.controller}': {err}") from None
+    except ValueError as err:  # a layer the controller's design does not allow
+        raise InputError(f"--controller '{args.controller}': {err}") from None
     if req.control_rate is not None:
         loop = loop.perturbed(pj.Perturbation.make(control_rate=req.control_rate,
                                                    control_delay=req.control_delay))

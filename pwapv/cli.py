@@ -235,6 +235,14 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                    help="the motor layer (actuator level): the thesis's voltage law (5.31), "
                         "or a PI current loop that keeps the motor's pole (docs/motor-layer.md; "
                         "its gains: bandwidth 100 1/s)")
+    p.add_argument("--estimate-gains", type=number, default=None, metavar="GAIN",
+                   help="the velocity layer's estimate of constant body accelerations (a "
+                        "torque bias), taken off the torque law, with gain GAIN [1/s^2] on "
+                        "both channels (dynamic and actuator levels; off by default)")
+    p.add_argument("--torque-budget", type=number, default=None, metavar="NM",
+                   help="the torque a wheel can give [N m]: where the torque law asks more, "
+                        "its turning part is cut first (dynamic and actuator levels; off by "
+                        "default)")
     p.add_argument("--control-rate", type=number, default=None, metavar="HZ",
                    help="digital control: the law computed at HZ from the state and held "
                         "(the voltages, or over --motor-law current-loop the torques); "

@@ -737,6 +737,14 @@ CASES += [
       r"10000, found 1e\+300", "--level", "actuator", "--x0", "0,0,0", "--saturation", "1e300"),
     M("dead-zone-1e300", 2, r"--dead-zone: expected a width in \[0, 10000\] V, found 1e\+300",
       "--level", "actuator", "--x0", "0,0,0", "--dead-zone", "1e300"),
+    M("estimate-kinematic", 2, r"--estimate-gains: acts in the torque law: expected --level "
+      r"dynamic or actuator, found 'kinematic'", "--estimate-gains", "1"),
+    M("estimate-zero", 2, r"--estimate-gains: expected a positive, finite gain \[1/s\^2\]",
+      "--estimate-gains", "0", "--level", "dynamic"),
+    M("budget-nan", 2, r"--torque-budget: expected a positive, finite torque \[N m\]",
+      "--torque-budget", "nan", "--level", "dynamic"),
+    M("budget-kinematic", 2, r"--torque-budget: acts in the torque law", "--torque-budget",
+      "1"),
     M("k-vel-1e300", 2, r"--k-vel: expected a positive, finite gain \[1/s\] <= 1e\+06, found "
       r"1e\+300", "--k-vel", "1e300"),
     M("t-final-not-a-multiple-of-dt", 2, r"--t-final: expected a multiple of the fixed step "

@@ -257,3 +257,21 @@ def test_the_robot_scenario_config_states_the_realistic_robot():
         (0.01, 0.005, 0.005, 50.0)
     assert (q["control_rate"], q["control_delay"]) == (20.0, 1)
     assert (q["speed_min"], q["speed_max"]) == (0.05, 0.3)
+
+
+def test_the_integral_scenario_is_the_robot_scenario_plus_its_layers():
+    """experiments/sweep-robot-integral.toml: the same robot, pairs and seeds, with the
+    disturbance estimate, the torque budget and the course heading added, nothing else."""
+    base = pwapv.load_sweep_config(ROOT / "experiments" / "sweep-robot.toml")
+    cfg = pwapv.load_sweep_config(ROOT / "experiments" / "sweep-robot-integral.toml")
+    cfg.check_size()
+    added = {"simulation": {"estimate_gains": [1.0, 1.0], "torque_budget": 1.0},
+             "convergence": {"heading": "course"}}
+    assert base.convergence["heading"] == "body"
+    for section in ("simulation", "convergence", "initial_conditions", "profiles",
+                    "perturbation"):
+        got, want = dict(getattr(cfg, section)), dict(getattr(base, section))
+        for key, value in added.get(section, {}).items():
+            assert got.pop(key) == value
+            want.pop(key, None)
+        assert got == want, section
