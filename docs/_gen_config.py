@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = (
     ("Synthesis config", "config", ("synthesis",),
      ("pwapv/examples/thesis.toml", "pwapv/examples/thesis-vt.toml",
-      "pwapv/examples/robust.toml")),
+      "pwapv/examples/robust.toml", "pwapv/examples/thesis-vt-integral.toml")),
     ("Sweep config", "sweep config", ("pwapv_jax", "pwapv"), ("pwapv/examples/sweep.toml",)),
     ("Tune config", "tune config", ("pwapv", "pwapv_jax"),
      ("pwapv/examples/tune.toml", "pwapv/examples/tune-vt.toml")),

@@ -25,6 +25,7 @@ from ._outputs import check_output_file
 DESCRIPTIONS = {
     "thesis": "synthesis: the thesis's chapter 6 design (the `thesis` preset), every key",
     "thesis-vt": "synthesis: the virtual-target design (the `thesis-vt` preset)",
+    "thesis-vt-integral": "synthesis: the virtual-target design with integral action on y1",
     "robust": "synthesis: the sound two-sided formulation on the thesis's data",
     "sweep": "sweep: region of convergence over an initial-condition grid, every key",
     "sweep-vt": "sweep: the virtual-target design's region of convergence (kinematic)",

@@ -68,11 +68,18 @@ def region_lines(art: dict) -> list[str]:
     law = {"soeanto": f"ṡ = u·cos θ + k1·s1 (k1 = {t.get('k1')} 1/s)",
            "lmi": f"ṡ = u + v, |v| ≤ {t.get('v_max')} m/s"}[t["mode"]]
     box, ext = reg["box"], reg["extents"]
+    z_box, z_ext, state = "", "", "x"
+    if "integral" in art:  # the augmented state x = [θ, s1, y1, z], z = ∫ y1 dt
+        z_box, z_ext = f", |z| ≤ {box['z']:g} m·s", f", z {ext[3]:.3g} m·s"
+        state = "x = [θ, s1, y1, z] (z = ∫ y1 dt, integral action)"
     lines = [f"target: {t['mode']}, {law}; steering r = c·ṡ + K_i(c)·x + k_i(c)",
              f"region E(c) = {{x: xᵀQ(c)⁻¹x ≤ {reg['gamma']:g}}} for every c in "
              f"[{art['path']['curvature_min']:g}, {art['path']['curvature_max']:g}], inside the "
-             f"box |θ| ≤ {box['theta']:g} rad, |s1| ≤ {box['s1']:g} m, |y1| ≤ {box['y1']:g} m; "
-             f"semi-axes θ {ext[0]:.3g} rad, s1 {ext[1]:.3g} m, y1 {ext[2]:.3g} m"]
+             f"box |θ| ≤ {box['theta']:g} rad, |s1| ≤ {box['s1']:g} m, |y1| ≤ {box['y1']:g} m"
+             f"{z_box}; semi-axes θ {ext[0]:.3g} rad, s1 {ext[1]:.3g} m, y1 {ext[2]:.3g} m"
+             f"{z_ext}"]
+    if state != "x":
+        lines.append(f"state: {state}")
     if c.get("margin_between") is not None:
         lines.append(f"margin between grid points (interval bound): {c['margin_between']:.4e}")
     for where in ("inside", "outside"):

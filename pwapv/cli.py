@@ -169,10 +169,13 @@ def _add_synthesize(sub: argparse._SubParsersAction) -> None:
     p.help_hooks.append(list_choices)
 
 
-PRESET_ADVICE = ("Use thesis-vt: the virtual-target design, the one preset whose certificate "
-                 "holds (re-checked in numpy). thesis is the faithful reproduction of chapter "
-                 "6 (not certified; its gains, max |K| about 1.8e7, cannot be simulated); "
-                 "thesis-robust is the fixed target's well-conditioned design (not certified).")
+PRESET_ADVICE = ("Use thesis-vt: the virtual-target design, whose certificate holds "
+                 "(re-checked in numpy); thesis-vt-integral is the same design with integral "
+                 "action on y1 (state [theta, s1, y1, z], z = integral of y1 dt; certified on "
+                 "a smaller region with alpha = 0.005). thesis is the faithful reproduction of "
+                 "chapter 6 (not certified; its gains, max |K| about 1.8e7, cannot be "
+                 "simulated); thesis-robust is the fixed target's well-conditioned design (not "
+                 "certified).")
 
 
 def preset_names() -> tuple[str, ...]:

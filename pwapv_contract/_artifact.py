@@ -126,8 +126,12 @@ def validate_artifact(obj: Any, controller: bool = False) -> dict:
     dec = _get(obj, "decision", "")
     out["decision"] = _decision(dec, n, m, M, solved)
     out["target"] = _target(obj, n, M, out["decision"], dec, solved)
+    integral = _integral(obj, out)
+    if integral is not None:
+        out["integral"] = integral
     if "region" in out["certificate"]:
-        out["certificate"]["region"] = _region(out["certificate"]["region"], n)
+        out["certificate"]["region"] = _region(out["certificate"]["region"], n,
+                                               integral is not None)
     out.update(_physical(obj))
     for key in obj:
         if key not in out:
@@ -461,8 +465,44 @@ def _target(obj: dict, n: int, M: int, decision: dict, dec: dict, solved: bool) 
     return out
 
 
-def _region(reg: Any, n: int) -> dict:
-    """The `certificate.region` object: E(c) = {x^T Q(c)^-1 x <= gamma} inside a box."""
+# The design states: the kinematic errors, and with integral action z = integral of y1 dt.
+STATE_NAMES = ("theta", "s1", "y1")
+INTEGRAL_STATE_NAMES = STATE_NAMES + ("z",)
+
+
+def _integral(obj: dict, out: dict) -> dict | None:
+    """The `integral` object (integral action: z = integral of y1 dt is the last design
+    state), or None where absent; only then may the design state differ from the 3 errors."""
+    n, names = out["n"], out["state_names"]
+    if "integral" not in obj:
+        if n != len(STATE_NAMES):
+            _fail("n", n, f"{len(STATE_NAMES)} (the states {list(STATE_NAMES)}); "
+                          f"{len(INTEGRAL_STATE_NAMES)} only with an 'integral' object")
+        return None
+    integ = _get(obj, "integral", "")
+    if not isinstance(integ, dict):
+        _fail("integral", integ, "an object {of, state, box}")
+    if n != len(INTEGRAL_STATE_NAMES) or names != list(INTEGRAL_STATE_NAMES):
+        _fail("state_names", names, f"{list(INTEGRAL_STATE_NAMES)} (n = "
+                                    f"{len(INTEGRAL_STATE_NAMES)}) with an 'integral' object")
+    if _get(integ, "of", "integral") != "y1":
+        _fail("integral.of", integ["of"], "'y1' (the integrated error)")
+    if _get(integ, "state", "integral") != "z":
+        _fail("integral.state", integ["state"], "'z' (the last design state)")
+    box = _scalar(integ, "box", "integral")
+    if box <= 0:
+        _fail("integral.box", box, "a positive half-width [m s]")
+    if out["target"]["mode"] == "fixed":
+        _fail("integral", "target mode 'fixed'", "a virtual-target mode ('soeanto' or 'lmi')")
+    extra = sorted(set(integ) - {"of", "state", "box"})
+    if extra:
+        _fail(f"integral.{extra[0]}", integ[extra[0]], "no such key (allowed: of, state, box)")
+    return {"of": "y1", "state": "z", "box": box}
+
+
+def _region(reg: Any, n: int, integral: bool = False) -> dict:
+    """The `certificate.region` object: E(c) = {x^T Q(c)^-1 x <= gamma} inside a box (with
+    `integral`, the box holds z's half-width too)."""
     if not isinstance(reg, dict):
         _fail("certificate.region", reg, "an object")
     out = dict(reg)
@@ -471,7 +511,7 @@ def _region(reg: Any, n: int) -> dict:
         _fail("certificate.region.gamma", gamma, "a positive number")
     box = _get(reg, "box", "certificate.region")
     out["box"] = {}
-    for key in ("theta", "s1", "y1"):
+    for key in ("theta", "s1", "y1") + (("z",) if integral else ()):
         v = _scalar(box, key, "certificate.region.box")
         if v <= 0:
             _fail(f"certificate.region.box.{key}", v, "a positive half-width")
@@ -682,7 +722,7 @@ class Artifact(FrozenDict):
         if certify is not None and valid["certificate"].get("solved", True):
             cert = _certificate(dict(certify(valid)))
             if "region" in cert:
-                cert["region"] = _region(cert["region"], valid["n"])
+                cert["region"] = _region(cert["region"], valid["n"], "integral" in valid)
             valid["certificate"] = cert
         return _rebuild(freeze(valid), False)
 

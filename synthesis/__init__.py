@@ -46,6 +46,7 @@ from ._config import (
     RECOMMENDED_LMI as RECOMMENDED_LMI,
     TARGET_MODES as TARGET_MODES,
     THESIS_VT as THESIS_VT,
+    THESIS_VT_INTEGRAL as THESIS_VT_INTEGRAL,
 )
 from ._lmi import (
     coefficients as coefficients,

@@ -205,18 +205,22 @@ def _system_of(art: dict, model: PWAModel) -> dict:
     if mode == "fixed":
         return {"A": {"c0": model.A0, "c1": model.A1}, "a": {"c0": model.a0, "c1": model.a1},
                 "B": {"c0": model.B0, "c1": model.B1}}
-    # the virtual target's record: w = c u, the PWA fit in the nonlinear rows only
-    M, n = model.M, _model.N_STATES
-    A0, a0 = np.zeros((M, n, n)), np.zeros((M, n))
+    # the virtual target's record: w = c u, the PWA fit in the nonlinear rows only, and with
+    # integral action the exact row z' = y1 (and a zero z column of B)
+    M, n = model.M, _vt_size(art)
+    J, A_lin = _vt_structure(art)
+    A0, a0 = np.broadcast_to(A_lin, (M, n, n)).copy(), np.zeros((M, n))
     if mode == "soeanto":
         A0[:, 1, 1] = -float(art["target"]["k1"])
     for name in _vt_rows(mode):
         row = _PHI[name][0]
         A0[:, row, _model.THETA] = model.slope[:, row]
         a0[:, row] = model.offset[:, row]
-    return {"A": {"c0": A0, "c1": np.broadcast_to(model.speed * _J, (M, n, n)).copy()},
+    B0, B1 = (np.concatenate([B, np.zeros((M, n - B.shape[1], 1))], axis=1)
+              for B in (model.B0, model.B1))
+    return {"A": {"c0": A0, "c1": np.broadcast_to(model.speed * J, (M, n, n)).copy()},
             "a": {"c0": a0, "c1": np.zeros((M, n))},
-            "B": {"c0": model.B0, "c1": model.B1}}
+            "B": {"c0": B0, "c1": B1}}
 
 
 def _field_check(stored, derived) -> dict:
@@ -251,9 +255,11 @@ def rederive(art: dict, check_points: int | None = None,
     for name in ("A", "a", "B"):
         for c in ("c0", "c1"):
             fields[f"system.{name}.{c}"] = _field_check(art["system"][name][c], system[name][c])
-    fields["regions.L"] = _field_check(art["regions"]["L"], model.L)
+    n = _vt_size(art) if art["target"]["mode"] != "fixed" else _model.N_STATES
+    fields["regions.L"] = _field_check(art["regions"]["L"], _zero_columns(model.L, n))
     fields["regions.l"] = _field_check(art["regions"]["l"], model.l)
-    for key, value in (("slope", model.slope), ("offset", model.offset)):
+    for key, value in (("slope", _zero_columns(model.slope, n)),
+                       ("offset", _zero_columns(model.offset, n))):
         if key in art["approximation"]:
             fields[f"approximation.{key}"] = _field_check(art["approximation"][key], value)
     path, rho = art["path"], art["rho"]
@@ -493,6 +499,34 @@ _J = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 _PHI = {"y1": (2, np.sin), "s1": (1, lambda t: np.cos(t) - 1.0)}
 
 
+def _vt_size(art: dict) -> int:
+    """The design state's size: 3, or 4 with integral action (z = integral of y1 dt last)."""
+    return 4 if "integral" in art else 3
+
+
+def _vt_structure(art: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(J, A_lin), each (n, n): w = c s_dot enters x' as w J x; A_lin is the exact linear
+    part every vertex shares (z' = y1 with integral action, else zero)."""
+    n = _vt_size(art)
+    J, A_lin = np.zeros((n, n)), np.zeros((n, n))
+    J[:3, :3] = _J
+    if n == 4:
+        A_lin[3, 2] = 1.0  # z' = y1
+    return J, A_lin
+
+
+def _zero_columns(arr: np.ndarray, n: int) -> np.ndarray:
+    """`arr` (..., k) with zero columns appended up to (..., n) (z's entries)."""
+    arr = np.asarray(arr, dtype=float)
+    return np.concatenate([arr, np.zeros(arr.shape[:-1] + (n - arr.shape[-1],))], axis=-1)
+
+
+def _vt_box(art: dict) -> np.ndarray:
+    """The region's box half-widths (n,): theta, s1, y1 (and z with integral action)."""
+    box = art["certificate"]["region"]["box"]
+    return np.array([box[k] for k in ("theta", "s1", "y1", "z")[:_vt_size(art)]], dtype=float)
+
+
 def _vt_rows(mode: str) -> tuple[str, ...]:
     # soeanto's target cancels u cos(theta) in s1'; the lmi target leaves u (cos - 1) there
     return ("y1",) if mode == "soeanto" else ("y1", "s1")
@@ -569,7 +603,8 @@ def vt_lmi_lhs(art: dict, i: int, c: float, vertex, speed: np.ndarray, sectors: 
     rate, end, ends = vertex
     Q = _affine(dec["Q"], c)
     Q1 = np.asarray(dec["Q"]["c1"])
-    A = c * speed[i, end] * _J
+    J, A_lin = _vt_structure(art)
+    A = A_lin + c * speed[i, end] * J
     if mode == "soeanto":
         A[1, 1] -= tgt["k1"]
     for name, e in zip(_vt_rows(mode), ends):
@@ -609,18 +644,21 @@ def _interval_bound(F0: np.ndarray, Fm: np.ndarray, F1: np.ndarray) -> float:
 MAX_DRAWS_PER_SAMPLE = 20
 
 
-def _draw_states(rng, where: str, c, Qc0, Qc1):
-    """States x, one per curvature in `c`: inside E(c) (uniform in the ellipsoid, a quarter on
-    its surface) or uniform in the outside-E sampling box."""
-    m = len(c)
+def _draw_states(rng, where: str, c, Qc0, Qc1, z_box: float | None = None):
+    """States x (m, n), one per curvature in `c`: inside E(c) (uniform in the ellipsoid, a
+    quarter on its surface) or uniform in the outside-E sampling box (z uniform in
+    +-`z_box` [m s] with integral action, n = 4)."""
+    m, n = len(c), Qc0.shape[0]
     if where == "inside":
-        g = rng.standard_normal((m, 3))
+        g = rng.standard_normal((m, n))
         g /= np.linalg.norm(g, axis=1, keepdims=True)
-        radius = np.where(rng.uniform(size=m) < 0.25, 1.0, rng.uniform(size=m) ** (1 / 3))
+        radius = np.where(rng.uniform(size=m) < 0.25, 1.0, rng.uniform(size=m) ** (1 / n))
         Lc = np.linalg.cholesky(Qc0[None] + c[:, None, None] * Qc1[None])
         return np.einsum("nij,nj->ni", Lc, g * radius[:, None])
-    return np.column_stack([rng.uniform(-np.pi, np.pi, m), rng.uniform(-2, 2, m),
-                            rng.uniform(-2, 2, m)])
+    cols = [rng.uniform(-np.pi, np.pi, m), rng.uniform(-2, 2, m), rng.uniform(-2, 2, m)]
+    if n == 4:
+        cols.append(rng.uniform(-z_box, z_box, m))
+    return np.column_stack(cols)
 
 
 def _shortfall_note(where: str, kept: int, points: int, drawn: int) -> str:
@@ -637,15 +675,16 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
 
     The loop: r = c s_dot + K_i(c) x + k_i(c) (i the slab of the wrapped theta), s_dot as the
     target mode designs it, theta' = r - c s_dot, s1' = u cos(theta) + c s_dot y1 - s_dot,
-    y1' = u sin(theta) - c s_dot s1 (2.12); V = x^T Q(c)^-1 x, V' = 2 x^T Q^-1 x' - c_dot
-    x^T Q^-1 Q1 Q^-1 x with c_dot at a random vertex +-rate_max (V' is affine in c_dot).
+    y1' = u sin(theta) - c s_dot s1 (2.12), and with integral action (n = 4) z' = y1;
+    V = x^T Q(c)^-1 x, V' = 2 x^T Q^-1 x' - c_dot x^T Q^-1 Q1 Q^-1 x with c_dot at a random
+    vertex +-rate_max (V' is affine in c_dot).
 
     **Arguments:** `art`: a validated virtual-target artifact; `points`: samples inside E and
     again outside E; `seed`: random seed; `chunk`: samples per numpy batch.
 
     **Sampling:** c uniform on [rho.min, rho.max]; inside: x = chol(Q(c)) w, w uniform in the
     unit ball (a quarter of them on its surface, where violations start); outside: x uniform
-    in theta in (-pi, pi], s1, y1 in [-2, 2] m with V > 1.
+    in theta in (-pi, pi], s1, y1 in [-2, 2] m (z in +-box.z [m s]) with V > 1.
 
     At most `MAX_DRAWS_PER_SAMPLE * points` points are drawn on each side. Where fewer than
     `points` are kept (outside: when E covers the whole sampling box), the side reports what
@@ -667,6 +706,8 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
     k0, k1 = np.asarray(dec["k"]["c0"])[:, 0], np.asarray(dec["k"]["c1"])[:, 0]
     if mode == "lmi":
         Yv0, Yv1 = np.asarray(dec["Y_v"]["c0"])[:, 0], np.asarray(dec["Y_v"]["c1"])[:, 0]
+    integral = _vt_size(art) == 4
+    z_box = float(art["certificate"]["region"]["box"]["z"]) if integral else None
 
     def evaluate(c, x, cdot):
         Q = Qc0[None] + c[:, None, None] * Qc1[None]
@@ -685,8 +726,10 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
             sdot = u + v
         w = c * sdot
         r = w + r_t  # the feed-forward law
-        xd = np.stack([r - w, u * np.cos(th) + w * x[:, 2] - sdot,
-                       u * np.sin(th) - w * x[:, 1]], axis=1)
+        rows = [r - w, u * np.cos(th) + w * x[:, 2] - sdot, u * np.sin(th) - w * x[:, 1]]
+        if integral:
+            rows.append(x[:, 2])  # z' = y1
+        xd = np.stack(rows, axis=1)
         V = np.einsum("ni,ni->n", x, Px)
         Vd = 2 * np.einsum("ni,ni->n", Px, xd) - cdot * np.einsum(
             "ni,ij,nj->n", Px, Qc1, Px)
@@ -704,7 +747,7 @@ def vt_lyapunov_samples(art: dict, points: int, seed: int = 0, chunk: int = 200_
             drawn += m
             c = rng.uniform(cmin, cmax, m)
             cdot = rate * rng.choice([-1.0, 1.0], m)
-            x = _draw_states(rng, where, c, Qc0, Qc1)
+            x = _draw_states(rng, where, c, Qc0, Qc1, z_box)
             V, Vd, r_t, v = evaluate(c, x, cdot)
             keep = V <= 1.0 if where == "inside" else V > 1.0
             if not keep.any():
@@ -830,7 +873,7 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
             "decision_finite": {"ok": False, "value": "decision values are not finite"}})
         return out
     region = art["certificate"]["region"]
-    box = np.array([region["box"][k] for k in ("theta", "s1", "y1")])
+    box = _vt_box(art)
     speed = vt_speed_range(art)
     sectors = vt_sectors(art)
     rate = float(tgt["curvature_slope_max"]) * float(np.abs(speed).max())

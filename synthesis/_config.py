@@ -181,6 +181,20 @@ class Region:
 
 
 @dataclasses.dataclass(frozen=True)
+class Integral:
+    """Integral action on the lateral error (virtual-target formulation only).
+
+    `enabled`: augment the design state with z = integral of y1 dt [m s] (z' = y1), so that
+    the state is [theta, s1, y1, z] and the steering r~ = K_i(c) x + k_i(c) acts on z too;
+    the LMIs and the whole certificate then live on the augmented state. `box` [m s]: the
+    half-width of z in the region's box (Q_zz(c) <= box^2).
+    """
+
+    enabled: bool = False
+    box: float = 20.0
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """A complete, validated synthesis configuration."""
 
@@ -192,6 +206,7 @@ class Config:
     lmi: LMI = LMI()
     target: Target = Target()
     region: Region = Region()
+    integral: Integral = Integral()
 
     def __post_init__(self):
         _validate(self)
@@ -211,8 +226,11 @@ class Config:
         return config_from_dict(data, base=self)
 
     def to_dict(self) -> dict[str, Any]:
-        """The configuration as plain TOML-able data."""
+        """The configuration as plain TOML-able data (without `[integral]` while it is
+        disabled, so that a design without integral action records what it always did)."""
         out = dataclasses.asdict(self)
+        if not self.integral.enabled:
+            del out["integral"]
         for sec in out.values():
             for k, v in sec.items():
                 if isinstance(v, tuple):
@@ -291,6 +309,7 @@ DESIGN_RANGES: dict[str, tuple[float, float, str, bool, bool]] = {
     "region.fixed_margin": (0.0, 1.0, "", True, False),
     "region.slab_multiplier": (0.0, 1e3, "", True, False),
     "region.ellipsoid_multiplier": (0.0, 1e3, "", False, False),
+    "integral.box": (0.0, 1e6, "m s", True, False),
 }
 
 
@@ -305,8 +324,9 @@ def _ranged(name: str) -> Key:
     return declare("number", design_rule(name), unit=DESIGN_RANGES[name][2])
 
 
-def _vector(n: int, text: str, name: str) -> Key:
-    return Key("list", (Rule(lambda v: len(v) == n, text),), each=(design_rule(name),),
+def _vector(n: int | tuple[int, ...], text: str, name: str) -> Key:
+    sizes = (n,) if isinstance(n, int) else n
+    return Key("list", (Rule(lambda v: len(v) in sizes, text),), each=(design_rule(name),),
                unit=DESIGN_RANGES[name][2])
 
 
@@ -350,7 +370,8 @@ CONFIG_SCHEMA = Schema("config", _sections(
         "mu": Key(("number", "list"), each=(design_rule("lmi.mu"),)),
         "eps": _vector(6, "must be a list of 6 numbers (eps_1 ... eps_6)", "lmi.eps"),
         "k_lim": _ranged("lmi.k_lim"), "lambda_max": _ranged("lmi.lambda_max"),
-        "Y_lim": _vector(3, "must be a list of 3 numbers (one per state)", "lmi.Y_lim"),
+        "Y_lim": _vector((3, 4), "must be a list of 3 numbers (one per state), or 4 with "
+                                 "integral.enabled = true (the 4th for z)", "lmi.Y_lim"),
         "grid_points": _count("lmi.grid_points", 2),
         "dense_factor": _count("lmi.dense_factor", 10),
         "cond_max": _ranged("lmi.cond_max"),
@@ -372,6 +393,7 @@ CONFIG_SCHEMA = Schema("config", _sections(
                                                "ellipsoid_multiplier")},
         "iterations": _count("region.iterations", 1),
         "sample_points": _count("region.sample_points", 1000)}),
+    integral=(Integral, {"enabled": declare("bool"), "box": _ranged("integral.box")}),
 ), ConfigError)
 _fail = CONFIG_SCHEMA.fail
 
@@ -405,11 +427,30 @@ def _validate(cfg: Config) -> None:
         _fail("target.k1", t.k1, "must be > 0 for mode 'soeanto' (s1 would not be regulated)")
     if t.mode == "lmi" and t.v_max <= 0:
         _fail("target.v_max", t.v_max, "must be > 0 for mode 'lmi'")
+    _validate_integral(cfg)
     box = (r.box_theta, r.box_s1, r.box_y1)
     for j, x in enumerate(r.contains):
         if any(abs(e) > b for e, b in zip(x, box)):
             _fail(f"region.contains[{j}]", list(x),
                   f"must lie inside the box [box_theta, box_s1, box_y1] = {list(box)}")
+
+
+def _validate_integral(cfg: Config) -> None:
+    """`[integral]` only with the virtual-target formulation; a 4-entry `lmi.Y_lim` only
+    with it enabled."""
+    if cfg.integral.enabled and cfg.target.mode == "fixed":
+        _fail("integral.enabled", True, f"is allowed only with the {VT_FORMULATION!r} "
+              f"formulation (target.mode = 'soeanto' or 'lmi'), not target.mode = 'fixed'")
+    if len(cfg.lmi.Y_lim) == 4 and not cfg.integral.enabled:
+        _fail("lmi.Y_lim", list(cfg.lmi.Y_lim), "must be a list of 3 numbers (one per state); "
+              "a 4th (for z) only with integral.enabled = true")
+
+
+def Y_lim_of(cfg: Config) -> tuple[float, ...]:
+    """`lmi.Y_lim` for the design state: with integral action a 3-entry cap gets 1e6 (no
+    cap) for z."""
+    Y = tuple(float(y) for y in cfg.lmi.Y_lim)
+    return Y + (1e6,) if cfg.integral.enabled and len(Y) == 3 else Y
 
 
 # Memory per unit of the size settings [bytes], measured with the peak RSS of `Synthesizer`
@@ -519,8 +560,24 @@ THESIS_VT = {"mode": "soeanto", "k1": 0.1, "alpha": 0.02, "grid_points": 11,
                           (0.0, 0.0, 2.0), (0.0, 0.0, -2.0))}
 
 
+# The virtual-target design with integral action on y1 (z = integral of y1 dt, [integral]):
+# THESIS_VT on the augmented state [theta, s1, y1, z]. The integral state slows the certified
+# decay and shrinks what a common quadratic V can hold: with the w = c s_dot rotation of
+# (s1, y1) (|w| <= 0.35 1/s here), z' = y1 and theta held in |theta| <= 3.1415, the central
+# slab's LMI alone has no solution for alpha = 0.02 with y1 = +-2 m in E (nor for alpha =
+# 0.01 with theta0 = +-2.5 rad and y1 = +-1 m after 10 convex-concave steps). This preset
+# takes alpha = 0.005 1/s, E holding theta0 = +-2.5 rad, s1 = +-1 m, y1 = +-1 m (z = 0),
+# |z| <= 30 m s, cond Q <= 1e4 (Q_zz is two orders above Q_s1s1) and 8 convex-concave steps.
+# `pwapv/examples/thesis-vt-integral.toml` writes it out.
+THESIS_VT_INTEGRAL = {**THESIS_VT, "alpha": 0.005, "cond_max": 1e4, "iterations": 8,
+                      "enabled": True, "box": 30.0,
+                      "contains": ((2.5, 0.0, 0.0), (-2.5, 0.0, 0.0), (0.0, 1.0, 0.0),
+                                   (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0))}
+
+
 PRESETS = {"thesis": Config, "thesis-robust": lambda: recommended(Config()),
-           "thesis-vt": lambda: Config().replace(**THESIS_VT)}
+           "thesis-vt": lambda: Config().replace(**THESIS_VT),
+           "thesis-vt-integral": lambda: Config().replace(**THESIS_VT_INTEGRAL)}
 
 
 def preset(name: str) -> Config:
@@ -530,8 +587,12 @@ def preset(name: str) -> Config:
     `thesis-vt` is the same data with the recommended virtual-target design (`THESIS_VT`:
     Soeanto's target, k1 = 0.1 1/s, alpha = 0.02, 11 grid points).
 
-    Only `thesis-vt` is certified on the thesis data (see the findings in the docs); `thesis`
-    is the faithful reproduction, and its gains are too large to simulate.
+    `thesis-vt-integral` is `thesis-vt` with integral action on y1 (`THESIS_VT_INTEGRAL`:
+    the state [theta, s1, y1, z], z = integral of y1 dt, alpha = 0.005, a smaller region).
+
+    Only `thesis-vt` and `thesis-vt-integral` are certified on the thesis data (see the
+    findings in the docs); `thesis` is the faithful reproduction, and its gains are too large
+    to simulate.
 
     The chapter's text says c = 0.20 m, but its equations (6.19), (6.20) and (6.28) use
     c = 0.10 m (track 2c = 0.20 m).

@@ -115,7 +115,7 @@ class Synthesizer:
         self.vt = _vt.design_data(cfg, self.model)
         self.vt_problem.set_values(cfg.lmi.alpha, cfg.target.k1, cfg.target.v_max,
                                    self.vt["rate_max"], self.vt["tau"], self.vt["lam"],
-                                   cfg.lmi.Y_lim)
+                                   self.vt["Y_lim"])
         r = cfg.region
         t0 = time.perf_counter()
         sol = self.vt_problem.solve(r.tradeoff, r.relax, cfg.lmi.solver, fallback=False,
@@ -133,22 +133,27 @@ class Synthesizer:
 
     def _vt_artifact(self, sol) -> dict:
         cfg, model, vt = self.cfg, self.model, self.vt
-        M, n = model.M, _model.N_STATES
+        M, n = model.M, len(vt["box"])  # n = 4 with integral action (z = integral of y1)
         t, r, p = cfg.target, cfg.region, cfg.path
+        S = _vt.structure(n)
         decision = sol.decision()
         if t.mode == "lmi":
             decision["Y_v"] = {"c0": sol.Yv0, "c1": sol.Yv1}
+        box = {"theta": r.box_theta, "s1": r.box_s1, "y1": r.box_y1}
+        if cfg.integral.enabled:
+            box["z"] = cfg.integral.box
         cert = {"certified": False, "solved": bool(sol.solved), **sol.record.to_dict(),
                 "stages": sol.stages, "solver_margin": sol.margin,
                 "strictly_feasible_claimed": bool(sol.solved and sol.margin < 0),
                 "margin": sol.margin if sol.solved else float("inf"),
-                "region": {"gamma": 1.0,
-                           "box": {"theta": r.box_theta, "s1": r.box_s1, "y1": r.box_y1},
-                           "contains": [list(x) for x in r.contains],
+                "region": {"gamma": 1.0, "box": box,
+                           "contains": vt["contains"].tolist() if cfg.integral.enabled
+                           else [list(x) for x in r.contains],
                            "zeta": sol.zeta, "r_bar": sol.r_bar}}
         # The nominal model of the record: w = c u (s_dot = u at x = 0), the PWA fit's slope
-        # and offset in the nonlinear rows, no -u c in theta' (the feed-forward cancels it).
-        A0 = np.zeros((M, n, n))
+        # and offset in the nonlinear rows, no -u c in theta' (the feed-forward cancels it);
+        # with integral action the exact row z' = y1.
+        A0 = np.broadcast_to(S["A_lin"], (M, n, n)).copy()
         a0 = np.zeros((M, n))
         if t.mode == "soeanto":
             A0[:, 1, 1] = -t.k1
@@ -156,8 +161,8 @@ class Synthesizer:
         for row in rows:
             A0[:, row, _model.THETA] = model.slope[:, row]
             a0[:, row] = model.offset[:, row]
-        A1 = np.broadcast_to(p.speed * _vt.J, (M, n, n)).copy()
-        B0, B1 = model.B0, model.B1
+        A1 = np.broadcast_to(p.speed * S["J"], (M, n, n)).copy()
+        B0, B1 = _vt.augment(model.B0, n, (1,)), _vt.augment(model.B1, n, (1,))
         lmi = cfg.lmi
         target = {"mode": t.mode, "k1": t.k1 if t.mode == "soeanto" else None,
                   "v_max": t.v_max if t.mode == "lmi" else None, "feedforward": True,
@@ -165,8 +170,11 @@ class Synthesizer:
                   "speed_range": vt["s_range"], "speed_max": vt["speed_max"]}
         sector = {name: {"lo": b["lo"], "hi": b["hi"], "theta": b["theta"]}
                   for name, b in vt["bounds"].items()}
+        integral = ({"integral": {"of": "y1", "state": "z", "box": cfg.integral.box}}
+                    if cfg.integral.enabled else {})
         return {
-            **self._common(target, vt["rate_max"]),
+            **self._common(target, vt["rate_max"], n),
+            **integral,
             "system": {"A": {"c0": A0, "c1": A1}, "a": {"c0": a0, "c1": np.zeros((M, n))},
                        "B": {"c0": B0, "c1": B1}},
             "uncertainty": {"W_A": np.zeros((M, n, n)), "W_a": np.zeros((M, n, n)),
@@ -175,7 +183,8 @@ class Synthesizer:
             "parameters": {"formulation": _config.VT_FORMULATION, "alpha": lmi.alpha,
                            "mu": np.asarray(lmi.mu, dtype=float),
                            "eps": np.asarray(lmi.eps, dtype=float),
-                           "k_lim": lmi.k_lim, "lambda_max": lmi.lambda_max, "Y_lim": lmi.Y_lim,
+                           "k_lim": lmi.k_lim, "lambda_max": lmi.lambda_max,
+                           "Y_lim": vt["Y_lim"],
                            "cond_max": lmi.cond_max, "gain_max": lmi.gain_max,
                            "q_min": lmi.q_min, "grid_points": lmi.grid_points,
                            "dense_factor": lmi.dense_factor, "tau": vt["tau"],
@@ -232,25 +241,30 @@ class Synthesizer:
             **self._record(),
         }
 
-    def _common(self, target: dict, rate_max: float) -> dict:
+    def _common(self, target: dict, rate_max: float, n: int = _model.N_STATES) -> dict:
         """The artifact's fields that every formulation writes alike: the format, the layout,
-        the target law, the partition and the curvature range with its rate bound."""
+        the target law, the partition and the curvature range with its rate bound.
+
+        `n`: the design state's size, 3, or 4 with integral action (z appended, with zero
+        entries of the slab cover L and of the fit's slope and offset)."""
         cfg, model = self.cfg, self.model
+        names = list(_model.STATE_NAMES) + (["z"] if n > _model.N_STATES else [])
         return {
             "format": pwapv_contract.FORMAT,
             "pwapv_version": pwapv_contract.__version__,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "n": _model.N_STATES, "m": _model.N_INPUTS, "M": model.M,
-            "state_names": list(_model.STATE_NAMES),
+            "n": n, "m": _model.N_INPUTS, "M": model.M,
+            "state_names": names,
             "input_names": list(_model.INPUT_NAMES),
             "target": target,
             "regions": {"edges": model.edges, "state_index": _model.THETA, "istar": model.istar,
-                        "L": model.L, "l": model.l},
+                        "L": _vt.augment(model.L, n), "l": model.l},
             "rho": {"min": cfg.path.curvature_min, "max": cfg.path.curvature_max,
                     "rate_max": rate_max, "grid": self.grid},
             "approximation": {"method": model.method, "samples": cfg.approximation.samples,
                               "poly_order": cfg.approximation.poly_order,
-                              "slope": model.slope, "offset": model.offset},
+                              "slope": _vt.augment(model.slope, n),
+                              "offset": _vt.augment(model.offset, n)},
         }
 
     def _record(self) -> dict:

@@ -64,14 +64,45 @@ import cvxpy as cp
 import numpy as np
 
 from ._approximation import PWAModel
+from ._config import Y_lim_of
 from ._solve import GainSolution, solve, SolveRecord
 
 
-N = 3
-THETA, S1, Y1 = 0, 1, 2
-J = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # w enters as w J x
-E_THETA = np.array([[1.0], [0.0], [0.0]])  # r~ enters theta'
-E_V = np.array([[0.0], [-1.0], [0.0]])  # v enters s1' with a minus sign
+N = 3  # the kinematic errors [theta, s1, y1]; with integral action n = 4 ([.., z])
+THETA, S1, Y1, Z = 0, 1, 2, 3
+
+
+def structure(n: int) -> dict:
+    """The fixed matrices of the design state of size `n` (3, or 4 with z = integral y1 dt).
+
+    **Returns:** `J` (n, n) (w enters x' as w J x), `E_THETA` (n, 1) (r~ enters theta'),
+    `E_V` (n, 1) (v enters s1' with a minus sign) and `A_lin` (n, n), the exact linear part
+    that every vertex shares (z' = y1 with integral action, zero otherwise).
+    """
+    if n not in (N, N + 1):
+        raise ValueError(f"design state size n = {n!r}: allowed 3, or 4 with integral action")
+    J = np.zeros((n, n))
+    J[S1, Y1], J[Y1, S1] = 1.0, -1.0
+    E_THETA, E_V = np.zeros((n, 1)), np.zeros((n, 1))
+    E_THETA[THETA, 0], E_V[S1, 0] = 1.0, -1.0
+    A_lin = np.zeros((n, n))
+    if n == N + 1:
+        A_lin[Z, Y1] = 1.0
+    return {"J": J, "E_THETA": E_THETA, "E_V": E_V, "A_lin": A_lin}
+
+
+def augment(arr: np.ndarray, n: int, axes: tuple[int, ...] = (-1,)) -> np.ndarray:
+    """`arr` with zero entries appended along `axes` up to size `n` (the z column or row of
+    the 3-state data)."""
+    arr = np.asarray(arr, dtype=float)
+    pad = [(0, 0)] * arr.ndim
+    for ax in axes:
+        pad[ax] = (0, n - arr.shape[ax])
+    return np.pad(arr, pad)
+
+
+_S3 = structure(N)
+J, E_THETA, E_V = _S3["J"], _S3["E_THETA"], _S3["E_V"]
 ROWS = {"y1": (Y1, np.sin), "s1": (S1, lambda t: np.cos(t) - 1.0)}
 TIGHTEN = 1e-6  # relative slack of the region constraints (see VTProblem)
 LIPSCHITZ_SECTOR = 3.0  # |d/dtheta (phi(theta)/theta)| <= 3 for both phi (see slab_bounds)
@@ -200,8 +231,9 @@ class VTProblem:
     - `mode`: "soeanto" or "lmi"; `u`: forward speed [m/s]; `k1`: [1/s] (soeanto);
       `v_max`: [m/s] (lmi).
     - `grid`: (N,) curvature grid [1/m]; `rate_max`: |c_dot| bound [1/(m s)].
-    - `alpha`: decay rate [1/s]; `box`: (3,) half-widths of theta [rad], s1, y1 [m];
-      `contains`: (P, 3) points E must hold; `fixed_margin`: every LMI <= -fixed_margin I in
+    - `alpha`: decay rate [1/s]; `box`: (n,) half-widths of theta [rad], s1, y1 [m] (and of
+      z [m s] with integral action: its length sets the design state's size n, 3 or 4);
+      `contains`: (P, n) points E must hold; `fixed_margin`: every LMI <= -fixed_margin I in
       the design stages; `k_lim`: |k_i(c)| bound [rad/s]; `cond_max`: bound on cond Q(c);
       `tau`: (M,) slab multipliers (the central one unused); `lam`: ellipsoid multiplier;
       `Y_lim`: (n,) elementwise cap on Y_i(c), or None for none.
@@ -212,10 +244,13 @@ class VTProblem:
                  box, contains, fixed_margin: float, k_lim: float, cond_max: float,
                  tau, lam: float = 0.0, Y_lim=None):
         self.mode, self.grid = mode, np.asarray(grid, dtype=float)
-        M, n = model.M, N
+        self.box = np.asarray(box, dtype=float)
+        # n = 3, or 4 with integral action (the box then holds z's half-width too)
+        M, n = model.M, len(self.box)
+        self.n, self.S = n, structure(n)
+        self.L = augment(model.L, n)
         self.M, self.istar, self.model = M, model.istar, model
         self.fixed_margin = float(fixed_margin)
-        self.box = np.asarray(box, dtype=float)
         self.u = float(u)
         self._make_parameters(M, n)
         self.set_values(alpha, k1, v_max, rate_max, tau, lam, Y_lim)
@@ -270,7 +305,7 @@ class VTProblem:
     def _region_constraints(self, contains, k_lim: float, cond_max: float) -> list:
         """Q(c) in its region and containing `contains`, |k_i(c)| <= k_lim, cond Q <= cond_max,
         the gain and speed caps, at both ends of the grid."""
-        M, n, lmi_mode = self.M, N, self.mode == "lmi"
+        M, n, lmi_mode = self.M, self.n, self.mode == "lmi"
         v = self._v
         Q0, Q1, Y0, Y1, k0, k1v = (v[k] for k in ("Q0", "Q1", "Y0", "Y1", "k0", "k1"))
         Yv0, Yv1, kappa, zeta, rbar2 = (v[k] for k in ("Yv0", "Yv1", "kappa", "zeta", "rbar2"))
@@ -303,11 +338,12 @@ class VTProblem:
 
     def _decay_lmis(self, bounds: dict, u: float) -> list:
         """The decay LMIs (`self.lmis` lists them) at every grid point, region and vertex."""
-        M, n, mode, model, lmi_mode = self.M, N, self.mode, self.model, self.mode == "lmi"
+        M, n, mode, model, lmi_mode = self.M, self.n, self.mode, self.model, self.mode == "lmi"
         v = self._v
         Q0, Q1, Y0, Y1, k0, k1v = (v[k] for k in ("Q0", "Q1", "Y0", "Y1", "k0", "k1"))
         Yv0, Yv1, t = v["Yv0"], v["Yv1"], v["t"]
-        A_base = np.zeros((n, n))
+        J, E_THETA, E_V = self.S["J"], self.S["E_THETA"], self.S["E_V"]
+        A_base = self.S["A_lin"]  # z' = y1 with integral action: exact, in every vertex
         E_S1 = np.zeros((n, n))
         E_S1[S1, S1] = 1.0  # -k1 s1 in s1' (soeanto)
         cons = []
@@ -331,7 +367,7 @@ class VTProblem:
                         lhs = Om
                     else:
                         ti = self.p_tau[i]
-                        LQ = model.L[i].reshape(1, n) @ Q
+                        LQ = self.L[i].reshape(1, n) @ Q
                         W = self.Z[i, j]  # tau_i L Q_ref
                         Om = Om - self.p_lam * Q - (LQ.T @ W + W.T @ LQ) + self.tZZ[i, j]
                         b = E_THETA * (k0[i] + c * k1v[i]) - model.l[i] * ti * LQ.T
@@ -377,14 +413,14 @@ class VTProblem:
         self.p_rate.value = float(rate_max)
         self.p_tau.value = self.tau
         self.p_lam.value = float(lam)
-        self.p_Ylim.value = (np.full(N, 1e6) if Y_lim is None
-                             else np.broadcast_to(np.asarray(Y_lim, dtype=float), (N,)).copy())
+        self.p_Ylim.value = (np.full(self.n, 1e6) if Y_lim is None else
+                             np.broadcast_to(np.asarray(Y_lim, dtype=float), (self.n,)).copy())
 
     def set_reference(self, Q0r: np.ndarray, Q1r: np.ndarray) -> None:
         """Linearise -tau Q L^T L Q at Q_ref(c) = Q0r + c Q1r (both (n, n))."""
         for (i, j), par in self.Z.items():
             c = self.grid[j]
-            Z = self.model.L[i].reshape(1, N) @ (Q0r + c * Q1r)
+            Z = self.L[i].reshape(1, self.n) @ (Q0r + c * Q1r)
             par.value = float(self.tau[i]) * Z
             self.tZZ[i, j].value = float(self.tau[i]) * (Z.T @ Z)
 
@@ -414,7 +450,7 @@ class VTProblem:
         v, stages = self._v, []
         self._z_min.value, self._r_cap.value = -1e3, 1e6
         # Start from the box-shaped ellipsoid, then re-linearise at each solution.
-        self.set_reference(np.diag(self.box ** 2) / 2, np.zeros((N, N)))
+        self.set_reference(np.diag(self.box ** 2) / 2, np.zeros((self.n, self.n)))
         rec = None
         for it in range(iterations):
             rec, val = self._stage("margin", solver)
@@ -445,15 +481,15 @@ class VTProblem:
 
     def _solution(self, record: SolveRecord, stages: list, exact_measures: bool = False
                   ) -> VTSolution:
-        v, M = self._v, self.M
+        v, M, n = self._v, self.M, self.n
 
         def val(x, shape):
             if not record.ok or x.value is None:
                 return np.full(shape, np.nan)
             return np.array(x.value, dtype=float).reshape(shape)
 
-        Q0, Q1 = val(v["Q0"], (N, N)), val(v["Q1"], (N, N))
-        Y0, Y1 = val(v["Y0"], (M, 1, N)), val(v["Y1"], (M, 1, N))
+        Q0, Q1 = val(v["Q0"], (n, n)), val(v["Q1"], (n, n))
+        Y0, Y1 = val(v["Y0"], (M, 1, n)), val(v["Y1"], (M, 1, n))
         ok = record.ok
         zeta = float(v["zeta"].value) if ok else float("nan")
         r_bar = float(np.sqrt(max(v["rbar2"].value, 0.0))) if ok else float("nan")
@@ -472,7 +508,7 @@ class VTProblem:
         return VTSolution(
             Q0=(Q0 + Q0.T) / 2, Q1=(Q1 + Q1.T) / 2, Y0=Y0, Y1=Y1,
             k0=val(v["k0"], (M, 1)), k1=val(v["k1"], (M, 1)),
-            Yv0=val(v["Yv0"], (M, 1, N)), Yv1=val(v["Yv1"], (M, 1, N)),
+            Yv0=val(v["Yv0"], (M, 1, n)), Yv1=val(v["Yv1"], (M, 1, n)),
             zeta=zeta, r_bar=r_bar,
             margin=float(v["t"].value) if ok else float("nan"),
             stages=stages, record=record)
@@ -485,7 +521,7 @@ def region_matrix(mode: str, A_base: np.ndarray, bounds: dict, u: float, c: floa
     w = c s_dot with s_dot at the vertex's end of `s_range` (2,) [m/s]; each nonlinear row
     takes u times the vertex's end of the sector of phi(theta)/theta on this slab.
     """
-    A = A_base + c * s_range[int(vert["eta"] > 0)] * J
+    A = A_base + c * s_range[int(vert["eta"] > 0)] * structure(A_base.shape[0])["J"]
     for r in nonlinear_rows(mode):
         side = "hi" if vert["sector"][r] else "lo"
         A[ROWS[r][0], THETA] += u * bounds[r][side][i]
@@ -495,19 +531,25 @@ def region_matrix(mode: str, A_base: np.ndarray, bounds: dict, u: float, c: floa
 def design_data(cfg, model: PWAModel) -> dict:
     """The numbers the virtual-target LMIs are built from, for one configuration.
 
-    **Returns:** a dict with `grid` (N,) [1/m], `box` (3,), `s_range` (M, 2) [m/s], `speed_max`
-    (max |s_dot| over the box) [m/s], `rate_max` = curvature_slope_max * speed_max [1/(m s)],
-    `bounds` (`slab_bounds`), `tau` (M,) (0 for the central slab) and `lam`.
+    **Returns:** a dict with `grid` (N,) [1/m], `box` (n,) (theta [rad], s1, y1 [m], and z
+    [m s] with integral action), `contains` (P, n) (the config's points, z = 0 appended with
+    integral action), `Y_lim` (n,), `s_range` (M, 2) [m/s], `speed_max` (max |s_dot| over the
+    box) [m/s], `rate_max` = curvature_slope_max * speed_max [1/(m s)], `bounds`
+    (`slab_bounds`), `tau` (M,) (0 for the central slab) and `lam`.
     """
     t, r, p = cfg.target, cfg.region, cfg.path
-    box = np.array([r.box_theta, r.box_s1, r.box_y1], dtype=float)
+    box = [r.box_theta, r.box_s1, r.box_y1] + ([cfg.integral.box] if cfg.integral.enabled
+                                                else [])
+    box = np.array(box, dtype=float)
+    contains = augment(np.asarray(r.contains, dtype=float).reshape(-1, N), len(box))
     s_range = speed_range(model.edges, t.mode, p.speed, t.k1, t.v_max, r.box_s1)
     s_max = float(np.abs(s_range).max())
     tau = np.full(model.M, float(r.slab_multiplier))
     tau[model.istar] = 0.0
     return {
         "grid": np.linspace(p.curvature_min, p.curvature_max, cfg.lmi.grid_points),
-        "box": box, "s_range": s_range, "speed_max": s_max,
+        "box": box, "contains": contains, "Y_lim": Y_lim_of(cfg),
+        "s_range": s_range, "speed_max": s_max,
         "rate_max": float(t.curvature_slope_max) * s_max,
         "bounds": slab_bounds(model.edges, t.mode, r.box_theta),
         "tau": tau, "lam": float(r.ellipsoid_multiplier),
@@ -518,6 +560,6 @@ def build_problem(cfg, model: PWAModel, data: dict) -> VTProblem:
     """The `VTProblem` of a configuration whose target mode is "soeanto" or "lmi"."""
     t, r, lmi = cfg.target, cfg.region, cfg.lmi
     return VTProblem(model, data["bounds"], t.mode, cfg.path.speed, t.k1, t.v_max, data["grid"],
-                     data["rate_max"], lmi.alpha, data["box"], np.asarray(r.contains, float),
+                     data["rate_max"], lmi.alpha, data["box"], data["contains"],
                      r.fixed_margin, lmi.k_lim, lmi.cond_max, data["tau"], data["lam"],
-                     Y_lim=lmi.Y_lim)
+                     Y_lim=data["Y_lim"])

@@ -43,6 +43,17 @@ def test_vt_file_equals_preset():
     assert cfg.region.box_theta < PI and cfg.lmi.grid_points % 2 == 1  # the grid holds c = 0
 
 
+def test_vt_integral_file_equals_preset():
+    cfg = synthesis.load_config(ROOT / "pwapv" / "examples" / "thesis-vt-integral.toml")
+    assert cfg == synthesis.preset("thesis-vt-integral")
+    assert cfg.integral.enabled and cfg.integral.box == 30.0 and cfg.target.mode == "soeanto"
+    assert not synthesis.preset("thesis-vt").integral.enabled
+    # without integral action the recorded config has no [integral] section, as before
+    assert "integral" not in synthesis.preset("thesis-vt").to_dict()
+    assert cfg.to_dict()["integral"] == {"enabled": True, "box": 30.0}
+    assert synthesis.config_from_dict(cfg.to_dict()) == cfg
+
+
 def test_fixed_target_is_the_default_and_thesis_is_unchanged():
     assert synthesis.preset("thesis").target.mode == "fixed"
     assert synthesis.preset("thesis-robust").target.mode == "fixed"

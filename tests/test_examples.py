@@ -47,7 +47,8 @@ def test_the_kinds_are_those_the_names_say():
     assert {n for n, k in kinds.items() if k == "robustness"} == {
         n for n in FILES if n.startswith("robustness") and n != "robustness-base"}
     assert {n for n, k in kinds.items() if k == "tune"} == {"tune", "tune-vt"}
-    assert {n for n, k in kinds.items() if k == "synthesis"} == {"thesis", "thesis-vt", "robust"}
+    assert {n for n, k in kinds.items() if k == "synthesis"} == {"thesis", "thesis-vt", "robust",
+                                                                   "thesis-vt-integral"}
 
 
 @pytest.mark.parametrize("name", FILES)

@@ -749,6 +749,29 @@ BAD_PROFILES.update({
     "t-numbers-as-strings": (json.dumps({"t": [0, "1"], "c": [0, 0]}),
                              r"'t' and 'c' must be lists of numbers, found '1' at t\[1\]"),
 })
+# integral action: only with the virtual-target formulation, a 4th Y_lim entry only with it
+VT_TARGET = "[target]\nmode = \"soeanto\"\n"
+CASES += [
+    C("integral-fixed-target", "[integral]\nenabled = true\n",
+      r"config key 'integral\.enabled' = True: is allowed only with the 'virtual-target' "
+      r"formulation \(target\.mode = 'soeanto' or 'lmi'\), not target\.mode = 'fixed'"),
+    C("integral-enabled-text", VT_TARGET + "[integral]\nenabled = \"yes\"\n",
+      r"config key 'integral\.enabled' = 'yes': must be true or false"),
+    C("integral-box-zero", VT_TARGET + "[integral]\nenabled = true\nbox = 0.0\n",
+      r"config key 'integral\.box' = 0\.0: must be a number in \(0, 1e6\] m s"),
+    C("integral-box-inf", VT_TARGET + "[integral]\nenabled = true\nbox = inf\n",
+      r"config key 'integral\.box' = inf"),
+    C("integral-unknown-key", VT_TARGET + "[integral]\nof = \"s1\"\n",
+      r"config key 'integral\.of' is unknown"),
+    C("y-lim-4-without-integral", VT_TARGET + "[lmi]\nY_lim = [2.0, 20.0, 20.0, 1.0]\n",
+      r"config key 'lmi\.Y_lim' = \[2\.0, 20\.0, 20\.0, 1\.0\]: must be a list of 3 numbers "
+      r"\(one per state\); a 4th \(for z\) only with integral\.enabled = true"),
+    C("y-lim-5", VT_TARGET + "[integral]\nenabled = true\n[lmi]\nY_lim = [1.0, 1.0, 1.0, 1.0, "
+      "1.0]\n", r"config key 'lmi\.Y_lim' = \[1\.0, 1\.0, 1\.0, 1\.0, 1\.0\]: must be a list "
+      r"of 3 numbers \(one per state\), or 4 with integral\.enabled = true"),
+    C("integral-contains-4", VT_TARGET + "[integral]\nenabled = true\n[region]\ncontains = "
+      "[[0.0, 0.0, 0.0, 1.0]]\n", r"region\.contains"),
+]
 BAD_ARTIFACTS.update({
     "nested-1e5-deep": (DEEP, r"controller artifact '.*art\.json' nests its tables or lists "
                               r"too deeply"),
