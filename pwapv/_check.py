@@ -357,6 +357,9 @@ def pwq_lines(art: dict, samples: int | None, verbose: bool = False,
         raise ArtifactError(f"parameters.formulation = "
                             f"{art.get('parameters', {}).get('formulation')!r}: the "
                             "piecewise-quadratic analysis covers virtual-target controllers only")
+    if "integral" in art:
+        raise ArtifactError("integral = {...}: the piecewise-quadratic analysis covers the "
+                            "3-state law [theta, s1, y1] only, not integral action")
     t0 = time.perf_counter()
     cert = _pwq.solve_pwq(art, contains=PWQ_POINTS, grid_points=grid_points)
     rc = _pwq.pwq_recheck(cert, art, sample_points=samples or 1_000_000)

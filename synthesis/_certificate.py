@@ -852,7 +852,9 @@ def vt_recheck(art: dict, dense_factor: int = 10, sample_points: int | None = No
     ends decide); each required point x0 in E(c) ([[1, x0^T], [x0, Q(c)]] >= 0 at both ends);
     |v| <= v_max on E ([[v_max^2, Y_v], [Y_v^T, Q]] >= 0 at both ends; mode lmi); k_i* = 0; tau,
     lambda >= 0; and the sampled check of the true loop (`vt_lyapunov_samples`), inside E with
-    0 violations. `certified` is true only if every check passed.
+    0 violations. `certified` is true only if every check passed. With integral action
+    (`integral` in the file, n = 4) every check is that of the augmented state [theta, s1, y1,
+    z] with z' = y1, the sampled one on the augmented kinematics.
 
     **Returns:** the same keys as `recheck` where they apply (`margin`, `margin_grid`,
     `max_eig_grid`, `max_eig_dense`, `worst_eig_dense`, `worst_rho_dense`, `dense_grid`,

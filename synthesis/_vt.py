@@ -48,6 +48,12 @@ bound K Q K^T <= r_bar^2 ([[r_bar^2, Y], [Y^T, Q]] >= 0, so |K_i x| <= r_bar on 
 on E (mode lmi); kappa I <= Q <= cond_max kappa I; |k_i| <= k_lim; |Y_i| <= Y_lim elementwise
 (the cap on the steering: Y_theta ~ K_theta Q_theta,theta); k_i* = 0 (equilibrium).
 
+**Integral action** (`[integral] enabled`): the design state gains z = integral of y1 dt,
+x = [theta, s1, y1, z] (n = 4). z' = y1 is exact and linear, so it is one more row of A in
+every vertex (`structure`); z has zero entries in J, E_THETA, E_V and the slab covers L_i, and
+the box its own half-width. Everything above then holds on the augmented state, with n taken
+from the box's length: one code path for n = 3 and n = 4.
+
 **Stages.** The margin problem (every LMI <= t I, minimise t) is iterated until t < 0; then
 `region.tradeoff` = "region-first" maximises the region (Q >= zeta diag(box^2)) at the fixed
 margin, then minimises r_bar keeping zeta >= relax zeta*; "gains-first" minimises r_bar first,

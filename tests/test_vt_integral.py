@@ -240,3 +240,8 @@ def test_the_three_state_file_still_validates_unchanged():
 def test_pwapv_check_passes(path, capsys):
     assert cli.main(["check", str(path), "--samples", "20000"]) == 0
     assert "certified (re-checked" in capsys.readouterr().out
+
+
+def test_the_piecewise_quadratic_analysis_refuses_an_integral_file(capsys):
+    assert cli.main(["check", str(INTEGRAL), "--pwq", "--samples", "2000"]) == 2
+    assert "covers the 3-state law [theta, s1, y1] only" in capsys.readouterr().err
