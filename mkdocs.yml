@@ -57,6 +57,7 @@ nav:
       - "θ₀ = ±π": theta-pi.md
       - Robustness: findings/robustness.md
       - The motor layer: motor-layer.md
+      - Integral action: integral-action.md
       - Study reports:
           - Saturation and dead-zone: robustness/report.md
           - Plant mismatch, disturbance, slip: robustness-plant/report.md

@@ -4,6 +4,7 @@ SPD inverse that a steering state with integral action needs, the course-over-gr
 (The loops with these pieces against a numpy reference: tests/test_target.py.)"""
 
 import math
+from pathlib import Path
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -89,3 +90,45 @@ def test_layout_errors():
         pj.ClosedLoop.build(eqx.tree_at(lambda c: (c.Q0, c.Q1, c.Y0, c.Y1), ctl,
                                         (Q, Q, ctl.Y0[:, :, :2], ctl.Y1[:, :, :2])),
                             pj.Plant.thesis())
+
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def _artifact(name):
+    from pwapv_contract import load_artifact
+
+    return load_artifact(DATA / name)
+
+
+@pytest.mark.slow
+def test_under_a_slip_the_integral_design_ends_on_the_path_at_the_crab_angle():
+    """Kinematic level, straight path, a constant slip d = 10 mm/s at u = 0.1 m/s. The rest
+    point in closed form: θ* = −asin(d/u) (ẏ1 = u·sin θ + d = 0), s1 = 0; the design with
+    the integral has y1 = 0 there, the one without y1* = −K_θ·θ*/K_y (its central slab's gains
+    at c = 0, where k_i = 0). So the course heading converges for the first only, and the
+    body heading (|θ*| = 0.1 > 0.05 rad) for neither."""
+    d, u = 0.01, 0.1
+    theta_star = -math.asin(d / u)
+    x0s = np.array([[0.3, 0.3, -0.3], [-0.2, -0.2, 0.3], [0.1, 0.5, 0.2]])
+    profiles = pj.stack_profiles([pj.CurvatureProfile(jnp.array([0.0, 2000.0]),
+                                                      jnp.zeros(2))])
+    out = {}
+    for name in ("thesis_vt_integral_controller.json", "thesis_vt_controller.json"):
+        art = _artifact(name)
+        loop = pj.ClosedLoop.from_artifact(art, "kinematic", "exact").perturbed(
+            pj.Perturbation.make(slip=d))
+        ctl = loop.controller
+        K = np.asarray(ctl.gains(0.0, ctl.istar)[0])[0]
+        for heading in ("body", "course"):
+            settings = pj.EvalSettings.make(1500.0, 0.05, 5.0, window=100.0, heading=heading)
+            m = pj.evaluate(loop, profiles, x0s, np.zeros(3, int), settings, chunk_size=4)
+            out[name, heading] = m
+        np.testing.assert_allclose(out[name, "body"]["theta_final"], theta_star, atol=1e-6)
+        np.testing.assert_allclose(out[name, "body"]["s1_final"], 0.0, atol=1e-6)
+        y1_star = 0.0 if ctl.n == 4 else -K[0] * theta_star / K[2]
+        np.testing.assert_allclose(out[name, "body"]["y1_final"], y1_star, atol=1e-3)
+        assert not np.any(out[name, "body"]["converged"])
+    assert abs(y1_star) > 0.1  # the design without the integral: a real offset
+    assert np.all(out["thesis_vt_integral_controller.json", "course"]["converged"])
+    assert not np.any(out["thesis_vt_controller.json", "course"]["converged"])
