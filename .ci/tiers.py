@@ -56,14 +56,17 @@ def _run(cmd: Sequence[str], timeout: float) -> tuple[int, float, float, str]:
 
 # The slow files by their last measured wall time in CI (two at a time), longest first, so
 # that the others fill the second slot beside the long ones instead of waiting behind them at
-# the end (test_integrate ran past 30 min before its exp-motor batch test compiled once;
-# test_evaluate 474 s, test_motor_layer 415 s, test_tune 326 s, test_perturb 299 s,
-# test_closed_loop 171 s, test_digital 148 s, test_sharding 144 s, test_simulate_cli 141 s,
-# test_target 116 s, test_kill 114 s; the rest under 80 s, in name order after these).
-LONGEST_FIRST = ("tests/test_integrate.py", "tests/test_evaluate.py",
-                 "tests/test_motor_layer.py", "tests/test_tune.py", "tests/test_perturb.py",
+# the end (test_integrate ran past 30 min before its exp-motor batch test compiled once).
+# Last full CI run: test_integrate 637 s, test_tune 313 s, test_evaluate 274 s,
+# test_closed_loop 263 s, test_perturb 238 s, test_digital 187 s, test_sharding 155 s,
+# test_multirate 153 s, test_motor_layer 152 s, test_target 119 s, test_simulate_cli 112 s,
+# test_kill 98 s; since then test_perturb, test_closed_loop and test_integrate compile less
+# (measured locally: test_perturb 0.4x, test_closed_loop 0.75x), so test_perturb moves down.
+# The rest under 65 s, in name order after these.
+LONGEST_FIRST = ("tests/test_integrate.py", "tests/test_tune.py", "tests/test_evaluate.py",
                  "tests/test_closed_loop.py", "tests/test_digital.py", "tests/test_sharding.py",
-                 "tests/test_simulate_cli.py", "tests/test_target.py", "tests/test_kill.py")
+                 "tests/test_multirate.py", "tests/test_motor_layer.py", "tests/test_target.py",
+                 "tests/test_simulate_cli.py", "tests/test_perturb.py", "tests/test_kill.py")
 
 
 def _slow_files() -> list[str]:

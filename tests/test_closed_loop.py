@@ -157,9 +157,15 @@ def test_zero_error_on_straight_line_is_rest(parts, level, derivatives):
 @pytest.mark.slow
 def test_zero_error_on_straight_line_stays_zero(parts):
     ctl, plant = parts
-    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact")
-    prof = pj.CurvatureProfile(jnp.array([0.0, 20.0, 50.0]), jnp.array([0.0, 0.0, 0.0]))
-    traj = pj.simulate(loop, prof, jnp.zeros(3), 50.0, dt_save=1.0, method="rk4", dt=0.1)
+    # "thesis" derivatives: on the straight line (c = ċ = 0) they are the "exact" law (both
+    # modes' rest: test_zero_error_on_straight_line_is_rest). The run is the one of
+    # test_converges_from_theta_pi_in_thesis_scenario[actuator] (a profile of as many knots,
+    # the same horizon and steps), so that the two share one compiled program.
+    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "thesis")
+    knots = pj.thesis_profile().t
+    prof = pj.CurvatureProfile(knots, jnp.zeros_like(knots))
+    traj = pj.simulate(loop, prof, jnp.zeros(3), pj.THESIS_T_FINAL, dt_save=1.0, method="rk4",
+                       dt=0.02)
     np.testing.assert_allclose(np.asarray(traj.x),
                                np.broadcast_to(REST["actuator"], traj.x.shape), atol=1e-13)
     np.testing.assert_allclose(np.asarray(traj.inputs), REST_INPUT["actuator"], atol=1e-12)
@@ -184,7 +190,9 @@ def test_plain_jit_vmap_agree(parts):
                                atol=1e-12)
 
     def run(x0):
-        return pj.solve_rk4(loop, prof, x0, 3.9, 0.1, 3, 2).x  # crosses the knot at t = 4
+        # a sample after every step, so that the first sample is the one step checked by
+        # hand below (one program for both checks); crosses the knot at t = 4
+        return pj.solve_rk4(loop, prof, x0, 3.9, 0.1, 6, 1).x
 
     jitted = np.stack([np.asarray(jax.jit(run)(x0)) for x0 in x0s])
     batched = np.asarray(jax.jit(jax.vmap(run))(x0s))
@@ -202,8 +210,7 @@ def test_plain_jit_vmap_agree(parts):
         c4 = np.interp(t + h, np.asarray(prof.t), np.asarray(prof.c))
         slope = (c4 - np.interp(t, np.asarray(prof.t), np.asarray(prof.c))) / h
         k4 = np.asarray(loop.field(x4, c4, slope, t=t + h))
-    step = jax.jit(lambda x: pj.solve_rk4(loop, prof, x, 3.9, 0.1, 1, 1).x)(x0s[0])
-    np.testing.assert_allclose(np.asarray(step)[1], x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4),
+    np.testing.assert_allclose(jitted[0, 1], x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4),
                                rtol=1e-12, atol=1e-12)
 
 

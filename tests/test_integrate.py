@@ -232,17 +232,18 @@ def artifact():
 @pytest.mark.slow
 @pytest.mark.parametrize("v_max", [SAT_VMAX, 1e6])
 def test_numpy_actuator_model_matches_field(artifact, parts, v_max):
-    """The independent numpy model is the same loop (clipped and free voltages)."""
+    """The independent numpy model is the same loop (clipped and free voltages; the last two
+    times lie on ramps of c, where ċ enters the law)."""
     ctl, plant = parts
     loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=v_max)
     ref = NumpyLoop(artifact, "exact", v_max=v_max)
     prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
     rng = np.random.default_rng(1)
     clipped = []
-    for _ in range(8):
+    for k in range(10):
         x = np.concatenate([rng.normal(size=2) * 0.5, [0.1 + 0.02 * rng.normal()],
                             rng.normal(size=1), rng.uniform(-3, 3, 1), rng.normal(size=2)])
-        t = rng.uniform(0, 6)
+        t = rng.uniform(0, 6) if k < 8 else (1.25, 3.25)[k - 8]
         V = ref.voltages(x, np.interp(t, SAT_T, SAT_C), 0.0)[0]
         clipped.append(np.abs(V).max() > v_max)
         np.testing.assert_allclose(np.asarray(loop.vector_field(t, jnp.asarray(x), prof)),
@@ -261,7 +262,9 @@ def test_exp_motor_is_rk4_where_nothing_clips(parts):
     from pwapv_jax._integrate import fixed_step, SWITCH_SUBSTEPS
 
     ctl, plant = parts
-    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "exact", v_max=1e6)
+    # "thesis" derivatives: both methods step the same field, whichever law it holds, and
+    # its three actuator-level programs compile in about half the time of the "exact" law's
+    loop = pj.ClosedLoop.build(ctl, plant, "actuator", "thesis", v_max=1e6)
     prof = pj.CurvatureProfile(jnp.asarray(SAT_T), jnp.asarray(SAT_C))
     dt = 0.01
     a = pj.simulate(loop, prof, jnp.array([1.2, 0.2, -0.3]), 6.0, dt_save=dt, method="rk4",

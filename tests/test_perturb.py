@@ -39,11 +39,16 @@ T_FINAL = 10.0
 TOL = 1e-6
 LIMIT_TOL = 1e-4  # with the torque limit active (CASES["dynamic-limit"]): not 1e-6
 EXP_TOL = 1e-2  # exp-motor with a motor mismatch (test_exp_motor_resolves_...)
+# The JAX loops (the sweeps' included) take the "thesis" derivatives: on the constant
+# curvature here (ċ = 0) they are the reference's "exact" law (tests/test_closed_loop.py
+# checks both agree there), and their actuator-level programs compile in less than half the
+# time (exp-motor: measured 55 s against 125 s on the loaded 2-core machine).
+DERIVATIVES = "thesis"
 
 BASE = """
     [simulation]
     level = "{level}"
-    derivatives = "exact"
+    derivatives = "{derivatives}"
     law = "{law}"
     t_final = 10.0
     dt = {dt}
@@ -61,7 +66,7 @@ BASE = """
     kind = "constant"
     curvatures = [{c}]
     [perturbation]
-"""
+""".replace("{derivatives}", DERIVATIVES)
 IC = {"theta": "[-0.4, 0.3]", "y1": "[-0.2, -0.2]"}
 # Every perturbation of a level at once, at sizes where each one moves the final state by far
 # more than TOL (checked: `test_each_perturbation_matters`). Motor errors stay small: the law
@@ -173,7 +178,7 @@ def _laws(art, level, law, c):
         f = {"kinematic": lambda x, t: ref.law(x, c)[2],
              "dynamic": lambda x, t: ref.torques(x, c, 0.0)[0],
              "actuator": lambda x, t: ref.voltages(x, c, 0.0)[0]}[level]
-        loop = pj.ClosedLoop.from_artifact(art, level, "exact")
+        loop = pj.ClosedLoop.from_artifact(art, level, DERIVATIVES)
         return f, loop, None
     loop = pj.SoeantoLoop.build(pj.Plant.from_artifact(art), level=level)
     torques = jax.jit(lambda x: loop.torque_law(x, c, 0.0))
@@ -298,7 +303,7 @@ def test_exp_motor_resolves_the_pole_a_motor_mismatch_leaves(art):
     which the explicit stages resolve only to first order); and the sweep refuses rk4 at
     that step with the bound."""
     plant = pj.Plant.from_artifact(art)
-    loop = pj.ClosedLoop.from_artifact(art, "actuator", "exact").perturbed(
+    loop = pj.ClosedLoop.from_artifact(art, "actuator", DERIVATIVES).perturbed(
         Perturbation.make(R_a=0.1))
     prof = pj.CurvatureProfile(jnp.array([0.0, 3.0]), jnp.array([CURVATURE] * 2))
     x1_0 = jnp.array([0.3, 0.1, -0.2])

@@ -127,8 +127,9 @@ def test_infeasible_trials_are_recorded_as_failures(tmp_path):
     # |k_i*(c)| = u |c| = 0.1 cannot be below k_lim = 0.05: every SDP is infeasible.
     base.write_text('[lmi]\nformulation = "robust"\nk_lim = 0.05\n')
     cfg_path = _config(tmp_path, f'[base]\nconfig = "{base}"\n')
-    study = run_study(cfg_path, tmp_path / "study", 3)
-    assert len(study.trials) == 3
+    # two trials (each infeasible SDP takes 10-15 s to be declared so): each is recorded
+    study = run_study(cfg_path, tmp_path / "study", 2)
+    assert len(study.trials) == 2
     for t in study.trials:
         assert t.value == FAILURE_SCORE
         assert "SDP not solved" in t.user_attrs["failure"]
