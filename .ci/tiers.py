@@ -61,11 +61,12 @@ def _run(cmd: Sequence[str], timeout: float) -> tuple[int, float, float, str]:
 # test_closed_loop 263 s, test_perturb 238 s, test_digital 187 s, test_sharding 155 s,
 # test_multirate 153 s, test_motor_layer 152 s, test_target 119 s, test_simulate_cli 112 s,
 # test_kill 98 s; since then test_perturb, test_closed_loop and test_integrate compile less
-# (measured locally: test_perturb 0.4x, test_closed_loop 0.75x), so test_perturb moves down.
+# (measured locally: test_perturb 0.4x, test_closed_loop 0.75x), so test_perturb moves down;
+# test_target gained the integral-action and disturbance-estimate cases (about +150 s).
 # The rest under 65 s, in name order after these.
 LONGEST_FIRST = ("tests/test_integrate.py", "tests/test_tune.py", "tests/test_evaluate.py",
                  "tests/test_closed_loop.py", "tests/test_digital.py", "tests/test_sharding.py",
-                 "tests/test_multirate.py", "tests/test_motor_layer.py", "tests/test_target.py",
+                 "tests/test_target.py", "tests/test_multirate.py", "tests/test_motor_layer.py",
                  "tests/test_simulate_cli.py", "tests/test_perturb.py", "tests/test_kill.py")
 
 

@@ -148,6 +148,22 @@ def _check_fixed_step(t_final: float, dt: float, dt_save: float, max_steps: int)
                          f"found {t_final:g} s")
 
 
+def _torque_layers(args: argparse.Namespace, level: str) -> dict:
+    """--estimate-gains [1/s²] and --torque-budget [N m], checked (None where not given).
+
+    **Raises:** `InputError` for a value that is not positive and finite, or either at the
+    kinematic level (they act in the torque law)."""
+    out = {"estimate_gains": _positive("--estimate-gains", getattr(args, "estimate_gains", None),
+                                       "gain [1/s^2]", allow_none=True, high=MAX_GAIN),
+           "torque_budget": _positive("--torque-budget", getattr(args, "torque_budget", None),
+                                      "torque [N m]", allow_none=True, high=1e3)}
+    for key, value in out.items():
+        if value is not None and level == "kinematic":
+            raise InputError(f"--{key.replace('_', '-')}: acts in the torque law: expected "
+                             f"--level dynamic or actuator, found 'kinematic'")
+    return out
+
+
 def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> SimulateRequest:
     """Every option of `args` checked, before anything slow, so that a typo fails at once.
 
@@ -196,14 +212,7 @@ def check_request(args: argparse.Namespace, state_names: tuple[str, ...]) -> Sim
     gains = {key: _positive(f"--{key.replace('_', '-')}", getattr(args, key, None),
                             "gain [1/s]", allow_none=True, high=MAX_GAIN)
              for key in ("k_vel", "k_torque")}
-    gains["estimate_gains"] = _positive("--estimate-gains", getattr(args, "estimate_gains", None),
-                                        "gain [1/s^2]", allow_none=True, high=MAX_GAIN)
-    gains["torque_budget"] = _positive("--torque-budget", getattr(args, "torque_budget", None),
-                                       "torque [N m]", allow_none=True, high=1e3)
-    for key in ("estimate_gains", "torque_budget"):
-        if gains[key] is not None and level == "kinematic":
-            raise InputError(f"--{key.replace('_', '-')}: acts in the torque law: expected "
-                             f"--level dynamic or actuator, found 'kinematic'")
+    gains.update(_torque_layers(args, level))
     control = _check_control(args, integrator, dt, dt_save)
     out = check_output_file(args.out, force=getattr(args, "force", False), suffix=".npz")
     return SimulateRequest(level=level, x0=x0, t_final=t_final, dt=dt, dt_save=dt_save,

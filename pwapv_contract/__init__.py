@@ -24,6 +24,7 @@ from ._artifact import (
     Motor as Motor,
     PathSpec as PathSpec,
     save_artifact as save_artifact,
+    STATE_NAMES as STATE_NAMES,
     TARGET_MODES as TARGET_MODES,
     validate_artifact as validate_artifact,
     Vehicle as Vehicle,

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from pwapv_contract import STATE_NAMES as STATE_NAMES  # the kinematic states, named once
+
 
 N_STATES = 3
 N_INPUTS = 1
-STATE_NAMES = ("theta", "s1", "y1")
 INPUT_NAMES = ("r",)
 THETA = 0  # index of the partitioned state
 

@@ -245,11 +245,12 @@ def _with_integral(ctl, kz=-0.004, qz=50.0, coupling=0.3):
                        tuple(jnp.asarray(a) for a in (Q0, Q1, Y0, Y1)))
 
 
-@pytest.mark.parametrize("level", ["kinematic", "actuator"])
+@pytest.mark.parametrize("level", ["kinematic"])
 def test_integral_action_matches_scipy_reference(controller, level):
     """With the integral z = ∫y1 dt in the steering state, under a slip of 5 mm/s on ẏ1
     (a `Perturbation`, the sweeps' path): the layout puts z after y1, it starts at 0, and the
-    loop equals the numpy reference, whose law reads z and whose ż = y1."""
+    loop equals the numpy reference, whose law reads z and whose ż = y1. (The dynamic and
+    actuator levels with z: `test_disturbance_estimate_matches_scipy_reference`.)"""
     ctl = _with_integral(controller)
     target = _target("soeanto", ctl)
     loop = pj.ClosedLoop.build(ctl, pj.Plant.thesis(), level, "exact", k_vel=1.0,
