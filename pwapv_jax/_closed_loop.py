@@ -207,8 +207,10 @@ class ClosedLoop(eqx.Module):
     - `estimate` (static): estimate constant disturbance accelerations [δ_u m/s², δ_r
       rad/s²] of the body (a torque bias, a slope) and subtract them in the torque law
       (dynamic and actuator levels); the estimates "du_hat", "dr_hat" follow s in the state.
-    - `torque_budget`: () [N·m] the torque a wheel can give (inf: no budget): where the torque
-      law asks more of a wheel, its turning part is cut first (`speed_first`).
+    - `torque_budget`: () [N·m] the torque a wheel can give, read only with `budgeted`: where
+      the torque law asks more of a wheel, its turning part is cut first (`speed_first`).
+    - `budgeted` (static): apply the torque budget (without it the torque law's program holds
+      no trace of it, which matters for the size of its nested derivatives).
     """
 
     controller: PWAPVController
@@ -227,6 +229,7 @@ class ClosedLoop(eqx.Module):
     estimate_gains: Pair = eqx.field(default_factory=lambda: jnp.ones(2))
     estimate: bool = eqx.field(static=True, default=False)
     torque_budget: Scalar = eqx.field(default_factory=lambda: jnp.asarray(jnp.inf))
+    budgeted: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.level not in LEVELS:
@@ -315,6 +318,7 @@ class ClosedLoop(eqx.Module):
             estimate=estimate_gains is not None,
             torque_budget=jnp.asarray(jnp.inf if torque_budget is None
                                       else float(torque_budget)),
+            budgeted=torque_budget is not None,
         )
 
     @classmethod
@@ -520,7 +524,8 @@ class ClosedLoop(eqx.Module):
         a = jnp.stack([a_u, a_r])
         if self.n_estimate:  # less the estimated disturbance accelerations, which end x2
             a = a - x2[-2:]
-        return speed_first(torques_for(self.plant, a), self.torque_budget)
+        T = torques_for(self.plant, a)
+        return speed_first(T, self.torque_budget) if self.budgeted else T
 
     def disturbance_rates(self, x2: State, c: ScalarLike) -> Pair:
         """[δ̂_u, δ̂_r]' = [γ_u·ξ_u, γ_r·ξ_r] at x2 (the dynamic level's layout), the update
