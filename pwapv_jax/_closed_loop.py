@@ -509,7 +509,7 @@ class ClosedLoop(eqx.Module):
         `c_dot` is `curvature_at`'s rate (ċ, or c′(s) for a designed target); `frozen` holds
         the gains at the current c under differentiation (`torque_law_and_dot`).
         """
-        u, r, x1 = x2[0], x2[1], x2[2:2 + self.controller.n]
+        u, r, x1 = x2[0], x2[1], self._steer(x2)
         cg = jax.lax.stop_gradient(c) if frozen else c
         s_dot = self.s_dot(x1, u, cg)
         x1_dot = kinematics(x1, u, r, c, s_dot)
@@ -531,7 +531,7 @@ class ClosedLoop(eqx.Module):
         """[δ̂_u, δ̂_r]' = [γ_u·ξ_u, γ_r·ξ_r] at x2 (the dynamic level's layout), the update
         that makes W = V2 + Σ (δ_j − δ̂_j)²/(2·γ_j) non-increasing for constant disturbance
         accelerations δ (docs: integral action)."""
-        u, r, x1 = x2[0], x2[1], x2[2:2 + self.controller.n]
+        u, r, x1 = x2[0], x2[1], self._steer(x2)
         xi = jnp.stack([u - self._speed()[0], r - self.r_des(x1, c)])
         return self.estimate_gains.astype(x2.dtype) * xi
 
@@ -581,7 +581,7 @@ class ClosedLoop(eqx.Module):
         rate = jnp.asarray(c_dot, dtype=dtype)
         # c̈ = 0 on a piecewise-linear profile, so ċ is held while differentiating; with a
         # designed target c′(s) is held instead (piecewise constant in s) and ċ = c′·ṡ.
-        tangent = (self._c_dot(rate, self.s_dot(x2[2:2 + self.controller.n], x2[0], c))
+        tangent = (self._c_dot(rate, self.s_dot(self._steer(x2), x2[0], c))
                    if self.target.designed else rate)
         frozen = self.derivatives == "thesis"
         if self._speed()[2]:  # u_des moves at u̇_des (ü_des = 0: piecewise linear)
@@ -605,7 +605,7 @@ class ClosedLoop(eqx.Module):
         """The motor layer's command at x3 (the actuator level's state): the voltages, and
         for the current loop the rates of its integrals (`motor_command`)."""
         T, x2 = x3[:2], x3[2:self._core]
-        u, r, x1 = x2[0], x2[1], x2[2:2 + self.controller.n]
+        u, r, x1 = x2[0], x2[1], self._steer(x2)
         x2_dot = self._x2_dot(T, x2, c)
         T_des, T_des_dot = self.torque_law_and_dot(x2, x2_dot, c, c_dot)
         return motor_command(self, x3, T_des, T_des_dot, u - self._speed()[0],
@@ -613,7 +613,7 @@ class ClosedLoop(eqx.Module):
 
     def _x2_dot(self, T: Pair, x2: State, c: ScalarLike) -> State:
         """d/dt of x2 = [u, r, θ, s1, y1 (, z) (, s)] under the torques `T`."""
-        u, r, x1 = x2[0], x2[1], x2[2:2 + self.controller.n]
+        u, r, x1 = x2[0], x2[1], self._steer(x2)
         s_dot = self.s_dot(x1, u, c)
         parts = [body_accelerations(self.plant, T), kinematics(x1, u, r, c, s_dot)]
         if self.target.designed:
@@ -682,6 +682,10 @@ class ClosedLoop(eqx.Module):
     def kinematic_state(self, x: State) -> KinState:
         """[θ, s1, y1] out of a state of this level."""
         return x[self._kin:self._kin + 3]
+
+    def _steer(self, x2: State) -> KinState:
+        """The steering state out of x2 = [u, r, θ, s1, y1 (, z) ...], the dynamic layout."""
+        return x2[2:2 + self.controller.n]
 
     def steering_state(self, x: State) -> KinState:
         """The steering law's state out of a state of this level: [θ, s1, y1], or with

@@ -457,16 +457,17 @@ def plant_field(loop, x: State, command, s_dot: ScalarLike, c: ScalarLike,
     n_int = loop.n_integral
     # what the true kinematics miss: the slip on ẏ1, and the noise in the integrated y1
     extra = jnp.stack([0.0, 0.0, 1.0] + [0.0] * n_int).astype(x.dtype) * pert.slip
+    # the controller's integrators read the measured state
+    xm = pert.measure(x) if pert.noisy and (n_int or loop.n_estimate) else x
     if n_int and pert.noisy:
         y1 = loop._kin + 2
-        extra = extra.at[3].add(pert.measure(x)[y1] - x[y1])
+        extra = extra.at[3].add(xm[y1] - x[y1])
     u_des = pert.speed(loop.plant.speed)[0]
     # the fixed target is no controller's: it moves at u_des(t), held or not
     s_dot = jnp.asarray(s_dot if loop.target.designed else u_des, x.dtype)
     tail = [s_dot[None]] if loop.target.designed else []
     none = jnp.zeros(2, x.dtype)
     if loop.n_estimate:  # the controller's estimates, updated from the measured state
-        xm = pert.measure(x) if pert.noisy else x
         xm2 = xm if loop.level == "dynamic" else xm[2:x.shape[0] - loop.n_motor]
         tail.append(loop.disturbance_rates(xm2, c))
     if loop.level == "kinematic":
